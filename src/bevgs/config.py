@@ -1,0 +1,153 @@
+"""Typed configuration with named presets.
+
+Two presets:
+
+* ``paper`` - the paper's exact sizes: 528x960 input, C = 128, 64x164x20 geometry
+  voxels, 256x656 texture grid, 512x1312 Gaussians, batch 8, 50 epochs.
+* ``cpu``   - a reduced model that trains in minutes on 2 CPU cores: the input is
+  down-scaled by 2 (264x480), C = 32, 10 height anchors, the texture grid equals
+  the geometry grid (64x164) and the Gaussian grid is 128x328. The geometry
+  output is always the full [164, 64] map at 3 cm, so metrics are comparable.
+  Gaussians are 8 mm instead of 2 mm so that the coarser Gaussian grid (15 mm
+  spacing) still covers the road without holes, as 2 mm does at 3.75 mm spacing.
+
+Every run writes its config as ``config.json`` beside its outputs, and everything
+that reads a run reloads it from there (``load_config``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .frames import GEOMETRY_GRID
+
+RSRD_IMAGE_SIZE = (540, 960)  # rows, cols of RSRD half-resolution images
+RSRD_CROP_ROWS = 528  # images are cropped to the top 528 rows
+
+
+@dataclass
+class DataConfig:
+    crop_rows: int = RSRD_CROP_ROWS  # rows kept from the top of the 960x540 image
+    image_scale: float = 1.0  # resize factor after the crop; K is scaled to match
+    with_next: bool = False  # also return the next frame of the chunk and its pose
+    skip_bad: bool = False  # skip unreadable samples (counted and reported) instead of failing
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(height, width) of the network input."""
+        return (round(self.crop_rows * self.image_scale), round(RSRD_IMAGE_SIZE[1] * self.image_scale))
+
+
+@dataclass
+class ModelConfig:
+    channels: int = 128  # C: feature channels of both encoders
+    n_anchors: int = 20  # N_z: height anchors per geometry cell
+    geometry_backbone: str = "tf_efficientnet_lite0"  # timm name of E_g
+    texture_backbone: str = "mobilenetv3_large_100"  # timm name of E_t
+    pretrained: bool = True  # load ImageNet weights where they are available offline
+    offset_bins: int = 40  # N_b: classes of the offset head H_off
+    offset_range_cm: float = 10.0  # H_off and H_ref span [-r, r] cm
+    texture_factor: int = 4  # texture grid cells per geometry cell, per axis
+    gaussian_upsample: int = 2  # Gaussian grid cells per texture cell, per axis
+    sh_degree: int = 1  # L: spherical-harmonics degree of the Gaussian colours
+    gaussian_scale: float = 0.002  # m, isotropic scale of every grid Gaussian
+    gaussian_opacity: float = 1.0
+
+    @property
+    def texture_grid_shape(self) -> tuple[int, int]:
+        return GEOMETRY_GRID.refined(self.texture_factor).shape
+
+    @property
+    def gaussian_grid_shape(self) -> tuple[int, int]:
+        return GEOMETRY_GRID.refined(self.texture_factor * self.gaussian_upsample).shape
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 50
+    batch_size: int = 8
+    lr: float = 5e-4  # maximum learning rate
+    lr_final_ratio: float = 1.0 / 20.0  # linear decay to lr * ratio
+    weight_decay: float = 1e-2
+    grad_clip: float = 1.0  # max gradient norm, 0 disables
+    seed: int = 0
+    amp: bool = False  # mixed precision (CUDA only)
+    num_workers: int = 0
+    l1_weight: float = 0.5  # lambda of the colour loss
+
+
+@dataclass
+class Config:
+    preset: str = "paper"
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        from .io import atomic_write_text
+
+        atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+def paper_preset() -> Config:
+    return Config(preset="paper")
+
+
+def cpu_preset() -> Config:
+    return Config(
+        preset="cpu",
+        data=DataConfig(image_scale=0.5),
+        model=ModelConfig(channels=32, n_anchors=10, texture_factor=1, gaussian_scale=0.008),
+        train=TrainConfig(epochs=12, batch_size=4, lr=1e-3),
+    )
+
+
+PRESETS = {"paper": paper_preset, "cpu": cpu_preset}
+
+
+def get_preset(name: str) -> Config:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+
+
+def config_from_dict(d: dict, source: str = "config") -> Config:
+    """Rebuild a Config, refusing unknown keys (a typo must not be silently ignored)."""
+
+    def build(cls, values, where):
+        if not isinstance(values, dict):
+            raise ValueError(f"{source}: {where} must be a mapping, got {type(values).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - names
+        if unknown:
+            raise ValueError(f"{source}: unknown key(s) {sorted(unknown)} in {where}; expected {sorted(names)}")
+        return cls(**values)
+
+    d = dict(d)
+    sub = {k: d.pop(k, {}) for k in ("data", "model", "train")}
+    cfg = build(Config, d, "the top level")
+    cfg.data = build(DataConfig, sub["data"], "'data'")
+    cfg.model = build(ModelConfig, sub["model"], "'model'")
+    cfg.train = build(TrainConfig, sub["train"], "'train'")
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Load ``config.json`` (or the one inside a run directory)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no config found at {path}")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    return config_from_dict(d, source=str(path))
