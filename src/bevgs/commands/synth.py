@@ -1,0 +1,46 @@
+"""``bevgs synth OUT``: write synthetic roads in RSRD layout."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub):
+    p = sub.add_parser("synth", help="write synthetic road sequences in the RSRD layout",
+                       description="Generate synthetic road sequences (images, calibration, INS index, "
+                                   "point clouds, GT) in the exact RSRD on-disk layout. Re-running "
+                                   "with the same arguments resumes: finished sequences are kept.")
+    p.add_argument("out", help="output dataset root")
+    p.add_argument("--sequences", type=int, default=8, help="number of sequences (default 8)")
+    p.add_argument("--frames", type=int, default=10, help="frames per sequence, 5 Hz (default 10)")
+    p.add_argument("--chunk", type=int, default=5, help="frames per index chunk (default 5)")
+    p.add_argument("--test-fraction", type=float, default=0.25, help="share of chunks in the test split")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--supersample", type=int, default=1, help="rays per pixel and axis (anti-aliasing)")
+    p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
+    p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from ..data.synth import SynthConfig, write_dataset
+
+    if args.sequences < 1 or args.frames < 1 or args.chunk < 1:
+        raise ValueError("--sequences, --frames and --chunk must be positive")
+    cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.chunk,
+                      test_fraction=args.test_fraction, seed=args.seed, supersample=args.supersample,
+                      pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd)
+    bar = tqdm(total=cfg.sequences * cfg.frames, desc="synth", unit="frame")
+
+    def progress(done, total, seconds):
+        bar.n = done
+        bar.refresh()
+
+    stats = write_dataset(args.out, cfg, progress)
+    bar.n = bar.total
+    bar.close()
+    print(json.dumps(stats, indent=2))
+    print(f"dataset written to {args.out}")
+    return 0

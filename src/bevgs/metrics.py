@@ -1,0 +1,107 @@
+"""Evaluation metrics, exactly as the paper measures them (SPEC section 5).
+
+Geometry (this module, now): over the valid cells of each sample,
+
+* AAE   = mean |H - H_gt|                 (cm)
+* RMSE  = sqrt(mean (H - H_gt)^2)         (cm)
+* >5mm  = 100 * share of cells with |H - H_gt| > 0.5 cm   (%)
+
+each computed per sample and then averaged over samples. The distance-wise AAE
+splits the 164 rows into 15 segments of 11 rows (33 cm) counted from row 0, the
+far edge (the last, nearest segment has the remaining 10 rows); it is reported
+near -> far. Samples without a valid cell (or a segment without one) do not
+enter the average: an empty sample has no error to report.
+
+Texture metrics (PSNR, SSIM, LPIPS over the splatted region) belong in this
+module too, in their own section, once the texture branch exists.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Rows per distance segment and the number of segments (SPEC section 5).
+SEGMENT_ROWS = 11
+N_SEGMENTS = 15
+#: The ">5mm" threshold (cm).
+OVER_THRESHOLD_CM = 0.5
+
+
+def segment_slices(n_rows: int = 164, rows: int = SEGMENT_ROWS) -> list[slice]:
+    """Row slices of the distance segments, FAR -> NEAR (row 0 is the far edge)."""
+    return [slice(s, min(s + rows, n_rows)) for s in range(0, n_rows, rows)]
+
+
+def sample_geometry_errors(pred, gt, valid) -> dict:
+    """Metrics of ONE sample: pred, gt [164, 64] cm, valid [164, 64] bool.
+
+    Returns ``aae_cm``, ``rmse_cm``, ``over_5mm_pct``, ``n_valid`` and
+    ``segment_aae_cm`` (15 values, NEAR -> FAR, NaN where a segment has no valid
+    cell); the three scalars are NaN when the sample has no valid cell.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    if pred.shape != gt.shape or gt.shape != valid.shape:
+        raise ValueError(f"shape mismatch: pred {pred.shape}, gt {gt.shape}, valid {valid.shape}")
+    err = np.abs(pred - gt)
+    n = int(valid.sum())
+    if n:
+        e = err[valid]
+        aae, rmse, over = float(e.mean()), float(np.sqrt((e**2).mean())), float(100.0 * (e > OVER_THRESHOLD_CM).mean())
+    else:
+        aae = rmse = over = math.nan
+    segs = []
+    for sl in segment_slices(gt.shape[0]):
+        m = valid[sl]
+        segs.append(float(err[sl][m].mean()) if m.any() else math.nan)
+    return {"aae_cm": aae, "rmse_cm": rmse, "over_5mm_pct": over, "n_valid": n, "segment_aae_cm": segs[::-1]}
+
+
+def _nanmean(values) -> float:
+    a = np.asarray(values, dtype=np.float64)
+    a = a[~np.isnan(a)]
+    return float(a.mean()) if a.size else math.nan
+
+
+@dataclass
+class GeometryMetrics:
+    """Accumulates per-sample geometry errors over a data set.
+
+    ``update`` takes batches ([B, 164, 64] arrays or tensors) and optional names;
+    ``summary`` gives the averages, ``rows`` the per-sample table.
+    """
+
+    rows: list = field(default_factory=list)
+
+    def update(self, pred, gt, valid, names=None) -> None:
+        pred, gt, valid = (_to_numpy(a) for a in (pred, gt, valid))
+        if pred.ndim == 2:
+            pred, gt, valid = pred[None], gt[None], valid[None]
+        for i in range(pred.shape[0]):
+            r = sample_geometry_errors(pred[i], gt[i], valid[i])
+            r["name"] = str(names[i]) if names is not None else str(len(self.rows))
+            self.rows.append(r)
+
+    def summary(self) -> dict:
+        used = [r for r in self.rows if r["n_valid"] > 0]
+        segs = np.array([r["segment_aae_cm"] for r in used], dtype=np.float64).reshape(-1, N_SEGMENTS)
+        return {
+            "aae_cm": _nanmean([r["aae_cm"] for r in used]),
+            "rmse_cm": _nanmean([r["rmse_cm"] for r in used]),
+            "over_5mm_pct": _nanmean([r["over_5mm_pct"] for r in used]),
+            "n_samples": len(used),
+            "n_skipped_empty": len(self.rows) - len(used),
+            "segment_aae_cm": [_nanmean(segs[:, k]) for k in range(N_SEGMENTS)],
+            "segment_order": "near_to_far",
+            "segment_rows": SEGMENT_ROWS,
+        }
+
+
+def _to_numpy(a):
+    if hasattr(a, "detach"):
+        a = a.detach().float().cpu().numpy() if a.dtype.is_floating_point else a.detach().cpu().numpy()
+    return np.asarray(a)

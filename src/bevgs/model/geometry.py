@@ -1,0 +1,270 @@
+"""The geometry branch of BEV-GS (paper section 3.1, SPEC section 4).
+
+    image --E_g--> F_pv [C, H/4, W/4]
+          --view transform (voxel anchors -> K, R_vert2cam -> bilinear)--> F_vox [C, 164, 64, N_z]
+          --height fusion (3D convs -> softmax over anchors -> weighted sum)--> F_bev [C, 164, 64]
+          --D_g (MBConv blocks)--> H_ref (pool -> MLP -> tanh) + H_off (N_b-bin soft-argmax)
+          --> H = H_ref + H_off   [164, 64] cm
+
+BEV maps are kept in the elevation map's layout, rows = z (row 0 the far edge),
+cols = x, so no transpose is ever needed between the network and the labels.
+The grid, the anchors and the camera conventions all come from ``bevgs.frames``.
+
+``sample_features`` (the view transform) is public: the texture branch samples
+its own features with it at the predicted elevation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..config import ModelConfig
+from ..frames import GEOMETRY_GRID, anchor_ys, scale_intrinsics
+from .backbones import FeatureEncoder
+
+#: Points closer than this to the camera plane (m) are never projected.
+MIN_DEPTH = 0.1
+
+# ------------------------------------------------------------ view transform
+
+
+def feature_intrinsics(K: torch.Tensor, image_size: tuple[int, int], feature_size: tuple[int, int]) -> torch.Tensor:
+    """K [B, 3, 3] of an image of ``image_size`` -> K of its feature map of ``feature_size``.
+
+    The feature map is the image resized by s = w_feat / W (edge to edge), so
+    K_feat = S K with S = ``frames.scale_intrinsics(I, s)``: fx s, (cx + 0.5) s - 0.5.
+    """
+    H, W = image_size
+    h, w = feature_size
+    s = w / W
+    if abs(h - H * s) > 1.0:
+        raise ValueError(f"feature map {h}x{w} is not a uniform resize of the {H}x{W} image")
+    S = torch.as_tensor(scale_intrinsics(np.eye(3), s), dtype=K.dtype, device=K.device)
+    return S @ K
+
+
+def project_points(points_vert: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor):
+    """Vertical-frame points [B, N, 3] -> (uv [B, N, 2] px, depth [B, N] m).
+
+    p_cam = R_vert2cam p (same origin); u = (fx x + s y) / z + cx, v = fy y / z + cy.
+    """
+    p = torch.einsum("bij,bnj->bni", R_vert2cam, points_vert)
+    z = p[..., 2]
+    zs = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
+    u = (K[:, 0, 0, None] * p[..., 0] + K[:, 0, 1, None] * p[..., 1]) / zs + K[:, 0, 2, None]
+    v = K[:, 1, 1, None] * p[..., 1] / zs + K[:, 1, 2, None]
+    return torch.stack([u, v], dim=-1), z
+
+
+def sample_features(
+    features: torch.Tensor,  # [B, C, h, w]
+    points_vert: torch.Tensor,  # [B, *P, 3], m (``expand`` a shared set: it costs nothing)
+    K_feat: torch.Tensor,  # [B, 3, 3], intrinsics of the feature map (feature_intrinsics)
+    R_vert2cam: torch.Tensor,  # [B, 3, 3]
+    min_depth: float = MIN_DEPTH,
+):
+    """Bilinearly sample ``features`` where vertical-frame points project.
+
+    Returns (values [B, C, *P], valid [B, *P]). A point is valid when it lies at
+    least ``min_depth`` in front of the camera and inside the feature map
+    (pixel centres at integers, so the map covers u in [-0.5, w - 0.5]). Invalid
+    points get exactly zero features, never a clamped border value; inside the
+    half-pixel margin the border value is used (``padding_mode='border'``).
+    """
+    B, C, h, w = features.shape
+    if points_vert.dim() < 3 or points_vert.shape[0] != B or points_vert.shape[-1] != 3:
+        raise ValueError(f"points must be [B={B}, ..., 3], got {tuple(points_vert.shape)}")
+    pts = points_vert
+    batch_shape = pts.shape[1:-1]
+    pts = pts.reshape(B, -1, 3).to(torch.float64 if features.dtype == torch.float64 else torch.float32)
+    uv, depth = project_points(pts, K_feat.to(pts.dtype), R_vert2cam.to(pts.dtype))
+    u, v = uv[..., 0], uv[..., 1]
+    valid = (depth > min_depth) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+    # grid_sample, align_corners=False: pixel centre u maps to (2u + 1) / w - 1.
+    grid = torch.stack([(2 * u + 1) / w - 1, (2 * v + 1) / h - 1], dim=-1)
+    grid = torch.where(valid[..., None], grid, torch.zeros_like(grid))  # keep NaN/inf out
+    out = F.grid_sample(features, grid.unsqueeze(1).to(features.dtype), mode="bilinear",
+                        padding_mode="border", align_corners=False)  # [B, C, 1, N]
+    out = out.squeeze(2) * valid.unsqueeze(1).to(out.dtype)
+    return out.reshape(B, C, *batch_shape), valid.reshape(B, *batch_shape)
+
+
+def anchor_points(n_anchors: int) -> torch.Tensor:
+    """[164, 64, N_z, 3] vertical-frame centres of the geometry voxel anchors (m)."""
+    x, z = GEOMETRY_GRID.centres()
+    y = anchor_ys(n_anchors)
+    nz, nx = GEOMETRY_GRID.shape
+    pts = np.stack(np.broadcast_arrays(x[..., None], y[None, None, :], z[..., None]), axis=-1)
+    assert pts.shape == (nz, nx, n_anchors, 3)
+    return torch.from_numpy(pts.astype(np.float32))
+
+
+def bin_centres(n_bins: int, lo: float, hi: float) -> torch.Tensor:
+    """[n_bins] centres of equal bins splitting [lo, hi] (cm)."""
+    return lo + (torch.arange(n_bins, dtype=torch.float32) + 0.5) * (hi - lo) / n_bins
+
+
+def soft_argmax(logits: torch.Tensor, centres: torch.Tensor):
+    """Logits [B, N_b, ...] over bins -> (expected value [B, ...], spread (std) [B, ...])."""
+    p = logits.float().softmax(dim=1)
+    c = centres.view(1, -1, *([1] * (logits.dim() - 2)))
+    mean = (p * c).sum(1)
+    var = (p * (c - mean.unsqueeze(1)) ** 2).sum(1)
+    return mean, var.clamp_min(1e-12).sqrt()
+
+
+# ---------------------------------------------------------------- blocks
+
+
+class MBConv(nn.Module):
+    """EfficientNet inverted-residual block: 1x1 expand, 3x3 depthwise, SE, 1x1 project."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4, se_ratio: float = 0.25):
+        super().__init__()
+        mid = cin * expand
+        se = max(1, int(cin * se_ratio))
+        self.expand = nn.Sequential(nn.Conv2d(cin, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.SiLU(inplace=True))
+        self.dw = nn.Sequential(nn.Conv2d(mid, mid, 3, stride, 1, groups=mid, bias=False), nn.BatchNorm2d(mid),
+                                nn.SiLU(inplace=True))
+        self.se = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(mid, se, 1), nn.SiLU(inplace=True),
+                                nn.Conv2d(se, mid, 1), nn.Sigmoid())
+        self.project = nn.Sequential(nn.Conv2d(mid, cout, 1, bias=False), nn.BatchNorm2d(cout))
+        self.residual = stride == 1 and cin == cout
+
+    def forward(self, x):
+        y = self.dw(self.expand(x))
+        y = self.project(y * self.se(y))
+        return x + y if self.residual else y
+
+
+class BEVDecoder(nn.Module):
+    """D_g: MBConv blocks on the BEV map at 1, 1/2 and 1/4 resolution with a
+    top-down path back to full resolution (the coarse levels widen the receptive
+    field to the whole 1.9 m x 5 m patch).
+
+    [B, C, 164, 64] -> (full-resolution features [B, C, 164, 64], deepest [B, 2C, 41, 16]).
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        C = channels
+        self.level0 = nn.Sequential(MBConv(C, C), MBConv(C, C))
+        self.level1 = nn.Sequential(MBConv(C, 2 * C, stride=2), MBConv(2 * C, 2 * C))
+        self.level2 = nn.Sequential(MBConv(2 * C, 2 * C, stride=2), MBConv(2 * C, 2 * C))
+        self.up1 = nn.Conv2d(2 * C, 2 * C, 1)
+        self.up0 = nn.Conv2d(2 * C, C, 1)
+        self.out = MBConv(C, C)
+
+    def forward(self, x):
+        x0 = self.level0(x)
+        x1 = self.level1(x0)
+        x2 = self.level2(x1)
+        y1 = x1 + self.up1(F.interpolate(x2, size=x1.shape[-2:], mode="bilinear", align_corners=False))
+        y0 = x0 + self.up0(F.interpolate(y1, size=x0.shape[-2:], mode="bilinear", align_corners=False))
+        return self.out(y0), x2
+
+
+class HeightFusion(nn.Module):
+    """Stacked 3D convolutions -> one score per anchor -> softmax over the anchors ->
+    weighted sum. Anchors outside the image get no weight (score -inf).
+
+    F_vox [B, C, 164, 64, N_z], valid [B, 164, 64, N_z] -> (F_bev [B, C, 164, 64], weights [B, 164, 64, N_z]).
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        hidden = max(8, channels // 4)
+        self.score = nn.Sequential(
+            nn.Conv3d(channels, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, 1, 1),
+        )
+
+    def forward(self, f_vox, valid):
+        score = self.score(f_vox).squeeze(1).float()
+        score = score.masked_fill(~valid, float("-inf"))
+        # A cell with no visible anchor has all-zero features: give it uniform weights
+        # rather than the NaN of a softmax over nothing.
+        none = ~valid.any(-1, keepdim=True)
+        score = torch.where(none, torch.zeros_like(score), score)
+        weights = score.softmax(dim=-1)
+        return (f_vox * weights.unsqueeze(1).to(f_vox.dtype)).sum(-1), weights
+
+
+# ------------------------------------------------------------------ network
+
+
+class GeometryNet(nn.Module):
+    """BEV-GS geometry branch.
+
+    ``forward(image [B, 3, H, W] in [0, 1], K [B, 3, 3] for that image,
+    R_vert2cam [B, 3, 3])`` returns a dict:
+
+    * ``elevation``   [B, 164, 64] cm, H = H_ref + H_off (row 0 the far edge)
+    * ``uncertainty`` [B, 164, 64] cm, std of each cell's offset-bin distribution
+    * ``h_ref``       [B] cm, the global reference plane, in [-r, r]
+    * ``h_off``       [B, 164, 64] cm, the per-cell offset, in [-r, r]
+    * ``offset_logits`` [B, N_b, 164, 64]
+    * ``anchor_weights`` [B, 164, 64, N_z], the height-fusion softmax
+    * ``visible``     [B, 164, 64] bool, cells with at least one anchor in the image
+
+    Each frame of a batch may have its own K and R_vert2cam.
+    """
+
+    def __init__(self, cfg: ModelConfig, image_size: tuple[int, int]):
+        super().__init__()
+        C = cfg.channels
+        self.cfg = cfg
+        self.image_size = tuple(int(s) for s in image_size)
+        self.encoder = FeatureEncoder(cfg.geometry_backbone, C, cfg.pretrained)
+        self.register_buffer("anchors", anchor_points(cfg.n_anchors), persistent=False)
+        self.fusion = HeightFusion(C)
+        self.decoder = BEVDecoder(C)
+        r = cfg.offset_range_cm
+        self.ref_head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(2 * C, C), nn.ReLU(inplace=True),
+                                      nn.Linear(C, 1), nn.Tanh())
+        self.offset_head = nn.Conv2d(C, cfg.offset_bins, 1)
+        self.register_buffer("bins", bin_centres(cfg.offset_bins, -r, r), persistent=False)
+
+    def _check_inputs(self, image, K, R):
+        if image.dim() != 4 or image.shape[1] != 3:
+            raise ValueError(f"image must be [B, 3, H, W], got {tuple(image.shape)}")
+        if tuple(image.shape[-2:]) != self.image_size:
+            raise ValueError(f"this model takes {self.image_size[0]}x{self.image_size[1]} images (its preset), "
+                             f"got {image.shape[-2]}x{image.shape[-1]}")
+        B = image.shape[0]
+        if K.shape != (B, 3, 3) or R.shape != (B, 3, 3):
+            raise ValueError(f"K and R_vert2cam must be [B, 3, 3] with B = {B}, got {tuple(K.shape)}, {tuple(R.shape)}")
+
+    def lift(self, image, K, R_vert2cam):
+        """Encoder + view transform + height fusion -> (F_bev [B, C, 164, 64], weights, valid)."""
+        self._check_inputs(image, K, R_vert2cam)
+        feats = self.encoder(image)
+        K_feat = feature_intrinsics(K.float(), self.image_size, feats.shape[-2:])
+        anchors = self.anchors.expand(image.shape[0], *self.anchors.shape)
+        f_vox, valid = sample_features(feats, anchors, K_feat, R_vert2cam.float())
+        f_bev, weights = self.fusion(f_vox, valid)
+        return f_bev, weights, valid
+
+    def forward(self, image, K, R_vert2cam):
+        f_bev, weights, valid = self.lift(image, K, R_vert2cam)
+        x, deep = self.decoder(f_bev)
+        h_ref = self.ref_head(deep).squeeze(1).float() * self.cfg.offset_range_cm
+        logits = self.offset_head(x)
+        h_off, spread = soft_argmax(logits, self.bins)
+        return {
+            "elevation": h_ref[:, None, None] + h_off,
+            "uncertainty": spread,
+            "h_ref": h_ref,
+            "h_off": h_off,
+            "offset_logits": logits,
+            "anchor_weights": weights,
+            "visible": valid.any(-1),
+        }
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

@@ -1,0 +1,489 @@
+"""The ``cpu`` backend: tile rasterisation in numba, with a hand-written backward.
+
+Why numba and not a compiled C++ extension: numba is an ordinary wheel on every
+platform (it is already a bevgs dependency), needs no compiler on the user's
+machine and no build step in ``pip install`` (the very problem this backend
+exists to avoid), and with ``parallel=True`` it runs the tiles on all cores.
+Compiled kernels are cached on disk (``cache=True``), so only the first call on
+a machine pays the compile time (about 10 s).
+
+Only the rasterisation of projected 2D Gaussians is here; projection, covariance
+and SH stay in PyTorch (``_project``) and are differentiated by autograd, so this
+backend and the ``torch`` reference share that well-tested code.
+
+Layout of the work (as in 3DGS / gsplat, run on CPU threads instead of CUDA blocks):
+
+* binning: visible Gaussians are put in depth order (stable), then listed in every
+  16x16 tile their pixel box touches, so each tile's list is front to back;
+* forward: one tile per task; Gaussians in list order, each updating only the
+  pixels of its box (alpha is below 1/255 outside it for opacities <= 1); per pixel
+  we keep the final transmittance and the list position of the last contributor;
+* backward: the same lists back to front, recovering T_i = T_{i+1} / (1 - alpha_i)
+  in float64; each list entry's gradient is summed over its pixels in float64 and
+  entries are reduced per Gaussian afterwards (no races, deterministic).
+
+Arithmetic in the forward is float32 for float32 inputs, like gsplat's kernels,
+so the threshold tests decide the same way as the reference does.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from numba import njit, prange
+from torch import Tensor
+
+F32 = np.float32
+_HALF = F32(0.5)
+_ALPHA_MAX = F32(0.999)
+_ALPHA_MIN = F32(1.0 / 255.0)
+_T_MIN = F32(1e-4)
+_ONE = F32(1.0)
+
+
+@njit(cache=True)
+def _pixel_boxes(means2d, radii, width, height):
+    """[N, 4] inclusive pixel box (x0, y0, x1, y1) of each Gaussian, clipped to the
+    image; x0 > x1 when it covers no pixel centre. A centre j + 0.5 is in the box
+    when |j + 0.5 - mx| <= rx (a margin of 1e-3 px guards rounding)."""
+    n = means2d.shape[0]
+    boxes = np.empty((n, 4), dtype=np.int64)
+    for g in range(n):
+        rx = radii[g, 0]
+        ry = radii[g, 1]
+        if rx <= 0 or ry <= 0:
+            boxes[g, 0] = 0
+            boxes[g, 1] = 0
+            boxes[g, 2] = -1
+            boxes[g, 3] = -1
+            continue
+        mx = np.float64(means2d[g, 0])
+        my = np.float64(means2d[g, 1])
+        boxes[g, 0] = max(0, int(math.ceil(mx - rx - 0.5 - 1e-3)))
+        boxes[g, 1] = max(0, int(math.ceil(my - ry - 0.5 - 1e-3)))
+        boxes[g, 2] = min(width - 1, int(math.floor(mx + rx - 0.5 + 1e-3)))
+        boxes[g, 3] = min(height - 1, int(math.floor(my + ry - 0.5 + 1e-3)))
+    return boxes
+
+
+@njit(cache=True)
+def _bin(order, boxes, tile, tiles_x, tiles_y):
+    """Tile lists: (offsets [n_tiles + 1], ids [M]); ``order`` = Gaussians front to back."""
+    n_tiles = tiles_x * tiles_y
+    counts = np.zeros(n_tiles + 1, dtype=np.int64)
+    for g in order:
+        if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
+            continue
+        for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
+            for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
+                counts[ty * tiles_x + tx + 1] += 1
+    offsets = np.cumsum(counts)
+    fill = offsets[:-1].copy()
+    ids = np.empty(offsets[-1], dtype=np.int64)
+    for g in order:
+        if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
+            continue
+        for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
+            for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
+                t = ty * tiles_x + tx
+                ids[fill[t]] = g
+                fill[t] += 1
+    return offsets, ids
+
+
+@njit(cache=True)
+def _tile_order(n_tiles):
+    """A permutation of the tiles that spreads neighbouring (similarly loaded) tiles over
+    the contiguous chunks each thread receives from ``prange``."""
+    stride = 1
+    for s in (7919, 104729, 15485863):  # primes; pick one coprime with n_tiles
+        if n_tiles % s != 0:
+            stride = s
+            break
+    perm = np.empty(n_tiles, dtype=np.int64)
+    for i in range(n_tiles):
+        perm[i] = (i * stride) % n_tiles
+    return perm
+
+
+@njit(parallel=True, cache=True)
+def _forward(means2d, conics, colors, opacities, boxes, offsets, ids, width, height, tile,
+             tiles_x, centres):
+    n_tiles = offsets.shape[0] - 1
+    dt = conics.dtype
+    rgb = np.zeros((height, width, 3), dtype=dt)
+    T_final = np.ones((height, width), dtype=dt)
+    last = np.full((height, width), -1, dtype=np.int64)
+    perm = _tile_order(n_tiles)
+    for it in prange(n_tiles):
+        t = perm[it]
+        x0 = (t % tiles_x) * tile
+        y0 = (t // tiles_x) * tile
+        x1 = min(x0 + tile, width)
+        y1 = min(y0 + tile, height)
+        npix = (x1 - x0) * (y1 - y0)
+        T = np.ones(tile * tile, dtype=dt)
+        acc = np.zeros((tile * tile, 3), dtype=dt)
+        done = np.zeros(tile * tile, dtype=np.bool_)
+        lastk = np.full(tile * tile, -1, dtype=np.int64)
+        n_done = 0
+        for k in range(offsets[t], offsets[t + 1]):
+            if n_done == npix:
+                break
+            g = ids[k]
+            mx = means2d[g, 0]
+            my = means2d[g, 1]
+            ca = conics[g, 0]
+            cb = conics[g, 1]
+            cc = conics[g, 2]
+            op = opacities[g]
+            for py in range(max(boxes[g, 1], y0), min(boxes[g, 3], y1 - 1) + 1):
+                dy = my - centres[py]
+                for px in range(max(boxes[g, 0], x0), min(boxes[g, 2], x1 - 1) + 1):
+                    l = (py - y0) * tile + (px - x0)
+                    if done[l]:
+                        continue
+                    dx = mx - centres[px]
+                    sigma = _HALF * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0:
+                        continue
+                    alpha = min(_ALPHA_MAX, op * np.exp(-sigma))
+                    if alpha < _ALPHA_MIN:
+                        continue
+                    T_next = T[l] * (_ONE - alpha)
+                    if T_next <= _T_MIN:
+                        done[l] = True
+                        n_done += 1
+                        continue
+                    w = alpha * T[l]
+                    acc[l, 0] += w * colors[g, 0]
+                    acc[l, 1] += w * colors[g, 1]
+                    acc[l, 2] += w * colors[g, 2]
+                    T[l] = T_next
+                    lastk[l] = k
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                l = (py - y0) * tile + (px - x0)
+                rgb[py, px, 0] = acc[l, 0]
+                rgb[py, px, 1] = acc[l, 1]
+                rgb[py, px, 2] = acc[l, 2]
+                T_final[py, px] = T[l]
+                last[py, px] = lastk[l]
+    return rgb, T_final, last
+
+
+@njit(parallel=True, cache=True)
+def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, height, tile,
+              tiles_x, centres, T_final, last, grad_rgb, grad_alpha):
+    """Per list entry k, d loss / d (mx, my, a, b, c, r, g, b, opacity) summed over its pixels."""
+    n_tiles = offsets.shape[0] - 1
+    G = np.zeros((ids.shape[0], 9), dtype=np.float64)
+    perm = _tile_order(n_tiles)
+    for it in prange(n_tiles):
+        t = perm[it]
+        x0 = (t % tiles_x) * tile
+        y0 = (t // tiles_x) * tile
+        x1 = min(x0 + tile, width)
+        y1 = min(y0 + tile, height)
+        # Per pixel: T after the entries processed so far (walking back), and the
+        # colour composited behind them, sum_{j > k} c_j alpha_j T_j.
+        T = np.ones(tile * tile, dtype=np.float64)
+        behind = np.zeros((tile * tile, 3), dtype=np.float64)
+        lastk = np.full(tile * tile, -1, dtype=np.int64)
+        gc = np.zeros((tile * tile, 3), dtype=np.float64)
+        ga = np.zeros(tile * tile, dtype=np.float64)
+        Tf = np.ones(tile * tile, dtype=np.float64)
+        k_end = -1
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                l = (py - y0) * tile + (px - x0)
+                T[l] = T_final[py, px]
+                Tf[l] = T_final[py, px]
+                lastk[l] = last[py, px]
+                k_end = max(k_end, last[py, px])
+                gc[l, 0] = grad_rgb[py, px, 0]
+                gc[l, 1] = grad_rgb[py, px, 1]
+                gc[l, 2] = grad_rgb[py, px, 2]
+                ga[l] = grad_alpha[py, px]
+        for k in range(k_end, offsets[t] - 1, -1):
+            g = ids[k]
+            mx = means2d[g, 0]
+            my = means2d[g, 1]
+            ca = conics[g, 0]
+            cb = conics[g, 1]
+            cc = conics[g, 2]
+            op = opacities[g]
+            c0 = np.float64(colors[g, 0])
+            c1 = np.float64(colors[g, 1])
+            c2 = np.float64(colors[g, 2])
+            s_mx = 0.0
+            s_my = 0.0
+            s_a = 0.0
+            s_b = 0.0
+            s_c = 0.0
+            s_r = 0.0
+            s_g = 0.0
+            s_bl = 0.0
+            s_op = 0.0
+            for py in range(max(boxes[g, 1], y0), min(boxes[g, 3], y1 - 1) + 1):
+                dy = my - centres[py]
+                for px in range(max(boxes[g, 0], x0), min(boxes[g, 2], x1 - 1) + 1):
+                    l = (py - y0) * tile + (px - x0)
+                    if k > lastk[l]:
+                        continue
+                    dx = mx - centres[px]
+                    # Exactly the forward's arithmetic, so the same entries are used.
+                    sigma = _HALF * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                    if sigma < 0:
+                        continue
+                    vis = np.exp(-sigma)
+                    alpha = min(_ALPHA_MAX, op * vis)
+                    if alpha < _ALPHA_MIN:
+                        continue
+                    a64 = np.float64(alpha)
+                    one_minus = 1.0 - a64
+                    T_before = T[l] / one_minus
+                    w = a64 * T_before
+                    s_r += w * gc[l, 0]
+                    s_g += w * gc[l, 1]
+                    s_bl += w * gc[l, 2]
+                    # dC/dalpha_k = c_k T_k - (behind) / (1 - alpha_k); dA/dalpha_k = T_f / (1 - alpha_k)
+                    v_alpha = (gc[l, 0] * (c0 * T_before - behind[l, 0] / one_minus)
+                               + gc[l, 1] * (c1 * T_before - behind[l, 1] / one_minus)
+                               + gc[l, 2] * (c2 * T_before - behind[l, 2] / one_minus)
+                               + ga[l] * Tf[l] / one_minus)
+                    behind[l, 0] += c0 * w
+                    behind[l, 1] += c1 * w
+                    behind[l, 2] += c2 * w
+                    T[l] = T_before
+                    if op * vis <= _ALPHA_MAX:  # alpha not clamped: it depends on op and sigma
+                        v64 = np.float64(vis)
+                        s_op += v64 * v_alpha
+                        v_sigma = -np.float64(op) * v64 * v_alpha
+                        dx64 = np.float64(dx)
+                        dy64 = np.float64(dy)
+                        s_mx += v_sigma * (ca * dx64 + cb * dy64)
+                        s_my += v_sigma * (cc * dy64 + cb * dx64)
+                        s_a += v_sigma * 0.5 * dx64 * dx64
+                        s_b += v_sigma * dx64 * dy64
+                        s_c += v_sigma * 0.5 * dy64 * dy64
+            G[k, 0] = s_mx
+            G[k, 1] = s_my
+            G[k, 2] = s_a
+            G[k, 3] = s_b
+            G[k, 4] = s_c
+            G[k, 5] = s_r
+            G[k, 6] = s_g
+            G[k, 7] = s_bl
+            G[k, 8] = s_op
+    return G
+
+
+@njit(cache=True)
+def _reduce(G, ids, n):
+    out = np.zeros((n, 9), dtype=np.float64)
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        for j in range(9):
+            out[g, j] += G[k, j]
+    return out
+
+
+def _np(t: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().cpu().numpy())
+
+
+def bin_tiles(means2d: np.ndarray, radii: np.ndarray, depths: np.ndarray, width: int,
+              height: int, tile: int):
+    """(boxes, offsets, ids): pixel boxes and front-to-back tile lists of one image."""
+    boxes = _pixel_boxes(means2d, radii, width, height)
+    visible = np.nonzero((radii[:, 0] > 0) & (radii[:, 1] > 0))[0]
+    order = visible[np.argsort(depths[visible], kind="stable")]
+    offsets, ids = _bin(order, boxes, tile, math.ceil(width / tile), math.ceil(height / tile))
+    return boxes, offsets, ids
+
+
+class _RasterizeCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, depths, radii, width, height, tile):
+        dtype = _np(conics).dtype
+        arrays = [_np(t).astype(dtype, copy=False) for t in (means2d, conics, colors, opacities)]
+        boxes, offsets, ids = bin_tiles(arrays[0], _np(radii), _np(depths), width, height, tile)
+        tiles_x = math.ceil(width / tile)
+        centres = (np.arange(max(width, height)) + 0.5).astype(dtype)
+        rgb, T_final, last = _forward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x,
+                                      centres)
+        ctx.state = (arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final,
+                     last)
+        ctx.dtypes = (means2d.dtype, conics.dtype, colors.dtype, opacities.dtype)
+        return torch.from_numpy(rgb), torch.from_numpy(1 - T_final)
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_alpha):
+        arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final, last = ctx.state
+        gr = np.zeros((height, width, 3)) if grad_rgb is None else _np(grad_rgb).astype(np.float64)
+        ga = np.zeros((height, width)) if grad_alpha is None else _np(grad_alpha).astype(np.float64)
+        G = _backward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres,
+                      T_final, last, gr, ga)
+        out = torch.from_numpy(_reduce(G, ids, arrays[0].shape[0]))
+        d_means, d_conics, d_colors, d_op = ctx.dtypes
+        return (out[:, 0:2].to(d_means), out[:, 2:5].to(d_conics), out[:, 5:8].to(d_colors),
+                out[:, 8].to(d_op), None, None, None, None, None)
+
+
+def rasterize_image(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor,
+                    depths: Tensor, radii: Tensor, width: int, height: int,
+                    tile_size: int = 16) -> tuple[Tensor, Tensor]:
+    """Rasterise one image of projected Gaussians [N, ...] -> (rgb [H, W, 3], alpha [H, W])."""
+    dtype = conics.dtype
+    rgb, alpha = _RasterizeCPU.apply(means2d, conics, colors, opacities, depths, radii,
+                                     width, height, tile_size)
+    return rgb.to(dtype), alpha.to(dtype)
+
+
+
+
+# ------------------------------------------------------------------ projection
+# The fast path of ``_project.project_gaussians`` for renders that need no gradient
+# (inference, evaluation): the same arithmetic fused in one parallel loop, instead of
+# ~100 PyTorch kernels over [N] arrays. Tested against ``project_gaussians``.
+
+
+@njit(parallel=True, cache=True)
+def _project_forward(means, quats, scales, opacities, sh, sh_degree, viewmat, K, campos, width,
+                     height, eps2d, near_plane, far_plane):
+    n = means.shape[0]
+    dt = means.dtype
+    means2d = np.zeros((n, 2), dtype=dt)
+    conics = np.zeros((n, 3), dtype=dt)
+    colors = np.zeros((n, 3), dtype=dt)
+    depths = np.zeros(n, dtype=dt)
+    radii = np.zeros((n, 2), dtype=np.int32)
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    tanx = _HALF * width / fx
+    tany = _HALF * height / fy
+    lim_xp = (width - cx) / fx + F32(0.3) * tanx
+    lim_xn = cx / fx + F32(0.3) * tanx
+    lim_yp = (height - cy) / fy + F32(0.3) * tany
+    lim_yn = cy / fy + F32(0.3) * tany
+    V = viewmat
+    for i in prange(n):
+        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+        qn = max(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), F32(1e-12))
+        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+        R = np.empty((3, 3), dtype=dt)
+        R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+        R[0, 1] = 2 * (qx * qy - qw * qz)
+        R[0, 2] = 2 * (qx * qz + qw * qy)
+        R[1, 0] = 2 * (qx * qy + qw * qz)
+        R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+        R[1, 2] = 2 * (qy * qz - qw * qx)
+        R[2, 0] = 2 * (qx * qz - qw * qy)
+        R[2, 1] = 2 * (qy * qz + qw * qx)
+        R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        # Camera-frame M = V_R R S, covariance M M^T.
+        M = np.empty((3, 3), dtype=dt)
+        for r in range(3):
+            for c in range(3):
+                M[r, c] = (V[r, 0] * R[0, c] + V[r, 1] * R[1, c] + V[r, 2] * R[2, c]) * scales[i, c]
+        mc = np.empty(3, dtype=dt)
+        for r in range(3):
+            mc[r] = V[r, 0] * means[i, 0] + V[r, 1] * means[i, 1] + V[r, 2] * means[i, 2] + V[r, 3]
+        tz = mc[2]
+        if not (tz > near_plane and tz < far_plane):
+            continue
+        u = max(min(mc[0] / tz, lim_xp), -lim_xn)
+        v = max(min(mc[1] / tz, lim_yp), -lim_yn)
+        # J M: rows (fx/z, 0, -fx u/z) and (0, fy/z, -fy v/z).
+        a0 = np.empty(3, dtype=dt)
+        a1 = np.empty(3, dtype=dt)
+        for c in range(3):
+            a0[c] = fx / tz * M[0, c] - fx * u / tz * M[2, c]
+            a1[c] = fy / tz * M[1, c] - fy * v / tz * M[2, c]
+        s00 = a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2] + eps2d
+        s01 = a0[0] * a1[0] + a0[1] * a1[1] + a0[2] * a1[2]
+        s11 = a1[0] * a1[0] + a1[1] * a1[1] + a1[2] * a1[2] + eps2d
+        det = s00 * s11 - s01 * s01
+        if not det > 0:
+            continue
+        mx = (fx * mc[0] + skew * mc[1]) / tz + cx
+        my = (fy * mc[1]) / tz + cy
+        op = opacities[i]
+        if op < _ALPHA_MIN:
+            continue
+        extend = min(F32(3.33), np.sqrt(F32(2.0) * np.log(op / _ALPHA_MIN)))
+        rx = np.ceil(extend * np.sqrt(s00))
+        ry = np.ceil(extend * np.sqrt(s11))
+        if not (rx > 0 and ry > 0 and mx + rx > 0 and mx - rx < width and my + ry > 0
+                and my - ry < height):
+            continue
+        means2d[i, 0] = mx
+        means2d[i, 1] = my
+        conics[i, 0] = s11 / det
+        conics[i, 1] = -s01 / det
+        conics[i, 2] = s00 / det
+        depths[i] = tz
+        radii[i, 0] = np.int32(rx)
+        radii[i, 1] = np.int32(ry)
+        # Colour: SH along the camera -> Gaussian direction.
+        dx = means[i, 0] - campos[0]
+        dy = means[i, 1] - campos[1]
+        dz = means[i, 2] - campos[2]
+        dn = max(np.sqrt(dx * dx + dy * dy + dz * dz), F32(1e-12))
+        x, y, z = dx / dn, dy / dn, dz / dn
+        nb = (sh_degree + 1) * (sh_degree + 1)
+        basis = np.empty(16, dtype=dt)
+        basis[0] = F32(0.28209479177387814)
+        if sh_degree >= 1:
+            basis[1] = F32(-0.4886025119029199) * y
+            basis[2] = F32(0.4886025119029199) * z
+            basis[3] = F32(-0.4886025119029199) * x
+        if sh_degree >= 2:
+            xx, yy, zz = x * x, y * y, z * z
+            basis[4] = F32(1.0925484305920792) * x * y
+            basis[5] = F32(-1.0925484305920792) * y * z
+            basis[6] = F32(0.31539156525252005) * (2 * zz - xx - yy)
+            basis[7] = F32(-1.0925484305920792) * x * z
+            basis[8] = F32(0.5462742152960396) * (xx - yy)
+            if sh_degree >= 3:
+                basis[9] = F32(-0.5900435899266435) * y * (3 * xx - yy)
+                basis[10] = F32(2.890611442640554) * x * y * z
+                basis[11] = F32(-0.4570457994644658) * y * (4 * zz - xx - yy)
+                basis[12] = F32(0.3731763325901154) * z * (2 * zz - 3 * xx - 3 * yy)
+                basis[13] = F32(-0.4570457994644658) * x * (4 * zz - xx - yy)
+                basis[14] = F32(1.445305721320277) * z * (xx - yy)
+                basis[15] = F32(-0.5900435899266435) * x * (xx - 3 * yy)
+        for ch in range(3):
+            s = basis[0] * sh[i, 0, ch]
+            for b in range(1, nb):
+                s += basis[b] * sh[i, b, ch]
+            if s + _HALF > 0:  # colour = max(SH + 0.5, 0); colors starts at 0
+                colors[i, ch] = s + _HALF
+    return means2d, conics, colors, depths, radii
+
+
+def project_no_grad(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
+                    viewmat: Tensor, K: Tensor, width: int, height: int, sh_degree: int,
+                    eps2d: float, near_plane: float, far_plane: float):
+    """``project_gaussians`` for one image (no batch dim), without autograd, as numpy:
+    (means2d, conics, colors, opacities, depths, radii)."""
+    dtype = _np(means).dtype
+    a = [_np(t).astype(dtype, copy=False) for t in (means, quats, scales, opacities, sh)]
+    V = _np(viewmat).astype(dtype)
+    campos = np.linalg.inv(V.astype(np.float64))[:3, 3].astype(dtype)
+    c = dtype.type
+    means2d, conics, colors, depths, radii = _project_forward(
+        *a, sh_degree, V, _np(K).astype(dtype), campos, c(width), c(height), c(eps2d),
+        c(near_plane), c(far_plane))
+    return means2d, conics, colors, a[3], depths, radii
+
+
+def render_no_grad(means2d, conics, colors, opacities, depths, radii, width, height, tile):
+    """Forward-only rasterisation of numpy projections -> (rgb, alpha) tensors."""
+    boxes, offsets, ids = bin_tiles(means2d, radii, depths, width, height, tile)
+    centres = (np.arange(max(width, height)) + 0.5).astype(conics.dtype)
+    rgb, T_final, _ = _forward(means2d, conics, colors, opacities, boxes, offsets, ids, width,
+                               height, tile, math.ceil(width / tile), centres)
+    return torch.from_numpy(rgb), torch.from_numpy(1 - T_final)

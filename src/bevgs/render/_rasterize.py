@@ -1,0 +1,133 @@
+"""``rasterize``: one function in front of every backend."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import _gsplat
+from ._project import project_gaussians, sh_degree_of
+
+BACKENDS = ("auto", "torch", "cpu", "gsplat")
+
+
+def opencv_to_pixel_centre_K(K) -> np.ndarray | Tensor:
+    """K with pixel centres at (j + 0.5, i + 0.5) from an OpenCV K (centres at integers).
+
+    bevgs' cameras (``bevgs.frames``) use OpenCV's convention; the renderer (like
+    gsplat) uses the other one. The two differ by half a pixel in cx and cy.
+    """
+    if isinstance(K, Tensor):
+        out = K.clone()
+    else:
+        out = np.array(K, dtype=np.float64, copy=True)
+    out[..., 0, 2] += 0.5
+    out[..., 1, 2] += 0.5
+    return out
+
+
+def available_backends() -> list[str]:
+    """Backends that can run here (``torch`` and ``cpu`` always; ``gsplat`` with CUDA)."""
+    out = ["torch", "cpu"]
+    if _gsplat.available():
+        out.append("gsplat")
+    return out
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    if backend == "auto":
+        return "gsplat" if device.type == "cuda" and _gsplat.available() else "cpu"
+    if backend == "gsplat" and not _gsplat.available():
+        raise RuntimeError("backend 'gsplat' needs CUDA and the gsplat package "
+                           "(pip install gsplat); use backend='cpu' on this machine")
+    if backend == "gsplat" and device.type != "cuda":
+        raise ValueError("backend 'gsplat' needs the Gaussians and cameras on a CUDA device")
+    return backend
+
+
+def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
+              viewmat: Tensor, K: Tensor, width: int, height: int, sh_degree: int | None = None,
+              backend: str = "auto", background: Tensor | None = None, *, eps2d: float = 0.3,
+              near_plane: float = 0.01, far_plane: float = 1e10,
+              tile_size: int = 16) -> tuple[Tensor, Tensor]:
+    """Render 3D Gaussians, differentiably, with gsplat's conventions.
+
+    Args:
+        means: [..., N, 3] centres (m), world frame.
+        quats: [..., N, 4] rotations, wxyz (normalised internally).
+        scales: [..., N, 3] standard deviations along the rotated axes (m).
+        opacities: [..., N] in [0, 1] (post-activation).
+        sh: [..., N, K, 3] SH coefficients; colour = max(SH(dir) + 0.5, 0), with dir from
+            the camera centre to the Gaussian.
+        viewmat: [..., 4, 4] world-to-camera (camera x right, y down, z forward).
+        K: [..., 3, 3] intrinsics with pixel centres at (j + 0.5, i + 0.5); for an OpenCV K
+            use ``opencv_to_pixel_centre_K``.
+        width, height: image size (px).
+        sh_degree: SH degree to use; None = the full degree of ``sh`` (K = (degree + 1)^2).
+        backend: "auto" (gsplat on CUDA, else cpu), "torch" (plain reference), "cpu"
+            (numba), "gsplat".
+        background: [..., 3] colour behind the Gaussians; None = black.
+
+    The leading ``...`` dims of the Gaussians, ``viewmat``, ``K`` and ``background``
+    broadcast together: Gaussians [N, ...] with viewmat [C, 4, 4] render one scene from C
+    cameras; Gaussians [B, N, ...] with viewmat [B, 4, 4] render each scene with its camera.
+
+    Returns:
+        (rgb [..., H, W, 3], alpha [..., H, W]).
+    """
+    if sh.dim() < 3 or sh.shape[-1] != 3:
+        raise ValueError(f"sh must be [..., N, K, 3], got {tuple(sh.shape)}")
+    if sh_degree is None:
+        sh_degree = sh_degree_of(sh.shape[-2])
+    n = means.shape[-2]
+    lead = [means.shape[:-2], quats.shape[:-2], scales.shape[:-2], opacities.shape[:-1],
+            sh.shape[:-3], viewmat.shape[:-2], K.shape[:-2]]
+    if background is not None:
+        lead.append(background.shape[:-1])
+    batch = torch.broadcast_shapes(*lead)
+    I = math.prod(batch)
+
+    def flat(x: Tensor, tail: tuple[int, ...]) -> Tensor:
+        return x.expand(batch + tail).reshape((I,) + tail)
+
+    dtype = means.dtype
+    viewmat = viewmat.to(device=means.device, dtype=dtype)
+    K = K.to(device=means.device, dtype=dtype)
+    args = (flat(means, (n, 3)), flat(quats, (n, 4)), flat(scales, (n, 3)),
+            flat(opacities, (n,)), flat(sh, (n, sh.shape[-2], 3)), flat(viewmat, (4, 4)),
+            flat(K, (3, 3)))
+    name = resolve_backend(backend, means.device)
+    if n == 0 or I == 0:
+        rgb = means.new_zeros((I, height, width, 3)) + 0 * means.sum()
+        alpha = means.new_zeros((I, height, width)) + 0 * means.sum()
+    elif name == "gsplat":
+        rgb, alpha = _gsplat.rasterize_batch(*args, width, height, sh_degree, eps2d, near_plane,
+                                             far_plane, tile_size)
+    elif name == "cpu" and not (torch.is_grad_enabled() and any(a.requires_grad for a in args)):
+        from ._cpu import project_no_grad, render_no_grad
+
+        images = [render_no_grad(*project_no_grad(*(a[i] for a in args), width, height, sh_degree,
+                                                  eps2d, near_plane, far_plane), width, height,
+                                 tile_size) for i in range(I)]
+        rgb = torch.stack([im[0] for im in images]).to(means.device)
+        alpha = torch.stack([im[1] for im in images]).to(means.device)
+    else:
+        if name == "torch":
+            from ._torch_ref import rasterize_image
+        else:
+            from ._cpu import rasterize_image
+        p = project_gaussians(*args, width, height, sh_degree, eps2d, near_plane, far_plane)
+        images = [rasterize_image(p.means2d[i], p.conics[i], p.colors[i], p.opacities[i],
+                                  p.depths[i], p.radii[i], width, height, tile_size)
+                  for i in range(I)]
+        rgb = torch.stack([im[0] for im in images])
+        alpha = torch.stack([im[1] for im in images])
+    if background is not None:
+        bg = flat(background.to(rgb), (3,))
+        rgb = rgb + (1 - alpha)[..., None] * bg[:, None, None, :]
+    return rgb.reshape(batch + (height, width, 3)), alpha.reshape(batch + (height, width))

@@ -1,0 +1,82 @@
+"""Checkpoints: one self-describing file per epoch.
+
+A checkpoint holds the model weights, the optimiser, LR-scheduler and AMP-scaler
+states, the full config dict, the bevgs version, the architecture name, the
+branch and the training position (completed epochs and optimiser steps), plus
+the curves so far. It is written to a temporary file and renamed into place, so
+an interrupted save never leaves a truncated checkpoint.
+
+Layout inside a run directory ``RUN``::
+
+    RUN/config.json              the preset the run was trained with
+    RUN/checkpoints/epoch_003.pt one per epoch
+    RUN/checkpoints/last.pt      a copy of the newest one (what eval and --resume read)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from .. import __version__
+from ..config import Config, config_from_dict
+from ..io import atomic_open
+
+FORMAT = "bevgs-checkpoint-1"
+LAST = "last.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable or does not match what was asked for."""
+
+
+def checkpoint_dir(run: str | Path) -> Path:
+    return Path(run) / "checkpoints"
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> None:
+    """torch.save ``payload`` (plus format and version) atomically to ``path``."""
+    payload = {"format": FORMAT, "bevgs_version": __version__, **payload}
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
+
+
+def resolve_checkpoint(run_or_file: str | Path) -> Path:
+    """A checkpoint file, or a run directory -> its ``checkpoints/last.pt``."""
+    p = Path(run_or_file)
+    if p.is_dir():
+        cand = checkpoint_dir(p) / LAST
+        if not cand.is_file():
+            raise FileNotFoundError(f"{p} is a directory but has no checkpoint at {cand} "
+                                    "(train it first with 'bevgs train geometry --out DIR')")
+        return cand
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p} (give a run directory or a .pt file)")
+    return p
+
+
+def load_checkpoint(run_or_file: str | Path, expected_preset: str | None = None, branch: str | None = None,
+                    map_location="cpu") -> dict:
+    """Load and check a checkpoint; returns its dict with ``config`` rebuilt as a Config.
+
+    Raises FileNotFoundError for a missing file, CheckpointError for a file that
+    is not a bevgs checkpoint, or that was trained with another preset or branch
+    than asked.
+    """
+    path = resolve_checkpoint(run_or_file)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a bevgs checkpoint (expected format {FORMAT!r})")
+    cfg: Config = config_from_dict(ckpt["config"], source=f"{path} (config)")
+    if expected_preset is not None and cfg.preset != expected_preset:
+        raise CheckpointError(f"{path} was trained with preset {cfg.preset!r}, but preset {expected_preset!r} "
+                              f"was asked for; use --preset {cfg.preset} or another checkpoint")
+    if branch is not None and ckpt.get("branch") != branch:
+        raise CheckpointError(f"{path} is a {ckpt.get('branch')!r} checkpoint, not {branch!r}")
+    ckpt["config"] = cfg
+    ckpt["path"] = str(path)
+    return ckpt
