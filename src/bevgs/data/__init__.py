@@ -1,0 +1,7 @@
+"""Data: the RSRD layout reader, point clouds, GT building, and the synthetic road generator."""
+
+from .rsrd import (Calibration, DatasetError, RSRDDataset, RSRDLayout, load_calibration, load_gt,
+                   load_index)
+
+__all__ = ["Calibration", "DatasetError", "RSRDDataset", "RSRDLayout", "load_calibration", "load_gt",
+           "load_index"]

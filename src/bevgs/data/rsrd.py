@@ -1,0 +1,336 @@
+"""Reading the RSRD dataset (SPEC section 3), or any data written in its layout.
+
+```
+<root>/train/<sequence>/left_half/<time>.jpg     960x540 rectified left image
+<root>/train/<sequence>/right_half/<time>.jpg    960x540 rectified right image
+<root>/train/<sequence>/pcd/<time>.pcd           optional LiDAR point cloud
+<root>/calib/calib_<YYYYMMDD>_half.pkl           K, B (mm), R, T (LiDAR -> left camera), Width, Height
+<root>/filenames/{train,test}/<chunk>.pkl        list of INS records, one per frame
+<root>/preprocessed/{train,test}/<time>.pkl      [ele_gt float32 [164,64] cm, ele_mask bool [164,64]]
+```
+
+Image folders are looked up under ``<root>/<split>/<sequence>`` first and then under
+``<root>/train/<sequence>`` (RSRD keeps every sequence under ``train/``).
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from ..config import DataConfig
+from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
+                      valid_elevation_mask)
+from ..io import safe_pickle_load
+
+SPLITS = ("train", "test")
+RECORD_KEYS = {"time": str, "lon": numbers.Real, "lat": numbers.Real, "alt": numbers.Real,
+               "vel_e": numbers.Real, "vel_n": numbers.Real, "yaw": numbers.Real, "roll": numbers.Real,
+               "pitch": numbers.Real, "path": str}
+CALIB_KEYS = ("K", "B", "R", "T", "Width", "Height")
+
+
+class DatasetError(ValueError):
+    """Bad input in an RSRD-layout dataset; the message names the file and the problem."""
+
+
+@dataclass
+class RSRDLayout:
+    """Where the four parts of a dataset live; each defaults to its folder under ``root``."""
+
+    root: Path | None = None
+    images: Path | None = None  # holds train/<sequence>/... (default: root)
+    calib: Path | None = None  # holds calib_<date>_half.pkl (default: root/calib)
+    filenames: Path | None = None  # holds {train,test}/<chunk>.pkl (default: root/filenames)
+    preprocessed: Path | None = None  # holds {train,test}/<time>.pkl (default: root/preprocessed)
+
+    def __post_init__(self):
+        def pick(given, sub):
+            if given is not None:
+                return Path(given)
+            if self.root is None:
+                raise DatasetError(f"no dataset root given and no '{sub or 'images'}' directory")
+            return Path(self.root) / sub if sub else Path(self.root)
+
+        self.images = pick(self.images, "")
+        self.calib = pick(self.calib, "calib")
+        self.filenames = pick(self.filenames, "filenames")
+        self.preprocessed = pick(self.preprocessed, "preprocessed")
+
+    def calib_path(self, date: str) -> Path:
+        return self.calib / f"calib_{date}_half.pkl"
+
+    def sequence_dir(self, split: str, sequence: str) -> Path:
+        own = self.images / split / sequence
+        return own if own.is_dir() else self.images / "train" / sequence
+
+    def image_path(self, split: str, sequence: str, time: str, side: str = "left") -> Path:
+        return self.sequence_dir(split, sequence) / f"{side}_half" / f"{time}.jpg"
+
+    def pcd_path(self, split: str, sequence: str, time: str) -> Path:
+        return self.sequence_dir(split, sequence) / "pcd" / f"{time}.pcd"
+
+    def gt_path(self, split: str, time: str) -> Path:
+        return self.preprocessed / split / f"{time}.pkl"
+
+    def index_files(self, split: str) -> list[Path]:
+        d = self.filenames / split
+        if not d.is_dir():
+            raise DatasetError(f"{d}: index directory for split '{split}' not found")
+        return sorted(d.glob("*.pkl"))
+
+
+# ------------------------------------------------------------------ file readers
+
+
+@dataclass
+class Calibration:
+    K: np.ndarray  # [3, 3] half-resolution intrinsics (OpenCV convention)
+    baseline_m: float
+    R: np.ndarray  # [3, 3] LiDAR -> left camera
+    T: np.ndarray  # [3] LiDAR -> left camera (m)
+    width: int
+    height: int
+
+
+def _matrix(value, shape, what: str, path: Path) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{path}: '{what}' is not numeric") from None
+    if arr.size != int(np.prod(shape)):
+        raise DatasetError(f"{path}: '{what}' has shape {arr.shape}, expected {shape}")
+    arr = arr.reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise DatasetError(f"{path}: '{what}' contains non-finite values")
+    return arr
+
+
+def load_calibration(path: Path) -> Calibration:
+    if not path.is_file():
+        raise DatasetError(f"{path}: calibration file not found")
+    d = safe_pickle_load(path)
+    if not isinstance(d, dict):
+        raise DatasetError(f"{path}: calibration must be a dict with keys {CALIB_KEYS}, got {type(d).__name__}")
+    missing = [k for k in CALIB_KEYS if k not in d]
+    if missing:
+        raise DatasetError(f"{path}: calibration is missing key(s) {missing}; expected {list(CALIB_KEYS)}")
+    K = _matrix(d["K"], (3, 3), "K", path)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0):
+        raise DatasetError(f"{path}: 'K' is not a pinhole intrinsic matrix: {K.tolist()}")
+    B = float(_matrix(d["B"], (1,), "B", path)[0])
+    if not 1.0 < B < 5000.0:
+        raise DatasetError(f"{path}: baseline B = {B} is not in millimetres (expected ~119 for RSRD)")
+    R = _matrix(d["R"], (3, 3), "R", path)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
+        raise DatasetError(f"{path}: 'R' is not a rotation matrix")
+    T = _matrix(d["T"], (3,), "T", path)
+    return Calibration(K, B / 1000.0, R, T, int(d["Width"]), int(d["Height"]))
+
+
+def load_index(path: Path) -> list[dict]:
+    records = safe_pickle_load(path)
+    if not isinstance(records, (list, tuple)):
+        raise DatasetError(f"{path}: index must be a list of frame records, got {type(records).__name__}")
+    for i, rec in enumerate(records):
+        if not isinstance(rec, dict):
+            raise DatasetError(f"{path}: record {i} is a {type(rec).__name__}, expected a dict")
+        for key, typ in RECORD_KEYS.items():
+            if key not in rec:
+                raise DatasetError(f"{path}: record {i} is missing key '{key}'; expected keys {sorted(RECORD_KEYS)}")
+            if not isinstance(rec[key], typ) or isinstance(rec[key], bool):
+                raise DatasetError(f"{path}: record {i} key '{key}' is {type(rec[key]).__name__} "
+                                   f"({rec[key]!r}), expected {'str' if typ is str else 'a number'}")
+        if len(rec["time"]) < 8 or not rec["time"][:8].isdigit():
+            raise DatasetError(f"{path}: record {i} time {rec['time']!r} does not start with a YYYYMMDD date")
+        if "/" not in rec["path"]:
+            raise DatasetError(f"{path}: record {i} path {rec['path']!r} is not of the form 'dense/<sequence>'")
+    return list(records)
+
+
+def load_gt(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """[ele_gt float32 [164, 64] cm, ele_mask bool [164, 64]] from a preprocessed pickle."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: ground-truth file not found")
+    obj = safe_pickle_load(path)
+    if not isinstance(obj, (list, tuple)) or len(obj) != 2:
+        raise DatasetError(f"{path}: ground truth must be [ele_gt, ele_mask], got {type(obj).__name__}")
+    gt, mask = (np.asarray(o) for o in obj)
+    shape = GEOMETRY_GRID.shape
+    if gt.shape != shape or mask.shape != shape:
+        raise DatasetError(f"{path}: ele_gt {gt.shape} / ele_mask {mask.shape}, expected {shape} each")
+    if not np.issubdtype(gt.dtype, np.floating):
+        raise DatasetError(f"{path}: ele_gt has dtype {gt.dtype}, expected float32 (cm)")
+    if mask.dtype != np.bool_:
+        raise DatasetError(f"{path}: ele_mask has dtype {mask.dtype}, expected bool")
+    return gt.astype(np.float32), mask
+
+
+def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
+    """Open an RGB image and check it is ``size`` = (width, height)."""
+    if not path.is_file():
+        raise DatasetError(f"{path}: image not found")
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+    except Exception as e:
+        raise DatasetError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+    if im.size != tuple(size):
+        raise DatasetError(f"{path}: image is {im.size[0]}x{im.size[1]}, expected {size[0]}x{size[1]} "
+                           "(rectified half-resolution RSRD frames)")
+    return im
+
+
+def image_to_tensor(im: Image.Image, crop_rows: int, scale: float) -> torch.Tensor:
+    """Crop the top ``crop_rows`` rows, resize by ``scale`` -> float32 [3, H, W] in [0, 1]."""
+    im = im.crop((0, 0, im.size[0], crop_rows))
+    if scale != 1.0:
+        im = im.resize((round(im.size[0] * scale), round(crop_rows * scale)), Image.BILINEAR, reducing_gap=None)
+    return torch.from_numpy(np.asarray(im, dtype=np.uint8).copy()).permute(2, 0, 1).float().div_(255.0)
+
+
+# ---------------------------------------------------------------------- dataset
+
+
+@dataclass
+class Frame:
+    """One indexed frame: its record, where it came from, and its successor in the chunk."""
+
+    record: dict
+    split: str
+    chunk: str
+    sequence: str
+    next_record: dict | None = None
+
+
+@dataclass
+class SkipReport:
+    reasons: list[str] = field(default_factory=list)
+
+    def __len__(self):
+        return len(self.reasons)
+
+
+class RSRDDataset(torch.utils.data.Dataset):
+    """Frames of one split of an RSRD-layout dataset.
+
+    Each sample is a dict: ``image``, ``right_image`` float32 [3, H, W] in [0, 1];
+    ``K`` float32 [3, 3] for that image size; ``baseline`` (m); ``R_vert2cam``
+    [3, 3]; ``pitch``, ``roll`` (rad); ``ele_gt`` float32 [164, 64] cm; ``ele_mask``
+    and ``valid`` bool [164, 64]; ``time``, ``sequence`` str. With
+    ``config.with_next``: ``has_next``, ``next_image`` (zeros when there is no next
+    frame in the chunk) and ``next_R``, ``next_T`` mapping a point in this left
+    camera frame to the next frame's left camera frame.
+
+    Construction checks the index, calibration and ground-truth files; with
+    ``config.skip_bad`` broken frames are dropped and listed in ``self.skipped``.
+    """
+
+    def __init__(self, root=None, split: str = "train", config: DataConfig | None = None,
+                 layout: RSRDLayout | None = None):
+        if split not in SPLITS:
+            raise DatasetError(f"unknown split {split!r}; expected one of {SPLITS}")
+        self.split = split
+        self.config = config or DataConfig()
+        self.layout = layout or RSRDLayout(root=root)
+        self.skipped = SkipReport()
+        self._calib: dict[str, Calibration] = {}
+        self.frames = self._index()
+
+    # -- indexing
+    def _index(self) -> list[Frame]:
+        files = self.layout.index_files(self.split)
+        if not files:
+            raise DatasetError(f"{self.layout.filenames / self.split}: no index pickles (*.pkl) found")
+        frames = []
+        for path in files:
+            records = load_index(path)
+            for i, rec in enumerate(records):
+                nxt = records[i + 1] if i + 1 < len(records) else None
+                seq = rec["path"].split("/", 1)[1]
+                if nxt is not None and nxt["path"] != rec["path"]:
+                    nxt = None
+                frame = Frame(rec, self.split, path.stem, seq, nxt)
+                try:
+                    self._check_frame(frame)
+                except DatasetError as e:
+                    if not self.config.skip_bad:
+                        raise
+                    self.skipped.reasons.append(str(e))
+                    continue
+                frames.append(frame)
+        return frames
+
+    def _check_frame(self, frame: Frame) -> None:
+        self.calibration(frame.record["time"])
+        if not self.layout.gt_path(self.split, frame.record["time"]).is_file():
+            raise DatasetError(f"{self.layout.gt_path(self.split, frame.record['time'])}: ground-truth file not found")
+
+    def calibration(self, time: str) -> Calibration:
+        date = time[:8]
+        if date not in self._calib:
+            path = self.layout.calib_path(date)
+            if not path.is_file():
+                raise DatasetError(f"{path}: no calibration for date {date} (needed by frame {time})")
+            self._calib[date] = load_calibration(path)
+        return self._calib[date]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    # -- samples
+    def camera(self, index: int) -> StereoCamera:
+        """The frame's stereo camera for the network input size (cropped and scaled)."""
+        rec = self.frames[index].record
+        cal = self.calibration(rec["time"])
+        _, _, R_vert2cam, _ = ins_pose(rec, cal.R)
+        h, w = self.config.input_size
+        return StereoCamera(scale_intrinsics(cal.K, self.config.image_scale), R_vert2cam, cal.baseline_m, w, h)
+
+    def _image(self, frame: Frame, time: str, side: str) -> torch.Tensor:
+        cal = self.calibration(time)
+        path = self.layout.image_path(self.split, frame.sequence, time, side)
+        im = load_image(path, (cal.width, cal.height))
+        if cal.height < self.config.crop_rows:
+            raise DatasetError(f"{path}: image has {cal.height} rows, fewer than the {self.config.crop_rows} kept")
+        return image_to_tensor(im, self.config.crop_rows, self.config.image_scale)
+
+    def __getitem__(self, index: int) -> dict:
+        frame = self.frames[index]
+        rec = frame.record
+        cal = self.calibration(rec["time"])
+        pitch, roll, R_vert2cam, _ = ins_pose(rec, cal.R)
+        gt, mask = load_gt(self.layout.gt_path(self.split, rec["time"]))
+        K = scale_intrinsics(cal.K, self.config.image_scale)
+        sample = {
+            "image": self._image(frame, rec["time"], "left"),
+            "right_image": self._image(frame, rec["time"], "right"),
+            "K": torch.tensor(K, dtype=torch.float32),
+            "baseline": torch.tensor(cal.baseline_m, dtype=torch.float32),
+            "R_vert2cam": torch.tensor(R_vert2cam, dtype=torch.float32),
+            "pitch": torch.tensor(pitch, dtype=torch.float32),
+            "roll": torch.tensor(roll, dtype=torch.float32),
+            "ele_gt": torch.from_numpy(gt),
+            "ele_mask": torch.from_numpy(mask),
+            "valid": torch.from_numpy(valid_elevation_mask(gt, mask)),
+            "time": rec["time"],
+            "sequence": frame.sequence,
+        }
+        if self.config.with_next:
+            sample.update(self._next(frame, cal, sample["image"]))
+        return sample
+
+    def _next(self, frame: Frame, cal: Calibration, like: torch.Tensor) -> dict:
+        nxt = frame.next_record
+        if nxt is None:
+            return {"has_next": torch.tensor(False), "next_image": torch.zeros_like(like),
+                    "next_R": torch.eye(3), "next_T": torch.zeros(3)}
+        # p_next = R p_cur + T: the next frame is the reference of the relative pose.
+        R, T = frame_relative_pose(frame.record, nxt, cal.R, cal.T)
+        return {"has_next": torch.tensor(True), "next_image": self._image(frame, nxt["time"], "left"),
+                "next_R": torch.tensor(R, dtype=torch.float32), "next_T": torch.tensor(T, dtype=torch.float32)}

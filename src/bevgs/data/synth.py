@@ -1,0 +1,462 @@
+"""Synthetic roads written in the exact RSRD layout, with exact ground truth.
+
+Each sequence is a straight stretch of road driven at 2-11 m/s and recorded at
+5 Hz by an RSRD-like stereo rig (fx ~ 1000, cx ~ 498, cy ~ 260, baseline
+0.1188 m, camera 1.1 m +- 2 cm above the road, pitched 16-22 deg down, roll within
++-2 deg, with per-frame pitch/roll vibration). INS records are written so that
+SPEC section 3's pose formula recovers each frame's exact camera pitch and roll.
+GT is the mean of the true surface over each 3 cm cell of the frame's vertical
+frame, sampled 4 x 4 per cell; the point cloud holds exactly those samples of the
+valid cells (plus clutter outside the ROI), so ``preprocess`` rebuilds the GT.
+Everything is deterministic from the seed; sequences already written are kept
+when a run is resumed.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, enu_to_lla, ins_angles_for_camera,
+                      rot_x, rot_y, rot_z, y_to_elevation)
+from ..io import atomic_save_image, atomic_save_pickle
+from .pcd import write_pcd
+from .raycast import render
+from .scene import DETAIL_RES, Appearance, RoadScene
+
+FRAME_DT = 0.2  # s, 5 Hz
+GT_SUBSAMPLES = 4  # per cell and axis
+IMAGE_SIZE = (960, 540)  # width, height of RSRD half-resolution frames
+DATES = ("20230317", "20230408")  # two calibrations, as RSRD has
+
+
+@dataclass
+class SynthConfig:
+    sequences: int = 8
+    frames: int = 10  # per sequence
+    chunk: int = 5  # frames per index chunk; chunks are split between train and test
+    test_fraction: float = 0.25
+    seed: int = 0
+    pcd: bool = True  # write point clouds
+    pcd_binary: bool = True
+    supersample: int = 1  # rays per pixel and axis
+    jpeg_quality: int = 95
+
+
+# ------------------------------------------------------------------ calibration
+
+
+def calibration_for(date_index: int, seed: int) -> dict:
+    """An RSRD-like calibration dict (K, B in mm, R/T LiDAR -> left camera, size)."""
+    rng = np.random.default_rng([seed, 1000 + date_index])
+    f = 1000.0 + rng.uniform(-5, 5)
+    K = np.array([[f, 0.0, 498.2 + rng.uniform(-2, 2)], [0.0, f, 259.8 + rng.uniform(-1, 1)], [0.0, 0.0, 1.0]])
+    mount_pitch = np.deg2rad(19.0 + rng.uniform(-1, 1))  # camera tilted down w.r.t. the LiDAR
+    R = rot_x(mount_pitch + HALF_PI) @ rot_y(np.deg2rad(rng.uniform(-0.5, 0.5))) @ rot_z(np.deg2rad(rng.uniform(-1, 1)))
+    T = np.array([0.05, -0.28, -0.12]) + rng.uniform(-0.01, 0.01, 3)
+    return {"K": K, "B": 118.8 + rng.uniform(-0.1, 0.1), "R": R, "T": T,
+            "Width": IMAGE_SIZE[0], "Height": IMAGE_SIZE[1]}
+
+
+# --------------------------------------------------------------------- the road
+
+
+def _disc(scene: RoadScene, cx, cy, r):
+    win = scene.window(cx, cy, r, r)
+    if win is None:
+        return None
+    X, Y = scene.raster_xy(*win)
+    return win, X - cx, Y - cy
+
+
+def _smooth01(t):
+    t = t.clamp(0, 1)
+    return t * t * (3 - 2 * t)
+
+
+def add_pothole(scene, rng, cx, cy):
+    a, b = rng.uniform(0.05, 0.45), rng.uniform(0.05, 0.35)
+    depth = rng.uniform(0.01, 0.09) * min(1.0, (a + b) / 0.3)
+    ang = rng.uniform(0, np.pi)
+    w = _disc(scene, cx, cy, max(a, b) * 1.3)
+    if w is None:
+        return
+    win, dx, dy = w
+    u = dx * np.cos(ang) + dy * np.sin(ang)
+    v = -dx * np.sin(ang) + dy * np.cos(ang)
+    r = torch.sqrt((u / a) ** 2 + (v / b) ** 2)
+    rough = scene.noise.sample(0, dx + cx, dy + cy, 0.04 * 64) * 0.12
+    inside = 1 - _smooth01((r + rough - 0.75) / 0.3)
+    bowl = depth * inside * (0.7 + 0.3 * (1 - r.clamp(0, 1) ** 2))
+    scene.height[win] -= bowl
+    scene.tone[win] *= 1 - 0.35 * inside
+    if rng.random() < 0.4:
+        scene.wet[win] = torch.maximum(scene.wet[win], inside * rng.uniform(0.5, 1.0))
+
+
+def add_bump(scene, rng, cx, cy):
+    r, h = rng.uniform(0.15, 0.6), rng.uniform(0.005, 0.05) * rng.choice([1, -1])
+    w = _disc(scene, cx, cy, 2.5 * r)
+    if w is None:
+        return
+    win, dx, dy = w
+    scene.height[win] += h * torch.exp(-(dx ** 2 + dy ** 2) / (2 * (r / 2) ** 2))
+
+
+def add_speed_hump(scene, rng, cy):
+    length, h = rng.uniform(0.3, 1.0), rng.uniform(0.02, 0.08)
+    win = scene.window(scene.x0 + scene.W * DETAIL_RES / 2, cy, 1e3, length / 2)
+    if win is None:
+        return
+    X, Y = scene.raster_xy(*win)
+    s = ((Y - cy) / length + 0.5).clamp(0, 1)
+    scene.height[win] += h * torch.sin(np.pi * s) ** 2
+    stripes = (torch.remainder(X, 0.6) < 0.3).float() * (s > 0.05).float() * (s < 0.95).float()
+    scene.paint[win] = torch.maximum(scene.paint[win], stripes * rng.uniform(0.5, 0.9))
+
+
+def add_ruts(scene, rng, x_centre):
+    depth, width, track = rng.uniform(0.004, 0.02), rng.uniform(0.2, 0.4), rng.uniform(1.4, 1.7)
+    X, _ = scene.raster_xy()
+    for side in (-0.5, 0.5):
+        scene.height -= depth * torch.exp(-((X - x_centre - side * track) ** 2) / (2 * (width / 2.5) ** 2))
+
+
+def add_manhole(scene, rng, cx, cy):
+    r, dh = rng.uniform(0.25, 0.4), rng.uniform(-0.02, 0.015)
+    w = _disc(scene, cx, cy, r + 0.05)
+    if w is None:
+        return
+    win, dx, dy = w
+    rr = torch.sqrt(dx ** 2 + dy ** 2)
+    cover = 1 - _smooth01((rr - r) / 0.01)
+    ring = torch.exp(-((rr - r) ** 2) / (2 * 0.006 ** 2))
+    scene.height[win] += dh * cover - 0.008 * ring
+    pattern = 0.85 + 0.15 * torch.sign(torch.sin(dx * 60) * torch.sin(dy * 60))
+    scene.tone[win] = scene.tone[win] * (1 - cover) + cover * 0.55 * pattern
+    scene.tone[win] *= 1 - 0.6 * ring
+
+
+def add_patch(scene, rng, cx, cy):
+    a, b, dh = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.5), rng.uniform(-0.008, 0.012)
+    ang = rng.uniform(-0.3, 0.3)
+    w = _disc(scene, cx, cy, 1.5 * max(a, b))
+    if w is None:
+        return
+    win, dx, dy = w
+    u = dx * np.cos(ang) + dy * np.sin(ang)
+    v = -dx * np.sin(ang) + dy * np.cos(ang)
+    box = (1 - _smooth01((u.abs() - a / 2) / 0.015)) * (1 - _smooth01((v.abs() - b / 2) / 0.015))
+    scene.height[win] += dh * box
+    scene.tone[win] *= 1 + box * rng.uniform(-0.35, 0.25)
+
+
+def add_cracks(scene, rng, cx, cy):
+    """A patch of alligator cracking: narrow grooves along the zero set of smooth noise."""
+    radius = rng.uniform(0.3, 1.2)
+    w = _disc(scene, cx, cy, radius)
+    if w is None:
+        return
+    win, dx, dy = w
+    cell = rng.uniform(0.08, 0.25)
+    n = scene.noise.sample(int(rng.integers(4)), dx + cx, dy + cy, cell * 64)
+    width = rng.uniform(0.004, 0.012) / cell  # in noise units: |n| grows ~1/cell per metre
+    groove = torch.exp(-(n / width) ** 2) * (1 - _smooth01((torch.sqrt(dx ** 2 + dy ** 2) - radius * 0.7) / (0.3 * radius)))
+    scene.height[win] -= rng.uniform(0.003, 0.012) * groove
+    scene.tone[win] *= 1 - 0.6 * groove
+
+
+def add_stain(scene, rng, cx, cy):
+    r = rng.uniform(0.1, 0.8)
+    w = _disc(scene, cx, cy, r * 1.5)
+    if w is None:
+        return
+    win, dx, dy = w
+    blob = 1 - _smooth01((torch.sqrt(dx ** 2 + dy ** 2) / r + scene.noise.sample(1, dx, dy, r * 30) * 0.3 - 0.6) / 0.4)
+    if rng.random() < 0.5:
+        scene.wet[win] = torch.maximum(scene.wet[win], blob * rng.uniform(0.4, 1.0))
+    else:
+        scene.tone[win] *= 1 - blob * rng.uniform(0.15, 0.45)
+
+
+def random_appearance(rng) -> Appearance:
+    concrete = rng.random() < 0.25
+    grey = rng.uniform(0.35, 0.5) if concrete else rng.uniform(0.08, 0.2)
+    tint = rng.uniform(-0.015, 0.015, 3)
+    sun_el, sun_az = np.deg2rad(rng.uniform(20, 75)), rng.uniform(0, 2 * np.pi)
+    sun_dir = np.array([np.cos(sun_el) * np.sin(sun_az), np.cos(sun_el) * np.cos(sun_az), np.sin(sun_el)])
+    overcast = rng.random() < 0.3
+    markings = []
+    for _ in range(rng.integers(0, 3)):
+        yellow = rng.random() < 0.3
+        colour = (0.75, 0.6, 0.15) if yellow else (0.8, 0.8, 0.78)
+        dash = rng.choice([0.0, rng.uniform(2.0, 6.0)])
+        markings.append((float(rng.uniform(-1.6, 1.6)), float(rng.uniform(0.1, 0.2)), float(dash),
+                         float(rng.uniform(2.0, 9.0)), colour, float(rng.uniform(0.0, 0.6))))
+    return Appearance(
+        albedo=tuple(float(grey + t) for t in tint),
+        aggregate=float(rng.uniform(0.15, 0.5) if not concrete else rng.uniform(0.05, 0.15)),
+        grain=float(rng.uniform(0.002, 0.006)),
+        tone_var=float(rng.uniform(0.03, 0.15)),
+        sun_dir=sun_dir, sun=float(0.5 if overcast else rng.uniform(1.8, 3.0)),
+        ambient=float(rng.uniform(0.6, 1.0)),
+        sky=tuple(float(v) for v in np.array([0.6, 0.7, 0.85]) * rng.uniform(0.8, 1.2)),
+        shadow_amount=float(0.0 if overcast or rng.random() < 0.5 else rng.uniform(0.5, 0.85)),
+        shadow_period=float(rng.uniform(0.5, 2.0)),
+        gain=float(rng.uniform(0.75, 1.3)),
+        white_balance=tuple(float(v) for v in rng.uniform(0.9, 1.1, 3)),
+        noise_std=float(rng.uniform(0.002, 0.012)),
+        blur_sigma=float(rng.choice([0.0, rng.uniform(0.3, 0.8)])),
+        markings=markings,
+    )
+
+
+# ------------------------------------------------------------------- sequences
+
+
+@dataclass
+class FramePose:
+    time: str
+    centre: np.ndarray  # camera centre, road frame
+    pitch: float
+    roll: float
+    yaw: float  # small heading wiggle (rad), the free angle c of M = Rx(a) Ry(b) Rz(c)
+
+    def cam_from_road(self) -> np.ndarray:
+        return rot_x(self.pitch + HALF_PI) @ rot_y(self.roll) @ rot_z(self.yaw)
+
+    def vert_from_road(self) -> np.ndarray:
+        return cam2vert(self.pitch, self.roll) @ self.cam_from_road()
+
+
+@dataclass
+class Sequence:
+    name: str
+    date_index: int
+    scene: RoadScene
+    poses: list[FramePose]
+    heading: float  # rad, rotation of the road frame about up into ENU
+    lla_ref: tuple[float, float, float]  # lon, lat (deg), alt (m) of the road-frame origin
+    speed: float
+
+
+def _time_string(date: str, seconds: float) -> str:
+    ms = int(round(seconds * 1000))
+    s, ms = divmod(ms, 1000)
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{date}{h:02d}{m:02d}{s:02d}.{ms:03d}"
+
+
+def make_sequence(index: int, cfg: SynthConfig, frames: int | None = None) -> Sequence:
+    """Deterministic sequence ``index`` of the dataset with seed ``cfg.seed``."""
+    rng = np.random.default_rng([cfg.seed, index])
+    gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
+    n = frames or cfg.frames
+    speed = rng.uniform(2.0, 11.0)
+    date_index = index % len(DATES)
+    length = speed * FRAME_DT * (n - 1)
+    lateral0, sway = rng.uniform(-0.3, 0.3), rng.uniform(0.0, 0.25)
+    sway_len = rng.uniform(15, 40)
+    x_path = lambda y: lateral0 + sway * np.sin(2 * np.pi * y / sway_len)  # noqa: E731
+    base = (rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.01), rng.uniform(-2e-4, 2e-4))
+    x0, y0 = lateral0 - sway - 2.6, 1.0
+    scene = RoadScene(x0, y0, int((2 * sway + 5.2) / DETAIL_RES), int((length + 8.5) / DETAIL_RES), base,
+                      random_appearance(rng), gen)
+    _populate(scene, rng, x_path, y0, y0 + length + 8.5)
+    scene.finalise()
+    h_cam = REF_PLANE_Y + rng.uniform(-0.02, 0.02)
+    pitch0, roll0 = np.deg2rad(rng.uniform(16.5, 21.5)), np.deg2rad(rng.uniform(-1.6, 1.6))
+    start = rng.uniform(0, 3600 * 8)
+    poses = []
+    for k in range(n):
+        y = k * speed * FRAME_DT + rng.normal(0, 0.01)
+        x = x_path(y)
+        z = float(scene.base_height(torch.tensor(x), torch.tensor(y))) + h_cam + rng.normal(0, 0.003)
+        pitch = float(np.clip(pitch0 + rng.normal(0, np.deg2rad(0.35)), np.deg2rad(16), np.deg2rad(22)))
+        roll = float(np.clip(roll0 + rng.normal(0, np.deg2rad(0.25)), np.deg2rad(-2), np.deg2rad(2)))
+        yaw = float(-np.arctan(2 * np.pi * sway / sway_len * np.cos(2 * np.pi * y / sway_len)))
+        poses.append(FramePose(_time_string(DATES[date_index], start + k * FRAME_DT), np.array([x, y, z]),
+                               pitch, roll, yaw))
+    name = f"{DATES[date_index][:4]}-{DATES[date_index][4:6]}-{DATES[date_index][6:]}-seq{index:04d}"
+    lla = (121.2 + rng.uniform(-0.1, 0.1), 31.0 + rng.uniform(-0.1, 0.1), rng.uniform(5, 50))
+    return Sequence(name, date_index, scene, poses, float(rng.uniform(0, 2 * np.pi)), lla, speed)
+
+
+def _populate(scene: RoadScene, rng, x_path, y_start: float, y_end: float) -> None:
+    area = y_end - y_start
+
+    def where():
+        y = rng.uniform(y_start, y_end)
+        return x_path(y) + rng.uniform(-1.4, 1.4), y
+
+    if rng.random() < 0.5:
+        add_ruts(scene, rng, x_path(y_start))
+    for adder, per_metre in ((add_pothole, 0.35), (add_bump, 0.2), (add_cracks, 0.15), (add_patch, 0.08),
+                             (add_stain, 0.15), (add_manhole, 0.04)):
+        for _ in range(rng.poisson(per_metre * area)):
+            adder(scene, rng, *where())
+    for _ in range(rng.poisson(0.03 * area)):
+        add_speed_hump(scene, rng, rng.uniform(y_start, y_end))
+
+
+# ------------------------------------------------------- ground truth and LiDAR
+
+
+def surface_in_vertical(scene: RoadScene, pose: FramePose, x: np.ndarray, z: np.ndarray, iters: int = 4):
+    """Vertical-frame y of the surface under vertical-frame (x, z) points: intersect
+    the vertical-frame y axis through each point with the height field."""
+    V = torch.as_tensor(pose.vert_from_road(), dtype=torch.float64)
+    C = torch.as_tensor(pose.centre, dtype=torch.float64)
+    xt = torch.as_tensor(x, dtype=torch.float64)
+    zt = torch.as_tensor(z, dtype=torch.float64)
+    y = torch.full_like(xt, REF_PLANE_Y)
+    ax, ay, az = V[0], V[1], V[2]  # road-frame directions of the vertical axes (rows of V)
+    for _ in range(iters):
+        P = C + xt[..., None] * ax + y[..., None] * ay + zt[..., None] * az
+        S, _, _ = scene.surface(P[..., 0].float(), P[..., 1].float())
+        y = y - (P[..., 2] - S.double()) / ay[2]  # ay points down: dZ/dy = ay[2] < 0
+    return y.numpy()
+
+
+def lidar_mask(rng, shape=GEOMETRY_GRID.shape) -> np.ndarray:
+    """A LiDAR-like validity mask: dense near, gappy far away and at the lateral edges."""
+    nz, nx = shape
+    dist = 1.0 - np.arange(nz)[:, None] / (nz - 1)  # 1 at the far edge (row 0), 0 near
+    coarse = torch.as_tensor(rng.normal(size=(1, 1, nz // 8 + 2, nx // 8 + 2)))
+    blobs = torch.nn.functional.interpolate(coarse, size=(nz, nx), mode="bicubic", align_corners=True)[0, 0].numpy()
+    keep = blobs > (dist ** 2 * 2.2 - 1.2)
+    edge = rng.uniform(0, 4, size=(nz, 1)) + 3 * dist * rng.uniform(0, 1, size=(nz, 1))
+    cols = np.arange(nx)[None]
+    keep &= (cols >= edge.astype(int)) & (cols < nx - (edge * rng.uniform(0.5, 1.5)).astype(int))
+    return keep
+
+
+def frame_ground_truth(scene: RoadScene, pose: FramePose, rng):
+    """(ele_gt [164, 64] float32 cm, ele_mask [164, 64] bool, samples [N, 3] vertical frame).
+
+    ``samples`` are the 4 x 4 surface points per valid cell whose mean is the GT."""
+    g = GEOMETRY_GRID
+    s = GT_SUBSAMPLES
+    offs = (np.arange(s) + 0.5) / s * g.cell
+    xs = (g.x_min + np.arange(g.nx)[:, None] * g.cell + offs[None]).reshape(-1)  # [nx*s]
+    zs = (g.z_max - np.arange(g.nz)[:, None] * g.cell - offs[None]).reshape(-1)  # [nz*s], far first
+    Z, X = np.meshgrid(zs, xs, indexing="ij")
+    Y = surface_in_vertical(scene, pose, X, Z)
+    cell_mean = Y.reshape(g.nz, s, g.nx, s).mean(axis=(1, 3))
+    elevation = y_to_elevation(cell_mean).astype(np.float32)
+    mask = lidar_mask(rng) & (elevation > -20) & (elevation < 20)
+    keep = np.repeat(np.repeat(mask, s, axis=0), s, axis=1)
+    samples = np.stack([X[keep], Y[keep], Z[keep]], axis=1)
+    return np.where(mask, elevation, 0.0).astype(np.float32), mask, samples
+
+
+def clutter_points(rng, n: int = 4000) -> np.ndarray:
+    """Vertical-frame points the GT recipe must discard: road outside the ROI and
+    overhanging objects (y < 0.5) above it."""
+    far = np.stack([rng.uniform(-4, 4, n), rng.uniform(1.08, 1.12, n), rng.uniform(7.2, 20, n)], 1)
+    side = np.stack([rng.uniform(1.0, 4, n // 4), rng.uniform(1.05, 1.15, n // 4), rng.uniform(2, 7, n // 4)], 1)
+    above = np.stack([rng.uniform(-1, 0.9, n // 8), rng.uniform(-0.5, 0.45, n // 8), rng.uniform(2.2, 7, n // 8)], 1)
+    return np.concatenate([far, side, above])
+
+
+# ----------------------------------------------------------------------- writing
+
+
+def ins_record(seq: Sequence, pose: FramePose, calib: dict) -> dict:
+    """The RSRD index record of one frame (INS attitude in the LiDAR frame, LLA of the INS)."""
+    R_l2c = calib["R"]
+    yaw, pitch, roll = ins_angles_for_camera(pose.pitch, pose.roll, pose.yaw - seq.heading, R_l2c)
+    enu_from_road = rot_z(seq.heading)
+    lidar_road = pose.centre + pose.cam_from_road().T @ np.asarray(calib["T"])
+    lon, lat, alt = enu_to_lla(enu_from_road @ lidar_road, *seq.lla_ref)
+    vel = enu_from_road @ np.array([0.0, seq.speed, 0.0])
+    return {"time": pose.time, "lon": lon, "lat": lat, "alt": alt * 1000.0, "vel_e": float(vel[0] * 1000),
+            "vel_n": float(vel[1] * 1000), "yaw": yaw, "roll": roll, "pitch": pitch,
+            "path": f"dense/{seq.name}"}
+
+
+def render_frame(seq: Sequence, pose: FramePose, calib: dict, cfg: SynthConfig, gen: torch.Generator):
+    """(left, right) uint8 images of one frame."""
+    R = pose.cam_from_road()
+    exposure = 1.0 + float(torch.randn((), generator=gen)) * 0.03
+    w, h = IMAGE_SIZE
+    B = calib["B"] / 1000.0
+    left = render(seq.scene, calib["K"], R, pose.centre, w, h, cfg.supersample, exposure, gen)
+    right_centre = pose.centre + R.T @ np.array([B, 0.0, 0.0])
+    right = render(seq.scene, calib["K"], R, right_centre, w, h, cfg.supersample, exposure, gen)
+    return left, right
+
+
+def vertical_to_lidar(points_vert: np.ndarray, pose: FramePose, calib: dict) -> np.ndarray:
+    p_cam = points_vert @ np.linalg.inv(cam2vert(pose.pitch, pose.roll)).T
+    return (p_cam - np.asarray(calib["T"])) @ np.asarray(calib["R"])  # R^T (p - T), row form
+
+
+def chunk_splits(n_chunks_total: int, cfg: SynthConfig) -> list[str]:
+    """Train/test assignment of every chunk of the dataset (deterministic, at least one test chunk)."""
+    rng = np.random.default_rng([cfg.seed, 77])
+    n_test = max(1, int(round(cfg.test_fraction * n_chunks_total))) if n_chunks_total > 1 else 0
+    order = rng.permutation(n_chunks_total)
+    test = set(order[:n_test].tolist())
+    return ["test" if i in test else "train" for i in range(n_chunks_total)]
+
+
+def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
+    """Write ``cfg.sequences`` sequences to ``out`` in RSRD layout; returns statistics.
+
+    A sequence whose index chunks already exist is skipped (resume). ``progress`` is
+    called with (frames_done, frames_total, seconds) after each frame."""
+    from pathlib import Path
+
+    out = Path(out)
+    for i, date in enumerate(DATES):
+        path = out / "calib" / f"calib_{date}_half.pkl"
+        if not path.exists():
+            atomic_save_pickle(path, calibration_for(i, cfg.seed))
+    chunks_per_seq = -(-cfg.frames // cfg.chunk)
+    splits = chunk_splits(cfg.sequences * chunks_per_seq, cfg)
+    total = cfg.sequences * cfg.frames
+    done, rendered, t_start = 0, 0, _time.perf_counter()
+    for s in range(cfg.sequences):
+        seq_splits = splits[s * chunks_per_seq:(s + 1) * chunks_per_seq]
+        index_paths = [out / "filenames" / sp / f"seq{s:04d}_chunk{c:02d}.pkl" for c, sp in enumerate(seq_splits)]
+        if all(p.exists() for p in index_paths):
+            done += cfg.frames
+            continue
+        for _ in _write_sequence(out, s, cfg, seq_splits, index_paths):
+            done += 1
+            rendered += 1
+            if progress:
+                progress(done, total, _time.perf_counter() - t_start)
+    return {"sequences": cfg.sequences, "frames": total, "rendered": rendered,
+            "seconds": _time.perf_counter() - t_start,
+            "train_chunks": splits.count("train"), "test_chunks": splits.count("test")}
+
+
+def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
+    """Write one sequence, yielding after each frame."""
+    seq = make_sequence(s, cfg)
+    calib = calibration_for(seq.date_index, cfg.seed)
+    rng = np.random.default_rng([cfg.seed, s, 1])
+    gen = torch.Generator().manual_seed(cfg.seed * 100003 + s)
+    records = []
+    for k, pose in enumerate(seq.poses):
+        split = seq_splits[k // cfg.chunk]
+        left, right = render_frame(seq, pose, calib, cfg, gen)
+        seq_dir = out / "train" / seq.name
+        atomic_save_image(seq_dir / "left_half" / f"{pose.time}.jpg", left, cfg.jpeg_quality)
+        atomic_save_image(seq_dir / "right_half" / f"{pose.time}.jpg", right, cfg.jpeg_quality)
+        gt, mask, samples = frame_ground_truth(seq.scene, pose, rng)
+        atomic_save_pickle(out / "preprocessed" / split / f"{pose.time}.pkl", [gt, mask])
+        if cfg.pcd:
+            pts = np.concatenate([samples, clutter_points(rng)])
+            write_pcd(seq_dir / "pcd" / f"{pose.time}.pcd", vertical_to_lidar(pts, pose, calib), cfg.pcd_binary)
+        records.append(ins_record(seq, pose, calib))
+        yield k
+    # index chunks last: their presence marks the sequence as complete
+    for c, path in enumerate(index_paths):
+        atomic_save_pickle(path, records[c * cfg.chunk:(c + 1) * cfg.chunk])
