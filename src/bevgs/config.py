@@ -34,6 +34,7 @@ class DataConfig:
     image_scale: float = 1.0  # resize factor after the crop; K is scaled to match
     with_next: bool = False  # also return the next frame of the chunk and its pose
     skip_bad: bool = False  # skip unreadable samples (counted and reported) instead of failing
+    augment: bool = False  # photometric augmentation (same jitter on every image of a sample)
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -47,6 +48,9 @@ class ModelConfig:
     n_anchors: int = 20  # N_z: height anchors per geometry cell
     geometry_backbone: str = "tf_efficientnet_lite0"  # timm name of E_g
     texture_backbone: str = "mobilenetv3_large_100"  # timm name of E_t
+    # E_t starts from timm ImageNet weights when the user has them; texture training sets this
+    # false (and says so) when they cannot be had offline, so the run records which it used.
+    texture_pretrained: bool = True
     pretrained: bool = True  # load ImageNet weights where they are available offline
     offset_bins: int = 40  # N_b: classes of the offset head H_off
     offset_range_cm: float = 10.0  # H_off and H_ref span [-r, r] cm

@@ -17,6 +17,10 @@ def register(sub):
     p.add_argument("--test-fraction", type=float, default=0.25, help="share of chunks in the test split")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--supersample", type=int, default=1, help="rays per pixel and axis (anti-aliasing)")
+    p.add_argument("--height-jitter", type=float, default=0.02,
+                   help="camera height is 1.1 m +- this many metres per sequence (default 0.02, as RSRD)")
+    p.add_argument("--pitch-range", type=float, nargs=2, default=(16.0, 22.0), metavar=("LO", "HI"),
+                   help="camera pitch range in degrees down (default 16 22, as RSRD)")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
     p.set_defaults(func=run)
@@ -31,7 +35,12 @@ def run(args) -> int:
         raise ValueError("--sequences, --frames and --chunk must be positive")
     cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.chunk,
                       test_fraction=args.test_fraction, seed=args.seed, supersample=args.supersample,
-                      pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd)
+                      pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
+                      pitch_range=tuple(args.pitch_range))
+    if not 0 <= args.height_jitter <= 0.1:
+        raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
+    if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:
+        raise ValueError("--pitch-range needs 0 < LO < HI < 45 degrees")
     bar = tqdm(total=cfg.sequences * cfg.frames, desc="synth", unit="frame")
 
     def progress(done, total, seconds):

@@ -43,6 +43,8 @@ class SynthConfig:
     pcd: bool = True  # write point clouds
     pcd_binary: bool = True
     supersample: int = 1  # rays per pixel and axis
+    height_jitter: float = 0.02  # m, camera height is 1.1 m +- this (per sequence)
+    pitch_range: tuple[float, float] = (16.0, 22.0)  # deg, camera pitch (down) incl. vibration
     jpeg_quality: int = 95
 
 
@@ -268,15 +270,17 @@ def make_sequence(index: int, cfg: SynthConfig, frames: int | None = None) -> Se
                       random_appearance(rng), gen)
     _populate(scene, rng, x_path, y0, y0 + length + 8.5)
     scene.finalise()
-    h_cam = REF_PLANE_Y + rng.uniform(-0.02, 0.02)
-    pitch0, roll0 = np.deg2rad(rng.uniform(16.5, 21.5)), np.deg2rad(rng.uniform(-1.6, 1.6))
+    h_cam = REF_PLANE_Y + rng.uniform(-cfg.height_jitter, cfg.height_jitter)
+    p_lo, p_hi = np.deg2rad(cfg.pitch_range[0]), np.deg2rad(cfg.pitch_range[1])
+    margin = min(np.deg2rad(0.5), (p_hi - p_lo) / 4)
+    pitch0, roll0 = rng.uniform(p_lo + margin, p_hi - margin), np.deg2rad(rng.uniform(-1.6, 1.6))
     start = rng.uniform(0, 3600 * 8)
     poses = []
     for k in range(n):
         y = k * speed * FRAME_DT + rng.normal(0, 0.01)
         x = x_path(y)
         z = float(scene.base_height(torch.tensor(x), torch.tensor(y))) + h_cam + rng.normal(0, 0.003)
-        pitch = float(np.clip(pitch0 + rng.normal(0, np.deg2rad(0.35)), np.deg2rad(16), np.deg2rad(22)))
+        pitch = float(np.clip(pitch0 + rng.normal(0, np.deg2rad(0.35)), p_lo, p_hi))
         roll = float(np.clip(roll0 + rng.normal(0, np.deg2rad(0.25)), np.deg2rad(-2), np.deg2rad(2)))
         yaw = float(-np.arctan(2 * np.pi * sway / sway_len * np.cos(2 * np.pi * y / sway_len)))
         poses.append(FramePose(_time_string(DATES[date_index], start + k * FRAME_DT), np.array([x, y, z]),

@@ -1,0 +1,154 @@
+"""The camera of a user's image: a small YAML/JSON file, or RSRD calibration + INS record.
+
+A camera file (YAML or JSON; see ``examples/camera.yaml``)::
+
+    width: 960            # image size the intrinsics refer to (px)
+    height: 540
+    K: [[1004.78, 0.0, 498.22], [0.0, 1004.78, 259.52], [0.0, 0.0, 1.0]]  # or fx, fy, cx, cy
+    camera_height: 1.10   # m above the road surface under the car
+    pitch_deg: 19.0       # downward tilt of the optical axis (positive = looking down)
+    roll_deg: 0.0         # rotation about the optical axis
+    baseline: 0.1188      # m, optional: a right camera this far to the right (stereo)
+
+K uses the OpenCV convention (pixel centres at integer coordinates).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import RSRD_CROP_ROWS, RSRD_IMAGE_SIZE
+from .frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, ins_pose, scale_intrinsics, vert2cam
+
+NETWORK_WIDTH = RSRD_IMAGE_SIZE[1]  # images are brought to RSRD's 960 px width
+
+
+class CameraFileError(ValueError):
+    """A camera description that cannot be used; the message says why."""
+
+
+@dataclass
+class CameraSpec:
+    K: np.ndarray  # [3, 3] for an image of (width, height)
+    width: int
+    height: int
+    pitch: float  # rad
+    roll: float  # rad
+    camera_height: float = REF_PLANE_Y  # m
+    baseline: float | None = None  # m
+
+    def to_dict(self) -> dict:
+        return {"K": self.K.tolist(), "width": self.width, "height": self.height,
+                "pitch_deg": float(np.rad2deg(self.pitch)), "roll_deg": float(np.rad2deg(self.roll)),
+                "camera_height": self.camera_height, "baseline": self.baseline}
+
+
+def _number(d: dict, key: str, path, default=None, lo=None, hi=None) -> float:
+    if key not in d:
+        if default is not None:
+            return default
+        raise CameraFileError(f"{path}: missing '{key}'")
+    try:
+        v = float(d[key])
+    except (TypeError, ValueError):
+        raise CameraFileError(f"{path}: '{key}' must be a number, got {d[key]!r}") from None
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise CameraFileError(f"{path}: '{key}' = {v} is outside the plausible range [{lo}, {hi}]")
+    return v
+
+
+def load_camera_file(path: str | Path) -> CameraSpec:
+    """Read a YAML/JSON camera file (see the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CameraFileError(f"{path}: camera file not found")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".json":
+            d = json.loads(text)
+        else:
+            import yaml
+
+            d = yaml.safe_load(text)
+    except Exception as e:
+        raise CameraFileError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({e})") from None
+    if not isinstance(d, dict):
+        raise CameraFileError(f"{path}: expected a mapping of camera parameters")
+    if "K" in d:
+        try:
+            K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)
+        except (TypeError, ValueError):
+            raise CameraFileError(f"{path}: 'K' must be a 3x3 matrix") from None
+    else:
+        fx = _number(d, "fx", path, lo=1.0)
+        K = np.array([[fx, 0.0, _number(d, "cx", path)], [0.0, _number(d, "fy", path, default=fx), _number(d, "cy", path)],
+                      [0.0, 0.0, 1.0]])
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        raise CameraFileError(f"{path}: 'K' is not a pinhole intrinsic matrix: {K.tolist()}")
+    width = int(_number(d, "width", path, lo=16))
+    height = int(_number(d, "height", path, lo=16))
+    pitch = np.deg2rad(_number(d, "pitch_deg", path, lo=-10, hi=60))
+    roll = np.deg2rad(_number(d, "roll_deg", path, default=0.0, lo=-15, hi=15))
+    cam_h = _number(d, "camera_height", path, default=REF_PLANE_Y, lo=0.3, hi=3.0)
+    baseline = _number(d, "baseline", path, lo=0.0, hi=2.0) if d.get("baseline") is not None else None
+    return CameraSpec(K, width, height, float(pitch), float(roll), cam_h, baseline)
+
+
+def camera_from_rsrd(calib_path: str | Path, record: dict) -> CameraSpec:
+    """The camera of one RSRD frame: calibration pickle + INS record (dict)."""
+    from .data.rsrd import load_calibration
+
+    cal = load_calibration(Path(calib_path))
+    for key in ("yaw", "pitch", "roll"):
+        if key not in record:
+            raise CameraFileError(f"INS record is missing '{key}'")
+    pitch, roll, _, _ = ins_pose(record, cal.R)
+    return CameraSpec(cal.K, cal.width, cal.height, pitch, roll, REF_PLANE_Y, cal.baseline_m)
+
+
+@dataclass
+class PreparedView:
+    """How a user image was brought to the network's framing."""
+
+    scale: float  # resize factor to 960 px width
+    top: int  # first row kept (after scaling)
+    K: np.ndarray  # intrinsics of the 960 x 528 crop
+    note: str  # what was done, for the user
+
+
+def plan_view(spec: CameraSpec, image_size: tuple[int, int], rows: int = RSRD_CROP_ROWS) -> PreparedView:
+    """Scale the image to 960 px width and choose the 528-row band that holds the ROI.
+
+    RSRD frames (960 x 540) keep their top 528 rows, as in training. Another size is
+    scaled (K with it); if it is taller than 528 rows after scaling, the band is
+    centred on the projected ROI (cy shifted accordingly). Raises when the camera
+    file does not match the image or the image is too short to hold the band.
+    """
+    w, h = image_size
+    if (w, h) != (spec.width, spec.height):
+        raise CameraFileError(f"the camera is for {spec.width}x{spec.height} images but the image is {w}x{h}; "
+                              "give the camera of this image (or scale K to it)")
+    s = NETWORK_WIDTH / w
+    hs = int(round(h * s))
+    if hs < rows:
+        raise CameraFileError(f"the image is {w}x{h}: scaled to {NETWORK_WIDTH} px wide it has {hs} rows, fewer "
+                              f"than the {rows} the network needs (aspect ratio wider than {NETWORK_WIDTH}:{rows})")
+    K = scale_intrinsics(spec.K, s)
+    top = 0
+    if (w, h) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
+        cam = StereoCamera(K, vert2cam(spec.pitch, spec.roll), 0.0, NETWORK_WIDTH, hs)
+        x, z = GEOMETRY_GRID.centres()
+        uv, _ = cam.project_vertical(np.stack([x, np.full_like(x, spec.camera_height), z], -1))
+        centre = 0.5 * (np.nanmin(uv[..., 1]) + np.nanmax(uv[..., 1]))
+        top = int(np.clip(round(centre - rows / 2), 0, hs - rows))
+    K = K.copy()
+    K[1, 2] -= top
+    note = "RSRD framing: top 528 rows kept"
+    if (w, h) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
+        note = (f"image {w}x{h} scaled by {s:.4f} to {NETWORK_WIDTH}x{hs}, rows {top}..{top + rows - 1} kept "
+                "(the band centred on the road region); K scaled and cy shifted to match")
+    return PreparedView(s, top, K, note)
