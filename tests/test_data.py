@@ -204,3 +204,13 @@ def test_preprocess_counts_do_not_overflow():
     ele, mask, counts = bin_elevation(pts)
     assert counts.max() == 1000 and mask.sum() == 1
     assert ele[mask][0] == pytest.approx(5.0, abs=1e-4)
+
+
+def test_photometric_augmentation_is_shared_by_the_images_of_a_sample():
+    from bevgs.data.rsrd import photometric_augment
+
+    img = torch.rand(3, 24, 32)
+    s = photometric_augment({"image": img.clone(), "right_image": img.clone()}, torch.Generator().manual_seed(1))
+    assert (s["image"] - img).abs().mean() > 0.02  # changed
+    assert (s["image"] - s["right_image"]).abs().mean() < 0.03  # the same jitter (noise aside)
+    assert s["image"].min() >= 0 and s["image"].max() <= 1
