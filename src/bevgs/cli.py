@@ -9,7 +9,7 @@ import sys
 from . import __version__
 
 #: Sub-command modules under ``bevgs.commands``, in the order ``--help`` lists them.
-COMMANDS = ("demo", "synth", "inspect", "preprocess", "train", "eval", "compare")
+COMMANDS = ("demo", "reconstruct", "synth", "inspect", "preprocess", "train", "eval", "compare")
 
 
 class CLIError(Exception):

@@ -1,0 +1,101 @@
+"""``bevgs reconstruct IMAGE --out DIR``: the road ahead of one image, everything written."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def register(sub):
+    p = sub.add_parser(
+        "reconstruct", help="reconstruct the road ahead of one image (elevation, Gaussians, renders, video)",
+        description="Predict the elevation map and grid Gaussians of the road ahead of IMAGE and write maps, "
+                    "figures, a PLY, novel-view renders, a fly-forward video and summary.json. The camera is a "
+                    "YAML/JSON camera file (--camera, see examples/camera.yaml) or an RSRD calibration pickle "
+                    "with the frame's INS record (--calib with --ins, or --index and --time).")
+    p.add_argument("image", help="JPEG/PNG image of the road ahead")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--camera", help="camera file (YAML/JSON): K, width, height, camera_height, pitch_deg, roll_deg")
+    p.add_argument("--calib", help="RSRD calibration pickle (calib_<date>_half.pkl)")
+    p.add_argument("--ins", help="the frame's INS record as JSON (keys yaw, pitch, roll in degrees)")
+    p.add_argument("--index", help="RSRD index pickle holding the frame's record (with --time)")
+    p.add_argument("--time", help="the frame's time string in --index (default: the image file name)")
+    p.add_argument("--right", help="the real right image, shown beside the rendered right view")
+    p.add_argument("--next", dest="next_image", help="the real next frame, shown beside the rendered next view")
+    p.add_argument("--next-distance", type=float, default=1.0, help="metres ahead of the next-frame view (default 1.0)")
+    p.add_argument("--ckpt", help="model: a .safetensors model file or a training run (default: the shipped model)")
+    p.add_argument("--refine", type=int, default=0, metavar="N", help="test-time optimisation iterations (default 0)")
+    p.add_argument("--video-frames", type=int, default=40)
+    p.add_argument("--backend", default="auto", help="renderer backend: auto, cpu, torch, gsplat")
+    p.set_defaults(func=run)
+
+
+def camera_spec(args):
+    from ..camera_file import CameraFileError, camera_from_rsrd, load_camera_file
+    if args.camera:
+        if args.calib or args.ins or args.index:
+            raise CameraFileError("give either --camera or --calib with --ins/--index, not both")
+        return load_camera_file(args.camera)
+    if not args.calib:
+        raise CameraFileError("no camera: give --camera FILE, or --calib PKL with --ins JSON or --index PKL")
+    if args.ins:
+        path = Path(args.ins)
+        if not path.is_file():
+            raise CameraFileError(f"{path}: INS record file not found")
+        try:
+            record = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise CameraFileError(f"{path}: not valid JSON ({e})") from None
+    elif args.index:
+        from ..data.rsrd import load_index
+
+        time = args.time or Path(args.image).stem
+        records = [r for r in load_index(Path(args.index)) if r["time"] == time]
+        if not records:
+            raise CameraFileError(f"{args.index}: no record with time {time!r}")
+        record = records[0]
+    else:
+        raise CameraFileError("--calib needs the frame's INS record: --ins JSON or --index PKL")
+    return camera_from_rsrd(args.calib, record)
+
+
+def run(args) -> int:
+    import time
+
+    import numpy as np
+
+    from ..reconstruct import (load_user_image, predict, prepare_input, write_outputs, write_summary)
+    from .model_arg import load_any_model
+
+    t0 = time.perf_counter()
+    spec = camera_spec(args)
+    model, cfg, model_meta = load_any_model(args.ckpt)
+    image = load_user_image(Path(args.image))
+    x, camera, note = prepare_input(image, spec, cfg)
+    print(f"input: {note}; network input {cfg.data.input_size[1]}x{cfg.data.input_size[0]} ({cfg.preset} preset)")
+    rec = predict(model, x, camera)
+    real = {}
+    for name, path in (("right", args.right), ("next", args.next_image)):
+        if path:
+            xr, _, _ = prepare_input(load_user_image(Path(path)), spec, cfg)
+            real[name] = xr[0].permute(1, 2, 0).numpy()
+    real["left"] = x[0].permute(1, 2, 0).numpy()
+    if args.refine > 0:
+        if rec.gaussians is None:
+            raise ValueError("--refine needs a full model (geometry + texture)")
+        from ..refine import refine_gaussians
+
+        rec.gaussians, curve = refine_gaussians(rec.gaussians, camera, x[0], iterations=args.refine)
+        rec.timings["refine"] = curve
+    out = Path(args.out)
+    written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
+    rec.timings["total_s"] = time.perf_counter() - t0
+    meta = {"image": str(args.image), "input": note, "model": model_meta, "preset": cfg.preset,
+            "camera": spec.to_dict(), "refine_iterations": args.refine}
+    summary = write_summary(out, rec, meta, written)
+    e = rec.elevation[np.isfinite(rec.elevation)]
+    if e.size:
+        print(f"elevation {e.min():.2f} .. {e.max():.2f} cm over {e.size} cells")
+    for p in written + [summary]:
+        print(f"wrote {p}")
+    return 0

@@ -1,0 +1,85 @@
+"""End to end: ``bevgs reconstruct`` on a synthetic frame, with a model file."""
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from bevgs.cli import main
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    """An untrained cpu-preset full model exported as a model file (the format the shipped one uses)."""
+    from bevgs.config import get_preset
+    from bevgs.model.bevgs import BEVGS
+    from bevgs.shipped import export_model
+
+    torch.manual_seed(0)
+    cfg = get_preset("cpu")
+    cfg.model.pretrained = False
+    model = BEVGS(cfg.model, cfg.data.input_size)
+    path = export_model(model, cfg, tmp_path_factory.mktemp("model") / "tiny.safetensors", {"name": "untrained"})
+    return path, model
+
+
+def test_model_file_round_trip(model_file):
+    from bevgs.shipped import load_model
+
+    path, model = model_file
+    loaded, cfg, meta = load_model(path)
+    assert cfg.preset == "cpu" and meta["name"] == "untrained"
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k].float(), v.float().half().float(), msg=k)
+
+
+def test_model_file_for_another_preset_is_refused(model_file):
+    from bevgs.shipped import ModelFileError, load_model
+
+    with pytest.raises(ModelFileError, match="is for the 'cpu' preset, not 'paper'"):
+        load_model(model_file[0], expected_preset="paper")
+    with pytest.raises(ModelFileError, match="model weights not found"):
+        load_model(model_file[0].with_name("none.safetensors"))
+
+
+def test_reconstruct_writes_every_output(synth_root, model_file, tmp_path):
+    idx = sorted((synth_root / "filenames" / "train").glob("*.pkl"))[0]
+    rec = pickle.loads(idx.read_bytes())[0]
+    seq = rec["path"].split("/", 1)[1]
+    image = synth_root / "train" / seq / "left_half" / f"{rec['time']}.jpg"
+    right = synth_root / "train" / seq / "right_half" / f"{rec['time']}.jpg"
+    calib = synth_root / "calib" / f"calib_{rec['time'][:8]}_half.pkl"
+    out = tmp_path / "rec"
+    code = main(["reconstruct", str(image), "--calib", str(calib), "--index", str(idx), "--right", str(right),
+                 "--ckpt", str(model_file[0]), "--out", str(out), "--video-frames", "3"])
+    assert code == 0
+    for name in ("elevation.npy", "elevation.png", "surface.png", "uncertainty.npy", "uncertainty.png",
+                 "gaussians.ply", "render_left.png", "render_right.png", "render_bev.png", "render_next.png",
+                 "fly_forward.mp4", "fly_forward.gif", "summary.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    ele = np.load(out / "elevation.npy")
+    assert ele.shape == (164, 64) and ele.dtype == np.float32 and np.isfinite(ele).mean() > 0.9
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["preset"] == "cpu" and "predict_s" in summary["timings_s"]
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(out / "gaussians.ply"))
+    names = [p.name for p in ply["vertex"].properties]
+    assert names[:3] == ["x", "y", "z"] and names[3:6] == ["f_dc_0", "f_dc_1", "f_dc_2"]
+    for n in ("opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"):
+        assert n in names
+    assert len(ply["vertex"]) == 128 * 328
+
+
+def test_reconstruct_refuses_a_mismatched_camera(synth_root, model_file, tmp_path, capsys):
+    image = next((synth_root / "train").glob("*/left_half/*.jpg"))
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"width": 1280, "height": 720, "fx": 1000, "cx": 640, "cy": 360, "pitch_deg": 19}))
+    code = main(["reconstruct", str(image), "--camera", str(cam), "--ckpt", str(model_file[0]), "--out", str(tmp_path / "x")])
+    assert code == 2
+    assert "camera is for 1280x720 images but the image is 960x540" in capsys.readouterr().err
+    code = main(["reconstruct", str(image), "--camera", str(tmp_path / "none.yaml"), "--ckpt", str(model_file[0]),
+                 "--out", str(tmp_path / "x")])
+    assert code == 2 and "camera file not found" in capsys.readouterr().err
