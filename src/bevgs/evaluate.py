@@ -138,7 +138,9 @@ def _example_figure(image, gt, valid, pred, unc, title):
               (err, "|error| (cm)", "magma", 0, max(1.0, float(np.nanpercentile(err, 99)) if valid.any() else 1.0)),
               (unc, "uncertainty (cm)", "viridis", 0, max(0.5, float(np.percentile(unc, 99))))]
     for ax, (arr, name, cmap, vmin, vmax) in zip(axes[1:], panels):
-        im = ax.imshow(arr, extent=extent, cmap=cmap, vmin=vmin, vmax=vmax, aspect="equal")
+        cm = plt.get_cmap(cmap).copy()
+        cm.set_bad("0.85")  # cells without valid GT: grey, not a colour of the scale
+        im = ax.imshow(arr, extent=extent, cmap=cm, vmin=vmin, vmax=vmax, aspect="equal")
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("x (m)")
         fig.colorbar(im, ax=ax, fraction=0.08)

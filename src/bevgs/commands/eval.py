@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub):
-    p = sub.add_parser("eval", help="evaluate a geometry run (AAE, RMSE, >5mm, distance-wise AAE)",
+    p = sub.add_parser("eval", help="evaluate a run (AAE, RMSE, >5mm, distance-wise AAE; novel-view PSNR/SSIM/LPIPS for a full model)",
                        description="Evaluate a geometry checkpoint on a split with the paper's protocol "
                                    "(per-sample metrics over valid cells, then averaged). Writes "
                                    "metrics.json, per_sample.csv, segment_aae.png and examples/ "
@@ -21,6 +21,8 @@ def register(sub):
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--limit", type=int, help="evaluate only the first N frames")
+    p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
+                                           "LPIPS (default: the torch hub cache; never downloaded)")
     p.set_defaults(func=run)
 
 
@@ -30,6 +32,22 @@ def run(args) -> int:
     from .train import set_threads
 
     set_threads(args)
+    if args.ckpt:
+        from ..evaluate_texture import checkpoint_branch, run_full_eval
+
+        if checkpoint_branch(args.ckpt) == "texture":  # a full model: geometry + novel views
+            r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
+                              device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
+                              lpips_weights=args.lpips_weights)
+            print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
+            for view in ("right", "next"):
+                v = r[view]
+                lp = f"{v['lpips']:.3f}" if v["lpips"] is not None else "n/a (" + v["lpips_unavailable"] + ")"
+                ps = f"{v['psnr']:.2f} dB" if v["psnr"] is not None else "n/a"
+                ss = f"{v['ssim']:.3f}" if v["ssim"] is not None else "n/a"
+                print(f"  {view:5s} view ({v['n_samples']} frames): PSNR {ps}, SSIM {ss}, LPIPS {lp}")
+            print(f"report: {args.out}/metrics.json")
+            return 0
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit)

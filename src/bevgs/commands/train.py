@@ -48,7 +48,7 @@ def set_threads(args) -> None:
 
 
 def register(sub):
-    p = sub.add_parser("train", help="train a branch of the model (geometry)",
+    p = sub.add_parser("train", help="train a branch of the model (geometry, texture)",
                        description="Train one branch of BEV-GS. Each run directory holds config.json, "
                                    "checkpoints/ (one per epoch, last.pt), stats/curves.json, tb/ "
                                    "(TensorBoard, when installed) and run.json.")
@@ -68,6 +68,9 @@ def register(sub):
                                                        "it never selects the checkpoint")
     add_budget_arguments(g)
     g.set_defaults(func=run_geometry)
+    from .train_texture import register_texture
+
+    register_texture(branches)  # bevgs train texture (the texture branch, geometry frozen)
 
 
 def run_geometry(args) -> int:

@@ -11,14 +11,21 @@ supersampling averages s x s rays per pixel.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from .scene import RoadScene
 
-NEWTON_STEPS = 5
+NEWTON_STEPS = 4
 MAX_DISTANCE = 150.0  # m: farther hits are sky/haze
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(K: tuple, width: int, height: int, supersample: int) -> torch.Tensor:
+    return pixel_rays(np.array(K).reshape(3, 3), width, height, supersample)
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int, supersample: int = 1) -> torch.Tensor:
@@ -65,7 +72,7 @@ def render(scene: RoadScene, K: np.ndarray, cam_from_road: np.ndarray, centre: n
     ``centre`` [3] is the camera centre in the road frame."""
     look = scene.look
     R = torch.as_tensor(cam_from_road, dtype=torch.float64)
-    d_cam = pixel_rays(K, width, height, supersample)
+    d_cam = _pixel_rays(tuple(np.asarray(K, dtype=np.float64).ravel()), width, height, supersample)
     norm = d_cam.norm(dim=-1)
     dirs = (d_cam @ R).float()  # road-frame directions: R^T d
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)

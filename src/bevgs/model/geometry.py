@@ -151,12 +151,13 @@ class BEVDecoder(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
         C = channels
-        self.level0 = nn.Sequential(MBConv(C, C), MBConv(C, C))
+        # Full resolution (10k cells) is where the time goes: narrower expansion there.
+        self.level0 = nn.Sequential(MBConv(C, C, expand=2), MBConv(C, C, expand=2))
         self.level1 = nn.Sequential(MBConv(C, 2 * C, stride=2), MBConv(2 * C, 2 * C))
         self.level2 = nn.Sequential(MBConv(2 * C, 2 * C, stride=2), MBConv(2 * C, 2 * C))
         self.up1 = nn.Conv2d(2 * C, 2 * C, 1)
         self.up0 = nn.Conv2d(2 * C, C, 1)
-        self.out = MBConv(C, C)
+        self.out = MBConv(C, C, expand=2)
 
     def forward(self, x):
         x0 = self.level0(x)
@@ -177,8 +178,11 @@ class HeightFusion(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
         hidden = max(8, channels // 4)
+        # A 1x1x1 reduction first: 3x3x3 kernels on all C channels of 100k+ voxels
+        # would dominate the whole network's cost.
         self.score = nn.Sequential(
-            nn.Conv3d(channels, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(channels, hidden, 1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
             nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
             nn.Conv3d(hidden, 1, 1),
         )

@@ -108,6 +108,13 @@ def _tile_order(n_tiles):
     return perm
 
 
+@njit(cache=True, inline="always")
+def _sigma_cut(op):
+    """A sigma beyond which ``op * exp(-sigma) < 1/255`` for sure (1e-3 margin over
+    rounding), so the exp can be skipped; nearer the cut the exact test decides."""
+    return np.log(max(op, _ALPHA_MIN) / _ALPHA_MIN) + F32(1e-3)
+
+
 @njit(parallel=True, cache=True)
 def _forward(means2d, conics, colors, opacities, boxes, offsets, ids, width, height, tile,
              tiles_x, centres):
@@ -139,6 +146,7 @@ def _forward(means2d, conics, colors, opacities, boxes, offsets, ids, width, hei
             cb = conics[g, 1]
             cc = conics[g, 2]
             op = opacities[g]
+            cut = _sigma_cut(op)
             for py in range(max(boxes[g, 1], y0), min(boxes[g, 3], y1 - 1) + 1):
                 dy = my - centres[py]
                 for px in range(max(boxes[g, 0], x0), min(boxes[g, 2], x1 - 1) + 1):
@@ -147,7 +155,7 @@ def _forward(means2d, conics, colors, opacities, boxes, offsets, ids, width, hei
                         continue
                     dx = mx - centres[px]
                     sigma = _HALF * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0:
+                    if sigma < 0 or sigma > cut:
                         continue
                     alpha = min(_ALPHA_MAX, op * np.exp(-sigma))
                     if alpha < _ALPHA_MIN:
@@ -215,6 +223,7 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
             cb = conics[g, 1]
             cc = conics[g, 2]
             op = opacities[g]
+            cut = _sigma_cut(op)
             c0 = np.float64(colors[g, 0])
             c1 = np.float64(colors[g, 1])
             c2 = np.float64(colors[g, 2])
@@ -236,7 +245,7 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
                     dx = mx - centres[px]
                     # Exactly the forward's arithmetic, so the same entries are used.
                     sigma = _HALF * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sigma < 0:
+                    if sigma < 0 or sigma > cut:
                         continue
                     vis = np.exp(-sigma)
                     alpha = min(_ALPHA_MAX, op * vis)
@@ -295,12 +304,23 @@ def _np(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy())
 
 
+def _stable_argsort_positive(x: np.ndarray) -> np.ndarray:
+    """Stable argsort of positive floats, ~10x faster than ``kind="stable"``: the keys
+    (float32 bits, index) are unique, so an unstable integer sort gives the stable order
+    (for positive IEEE floats the bit patterns sort like the values)."""
+    if x.dtype != np.float32 or len(x) >= 2**32:
+        return np.argsort(x, kind="stable")
+    bits = x.view(np.uint32).astype(np.uint64)
+    keys = (bits << np.uint64(32)) | np.arange(len(x), dtype=np.uint64)
+    return (np.sort(keys) & np.uint64(0xFFFFFFFF)).astype(np.int64)
+
+
 def bin_tiles(means2d: np.ndarray, radii: np.ndarray, depths: np.ndarray, width: int,
               height: int, tile: int):
     """(boxes, offsets, ids): pixel boxes and front-to-back tile lists of one image."""
     boxes = _pixel_boxes(means2d, radii, width, height)
     visible = np.nonzero((radii[:, 0] > 0) & (radii[:, 1] > 0))[0]
-    order = visible[np.argsort(depths[visible], kind="stable")]
+    order = visible[_stable_argsort_positive(depths[visible])]
     offsets, ids = _bin(order, boxes, tile, math.ceil(width / tile), math.ceil(height / tile))
     return boxes, offsets, ids
 
@@ -351,8 +371,33 @@ def rasterize_image(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: 
 # ~100 PyTorch kernels over [N] arrays. Tested against ``project_gaussians``.
 
 
+@njit(cache=True, inline="always")
+def _sh_channel(sh, i, ch, deg, x, y, z):
+    """SH sum of Gaussian i, channel ch, at unit direction (x, y, z); degrees 0..3."""
+    s = F32(0.28209479177387814) * sh[i, 0, ch]
+    if deg >= 1:
+        s += (F32(-0.4886025119029199) * y * sh[i, 1, ch] + F32(0.4886025119029199) * z * sh[i, 2, ch]
+              + F32(-0.4886025119029199) * x * sh[i, 3, ch])
+    if deg >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        s += (F32(1.0925484305920792) * x * y * sh[i, 4, ch]
+              + F32(-1.0925484305920792) * y * z * sh[i, 5, ch]
+              + F32(0.31539156525252005) * (2 * zz - xx - yy) * sh[i, 6, ch]
+              + F32(-1.0925484305920792) * x * z * sh[i, 7, ch]
+              + F32(0.5462742152960396) * (xx - yy) * sh[i, 8, ch])
+        if deg >= 3:
+            s += (F32(-0.5900435899266435) * y * (3 * xx - yy) * sh[i, 9, ch]
+                  + F32(2.890611442640554) * x * y * z * sh[i, 10, ch]
+                  + F32(-0.4570457994644658) * y * (4 * zz - xx - yy) * sh[i, 11, ch]
+                  + F32(0.3731763325901154) * z * (2 * zz - 3 * xx - 3 * yy) * sh[i, 12, ch]
+                  + F32(-0.4570457994644658) * x * (4 * zz - xx - yy) * sh[i, 13, ch]
+                  + F32(1.445305721320277) * z * (xx - yy) * sh[i, 14, ch]
+                  + F32(-0.5900435899266435) * x * (xx - 3 * yy) * sh[i, 15, ch])
+    return s
+
+
 @njit(parallel=True, cache=True)
-def _project_forward(means, quats, scales, opacities, sh, sh_degree, viewmat, K, campos, width,
+def _project_forward(means, quats, scales, opacities, sh, sh_degree, V, K, campos, width,
                      height, eps2d, near_plane, far_plane):
     n = means.shape[0]
     dt = means.dtype
@@ -368,99 +413,76 @@ def _project_forward(means, quats, scales, opacities, sh, sh_degree, viewmat, K,
     lim_xn = cx / fx + F32(0.3) * tanx
     lim_yp = (height - cy) / fy + F32(0.3) * tany
     lim_yn = cy / fy + F32(0.3) * tany
-    V = viewmat
+    one, two = F32(1), F32(2)
     for i in prange(n):
+        tz = V[2, 0] * means[i, 0] + V[2, 1] * means[i, 1] + V[2, 2] * means[i, 2] + V[2, 3]
+        op = opacities[i]
+        if not (tz > near_plane and tz < far_plane) or op < _ALPHA_MIN:
+            continue
+        tx = V[0, 0] * means[i, 0] + V[0, 1] * means[i, 1] + V[0, 2] * means[i, 2] + V[0, 3]
+        ty = V[1, 0] * means[i, 0] + V[1, 1] * means[i, 1] + V[1, 2] * means[i, 2] + V[1, 3]
         qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
         qn = max(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), F32(1e-12))
         qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        R = np.empty((3, 3), dtype=dt)
-        R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-        R[0, 1] = 2 * (qx * qy - qw * qz)
-        R[0, 2] = 2 * (qx * qz + qw * qy)
-        R[1, 0] = 2 * (qx * qy + qw * qz)
-        R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-        R[1, 2] = 2 * (qy * qz - qw * qx)
-        R[2, 0] = 2 * (qx * qz - qw * qy)
-        R[2, 1] = 2 * (qy * qz + qw * qx)
-        R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
-        # Camera-frame M = V_R R S, covariance M M^T.
-        M = np.empty((3, 3), dtype=dt)
-        for r in range(3):
-            for c in range(3):
-                M[r, c] = (V[r, 0] * R[0, c] + V[r, 1] * R[1, c] + V[r, 2] * R[2, c]) * scales[i, c]
-        mc = np.empty(3, dtype=dt)
-        for r in range(3):
-            mc[r] = V[r, 0] * means[i, 0] + V[r, 1] * means[i, 1] + V[r, 2] * means[i, 2] + V[r, 3]
-        tz = mc[2]
-        if not (tz > near_plane and tz < far_plane):
-            continue
-        u = max(min(mc[0] / tz, lim_xp), -lim_xn)
-        v = max(min(mc[1] / tz, lim_yp), -lim_yn)
-        # J M: rows (fx/z, 0, -fx u/z) and (0, fy/z, -fy v/z).
-        a0 = np.empty(3, dtype=dt)
-        a1 = np.empty(3, dtype=dt)
-        for c in range(3):
-            a0[c] = fx / tz * M[0, c] - fx * u / tz * M[2, c]
-            a1[c] = fy / tz * M[1, c] - fy * v / tz * M[2, c]
-        s00 = a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2] + eps2d
-        s01 = a0[0] * a1[0] + a0[1] * a1[1] + a0[2] * a1[2]
-        s11 = a1[0] * a1[0] + a1[1] * a1[1] + a1[2] * a1[2] + eps2d
-        det = s00 * s11 - s01 * s01
+        r00 = one - two * (qy * qy + qz * qz)
+        r01 = two * (qx * qy - qw * qz)
+        r02 = two * (qx * qz + qw * qy)
+        r10 = two * (qx * qy + qw * qz)
+        r11 = one - two * (qx * qx + qz * qz)
+        r12 = two * (qy * qz - qw * qx)
+        r20 = two * (qx * qz - qw * qy)
+        r21 = two * (qy * qz + qw * qx)
+        r22 = one - two * (qx * qx + qy * qy)
+        u = max(min(tx / tz, lim_xp), -lim_xn)
+        v = max(min(ty / tz, lim_yp), -lim_yn)
+        # Rows of J V_R (J the EWA Jacobian, V_R the view rotation); cov2d = (J V_R R S)(...)^T.
+        j0 = fx / tz
+        j1 = fy / tz
+        ax = j0 * V[0, 0] - j0 * u * V[2, 0]
+        ay = j0 * V[0, 1] - j0 * u * V[2, 1]
+        az = j0 * V[0, 2] - j0 * u * V[2, 2]
+        bx = j1 * V[1, 0] - j1 * v * V[2, 0]
+        by = j1 * V[1, 1] - j1 * v * V[2, 1]
+        bz = j1 * V[1, 2] - j1 * v * V[2, 2]
+        s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
+        # (J V_R) R S, columns scaled by s.
+        a0 = (ax * r00 + ay * r10 + az * r20) * s0
+        a1 = (ax * r01 + ay * r11 + az * r21) * s1
+        a2 = (ax * r02 + ay * r12 + az * r22) * s2
+        b0 = (bx * r00 + by * r10 + bz * r20) * s0
+        b1 = (bx * r01 + by * r11 + bz * r21) * s1
+        b2 = (bx * r02 + by * r12 + bz * r22) * s2
+        c00 = a0 * a0 + a1 * a1 + a2 * a2 + eps2d
+        c01 = a0 * b0 + a1 * b1 + a2 * b2
+        c11 = b0 * b0 + b1 * b1 + b2 * b2 + eps2d
+        det = c00 * c11 - c01 * c01
         if not det > 0:
             continue
-        mx = (fx * mc[0] + skew * mc[1]) / tz + cx
-        my = (fy * mc[1]) / tz + cy
-        op = opacities[i]
-        if op < _ALPHA_MIN:
-            continue
-        extend = min(F32(3.33), np.sqrt(F32(2.0) * np.log(op / _ALPHA_MIN)))
-        rx = np.ceil(extend * np.sqrt(s00))
-        ry = np.ceil(extend * np.sqrt(s11))
+        mx = (fx * tx + skew * ty) / tz + cx
+        my = (fy * ty) / tz + cy
+        extend = min(F32(3.33), np.sqrt(two * np.log(op / _ALPHA_MIN)))
+        rx = np.ceil(extend * np.sqrt(c00))
+        ry = np.ceil(extend * np.sqrt(c11))
         if not (rx > 0 and ry > 0 and mx + rx > 0 and mx - rx < width and my + ry > 0
                 and my - ry < height):
             continue
         means2d[i, 0] = mx
         means2d[i, 1] = my
-        conics[i, 0] = s11 / det
-        conics[i, 1] = -s01 / det
-        conics[i, 2] = s00 / det
+        conics[i, 0] = c11 / det
+        conics[i, 1] = -c01 / det
+        conics[i, 2] = c00 / det
         depths[i] = tz
         radii[i, 0] = np.int32(rx)
         radii[i, 1] = np.int32(ry)
-        # Colour: SH along the camera -> Gaussian direction.
+        # Colour: SH along the camera -> Gaussian direction, max(SH + 0.5, 0).
         dx = means[i, 0] - campos[0]
         dy = means[i, 1] - campos[1]
         dz = means[i, 2] - campos[2]
         dn = max(np.sqrt(dx * dx + dy * dy + dz * dz), F32(1e-12))
-        x, y, z = dx / dn, dy / dn, dz / dn
-        nb = (sh_degree + 1) * (sh_degree + 1)
-        basis = np.empty(16, dtype=dt)
-        basis[0] = F32(0.28209479177387814)
-        if sh_degree >= 1:
-            basis[1] = F32(-0.4886025119029199) * y
-            basis[2] = F32(0.4886025119029199) * z
-            basis[3] = F32(-0.4886025119029199) * x
-        if sh_degree >= 2:
-            xx, yy, zz = x * x, y * y, z * z
-            basis[4] = F32(1.0925484305920792) * x * y
-            basis[5] = F32(-1.0925484305920792) * y * z
-            basis[6] = F32(0.31539156525252005) * (2 * zz - xx - yy)
-            basis[7] = F32(-1.0925484305920792) * x * z
-            basis[8] = F32(0.5462742152960396) * (xx - yy)
-            if sh_degree >= 3:
-                basis[9] = F32(-0.5900435899266435) * y * (3 * xx - yy)
-                basis[10] = F32(2.890611442640554) * x * y * z
-                basis[11] = F32(-0.4570457994644658) * y * (4 * zz - xx - yy)
-                basis[12] = F32(0.3731763325901154) * z * (2 * zz - 3 * xx - 3 * yy)
-                basis[13] = F32(-0.4570457994644658) * x * (4 * zz - xx - yy)
-                basis[14] = F32(1.445305721320277) * z * (xx - yy)
-                basis[15] = F32(-0.5900435899266435) * x * (xx - 3 * yy)
         for ch in range(3):
-            s = basis[0] * sh[i, 0, ch]
-            for b in range(1, nb):
-                s += basis[b] * sh[i, b, ch]
-            if s + _HALF > 0:  # colour = max(SH + 0.5, 0); colors starts at 0
-                colors[i, ch] = s + _HALF
+            c = _sh_channel(sh, i, ch, sh_degree, dx / dn, dy / dn, dz / dn) + _HALF
+            if c > 0:
+                colors[i, ch] = c
     return means2d, conics, colors, depths, radii
 
 
@@ -480,10 +502,35 @@ def project_no_grad(means: Tensor, quats: Tensor, scales: Tensor, opacities: Ten
     return means2d, conics, colors, a[3], depths, radii
 
 
-def render_no_grad(means2d, conics, colors, opacities, depths, radii, width, height, tile):
-    """Forward-only rasterisation of numpy projections -> (rgb, alpha) tensors."""
-    boxes, offsets, ids = bin_tiles(means2d, radii, depths, width, height, tile)
-    centres = (np.arange(max(width, height)) + 0.5).astype(conics.dtype)
-    rgb, T_final, _ = _forward(means2d, conics, colors, opacities, boxes, offsets, ids, width,
-                               height, tile, math.ceil(width / tile), centres)
-    return torch.from_numpy(rgb), torch.from_numpy(1 - T_final)
+def rasterize_fixed_geometry(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
+                             sh: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
+                             sh_degree: int, eps2d: float, near_plane: float, far_plane: float,
+                             tile: int) -> tuple[Tensor, Tensor]:
+    """I images [I, N, ...] when no gradient flows into means/quats/scales/opacities/cameras.
+
+    The projection runs fused in numba; when ``sh`` needs a gradient the colours are
+    re-evaluated with autograd (cheap: SH only) and the rasteriser's backward gives it.
+    """
+    from ._project import eval_sh
+
+    sh_grad = torch.is_grad_enabled() and sh.requires_grad
+    rgbs, alphas = [], []
+    for i in range(means.shape[0]):
+        means2d, conics, colors, opac, depths, radii = project_no_grad(
+            means[i], quats[i], scales[i], opacities[i], sh[i], viewmats[i], Ks[i], width,
+            height, sh_degree, eps2d, near_plane, far_plane)
+        if sh_grad:
+            campos = torch.linalg.inv(viewmats[i].detach())[:3, 3]
+            col = (eval_sh(sh_degree, means[i].detach() - campos, sh[i]) + 0.5).clamp_min(0.0)
+            rgb, alpha = _RasterizeCPU.apply(torch.from_numpy(means2d), torch.from_numpy(conics),
+                                             col, torch.from_numpy(opac), torch.from_numpy(depths),
+                                             torch.from_numpy(radii), width, height, tile)
+        else:
+            boxes, offsets, ids = bin_tiles(means2d, radii, depths, width, height, tile)
+            centres = (np.arange(max(width, height)) + 0.5).astype(conics.dtype)
+            rgb, T_final, _ = _forward(means2d, conics, colors, opac, boxes, offsets, ids, width,
+                                       height, tile, math.ceil(width / tile), centres)
+            rgb, alpha = torch.from_numpy(rgb), torch.from_numpy(1 - T_final)
+        rgbs.append(rgb)
+        alphas.append(alpha)
+    return torch.stack(rgbs).to(means.device), torch.stack(alphas).to(means.device)

@@ -153,7 +153,11 @@ def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, opacities: T
     """Project Gaussians [I, N, ...] into their cameras (viewmats [I, 4, 4], Ks [I, 3, 3])."""
     covars = covariance_3d(quats, scales)  # [I, N, 3, 3]
     means_c, covars_c = world_to_camera(means, covars, viewmats)
-    means2d, cov2d = perspective_projection(means_c, covars_c, Ks, width, height)
+    # Gaussians at or behind the near plane are culled; give them a harmless depth before
+    # dividing by it, or 0 * inf would put NaN into the gradients of the others' inputs.
+    in_front = (means_c[..., 2:] > near_plane).detach()
+    safe_c = torch.where(in_front, means_c, torch.tensor([0.0, 0.0, 1.0]).to(means_c))
+    means2d, cov2d = perspective_projection(safe_c, covars_c, Ks, width, height)
     a = cov2d[..., 0, 0] + eps2d
     b = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
     c = cov2d[..., 1, 1] + eps2d

@@ -103,19 +103,19 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
             flat(K, (3, 3)))
     name = resolve_backend(backend, means.device)
     if n == 0 or I == 0:
-        rgb = means.new_zeros((I, height, width, 3)) + 0 * means.sum()
-        alpha = means.new_zeros((I, height, width)) + 0 * means.sum()
+        rgb = means.new_zeros((I, height, width, 3))
+        alpha = means.new_zeros((I, height, width))
     elif name == "gsplat":
         rgb, alpha = _gsplat.rasterize_batch(*args, width, height, sh_degree, eps2d, near_plane,
                                              far_plane, tile_size)
-    elif name == "cpu" and not (torch.is_grad_enabled() and any(a.requires_grad for a in args)):
-        from ._cpu import project_no_grad, render_no_grad
+    elif name == "cpu" and not (torch.is_grad_enabled()
+                                and any(a.requires_grad for a in args[:4] + args[5:])):
+        # No gradient into the geometry (inference, or texture training where only SH
+        # learns): the fused numba projection, with colours from autograd-able SH if needed.
+        from ._cpu import rasterize_fixed_geometry
 
-        images = [render_no_grad(*project_no_grad(*(a[i] for a in args), width, height, sh_degree,
-                                                  eps2d, near_plane, far_plane), width, height,
-                                 tile_size) for i in range(I)]
-        rgb = torch.stack([im[0] for im in images]).to(means.device)
-        alpha = torch.stack([im[1] for im in images]).to(means.device)
+        rgb, alpha = rasterize_fixed_geometry(*args, width, height, sh_degree, eps2d,
+                                              near_plane, far_plane, tile_size)
     else:
         if name == "torch":
             from ._torch_ref import rasterize_image
@@ -127,6 +127,11 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
                   for i in range(I)]
         rgb = torch.stack([im[0] for im in images])
         alpha = torch.stack([im[1] for im in images])
+    if not rgb.requires_grad and torch.is_grad_enabled():
+        # Nothing was visible: keep the outputs in the graph (zero gradients) so that a
+        # training step on an empty view still runs.
+        zero = sum((0 * a.sum() for a in args if a.requires_grad), rgb.new_zeros(()))
+        rgb, alpha = rgb + zero, alpha + zero
     if background is not None:
         bg = flat(background.to(rgb), (3,))
         rgb = rgb + (1 - alpha)[..., None] * bg[:, None, None, :]
