@@ -138,8 +138,7 @@ def _example_figure(image, gt, valid, pred, unc, title):
               (err, "|error| (cm)", "magma", 0, max(1.0, float(np.nanpercentile(err, 99)) if valid.any() else 1.0)),
               (unc, "uncertainty (cm)", "viridis", 0, max(0.5, float(np.percentile(unc, 99))))]
     for ax, (arr, name, cmap, vmin, vmax) in zip(axes[1:], panels):
-        cm = plt.get_cmap(cmap).copy()
-        cm.set_bad("0.85")  # cells without valid GT: grey, not a colour of the scale
+        cm = plt.get_cmap(cmap).with_extremes(bad="0.85")  # cells without valid GT: grey, not a colour of the scale
         im = ax.imshow(arr, extent=extent, cmap=cm, vmin=vmin, vmax=vmax, aspect="equal")
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("x (m)")
@@ -159,7 +158,8 @@ def pick_examples(rows) -> dict[str, int]:
     return {"best": order[0], "median": order[len(order) // 2], "worst": order[-1]}
 
 
-def write_geometry_report(out, acc: GeometryMetrics, preds, uncs, dataset, meta: dict, label: str = "model") -> dict:
+def write_geometry_report(out, acc: GeometryMetrics, preds, uncs, dataset, meta: dict, label: str = "model",
+                          examples: bool = True) -> dict:
     out = Path(out)
     summary = acc.summary()
     report = {**summary, "segment_distance_m": segment_distances(), **meta, "bevgs_version": __version__}
@@ -170,7 +170,7 @@ def write_geometry_report(out, acc: GeometryMetrics, preds, uncs, dataset, meta:
     fig = _segment_figure({label: summary["segment_aae_cm"]})
     atomic_save_figure(out / "segment_aae.png", fig)
     plt.close(fig)
-    for kind, i in pick_examples(acc.rows).items():
+    for kind, i in (pick_examples(acc.rows) if examples else {}).items():
         s = dataset[i]
         r = acc.rows[i]
         fig = _example_figure(s["image"].numpy(), s["ele_gt"].numpy(), s["valid"].numpy(), preds[i], uncs[i],
@@ -183,7 +183,7 @@ def write_geometry_report(out, acc: GeometryMetrics, preds, uncs, dataset, meta:
 
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
-                      limit: int | None = None) -> dict:
+                      limit: int | None = None, examples: bool = True) -> dict:
     """Evaluate a trained run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline='flat'``, at ``preset``) on ``split`` and write the report to ``out``."""
     from .model import build_geometry_model
@@ -207,4 +207,4 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     acc, preds, uncs = predict_geometry(model, dataset, device=device, batch_size=batch_size, progress=progress)
     cfg.save(Path(out) / "config.json")
     meta.update({"preset": cfg.preset, "split": split, "data_root": str(data_root)})
-    return write_geometry_report(out, acc, preds, uncs, dataset, meta, label=meta["arch"])
+    return write_geometry_report(out, acc, preds, uncs, dataset, meta, label=meta["arch"], examples=examples)

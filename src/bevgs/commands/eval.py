@@ -21,6 +21,7 @@ def register(sub):
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--limit", type=int, help="evaluate only the first N frames")
+    p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
     p.set_defaults(func=run)
@@ -50,7 +51,7 @@ def run(args) -> int:
             return 0
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
-                          limit=args.limit)
+                          limit=args.limit, examples=not args.no_examples)
     print(f"{r['arch']} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     print(f"report: {args.out}/metrics.json")

@@ -461,8 +461,8 @@ def _project_forward(means, quats, scales, opacities, sh, sh_degree, V, K, campo
         mx = (fx * tx + skew * ty) / tz + cx
         my = (fy * ty) / tz + cy
         extend = min(F32(3.33), np.sqrt(two * np.log(op / _ALPHA_MIN)))
-        rx = np.ceil(extend * np.sqrt(c00))
-        ry = np.ceil(extend * np.sqrt(c11))
+        rx = min(np.ceil(extend * np.sqrt(c00)), F32(2.0**24))  # _project.MAX_RADIUS
+        ry = min(np.ceil(extend * np.sqrt(c11)), F32(2.0**24))
         if not (rx > 0 and ry > 0 and mx + rx > 0 and mx - rx < width and my + ry > 0
                 and my - ry < height):
             continue

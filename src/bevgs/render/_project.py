@@ -31,6 +31,8 @@ T_THRESHOLD = 1e-4
 ALPHA_MAX = 0.999
 #: Box half-size in standard deviations for Gaussians of opacity ~1.
 EXTEND = 3.33
+#: Largest box half-size (px) kept, far beyond any image.
+MAX_RADIUS = 2.0**24
 
 # Real spherical-harmonics basis constants, degrees 0..3 (the 3DGS ordering).
 _C0 = 0.28209479177387814
@@ -176,8 +178,9 @@ def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, opacities: T
         op = opacities.detach()
         extend = torch.sqrt(2.0 * torch.log(op.clamp_min(ALPHA_THRESHOLD) / ALPHA_THRESHOLD))
         extend = extend.clamp_max(EXTEND)
-        rx = torch.ceil(extend * torch.sqrt(a.detach().clamp_min(0)))
-        ry = torch.ceil(extend * torch.sqrt(c.detach().clamp_min(0)))
+        # Capped so that the int32 cast cannot overflow (Gaussians at the near plane).
+        rx = torch.ceil(extend * torch.sqrt(a.detach().clamp_min(0))).clamp_max(MAX_RADIUS)
+        ry = torch.ceil(extend * torch.sqrt(c.detach().clamp_min(0))).clamp_max(MAX_RADIUS)
         mx, my = means2d.detach().unbind(-1)
         keep = ((det.detach() > 0) & (depths > near_plane) & (depths < far_plane)
                 & (op >= ALPHA_THRESHOLD) & (rx > 0) & (ry > 0)
