@@ -21,6 +21,10 @@ def load_any_model(ckpt: str | None, expected_preset: str | None = None, device:
         model, cfg, meta = load_model(path, expected_preset, device)
         return model, cfg, {"source": "model file", "path": str(path), "name": meta.get("name")}
     from ..evaluate import load_geometry_model
+    from ..evaluate_texture import checkpoint_branch, load_bevgs
 
+    if checkpoint_branch(path) == "texture":
+        model, cfg, _ = load_bevgs(path, device, expected_preset)
+        return model, cfg, {"source": "texture run", "path": str(path)}
     model, cfg = load_geometry_model(path, device, expected_preset)[:2]
     return model, cfg, {"source": "geometry run", "path": str(path)}

@@ -83,10 +83,12 @@ def run(args) -> int:
     if args.refine > 0:
         if rec.gaussians is None:
             raise ValueError("--refine needs a full model (geometry + texture)")
-        from ..refine import refine_gaussians
+        from ..refine import RefineConfig, refine
 
-        rec.gaussians, curve = refine_gaussians(rec.gaussians, camera, x[0], iterations=args.refine)
-        rec.timings["refine"] = curve
+        result = refine(rec.gaussians, camera, x[0], RefineConfig(iterations=args.refine, backend=args.backend))
+        rec.gaussians = result.gaussians
+        rec.timings["refine_s"] = result.total_s
+        rec.timings["refine_ms_per_iteration"] = result.ms_per_iteration
     out = Path(args.out)
     written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
     rec.timings["total_s"] = time.perf_counter() - t0

@@ -1,0 +1,39 @@
+"""``bevgs export RUN --out MODEL.safetensors``: a trained full model as a model file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def register(sub):
+    p = sub.add_parser("export", help="write a trained full model (texture run) as a .safetensors model file",
+                       description="Write the geometry + texture weights of a texture run as NAME.safetensors "
+                                   "(float16) with NAME.json (config, architecture, metrics, commands) beside it: "
+                                   "the format of the shipped model, loaded by every --ckpt.")
+    p.add_argument("run", help="texture run directory or checkpoint file")
+    p.add_argument("--out", required=True, help="output .safetensors path")
+    p.add_argument("--name", help="model name recorded in the metadata")
+    p.add_argument("--metrics", nargs="*", default=[], help="metrics.json files to record (e.g. from bevgs eval)")
+    p.add_argument("--commands", help="text file with the commands that trained the model, to record")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..evaluate_texture import load_bevgs
+    from ..shipped import export_model
+
+    model, cfg, ckpt = load_bevgs(args.run)
+    meta = {"name": args.name or Path(args.out).stem, "source_run": str(args.run),
+            "train_meta": {k: v for k, v in ckpt.get("meta", {}).items() if isinstance(v, (str, int, float, bool))}}
+    metrics = {}
+    for path in args.metrics:
+        metrics[Path(path).parent.name] = json.loads(Path(path).read_text())
+    if metrics:
+        meta["metrics"] = metrics
+    if args.commands:
+        meta["commands"] = Path(args.commands).read_text().strip().splitlines()
+    path = export_model(model, cfg, args.out, meta)
+    size = path.stat().st_size / 1e6
+    print(f"wrote {path} ({size:.1f} MB) and {path.with_suffix('.json')}")
+    return 0
