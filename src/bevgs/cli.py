@@ -9,7 +9,8 @@ import sys
 from . import __version__
 
 #: Sub-command modules under ``bevgs.commands``, in the order ``--help`` lists them.
-COMMANDS = ("demo", "reconstruct", "synth", "inspect", "preprocess", "train", "eval", "compare")
+COMMANDS = ("demo", "reconstruct", "export", "synth", "inspect", "preprocess", "train", "eval", "compare", "refine",
+            "ablate")
 
 
 class CLIError(Exception):

@@ -10,8 +10,9 @@ def register(sub):
                                    "metrics.json, per_sample.csv, segment_aae.png and examples/ "
                                    "(best, median, worst frame) into --out.")
     p.add_argument("--data", required=True, help="dataset root in the RSRD layout")
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--ckpt", help="run directory (uses checkpoints/last.pt) or checkpoint file")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--ckpt", help="run directory (uses checkpoints/last.pt), checkpoint file or .safetensors "
+                                    "model file (default: the shipped model)")
     src.add_argument("--baseline", choices=["flat"], help="evaluate the flat-road baseline (H = 0) instead")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--preset", choices=["cpu", "paper"],
@@ -33,10 +34,11 @@ def run(args) -> int:
     from .train import set_threads
 
     set_threads(args)
-    if args.ckpt:
+    if not args.baseline:
         from ..evaluate_texture import checkpoint_branch, run_full_eval
 
-        if checkpoint_branch(args.ckpt) == "texture":  # a full model: geometry + novel views
+        model_file = args.ckpt is None or args.ckpt.endswith(".safetensors")  # None: the shipped model
+        if model_file or checkpoint_branch(args.ckpt) == "texture":  # a full model: geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
                               lpips_weights=args.lpips_weights)

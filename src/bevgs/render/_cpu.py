@@ -5,11 +5,17 @@ platform (it is already a bevgs dependency), needs no compiler on the user's
 machine and no build step in ``pip install`` (the very problem this backend
 exists to avoid), and with ``parallel=True`` it runs the tiles on all cores.
 Compiled kernels are cached on disk (``cache=True``), so only the first call on
-a machine pays the compile time (about 10 s).
+a machine pays the compile time (20-60 s for all kernels, float32 and float64).
 
-Only the rasterisation of projected 2D Gaussians is here; projection, covariance
-and SH stay in PyTorch (``_project``) and are differentiated by autograd, so this
-backend and the ``torch`` reference share that well-tested code.
+What is differentiated where:
+
+* gradient into the geometry (means, quats, scales, opacities): projection, covariance
+  and SH run in PyTorch (``_project``, shared with the ``torch`` reference and tested
+  against gsplat) and are differentiated by autograd; the rasterisation of the
+  projected 2D Gaussians is numba with the hand-written backward below;
+* no gradient into the geometry (inference; texture training, where only SH learns):
+  the projection runs fused in numba too (``_project_forward``, tested against
+  ``_project``), and only the SH colours go through autograd.
 
 Layout of the work (as in 3DGS / gsplat, run on CPU threads instead of CUDA blocks):
 
@@ -338,7 +344,8 @@ class _RasterizeCPU(torch.autograd.Function):
         ctx.state = (arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final,
                      last)
         ctx.dtypes = (means2d.dtype, conics.dtype, colors.dtype, opacities.dtype)
-        return torch.from_numpy(rgb), torch.from_numpy(1 - T_final)
+        ctx.device = colors.device  # CUDA tensors work too (via host memory), if slowly
+        return torch.from_numpy(rgb).to(ctx.device), torch.from_numpy(1 - T_final).to(ctx.device)
 
     @staticmethod
     def backward(ctx, grad_rgb, grad_alpha):
@@ -347,7 +354,7 @@ class _RasterizeCPU(torch.autograd.Function):
         ga = np.zeros((height, width)) if grad_alpha is None else _np(grad_alpha).astype(np.float64)
         G = _backward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres,
                       T_final, last, gr, ga)
-        out = torch.from_numpy(_reduce(G, ids, arrays[0].shape[0]))
+        out = torch.from_numpy(_reduce(G, ids, arrays[0].shape[0])).to(ctx.device)
         d_means, d_conics, d_colors, d_op = ctx.dtypes
         return (out[:, 0:2].to(d_means), out[:, 2:5].to(d_conics), out[:, 5:8].to(d_colors),
                 out[:, 8].to(d_op), None, None, None, None, None)
@@ -363,12 +370,10 @@ def rasterize_image(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: 
     return rgb.to(dtype), alpha.to(dtype)
 
 
-
-
 # ------------------------------------------------------------------ projection
-# The fast path of ``_project.project_gaussians`` for renders that need no gradient
-# (inference, evaluation): the same arithmetic fused in one parallel loop, instead of
-# ~100 PyTorch kernels over [N] arrays. Tested against ``project_gaussians``.
+# The fast path of ``_project.project_gaussians`` when no gradient flows into the
+# geometry: the same arithmetic fused in one parallel loop, instead of ~100 PyTorch
+# kernels over [N] arrays. Tested against ``project_gaussians``.
 
 
 @njit(cache=True, inline="always")
