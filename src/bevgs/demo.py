@@ -30,7 +30,7 @@ def run_demo(out: Path, sequences: int = 3, frames: int = 6, seed: int = 7, ckpt
              video_frames: int = 24) -> Path:
     from tqdm import tqdm
 
-    from .data.inspect import dataset_statistics, format_statistics, save_statistics, write_figures
+    from .data.inspect import dataset_statistics, save_statistics, write_figures
     from .data.synth import SynthConfig, write_dataset
 
     out = Path(out)
@@ -101,6 +101,8 @@ def _fmt(v, spec=".3f"):
 
 
 def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
+    from .data.inspect import format_statistics
+
     rel = lambda p: Path(p).relative_to(out).as_posix()  # noqa: E731
     ev = out / "eval"
     lines = ["# bevgs demo report", "",

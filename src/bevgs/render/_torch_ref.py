@@ -14,9 +14,9 @@ rule, on 16x16 tiles:
    which stops before the Gaussian that would bring ``T`` to 1e-4 or below;
    the returned alpha is ``1 - T``.
 
-Memory is bounded by working one tile at a time, under activation checkpointing
-when a gradient is needed, so the paper scene (672k Gaussians, 528x960) runs in
-a few hundred MB.
+Memory is bounded by compositing a chunk of tiles at a time (lists padded to the
+chunk's longest), under activation checkpointing when a gradient is needed, so the
+paper scene (672k Gaussians, 528x960) runs in a few hundred MB.
 """
 
 from __future__ import annotations
@@ -58,63 +58,83 @@ def tile_intersections(means2d: Tensor, radii: Tensor, depths: Tensor, width: in
 
 def composite(pixels: Tensor, means2d: Tensor, conics: Tensor, colors: Tensor,
               opacities: Tensor) -> tuple[Tensor, Tensor]:
-    """Front-to-back compositing of L depth-sorted Gaussians at P pixels.
+    """Front-to-back compositing of L depth-sorted Gaussians at P pixels, for B tiles.
 
-    pixels [P, 2] (x, y) px; means2d [L, 2]; conics [L, 3]; colors [L, 3]; opacities [L].
-    Returns (rgb [P, 3], final transmittance T [P]).
+    pixels [B, P, 2] (x, y) px; means2d [B, L, 2]; conics [B, L, 3]; colors [B, L, 3];
+    opacities [B, L] (lists shorter than L are padded with opacity 0, which is never
+    used: its alpha is below 1/255). Returns (rgb [B, P, 3], final transmittance [B, P]).
     """
-    d = means2d[:, None, :] - pixels[None, :, :]  # [L, P, 2]
+    d = means2d[:, :, None, :] - pixels[:, None, :, :]  # [B, L, P, 2]
     dx, dy = d[..., 0], d[..., 1]
-    a, b, c = (conics[:, i, None] for i in range(3))
-    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy  # [L, P]
-    alpha = torch.clamp_max(opacities[:, None] * torch.exp(-sigma), ALPHA_MAX)
+    a, b, c = (conics[..., i, None] for i in range(3))
+    sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy  # [B, L, P]
+    alpha = torch.clamp_max(opacities[..., None] * torch.exp(-sigma), ALPHA_MAX)
     used = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
     alpha = torch.where(used, alpha, torch.zeros_like(alpha))
     # T after each Gaussian is non-increasing, so "stop before the Gaussian that brings
     # T to 1e-4" keeps exactly the Gaussians whose T-after is still above 1e-4.
     with torch.no_grad():
-        used &= torch.cumprod(1 - alpha, dim=0) > T_THRESHOLD
+        used &= torch.cumprod(1 - alpha, dim=1) > T_THRESHOLD
     alpha = torch.where(used, alpha, torch.zeros_like(alpha))
-    T_after = torch.cumprod(1 - alpha, dim=0)  # [L, P]
-    T_before = torch.cat([torch.ones_like(T_after[:1]), T_after[:-1]], dim=0)
+    T_after = torch.cumprod(1 - alpha, dim=1)  # [B, L, P]
+    T_before = torch.cat([torch.ones_like(T_after[:, :1]), T_after[:, :-1]], dim=1)
     weights = alpha * T_before
-    return weights.transpose(0, 1) @ colors, T_after[-1]
+    return weights.transpose(1, 2) @ colors, T_after[:, -1]
 
 
 def rasterize_image(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: Tensor,
                     depths: Tensor, radii: Tensor, width: int, height: int,
-                    tile_size: int = 16) -> tuple[Tensor, Tensor]:
-    """Rasterise one image of projected Gaussians [N, ...] -> (rgb [H, W, 3], alpha [H, W])."""
+                    tile_size: int = 16, chunk_elements: int = 2**22) -> tuple[Tensor, Tensor]:
+    """Rasterise one image of projected Gaussians [N, ...] -> (rgb [H, W, 3], alpha [H, W]).
+
+    Tiles are composited in chunks of up to ``chunk_elements`` (tile, Gaussian, pixel)
+    triples, so that PyTorch works on large tensors while memory stays bounded.
+    """
     offsets, gids = tile_intersections(means2d, radii, depths, width, height, tile_size)
     tiles_x, tiles_y = math.ceil(width / tile_size), math.ceil(height / tile_size)
+    n_tiles, P = tiles_x * tiles_y, tile_size * tile_size
     dev, dt = means2d.device, means2d.dtype
-    # Pixel centres of a tile relative to its corner.
+    # Pixel centres of every tile, [n_tiles, P, 2].
     iy, ix = torch.meshgrid(torch.arange(tile_size, device=dev, dtype=dt),
                             torch.arange(tile_size, device=dev, dtype=dt), indexing="ij")
-    local = torch.stack([ix, iy], dim=-1).reshape(-1, 2) + 0.5  # [ts*ts, 2]
+    local = torch.stack([ix, iy], dim=-1).reshape(1, P, 2) + 0.5
+    t = torch.arange(n_tiles, device=dev)
+    corners = torch.stack([(t % tiles_x) * tile_size, (t // tiles_x) * tile_size], -1).to(dt)
+    pixels = corners[:, None, :] + local
     grad = torch.is_grad_enabled() and any(
-        t.requires_grad for t in (means2d, conics, colors, opacities))
-    empty_rgb = torch.zeros(tile_size * tile_size, 3, device=dev, dtype=dt)
-    empty_T = torch.ones(tile_size * tile_size, device=dev, dtype=dt)
-    rgbs, Ts = [], []
-    for t in range(tiles_x * tiles_y):
-        g = gids[offsets[t]:offsets[t + 1]]
-        if len(g) == 0:
-            rgbs.append(empty_rgb)
-            Ts.append(empty_T)
-            continue
-        corner = torch.tensor([(t % tiles_x) * tile_size, (t // tiles_x) * tile_size],
-                              device=dev, dtype=dt)
-        args = (local + corner, means2d[g], conics[g], colors[g], opacities[g])
-        rgb, T = checkpoint(composite, *args, use_reentrant=False) if grad else composite(*args)
-        rgbs.append(rgb)
-        Ts.append(T)
+        x.requires_grad for x in (means2d, conics, colors, opacities))
+
+    counts = (offsets[1:] - offsets[:-1]).tolist()
+    rgb = [means2d.new_zeros(P, 3)] * n_tiles  # empty tiles stay black, T = 1
+    T = [means2d.new_ones(P)] * n_tiles
+    busy = [i for i in range(n_tiles) if counts[i] > 0]
+    start = 0
+    while start < len(busy):
+        # Grow the chunk while its padded size stays within budget.
+        end, L = start + 1, counts[busy[start]]
+        while end < len(busy) and (end - start + 1) * max(L, counts[busy[end]]) * P <= chunk_elements:
+            L = max(L, counts[busy[end]])
+            end += 1
+        chunk = busy[start:end]
+        # [B, L] Gaussian ids; short lists are padded with their own first (visible,
+        # finite) Gaussian at opacity 0.
+        idx = torch.zeros(len(chunk), L, dtype=torch.long, device=dev)
+        pad = torch.zeros(len(chunk), L, dtype=torch.bool, device=dev)
+        for row, tile in enumerate(chunk):
+            idx[row, :counts[tile]] = gids[offsets[tile]:offsets[tile + 1]]
+            idx[row, counts[tile]:] = gids[offsets[tile]]
+            pad[row, counts[tile]:] = True
+        op = torch.where(pad, torch.zeros_like(opacities[idx]), opacities[idx])
+        args = (pixels[chunk], means2d[idx], conics[idx], colors[idx], op)
+        out_rgb, out_T = (checkpoint(composite, *args, use_reentrant=False) if grad
+                          else composite(*args))
+        for row, tile in enumerate(chunk):
+            rgb[tile], T[tile] = out_rgb[row], out_T[row]
+        start = end
 
     def assemble(tiles: list[Tensor], channels: int) -> Tensor:
         x = torch.stack(tiles).reshape(tiles_y, tiles_x, tile_size, tile_size, channels)
         x = x.permute(0, 2, 1, 3, 4).reshape(tiles_y * tile_size, tiles_x * tile_size, channels)
         return x[:height, :width]
 
-    rgb = assemble(rgbs, 3)
-    alpha = 1 - assemble(Ts, 1)[..., 0]
-    return rgb, alpha
+    return assemble(rgb, 3), 1 - assemble([x[:, None] for x in T], 1)[..., 0]
