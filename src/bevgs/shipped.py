@@ -77,3 +77,39 @@ def load_model(path: str | Path | None = None, expected_preset: str | None = Non
         raise ModelFileError(f"{weights}: weights do not fit the model of its config "
                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
     return model.to(device).eval(), cfg, meta
+
+
+# ------------------------------------------------------- the reference check set
+
+#: A small fixed synthetic set (seed not used for training) on which every exported
+#: model records its metrics, so a test can check that the shipped file reproduces them.
+REFERENCE_SET = {"sequences": 2, "frames": 4, "chunk": 4, "seed": 4242, "test_fraction": 0.5, "pcd": False}
+
+
+def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> dict:
+    """AAE (cm) and right-view PSNR (dB) of ``model`` over every frame of the reference set
+    (written to ``root`` if it is not there)."""
+    from .data import RSRDDataset
+    from .data.synth import SynthConfig, write_dataset
+    from .image_metrics import masked_psnr
+    from .metrics import GeometryMetrics
+
+    root = Path(root)
+    write_dataset(root, SynthConfig(**REFERENCE_SET))
+    acc, psnrs = GeometryMetrics(), []
+    model.eval()
+    for split in ("train", "test"):
+        ds = RSRDDataset(root, split, cfg.data)
+        for i in range(len(ds)):
+            s = ds[i]
+            with torch.no_grad():
+                out = model(s["image"][None], s["K"][None], s["R_vert2cam"][None])
+                acc.update(out["elevation"], s["ele_gt"][None], s["valid"][None])
+                if "gaussians" in out:
+                    g = out["gaussians"]._map(lambda v: v[0])
+                    rgb, alpha = g.render(ds.camera(i), view="right")
+                    psnrs.append(float(masked_psnr(rgb.permute(2, 0, 1), s["right_image"], alpha >= 0.5)))
+    result = {"aae_cm": float(acc.summary()["aae_cm"]), "n_samples": len(acc.rows), "set": REFERENCE_SET}
+    if psnrs:
+        result["psnr_right"] = float(sum(psnrs) / len(psnrs))
+    return result

@@ -16,6 +16,8 @@ def register(sub):
     p.add_argument("--name", help="model name recorded in the metadata")
     p.add_argument("--metrics", nargs="*", default=[], help="metrics.json files to record (e.g. from bevgs eval)")
     p.add_argument("--commands", help="text file with the commands that trained the model, to record")
+    p.add_argument("--no-reference", action="store_true",
+                   help="skip recording the metrics on the fixed reference set (what the tests check)")
     p.set_defaults(func=run)
 
 
@@ -34,6 +36,16 @@ def run(args) -> int:
     if args.commands:
         meta["commands"] = Path(args.commands).read_text().strip().splitlines()
     path = export_model(model, cfg, args.out, meta)
+    if not args.no_reference:
+        import tempfile
+
+        from ..shipped import load_model, reference_metrics
+
+        exported, cfg2, _ = load_model(path)  # measure the float16 weights as shipped
+        with tempfile.TemporaryDirectory() as tmp:
+            meta["reference"] = reference_metrics(exported, cfg2, tmp)
+        path = export_model(model, cfg, args.out, meta)
+        print(f"reference set: {meta['reference']}")
     size = path.stat().st_size / 1e6
     print(f"wrote {path} ({size:.1f} MB) and {path.with_suffix('.json')}")
     return 0

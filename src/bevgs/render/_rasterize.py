@@ -64,7 +64,8 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
         opacities: [..., N] in [0, 1] (post-activation).
         sh: [..., N, K, 3] SH coefficients; colour = max(SH(dir) + 0.5, 0), with dir from
             the camera centre to the Gaussian.
-        viewmat: [..., 4, 4] world-to-camera (camera x right, y down, z forward).
+        viewmat: [..., 4, 4] world-to-camera (camera x right, y down, z forward); tensor
+            or array.
         K: [..., 3, 3] intrinsics with pixel centres at (j + 0.5, i + 0.5); for an OpenCV K
             use ``opencv_to_pixel_centre_K``.
         width, height: image size (px).
@@ -80,11 +81,19 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
     Returns:
         (rgb [..., H, W, 3], alpha [..., H, W]).
     """
-    if sh.dim() < 3 or sh.shape[-1] != 3:
-        raise ValueError(f"sh must be [..., N, K, 3], got {tuple(sh.shape)}")
+    n = means.shape[-2]
+    for name, x, tail in (("means", means, (n, 3)), ("quats", quats, (n, 4)),
+                          ("scales", scales, (n, 3)), ("opacities", opacities, (n,))):
+        if tuple(x.shape[-len(tail):]) != tail:
+            raise ValueError(f"{name} must be [..., {', '.join(map(str, tail))}] "
+                             f"(N = {n} from means), got {tuple(x.shape)}")
+    if sh.dim() < 3 or sh.shape[-1] != 3 or sh.shape[-3] != n:
+        raise ValueError(f"sh must be [..., N, K, 3] with N = {n}, got {tuple(sh.shape)}")
     if sh_degree is None:
         sh_degree = sh_degree_of(sh.shape[-2])
-    n = means.shape[-2]
+    dtype = means.dtype
+    viewmat = torch.as_tensor(viewmat, device=means.device, dtype=dtype)
+    K = torch.as_tensor(K, device=means.device, dtype=dtype)
     lead = [means.shape[:-2], quats.shape[:-2], scales.shape[:-2], opacities.shape[:-1],
             sh.shape[:-3], viewmat.shape[:-2], K.shape[:-2]]
     if background is not None:
@@ -95,9 +104,6 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
     def flat(x: Tensor, tail: tuple[int, ...]) -> Tensor:
         return x.expand(batch + tail).reshape((I,) + tail)
 
-    dtype = means.dtype
-    viewmat = viewmat.to(device=means.device, dtype=dtype)
-    K = K.to(device=means.device, dtype=dtype)
     args = (flat(means, (n, 3)), flat(quats, (n, 4)), flat(scales, (n, 3)),
             flat(opacities, (n,)), flat(sh, (n, sh.shape[-2], 3)), flat(viewmat, (4, 4)),
             flat(K, (3, 3)))

@@ -60,7 +60,7 @@ class GridGaussians:
         if grid.nz * grid.nx != sh.shape[-3]:
             raise ValueError(f"sh has {sh.shape[-3]} Gaussians but the grid {grid.shape} has "
                              f"{grid.nz * grid.nx}")
-        h = elevation_cm.to(sh.dtype)
+        h = torch.as_tensor(elevation_cm).to(device=sh.device, dtype=sh.dtype)
         if tuple(h.shape[-2:]) != grid.shape:
             lead = h.shape[:-2]
             h = F.interpolate(h.reshape((-1, 1) + tuple(h.shape[-2:])), size=grid.shape,

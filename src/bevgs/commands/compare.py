@@ -1,0 +1,142 @@
+"""``bevgs compare``: the geometry comparison table (BEV-GS vs the baselines), in one command.
+
+With ``--train`` it first trains every learned model (``bevgs`` and
+``roadbev``) with the same preset and budget into ``OUT/runs/<arch>``
+(resuming an unfinished run, keeping a finished one), then evaluates them and
+the flat road on the same split. Without ``--train`` it evaluates the runs
+given by ``--run NAME=RUN_DIR``. It writes ``OUT/comparison.{md,json,csv}``,
+``OUT/segment_aae.png`` (all models) and each model's full report under
+``OUT/eval/<name>/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+LEARNED = ("bevgs", "roadbev")
+LABELS = {"bevgs": "BEV-GS geometry", "roadbev": "RoadBEV-style head", "flat": "flat road (H = 0)"}
+
+
+def register(sub):
+    from .train import add_budget_arguments
+
+    p = sub.add_parser("compare", help="write the geometry comparison table (BEV-GS vs baselines)",
+                       description=__doc__.split("\n\n", 1)[1].replace("``", "'"))
+    p.add_argument("--data", required=True, help="dataset root in the RSRD layout")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--run", action="append", default=[], metavar="NAME=RUN",
+                   help="a trained geometry run to include (repeatable), e.g. bevgs=runs/geo")
+    p.add_argument("--train", action="store_true",
+                   help="train bevgs and roadbev with the same budget into OUT/runs/ first")
+    p.add_argument("--preset", choices=["cpu", "paper"], default=None,
+                   help="preset for --train and the flat road (default: the runs' preset, else cpu)")
+    p.add_argument("--split", default="test", help="evaluation split (default test)")
+    p.add_argument("--no-flat", action="store_true", help="leave the flat-road baseline out")
+    p.add_argument("--eval-batch-size", type=int, default=4)
+    p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")
+    add_budget_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _table(rows) -> str:
+    head = "| model | AAE (cm) | RMSE (cm) | >5mm (%) | AAE / flat | params | epochs | train time |\n" \
+           "|---|---|---|---|---|---|---|---|\n"
+    flat = next((r["aae_cm"] for r in rows if r["arch"] == "flat"), None)
+    lines = []
+    for r in rows:
+        rel = f"{100 * r['aae_cm'] / flat:.0f} %" if flat else "-"
+        t = r.get("train_time_s")
+        tt = f"{t / 60:.1f} min" if t else "-"
+        params = f"{r['parameters'] / 1e6:.2f}M" if r.get("parameters") else "0"
+        lines.append(f"| {r['label']} | {r['aae_cm']:.3f} | {r['rmse_cm']:.3f} | {r['over_5mm_pct']:.1f} | {rel} "
+                     f"| {params} | {r.get('epochs') or '-'} | {tt} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def run(args) -> int:
+    import sys
+
+    import matplotlib.pyplot as plt
+    import torch
+
+    from ..config import get_preset, load_config
+    from ..evaluate import _segment_figure, run_geometry_eval
+    from ..io import atomic_save_figure, atomic_write_text
+    from ..train.geometry import train_geometry
+    from ..train.trainer import resolve_device
+    from .train import apply_budget, set_threads
+
+    set_threads(args)
+    out = Path(args.out)
+    device = resolve_device(args.device)
+    runs: dict[str, Path] = {}
+    for spec in args.run:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--run wants NAME=RUN_DIR, got {spec!r}")
+        runs[name] = Path(path)
+    if args.train:
+        for arch in LEARNED:
+            run_dir = out / "runs" / arch
+            cfg = load_config(run_dir) if (run_dir / "config.json").is_file() else get_preset(args.preset or "cpu")
+            apply_budget(cfg, args)
+            print(f"== training {arch} into {run_dir}")
+            train_geometry(args.data, cfg, run_dir, arch=arch, resume=True, device=str(device),
+                           cache=not args.no_cache, limit=args.limit, argv=["bevgs", *sys.argv[1:]])
+            runs.setdefault(arch, run_dir)
+    if not runs and args.no_flat:
+        raise ValueError("nothing to compare: give --run NAME=RUN, --train, or keep the flat baseline")
+    presets = {load_config(r).preset for r in runs.values() if (Path(r) / "config.json").is_file()}
+    if len(presets) > 1:
+        raise ValueError(f"the runs use different presets {sorted(presets)}; compare like with like")
+    preset = args.preset or (presets.pop() if presets else "cpu")
+
+    rows = []
+    for name, run_dir in runs.items():
+        rep = run_geometry_eval(args.data, out / "eval" / name, ckpt=run_dir, preset=preset, split=args.split,
+                                device=device, batch_size=args.eval_batch_size, examples=not args.no_examples)
+        info = {}
+        if (Path(run_dir) / "run.json").is_file():
+            info = json.loads((Path(run_dir) / "run.json").read_text())
+        ck = torch.load(rep["checkpoint"], map_location="cpu", weights_only=True)
+        rows.append({"name": name, "arch": rep["arch"], "label": LABELS.get(name, name), **_pick(rep),
+                     "parameters": sum(v.numel() for k, v in ck["model"].items()
+                                       if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))),
+                     "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
+                     "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
+    if not args.no_flat:
+        rep = run_geometry_eval(args.data, out / "eval" / "flat", baseline="flat", preset=preset, split=args.split,
+                                device=device, batch_size=args.eval_batch_size, examples=not args.no_examples)
+        rows.append({"name": "flat", "arch": "flat", "label": LABELS["flat"], **_pick(rep), "parameters": 0,
+                     "epochs": None, "train_time_s": None, "train_command": None, "run": None})
+
+    n = {r["n_samples"] for r in rows}
+    md = (f"Geometry on the '{args.split}' split of {args.data} (preset {preset}, "
+          f"{'/'.join(str(v) for v in sorted(n))} frames), per-sample metrics averaged (SPEC section 5).\n\n"
+          + _table(rows))
+    cmds = [f"- {r['label']}: `{r['train_command']}`" for r in rows if r.get("train_command")]
+    if cmds:
+        md += "\nTraining commands:\n" + "\n".join(cmds) + "\n"
+    md += f"\nTable command: `bevgs {' '.join(sys.argv[1:])}`\n"
+    atomic_write_text(out / "comparison.md", md)
+    atomic_write_text(out / "comparison.json", json.dumps({"preset": preset, "split": args.split, "rows": rows},
+                                                          indent=2) + "\n")
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["name", "aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "parameters", "epochs", "train_time_s"])
+    for r in rows:
+        w.writerow([r["name"], f"{r['aae_cm']:.6f}", f"{r['rmse_cm']:.6f}", f"{r['over_5mm_pct']:.4f}",
+                    r["n_samples"], r["parameters"], r["epochs"] or "", r["train_time_s"] or ""])
+    atomic_write_text(out / "comparison.csv", buf.getvalue())
+    fig = _segment_figure({r["label"]: r["segment_aae_cm"] for r in rows})
+    atomic_save_figure(out / "segment_aae.png", fig)
+    plt.close(fig)
+    print(md)
+    return 0
+
+
+def _pick(rep: dict) -> dict:
+    return {k: rep[k] for k in ("aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm")}

@@ -1,0 +1,118 @@
+"""Losses of the texture branch: masked SSIM and the colour loss (paper eq. 8, SPEC section 4).
+
+    L_rgb = sum over views of  lambda * L1 + (1 - lambda) * (1 - SSIM),   lambda = 0.5,
+
+both terms over the SPLATTED pixels only: where the rendered alpha reaches
+``SPLAT_ALPHA``. Pixels no Gaussian covers (sky, kerb, car bonnet) say nothing
+about the road's texture and must not pull its colours.
+
+SSIM here is *masked*: each pixel's local means, variances and covariance are
+Gaussian-weighted averages over the masked pixels of its 11 x 11 window only
+(normalised convolution), so an unsplatted pixel never enters any statistic -
+changing the target outside the mask leaves the loss exactly unchanged. With an
+all-ones mask it is the usual SSIM (Gaussian window, sigma 1.5, C1 = 0.01^2,
+C2 = 0.03^2 for images in [0, 1]), except at the image border, where the window
+is renormalised instead of zero-padded.
+
+Images are [B, 3, H, W] in [0, 1]; masks [B, H, W] (bool or float in [0, 1]).
+The renderer returns channel-last images: ``to_chw`` converts.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+#: A pixel is "splatted" when the rendered alpha reaches this.
+SPLAT_ALPHA = 0.5
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+SSIM_C1 = 0.01 ** 2
+SSIM_C2 = 0.03 ** 2
+#: Windows whose masked weight is below this (of a full window's 1.0) give no SSIM value.
+MIN_WINDOW_WEIGHT = 1e-3
+
+
+def to_chw(image: Tensor) -> Tensor:
+    """[..., H, W, 3] (renderer layout) -> [..., 3, H, W]."""
+    return image.movedim(-1, -3)
+
+
+def splat_mask(alpha: Tensor, threshold: float = SPLAT_ALPHA) -> Tensor:
+    """Rendered alpha [..., H, W] -> bool mask of splatted pixels (no gradient)."""
+    return alpha.detach() >= threshold
+
+
+def _gaussian_1d(size: int, sigma: float, device, dtype) -> Tensor:
+    x = torch.arange(size, device=device, dtype=dtype) - (size - 1) / 2
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    return g / g.sum()
+
+
+def _blur(x: Tensor, g: Tensor) -> Tensor:
+    """Separable Gaussian filter of [B, C, H, W] with zero padding ('same' size)."""
+    C = x.shape[1]
+    k = g.numel()
+    x = F.conv2d(x, g.view(1, 1, 1, k).expand(C, 1, 1, k), padding=(0, k // 2), groups=C)
+    return F.conv2d(x, g.view(1, 1, k, 1).expand(C, 1, k, 1), padding=(k // 2, 0), groups=C)
+
+
+def masked_ssim_map(x: Tensor, y: Tensor, mask: Tensor | None = None, window: int = SSIM_WINDOW,
+                    sigma: float = SSIM_SIGMA) -> tuple[Tensor, Tensor]:
+    """Per-pixel SSIM of x, y [B, C, H, W] over the masked pixels of each window.
+
+    Returns (ssim [B, C, H, W], defined [B, 1, H, W] bool): ``defined`` is the mask
+    where the window holds enough masked weight to have statistics.
+    """
+    if x.shape != y.shape or x.dim() != 4:
+        raise ValueError(f"x and y must both be [B, C, H, W], got {tuple(x.shape)} and {tuple(y.shape)}")
+    B, _, H, W = x.shape
+    m = torch.ones(B, 1, H, W, device=x.device, dtype=x.dtype) if mask is None else \
+        mask.to(x.dtype).reshape(B, 1, H, W)
+    g = _gaussian_1d(window, sigma, x.device, x.dtype)
+    w = _blur(m, g)
+    wn = w.clamp_min(MIN_WINDOW_WEIGHT)
+    mx, my = _blur(m * x, g) / wn, _blur(m * y, g) / wn
+    sxx = _blur(m * x * x, g) / wn - mx * mx
+    syy = _blur(m * y * y, g) / wn - my * my
+    sxy = _blur(m * x * y, g) / wn - mx * my
+    ssim = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / \
+        ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
+    return ssim, (m > 0) & (w >= MIN_WINDOW_WEIGHT)
+
+
+def masked_ssim(x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean SSIM per image [B] over the masked pixels (NaN for an image with none)."""
+    s, d = masked_ssim_map(x, y, mask)
+    d = d.to(s.dtype)
+    n = d.sum(dim=(1, 2, 3)) * s.shape[1]
+    total = (s * d).sum(dim=(1, 2, 3))
+    return torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan")))
+
+
+def masked_l1(x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean |x - y| per image [B] over the masked pixels (NaN for an image with none)."""
+    B, C, H, W = x.shape
+    m = torch.ones(B, 1, H, W, device=x.device, dtype=x.dtype) if mask is None else \
+        mask.to(x.dtype).reshape(B, 1, H, W)
+    n = m.sum(dim=(1, 2, 3)) * C
+    total = ((x - y).abs() * m).sum(dim=(1, 2, 3))
+    return torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan")))
+
+
+def colour_loss(pred: Tensor, target: Tensor, mask: Tensor, l1_weight: float = 0.5) -> tuple[Tensor, dict]:
+    """lambda * L1 + (1 - lambda) * (1 - SSIM) over the masked pixels of ONE view.
+
+    pred, target [B, 3, H, W]; mask [B, H, W]. Averaged over the images of the batch
+    that have at least one masked pixel; a batch with none gives a zero loss that
+    keeps the graph (so a step on an empty view still runs).
+    Returns (scalar loss, {"l1": float, "ssim": float}).
+    """
+    l1 = masked_l1(pred, target, mask)
+    ssim = masked_ssim(pred, target, mask)
+    per = l1_weight * l1 + (1.0 - l1_weight) * (1.0 - ssim)
+    ok = torch.isfinite(per)
+    if not ok.any():
+        return pred.sum() * 0.0, {"l1": float("nan"), "ssim": float("nan")}
+    return per[ok].mean(), {"l1": float(l1[ok].detach().mean()), "ssim": float(ssim[ok].detach().mean())}
