@@ -214,3 +214,12 @@ def test_photometric_augmentation_is_shared_by_the_images_of_a_sample():
     assert (s["image"] - img).abs().mean() > 0.02  # changed
     assert (s["image"] - s["right_image"]).abs().mean() < 0.03  # the same jitter (noise aside)
     assert s["image"].min() >= 0 and s["image"].max() <= 1
+
+
+def test_calibration_for_another_image_size_is_refused(root):
+    for path in (root / "calib").glob("*.pkl"):
+        d = safe_pickle_load(path)
+        d["Width"], d["Height"] = 1920, 1080
+        atomic_save_pickle(path, d)
+    with pytest.raises(DatasetError, match="calibration is for 1920x1080 images"):
+        RSRDDataset(root, "train")

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import DataConfig
+from ..frames import valid_elevation_mask
 from ..io import atomic_save_figure, atomic_write_text
 from .rsrd import SPLITS, RSRDDataset, load_gt
 
@@ -22,8 +23,6 @@ def dataset_statistics(root, splits=SPLITS) -> dict:
         for i, frame in enumerate(ds.frames):
             gt, mask = load_gt(ds.layout.gt_path(split, frame.record["time"]))
             cam = ds.camera(i)
-            from ..frames import valid_elevation_mask
-
             valid = valid_elevation_mask(gt, mask)
             valid_share.append(valid.mean())
             if valid.any():

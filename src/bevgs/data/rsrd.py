@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..config import DataConfig
+from ..config import RSRD_IMAGE_SIZE, DataConfig
 from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
                       valid_elevation_mask)
 from ..io import safe_pickle_load
@@ -277,7 +277,12 @@ class RSRDDataset(torch.utils.data.Dataset):
             path = self.layout.calib_path(date)
             if not path.is_file():
                 raise DatasetError(f"{path}: no calibration for date {date} (needed by frame {time})")
-            self._calib[date] = load_calibration(path)
+            cal = load_calibration(path)
+            if (cal.width, cal.height) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
+                raise DatasetError(f"{path}: calibration is for {cal.width}x{cal.height} images; bevgs reads "
+                                   f"RSRD half-resolution {RSRD_IMAGE_SIZE[1]}x{RSRD_IMAGE_SIZE[0]} frames "
+                                   "(resize your images and scale K to match)")
+            self._calib[date] = cal
         return self._calib[date]
 
     def __len__(self) -> int:

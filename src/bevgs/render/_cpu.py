@@ -264,7 +264,8 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
                     s_r += w * gc[l, 0]
                     s_g += w * gc[l, 1]
                     s_bl += w * gc[l, 2]
-                    # dC/dalpha_k = c_k T_k - (behind) / (1 - alpha_k); dA/dalpha_k = T_f / (1 - alpha_k)
+                    # dC/dalpha_k = c_k T_k - behind / (1 - alpha_k),
+                    # dA/dalpha_k = T_final / (1 - alpha_k)
                     v_alpha = (gc[l, 0] * (c0 * T_before - behind[l, 0] / one_minus)
                                + gc[l, 1] * (c1 * T_before - behind[l, 1] / one_minus)
                                + gc[l, 2] * (c2 * T_before - behind[l, 2] / one_minus)
@@ -349,7 +350,8 @@ class _RasterizeCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_rgb, grad_alpha):
-        arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final, last = ctx.state
+        (arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final,
+         last) = ctx.state
         gr = np.zeros((height, width, 3)) if grad_rgb is None else _np(grad_rgb).astype(np.float64)
         ga = np.zeros((height, width)) if grad_alpha is None else _np(grad_alpha).astype(np.float64)
         G = _backward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres,
@@ -381,7 +383,8 @@ def _sh_channel(sh, i, ch, deg, x, y, z):
     """SH sum of Gaussian i, channel ch, at unit direction (x, y, z); degrees 0..3."""
     s = F32(0.28209479177387814) * sh[i, 0, ch]
     if deg >= 1:
-        s += (F32(-0.4886025119029199) * y * sh[i, 1, ch] + F32(0.4886025119029199) * z * sh[i, 2, ch]
+        s += (F32(-0.4886025119029199) * y * sh[i, 1, ch]
+              + F32(0.4886025119029199) * z * sh[i, 2, ch]
               + F32(-0.4886025119029199) * x * sh[i, 3, ch])
     if deg >= 2:
         xx, yy, zz = x * x, y * y, z * z

@@ -1,4 +1,4 @@
-"""The ``gsplat`` backend: gsplat's fused CUDA rasteriser (needs CUDA and ``pip install gsplat``)."""
+"""The ``gsplat`` backend: gsplat's fused CUDA rasteriser (needs CUDA and gsplat installed)."""
 
 from __future__ import annotations
 

@@ -112,9 +112,11 @@ def rasterize_image(means2d: Tensor, conics: Tensor, colors: Tensor, opacities: 
     while start < len(busy):
         # Grow the chunk while its padded size stays within budget.
         end, L = start + 1, counts[busy[start]]
-        while end < len(busy) and (end - start + 1) * max(L, counts[busy[end]]) * P <= chunk_elements:
-            L = max(L, counts[busy[end]])
-            end += 1
+        while end < len(busy):
+            longest = max(L, counts[busy[end]])
+            if (end - start + 1) * longest * P > chunk_elements:
+                break
+            L, end = longest, end + 1
         chunk = busy[start:end]
         # [B, L] Gaussian ids; short lists are padded with their own first (visible,
         # finite) Gaussian at opacity 0.

@@ -112,7 +112,8 @@ class GridGaussians:
             mats = {"left": camera.viewmat_left(), "right": camera.viewmat_right(),
                     "stereo": np.stack([camera.viewmat_left(), camera.viewmat_right()])}
             if view not in mats:
-                raise ValueError(f"view must be 'left', 'right', 'stereo' or a matrix, got {view!r}")
+                raise ValueError(
+                    f"view must be 'left', 'right', 'stereo' or a matrix, got {view!r}")
             view = mats[view]
         V = torch.as_tensor(np.asarray(view) if not isinstance(view, Tensor) else view,
                             dtype=self.means.dtype, device=self.means.device)
