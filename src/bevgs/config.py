@@ -34,7 +34,7 @@ class DataConfig:
     image_scale: float = 1.0  # resize factor after the crop; K is scaled to match
     with_next: bool = False  # also return the next frame of the chunk and its pose
     skip_bad: bool = False  # skip unreadable samples (counted and reported) instead of failing
-    augment: bool = False  # photometric augmentation (same jitter on every image of a sample)
+    augment: bool = False  # photometric augmentation of training samples (by the trainers; never in evaluation)
 
     @property
     def input_size(self) -> tuple[int, int]:

@@ -328,8 +328,6 @@ class RSRDDataset(torch.utils.data.Dataset):
         }
         if self.config.with_next:
             sample.update(self._next(frame, cal, sample["image"]))
-        if self.config.augment:
-            photometric_augment(sample)
         return sample
 
     def _next(self, frame: Frame, cal: Calibration, like: torch.Tensor) -> dict:
