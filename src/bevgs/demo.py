@@ -50,23 +50,31 @@ def run_demo(out: Path, sequences: int = 3, frames: int = 6, seed: int = 7, ckpt
     figures = write_figures(out / "data", out / "inspect", "test", 1)
     timings["inspect_s"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    _stage(3, f"evaluating the {'shipped model' if ckpt is None else ckpt} on the test split -> {out / 'eval'}")
-    from .evaluate_texture import run_full_eval
+    from .shipped import shipped_model_path
 
-    metrics = run_full_eval(out / "data", out / "eval", ckpt)
-    timings["eval_s"] = time.perf_counter() - t
+    metrics = summary = None
+    if ckpt is None and not shipped_model_path().is_file():
+        print(f"no shipped model in this installation ({shipped_model_path()}): skipping evaluation and "
+              "reconstruction; pass --ckpt MODEL to run them")
+    else:
+        t = time.perf_counter()
+        _stage(3, f"evaluating the {'shipped model' if ckpt is None else ckpt} on the test split -> {out / 'eval'}")
+        from .evaluate_texture import run_full_eval
 
-    t = time.perf_counter()
-    _stage(4, f"reconstructing one test frame -> {out / 'reconstruct'}")
-    summary = _reconstruct_one(out / "data", out / "reconstruct", ckpt, video_frames)
-    timings["reconstruct_s"] = time.perf_counter() - t
+        metrics = run_full_eval(out / "data", out / "eval", ckpt)
+        timings["eval_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        _stage(4, f"reconstructing one test frame -> {out / 'reconstruct'}")
+        summary = _reconstruct_one(out / "data", out / "reconstruct", ckpt, video_frames)
+        timings["reconstruct_s"] = time.perf_counter() - t
 
     _stage(5, f"report -> {out / 'report.md'}")
     report = _write_report(out, stats, figures, metrics, summary, timings)
     print(f"report: {report}")
-    print(f"evaluation: {out / 'eval' / 'metrics.json'}")
-    print(f"reconstruction: {out / 'reconstruct'} (elevation.npy, gaussians.ply, renders, fly_forward.mp4)")
+    if metrics is not None:
+        print(f"evaluation: {out / 'eval' / 'metrics.json'}")
+        print(f"reconstruction: {out / 'reconstruct'} (elevation.npy, gaussians.ply, renders, fly_forward.mp4)")
     return report
 
 
@@ -109,6 +117,13 @@ def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
              "Synthetic roads in the RSRD layout, the shipped cpu-preset model, the paper's metrics.", "",
              "## Data", "", "```", format_statistics(stats), "```", ""]
     lines += [f"![{Path(p).stem}]({rel(p)})" for p in figures]
+    if metrics is None:
+        lines += ["", "No model was run: this installation has no shipped model (pass --ckpt MODEL).", "",
+                  "## Timings (s)", "", "```", json.dumps({k: round(v, 1) for k, v in timings.items()}, indent=2),
+                  "```", ""]
+        report = out / "report.md"
+        atomic_write_text(report, "\n".join(lines))
+        return report
     lines += ["", f"## Geometry on the test split ({metrics['n_samples']} frames)", "",
               "| AAE (cm) | RMSE (cm) | >5mm (%) |", "|---|---|---|",
               f"| {_fmt(metrics['aae_cm'])} | {_fmt(metrics['rmse_cm'])} | {_fmt(metrics['over_5mm_pct'], '.1f')} |", "",
@@ -119,10 +134,13 @@ def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
             lines.append(f"![distance-wise AAE]({rel(ev / name)})")
     lines += [""] + [f"![{p.stem}]({rel(p)})" for p in sorted((ev / "examples").glob("*.png"))]
     lines += ["", "## Novel views", "", "| view | PSNR (dB) | SSIM | LPIPS |", "|---|---|---|---|"]
+    reasons = set()
     for view in ("right", "next"):
         v = metrics.get(view) or {}
-        lp = _fmt(v.get("lpips")) if v.get("lpips") is not None else f"n/a: {v.get('lpips_unavailable')}"
-        lines.append(f"| {view} | {_fmt(v.get('psnr'), '.2f')} | {_fmt(v.get('ssim'))} | {lp} |")
+        if v.get("lpips") is None and v.get("lpips_unavailable"):
+            reasons.add(v["lpips_unavailable"])
+        lines.append(f"| {view} | {_fmt(v.get('psnr'), '.2f')} | {_fmt(v.get('ssim'))} | {_fmt(v.get('lpips'))} |")
+    lines += [""] + [f"LPIPS not computed: {r}" for r in sorted(reasons)]
     rec = out / "reconstruct"
     lines += ["", "## One frame reconstructed", "",
               f"Elevation range {summary['elevation_cm']['min']:.2f} .. {summary['elevation_cm']['max']:.2f} cm; "
