@@ -20,6 +20,9 @@ def add_budget_arguments(p) -> None:
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--no-cache", action="store_true", help="do not keep decoded samples in memory")
     p.add_argument("--limit", type=int, help="use only the first N training frames (quick runs)")
+    p.add_argument("--augment", action="store_true",
+                   help="photometric augmentation of training frames (exposure, contrast, colour, gamma, "
+                        "blur, noise; the same on every image of a sample)")
 
 
 def apply_budget(cfg, args):
@@ -35,6 +38,8 @@ def apply_budget(cfg, args):
         cfg.model.geometry_backbone = args.backbone
     if getattr(args, "no_pretrained", False):
         cfg.model.pretrained = False
+    if getattr(args, "augment", False):
+        cfg.data.augment = True
     if cfg.train.epochs < 1 or cfg.train.batch_size < 1:
         raise ValueError("--epochs and --batch-size must be positive")
     return cfg

@@ -23,6 +23,7 @@ from ..config import Config
 from ..io import atomic_write_text
 from ..metrics import GeometryMetrics
 from .trainer import Trainer, TrainResult
+from ..data.rsrd import photometric_augment
 
 #: Sample keys the geometry branch reads (the rest, e.g. the right image, is dropped).
 GEOMETRY_KEYS = ("image", "K", "R_vert2cam", "ele_gt", "valid", "time", "sequence")
@@ -36,6 +37,7 @@ def elevation_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) ->
     if not valid.any():
         return pred.sum() * 0.0  # keeps the graph; nothing to learn from this batch
     return F.smooth_l1_loss(pred.float()[valid], gt.float()[valid], beta=SMOOTH_L1_BETA_CM)
+
 
 
 class GeometryTask:
@@ -68,28 +70,31 @@ class GeometrySamples(Dataset):
     """A view of a dataset keeping only the geometry keys, optionally cached in memory
     (the synthetic sets are small; decoding JPEGs every epoch dominates CPU training)."""
 
-    def __init__(self, base: Dataset, cache: bool = False, limit: int | None = None):
+    def __init__(self, base: Dataset, cache: bool = False, limit: int | None = None, augment: bool = False):
         self.base = base
         self.n = len(base) if limit is None else min(limit, len(base))
         self.cache = {} if cache else None
+        self.augment = augment  # photometric augmentation, applied after the cache (fresh every epoch)
 
     def __len__(self):
         return self.n
 
     def __getitem__(self, i):
         if self.cache is not None and i in self.cache:
-            return self.cache[i]
-        s = self.base[i]
-        s = {k: s[k] for k in GEOMETRY_KEYS if k in s}
-        if self.cache is not None:
-            self.cache[i] = s
-        return s
+            s = self.cache[i]
+        else:
+            s = self.base[i]
+            s = {k: s[k] for k in GEOMETRY_KEYS if k in s}
+            if self.cache is not None:
+                self.cache[i] = s
+        return photometric_augment(dict(s)) if self.augment else s
 
 
 def open_split(data_root, cfg: Config, split: str, cache: bool = False, limit: int | None = None) -> GeometrySamples:
     from ..data import RSRDDataset
 
-    return GeometrySamples(RSRDDataset(data_root, split=split, config=cfg.data), cache=cache, limit=limit)
+    return GeometrySamples(RSRDDataset(data_root, split=split, config=cfg.data), cache=cache, limit=limit,
+                           augment=cfg.data.augment and split == "train")
 
 
 def build_model(arch: str, cfg: Config) -> nn.Module:

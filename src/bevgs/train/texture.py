@@ -49,11 +49,13 @@ class TextureSamples(Dataset):
     more than 8 bits anyway) and turned back into float [0, 1] on access.
     """
 
-    def __init__(self, base: Dataset, cache: bool = False, limit: int | None = None, with_next: bool = False):
+    def __init__(self, base: Dataset, cache: bool = False, limit: int | None = None, with_next: bool = False,
+                 augment: bool = False):
         self.base = base
         self.n = len(base) if limit is None else min(limit, len(base))
         self.keys = TEXTURE_KEYS + (NEXT_KEYS if with_next else ())
         self.cache = {} if cache else None
+        self.augment = augment  # photometric augmentation, after the cache, same jitter on every image
 
     def __len__(self):
         return self.n
@@ -67,10 +69,13 @@ class TextureSamples(Dataset):
             if self.cache is not None:
                 self.cache[i] = {k: (v.mul(255).round().to(torch.uint8) if k in IMAGE_KEYS else v)
                                  for k, v in s.items()}
-                return s
         for k in IMAGE_KEYS:
             if k in s and s[k].dtype == torch.uint8:
                 s[k] = s[k].float() / 255.0
+        if self.augment:
+            from ..data.rsrd import photometric_augment
+
+            s = photometric_augment(dict(s))
         return s
 
     def camera(self, i):
@@ -83,7 +88,7 @@ def open_texture_split(data_root, cfg: Config, split: str, with_next: bool, cach
 
     dc = dataclasses.replace(cfg.data, with_next=with_next)
     return TextureSamples(RSRDDataset(data_root, split=split, config=dc), cache=cache, limit=limit,
-                          with_next=with_next)
+                          with_next=with_next, augment=cfg.data.augment and split == "train")
 
 
 def stereo_colour_loss(model: nn.Module, batch: dict, l1_weight: float, views=TRAIN_VIEWS):
