@@ -104,8 +104,7 @@ def novel_view_figure(real, rendered, mask, title: str):
     axes[0].set_title("real")
     axes[1].imshow(rend)
     axes[1].set_title("rendered (predicted Gaussians)")
-    cm = plt.get_cmap("magma").copy()
-    cm.set_bad("0.6")
+    cm = plt.get_cmap("magma").with_extremes(bad="0.6")
     vmax = float(np.nanpercentile(err, 99)) if mask.any() else 1.0
     im = axes[2].imshow(err, cmap=cm, vmin=0, vmax=max(vmax, 0.05))
     axes[2].set_title("|error| over the splatted region")

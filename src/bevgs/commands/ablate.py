@@ -62,11 +62,9 @@ def run(args) -> int:
         if args.gaussian_scale is None and args.geometry:
             # Keep the Gaussians' size in proportion to their spacing (both presets use
             # scale = 0.533 x spacing), so a coarser grid still covers the road.
-            from ..config import load_config
-            from ..train.checkpoint import resolve_checkpoint
+            from ..train.checkpoint import load_checkpoint
 
-            geo = Path(args.geometry)
-            cfg = load_config(geo if geo.is_dir() else resolve_checkpoint(geo).parent.parent)
+            cfg = load_checkpoint(args.geometry, branch="geometry")["config"]
             f_old = cfg.model.texture_factor * cfg.model.gaussian_upsample
             f_new = (args.texture_factor or cfg.model.texture_factor) * (args.gaussian_upsample or
                                                                           cfg.model.gaussian_upsample)

@@ -119,19 +119,38 @@ def soft_argmax(logits: torch.Tensor, centres: torch.Tensor):
 # ---------------------------------------------------------------- blocks
 
 
+def norm_layer(kind: str, channels: int) -> nn.Module:
+    """``batch``: BatchNorm (RoadBEV's choice); ``group``: GroupNorm with up to 8
+    groups, independent of the other frames in the batch. BEV-GS uses ``group``:
+    with batches of 4, BatchNorm's batch statistics leak the batch's average
+    elevation into the global reference plane H_ref, which then differs between
+    training and evaluation (measured: H_ref off by several cm in eval mode)."""
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    if kind == "group":
+        g = max(d for d in range(1, 9) if channels % d == 0)
+        return nn.GroupNorm(g, channels)
+    raise ValueError(f"unknown norm {kind!r}")
+
+
+def norm_layer3d(kind: str, channels: int) -> nn.Module:
+    return nn.BatchNorm3d(channels) if kind == "batch" else norm_layer(kind, channels)  # GroupNorm takes 5-D
+
+
 class MBConv(nn.Module):
     """EfficientNet inverted-residual block: 1x1 expand, 3x3 depthwise, SE, 1x1 project."""
 
-    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4, se_ratio: float = 0.25):
+    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4, se_ratio: float = 0.25,
+                 norm: str = "batch"):
         super().__init__()
         mid = cin * expand
         se = max(1, int(cin * se_ratio))
-        self.expand = nn.Sequential(nn.Conv2d(cin, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.SiLU(inplace=True))
-        self.dw = nn.Sequential(nn.Conv2d(mid, mid, 3, stride, 1, groups=mid, bias=False), nn.BatchNorm2d(mid),
+        self.expand = nn.Sequential(nn.Conv2d(cin, mid, 1, bias=False), norm_layer(norm, mid), nn.SiLU(inplace=True))
+        self.dw = nn.Sequential(nn.Conv2d(mid, mid, 3, stride, 1, groups=mid, bias=False), norm_layer(norm, mid),
                                 nn.SiLU(inplace=True))
         self.se = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(mid, se, 1), nn.SiLU(inplace=True),
                                 nn.Conv2d(se, mid, 1), nn.Sigmoid())
-        self.project = nn.Sequential(nn.Conv2d(mid, cout, 1, bias=False), nn.BatchNorm2d(cout))
+        self.project = nn.Sequential(nn.Conv2d(mid, cout, 1, bias=False), norm_layer(norm, cout))
         self.residual = stride == 1 and cin == cout
 
     def forward(self, x):
@@ -148,16 +167,17 @@ class BEVDecoder(nn.Module):
     [B, C, 164, 64] -> (full-resolution features [B, C, 164, 64], deepest [B, 2C, 41, 16]).
     """
 
-    def __init__(self, channels: int):
+    def __init__(self, channels: int, norm: str = "batch"):
         super().__init__()
         C = channels
+        n = {"norm": norm}
         # Full resolution (10k cells) is where the time goes: narrower expansion there.
-        self.level0 = nn.Sequential(MBConv(C, C, expand=2), MBConv(C, C, expand=2))
-        self.level1 = nn.Sequential(MBConv(C, 2 * C, stride=2), MBConv(2 * C, 2 * C))
-        self.level2 = nn.Sequential(MBConv(2 * C, 2 * C, stride=2), MBConv(2 * C, 2 * C))
+        self.level0 = nn.Sequential(MBConv(C, C, expand=2, **n), MBConv(C, C, expand=2, **n))
+        self.level1 = nn.Sequential(MBConv(C, 2 * C, stride=2, **n), MBConv(2 * C, 2 * C, **n))
+        self.level2 = nn.Sequential(MBConv(2 * C, 2 * C, stride=2, **n), MBConv(2 * C, 2 * C, **n))
         self.up1 = nn.Conv2d(2 * C, 2 * C, 1)
         self.up0 = nn.Conv2d(2 * C, C, 1)
-        self.out = MBConv(C, C, expand=2)
+        self.out = MBConv(C, C, expand=2, **n)
 
     def forward(self, x):
         x0 = self.level0(x)
@@ -175,15 +195,15 @@ class HeightFusion(nn.Module):
     F_vox [B, C, 164, 64, N_z], valid [B, 164, 64, N_z] -> (F_bev [B, C, 164, 64], weights [B, 164, 64, N_z]).
     """
 
-    def __init__(self, channels: int):
+    def __init__(self, channels: int, norm: str = "batch"):
         super().__init__()
         hidden = max(8, channels // 4)
         # A 1x1x1 reduction first: 3x3x3 kernels on all C channels of 100k+ voxels
         # would dominate the whole network's cost.
         self.score = nn.Sequential(
-            nn.Conv3d(channels, hidden, 1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
-            nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
-            nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), nn.BatchNorm3d(hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(channels, hidden, 1, bias=False), norm_layer3d(norm, hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), norm_layer3d(norm, hidden), nn.ReLU(inplace=True),
+            nn.Conv3d(hidden, hidden, 3, padding=1, bias=False), norm_layer3d(norm, hidden), nn.ReLU(inplace=True),
             nn.Conv3d(hidden, 1, 1),
         )
 
@@ -225,8 +245,8 @@ class GeometryNet(nn.Module):
         self.image_size = tuple(int(s) for s in image_size)
         self.encoder = FeatureEncoder(cfg.geometry_backbone, C, cfg.pretrained)
         self.register_buffer("anchors", anchor_points(cfg.n_anchors), persistent=False)
-        self.fusion = HeightFusion(C)
-        self.decoder = BEVDecoder(C)
+        self.fusion = HeightFusion(C, norm="group")
+        self.decoder = BEVDecoder(C, norm="group")
         r = cfg.offset_range_cm
         self.ref_head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(2 * C, C), nn.ReLU(inplace=True),
                                       nn.Linear(C, 1), nn.Tanh())

@@ -7,15 +7,13 @@ exists to avoid), and with ``parallel=True`` it runs the tiles on all cores.
 Compiled kernels are cached on disk (``cache=True``), so only the first call on
 a machine pays the compile time (20-60 s for all kernels, float32 and float64).
 
-What is differentiated where:
-
-* gradient into the geometry (means, quats, scales, opacities): projection, covariance
-  and SH run in PyTorch (``_project``, shared with the ``torch`` reference and tested
-  against gsplat) and are differentiated by autograd; the rasterisation of the
-  projected 2D Gaussians is numba with the hand-written backward below;
-* no gradient into the geometry (inference; texture training, where only SH learns):
-  the projection runs fused in numba too (``_project_forward``, tested against
-  ``_project``), and only the SH colours go through autograd.
+What runs where: with the cameras fixed (the usual case) the projection (EWA
+covariance, Jacobian, conics; ``_project_forward`` / ``_project_backward``) and the
+rasterisation (``_forward`` / ``_backward``) both run in numba with hand-written
+backwards, and only the SH colours go through PyTorch autograd (a few element-wise ops,
+``_project.eval_sh``). If a gradient into ``viewmat`` or ``K`` is asked for, the
+projection falls back to the PyTorch one (``_project``). Both numba halves are tested
+against the PyTorch code, which is tested against gsplat's own reference.
 
 Layout of the work (as in 3DGS / gsplat, run on CPU threads instead of CUDA blocks):
 
@@ -35,11 +33,17 @@ so the threshold tests decide the same way as the reference does.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
+import numba
 import numpy as np
 import torch
 from numba import njit, prange
 from torch import Tensor
+
+#: Below this many Gaussians and pixels a render runs on one thread: launching the
+#: parallel loops would cost more than it saves (and much more on a busy machine).
+SMALL_PROBLEM = 20_000
 
 F32 = np.float32
 _HALF = F32(0.5)
@@ -74,28 +78,45 @@ def _pixel_boxes(means2d, radii, width, height):
     return boxes
 
 
-@njit(cache=True)
+@njit(parallel=True, cache=True)
 def _bin(order, boxes, tile, tiles_x, tiles_y):
-    """Tile lists: (offsets [n_tiles + 1], ids [M]); ``order`` = Gaussians front to back."""
+    """Tile lists: (offsets [n_tiles + 1], ids [M]); ``order`` = Gaussians front to back.
+
+    A parallel counting sort: ``order`` is cut into consecutive parts; each part counts
+    its entries per tile, then writes them after those of the parts before it, so every
+    tile's list stays front to back.
+    """
     n_tiles = tiles_x * tiles_y
-    counts = np.zeros(n_tiles + 1, dtype=np.int64)
-    for g in order:
-        if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
-            continue
-        for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
-            for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
-                counts[ty * tiles_x + tx + 1] += 1
-    offsets = np.cumsum(counts)
-    fill = offsets[:-1].copy()
-    ids = np.empty(offsets[-1], dtype=np.int64)
-    for g in order:
-        if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
-            continue
-        for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
-            for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
-                t = ty * tiles_x + tx
-                ids[fill[t]] = g
-                fill[t] += 1
+    n = order.shape[0]
+    parts = 8
+    counts = np.zeros((parts, n_tiles), dtype=np.int64)
+    for p in prange(parts):
+        for j in range(p * n // parts, (p + 1) * n // parts):
+            g = order[j]
+            if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
+                continue
+            for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
+                for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
+                    counts[p, ty * tiles_x + tx] += 1
+    offsets = np.zeros(n_tiles + 1, dtype=np.int64)
+    fill = np.empty((parts, n_tiles), dtype=np.int64)  # next free slot, per part and tile
+    for t in range(n_tiles):
+        at = offsets[t]
+        for p in range(parts):
+            fill[p, t] = at
+            at += counts[p, t]
+        offsets[t + 1] = at
+    ids = np.empty(offsets[n_tiles], dtype=np.int64)
+    for p in prange(parts):
+        for j in range(p * n // parts, (p + 1) * n // parts):
+            g = order[j]
+            if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
+                continue
+            for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
+                for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
+                    t = ty * tiles_x + tx
+                    ids[fill[p, t]] = g
+                    fill[p, t] += 1
     return offsets, ids
 
 
@@ -307,6 +328,20 @@ def _reduce(G, ids, n):
     return out
 
 
+@contextmanager
+def _threads_for(n_gaussians: int, n_pixels: int):
+    """One numba thread for small problems, all of them otherwise."""
+    if max(n_gaussians, n_pixels) >= SMALL_PROBLEM:
+        yield
+        return
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
 def _np(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy())
 
@@ -337,11 +372,13 @@ class _RasterizeCPU(torch.autograd.Function):
     def forward(ctx, means2d, conics, colors, opacities, depths, radii, width, height, tile):
         dtype = _np(conics).dtype
         arrays = [_np(t).astype(dtype, copy=False) for t in (means2d, conics, colors, opacities)]
-        boxes, offsets, ids = bin_tiles(arrays[0], _np(radii), _np(depths), width, height, tile)
         tiles_x = math.ceil(width / tile)
         centres = (np.arange(max(width, height)) + 0.5).astype(dtype)
-        rgb, T_final, last = _forward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x,
-                                      centres)
+        with _threads_for(arrays[0].shape[0], width * height):
+            boxes, offsets, ids = bin_tiles(arrays[0], _np(radii), _np(depths), width, height,
+                                            tile)
+            rgb, T_final, last = _forward(*arrays, boxes, offsets, ids, width, height, tile,
+                                          tiles_x, centres)
         ctx.state = (arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final,
                      last)
         ctx.dtypes = (means2d.dtype, conics.dtype, colors.dtype, opacities.dtype)
@@ -354,9 +391,10 @@ class _RasterizeCPU(torch.autograd.Function):
          last) = ctx.state
         gr = np.zeros((height, width, 3)) if grad_rgb is None else _np(grad_rgb).astype(np.float64)
         ga = np.zeros((height, width)) if grad_alpha is None else _np(grad_alpha).astype(np.float64)
-        G = _backward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres,
-                      T_final, last, gr, ga)
-        out = torch.from_numpy(_reduce(G, ids, arrays[0].shape[0])).to(ctx.device)
+        with _threads_for(arrays[0].shape[0], width * height):
+            G = _backward(*arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres,
+                          T_final, last, gr, ga)
+            out = torch.from_numpy(_reduce(G, ids, arrays[0].shape[0])).to(ctx.device)
         d_means, d_conics, d_colors, d_op = ctx.dtypes
         return (out[:, 0:2].to(d_means), out[:, 2:5].to(d_conics), out[:, 5:8].to(d_colors),
                 out[:, 8].to(d_op), None, None, None, None, None)
@@ -510,35 +548,208 @@ def project_no_grad(means: Tensor, quats: Tensor, scales: Tensor, opacities: Ten
     return means2d, conics, colors, a[3], depths, radii
 
 
-def rasterize_fixed_geometry(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
-                             sh: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
-                             sh_degree: int, eps2d: float, near_plane: float, far_plane: float,
-                             tile: int) -> tuple[Tensor, Tensor]:
-    """I images [I, N, ...] when no gradient flows into means/quats/scales/opacities/cameras.
+@njit(parallel=True, cache=True)
+def _project_backward(means, quats, scales, radii, V, K, width, height, eps2d, v_means2d,
+                      v_conics):
+    """VJP of (means2d, conics) of ``_project_forward`` w.r.t. (means, quats, scales).
 
-    The projection runs fused in numba; when ``sh`` needs a gradient the colours are
-    re-evaluated with autograd (cheap: SH only) and the rasteriser's backward gives it.
+    The forward is recomputed per Gaussian in float64 (the clamp of the Jacobian's x/z,
+    y/z decided as in float32); culled Gaussians (radii 0) get no gradient.
+    """
+    n = means.shape[0]
+    v_means = np.zeros((n, 3), dtype=np.float64)
+    v_quats = np.zeros((n, 4), dtype=np.float64)
+    v_scales = np.zeros((n, 3), dtype=np.float64)
+    fx, fy, cx, cy, skew = (np.float64(K[0, 0]), np.float64(K[1, 1]), np.float64(K[0, 2]),
+                            np.float64(K[1, 2]), np.float64(K[0, 1]))
+    lim_xp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
+    lim_xn = cx / fx + 0.3 * (0.5 * width / fx)
+    lim_yp = (height - cy) / fy + 0.3 * (0.5 * height / fy)
+    lim_yn = cy / fy + 0.3 * (0.5 * height / fy)
+    W = V.astype(np.float64)
+    chunk = 1024  # Gaussians per task; scratch arrays are allocated once per task
+    for ci in prange((n + chunk - 1) // chunk):
+        t = np.empty(3)
+        P = np.empty((2, 3))
+        R = np.empty((3, 3))
+        PR = np.empty((2, 3))  # P R, before the scales
+        A = np.empty((2, 3))  # J W R S
+        vA = np.empty((2, 3))
+        vR = np.empty((3, 3))
+        vP = np.empty((2, 3))
+        m = np.empty(3)
+        q = np.empty(4)
+        sc = np.empty(3)
+        for i in range(ci * chunk, min(n, (ci + 1) * chunk)):
+            if radii[i, 0] <= 0 or radii[i, 1] <= 0:
+                continue
+            for k in range(3):
+                m[k] = means[i, k]
+                sc[k] = scales[i, k]
+            for k in range(4):
+                q[k] = quats[i, k]
+            for r in range(3):
+                t[r] = W[r, 0] * m[0] + W[r, 1] * m[1] + W[r, 2] * m[2] + W[r, 3]
+            tx, ty, tz = t[0], t[1], t[2]
+            u_raw, v_raw = tx / tz, ty / tz
+            u_free = -lim_xn < u_raw < lim_xp
+            v_free = -lim_yn < v_raw < lim_yp
+            u = min(max(u_raw, -lim_xn), lim_xp)
+            v = min(max(v_raw, -lim_yn), lim_yp)
+            j0, j1 = fx / tz, fy / tz
+            for k in range(3):
+                P[0, k] = j0 * (W[0, k] - u * W[2, k])
+                P[1, k] = j1 * (W[1, k] - v * W[2, k])
+            qn = max(np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2), 1e-12)
+            w, x, y, z = q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn
+            R[0, 0] = 1 - 2 * (y * y + z * z)
+            R[0, 1] = 2 * (x * y - w * z)
+            R[0, 2] = 2 * (x * z + w * y)
+            R[1, 0] = 2 * (x * y + w * z)
+            R[1, 1] = 1 - 2 * (x * x + z * z)
+            R[1, 2] = 2 * (y * z - w * x)
+            R[2, 0] = 2 * (x * z - w * y)
+            R[2, 1] = 2 * (y * z + w * x)
+            R[2, 2] = 1 - 2 * (x * x + y * y)
+            for r in range(2):
+                for c in range(3):
+                    PR[r, c] = P[r, 0] * R[0, c] + P[r, 1] * R[1, c] + P[r, 2] * R[2, c]
+                    A[r, c] = PR[r, c] * sc[c]
+            a = A[0, 0] ** 2 + A[0, 1] ** 2 + A[0, 2] ** 2
+            b = A[0, 0] * A[1, 0] + A[0, 1] * A[1, 1] + A[0, 2] * A[1, 2]
+            c_ = A[1, 0] ** 2 + A[1, 1] ** 2 + A[1, 2] ** 2
+            a += eps2d
+            c_ += eps2d
+            det = a * c_ - b * b
+            gA, gB, gC = v_conics[i, 0], v_conics[i, 1], v_conics[i, 2]
+            d2 = det * det
+            va = (-c_ * c_ * gA + b * c_ * gB - b * b * gC) / d2
+            vb = (2 * b * c_ * gA - (a * c_ + b * b) * gB + 2 * a * b * gC) / d2
+            vc = (-b * b * gA + a * b * gB - a * a * gC) / d2
+            # cov2d = A A^T: v_A = (v_S + v_S^T) A with v_S = [[va, vb/2], [vb/2, vc]].
+            for k in range(3):
+                vA[0, k] = 2 * va * A[0, k] + vb * A[1, k]
+                vA[1, k] = vb * A[0, k] + 2 * vc * A[1, k]
+            vR[:] = 0.0
+            vP[:] = 0.0
+            for c in range(3):
+                v_scales[i, c] = vA[0, c] * PR[0, c] + vA[1, c] * PR[1, c]
+                for k in range(3):
+                    vR[k, c] = (vA[0, c] * P[0, k] + vA[1, c] * P[1, k]) * sc[c]
+                    vP[0, k] += vA[0, c] * sc[c] * R[k, c]
+                    vP[1, k] += vA[1, c] * sc[c] * R[k, c]
+            v_j0 = 0.0
+            v_j1 = 0.0
+            v_u = 0.0
+            v_v = 0.0
+            for k in range(3):
+                v_j0 += vP[0, k] * (W[0, k] - u * W[2, k])
+                v_j1 += vP[1, k] * (W[1, k] - v * W[2, k])
+                v_u -= j0 * vP[0, k] * W[2, k]
+                v_v -= j1 * vP[1, k] * W[2, k]
+            g_mx, g_my = v_means2d[i, 0], v_means2d[i, 1]
+            v_tx = g_mx * fx / tz
+            v_ty = g_mx * skew / tz + g_my * fy / tz
+            v_tz = (-g_mx * (fx * tx + skew * ty) - g_my * fy * ty) / (tz * tz)
+            v_tz -= (v_j0 * j0 + v_j1 * j1) / tz
+            if u_free:
+                v_tx += v_u / tz
+                v_tz -= v_u * tx / (tz * tz)
+            if v_free:
+                v_ty += v_v / tz
+                v_tz -= v_v * ty / (tz * tz)
+            for k in range(3):
+                v_means[i, k] = W[0, k] * v_tx + W[1, k] * v_ty + W[2, k] * v_tz
+            # Rotation matrix of the normalised quaternion, then the normalisation.
+            vw = 2 * (-z * vR[0, 1] + y * vR[0, 2] + z * vR[1, 0] - x * vR[1, 2] - y * vR[2, 0]
+                      + x * vR[2, 1])
+            vx = 2 * (y * vR[0, 1] + z * vR[0, 2] + y * vR[1, 0] - 2 * x * vR[1, 1] - w * vR[1, 2]
+                      + z * vR[2, 0] + w * vR[2, 1] - 2 * x * vR[2, 2])
+            vy = 2 * (-2 * y * vR[0, 0] + x * vR[0, 1] + w * vR[0, 2] + x * vR[1, 0] + z * vR[1, 2]
+                      - w * vR[2, 0] + z * vR[2, 1] - 2 * y * vR[2, 2])
+            vz = 2 * (-2 * z * vR[0, 0] - w * vR[0, 1] + x * vR[0, 2] + w * vR[1, 0]
+                      - 2 * z * vR[1, 1] + y * vR[1, 2] + x * vR[2, 0] + y * vR[2, 1])
+            dot = w * vw + x * vx + y * vy + z * vz
+            v_quats[i, 0] = (vw - w * dot) / qn
+            v_quats[i, 1] = (vx - x * dot) / qn
+            v_quats[i, 2] = (vy - y * dot) / qn
+            v_quats[i, 3] = (vz - z * dot) / qn
+    return v_means, v_quats, v_scales
+
+
+
+class _ProjectCPU(torch.autograd.Function):
+    """(means2d [N, 2], conics [N, 3], depths [N], radii [N, 2]) of one image; the first
+    two are differentiable w.r.t. means, quats and scales (camera fixed)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, viewmat, K, width, height, eps2d,
+                near_plane, far_plane):
+        dtype = _np(means).dtype
+        a = [_np(t).astype(dtype, copy=False) for t in (means, quats, scales, opacities)]
+        V, Kn = _np(viewmat).astype(dtype), _np(K).astype(dtype)
+        c = dtype.type
+        no_sh = np.zeros((a[0].shape[0], 1, 3), dtype=dtype)  # colours are done by autograd
+        with _threads_for(a[0].shape[0], width * height):
+            means2d, conics, _, depths, radii = _project_forward(
+                *a, no_sh, 0, V, Kn, np.zeros(3, dtype=dtype), c(width), c(height), c(eps2d),
+                c(near_plane), c(far_plane))
+        ctx.state = (a[0], a[1], a[2], radii, V, Kn, width, height, eps2d)
+        ctx.dtypes = (means.dtype, quats.dtype, scales.dtype)
+        ctx.device = means.device
+        outs = [torch.from_numpy(x).to(ctx.device) for x in (means2d, conics, depths, radii)]
+        ctx.mark_non_differentiable(outs[2], outs[3])
+        return tuple(outs)
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_conics, _v_depths, _v_radii):
+        means, quats, scales, radii, V, K, width, height, eps2d = ctx.state
+        n = means.shape[0]
+        vm = np.zeros((n, 2)) if v_means2d is None else _np(v_means2d).astype(np.float64)
+        vc = np.zeros((n, 3)) if v_conics is None else _np(v_conics).astype(np.float64)
+        f64 = [np.asarray(x, dtype=np.float64) for x in (means, quats, scales, V, K)]
+        with _threads_for(n, width * height):  # float64 in: one compiled version
+            grads = _project_backward(*f64[:3], radii, *f64[3:], float(width), float(height),
+                                      float(eps2d), vm, vc)
+        out = [torch.from_numpy(g).to(device=ctx.device, dtype=d)
+               for g, d in zip(grads, ctx.dtypes)]
+        return (*out, None, None, None, None, None, None, None, None)
+
+
+def rasterize_images(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
+                     sh: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
+                     sh_degree: int, eps2d: float, near_plane: float, far_plane: float,
+                     tile: int) -> tuple[Tensor, Tensor]:
+    """I images [I, N, ...] with the cameras fixed (no gradient into viewmats or Ks).
+
+    Without any gradient everything (projection, SH, rasterisation) runs in numba. With
+    one, projection and rasterisation still run in numba with hand-written backwards,
+    and only the SH colours go through autograd (a few cheap element-wise ops).
     """
     from ._project import eval_sh
 
-    sh_grad = torch.is_grad_enabled() and sh.requires_grad
+    grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (means, quats, scales, opacities, sh))
     rgbs, alphas = [], []
     for i in range(means.shape[0]):
-        means2d, conics, colors, opac, depths, radii = project_no_grad(
-            means[i], quats[i], scales[i], opacities[i], sh[i], viewmats[i], Ks[i], width,
-            height, sh_degree, eps2d, near_plane, far_plane)
-        if sh_grad:
-            campos = torch.linalg.inv(viewmats[i].detach())[:3, 3]
-            col = (eval_sh(sh_degree, means[i].detach() - campos, sh[i]) + 0.5).clamp_min(0.0)
-            rgb, alpha = _RasterizeCPU.apply(torch.from_numpy(means2d), torch.from_numpy(conics),
-                                             col, torch.from_numpy(opac), torch.from_numpy(depths),
-                                             torch.from_numpy(radii), width, height, tile)
-        else:
-            boxes, offsets, ids = bin_tiles(means2d, radii, depths, width, height, tile)
-            centres = (np.arange(max(width, height)) + 0.5).astype(conics.dtype)
-            rgb, T_final, _ = _forward(means2d, conics, colors, opac, boxes, offsets, ids, width,
-                                       height, tile, math.ceil(width / tile), centres)
+        if not grad:
+            with _threads_for(means.shape[1], width * height):
+                means2d, conics, colors, opac, depths, radii = project_no_grad(
+                    means[i], quats[i], scales[i], opacities[i], sh[i], viewmats[i], Ks[i],
+                    width, height, sh_degree, eps2d, near_plane, far_plane)
+                boxes, offsets, ids = bin_tiles(means2d, radii, depths, width, height, tile)
+                centres = (np.arange(max(width, height)) + 0.5).astype(conics.dtype)
+                rgb, T_final, _ = _forward(means2d, conics, colors, opac, boxes, offsets, ids,
+                                           width, height, tile, math.ceil(width / tile), centres)
             rgb, alpha = torch.from_numpy(rgb), torch.from_numpy(1 - T_final)
+        else:
+            means2d, conics, depths, radii = _ProjectCPU.apply(
+                means[i], quats[i], scales[i], opacities[i].detach(), viewmats[i], Ks[i], width,
+                height, eps2d, near_plane, far_plane)
+            campos = torch.linalg.inv(viewmats[i].detach())[:3, 3]
+            colors = (eval_sh(sh_degree, means[i] - campos, sh[i]) + 0.5).clamp_min(0.0)
+            rgb, alpha = _RasterizeCPU.apply(means2d, conics, colors, opacities[i], depths, radii,
+                                             width, height, tile)
         rgbs.append(rgb)
         alphas.append(alpha)
     return torch.stack(rgbs).to(means.device), torch.stack(alphas).to(means.device)

@@ -115,14 +115,15 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
         rgb, alpha = _gsplat.rasterize_batch(*args, width, height, sh_degree, eps2d, near_plane,
                                              far_plane, tile_size)
     elif name == "cpu" and not (torch.is_grad_enabled()
-                                and any(a.requires_grad for a in args[:4] + args[5:])):
-        # No gradient into the geometry (inference, or texture training where only SH
-        # learns): the fused numba projection, with colours from autograd-able SH if needed.
-        from ._cpu import rasterize_fixed_geometry
+                                and (args[5].requires_grad or args[6].requires_grad)):
+        # Cameras fixed (the usual case): projection and rasterisation both in numba.
+        from ._cpu import rasterize_images
 
-        rgb, alpha = rasterize_fixed_geometry(*args, width, height, sh_degree, eps2d,
-                                              near_plane, far_plane, tile_size)
+        rgb, alpha = rasterize_images(*args, width, height, sh_degree, eps2d, near_plane,
+                                      far_plane, tile_size)
     else:
+        # The torch reference, or the cpu backend differentiating the cameras too: the
+        # PyTorch projection (autograd) and the backend's rasteriser.
         if name == "torch":
             from ._torch_ref import rasterize_image
         else:

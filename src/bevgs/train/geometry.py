@@ -20,10 +20,10 @@ from torch.utils.data import Dataset
 
 from .. import __version__
 from ..config import Config
+from ..data.rsrd import photometric_augment
 from ..io import atomic_write_text
 from ..metrics import GeometryMetrics
 from .trainer import Trainer, TrainResult
-from ..data.rsrd import photometric_augment
 
 #: Sample keys the geometry branch reads (the rest, e.g. the right image, is dropped).
 GEOMETRY_KEYS = ("image", "K", "R_vert2cam", "ele_gt", "valid", "time", "sequence")
