@@ -1,7 +1,12 @@
 """Shared fixtures: a tiny synthetic dataset in RSRD layout, generated once per test run."""
 
-import pytest
-import torch
+import os
+
+# Spinning OpenMP threads slow torch and numba several-fold on a busy machine; set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 torch.set_num_threads(2)
 
