@@ -1,0 +1,79 @@
+"""Geometry metrics against values computed by hand."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bevgs.metrics import GeometryMetrics, sample_geometry_errors, segment_slices
+
+
+def test_segments_are_11_rows_from_the_far_edge():
+    sl = segment_slices(164)
+    assert len(sl) == 15
+    assert [s.stop - s.start for s in sl] == [11] * 14 + [10]
+    assert sl[0] == slice(0, 11) and sl[-1] == slice(154, 164)
+
+
+def test_sample_metrics_by_hand():
+    gt = np.zeros((164, 64))
+    pred = np.zeros((164, 64))
+    valid = np.zeros((164, 64), dtype=bool)
+    # Four valid cells with errors 0.2, -0.6, 1.0, 0.0 cm; one invalid cell with a huge error.
+    cells = [(0, 0, 0.2), (5, 3, -0.6), (160, 10, 1.0), (80, 63, 0.0)]
+    for r, c, e in cells:
+        valid[r, c] = True
+        gt[r, c] = 3.0
+        pred[r, c] = 3.0 + e
+    pred[100, 5] = 50.0
+    m = sample_geometry_errors(pred, gt, valid)
+    assert m["aae_cm"] == pytest.approx((0.2 + 0.6 + 1.0 + 0.0) / 4)
+    assert m["rmse_cm"] == pytest.approx(math.sqrt((0.04 + 0.36 + 1.0) / 4))
+    assert m["over_5mm_pct"] == pytest.approx(50.0)  # 0.6 and 1.0 exceed 0.5 cm
+    assert m["n_valid"] == 4
+    seg = m["segment_aae_cm"]  # near -> far
+    assert len(seg) == 15
+    assert seg[-1] == pytest.approx(0.4)  # far segment: rows 0 and 5 -> (0.2 + 0.6) / 2
+    assert seg[0] == pytest.approx(1.0)  # near segment: row 160
+    assert seg[15 - 1 - 80 // 11] == pytest.approx(0.0)  # row 80 is in far-segment 7
+    assert sum(not math.isnan(s) for s in seg) == 3
+
+
+def test_averages_are_per_sample_not_per_cell():
+    gt = np.zeros((2, 164, 64))
+    pred = np.zeros((2, 164, 64))
+    valid = np.zeros((2, 164, 64), dtype=bool)
+    valid[0, :1, :1] = True  # sample 0: one cell, error 2 cm
+    pred[0, 0, 0] = 2.0
+    valid[1, :10, :10] = True  # sample 1: 100 cells, error 0.1 cm
+    pred[1, :10, :10] = 0.1
+    acc = GeometryMetrics()
+    acc.update(pred, gt, valid, names=["a", "b"])
+    acc.update(np.zeros((164, 64)), np.zeros((164, 64)), np.zeros((164, 64), dtype=bool), names=["empty"])
+    s = acc.summary()
+    assert s["aae_cm"] == pytest.approx((2.0 + 0.1) / 2)  # per-cell pooling would give ~0.119
+    assert s["rmse_cm"] == pytest.approx((2.0 + 0.1) / 2)
+    assert s["over_5mm_pct"] == pytest.approx((100.0 + 0.0) / 2)
+    assert s["n_samples"] == 2 and s["n_skipped_empty"] == 1
+    assert s["segment_aae_cm"][-1] == pytest.approx((2.0 + 0.1) / 2)
+    assert all(math.isnan(v) for v in s["segment_aae_cm"][:-1])
+    assert [r["name"] for r in acc.rows] == ["a", "b", "empty"]
+
+
+def test_metrics_accept_torch_tensors():
+    torch = pytest.importorskip("torch")
+    pred = torch.ones(1, 164, 64)
+    gt = torch.zeros(1, 164, 64)
+    valid = torch.ones(1, 164, 64, dtype=torch.bool)
+    acc = GeometryMetrics()
+    acc.update(pred, gt, valid)
+    s = acc.summary()
+    assert s["aae_cm"] == pytest.approx(1.0) and s["over_5mm_pct"] == pytest.approx(100.0)
+    assert s["segment_aae_cm"] == pytest.approx([1.0] * 15)
+
+
+def test_shape_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="shape"):
+        sample_geometry_errors(np.zeros((164, 64)), np.zeros((164, 63)), np.ones((164, 64), bool))

@@ -1,0 +1,282 @@
+"""Trainer, checkpoints, resume, the geometry task, evaluation reports and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from bevgs.config import get_preset
+from bevgs.frames import scale_intrinsics, vert2cam
+from bevgs.train import CheckpointError, Trainer, load_checkpoint, lr_factor
+from bevgs.train.geometry import GeometryTask, elevation_loss, train_geometry
+
+torch.set_num_threads(2)
+
+RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
+SCALE = 0.125  # 66 x 120 input: small enough for CPU tests, the full 164 x 64 output
+
+
+class FakeRoads(torch.utils.data.Dataset):
+    """Samples shaped like RSRDDataset's, made up on the spot (no files)."""
+
+    def __init__(self, n: int, seed: int = 0, scale: float = SCALE):
+        g = torch.Generator().manual_seed(seed)
+        H, W = round(528 * scale), round(960 * scale)
+        self.items = []
+        for i in range(n):
+            tilt = float(torch.rand((), generator=g)) * 4 - 2
+            ele = tilt * torch.linspace(-1, 1, 164)[:, None].expand(164, 64).clone()
+            ele[60:80, 20:30] -= 5.0  # a pothole
+            valid = torch.rand(164, 64, generator=g) > 0.3
+            img = torch.rand(3, H, W, generator=g) * 0.2 + 0.4
+            img[:, H // 2:, :] += 0.1 * tilt  # the image says something about the tilt
+            self.items.append({
+                "image": img.clamp(0, 1), "K": torch.tensor(scale_intrinsics(RSRD_K, scale), dtype=torch.float32),
+                "R_vert2cam": torch.tensor(vert2cam(np.deg2rad(17 + i % 4), 0.01 * (i % 3)), dtype=torch.float32),
+                "ele_gt": ele, "ele_mask": valid, "valid": valid, "time": f"20230317{i:06d}.000",
+                "sequence": f"seq{i % 2}"})
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+def small_cfg(epochs=1, batch=2, lr=1e-3):
+    cfg = get_preset("cpu")
+    cfg.data.image_scale = SCALE
+    cfg.model.pretrained = False
+    cfg.model.channels = 8
+    cfg.model.n_anchors = 3
+    cfg.train.epochs, cfg.train.batch_size, cfg.train.lr = epochs, batch, lr
+    return cfg
+
+
+class TinyGeo(nn.Module):
+    """A few hundred parameters with GeometryNet's interface (for fast trainer tests)."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(3, 4, 3, padding=1)
+        self.head = nn.Conv2d(4, 1, 1)
+
+    def forward(self, image, K, R_vert2cam):
+        x = nn.functional.adaptive_avg_pool2d(torch.relu(self.conv(image)), (164, 64))
+        return {"elevation": 10 * self.head(x).squeeze(1)}
+
+
+# ------------------------------------------------------------------ schedule
+
+
+def test_lr_decays_linearly_to_one_twentieth():
+    assert lr_factor(0, 11, 0.05) == 1.0
+    assert lr_factor(10, 11, 0.05) == pytest.approx(0.05)
+    assert lr_factor(5, 11, 0.05) == pytest.approx(0.525)
+    t = Trainer(TinyGeo(), GeometryTask(), small_cfg(epochs=3, batch=2), "/nonexistent-not-written",
+                FakeRoads(4), progress=False)
+    lrs = []
+    for _ in range(t.total_steps):
+        lrs.append(t.optimizer.param_groups[0]["lr"])
+        t.optimizer.step()
+        t.scheduler.step()
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(5e-5)
+    assert np.allclose(np.diff(lrs), np.diff(lrs)[0])
+
+
+def test_elevation_loss_uses_valid_cells_only():
+    pred = torch.zeros(1, 164, 64)
+    gt = torch.zeros(1, 164, 64)
+    valid = torch.zeros(1, 164, 64, dtype=torch.bool)
+    gt[0, 0, 0], valid[0, 0, 0] = 3.0, True  # smooth L1 (beta 1): 3 - 0.5
+    gt[0, 1, 1], valid[0, 1, 1] = 0.5, True  # 0.5 * 0.5^2
+    gt[0, 2, 2] = 100.0  # invalid
+    assert elevation_loss(pred, gt, valid).item() == pytest.approx((2.5 + 0.125) / 2)
+    empty = elevation_loss(pred.requires_grad_(), gt, torch.zeros_like(valid))
+    assert empty.item() == 0.0 and empty.requires_grad
+
+
+# ------------------------------------------------------------------ training
+
+
+def test_two_training_steps_lower_the_loss(tmp_path):
+    from bevgs.model import GeometryNet
+
+    cfg = small_cfg(batch=2, lr=5e-4)
+    torch.manual_seed(0)
+    net = GeometryNet(cfg.model, cfg.data.input_size)
+    data = FakeRoads(2)
+    t = Trainer(net, GeometryTask(), cfg, tmp_path / "run", data, progress=False)
+    batch = torch.utils.data.default_collate([data[0], data[1]])
+
+    def loss_now():
+        net.train()  # the same BN mode the step uses
+        with torch.no_grad():
+            return GeometryTask().loss(net, batch)[0].item()
+
+    before = loss_now()
+    l1, _ = t.train_step(batch)
+    l2, logs = t.train_step(batch)
+    after = loss_now()
+    assert t.step == 2
+    assert l2 < l1 and after < before
+    assert "grad_norm" in logs and logs["grad_norm"] > 0
+
+
+def test_fit_writes_checkpoints_config_and_curves(tmp_path):
+    cfg = small_cfg(epochs=2, batch=2)
+    t = Trainer(TinyGeo(), GeometryTask(), cfg, tmp_path / "run", FakeRoads(4), val_set=FakeRoads(2, seed=1),
+                progress=False, meta={"arch": "tiny"})
+    res = t.fit()
+    assert res.step == 4 and res.epochs == 2
+    run = tmp_path / "run"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["epoch_001.pt", "epoch_002.pt", "last.pt"]
+    assert not list(run.rglob("*.tmp"))  # atomic writes leave no temporaries
+    ck = load_checkpoint(run, expected_preset="cpu", branch="geometry")
+    assert ck["step"] == 4 and ck["epoch"] == 2 and ck["bevgs_version"]
+    assert {"model", "optimizer", "scheduler", "scaler", "history", "meta"} <= set(ck)
+    assert ck["config"].train.epochs == 2 and ck["meta"]["arch"] == "tiny"
+    assert json.loads((run / "config.json").read_text())["preset"] == "cpu"
+    curves = json.loads((run / "stats" / "curves.json").read_text())
+    assert [e["epoch"] for e in curves["epochs"]] == [1, 2]
+    assert {"aae_cm", "rmse_cm", "over_5mm_pct", "loss"} <= set(curves["epochs"][0]["val"])
+    assert curves["train"][0]["step"] == 1
+
+
+class CrashAt(GeometryTask):
+    def __init__(self, step):
+        self.calls, self.crash = 0, step
+
+    def loss(self, model, batch):
+        self.calls += 1
+        if self.calls == self.crash:
+            raise KeyboardInterrupt("simulated crash")
+        return super().loss(model, batch)
+
+
+def test_resume_continues_from_saved_step_and_matches_uninterrupted_run(tmp_path):
+    cfg = small_cfg(epochs=3, batch=2)
+    data = FakeRoads(6)  # 3 steps per epoch
+    torch.manual_seed(1)
+    ref = Trainer(TinyGeo(), GeometryTask(), cfg, tmp_path / "ref", data, progress=False)
+    ref.fit()
+
+    torch.manual_seed(1)
+    crashed = Trainer(TinyGeo(), CrashAt(5), cfg, tmp_path / "run", data, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        crashed.fit()  # crashes in epoch 2, after the epoch-1 checkpoint
+    assert load_checkpoint(tmp_path / "run")["step"] == 3
+
+    torch.manual_seed(123)  # a different init: the checkpoint must override it
+    again = Trainer(TinyGeo(), GeometryTask(), cfg, tmp_path / "run", data, progress=False)
+    again.resume()
+    assert (again.epoch, again.step) == (1, 3)
+    assert again.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * lr_factor(3, 9, 0.05))
+    res = again.fit()
+    assert res.step == 9
+    for (k, a), b in zip(ref.model.state_dict().items(), again.model.state_dict().values()):
+        torch.testing.assert_close(a, b, msg=k)
+    assert [e["step"] for e in res.history["epochs"]] == [3, 6, 9]
+
+
+def test_checkpoint_with_other_preset_or_missing_file_is_a_clear_error(tmp_path):
+    cfg = small_cfg(epochs=1)
+    Trainer(TinyGeo(), GeometryTask(), cfg, tmp_path / "run", FakeRoads(2), progress=False).fit()
+    with pytest.raises(CheckpointError, match=r"preset 'cpu'.*'paper'"):
+        load_checkpoint(tmp_path / "run", expected_preset="paper")
+    paper = get_preset("paper")
+    paper.model.pretrained = False
+    with pytest.raises(CheckpointError, match="preset"):
+        Trainer(TinyGeo(), GeometryTask(), paper, tmp_path / "run", FakeRoads(2), progress=False).resume()
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        load_checkpoint(tmp_path / "nope.pt")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "empty")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="texture"):
+        load_checkpoint(tmp_path / "run", branch="texture")
+
+
+# -------------------------------------------------- geometry run end to end
+
+
+@pytest.fixture
+def fake_splits(monkeypatch):
+    """Point the data layer at in-memory fake splits (no RSRD files needed)."""
+    import bevgs.train.geometry as tg
+    from bevgs.train.geometry import GeometrySamples
+
+    splits = {"train": FakeRoads(2, seed=0), "test": FakeRoads(2, seed=5)}
+    monkeypatch.setattr(tg, "open_split",
+                        lambda root, cfg, split, cache=False, limit=None: GeometrySamples(splits[split], limit=limit))
+    return splits
+
+
+def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
+    import bevgs.config as bc
+    from bevgs.cli import main
+
+    real = bc.get_preset
+
+    def tiny_preset(name):  # the cpu preset at test size
+        cfg = real(name)
+        small = small_cfg()
+        cfg.data, cfg.model = small.data, small.model
+        return cfg
+
+    monkeypatch.setattr(bc, "get_preset", tiny_preset)
+    run = tmp_path / "run"
+    assert main(["train", "geometry", "--data", "fake", "--preset", "cpu", "--out", str(run), "--epochs", "1",
+                 "--batch-size", "2", "--no-pretrained", "--val-split", "none"]) == 0
+    info = json.loads((run / "run.json").read_text())
+    assert info["arch"] == "bevgs" and info["steps"] == 1 and info["pretrained_backbone"] is False
+    # A finished run is not silently overwritten; --resume with more epochs continues it.
+    assert main(["train", "geometry", "--data", "fake", "--out", str(run)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main(["train", "geometry", "--data", "fake", "--out", str(run), "--resume", "--epochs", "2",
+                 "--val-split", "none"]) == 0
+    assert load_checkpoint(run)["step"] == 2
+
+    ev = tmp_path / "eval"
+    assert main(["eval", "--data", "fake", "--ckpt", str(run), "--out", str(ev)]) == 0
+    m = json.loads((ev / "metrics.json").read_text())
+    assert {"aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm"} <= set(m)
+    assert m["n_samples"] == 2 and len(m["segment_aae_cm"]) == 15
+    rows = list(csv.DictReader((ev / "per_sample.csv").open()))
+    assert len(rows) == 2
+    assert m["aae_cm"] == pytest.approx(np.mean([float(r["aae_cm"]) for r in rows]), rel=1e-5)
+    assert len(list((ev / "examples").glob("*.png"))) == 3 and (ev / "segment_aae.png").stat().st_size > 0
+
+    assert main(["eval", "--data", "fake", "--ckpt", str(run), "--preset", "paper", "--out", str(ev)]) == 2
+    assert "preset 'cpu'" in capsys.readouterr().err
+    assert main(["eval", "--data", "fake", "--ckpt", str(tmp_path / "missing"), "--out", str(ev)]) == 2
+    assert "not found" in capsys.readouterr().err
+
+    flat = tmp_path / "flat"
+    assert main(["eval", "--data", "fake", "--baseline", "flat", "--preset", "cpu", "--out", str(flat),
+                 "--no-examples"]) == 0
+    fm = json.loads((flat / "metrics.json").read_text())
+    gts = fake_splits["test"]
+    expect = np.mean([float(s["ele_gt"][s["valid"]].abs().mean()) for s in gts])
+    assert fm["aae_cm"] == pytest.approx(expect, rel=1e-5)
+
+    cmp_dir = tmp_path / "cmp"
+    assert main(["compare", "--data", "fake", "--out", str(cmp_dir), "--run", f"bevgs={run}",
+                 "--no-examples"]) == 0
+    table = json.loads((cmp_dir / "comparison.json").read_text())
+    assert [r["name"] for r in table["rows"]] == ["bevgs", "flat"]
+    assert table["rows"][0]["aae_cm"] == pytest.approx(m["aae_cm"])
+    assert "| BEV-GS geometry |" in (cmp_dir / "comparison.md").read_text()
+
+
+def test_train_geometry_records_pretrained_and_refuses_flat(tmp_path):
+    with pytest.raises(ValueError, match="no parameters"):
+        train_geometry("x", small_cfg(), tmp_path / "r", arch="flat", train_set=FakeRoads(2))
