@@ -13,6 +13,8 @@ def register(sub):
                                    "the format of the shipped model, loaded by every --ckpt.")
     p.add_argument("run", help="texture run directory or checkpoint file")
     p.add_argument("--out", required=True, help="output .safetensors path")
+    p.add_argument("--geometry", help="geometry run whose weights replace the texture run's frozen geometry "
+                                      "(recorded in the metadata)")
     p.add_argument("--name", help="model name recorded in the metadata")
     p.add_argument("--metrics", nargs="*", default=[], help="metrics.json files to record (e.g. from bevgs eval)")
     p.add_argument("--commands", help="text file with the commands that trained the model, to record")
@@ -28,6 +30,17 @@ def run(args) -> int:
     model, cfg, ckpt = load_bevgs(args.run)
     meta = {"name": args.name or Path(args.out).stem, "source_run": str(args.run),
             "train_meta": {k: v for k, v in ckpt.get("meta", {}).items() if isinstance(v, (str, int, float, bool))}}
+    if args.geometry:
+        from ..evaluate import load_geometry_model
+
+        geometry, g_cfg, g_ck = load_geometry_model(args.geometry)
+        if g_cfg.preset != cfg.preset:
+            raise ValueError(f"{args.geometry} is a '{g_cfg.preset}' run, the texture run is '{cfg.preset}'")
+        model.geometry.load_state_dict(geometry.state_dict())
+        meta["geometry_run"] = str(args.geometry)
+        meta["geometry_checkpoint"] = str(g_ck["path"])
+        meta["note"] = ("geometry weights from geometry_run; the texture branch was trained on the frozen "
+                        "geometry recorded in train_meta")
     metrics = {}
     for path in args.metrics:
         metrics[Path(path).parent.name] = json.loads(Path(path).read_text())
