@@ -176,7 +176,8 @@ def sample_views(sample: dict) -> tuple[StereoCamera, dict]:
     return cam, views
 
 
-def refine_sample(model, sample: dict, cfg: RefineConfig | None = None, device="cpu", **overrides) -> RefineResult:
+def refine_sample(model, sample: dict, cfg: RefineConfig | None = None, device="cpu", callback=None,
+                  **overrides) -> RefineResult:
     """Predict one dataset sample with a ``BEVGS`` model, then ``refine`` it, scoring the
     next frame and the right image after every iteration."""
     model.eval()
@@ -186,4 +187,4 @@ def refine_sample(model, sample: dict, cfg: RefineConfig | None = None, device="
     g = out["gaussians"]
     one = GridGaussians(g.means[0], g.quats[0], g.scales[0], g.opacities[0], g.sh[0], g.grid)
     cam, views = sample_views(sample)
-    return refine(one, cam, sample["image"], cfg, eval_views=views, **overrides)
+    return refine(one, cam, sample["image"], cfg, eval_views=views, callback=callback, **overrides)

@@ -92,7 +92,13 @@ def run(args) -> int:
     for i in range(start, stop):
         s = ds[i]
         name = str(s["time"])
-        res = refine_sample(model, s, rc, device=device)
+        def progress(rec, name=name):
+            if rec["iteration"] % 10 == 0 or rec["iteration"] == args.iterations:
+                ps = "  ".join(f"{k[5:]} {v:.2f}" for k, v in rec.items() if k.startswith("psnr_"))
+                print(f"{name} iteration {rec['iteration']:3d}: loss {rec['loss']:.4f}  PSNR {ps}  "
+                      f"({rec['ms']:.0f} ms)", flush=True)
+
+        res = refine_sample(model, s, rc, device=device, callback=progress)
         d = out / name
         atomic_write_text(d / "curve.json", json.dumps({"time": name, "ms_per_iteration": res.ms_per_iteration,
                                                          "curve": res.curve}, indent=1) + "\n")
