@@ -44,11 +44,11 @@ class NoiseBank:
     def sample(self, k: int, X: torch.Tensor, Y: torch.Tensor, period: float) -> torch.Tensor:
         """Noise ``k`` at world points (any shape), repeating every ``period`` metres."""
         S = self.size
-        u = torch.frac(X / period) * S + 1.0
-        v = torch.frac(Y / period) * S + 1.0
-        u = torch.where(u < 1.0, u + S, u)  # frac of negatives
-        v = torch.where(v < 1.0, v + S, v)
-        grid = torch.stack([u / (S + 1) * 2 - 1, v / (S + 1) * 2 - 1], dim=-1).reshape(1, 1, -1, 2)
+        # texel coordinate in [1, S + 1) of the padded texture, mapped to grid_sample's [-1, 1]
+        scale = 2.0 * S / (S + 1)
+        offset = 2.0 / (S + 1) - 1.0
+        grid = torch.stack([torch.remainder(X / period, 1.0) * scale + offset,
+                            torch.remainder(Y / period, 1.0) * scale + offset], dim=-1).reshape(1, 1, -1, 2)
         out = F.grid_sample(self.tex[k:k + 1], grid, mode="bilinear", align_corners=True)
         return out.reshape(X.shape)
 

@@ -1,0 +1,136 @@
+"""Masked SSIM, the colour loss and the novel-view image metrics (PSNR, SSIM, LPIPS)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from bevgs.image_metrics import LPIPSMetric, NovelViewMetrics, masked_psnr
+from bevgs.losses import colour_loss, masked_l1, masked_ssim, masked_ssim_map, splat_mask
+
+torch.set_num_threads(2)
+
+
+def _images(seed=0, B=2, H=40, W=56):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(B, 3, H, W, generator=g)
+    y = (x + 0.2 * torch.randn(B, 3, H, W, generator=g)).clamp(0, 1)
+    return x, y
+
+
+def _reference_ssim_map(x, y, window=11, sigma=1.5):
+    """Textbook SSIM (Gaussian window, 'valid' convolution) written independently."""
+    coords = torch.arange(window, dtype=x.dtype) - (window - 1) / 2
+    g = torch.exp(-coords ** 2 / (2 * sigma ** 2))
+    g = g / g.sum()
+    w2 = (g[:, None] * g[None, :]).expand(x.shape[1], 1, window, window)
+    f = lambda t: F.conv2d(t, w2, groups=x.shape[1])  # noqa: E731
+    mx, my = f(x), f(y)
+    vx, vy, cxy = f(x * x) - mx ** 2, f(y * y) - my ** 2, f(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    return ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (vx + vy + c2))
+
+
+def test_ssim_with_full_mask_is_textbook_ssim_away_from_the_border():
+    x, y = _images()
+    s, defined = masked_ssim_map(x, y, None)
+    ref = _reference_ssim_map(x, y)
+    torch.testing.assert_close(s[..., 5:-5, 5:-5], ref, rtol=1e-4, atol=1e-5)
+    assert defined.all()
+    one = masked_ssim(x, x)
+    torch.testing.assert_close(one, torch.ones(2))
+
+
+def test_masked_loss_ignores_unsplatted_pixels():
+    x, y = _images(1)
+    mask = torch.zeros(2, 40, 56, dtype=torch.bool)
+    mask[:, 10:30, 8:40] = True
+    loss, parts = colour_loss(x, y, mask)
+    # Anything outside the mask - in the render and in the target - must not matter.
+    x2, y2 = x.clone(), y.clone()
+    out = ~mask[:, None].expand_as(x)
+    x2[out] = torch.rand(int(out.sum()))
+    y2[out] = 1.0 - y2[out]
+    loss2, parts2 = colour_loss(x2, y2, mask)
+    assert float(loss) == pytest.approx(float(loss2), abs=1e-6)
+    assert parts["ssim"] == pytest.approx(parts2["ssim"], abs=1e-6)
+    # ... while a change inside it does.
+    y3 = y.clone()
+    y3[:, :, 15, 20] = 1.0 - y3[:, :, 15, 20]
+    assert abs(float(colour_loss(x, y3, mask)[0]) - float(loss)) > 1e-5
+
+
+def test_colour_loss_is_half_l1_half_dssim():
+    x, y = _images(2)
+    mask = torch.rand(2, 40, 56) > 0.3
+    loss, _ = colour_loss(x, y, mask, l1_weight=0.5)
+    expect = (0.5 * masked_l1(x, y, mask) + 0.5 * (1 - masked_ssim(x, y, mask))).mean()
+    torch.testing.assert_close(loss, expect)
+    l1 = ((x - y).abs() * mask[:, None]).sum((1, 2, 3)) / (3 * mask.sum((1, 2)))
+    torch.testing.assert_close(masked_l1(x, y, mask), l1)
+
+
+def test_empty_mask_gives_zero_loss_that_keeps_the_graph():
+    x, y = _images(3)
+    x.requires_grad_()
+    loss, parts = colour_loss(x, y, torch.zeros(2, 40, 56, dtype=torch.bool))
+    assert float(loss) == 0.0 and math.isnan(parts["l1"])
+    loss.backward()
+    assert torch.count_nonzero(x.grad) == 0
+
+
+def test_splat_mask_thresholds_detached_alpha():
+    a = torch.tensor([[0.2, 0.5, 0.9]], requires_grad=True)
+    m = splat_mask(a)
+    assert m.tolist() == [[False, True, True]] and not m.requires_grad
+
+
+def test_masked_psnr_matches_definition():
+    x, y = _images(4)
+    mask = torch.zeros(2, 40, 56, dtype=torch.bool)
+    mask[0, :20] = True
+    mask[1, 5:9, 5:9] = True
+    p = masked_psnr(x, y, mask)
+    for i in range(2):
+        mse = ((x[i] - y[i]) ** 2)[:, mask[i]].mean()
+        assert float(p[i]) == pytest.approx(float(10 * torch.log10(1 / mse)), rel=1e-5)
+    assert math.isnan(float(masked_psnr(x, y, torch.zeros_like(mask))[0]))
+
+
+def test_lpips_reports_unavailable_without_weights(tmp_path):
+    lp = LPIPSMetric(weights=tmp_path / "missing_alexnet.pth")
+    assert not lp.available
+    assert "missing_alexnet.pth" in lp.reason and "not downloaded" in lp.reason
+    x, y = _images(5)
+    mask = torch.ones(2, 40, 56, dtype=torch.bool)
+    assert lp(x, y, mask) is None
+    acc = NovelViewMetrics(lpips=lp)
+    acc.update("right", x, y, mask)
+    s = acc.summary()["right"]
+    assert s["lpips"] is None and s["lpips_unavailable"] == lp.reason
+    assert s["psnr"] is not None and s["n_samples"] == 2
+
+
+def test_lpips_with_local_backbone_file_scores_images(tmp_path):
+    """With a backbone file on disk (here random AlexNet weights, no network), LPIPS runs:
+    zero for identical images, positive for different ones, and a wrong file is refused."""
+    from torchvision.models import alexnet
+
+    torch.manual_seed(0)
+    path = tmp_path / "alexnet.pth"
+    torch.save(alexnet().state_dict(), path)
+    lp = LPIPSMetric(weights=path)
+    assert lp.available, lp.reason
+    x, y = _images(6, H=64, W=64)
+    mask = torch.ones(2, 64, 64, dtype=torch.bool)
+    same = lp(x, x, mask)
+    diff = lp(x, y, mask)
+    assert torch.allclose(same, torch.zeros(2), atol=1e-6)
+    assert (diff > 1e-4).all()
+    bad = tmp_path / "bad.pth"
+    torch.save({"features.0.weight": torch.zeros(3)}, bad)
+    lpb = LPIPSMetric(weights=bad)
+    assert not lpb.available and "could not load" in lpb.reason

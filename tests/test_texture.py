@@ -1,0 +1,225 @@
+"""Texture branch: elevation-guided query, SH layout, the full model, views, training and evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bevgs.config import get_preset
+from bevgs.frames import GEOMETRY_GRID, StereoCamera, elevation_to_y, project, scale_intrinsics, vert2cam
+from bevgs.model.bevgs import BEVGS, view_matrices
+from bevgs.model.texture import TextureNet, surface_points, upsample_to
+
+torch.set_num_threads(2)
+
+RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
+SCALE = 0.125  # 66 x 120 input
+
+
+def tiny_cfg(texture_factor=1, upsample=2):
+    cfg = get_preset("cpu")
+    cfg.data.image_scale = SCALE
+    cfg.model.pretrained = False
+    cfg.model.channels = 8
+    cfg.model.n_anchors = 3
+    cfg.model.texture_factor = texture_factor
+    cfg.model.gaussian_upsample = upsample
+    return cfg
+
+
+def _camera(pitch_deg=19.0, roll_deg=1.0):
+    K = scale_intrinsics(RSRD_K, SCALE)
+    return K, vert2cam(np.deg2rad(pitch_deg), np.deg2rad(roll_deg))
+
+
+def _bumpy_elevation():
+    rows, cols = torch.meshgrid(torch.arange(164.0), torch.arange(64.0), indexing="ij")
+    h = 6.0 * torch.sin(rows / 9.0) + 4.0 * torch.cos(cols / 7.0)
+    h[60:90, 20:40] -= 10.0  # a deep pothole
+    return h
+
+
+def test_elevation_guidance_samples_the_pixel_where_the_surface_point_projects():
+    cfg = tiny_cfg()
+    H, W = cfg.data.input_size
+    net = TextureNet(cfg.model, (H, W), query="elevation", encoder=False)
+    h_feat, w_feat = 17, 30  # the 1/4 feature map of a 66 x 120 image
+    vv, uu = torch.meshgrid(torch.arange(h_feat, dtype=torch.float32), torch.arange(w_feat, dtype=torch.float32),
+                            indexing="ij")
+    feats = torch.stack([uu, vv] + [torch.zeros_like(uu)] * 6)[None]  # channel 0 = u, 1 = v: bilinear-exact
+    K, R = _camera()
+    elev = _bumpy_elevation()
+    f_bev, valid = net.query(feats, torch.tensor(K, dtype=torch.float32)[None],
+                             torch.tensor(R, dtype=torch.float32)[None], elev[None])
+    # Independent expectation with bevgs.frames (NumPy, float64): the cell centre at the
+    # PREDICTED elevation, rotated into the camera, projected with the feature map's K.
+    x, z = GEOMETRY_GRID.centres()
+    pts = np.stack([x, elevation_to_y(elev.numpy().astype(np.float64)), z], axis=-1)
+    uv, depth = project(scale_intrinsics(K, w_feat / W), pts @ R.T)
+    inside = (depth > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w_feat - 1) & (uv[..., 1] >= 0) & \
+             (uv[..., 1] <= h_feat - 1)
+    assert inside.sum() > 2000
+    got = f_bev[0, :2].permute(1, 2, 0).numpy()
+    np.testing.assert_allclose(got[inside], uv[inside], atol=2e-3)
+    assert valid[0].numpy()[inside].all()
+    # The query really follows the elevation: on a flat road the pothole cells read other pixels.
+    f_flat, _ = net.query(feats, torch.tensor(K, dtype=torch.float32)[None], torch.tensor(R, dtype=torch.float32)[None],
+                          torch.zeros(1, 164, 64))
+    shift = (f_flat[0, :2] - f_bev[0, :2]).norm(dim=0).numpy()
+    assert shift[60:90, 20:40][inside[60:90, 20:40]].min() > 0.05
+
+
+def test_surface_points_upsample_elevation_like_the_gaussians():
+    cfg = tiny_cfg(texture_factor=2, upsample=2)
+    grid = GEOMETRY_GRID.refined(2)
+    elev = _bumpy_elevation()[None]
+    pts = surface_points(elev, grid)
+    assert pts.shape == (1, 328, 128, 3)
+    from bevgs.render import GridGaussians
+
+    g = GridGaussians.from_elevation(elev, torch.zeros(1, 328 * 128, 4, 3), grid=grid)
+    torch.testing.assert_close(pts.reshape(1, -1, 3), g.means)
+    const = upsample_to(torch.full((1, 164, 64), 3.0), (328, 128))
+    torch.testing.assert_close(const, torch.full((1, 328, 128), 3.0))
+    assert cfg.model.texture_grid_shape == (328, 128) and cfg.model.gaussian_grid_shape == (656, 256)
+
+
+def test_bevgs_outputs_gaussians_on_the_predicted_surface():
+    cfg = tiny_cfg()
+    H, W = cfg.data.input_size
+    torch.manual_seed(0)
+    model = BEVGS(cfg.model, (H, W)).eval()
+    K, R = _camera()
+    image = torch.rand(1, 3, H, W)
+    Kt, Rt = torch.tensor(K, dtype=torch.float32)[None], torch.tensor(R, dtype=torch.float32)[None]
+    with torch.no_grad():
+        out = model(image, Kt, Rt)
+    n = 328 * 128
+    g = out["gaussians"]
+    assert out["elevation"].shape == (1, 164, 64) and out["uncertainty"].shape == (1, 164, 64)
+    assert g.means.shape == (1, n, 3) and g.sh.shape == (1, n, 4, 3) and g.opacities.shape == (1, n)
+    assert torch.allclose(g.scales, torch.full_like(g.scales, cfg.model.gaussian_scale))
+    assert torch.allclose(g.quats[..., 0], torch.ones(1, n))
+    # Centres: x, z of the Gaussian grid, y from the predicted elevation (up-sampled).
+    y = elevation_to_y(upsample_to(out["elevation"], (328, 128))).reshape(1, n)
+    torch.testing.assert_close(g.means[..., 1], y)
+    x, z = GEOMETRY_GRID.refined(2).centres()
+    torch.testing.assert_close(g.means[0, :, 0], torch.tensor(x, dtype=torch.float32).reshape(-1))
+    torch.testing.assert_close(g.means[0, :, 2], torch.tensor(z, dtype=torch.float32).reshape(-1))
+    # A fresh model renders a mid-grey road: SH start near zero (colour = C0 DC + 0.5).
+    assert g.sh.abs().max() < 0.2
+
+
+def test_frozen_geometry_stays_in_eval_mode_and_gets_no_gradient():
+    cfg = tiny_cfg()
+    model = BEVGS(cfg.model, cfg.data.input_size).train()
+    assert model.texture.training and not model.geometry.training
+    assert not any(p.requires_grad for p in model.geometry.parameters())
+    assert all(p.requires_grad for p in model.texture.parameters())
+    shared = BEVGS(cfg.model, cfg.data.input_size, geometry=model.geometry, texture_arch="shared")
+    assert shared.texture.encoder is None and shared.texture.query_mode == "elevation"
+    anchors = BEVGS(cfg.model, cfg.data.input_size, geometry=model.geometry, texture_arch="anchors")
+    assert anchors.texture.query_mode == "anchors" and anchors.texture.anchors.shape == (164, 64, 3, 3)
+    with pytest.raises(ValueError, match="unknown texture architecture"):
+        BEVGS(cfg.model, cfg.data.input_size, geometry=model.geometry, texture_arch="nope")
+
+
+def test_view_matrices_follow_the_stereo_camera():
+    K, R = _camera()
+    B = 2
+    nR = torch.tensor(vert2cam(0.01, 0.0), dtype=torch.float32)  # any rotation will do
+    batch = {"image": torch.zeros(B, 3, 66, 120), "K": torch.tensor(K, dtype=torch.float32).expand(B, 3, 3),
+             "R_vert2cam": torch.tensor(R, dtype=torch.float32).expand(B, 3, 3), "baseline": torch.full((B,), 0.12),
+             "next_R": nR.expand(B, 3, 3), "next_T": torch.tensor([0.0, 0.02, -1.5]).expand(B, 3)}
+    V = view_matrices(batch, ("left", "right", "next"))
+    cam = StereoCamera(K, R, 0.12, 120, 66)
+    np.testing.assert_allclose(V[1, 0].numpy(), cam.viewmat_left(), atol=1e-6)
+    np.testing.assert_allclose(V[1, 1].numpy(), cam.viewmat_right(), atol=1e-6)
+    np.testing.assert_allclose(V[1, 2].numpy(), cam.viewmat_other(nR.double().numpy(), [0.0, 0.02, -1.5]),
+                               atol=1e-6)
+
+
+# ------------------------------------------------------------------ training
+
+
+@pytest.fixture(scope="module")
+def geometry_run(tmp_path_factory):
+    """An (untrained) tiny geometry run in the checkpoint format, for the texture branch to freeze."""
+    from bevgs.train import Trainer
+    from bevgs.train.geometry import GeometryTask, build_model
+
+    run = tmp_path_factory.mktemp("geo")
+    cfg = tiny_cfg(upsample=1)  # 10k Gaussians: quick to render
+    cfg.model.texture_backbone = "tf_mobilenetv3_small_minimal_100"  # the texture runs inherit it: quick
+    cfg.train.batch_size = 2
+    model = build_model("bevgs", cfg)
+    fake = [{"image": torch.zeros(3, 66, 120)}] * 2
+    tr = Trainer(model, GeometryTask(), cfg, run, fake, meta={"arch": "bevgs", "pretrained_backbone": False},
+                 progress=False)
+    run.mkdir(parents=True, exist_ok=True)
+    cfg.save(run / "config.json")
+    tr.save()
+    return run
+
+
+def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geometry_run, tmp_path):
+    from bevgs.evaluate_texture import load_bevgs, run_full_eval
+    from bevgs.train.texture import train_texture
+
+    run = tmp_path / "tex"
+    overrides = {"model": {"gaussian_scale": 0.016}, "train": {"epochs": 5, "batch_size": 2, "lr": 3e-3}}
+    res = train_texture(synth_root, geometry_run, run, overrides=overrides, val_split=None, limit=2,
+                        progress=False, log=lambda *_: None)
+    assert res.step == 5 and (run / "checkpoints" / "last.pt").is_file()
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["model"]["texture_pretrained"] is False  # asked for no pretraining, says so
+    # Both frames form the one batch of every step, so the step losses are on the same data.
+    losses = [r["loss"] for r in res.history["train"]]
+    assert len(losses) == 5 and losses[-1] < losses[0] - 0.01, losses
+    trained, _, ck = load_bevgs(run)
+    assert ck["branch"] == "texture" and ck["meta"]["texture_arch"] == "bevgs"
+    assert not any(p.requires_grad for p in trained.geometry.parameters())
+
+    # Full-model evaluation: geometry keys plus novel views; LPIPS null with a reason offline.
+    out = tmp_path / "eval"
+    r = run_full_eval(synth_root, out, run, limit=1, batch_size=1, progress=False, lpips_weights=tmp_path / "none.pth")
+    m = json.loads((out / "metrics.json").read_text())
+    for view in ("right", "next"):
+        assert set(m[view]) >= {"psnr", "ssim", "lpips", "n_samples"}
+        assert m[view]["lpips"] is None and "not found" in m[view]["lpips_unavailable"]
+    assert 5 < m["right"]["psnr"] < 60 and 0 < m["right"]["ssim"] <= 1
+    assert m["next"]["n_samples"] >= 1 and "aae_cm" in m and r["texture_arch"] == "bevgs"
+    assert list(out.glob("examples/novel_right_best_*.png")) and list(out.glob("examples/novel_next_worst_*.png"))
+    assert (out / "novel_view.csv").read_text().startswith("view,index,time,psnr")
+
+    # Resume continues the same run for more epochs.
+    res2 = train_texture(synth_root, None, run, overrides={"train": {"epochs": 6}}, resume=True, val_split=None,
+                         limit=2, progress=False, log=lambda *_: None)
+    assert res2.epochs == 6 and res2.step == 6
+
+
+def test_cli_train_texture_refuses_to_overwrite(synth_root, geometry_run, tmp_path):
+    from bevgs.cli import main
+
+    out = tmp_path / "cli"
+    args = ["train", "texture", "--data", str(synth_root), "--geometry", str(geometry_run), "--out", str(out),
+            "--epochs", "1", "--batch-size", "2", "--limit", "2", "--max-steps-per-epoch", "1", "--val-limit", "1",
+            "--arch", "anchors"]
+    assert main(args) == 0
+    ck = torch.load(out / "checkpoints" / "last.pt", weights_only=True)
+    assert ck["meta"]["texture_arch"] == "anchors"
+    val = ck["history"]["epochs"][-1]["val"]  # novel views of the validation split, every epoch
+    assert 5 < val["psnr_right"] < 60 and 5 < val["psnr_next"] < 60 and 0 < val["ssim_next"] <= 1
+    assert main(args) == 2  # already trained: a clear error, not an overwrite
+    # bevgs refine on that run: per-frame PLYs and curve, a summary with PSNR per iteration.
+    ref = tmp_path / "refine"
+    assert main(["refine", "--ckpt", str(out), "--data", str(synth_root), "--out", str(ref), "--iterations", "2",
+                 "--report-at", "1,2"]) == 0
+    summary = json.loads((ref / "summary.json").read_text())
+    assert len(summary["mean_psnr_curve"]["next"]) == 3 and summary["ms_per_iteration"] > 0
+    assert set(summary["psnr_at"]["right"]) == {"0", "1", "2"}
+    frame = ref / summary["frames"][0]
+    assert (frame / "refined.ply").is_file() and (frame / "predicted.ply").is_file() and (frame / "curve.csv").is_file()
