@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 
 from bevgs import frames as F
 from bevgs.data import RSRDDataset

@@ -25,7 +25,6 @@ def roi_grid_lines(camera: StereoCamera, elevation_cm: np.ndarray | None = None,
     h = np.zeros(g.shape) if elevation_cm is None else np.asarray(elevation_cm, np.float64)
     y = REF_PLANE_Y - h / 100.0
     pts = np.stack([x, y, z], axis=-1)
-    lines = []
     rows = sorted(set(range(0, g.nz, step)) | {g.nz - 1})
     cols = sorted(set(range(0, g.nx, step)) | {g.nx - 1})
     uv, d = camera.project_vertical(pts, right=right)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import DataConfig
-from ..frames import valid_elevation_mask
+from ..frames import ins_pose, valid_elevation_mask
 from ..io import atomic_save_figure, atomic_write_text
 from .rsrd import SPLITS, RSRDDataset, load_gt
 
@@ -22,12 +22,11 @@ def dataset_statistics(root, splits=SPLITS) -> dict:
         elev, valid_share, pitch, roll = [], [], [], []
         for i, frame in enumerate(ds.frames):
             gt, mask = load_gt(ds.layout.gt_path(split, frame.record["time"]))
-            cam = ds.camera(i)
             valid = valid_elevation_mask(gt, mask)
             valid_share.append(valid.mean())
             if valid.any():
                 elev.append((gt[valid].min(), gt[valid].max(), gt[valid].mean()))
-            p, r = _pitch_roll(cam.R_vert2cam)
+            p, r, _, _ = ins_pose(frame.record, ds.calibration(frame.record["time"]).R)
             pitch.append(p)
             roll.append(r)
         e = np.array(elev) if elev else np.zeros((0, 3))
@@ -46,13 +45,6 @@ def dataset_statistics(root, splits=SPLITS) -> dict:
         if ds.skipped.reasons:
             stats[split]["skip_reasons"] = ds.skipped.reasons[:20]
     return stats
-
-
-def _pitch_roll(R_vert2cam: np.ndarray):
-    """Invert R_vert2cam = Rz(roll) Rx(pitch)."""
-    pitch = np.arctan2(R_vert2cam[2, 1], R_vert2cam[2, 2])
-    roll = np.arctan2(R_vert2cam[1, 0], R_vert2cam[0, 0])
-    return float(pitch), float(roll)
 
 
 def write_figures(root, out: Path, split: str = "train", count: int = 3) -> list[Path]:

@@ -8,8 +8,6 @@ Counts are int64 (RoadBEV's int8 counter overflows past 127 points).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ..frames import GEOMETRY_GRID, cam2vert, ins_pose, y_to_elevation

@@ -12,7 +12,6 @@ Both return the same dict keys as ``GeometryNet`` where they apply
 
 from __future__ import annotations
 
-import torch
 from torch import nn
 
 from ..config import ModelConfig
