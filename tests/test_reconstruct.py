@@ -83,3 +83,48 @@ def test_reconstruct_refuses_a_mismatched_camera(synth_root, model_file, tmp_pat
     code = main(["reconstruct", str(image), "--camera", str(tmp_path / "none.yaml"), "--ckpt", str(model_file[0]),
                  "--out", str(tmp_path / "x")])
     assert code == 2 and "camera file not found" in capsys.readouterr().err
+
+
+def test_camera_at_another_height_is_scaled_exactly(synth_root, model_file):
+    """A camera h above the road sees what a 1.1 m camera sees of the road scaled by
+    1.1 / h; reconstruct runs the model on that scaled road and scales every metric
+    output back by h / 1.1."""
+    from dataclasses import replace
+
+    from bevgs.camera_file import camera_from_rsrd
+    from bevgs.config import get_preset
+    from bevgs.frames import GEOMETRY_GRID, REF_PLANE_Y
+    from bevgs.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
+
+    idx = sorted((synth_root / "filenames" / "train").glob("*.pkl"))[0]
+    rec = pickle.loads(idx.read_bytes())[0]
+    seq = rec["path"].split("/", 1)[1]
+    image = load_user_image(synth_root / "train" / seq / "left_half" / f"{rec['time']}.jpg")
+    spec = camera_from_rsrd(synth_root / "calib" / f"calib_{rec['time'][:8]}_half.pkl", rec)
+    high = replace(spec, camera_height=1.43)
+    s = world_scale(high)
+    assert s == pytest.approx(1.43 / REF_PLANE_Y) and world_scale(spec) == 1.0
+    assert height_note(spec) is None and "outside the shipped model's training range" in height_note(high)
+
+    cfg = get_preset("cpu")
+    x, cam, _ = prepare_input(image, spec, cfg)
+    x_h, cam_h, _ = prepare_input(image, high, cfg)
+    torch.testing.assert_close(x_h, x)  # the same framing: the scaled ROI projects where the 1.1 m one does
+    assert cam_h.baseline == pytest.approx(cam.baseline / s)
+
+    # The premise: real points s * p project to the pixel of the model-world point p.
+    xs, zs = GEOMETRY_GRID.centres()
+    p = np.stack([xs, REF_PLANE_Y + 0.03 * np.sin(zs), zs], -1)[::20, ::8]
+    uv, _ = cam.project_vertical(p)
+    uv_real, _ = cam.project_vertical(s * p)
+    np.testing.assert_allclose(uv_real, uv, atol=1e-6)
+
+    model = model_file[1]
+    r1, rh = predict(model, x, cam), predict(model, x_h, cam_h, scale=s)
+    np.testing.assert_allclose(rh.elevation, s * r1.elevation, rtol=1e-5, atol=1e-5, equal_nan=True)
+    np.testing.assert_allclose(rh.uncertainty, s * r1.uncertainty, rtol=1e-5, atol=1e-5)
+    g = rh.grid()
+    assert g["cell_cm"] == pytest.approx(3 * s, abs=1e-3) and g["z_range_m"][1] == pytest.approx(7.08 * s)
+    torch.testing.assert_close(rh.real_gaussians().means, s * r1.gaussians.means)
+    torch.testing.assert_close(rh.real_gaussians().scales, s * r1.gaussians.scales)
+    torch.testing.assert_close(rh.gaussians.means, r1.gaussians.means)  # renders stay in the model world

@@ -136,3 +136,29 @@ def test_synth_is_deterministic_and_resumes(tmp_path):
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
     for rel in files:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    from bevgs.data.synth import write_dataset
+
+    write_dataset(tmp_path / "a", SynthConfig(sequences=1, frames=1, chunk=1, seed=5, pcd=False))
+    with pytest.raises(ValueError, match=r"other settings \(seed: 5 there, 6 now\)"):
+        write_dataset(tmp_path / "a", SynthConfig(sequences=1, frames=1, chunk=1, seed=6, pcd=False))
+
+
+def test_wide_appearance_reaches_beyond_the_rsrd_look():
+    from bevgs.data.synth import APPEARANCE_RANGES, random_appearance
+
+    rsrd, wide = APPEARANCE_RANGES["rsrd"], APPEARANCE_RANGES["wide"]
+    gains = {"rsrd": [], "wide": []}
+    for look in gains:
+        for seed in range(200):
+            a = random_appearance(np.random.default_rng(seed), look)
+            gains[look].append(a.gain)
+            assert APPEARANCE_RANGES[look]["noise"][0] <= a.noise_std <= APPEARANCE_RANGES[look]["noise"][1]
+    g_r, g_w = np.array(gains["rsrd"]), np.array(gains["wide"])
+    assert g_r.min() >= rsrd["gain"][0] and g_r.max() <= rsrd["gain"][1]
+    assert g_w.min() < rsrd["gain"][0] and g_w.max() > rsrd["gain"][1]  # reaches beyond the RSRD look
+    assert wide["gain"][0] <= g_w.min() and g_w.max() <= wide["gain"][1]
+    with pytest.raises(ValueError, match="unknown appearance"):
+        random_appearance(np.random.default_rng(0), "cartoon")

@@ -280,3 +280,27 @@ def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
 def test_train_geometry_records_pretrained_and_refuses_flat(tmp_path):
     with pytest.raises(ValueError, match="no parameters"):
         train_geometry("x", small_cfg(), tmp_path / "r", arch="flat", train_set=FakeRoads(2))
+
+
+def test_init_starts_a_new_run_from_another_runs_weights(tmp_path):
+    from bevgs.train.checkpoint import init_from_checkpoint
+
+    cfg = small_cfg(epochs=1)
+    src = train_geometry("x", cfg, tmp_path / "src", train_set=FakeRoads(2), val_split=None, progress=False)
+    assert src.step > 0
+    trained = load_checkpoint(tmp_path / "src")["model"]
+    res = train_geometry("x", small_cfg(epochs=1, lr=1e-12), tmp_path / "ft", train_set=FakeRoads(2),
+                         val_split=None, progress=False, init=tmp_path / "src")
+    ft = load_checkpoint(tmp_path / "ft")
+    assert res.step == src.step and ft["step"] == src.step  # its own schedule, from step 0
+    assert ft["meta"]["init_from"].endswith("last.pt")
+    for k, v in trained.items():  # lr 1e-12: the weights are still the source run's (BN statistics move)
+        if v.is_floating_point() and "running_" not in k:
+            torch.testing.assert_close(ft["model"][k], v, atol=1e-6, rtol=0, msg=k)
+    with pytest.raises(CheckpointError, match="arch is 'bevgs'"):
+        train_geometry("x", small_cfg(), tmp_path / "rb", arch="roadbev", train_set=FakeRoads(2), val_split=None,
+                       progress=False, init=tmp_path / "src")
+    with pytest.raises(CheckpointError, match="do not fit this model"):
+        init_from_checkpoint(TinyGeo(), tmp_path / "src", "geometry", "cpu")
+    with pytest.raises(CheckpointError, match="preset"):
+        init_from_checkpoint(TinyGeo(), tmp_path / "src", "geometry", "paper")

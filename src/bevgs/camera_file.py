@@ -142,7 +142,8 @@ def plan_view(spec: CameraSpec, image_size: tuple[int, int], rows: int = RSRD_CR
     if (w, h) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
         cam = StereoCamera(K, vert2cam(spec.pitch, spec.roll), 0.0, NETWORK_WIDTH, hs)
         x, z = GEOMETRY_GRID.centres()
-        uv, _ = cam.project_vertical(np.stack([x, np.full_like(x, spec.camera_height), z], -1))
+        # The ROI scaled with the camera height projects where the 1.1 m ROI does (see reconstruct).
+        uv, _ = cam.project_vertical(np.stack([x, np.full_like(x, REF_PLANE_Y), z], -1))
         centre = 0.5 * (np.nanmin(uv[..., 1]) + np.nanmax(uv[..., 1]))
         top = int(np.clip(round(centre - rows / 2), 0, hs - rows))
     K = K.copy()

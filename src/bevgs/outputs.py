@@ -32,8 +32,10 @@ def save_map(path: Path, values: np.ndarray, mask: np.ndarray | None = None) -> 
     return out
 
 
-def map_figure(path: Path, values: np.ndarray, title: str, label: str, cmap="viridis", vmin=None, vmax=None):
-    """A colour map of a [164, 64] map with a colour bar (cm) and a 1 m scale bar."""
+def map_figure(path: Path, values: np.ndarray, title: str, label: str, cmap="viridis", vmin=None, vmax=None,
+               scale: float = 1.0):
+    """A colour map of a [164, 64] map with a colour bar (cm) and a 1 m scale bar;
+    ``scale`` (m per grid metre) is the grid's stretch for a camera at another height."""
     import matplotlib.pyplot as plt
 
     from .viz import plot_elevation
@@ -42,9 +44,9 @@ def map_figure(path: Path, values: np.ndarray, title: str, label: str, cmap="vir
     if vmin is None:
         vmin, vmax = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99))) if finite.size else (0, 1)
     fig, ax = plt.subplots(figsize=(3.6, 6.0))
-    plot_elevation(ax, values, None, vmin, vmax, cmap, label)
+    plot_elevation(ax, values, None, vmin, vmax, cmap, label, scale)
     g = GEOMETRY_GRID
-    x0, z0 = g.x_min + 0.1, g.z_min + 0.15
+    x0, z0 = scale * g.x_min + 0.1, scale * g.z_min + 0.15
     ax.plot([x0, x0 + 1.0], [z0, z0], "w-", lw=4)
     ax.plot([x0, x0 + 1.0], [z0, z0], "k-", lw=2)
     ax.text(x0 + 0.5, z0 + 0.08, "1 m", ha="center", color="k", fontsize=8,
@@ -54,11 +56,12 @@ def map_figure(path: Path, values: np.ndarray, title: str, label: str, cmap="vir
     plt.close(fig)
 
 
-def surface_figure(path: Path, elevation_cm: np.ndarray, title: str = "reconstructed surface"):
+def surface_figure(path: Path, elevation_cm: np.ndarray, title: str = "reconstructed surface", scale: float = 1.0):
     """A 3D surface plot of the elevation map (vertical exaggeration stated on the axis)."""
     import matplotlib.pyplot as plt
 
     x, z = GEOMETRY_GRID.centres()
+    x, z = x * scale, z * scale
     fig = plt.figure(figsize=(7, 5))
     ax = fig.add_subplot(projection="3d")
     e = np.where(np.isfinite(elevation_cm), elevation_cm, np.nan)
@@ -66,7 +69,7 @@ def surface_figure(path: Path, elevation_cm: np.ndarray, title: str = "reconstru
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m, forward)")
     ax.set_zlabel("elevation (cm)")
-    ax.set_box_aspect((1.92, 4.92, 1.2))
+    ax.set_box_aspect((1.92, 4.92, 1.2))  # the same shape at every scale
     ax.view_init(elev=35, azim=-120)
     ax.set_title(title)
     atomic_save_figure(path, fig)

@@ -11,37 +11,80 @@ Writes into DIR:
   ``render_bev.png`` (bird's-eye view), ``render_next.png`` (the next frame, 0.2 s ahead),
   with the real right/next images beside them when given;
 * ``fly_forward.mp4`` and ``fly_forward.gif``: the camera driving over the patch;
-* ``summary.json``: timings, model, preset, camera, what was written.
+* ``summary.json``: timings, model, preset, camera, the grid, what was written.
+
+A camera at another height h than the reference 1.1 m is handled exactly: a
+pinhole image does not change when the whole world is scaled about the camera
+centre, so the image from height h is the image, from 1.1 m, of the road scaled
+by 1.1 / h. The model reconstructs that scaled road ("model world"), and every
+metric output is scaled back by ``scale = h / 1.1``: the elevation map keeps its
+[164, 64] cells but they are 3 * scale cm wide, cover x in scale * [-1.00, 0.92] m
+and z in scale * [2.16, 7.08] m, and elevations are relative to the plane h below
+the camera. ``summary.json`` records the grid. Renders are made in the model world
+(the same images); the right camera and the next frame are moved by their real
+distances divided by ``scale``.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from PIL import Image
 
-from .camera_file import CameraFileError, CameraSpec, plan_view
+from .camera_file import CameraSpec, plan_view
 from .config import Config
-from .frames import REF_PLANE_Y, StereoCamera, scale_intrinsics, vert2cam
+from .frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, scale_intrinsics, vert2cam
 from .io import atomic_write_text
 
 DEFAULT_BASELINE = 0.1188  # m, RSRD's, for the right-camera render when the camera has none
 DEFAULT_NEXT_DISTANCE = 1.0  # m ahead for the next-frame render (5 m/s at 5 Hz)
-CAMERA_HEIGHT_TOLERANCE = 0.05  # m: the models are trained at 1.1 m +- this
+TRAINED_HEIGHT_RANGE = 0.05  # m: the shipped model saw cameras 1.1 m +- this above the road
 
 
 @dataclass
 class Reconstruction:
     elevation: np.ndarray  # [164, 64] cm, NaN where unseen
     uncertainty: np.ndarray  # [164, 64] cm
-    camera: StereoCamera  # at the network input size
-    gaussians: object | None = None  # GridGaussians (unbatched) for full models
+    camera: StereoCamera  # at the network input size, in the model world
+    gaussians: object | None = None  # GridGaussians (unbatched) for full models, model world
+    scale: float = 1.0  # real metres per model-world metre (camera height / 1.1 m)
     timings: dict = field(default_factory=dict)
+
+    def grid(self) -> dict:
+        """The elevation map's real extent (m) and cell size (cm)."""
+        g = GEOMETRY_GRID
+        return {"cell_cm": round(100 * g.cell * self.scale, 4), "scale": self.scale,
+                "x_range_m": [g.x_min * self.scale, g.x_max * self.scale],
+                "z_range_m": [g.z_min * self.scale, g.z_max * self.scale],
+                "rows": "row 0 is the far edge", "elevation_zero": "the plane camera_height below the camera"}
+
+    def real_gaussians(self):
+        """The Gaussians in real metres (what ``gaussians.ply`` holds)."""
+        if self.gaussians is None or self.scale == 1.0:
+            return self.gaussians
+        g = self.gaussians
+        return replace(g, means=g.means * self.scale, scales=g.scales * self.scale)
+
+
+def world_scale(spec: CameraSpec) -> float:
+    """Real metres per model-world metre for a camera ``spec.camera_height`` above the road."""
+    return float(spec.camera_height) / REF_PLANE_Y
+
+
+def height_note(spec: CameraSpec) -> str | None:
+    """A warning when the camera height is outside what the shipped model was trained on."""
+    if abs(spec.camera_height - REF_PLANE_Y) <= TRAINED_HEIGHT_RANGE:
+        return None
+    s = world_scale(spec)
+    return (f"camera_height {spec.camera_height:.3f} m is outside the shipped model's training range "
+            f"({REF_PLANE_Y} +- {TRAINED_HEIGHT_RANGE} m): the geometry is scaled exactly (cells "
+            f"{3 * s:.2f} cm, patch z {GEOMETRY_GRID.z_min * s:.2f}-{GEOMETRY_GRID.z_max * s:.2f} m), but the road "
+            f"looks {1 / s:.2f}x the size it had in training, so accuracy is not measured there")
 
 
 def load_user_image(path: Path) -> Image.Image:
@@ -55,12 +98,8 @@ def load_user_image(path: Path) -> Image.Image:
 
 
 def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
-    """(tensor [1, 3, H, W] in [0, 1], StereoCamera at the network input size, note)."""
-    if abs(spec.camera_height - REF_PLANE_Y) > CAMERA_HEIGHT_TOLERANCE:
-        raise CameraFileError(
-            f"camera_height {spec.camera_height:.3f} m: the model's reference plane is the road "
-            f"{REF_PLANE_Y} m below the camera and it is trained for {REF_PLANE_Y} +- "
-            f"{CAMERA_HEIGHT_TOLERANCE} m; outside that its elevations would be offset")
+    """(tensor [1, 3, H, W] in [0, 1], StereoCamera at the network input size in the
+    model world (baseline divided by ``world_scale(spec)``), note)."""
     view = plan_view(spec, image.size, cfg.data.crop_rows)
     im = image
     if view.scale != 1.0:
@@ -71,12 +110,14 @@ def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
         im = im.resize((w, h), Image.BILINEAR)
     K = scale_intrinsics(view.K, cfg.data.image_scale)
     x = torch.from_numpy(np.asarray(im, dtype=np.uint8).copy()).permute(2, 0, 1).float().div_(255.0)[None]
-    cam = StereoCamera(K, vert2cam(spec.pitch, spec.roll), spec.baseline or DEFAULT_BASELINE, w, h)
+    cam = StereoCamera(K, vert2cam(spec.pitch, spec.roll), (spec.baseline or DEFAULT_BASELINE) / world_scale(spec),
+                       w, h)
     return x, cam, view.note
 
 
-def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera) -> Reconstruction:
-    """Run a geometry-only or full model on one prepared image."""
+def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0) -> Reconstruction:
+    """Run a geometry-only or full model on one prepared image; ``scale`` is
+    ``world_scale`` of the camera (the maps come back in real centimetres)."""
     from .outputs import visible_cells
 
     t = time.perf_counter()
@@ -87,8 +128,9 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera) -
         out = model(image, K, R)
     elevation = out["elevation"][0].float().cpu().numpy()
     seen = visible_cells(camera, elevation)
-    rec = Reconstruction(np.where(seen, elevation, np.nan).astype(np.float32),
-                         out["uncertainty"][0].float().cpu().numpy(), camera)
+    rec = Reconstruction((scale * np.where(seen, elevation, np.nan)).astype(np.float32),
+                         (scale * out["uncertainty"][0].float().cpu().numpy()).astype(np.float32), camera,
+                         scale=float(scale))
     if "gaussians" in out:
         g = out["gaussians"]
         rec.gaussians = g._map(lambda v: v[0]) if g.means.dim() == 3 else g
@@ -110,22 +152,24 @@ def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next
     O.save_map(out / "elevation.npy", rec.elevation)
     O.save_map(out / "uncertainty.npy", rec.uncertainty, mask)
     lim = float(np.nanmax(np.abs(rec.elevation))) if mask.any() else 1.0
-    O.map_figure(out / "elevation.png", rec.elevation, "elevation (cm)", "elevation (cm)", "RdBu_r", -lim, lim)
+    O.map_figure(out / "elevation.png", rec.elevation, "elevation (cm)", "elevation (cm)", "RdBu_r", -lim, lim,
+                 scale=rec.scale)
     O.map_figure(out / "uncertainty.png", np.where(mask, rec.uncertainty, np.nan), "uncertainty (cm)",
-                 "bin spread (cm)", "magma", 0.0, None if not mask.any() else float(np.nanpercentile(rec.uncertainty, 99)))
-    O.surface_figure(out / "surface.png", rec.elevation)
+                 "bin spread (cm)", "magma", 0.0, None if not mask.any() else float(np.nanpercentile(rec.uncertainty, 99)),
+                 scale=rec.scale)
+    O.surface_figure(out / "surface.png", rec.elevation, scale=rec.scale)
     written += [out / n for n in ("elevation.npy", "uncertainty.npy", "elevation.png", "uncertainty.png", "surface.png")]
     rec.timings["maps_s"] = time.perf_counter() - t
     if rec.gaussians is None:
         progress("geometry-only model: no Gaussians, renders or video")
         return written
     t = time.perf_counter()
-    save_ply(out / "gaussians.ply", rec.gaussians)
+    save_ply(out / "gaussians.ply", rec.real_gaussians())
     written.append(out / "gaussians.ply")
     cam = rec.camera
     bev_cam, bev_view = O.birds_eye_camera()
     views = {"left": (cam, cam.viewmat_left()), "right": (cam, cam.viewmat_right()),
-             "next": (cam, O.forward_viewmat(cam, next_distance)), "bev": (bev_cam, bev_view)}
+             "next": (cam, O.forward_viewmat(cam, next_distance / rec.scale)), "bev": (bev_cam, bev_view)}
     for name, (c, V) in views.items():
         rgb, _ = O.render_view(rec.gaussians, c, V, backend)
         if name in real:
@@ -145,7 +189,9 @@ def write_summary(out: Path, rec: Reconstruction, meta: dict, written: list[Path
     summary = dict(meta)
     summary["timings_s"] = {k: round(v, 4) for k, v in rec.timings.items()}
     summary["camera_input"] = {"K": rec.camera.K.tolist(), "width": rec.camera.width, "height": rec.camera.height,
-                               "baseline_m": rec.camera.baseline, "R_vert2cam": rec.camera.R_vert2cam.tolist()}
+                               "baseline_m": rec.camera.baseline * rec.scale,
+                               "R_vert2cam": rec.camera.R_vert2cam.tolist()}
+    summary["grid"] = rec.grid()
     e = rec.elevation[np.isfinite(rec.elevation)]
     summary["elevation_cm"] = {"min": float(e.min()), "max": float(e.max()), "mean": float(e.mean()),
                                "seen_cells": int(e.size)} if e.size else None

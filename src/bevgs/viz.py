@@ -48,18 +48,20 @@ def roi_overlay_figure(image: np.ndarray, camera: StereoCamera, elevation_cm=Non
     return fig
 
 
-def elevation_extent():
-    """imshow extent (x left/right, z near/far) of a [164, 64] map with row 0 far."""
+def elevation_extent(scale: float = 1.0):
+    """imshow extent (x left/right, z near/far) of a [164, 64] map with row 0 far;
+    ``scale`` stretches the grid (a camera at another height, see ``reconstruct``)."""
     g = GEOMETRY_GRID
-    return (g.x_min, g.x_max, g.z_min, g.z_max)
+    return tuple(scale * v for v in (g.x_min, g.x_max, g.z_min, g.z_max))
 
 
-def plot_elevation(ax, elevation_cm, mask=None, vmin=-5.0, vmax=5.0, cmap="viridis", label="elevation (cm)"):
+def plot_elevation(ax, elevation_cm, mask=None, vmin=-5.0, vmax=5.0, cmap="viridis", label="elevation (cm)",
+                   scale: float = 1.0):
     """Draw a [164, 64] map on ``ax`` in metric vertical-frame axes (far at the top)."""
     e = np.array(elevation_cm, dtype=np.float64)
     if mask is not None:
         e = np.where(mask, e, np.nan)
-    im = ax.imshow(e, extent=elevation_extent(), origin="upper", cmap=cmap, vmin=vmin, vmax=vmax)
+    im = ax.imshow(e, extent=elevation_extent(scale), origin="upper", cmap=cmap, vmin=vmin, vmax=vmax)
     ax.set_xlabel("x (m, right)")
     ax.set_ylabel("z (m, forward)")
     ax.figure.colorbar(im, ax=ax, label=label, fraction=0.08)

@@ -64,7 +64,8 @@ def run(args) -> int:
 
     import numpy as np
 
-    from ..reconstruct import (load_user_image, predict, prepare_input, write_outputs, write_summary)
+    from ..reconstruct import (height_note, load_user_image, predict, prepare_input, world_scale, write_outputs,
+                               write_summary)
     from .model_arg import load_any_model
 
     t0 = time.perf_counter()
@@ -73,7 +74,10 @@ def run(args) -> int:
     image = load_user_image(Path(args.image))
     x, camera, note = prepare_input(image, spec, cfg)
     print(f"input: {note}; network input {cfg.data.input_size[1]}x{cfg.data.input_size[0]} ({cfg.preset} preset)")
-    rec = predict(model, x, camera)
+    warning = height_note(spec)
+    if warning:
+        print(f"warning: {warning}")
+    rec = predict(model, x, camera, scale=world_scale(spec))
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:
@@ -93,7 +97,7 @@ def run(args) -> int:
     written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
     rec.timings["total_s"] = time.perf_counter() - t0
     meta = {"image": str(args.image), "input": note, "model": model_meta, "preset": cfg.preset,
-            "camera": spec.to_dict(), "refine_iterations": args.refine}
+            "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else []}
     summary = write_summary(out, rec, meta, written)
     e = rec.elevation[np.isfinite(rec.elevation)]
     if e.size:

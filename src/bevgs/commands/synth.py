@@ -21,6 +21,9 @@ def register(sub):
                    help="camera height is 1.1 m +- this many metres per sequence (default 0.02, as RSRD)")
     p.add_argument("--pitch-range", type=float, nargs=2, default=(16.0, 22.0), metavar=("LO", "HI"),
                    help="camera pitch range in degrees down (default 16 22, as RSRD)")
+    p.add_argument("--appearance", choices=["rsrd", "wide"], default="rsrd",
+                   help="rsrd: an RSRD-like look; wide: much wider materials, lighting, exposure, white balance, "
+                        "noise and blur (for models meant for other cameras)")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
     p.set_defaults(func=run)
@@ -36,7 +39,7 @@ def run(args) -> int:
     cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.chunk,
                       test_fraction=args.test_fraction, seed=args.seed, supersample=args.supersample,
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
-                      pitch_range=tuple(args.pitch_range))
+                      pitch_range=tuple(args.pitch_range), appearance=args.appearance)
     if not 0 <= args.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
     if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:

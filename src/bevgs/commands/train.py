@@ -69,6 +69,8 @@ def register(sub):
     g.add_argument("--arch", default="bevgs", choices=["bevgs", "roadbev"],
                    help="bevgs: the paper's geometry branch; roadbev: the RoadBEV-style baseline head")
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    g.add_argument("--init", help="start from the weights of this run or checkpoint (same preset and --arch; "
+                                  "fine-tuning: optimiser and LR schedule start fresh)")
     g.add_argument("--val-split", default="test", help="split watched after every epoch ('none' to skip); "
                                                        "it never selects the checkpoint")
     add_budget_arguments(g)
@@ -95,7 +97,8 @@ def run_geometry(args) -> int:
     apply_budget(cfg, args)
     res = train_geometry(args.data, cfg, out, arch=args.arch, resume=args.resume, device=args.device,
                          val_split=None if args.val_split == "none" else args.val_split,
-                         cache=not args.no_cache, limit=args.limit, argv=["bevgs", *sys.argv[1:]])
+                         cache=not args.no_cache, limit=args.limit, argv=["bevgs", *sys.argv[1:]],
+                         init=args.init)
     print(f"trained {res.epochs} epochs ({res.step} steps, {res.train_time_s:.0f} s); "
           f"checkpoint: {out / 'checkpoints' / 'last.pt'}")
     return 0

@@ -19,6 +19,9 @@ def add_texture_arguments(p, arch: bool = True) -> None:
                        help="bevgs: the paper's texture branch; shared: E_g's features drive it (ablation); "
                             "anchors: no elevation guidance (ablation)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    if arch:
+        p.add_argument("--init", help="start the texture branch from this texture run's weights (same preset "
+                                      "and --arch; fine-tuning: optimiser and LR schedule start fresh)")
     p.add_argument("--val-split", default="test", help="split whose novel views are scored after every epoch "
                                                        "('none' to skip); it never selects the checkpoint")
     p.add_argument("--val-limit", type=int, help="score only the first N frames of the validation split")
@@ -70,7 +73,7 @@ def run_texture(args) -> int:
                         resume=args.resume, device=args.device,
                         val_split=None if args.val_split == "none" else args.val_split, cache=not args.no_cache,
                         limit=args.limit, val_limit=args.val_limit, max_steps_per_epoch=args.max_steps_per_epoch,
-                        argv=["bevgs", *sys.argv[1:]])
+                        argv=["bevgs", *sys.argv[1:]], init=args.init)
     print(f"trained {res.epochs} epochs ({res.step} steps, {res.train_time_s:.0f} s); "
           f"checkpoint: {out / 'checkpoints' / 'last.pt'}")
     return 0

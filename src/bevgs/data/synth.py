@@ -45,6 +45,7 @@ class SynthConfig:
     supersample: int = 1  # rays per pixel and axis
     height_jitter: float = 0.02  # m, camera height is 1.1 m +- this (per sequence)
     pitch_range: tuple[float, float] = (16.0, 22.0)  # deg, camera pitch (down) incl. vibration
+    appearance: str = "rsrd"  # a key of APPEARANCE_RANGES: "wide" for models that must meet other cameras
     jpeg_quality: int = 95
 
 
@@ -184,15 +185,37 @@ def add_stain(scene, rng, cx, cy):
         scene.tone[win] *= 1 - blob * rng.uniform(0.15, 0.45)
 
 
-def random_appearance(rng) -> Appearance:
+#: Appearance ranges (lo, hi) of the RSRD-like look and of the ``wide`` look (more
+#: materials, lighting, exposure, white balance, noise and blur than a single
+#: camera on one city's roads ever shows). The ``rsrd`` look makes exactly the
+#: draws it always made, so datasets of a given seed keep their bytes.
+APPEARANCE_RANGES = {
+    "rsrd": {"asphalt_grey": (0.08, 0.2), "concrete_grey": (0.35, 0.5), "tint": 0.015, "sun_elevation": (20, 75),
+             "sun": (1.8, 3.0), "ambient": (0.6, 1.0), "shadow": (0.5, 0.85), "gain": (0.75, 1.3),
+             "white_balance": (0.9, 1.1), "noise": (0.002, 0.012), "blur": (0.3, 0.8), "markings": 3},
+    "wide": {"asphalt_grey": (0.04, 0.3), "concrete_grey": (0.3, 0.65), "tint": 0.05, "sun_elevation": (8, 85),
+             "sun": (1.2, 4.0), "ambient": (0.35, 1.3), "shadow": (0.4, 0.95), "gain": (0.45, 1.8),
+             "white_balance": (0.75, 1.25), "noise": (0.002, 0.035), "blur": (0.3, 1.8), "markings": 5},
+}
+
+
+def random_appearance(rng, look: str = "rsrd") -> Appearance:
+    """Draw one sequence's materials, lighting and camera response (``look``: a key of APPEARANCE_RANGES)."""
+    if look not in APPEARANCE_RANGES:
+        raise ValueError(f"unknown appearance {look!r}; expected one of {sorted(APPEARANCE_RANGES)}")
+    r = APPEARANCE_RANGES[look]
+
+    def draw(key, size=None):
+        return rng.uniform(*r[key], size)
+
     concrete = rng.random() < 0.25
-    grey = rng.uniform(0.35, 0.5) if concrete else rng.uniform(0.08, 0.2)
-    tint = rng.uniform(-0.015, 0.015, 3)
-    sun_el, sun_az = np.deg2rad(rng.uniform(20, 75)), rng.uniform(0, 2 * np.pi)
+    grey = draw("concrete_grey") if concrete else draw("asphalt_grey")
+    tint = rng.uniform(-r["tint"], r["tint"], 3)
+    sun_el, sun_az = np.deg2rad(draw("sun_elevation")), rng.uniform(0, 2 * np.pi)
     sun_dir = np.array([np.cos(sun_el) * np.sin(sun_az), np.cos(sun_el) * np.cos(sun_az), np.sin(sun_el)])
     overcast = rng.random() < 0.3
     markings = []
-    for _ in range(rng.integers(0, 3)):
+    for _ in range(rng.integers(0, r["markings"])):
         yellow = rng.random() < 0.3
         colour = (0.75, 0.6, 0.15) if yellow else (0.8, 0.8, 0.78)
         dash = rng.choice([0.0, rng.uniform(2.0, 6.0)])
@@ -203,15 +226,15 @@ def random_appearance(rng) -> Appearance:
         aggregate=float(rng.uniform(0.15, 0.5) if not concrete else rng.uniform(0.05, 0.15)),
         grain=float(rng.uniform(0.002, 0.006)),
         tone_var=float(rng.uniform(0.03, 0.15)),
-        sun_dir=sun_dir, sun=float(0.5 if overcast else rng.uniform(1.8, 3.0)),
-        ambient=float(rng.uniform(0.6, 1.0)),
+        sun_dir=sun_dir, sun=float(0.5 if overcast else draw("sun")),
+        ambient=float(draw("ambient")),
         sky=tuple(float(v) for v in np.array([0.6, 0.7, 0.85]) * rng.uniform(0.8, 1.2)),
-        shadow_amount=float(0.0 if overcast or rng.random() < 0.5 else rng.uniform(0.5, 0.85)),
+        shadow_amount=float(0.0 if overcast or rng.random() < 0.5 else draw("shadow")),
         shadow_period=float(rng.uniform(0.5, 2.0)),
-        gain=float(rng.uniform(0.75, 1.3)),
-        white_balance=tuple(float(v) for v in rng.uniform(0.9, 1.1, 3)),
-        noise_std=float(rng.uniform(0.002, 0.012)),
-        blur_sigma=float(rng.choice([0.0, rng.uniform(0.3, 0.8)])),
+        gain=float(draw("gain")),
+        white_balance=tuple(float(v) for v in draw("white_balance", 3)),
+        noise_std=float(draw("noise")),
+        blur_sigma=float(rng.choice([0.0, draw("blur")])),
         markings=markings,
     )
 
@@ -267,7 +290,7 @@ def make_sequence(index: int, cfg: SynthConfig, frames: int | None = None) -> Se
     base = (rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.01), rng.uniform(-2e-4, 2e-4))
     x0, y0 = lateral0 - sway - 2.6, 1.0
     scene = RoadScene(x0, y0, int((2 * sway + 5.2) / DETAIL_RES), int((length + 8.5) / DETAIL_RES), base,
-                      random_appearance(rng), gen)
+                      random_appearance(rng, cfg.appearance), gen)
     _populate(scene, rng, x_path, y0, y0 + length + 8.5)
     scene.finalise()
     h_cam = REF_PLANE_Y + rng.uniform(-cfg.height_jitter, cfg.height_jitter)
@@ -409,14 +432,41 @@ def chunk_splits(n_chunks_total: int, cfg: SynthConfig) -> list[str]:
     return ["test" if i in test else "train" for i in range(n_chunks_total)]
 
 
+MANIFEST = "synth.json"
+
+
+def _check_manifest(out, cfg: SynthConfig) -> None:
+    """Write ``out/synth.json`` (the settings that decide the data), or check it on resume."""
+    import dataclasses
+    import json
+
+    from ..io import atomic_write_text
+
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "sequences"}
+    settings["pitch_range"] = list(settings["pitch_range"])
+    path = out / MANIFEST
+    if path.exists():
+        old = json.loads(path.read_text())
+        diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+        if diff:
+            k, (was, now) = next(iter(diff.items()))
+            raise ValueError(f"{out} was generated with other settings ({k}: {was!r} there, {now!r} now); "
+                             "use another output directory, or the same settings to resume")
+    else:
+        atomic_write_text(path, json.dumps(settings, indent=2) + "\n")
+
+
 def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
     """Write ``cfg.sequences`` sequences to ``out`` in RSRD layout; returns statistics.
 
-    A sequence whose index chunks already exist is skipped (resume). ``progress`` is
-    called with (frames_done, frames_total, seconds) after each frame."""
+    A sequence whose index chunks already exist is skipped (resume); ``out/synth.json``
+    records the generator settings, and a resume with other settings is refused
+    (it would mix two datasets). ``progress`` is called with (frames_done,
+    frames_total, seconds) after each frame."""
     from pathlib import Path
 
     out = Path(out)
+    _check_manifest(out, cfg)
     for i, date in enumerate(DATES):
         path = out / "calib" / f"calib_{date}_half.pkl"
         if not path.exists():

@@ -80,3 +80,33 @@ def load_checkpoint(run_or_file: str | Path, expected_preset: str | None = None,
     ckpt["config"] = cfg
     ckpt["path"] = str(path)
     return ckpt
+
+
+def init_from_checkpoint(model, run_or_file: str | Path, branch: str, expected_preset: str,
+                         prefix: str = "", meta_must_match: dict | None = None) -> dict:
+    """Fine-tuning: copy the weights of a checkpoint into ``model`` (optimiser and
+    schedule start fresh). With ``prefix`` only the checkpoint's tensors under it
+    are copied (e.g. ``"texture."``), and ``model`` must have every one of them.
+
+    Returns the checkpoint. Raises CheckpointError when the branch, the preset,
+    a ``meta_must_match`` entry or any tensor's name or shape disagrees.
+    """
+    ckpt = load_checkpoint(run_or_file, expected_preset=expected_preset, branch=branch, map_location="cpu")
+    for k, v in (meta_must_match or {}).items():
+        if ckpt.get("meta", {}).get(k) != v:
+            raise CheckpointError(f"{ckpt['path']}: {k} is {ckpt.get('meta', {}).get(k)!r}, but this run asks for {v!r}")
+    state = {k: v for k, v in ckpt["model"].items() if k.startswith(prefix)}
+    if not state:
+        raise CheckpointError(f"{ckpt['path']}: no weights under {prefix!r}")
+    own = model.state_dict()
+    bad = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
+    if bad:
+        raise CheckpointError(f"{ckpt['path']}: {len(bad)} tensors do not fit this model (first: {bad[0]!r}); "
+                              "it was trained with another architecture or grid")
+    if not prefix:
+        missing = [k for k in own if k not in state]
+        if missing:
+            raise CheckpointError(f"{ckpt['path']}: lacks {len(missing)} of this model's tensors "
+                                  f"(first: {missing[0]!r})")
+    model.load_state_dict(state, strict=not prefix)
+    return ckpt

@@ -107,11 +107,13 @@ def build_model(arch: str, cfg: Config) -> nn.Module:
 def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: bool = False, device: str = "auto",
                    val_split: str | None = "test", cache: bool = True, limit: int | None = None,
                    max_steps_per_epoch: int | None = None, progress: bool = True, argv=None,
-                   train_set: Dataset | None = None, val_set: Dataset | None = None) -> TrainResult:
+                   train_set: Dataset | None = None, val_set: Dataset | None = None,
+                   init: str | Path | None = None) -> TrainResult:
     """Train a geometry model into ``run``; see ``bevgs train geometry --help``.
 
     The validation split is only watched (curves), never used to pick a
-    checkpoint: evaluation reads the last epoch.
+    checkpoint: evaluation reads the last epoch. ``init`` (a run or checkpoint of
+    the same preset and architecture) starts a new run from its weights.
     """
     if arch == "flat":
         raise ValueError("the flat-road baseline has no parameters to train; evaluate it with "
@@ -130,6 +132,11 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
                       meta_must_match=("arch",), progress=progress, max_steps_per_epoch=max_steps_per_epoch)
     if resume and (run / "checkpoints" / "last.pt").exists():
         trainer.resume()
+    elif init is not None:
+        from .checkpoint import init_from_checkpoint
+
+        ck = init_from_checkpoint(model, init, "geometry", cfg.preset, meta_must_match={"arch": arch})
+        trainer.meta["init_from"] = ck["path"]
     t0 = time.time()
     result = trainer.fit()
     from ..model import count_parameters

@@ -200,11 +200,13 @@ def build_bevgs(cfg: Config, geometry: nn.Module, texture_arch: str, log=print) 
 def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", overrides: dict | None = None,
                   resume: bool = False, device: str = "auto", val_split: str | None = "test", cache: bool = True,
                   limit: int | None = None, val_limit: int | None = None, max_steps_per_epoch: int | None = None,
-                  progress: bool = True, argv=None, log=print) -> TrainResult:
+                  progress: bool = True, argv=None, log=print, init: str | Path | None = None) -> TrainResult:
     """Train the texture branch of ``texture_arch`` on a frozen geometry run into ``run``.
 
     With ``resume`` the run's own config and checkpoint are used (``geometry_run``
-    may then be None: the checkpoint holds the geometry weights).
+    may then be None: the checkpoint holds the geometry weights). ``init`` (a
+    texture run of the same preset and architecture) starts a new run from its
+    texture-branch weights; the geometry still comes from ``geometry_run``.
     """
     from ..config import load_config
     from ..evaluate import load_geometry_model
@@ -243,6 +245,12 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
                 "texture_pretrained": bool(cfg.model.texture_pretrained and cfg.model.pretrained
                                            and texture_arch != "shared"),
                 "data_root": str(data_root), "val_split": val_split}
+        if init is not None:
+            from .checkpoint import init_from_checkpoint
+
+            ck = init_from_checkpoint(model, init, "texture", cfg.preset, prefix="texture.",
+                                      meta_must_match={"texture_arch": texture_arch})
+            meta["init_from"] = ck["path"]
     train_set = open_texture_split(data_root, cfg, "train", with_next=False, cache=cache, limit=limit)
     val_set = open_texture_split(data_root, cfg, val_split, with_next=True, cache=cache, limit=val_limit) \
         if val_split else None
