@@ -77,3 +77,23 @@ def test_metrics_accept_torch_tensors():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="shape"):
         sample_geometry_errors(np.zeros((164, 64)), np.zeros((164, 63)), np.ones((164, 64), bool))
+
+
+def test_plane_diagnostics_split_the_error_into_plane_and_shape():
+    from bevgs.metrics import plane_diagnostics
+
+    rows, cols = np.mgrid[0:164, 0:64].astype(np.float64)
+    valid = np.ones((164, 64), bool)
+    valid[:20] = False  # masked cells take no part
+    plane = 1.5 + 0.01 * rows - 0.02 * cols
+    bump = np.zeros((164, 64))
+    bump[80:90, 30:40] = 2.0
+    gt = np.sin(rows / 7.0)
+    bias, free = plane_diagnostics(plane, valid)
+    assert bias == pytest.approx(plane[valid].mean()) and free == pytest.approx(0.0, abs=1e-9)
+    m = sample_geometry_errors(gt + plane + bump, gt, valid)
+    # a plane added to any error leaves the plane-free part unchanged: here it is the bump's
+    assert m["plane_free_aae_cm"] == pytest.approx(plane_diagnostics(bump, valid)[1], abs=1e-9)
+    assert 0 < m["plane_free_aae_cm"] < 0.2 * m["aae_cm"]
+    assert m["bias_cm"] == pytest.approx((plane + bump)[valid].mean())
+    assert np.isnan(plane_diagnostics(plane, np.zeros_like(valid))[0])

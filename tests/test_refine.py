@@ -85,3 +85,18 @@ def test_refine_refuses_a_batch_and_writes_a_ply(tmp_path):
     save_ply(tmp_path / "refined.ply", res.gaussians)
     back = load_ply(tmp_path / "refined.ply")
     torch.testing.assert_close(back.sh, res.gaussians.sh, atol=1e-5, rtol=1e-5)
+
+
+def test_refine_command_uses_the_shipped_model_without_ckpt(synth_root, tmp_path):
+    import json
+
+    from bevgs.cli import main
+    from bevgs.shipped import shipped_model_path
+
+    out = tmp_path / "tto"
+    assert main(["refine", "--data", str(synth_root), "--split", "test", "--index", "0", "--frames", "1",
+                 "--iterations", "2", "--report-at", "1,2", "--no-ply", "--out", str(out), "--threads", "2"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["checkpoint"] == str(shipped_model_path()) and summary["iterations"] == 2
+    left = summary["mean_psnr_curve"]["left"]
+    assert len(left) == 3 and all(math.isfinite(v) for v in left)

@@ -78,15 +78,16 @@ def predict_geometry(model: nn.Module, dataset, device="cpu", batch_size: int = 
 def _per_sample_csv(rows) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["index", "time", "sequence", "n_valid", "aae_cm", "rmse_cm", "over_5mm_pct"]
-               + [f"seg{k + 1:02d}_aae_cm" for k in range(N_SEGMENTS)])
+    w.writerow(["index", "time", "sequence", "n_valid", "aae_cm", "rmse_cm", "over_5mm_pct", "bias_cm",
+                "plane_free_aae_cm"] + [f"seg{k + 1:02d}_aae_cm" for k in range(N_SEGMENTS)])
 
     def fmt(v):
         return "" if isinstance(v, float) and math.isnan(v) else (f"{v:.6f}" if isinstance(v, float) else v)
 
     for i, r in enumerate(rows):
         w.writerow([i, r["name"], r.get("sequence", ""), r["n_valid"], fmt(r["aae_cm"]), fmt(r["rmse_cm"]),
-                    fmt(r["over_5mm_pct"])] + [fmt(v) for v in r["segment_aae_cm"]])
+                    fmt(r["over_5mm_pct"]), fmt(r["bias_cm"]), fmt(r["plane_free_aae_cm"])]
+                   + [fmt(v) for v in r["segment_aae_cm"]])
     return buf.getvalue()
 
 

@@ -12,8 +12,12 @@ far edge (the last, nearest segment has the remaining 10 rows); it is reported
 near -> far. Samples without a valid cell (or a segment without one) do not
 enter the average: an empty sample has no error to report.
 
-Texture metrics (PSNR, SSIM, LPIPS over the splatted region) belong in this
-module too, in their own section, once the texture branch exists.
+Two diagnostics (not the paper's) split the error of a sample: ``bias_cm``, the
+mean signed error, and ``plane_free_aae_cm``, the AAE left after removing the
+least-squares plane a + b x + c z of the error, i.e. the error of the road's
+shape once the global reference plane (height and tilt) is right. From one image
+the plane is the hard part: the camera height above the road and the road's slope
+are only weakly visible, while bumps and potholes are.
 """
 
 from __future__ import annotations
@@ -58,7 +62,22 @@ def sample_geometry_errors(pred, gt, valid) -> dict:
     for sl in segment_slices(gt.shape[0]):
         m = valid[sl]
         segs.append(float(err[sl][m].mean()) if m.any() else math.nan)
-    return {"aae_cm": aae, "rmse_cm": rmse, "over_5mm_pct": over, "n_valid": n, "segment_aae_cm": segs[::-1]}
+    bias, plane_free = plane_diagnostics(pred - gt, valid)
+    return {"aae_cm": aae, "rmse_cm": rmse, "over_5mm_pct": over, "n_valid": n, "segment_aae_cm": segs[::-1],
+            "bias_cm": bias, "plane_free_aae_cm": plane_free}
+
+
+def plane_diagnostics(signed_err: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
+    """(mean signed error, AAE after removing the error's least-squares plane in
+    (row, col), which is a plane in (z, x)) over the valid cells; NaN when fewer
+    than 3 cells are valid."""
+    rows, cols = np.nonzero(valid)
+    if rows.size < 3:
+        return math.nan, math.nan
+    e = signed_err[rows, cols]
+    A = np.stack([np.ones_like(e), rows.astype(np.float64), cols.astype(np.float64)], 1)
+    coef, *_ = np.linalg.lstsq(A, e, rcond=None)
+    return float(e.mean()), float(np.abs(e - A @ coef).mean())
 
 
 def _nanmean(values) -> float:
@@ -98,6 +117,8 @@ class GeometryMetrics:
             "segment_aae_cm": [_nanmean(segs[:, k]) for k in range(N_SEGMENTS)],
             "segment_order": "near_to_far",
             "segment_rows": SEGMENT_ROWS,
+            "mean_abs_bias_cm": _nanmean([abs(r["bias_cm"]) for r in used]),
+            "plane_free_aae_cm": _nanmean([r["plane_free_aae_cm"] for r in used]),
         }
 
 

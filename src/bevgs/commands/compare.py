@@ -42,8 +42,8 @@ def register(sub):
 
 
 def _table(rows) -> str:
-    head = "| model | AAE (cm) | RMSE (cm) | >5mm (%) | AAE / flat | params | epochs | train time |\n" \
-           "|---|---|---|---|---|---|---|---|\n"
+    head = "| model | AAE (cm) | RMSE (cm) | >5mm (%) | AAE / flat | mean abs bias (cm) | plane-free AAE (cm) " \
+           "| params | epochs | train time |\n|---|---|---|---|---|---|---|---|---|---|\n"
     flat = next((r["aae_cm"] for r in rows if r["arch"] == "flat"), None)
     lines = []
     for r in rows:
@@ -51,8 +51,10 @@ def _table(rows) -> str:
         t = r.get("train_time_s")
         tt = f"{t / 60:.1f} min" if t else "-"
         params = f"{r['parameters'] / 1e6:.2f}M" if r.get("parameters") else "0"
+        diag = " | ".join(f"{r[k]:.3f}" if r.get(k) is not None else "-"
+                          for k in ("mean_abs_bias_cm", "plane_free_aae_cm"))
         lines.append(f"| {r['label']} | {r['aae_cm']:.3f} | {r['rmse_cm']:.3f} | {r['over_5mm_pct']:.1f} | {rel} "
-                     f"| {params} | {r.get('epochs') or '-'} | {tt} |")
+                     f"| {diag} | {params} | {r.get('epochs') or '-'} | {tt} |")
     return head + "\n".join(lines) + "\n"
 
 
@@ -139,4 +141,5 @@ def run(args) -> int:
 
 
 def _pick(rep: dict) -> dict:
-    return {k: rep[k] for k in ("aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm")}
+    return {k: rep.get(k) for k in ("aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm",
+                                     "mean_abs_bias_cm", "plane_free_aae_cm")}

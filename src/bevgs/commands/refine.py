@@ -15,7 +15,8 @@ def register(sub):
                     "image) are rendered and scored with PSNR over the splatted region. Writes, per frame, "
                     "predicted.ply, refined.ply (3DGS layout), curve.json/curve.csv/curve.png, and summary.json "
                     "(mean curve over the frames, ms per iteration).")
-    p.add_argument("--ckpt", required=True, help="texture run directory (checkpoints/last.pt) or checkpoint file")
+    p.add_argument("--ckpt", help="texture run directory (checkpoints/last.pt), checkpoint file or .safetensors "
+                                  "model file (default: the shipped model)")
     p.add_argument("--data", required=True, help="dataset root in the RSRD layout")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--split", default="test")
