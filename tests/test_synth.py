@@ -162,3 +162,16 @@ def test_wide_appearance_reaches_beyond_the_rsrd_look():
     assert wide["gain"][0] <= g_w.min() and g_w.max() <= wide["gain"][1]
     with pytest.raises(ValueError, match="unknown appearance"):
         random_appearance(np.random.default_rng(0), "cartoon")
+
+
+def test_camera_height_offsets_cover_every_frame_within_the_jitter(synth_root, synth_cfg):
+    from bevgs.data.synth import camera_height_offsets, make_sequence
+
+    offsets = camera_height_offsets(synth_cfg)
+    times = {str(f.record["time"]) for split in ("train", "test") for f in RSRDDataset(synth_root, split).frames}
+    assert times == set(offsets)
+    jitter_cm = 100 * synth_cfg.height_jitter
+    for i in range(synth_cfg.sequences):
+        per_seq = np.array([offsets[p.time] for p in make_sequence(i, synth_cfg).poses])
+        assert np.all(np.abs(per_seq) <= jitter_cm + 1.5)  # +- jitter per sequence, 3 mm bounce per frame
+        assert per_seq.std() < 0.6  # one ride height per sequence

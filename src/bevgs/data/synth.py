@@ -313,6 +313,22 @@ def make_sequence(index: int, cfg: SynthConfig, frames: int | None = None) -> Se
     return Sequence(name, date_index, scene, poses, float(rng.uniform(0, 2 * np.pi)), lla, speed)
 
 
+def camera_height_offsets(cfg: SynthConfig) -> dict[str, float]:
+    """{frame time: how far (cm) the camera is above the 1.1 m reference height} for
+    every frame of the dataset ``cfg`` describes (the generator's own numbers).
+
+    One image does not show this offset (the road's texture scale is random), yet
+    it enters every cell of the frame's GT elevation (as minus itself): it bounds
+    how well any single-image method can do on the data (``bench/geometry_floor.py``)."""
+    out = {}
+    for i in range(cfg.sequences):
+        seq = make_sequence(i, cfg)
+        for p in seq.poses:
+            base = float(seq.scene.base_height(torch.tensor(p.centre[0]), torch.tensor(p.centre[1])))
+            out[p.time] = 100.0 * (p.centre[2] - base - REF_PLANE_Y)
+    return out
+
+
 def _populate(scene: RoadScene, rng, x_path, y_start: float, y_end: float) -> None:
     area = y_end - y_start
 

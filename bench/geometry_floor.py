@@ -1,0 +1,77 @@
+"""What one image cannot tell: the camera-height floor of a synthetic dataset.
+
+Not a speed benchmark but an accuracy bound. ``bevgs synth`` puts the camera
+1.1 m +- ``height_jitter`` above the road (per sequence) and the GT elevation is
+relative to 1.1 m, so each frame's GT carries minus that offset in every cell.
+The road's texture scale is random, so no single image reveals it: a predictor
+that got every cell right except that offset would still have
+AAE = mean |offset|. This script reports that floor next to the flat road's AAE
+on the same split, and the ratio the two give.
+
+    python bench/geometry_floor.py ROOT [--split test]   # ROOT/synth.json gives the settings
+    python bench/geometry_floor.py ROOT --seed 1 --frames 10   # datasets written before synth.json
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from bevgs.data import RSRDDataset
+from bevgs.data.synth import MANIFEST, SynthConfig, camera_height_offsets
+
+
+def synth_config(root: Path, args) -> SynthConfig:
+    path = root / MANIFEST
+    if path.is_file():
+        d = json.loads(path.read_text())
+        d["pitch_range"] = tuple(d["pitch_range"])
+        return SynthConfig(sequences=_count_sequences(root), **d)
+    if args.seed is None:
+        raise SystemExit(f"{path} is missing: give --seed and --frames (and the other synth settings used)")
+    return SynthConfig(sequences=_count_sequences(root), frames=args.frames, chunk=args.chunk, seed=args.seed,
+                       height_jitter=args.height_jitter, pitch_range=tuple(args.pitch_range))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("root")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--chunk", type=int, default=5)
+    ap.add_argument("--height-jitter", type=float, default=0.02)
+    ap.add_argument("--pitch-range", type=float, nargs=2, default=(16.0, 22.0))
+    ap.add_argument("--out", help="write the result as JSON here")
+    args = ap.parse_args()
+    root = Path(args.root)
+    ds = RSRDDataset(root, split=args.split)
+    cfg = synth_config(root, args)
+    offsets = camera_height_offsets(cfg)
+    floor, flat = [], []
+    for i in range(len(ds)):
+        s = ds[i]
+        valid = s["valid"].numpy().astype(bool)
+        if not valid.any():
+            continue
+        floor.append(abs(offsets[str(s["time"])]))
+        flat.append(float(np.abs(s["ele_gt"].numpy()[valid]).mean()))
+    res = {"root": str(root), "split": args.split, "n_samples": len(floor),
+           "height_jitter_m": cfg.height_jitter, "floor_aae_cm": float(np.mean(floor)),
+           "flat_aae_cm": float(np.mean(flat)), "floor_over_flat": float(np.mean(floor) / np.mean(flat))}
+    print(json.dumps(res, indent=2))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+
+
+def _count_sequences(root: Path) -> int:
+    """Sequences of the dataset (their content depends only on seed and index)."""
+    names = {p.name for split in ("train", "test") if (root / split).is_dir()
+             for p in (root / split).iterdir() if p.is_dir()}
+    return len(names)
+
+
+if __name__ == "__main__":
+    main()
