@@ -63,6 +63,9 @@ def test_reconstruct_writes_every_output(synth_root, model_file, tmp_path):
     assert ele.shape == (164, 64) and ele.dtype == np.float32 and np.isfinite(ele).mean() > 0.9
     summary = json.loads((out / "summary.json").read_text())
     assert summary["preset"] == "cpu" and "predict_s" in summary["timings_s"]
+    right_score = summary["novel_view_scores"]["right"]
+    assert 0 < right_score["psnr"] < 60 and -1 <= right_score["ssim"] <= 1 and right_score["splat_fraction"] > 0.3
+    assert "next" not in summary["novel_view_scores"]  # no real next frame was given
     from plyfile import PlyData
 
     ply = PlyData.read(str(out / "gaussians.ply"))

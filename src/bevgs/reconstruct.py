@@ -54,6 +54,7 @@ class Reconstruction:
     gaussians: object | None = None  # GridGaussians (unbatched) for full models, model world
     scale: float = 1.0  # real metres per model-world metre (camera height / 1.1 m)
     timings: dict = field(default_factory=dict)
+    scores: dict = field(default_factory=dict)  # novel view -> PSNR/SSIM against the real image given
 
     def grid(self) -> dict:
         """The elevation map's real extent (m) and cell size (cm)."""
@@ -171,8 +172,10 @@ def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next
     views = {"left": (cam, cam.viewmat_left()), "right": (cam, cam.viewmat_right()),
              "next": (cam, O.forward_viewmat(cam, next_distance / rec.scale)), "bev": (bev_cam, bev_view)}
     for name, (c, V) in views.items():
-        rgb, _ = O.render_view(rec.gaussians, c, V, backend)
+        rgb, alpha = O.render_view(rec.gaussians, c, V, backend)
         if name in real:
+            if name != "left" and real[name].shape == rgb.shape:
+                rec.scores[name] = view_scores(rgb, alpha, real[name])
             rgb = np.concatenate([real[name], rgb], axis=1)  # real | rendered
         O.save_render(out / f"render_{name}.png", rgb)
         written.append(out / f"render_{name}.png")
@@ -185,6 +188,18 @@ def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next
     return written
 
 
+def view_scores(rendered: np.ndarray, alpha: np.ndarray, real: np.ndarray) -> dict:
+    """PSNR and SSIM of a render [H, W, 3] against the real image over its splatted pixels."""
+    from .image_metrics import masked_psnr, masked_ssim_metric
+    from .losses import SPLAT_ALPHA, splat_mask
+
+    pred = torch.from_numpy(np.ascontiguousarray(rendered)).permute(2, 0, 1).float()
+    target = torch.from_numpy(np.ascontiguousarray(real)).permute(2, 0, 1).float()
+    mask = splat_mask(torch.from_numpy(alpha))
+    return {"psnr": float(masked_psnr(pred, target, mask)[0]), "ssim": float(masked_ssim_metric(pred, target, mask)[0]),
+            "splat_fraction": float(mask.float().mean()), "region": f"splatted pixels (rendered alpha >= {SPLAT_ALPHA})"}
+
+
 def write_summary(out: Path, rec: Reconstruction, meta: dict, written: list[Path]) -> Path:
     summary = dict(meta)
     summary["timings_s"] = {k: round(v, 4) for k, v in rec.timings.items()}
@@ -192,6 +207,7 @@ def write_summary(out: Path, rec: Reconstruction, meta: dict, written: list[Path
                                "baseline_m": rec.camera.baseline * rec.scale,
                                "R_vert2cam": rec.camera.R_vert2cam.tolist()}
     summary["grid"] = rec.grid()
+    summary["novel_view_scores"] = rec.scores
     e = rec.elevation[np.isfinite(rec.elevation)]
     summary["elevation_cm"] = {"min": float(e.min()), "max": float(e.max()), "mean": float(e.mean()),
                                "seen_cells": int(e.size)} if e.size else None

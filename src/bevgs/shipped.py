@@ -92,6 +92,7 @@ def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> 
     from .data import RSRDDataset
     from .data.synth import SynthConfig, write_dataset
     from .image_metrics import masked_psnr
+    from .losses import splat_mask
     from .metrics import GeometryMetrics
 
     root = Path(root)
@@ -108,7 +109,7 @@ def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> 
                 if "gaussians" in out:
                     g = out["gaussians"]._map(lambda v: v[0])
                     rgb, alpha = g.render(ds.camera(i), view="right")
-                    psnrs.append(float(masked_psnr(rgb.permute(2, 0, 1), s["right_image"], alpha >= 0.5)))
+                    psnrs.append(float(masked_psnr(rgb.permute(2, 0, 1), s["right_image"], splat_mask(alpha))))
     result = {"aae_cm": float(acc.summary()["aae_cm"]), "n_samples": len(acc.rows), "set": REFERENCE_SET}
     if psnrs:
         result["psnr_right"] = float(sum(psnrs) / len(psnrs))

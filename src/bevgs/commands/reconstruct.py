@@ -102,6 +102,8 @@ def run(args) -> int:
     e = rec.elevation[np.isfinite(rec.elevation)]
     if e.size:
         print(f"elevation {e.min():.2f} .. {e.max():.2f} cm over {e.size} cells")
+    for view, sc in rec.scores.items():
+        print(f"{view} view: PSNR {sc['psnr']:.2f} dB, SSIM {sc['ssim']:.3f} against the real image (splatted pixels)")
     for p in written + [summary]:
         print(f"wrote {p}")
     return 0
