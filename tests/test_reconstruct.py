@@ -107,7 +107,7 @@ def test_camera_at_another_height_is_scaled_exactly(synth_root, model_file):
     high = replace(spec, camera_height=1.43)
     s = world_scale(high)
     assert s == pytest.approx(1.43 / REF_PLANE_Y) and world_scale(spec) == 1.0
-    assert height_note(spec) is None and "outside the shipped model's training range" in height_note(high)
+    assert height_note(spec) is None and "outside the range the shipped model was trained on" in height_note(high)
 
     cfg = get_preset("cpu")
     x, cam, _ = prepare_input(image, spec, cfg)

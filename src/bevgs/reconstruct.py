@@ -43,7 +43,7 @@ from .io import atomic_write_text
 
 DEFAULT_BASELINE = 0.1188  # m, RSRD's, for the right-camera render when the camera has none
 DEFAULT_NEXT_DISTANCE = 1.0  # m ahead for the next-frame render (5 m/s at 5 Hz)
-TRAINED_HEIGHT_RANGE = 0.05  # m: the shipped model saw cameras 1.1 m +- this above the road
+TRAINED_HEIGHT_RANGE = 0.03  # m: the shipped model saw cameras 1.1 m +- this above the road
 
 
 @dataclass
@@ -82,9 +82,9 @@ def height_note(spec: CameraSpec) -> str | None:
     if abs(spec.camera_height - REF_PLANE_Y) <= TRAINED_HEIGHT_RANGE:
         return None
     s = world_scale(spec)
-    return (f"camera_height {spec.camera_height:.3f} m is outside the shipped model's training range "
+    return (f"camera_height {spec.camera_height:.3f} m is outside the range the shipped model was trained on "
             f"({REF_PLANE_Y} +- {TRAINED_HEIGHT_RANGE} m): the geometry is scaled exactly (cells "
-            f"{3 * s:.2f} cm, patch z {GEOMETRY_GRID.z_min * s:.2f}-{GEOMETRY_GRID.z_max * s:.2f} m), but the road "
+            f"{100 * GEOMETRY_GRID.cell * s:.2f} cm, patch z {GEOMETRY_GRID.z_min * s:.2f}-{GEOMETRY_GRID.z_max * s:.2f} m), but the road "
             f"looks {1 / s:.2f}x the size it had in training, so accuracy is not measured there")
 
 
