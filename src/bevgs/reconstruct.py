@@ -43,7 +43,7 @@ from .io import atomic_write_text
 
 DEFAULT_BASELINE = 0.1188  # m, RSRD's, for the right-camera render when the camera has none
 DEFAULT_NEXT_DISTANCE = 1.0  # m ahead for the next-frame render (5 m/s at 5 Hz)
-TRAINED_HEIGHT_RANGE = 0.03  # m: the shipped model saw cameras 1.1 m +- this above the road
+TRAINED_HEIGHT_RANGE = 0.02  # m: the shipped geometry saw cameras 1.1 m +- this above the road
 
 
 @dataclass
