@@ -6,7 +6,7 @@ height: 540
 K: [[1001.46162, 0.0, 499.22937],
     [0.0, 1001.46162, 260.07991],
     [0.0, 0.0, 1.0]]
-camera_height: 1.10   # m above the road surface under the car
+camera_height: 1.10   # m above the road surface under the car (any height: the outputs are scaled to it)
 pitch_deg: 19.0       # downward tilt of the optical axis (positive = looking down)
 roll_deg: 0.3         # rotation about the optical axis
 baseline: 0.1187945   # m, optional: the right camera of a stereo pair
