@@ -3,9 +3,11 @@
 ``run_geometry_eval`` is what ``bevgs eval`` calls. It writes into ``DIR``:
 
 * ``metrics.json``  ``aae_cm``, ``rmse_cm``, ``over_5mm_pct``, ``n_samples``,
-  ``segment_aae_cm`` (15 values, near -> far) and where they came from
+  ``segment_aae_cm`` (15 values, near -> far), the diagnostics
+  ``mean_abs_bias_cm`` and ``plane_free_aae_cm`` (``bevgs.metrics``) and where
+  they came from
 * ``per_sample.csv`` one row per frame (time, sequence, valid cells, the three
-  metrics, the 15 segment AAEs near -> far)
+  metrics, bias and plane-free AAE, the 15 segment AAEs near -> far)
 * ``segment_aae.png`` the distance-wise AAE
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
