@@ -14,15 +14,16 @@ when a run is resumed.
 
 from __future__ import annotations
 
+import json
 import time as _time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
 from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, enu_to_lla, ins_angles_for_camera,
                       rot_x, rot_y, rot_z, y_to_elevation)
-from ..io import atomic_save_image, atomic_save_pickle
+from ..io import atomic_save_image, atomic_save_pickle, atomic_write_text
 from .pcd import write_pcd
 from .raycast import render
 from .scene import DETAIL_RES, Appearance, RoadScene
@@ -453,12 +454,7 @@ MANIFEST = "synth.json"
 
 def _check_manifest(out, cfg: SynthConfig) -> None:
     """Write ``out/synth.json`` (the settings that decide the data), or check it on resume."""
-    import dataclasses
-    import json
-
-    from ..io import atomic_write_text
-
-    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "sequences"}
+    settings = {k: v for k, v in asdict(cfg).items() if k != "sequences"}
     settings["pitch_range"] = list(settings["pitch_range"])
     path = out / MANIFEST
     if path.exists():
