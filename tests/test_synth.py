@@ -30,7 +30,7 @@ def marked_sequence():
     seq = make_sequence(0, cfg, frames=2)
     seq.scene.look.noise_std = 0.0
     seq.scene.look.blur_sigma = 0.0
-    calib = calibration_for(seq.date_index, cfg.seed)
+    calib = calibration_for(seq.date_index, cfg.seed, cfg)
     return seq, calib
 
 

@@ -286,6 +286,15 @@ def decompose_zxy(R: np.ndarray) -> tuple[float, float, float]:
     return float(z), float(x), float(y)
 
 
+def decompose_xyz(R: np.ndarray) -> tuple[float, float, float]:
+    """(a, b, c) angles (rad) with R = Rx(a) Ry(b) Rz(c), b in [-pi/2, pi/2]: the
+    decomposition of ``camera_pitch_roll`` (pitch = a - 1.5708, roll = b, heading c)."""
+    b = np.arcsin(np.clip(R[0, 2], -1.0, 1.0))
+    a = np.arctan2(-R[1, 2], R[2, 2])
+    c = np.arctan2(-R[0, 1], R[0, 0])
+    return float(a), float(b), float(c)
+
+
 def ins_angles_for_camera(pitch: float, roll: float, heading: float, R_l2c: np.ndarray):
     """INS (yaw, pitch, roll) in degrees for which ``camera_pitch_roll`` returns
     (pitch, roll); ``heading`` (rad) is the free third angle c of M = Rx(a) Ry(b) Rz(c).
@@ -293,7 +302,12 @@ def ins_angles_for_camera(pitch: float, roll: float, heading: float, R_l2c: np.n
     Used by the synthetic generator to write INS records like RSRD's.
     """
     M = rot_x(pitch + HALF_PI) @ rot_y(roll) @ rot_z(heading)
-    R_cur2enu = M.T @ R_l2c  # M = R_l2c R_cur2enu^T
+    return ins_angles(M.T @ R_l2c)  # M = R_l2c R_cur2enu^T
+
+
+def ins_angles(R_cur2enu: np.ndarray) -> tuple[float, float, float]:
+    """INS record angles (yaw, pitch, roll) in degrees of an attitude R_cur2enu
+    (LiDAR/INS frame -> ENU): the inverse of ``ins_rotation``, yaw in [0, 2 pi) rad."""
     z, x, y = decompose_zxy(R_cur2enu)
     yaw_deg = (z / RSRD_DEG2RAD) % (2 * np.pi / RSRD_DEG2RAD)
     return float(yaw_deg), float(x / RSRD_DEG2RAD), float(y / RSRD_DEG2RAD)

@@ -17,10 +17,20 @@ def register(sub):
     p.add_argument("--test-fraction", type=float, default=0.25, help="share of chunks in the test split")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--supersample", type=int, default=1, help="rays per pixel and axis (anti-aliasing)")
-    p.add_argument("--height-jitter", type=float, default=0.02,
-                   help="camera height is 1.1 m +- this many metres per sequence (default 0.02, as RSRD)")
+    p.add_argument("--pose", choices=["rest", "free"], default="rest",
+                   help="rest (default): the rig is bolted to a car resting on the road (body on the footprint's "
+                        "plane, suspension motion, INS = body attitude); free: the earlier model, camera height and "
+                        "pitch drawn independently of the road")
+    p.add_argument("--camera-height", type=float, default=1.1,
+                   help="the rig's nominal camera height above the road in m (default 1.1, as RSRD)")
+    p.add_argument("--height-jitter", type=float, default=None,
+                   help="the rig's height is --camera-height +- this many metres per sequence "
+                        "(default: 0.02 for --pose free, as RSRD's spread; 0 for --pose rest)")
     p.add_argument("--pitch-range", type=float, nargs=2, default=(16.0, 22.0), metavar=("LO", "HI"),
-                   help="camera pitch range in degrees down (default 16 22, as RSRD)")
+                   help="degrees down (default 16 22, as RSRD): the camera pitch for --pose free, the range the "
+                        "calibration dates' camera mounts are spread over for --pose rest")
+    p.add_argument("--no-suspension", action="store_true",
+                   help="--pose rest: no suspension pitch, roll or bounce (the body rests exactly on its plane)")
     p.add_argument("--appearance", choices=["rsrd", "wide"], default="rsrd",
                    help="rsrd: an RSRD-like look; wide: much wider materials, lighting, exposure, white balance, "
                         "noise and blur (for models meant for other cameras)")
@@ -39,9 +49,12 @@ def run(args) -> int:
     cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.chunk,
                       test_fraction=args.test_fraction, seed=args.seed, supersample=args.supersample,
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
-                      pitch_range=tuple(args.pitch_range), appearance=args.appearance)
-    if not 0 <= args.height_jitter <= 0.1:
+                      pitch_range=tuple(args.pitch_range), appearance=args.appearance, pose=args.pose,
+                      camera_height=args.camera_height, suspension=not args.no_suspension)
+    if not 0 <= cfg.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
+    if not 0.3 <= args.camera_height <= 3.0:
+        raise ValueError(f"--camera-height must be within [0.3, 3] m, got {args.camera_height}")
     if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:
         raise ValueError("--pitch-range needs 0 < LO < HI < 45 degrees")
     bar = tqdm(total=cfg.sequences * cfg.frames, desc="synth", unit="frame")

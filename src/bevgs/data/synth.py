@@ -2,14 +2,30 @@
 
 Each sequence is a straight stretch of road driven at 2-11 m/s and recorded at
 5 Hz by an RSRD-like stereo rig (fx ~ 1000, cx ~ 498, cy ~ 260, baseline
-0.1188 m, camera 1.1 m +- 2 cm above the road, pitched 16-22 deg down, roll within
-+-2 deg, with per-frame pitch/roll vibration). INS records are written so that
-SPEC section 3's pose formula recovers each frame's exact camera pitch and roll.
-GT is the mean of the true surface over each 3 cm cell of the frame's vertical
-frame, sampled 4 x 4 per cell; the point cloud holds exactly those samples of the
-valid cells (plus clutter outside the ROI), so ``preprocess`` rebuilds the GT.
-Everything is deterministic from the seed; sequences already written are kept
-when a run is resumed.
+0.1188 m). Two pose models place the cameras (``SynthConfig.pose``):
+
+* ``rest`` (the default): the rig is bolted to a car whose wheels rest on the
+  road, as RSRD was recorded. Each date's calibration fixes the camera's mount
+  (pitched 16-22 deg down relative to the car body, spread over the dates). Each
+  frame the body rests on the least-squares plane of the road under the car's
+  footprint (``FOOTPRINT``, so a speed hump or pothole under the car pitches it),
+  plus suspension pitch, roll and bounce (``SUSPENSION_SIGMAS``); the camera is
+  the nominal height above that plane along the body's up axis, and the INS
+  record is the body attitude. The road has a grade, a cross-fall and vertical
+  curvature (``ROAD_MACRO_GEOMETRY``), so a graded road shows a ramp in the
+  gravity-aligned GT, as it does in RSRD.
+* ``free``: the earlier model: camera 1.1 m +- ``height_jitter`` above the road
+  (per sequence), pitched within ``pitch_range`` and rolled within +-2 deg
+  independently of the road, with per-frame pitch/roll vibration. Kept so that
+  the datasets made with it reproduce byte for byte.
+
+INS records are written so that the RSRD pose formula (``frames.ins_pose``)
+recovers each frame's exact camera pitch and roll. GT is the mean of the true
+surface over each 3 cm cell of the frame's vertical frame, sampled 4 x 4 per
+cell; the point cloud holds exactly those samples of the valid cells (plus
+clutter outside the ROI), so ``preprocess`` rebuilds the GT. Everything is
+deterministic from the seed; sequences already written are kept when a run is
+resumed.
 """
 
 from __future__ import annotations
@@ -21,8 +37,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, enu_to_lla, ins_angles_for_camera,
-                      rot_x, rot_y, rot_z, y_to_elevation)
+from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, decompose_xyz, enu_to_lla, ins_angles,
+                      ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
 from ..io import atomic_save_image, atomic_save_pickle, atomic_write_text
 from .pcd import write_pcd
 from .raycast import render
@@ -31,7 +47,26 @@ from .scene import DETAIL_RES, Appearance, RoadScene
 FRAME_DT = 0.2  # s, 5 Hz
 GT_SUBSAMPLES = 4  # per cell and axis
 IMAGE_SIZE = (960, 540)  # width, height of RSRD half-resolution frames
-DATES = ("20230317", "20230408")  # two calibrations, as RSRD has
+#: Calibration dates. The ``free`` pose model uses the first two (as it always did);
+#: ``rest`` uses all six, with the camera mounts spread over ``pitch_range``.
+DATES = ("20230317", "20230408", "20230422", "20230509", "20230524", "20230612")
+FREE_POSE_DATES = 2
+POSE_MODELS = ("rest", "free")
+
+#: The car's footprint (m, across x along), centred on the camera's ground point:
+#: the body rests on the least-squares plane of the road over it, so features
+#: shorter than the car average out and larger ones tilt it. Sampled every ~10 cm.
+FOOTPRINT = (1.8, 3.0)
+FOOTPRINT_SAMPLES = (19, 31)
+#: Suspension motion of the body about its rest on the footprint plane, drawn
+#: independently per frame (1 sigma): pitch and roll (deg), bounce along the body's
+#: up axis (m). The INS measures the pitch and roll (they are in the record); the
+#: bounce is what no record nor image shows, the floor of a single-image method.
+SUSPENSION_SIGMAS = {"pitch_deg": 0.15, "roll_deg": 0.10, "bounce_m": 0.003}
+#: Road macro-geometry of the ``rest`` model, per sequence (uniform ranges): grade
+#: and cross-fall in percent, vertical curvature as the change of grade in percent
+#: per metre (0.1 %/m is a crest or sag of 1 km radius).
+ROAD_MACRO_GEOMETRY = {"grade_pct": (-2.0, 2.0), "crossfall_pct": (0.5, 2.5), "grade_change_pct_per_m": (-0.06, 0.06)}
 
 
 @dataclass
@@ -44,21 +79,58 @@ class SynthConfig:
     pcd: bool = True  # write point clouds
     pcd_binary: bool = True
     supersample: int = 1  # rays per pixel and axis
-    height_jitter: float = 0.02  # m, camera height is 1.1 m +- this (per sequence)
-    pitch_range: tuple[float, float] = (16.0, 22.0)  # deg, camera pitch (down) incl. vibration
-    appearance: str = "rsrd"  # a key of APPEARANCE_RANGES: "wide" for models that must meet other cameras
+    #: m, the rig's height is ``camera_height`` +- this per sequence; None: 0.02 for
+    #: ``free`` (as RSRD's spread), 0 for ``rest`` (the mount fixes it)
+    height_jitter: float | None = None
+    #: deg down: ``free``: the camera pitch incl. vibration; ``rest``: the mounts' range
+    pitch_range: tuple[float, float] = (16.0, 22.0)
+    appearance: str = "rsrd"  # a key of APPEARANCE_RANGES ("wide" for models that must meet other cameras) or "broad"
     jpeg_quality: int = 95
+    pose: str = "rest"  # a pose model of POSE_MODELS
+    #: m, the rig's nominal camera height above the road it rests on (RSRD: 1.1 m). The
+    #: GT keeps RSRD's reference (elevation = 110 - 100 y cm), so another height
+    #: shifts the GT of a flat road by 100 (1.1 - camera_height) cm.
+    camera_height: float = REF_PLANE_Y
+    suspension: bool = True  # ``rest``: suspension pitch, roll and bounce (off: the body rests exactly)
+
+    def __post_init__(self):
+        if self.pose not in POSE_MODELS:
+            raise ValueError(f"unknown pose model {self.pose!r}; expected one of {POSE_MODELS}")
+        if self.height_jitter is None:
+            self.height_jitter = 0.02 if self.pose == "free" else 0.0
+        for name in ("height_jitter", "camera_height"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"SynthConfig.{name} must be finite, got {getattr(self, name)}")
+        self.pitch_range = tuple(float(v) for v in self.pitch_range)
+
+    @property
+    def dates(self) -> tuple[str, ...]:
+        return DATES[:FREE_POSE_DATES] if self.pose == "free" else DATES
+
+
+#: Settings a manifest written before they existed stands for (the generator then).
+LEGACY_SETTINGS = {"pose": "free", "camera_height": REF_PLANE_Y, "suspension": True}
 
 
 # ------------------------------------------------------------------ calibration
 
 
-def calibration_for(date_index: int, seed: int) -> dict:
-    """An RSRD-like calibration dict (K, B in mm, R/T LiDAR -> left camera, size)."""
+def calibration_for(date_index: int, seed: int, cfg: SynthConfig | None = None) -> dict:
+    """An RSRD-like calibration dict (K, B in mm, R/T LiDAR -> left camera, size).
+
+    The LiDAR/INS frame is the car body's (x right, y forward, z up); R fixes the
+    camera's mount. ``free`` pose model (or no ``cfg``): mounts pitched 19 +- 1 deg
+    down; ``rest``: the dates' mounts are spread over ``cfg.pitch_range`` (one
+    stratum of it per date, in a seeded order)."""
     rng = np.random.default_rng([seed, 1000 + date_index])
     f = 1000.0 + rng.uniform(-5, 5)
     K = np.array([[f, 0.0, 498.2 + rng.uniform(-2, 2)], [0.0, f, 259.8 + rng.uniform(-1, 1)], [0.0, 0.0, 1.0]])
     mount_pitch = np.deg2rad(19.0 + rng.uniform(-1, 1))  # camera tilted down w.r.t. the LiDAR
+    if cfg is not None and cfg.pose == "rest":
+        lo, hi = cfg.pitch_range
+        n = len(cfg.dates)
+        stratum = np.random.default_rng([seed, 999]).permutation(n)[date_index]
+        mount_pitch = np.deg2rad(lo + (hi - lo) * (stratum + rng.uniform(0.1, 0.9)) / n)
     R = rot_x(mount_pitch + HALF_PI) @ rot_y(np.deg2rad(rng.uniform(-0.5, 0.5))) @ rot_z(np.deg2rad(rng.uniform(-1, 1)))
     T = np.array([0.05, -0.28, -0.12]) + rng.uniform(-0.01, 0.01, 3)
     return {"K": K, "B": 118.8 + rng.uniform(-0.1, 0.1), "R": R, "T": T,
@@ -201,9 +273,14 @@ APPEARANCE_RANGES = {
 
 
 def random_appearance(rng, look: str = "rsrd") -> Appearance:
-    """Draw one sequence's materials, lighting and camera response (``look``: a key of APPEARANCE_RANGES)."""
+    """Draw one sequence's materials, lighting and camera response (``look``: a key of
+    APPEARANCE_RANGES, or "broad": ``looks.random_broad_appearance``)."""
+    if look == "broad":
+        from .looks import random_broad_appearance
+
+        return random_broad_appearance(rng)
     if look not in APPEARANCE_RANGES:
-        raise ValueError(f"unknown appearance {look!r}; expected one of {sorted(APPEARANCE_RANGES)}")
+        raise ValueError(f"unknown appearance {look!r}; expected one of {sorted([*APPEARANCE_RANGES, 'broad'])}")
     r = APPEARANCE_RANGES[look]
 
     def draw(key, size=None):
@@ -250,6 +327,11 @@ class FramePose:
     pitch: float
     roll: float
     yaw: float  # small heading wiggle (rad), the free angle c of M = Rx(a) Ry(b) Rz(c)
+    #: m, the camera's height above the road it rests on minus the nominal height
+    #: (``rest``: rig spread + suspension bounce; ``free``: above the base plane)
+    height_offset: float = 0.0
+    #: ``rest``: [3, 3] road frame -> car body (= LiDAR/INS) frame; the INS record is its attitude
+    body_from_road: np.ndarray | None = None
 
     def cam_from_road(self) -> np.ndarray:
         return rot_x(self.pitch + HALF_PI) @ rot_y(self.roll) @ rot_z(self.yaw)
@@ -283,18 +365,61 @@ def make_sequence(index: int, cfg: SynthConfig, frames: int | None = None) -> Se
     gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
     n = frames or cfg.frames
     speed = rng.uniform(2.0, 11.0)
-    date_index = index % len(DATES)
+    date_index = index % len(cfg.dates)
     length = speed * FRAME_DT * (n - 1)
     lateral0, sway = rng.uniform(-0.3, 0.3), rng.uniform(0.0, 0.25)
     sway_len = rng.uniform(15, 40)
-    x_path = lambda y: lateral0 + sway * np.sin(2 * np.pi * y / sway_len)  # noqa: E731
-    base = (rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.01), rng.uniform(-2e-4, 2e-4))
+    path = DrivePath(lateral0, sway, sway_len)
     x0, y0 = lateral0 - sway - 2.6, 1.0
-    scene = RoadScene(x0, y0, int((2 * sway + 5.2) / DETAIL_RES), int((length + 8.5) / DETAIL_RES), base,
+    if cfg.pose == "free":
+        base = (rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.01), rng.uniform(-2e-4, 2e-4))
+        y_start, rows = y0, int((length + 8.5) / DETAIL_RES)
+    else:
+        base = road_macro_geometry(rng)
+        y_start = -FOOTPRINT[1]  # the road under the car from the first frame on
+        rows = int((y0 + length + 8.5 - y_start) / DETAIL_RES)
+    scene = RoadScene(x0, y_start, int((2 * sway + 5.2) / DETAIL_RES), rows, base,
                       random_appearance(rng, cfg.appearance), gen)
-    _populate(scene, rng, x_path, y0, y0 + length + 8.5)
+    _populate(scene, rng, path.x, y_start, y0 + length + 8.5)
     scene.finalise()
-    h_cam = REF_PLANE_Y + rng.uniform(-cfg.height_jitter, cfg.height_jitter)
+    date = cfg.dates[date_index]
+    if cfg.pose == "free":
+        poses = _free_poses(scene, rng, cfg, path, speed, n, date)
+    else:
+        poses = rest_poses(scene, rng, cfg, calibration_for(date_index, cfg.seed, cfg), path, speed, n, date)
+    name = f"{date[:4]}-{date[4:6]}-{date[6:]}-seq{index:04d}"
+    lla = (121.2 + rng.uniform(-0.1, 0.1), 31.0 + rng.uniform(-0.1, 0.1), rng.uniform(5, 50))
+    return Sequence(name, date_index, scene, poses, float(rng.uniform(0, 2 * np.pi)), lla, speed)
+
+
+@dataclass(frozen=True)
+class DrivePath:
+    """The car's lateral position x(y) along the road: an offset plus a slow sway."""
+
+    lateral0: float
+    sway: float
+    sway_len: float
+
+    def x(self, y):
+        return self.lateral0 + self.sway * np.sin(2 * np.pi * y / self.sway_len)
+
+    def dx_dy(self, y):
+        return 2 * np.pi * self.sway / self.sway_len * np.cos(2 * np.pi * y / self.sway_len)
+
+
+def road_macro_geometry(rng) -> tuple[float, float, float]:
+    """(cross-fall dZ/dX, grade dZ/dY, curvature c of c Y^2) of one ``rest`` sequence's road."""
+    r = ROAD_MACRO_GEOMETRY
+    grade = rng.uniform(*r["grade_pct"]) / 100
+    crossfall = rng.choice([-1.0, 1.0]) * rng.uniform(*r["crossfall_pct"]) / 100
+    curvature = rng.uniform(*r["grade_change_pct_per_m"]) / 100 / 2  # d2Z/dY2 = 2 c
+    return float(crossfall), float(grade), float(curvature)
+
+
+def _free_poses(scene: RoadScene, rng, cfg: SynthConfig, path: DrivePath, speed: float, n: int,
+                date: str) -> list[FramePose]:
+    """The ``free`` pose model: height and attitude drawn independently of the road."""
+    h_cam = cfg.camera_height + rng.uniform(-cfg.height_jitter, cfg.height_jitter)
     p_lo, p_hi = np.deg2rad(cfg.pitch_range[0]), np.deg2rad(cfg.pitch_range[1])
     margin = min(np.deg2rad(0.5), (p_hi - p_lo) / 4)
     pitch0, roll0 = rng.uniform(p_lo + margin, p_hi - margin), np.deg2rad(rng.uniform(-1.6, 1.6))
@@ -302,31 +427,77 @@ def make_sequence(index: int, cfg: SynthConfig, frames: int | None = None) -> Se
     poses = []
     for k in range(n):
         y = k * speed * FRAME_DT + rng.normal(0, 0.01)
-        x = x_path(y)
-        z = float(scene.base_height(torch.tensor(x), torch.tensor(y))) + h_cam + rng.normal(0, 0.003)
+        x = path.x(y)
+        base = float(scene.base_height(torch.tensor(x), torch.tensor(y)))
+        z = base + h_cam + rng.normal(0, 0.003)
         pitch = float(np.clip(pitch0 + rng.normal(0, np.deg2rad(0.35)), p_lo, p_hi))
         roll = float(np.clip(roll0 + rng.normal(0, np.deg2rad(0.25)), np.deg2rad(-2), np.deg2rad(2)))
-        yaw = float(-np.arctan(2 * np.pi * sway / sway_len * np.cos(2 * np.pi * y / sway_len)))
-        poses.append(FramePose(_time_string(DATES[date_index], start + k * FRAME_DT), np.array([x, y, z]),
-                               pitch, roll, yaw))
-    name = f"{DATES[date_index][:4]}-{DATES[date_index][4:6]}-{DATES[date_index][6:]}-seq{index:04d}"
-    lla = (121.2 + rng.uniform(-0.1, 0.1), 31.0 + rng.uniform(-0.1, 0.1), rng.uniform(5, 50))
-    return Sequence(name, date_index, scene, poses, float(rng.uniform(0, 2 * np.pi)), lla, speed)
+        yaw = float(-np.arctan(path.dx_dy(y)))
+        poses.append(FramePose(_time_string(date, start + k * FRAME_DT), np.array([x, y, z]), pitch, roll, yaw,
+                               height_offset=z - base - cfg.camera_height))
+    return poses
+
+
+def footprint_plane(scene: RoadScene, x: float, y: float, heading: float):
+    """The road plane the car rests on: the least-squares plane of the true surface
+    over the footprint (``FOOTPRINT``) centred on the ground point (x, y), aligned
+    with ``heading`` (rad from the road's +Y towards +X).
+
+    Returns (ground [3]: the plane's point at (x, y); road_from_plane [3, 3]: columns
+    right, forward (the heading in the plane) and up (the plane's normal))."""
+    (w, l), (nw, nl) = FOOTPRINT, FOOTPRINT_SAMPLES
+    T, S = np.meshgrid(np.linspace(-l / 2, l / 2, nl), np.linspace(-w / 2, w / 2, nw), indexing="ij")
+    fwd = np.array([np.sin(heading), np.cos(heading), 0.0])
+    right = np.array([np.cos(heading), -np.sin(heading), 0.0])
+    dX, dY = S * right[0] + T * fwd[0], S * right[1] + T * fwd[1]
+    Z, _, _ = scene.surface(torch.as_tensor(x + dX, dtype=torch.float32), torch.as_tensor(y + dY, dtype=torch.float32))
+    A = np.stack([np.ones(dX.size), dX.ravel(), dY.ravel()], axis=1)
+    (z0, gx, gy), *_ = np.linalg.lstsq(A, Z.double().numpy().ravel(), rcond=None)
+    up = np.array([-gx, -gy, 1.0]) / np.sqrt(1.0 + gx * gx + gy * gy)
+    forward = fwd - (fwd @ up) * up
+    forward /= np.linalg.norm(forward)
+    return np.array([x, y, z0]), np.stack([np.cross(forward, up), forward, up], axis=1)
+
+
+def rest_poses(scene: RoadScene, rng, cfg: SynthConfig, calib: dict, path: DrivePath, speed: float, n: int,
+               date: str) -> list[FramePose]:
+    """The ``rest`` pose model: each frame the car body rests on its footprint plane,
+    moved by the suspension (``SUSPENSION_SIGMAS``, unless ``cfg.suspension`` is off);
+    the camera is mounted on it by the calibration's R, ``cfg.camera_height`` (+- the
+    rig spread ``height_jitter``) above the plane along the body's up axis."""
+    h_rig = cfg.camera_height + (rng.uniform(-cfg.height_jitter, cfg.height_jitter) if cfg.height_jitter > 0 else 0.0)
+    start = rng.uniform(0, 3600 * 8)
+    sig = SUSPENSION_SIGMAS
+    poses = []
+    for k in range(n):
+        y = k * speed * FRAME_DT + rng.normal(0, 0.01)
+        x = path.x(y)
+        d_pitch, d_roll = np.deg2rad(rng.normal(0, sig["pitch_deg"])), np.deg2rad(rng.normal(0, sig["roll_deg"]))
+        bounce = rng.normal(0, sig["bounce_m"])
+        if not cfg.suspension:
+            d_pitch = d_roll = bounce = 0.0
+        ground, road_from_plane = footprint_plane(scene, x, y, float(np.arctan(path.dx_dy(y))))
+        road_from_body = road_from_plane @ rot_x(d_pitch) @ rot_y(d_roll)
+        centre = ground + (h_rig + bounce) * road_from_body[:, 2]
+        a, roll, yaw = decompose_xyz(np.asarray(calib["R"]) @ road_from_body.T)  # cam_from_road
+        poses.append(FramePose(_time_string(date, start + k * FRAME_DT), centre, a - HALF_PI, roll, yaw,
+                               height_offset=h_rig + bounce - cfg.camera_height, body_from_road=road_from_body.T))
+    return poses
 
 
 def camera_height_offsets(cfg: SynthConfig) -> dict[str, float]:
-    """{frame time: how far (cm) the camera is above the 1.1 m reference height} for
-    every frame of the dataset ``cfg`` describes (the generator's own numbers).
+    """{frame time: how far (cm) the camera is above its nominal height over the road}
+    for every frame of the dataset ``cfg`` describes (the generator's own numbers).
 
     One image does not show this offset (the road's texture scale is random), yet
     it enters every cell of the frame's GT elevation (as minus itself): it bounds
-    how well any single-image method can do on the data (``bench/geometry_floor.py``)."""
+    how well any single-image method can do on the data (``bench/geometry_floor.py``).
+    ``free``: the camera's height above the road's base plane minus the nominal;
+    ``rest``: the rig spread plus the suspension bounce."""
     out = {}
     for i in range(cfg.sequences):
-        seq = make_sequence(i, cfg)
-        for p in seq.poses:
-            base = float(seq.scene.base_height(torch.tensor(p.centre[0]), torch.tensor(p.centre[1])))
-            out[p.time] = 100.0 * (p.centre[2] - base - REF_PLANE_Y)
+        for p in make_sequence(i, cfg).poses:
+            out[p.time] = 100.0 * p.height_offset
     return out
 
 
@@ -413,7 +584,10 @@ def clutter_points(rng, n: int = 4000) -> np.ndarray:
 def ins_record(seq: Sequence, pose: FramePose, calib: dict) -> dict:
     """The RSRD index record of one frame (INS attitude in the LiDAR frame, LLA of the INS)."""
     R_l2c = calib["R"]
-    yaw, pitch, roll = ins_angles_for_camera(pose.pitch, pose.roll, pose.yaw - seq.heading, R_l2c)
+    if pose.body_from_road is not None:  # rest: the INS measures the body's attitude
+        yaw, pitch, roll = ins_angles(rot_z(seq.heading) @ pose.body_from_road.T)  # R_cur2enu
+    else:
+        yaw, pitch, roll = ins_angles_for_camera(pose.pitch, pose.roll, pose.yaw - seq.heading, R_l2c)
     enu_from_road = rot_z(seq.heading)
     lidar_road = pose.centre + pose.cam_from_road().T @ np.asarray(calib["T"])
     lon, lat, alt = enu_to_lla(enu_from_road @ lidar_road, *seq.lla_ref)
@@ -452,16 +626,30 @@ def chunk_splits(n_chunks_total: int, cfg: SynthConfig) -> list[str]:
 MANIFEST = "synth.json"
 
 
-def _check_manifest(out, cfg: SynthConfig) -> None:
-    """Write ``out/synth.json`` (the settings that decide the data), or check it on resume."""
+def manifest_settings(cfg: SynthConfig) -> dict:
+    """The settings that decide a dataset's content, as ``synth.json`` records them."""
     settings = {k: v for k, v in asdict(cfg).items() if k != "sequences"}
     settings["pitch_range"] = list(settings["pitch_range"])
+    return settings
+
+
+def config_from_manifest(d: dict, sequences: int) -> SynthConfig:
+    """The SynthConfig of a ``synth.json`` (settings it predates take their legacy values)."""
+    d = {**LEGACY_SETTINGS, **d}
+    d["pitch_range"] = tuple(d["pitch_range"])
+    return SynthConfig(sequences=sequences, **d)
+
+
+def _check_manifest(out, cfg: SynthConfig) -> None:
+    """Write ``out/synth.json`` (the settings that decide the data), or check it on resume."""
+    settings = manifest_settings(cfg)
     path = out / MANIFEST
     if path.exists():
-        old = json.loads(path.read_text())
+        old = {**LEGACY_SETTINGS, **json.loads(path.read_text())}
         diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if diff:
-            k, (was, now) = next(iter(diff.items()))
+            k = "pose" if "pose" in diff else next(iter(diff))  # the pose model decides the others' defaults
+            was, now = diff[k]
             raise ValueError(f"{out} was generated with other settings ({k}: {was!r} there, {now!r} now); "
                              "use another output directory, or the same settings to resume")
     else:
@@ -479,10 +667,10 @@ def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
 
     out = Path(out)
     _check_manifest(out, cfg)
-    for i, date in enumerate(DATES):
+    for i, date in enumerate(cfg.dates):
         path = out / "calib" / f"calib_{date}_half.pkl"
         if not path.exists():
-            atomic_save_pickle(path, calibration_for(i, cfg.seed))
+            atomic_save_pickle(path, calibration_for(i, cfg.seed, cfg))
     chunks_per_seq = -(-cfg.frames // cfg.chunk)
     splits = chunk_splits(cfg.sequences * chunks_per_seq, cfg)
     total = cfg.sequences * cfg.frames
@@ -506,7 +694,7 @@ def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
 def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
     """Write one sequence, yielding after each frame."""
     seq = make_sequence(s, cfg)
-    calib = calibration_for(seq.date_index, cfg.seed)
+    calib = calibration_for(seq.date_index, cfg.seed, cfg)
     rng = np.random.default_rng([cfg.seed, s, 1])
     gen = torch.Generator().manual_seed(cfg.seed * 100003 + s)
     records = []
