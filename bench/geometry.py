@@ -28,7 +28,7 @@ import torch
 from bevgs import __version__
 from bevgs.config import get_preset
 from bevgs.frames import scale_intrinsics, vert2cam
-from bevgs.io import atomic_write_text
+from bevgs.fileio import atomic_write_text
 from bevgs.model import build_geometry_model, count_parameters
 
 RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])

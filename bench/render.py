@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table(result))
     text = json.dumps(result, indent=2)
     if args.out:
-        from bevgs.io import atomic_write_text
+        from bevgs.fileio import atomic_write_text
 
         atomic_write_text(args.out, text + "\n")
     else:

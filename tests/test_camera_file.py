@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from bevgs.camera_file import CameraFileError, load_camera_file, plan_view
+from bevgs.infer.camera_file import CameraFileError, load_camera_file, plan_view
 from bevgs.frames import GEOMETRY_GRID, StereoCamera, vert2cam
 
 

@@ -12,7 +12,7 @@ from PIL import Image
 from bevgs.config import DataConfig
 from bevgs.data import DatasetError, RSRDDataset
 from bevgs.data.pcd import read_pcd, write_pcd
-from bevgs.io import UnsafePickleError, atomic_save_pickle, safe_pickle_load
+from bevgs.fileio import UnsafePickleError, atomic_save_pickle, safe_pickle_load
 
 
 @pytest.fixture
@@ -207,7 +207,7 @@ def test_preprocess_counts_do_not_overflow():
 
 
 def test_photometric_augmentation_is_shared_by_the_images_of_a_sample():
-    from bevgs.data.rsrd import photometric_augment
+    from bevgs.data.augment import photometric_augment
 
     img = torch.rand(3, 24, 32)
     s = photometric_augment({"image": img.clone(), "right_image": img.clone()}, torch.Generator().manual_seed(1))

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from bevgs.image_metrics import LPIPSMetric, NovelViewMetrics, masked_psnr
+from bevgs.metrics.image import LPIPSMetric, NovelViewMetrics, masked_psnr
 from bevgs.losses import colour_loss, masked_l1, masked_ssim, masked_ssim_map, splat_mask
 
 torch.set_num_threads(2)

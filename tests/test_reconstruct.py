@@ -15,7 +15,7 @@ def model_file(tmp_path_factory):
     """An untrained cpu-preset full model exported as a model file (the format the shipped one uses)."""
     from bevgs.config import get_preset
     from bevgs.model.bevgs import BEVGS
-    from bevgs.shipped import export_model
+    from bevgs.model import export_model
 
     torch.manual_seed(0)
     cfg = get_preset("cpu")
@@ -26,17 +26,18 @@ def model_file(tmp_path_factory):
 
 
 def test_model_file_round_trip(model_file):
-    from bevgs.shipped import load_model
+    from bevgs.model import load_model
 
     path, model = model_file
-    loaded, cfg, meta = load_model(path)
-    assert cfg.preset == "cpu" and meta["name"] == "untrained"
+    loaded = load_model(path)
+    assert loaded.config.preset == "cpu" and loaded.info["name"] == "untrained"
+    assert loaded.source == "model file" and loaded.branch == "texture"
     for k, v in model.state_dict().items():
-        torch.testing.assert_close(loaded.state_dict()[k].float(), v.float().half().float(), msg=k)
+        torch.testing.assert_close(loaded.model.state_dict()[k].float(), v.float().half().float(), msg=k)
 
 
 def test_model_file_for_another_preset_is_refused(model_file):
-    from bevgs.shipped import ModelFileError, load_model
+    from bevgs.model import ModelFileError, load_model
 
     with pytest.raises(ModelFileError, match="is for the 'cpu' preset, not 'paper'"):
         load_model(model_file[0], expected_preset="paper")
@@ -94,10 +95,10 @@ def test_camera_at_another_height_is_scaled_exactly(synth_root, model_file):
     output back by h / 1.1."""
     from dataclasses import replace
 
-    from bevgs.camera_file import camera_from_rsrd
+    from bevgs.infer.camera_file import camera_from_rsrd
     from bevgs.config import get_preset
     from bevgs.frames import GEOMETRY_GRID, REF_PLANE_Y
-    from bevgs.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
+    from bevgs.infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
 
     idx = sorted((synth_root / "filenames" / "train").glob("*.pkl"))[0]
     rec = pickle.loads(idx.read_bytes())[0]

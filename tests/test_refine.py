@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from bevgs.frames import GEOMETRY_GRID, StereoCamera, scale_intrinsics, vert2cam
-from bevgs.refine import RefineConfig, loss_on, refine
+from bevgs.infer.refine import RefineConfig, loss_on, refine
 from bevgs.render import GridGaussians
 
 torch.set_num_threads(2)
@@ -91,7 +91,7 @@ def test_refine_command_uses_the_shipped_model_without_ckpt(synth_root, tmp_path
     import json
 
     from bevgs.cli import main
-    from bevgs.shipped import shipped_model_path
+    from bevgs.model import shipped_model_path
 
     out = tmp_path / "tto"
     assert main(["refine", "--data", str(synth_root), "--split", "test", "--index", "0", "--frames", "1",

@@ -7,7 +7,7 @@ it is what makes our backends interchangeable with ``gsplat.rasterization``.
 import pytest
 import torch
 
-from bevgs.render import _cpu  # noqa: F401  (numba kernels compile once, cached)
+from bevgs.render import _cpu_project  # numba kernels compile once, cached
 from bevgs.render._project import (covariance_3d, eval_sh, project_gaussians, quat_to_rotmat,
                                    sh_basis, sh_degree_of)
 from bevgs.render.testing import random_scene
@@ -121,7 +121,7 @@ def test_numba_projection_matches_torch(seed):
     params, viewmat, K, W, H = random_scene(300, seed=seed, sh_degree=3, depth=2.0)
     viewmat[:3, 3] = torch.tensor([0.05, 0.1, -0.2])
     p = project_gaussians(*(t[None] for t in params), viewmat[None], K[None], W, H, sh_degree=3)
-    means2d, conics, colors, _, depths, radii = _cpu.project_no_grad(*params, viewmat, K, W, H, 3,
+    means2d, conics, colors, _, depths, radii = _cpu_project.project_no_grad(*params, viewmat, K, W, H, 3,
                                                                      0.3, 0.01, 1e10)
     radii = torch.from_numpy(radii)
     assert torch.equal(radii, p.radii[0])

@@ -2,7 +2,9 @@
 
 import pytest
 
-from bevgs.shipped import load_model, read_model_meta, reference_metrics, shipped_model_path
+from bevgs.eval.reference import reference_metrics
+from bevgs.model import load_model, shipped_model_path
+from bevgs.model.model_file import read_model_meta
 
 
 def test_shipped_model_file_is_small_and_complete():
@@ -16,10 +18,10 @@ def test_shipped_model_file_is_small_and_complete():
 
 
 def test_shipped_model_reproduces_its_recorded_metrics(tmp_path):
-    model, cfg, meta = load_model()
-    assert cfg.preset == "cpu"
-    got = reference_metrics(model, cfg, tmp_path / "reference")
-    want = meta["reference"]
+    loaded = load_model()
+    assert loaded.config.preset == "cpu" and loaded.source == "shipped"
+    got = reference_metrics(loaded.model, loaded.config, tmp_path / "reference")
+    want = loaded.info["reference"]
     assert got["n_samples"] == want["n_samples"]
     assert got["aae_cm"] == pytest.approx(want["aae_cm"], abs=0.02)
     assert got["psnr_right"] == pytest.approx(want["psnr_right"], abs=0.1)

@@ -145,14 +145,13 @@ def test_view_matrices_follow_the_stereo_camera():
 # ------------------------------------------------------------------ training
 
 
-@pytest.fixture(scope="module")
-def geometry_run(tmp_path_factory):
+def make_geometry_run(run, augment: bool = False):
     """An (untrained) tiny geometry run in the checkpoint format, for the texture branch to freeze."""
     from bevgs.train import Trainer
     from bevgs.train.geometry import GeometryTask, build_model
 
-    run = tmp_path_factory.mktemp("geo")
     cfg = tiny_cfg(upsample=1)  # 10k Gaussians: quick to render
+    cfg.data.augment = augment
     cfg.model.texture_backbone = "tf_mobilenetv3_small_minimal_100"  # the texture runs inherit it: quick
     cfg.train.batch_size = 2
     model = build_model("bevgs", cfg)
@@ -165,9 +164,15 @@ def geometry_run(tmp_path_factory):
     return run
 
 
+@pytest.fixture(scope="module")
+def geometry_run(tmp_path_factory):
+    return make_geometry_run(tmp_path_factory.mktemp("geo"))
+
+
 def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geometry_run, tmp_path):
-    from bevgs.evaluate_texture import load_bevgs, run_full_eval
-    from bevgs.train.texture import train_texture
+    from bevgs.eval import run_full_eval
+    from bevgs.model import load_model
+    from bevgs.train import train_texture
 
     run = tmp_path / "tex"
     overrides = {"model": {"gaussian_scale": 0.016}, "train": {"epochs": 5, "batch_size": 2, "lr": 3e-3}}
@@ -179,9 +184,9 @@ def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geome
     # Both frames form the one batch of every step, so the step losses are on the same data.
     losses = [r["loss"] for r in res.history["train"]]
     assert len(losses) == 5 and losses[-1] < losses[0] - 0.01, losses
-    trained, _, ck = load_bevgs(run)
-    assert ck["branch"] == "texture" and ck["meta"]["texture_arch"] == "bevgs"
-    assert not any(p.requires_grad for p in trained.geometry.parameters())
+    trained = load_model(run)
+    assert trained.branch == "texture" and trained.source == "texture run" and trained.meta["texture_arch"] == "bevgs"
+    assert not any(p.requires_grad for p in trained.model.geometry.parameters())
 
     # Full-model evaluation: geometry keys plus novel views; LPIPS null with a reason offline.
     out = tmp_path / "eval"
@@ -223,3 +228,25 @@ def test_cli_train_texture_refuses_to_overwrite(synth_root, geometry_run, tmp_pa
     assert set(summary["psnr_at"]["right"]) == {"0", "1", "2"}
     frame = ref / summary["frames"][0]
     assert (frame / "refined.ply").is_file() and (frame / "predicted.ply").is_file() and (frame / "curve.csv").is_file()
+
+
+def test_cli_train_texture_augment_takes_effect(synth_root, tmp_path, monkeypatch):
+    """``--augment`` is the texture run's own setting: it augments the training frames when
+    given, and a run without it is not augmented even on a geometry run trained with it."""
+    import bevgs.data.samples as samples
+    from bevgs.cli import main
+
+    calls = []
+    real = samples.photometric_augment
+    monkeypatch.setattr(samples, "photometric_augment", lambda s, *a, **k: calls.append(s["time"]) or real(s))
+    geo = make_geometry_run(tmp_path / "geo_aug", augment=True)
+    base = ["train", "texture", "--data", str(synth_root), "--geometry", str(geo), "--epochs", "1",
+            "--batch-size", "2", "--limit", "2", "--max-steps-per-epoch", "1", "--val-split", "none"]
+    assert main(base + ["--out", str(tmp_path / "plain")]) == 0
+    assert json.loads((tmp_path / "plain" / "config.json").read_text())["data"]["augment"] is False
+    assert calls == []  # not inherited from the geometry run
+    assert main(base + ["--out", str(tmp_path / "aug"), "--augment"]) == 0
+    assert json.loads((tmp_path / "aug" / "config.json").read_text())["data"]["augment"] is True
+    assert len(calls) == 2  # both training frames of the one step were augmented
+    ck = torch.load(tmp_path / "aug" / "checkpoints" / "last.pt", weights_only=True)
+    assert ck["config"]["data"]["augment"] is True

@@ -12,8 +12,10 @@ from torch import nn
 
 from bevgs.config import get_preset
 from bevgs.frames import scale_intrinsics, vert2cam
-from bevgs.train import CheckpointError, Trainer, load_checkpoint, lr_factor
-from bevgs.train.geometry import GeometryTask, elevation_loss, train_geometry
+from bevgs.model.checkpoint import CheckpointError, load_checkpoint
+from bevgs.train import Trainer, lr_factor
+from bevgs.losses import elevation_loss
+from bevgs.train.geometry import GeometryTask, train_geometry
 
 torch.set_num_threads(2)
 
@@ -211,12 +213,10 @@ def test_checkpoint_with_other_preset_or_missing_file_is_a_clear_error(tmp_path)
 @pytest.fixture
 def fake_splits(monkeypatch):
     """Point the data layer at in-memory fake splits (no RSRD files needed)."""
-    import bevgs.train.geometry as tg
-    from bevgs.train.geometry import GeometrySamples
+    import bevgs.data.samples as samples
 
     splits = {"train": FakeRoads(2, seed=0), "test": FakeRoads(2, seed=5)}
-    monkeypatch.setattr(tg, "open_split",
-                        lambda root, cfg, split, cache=False, limit=None: GeometrySamples(splits[split], limit=limit))
+    monkeypatch.setattr(samples, "RSRDDataset", lambda root, split, config: splits[split])
     return splits
 
 
@@ -283,7 +283,7 @@ def test_train_geometry_records_pretrained_and_refuses_flat(tmp_path):
 
 
 def test_init_starts_a_new_run_from_another_runs_weights(tmp_path):
-    from bevgs.train.checkpoint import init_from_checkpoint
+    from bevgs.model.checkpoint import init_from_checkpoint
 
     cfg = small_cfg(epochs=1)
     src = train_geometry("x", cfg, tmp_path / "src", train_set=FakeRoads(2), val_split=None, progress=False)

@@ -12,7 +12,8 @@ Two presets:
   spacing) still covers the road without holes, as 2 mm does at 3.75 mm spacing.
 
 Every run writes its config as ``config.json`` beside its outputs, and everything
-that reads a run reloads it from there (``load_config``).
+that reads a run reloads it from there (``load_config``). Changes to a preset (the
+command line's options) go through one function, ``apply_overrides``.
 """
 
 from __future__ import annotations
@@ -24,8 +25,11 @@ from pathlib import Path
 
 from .frames import GEOMETRY_GRID
 
-RSRD_IMAGE_SIZE = (540, 960)  # rows, cols of RSRD half-resolution images
-RSRD_CROP_ROWS = 528  # images are cropped to the top 528 rows
+#: RSRD half-resolution frames (px); named apart so that no tuple order can be mistaken.
+RSRD_IMAGE_WIDTH = 960
+RSRD_IMAGE_HEIGHT = 540
+#: Images are cropped to their top 528 rows (K unchanged; docs/frames.md).
+RSRD_CROP_ROWS = 528
 
 
 @dataclass
@@ -39,7 +43,7 @@ class DataConfig:
     @property
     def input_size(self) -> tuple[int, int]:
         """(height, width) of the network input."""
-        return (round(self.crop_rows * self.image_scale), round(RSRD_IMAGE_SIZE[1] * self.image_scale))
+        return (round(self.crop_rows * self.image_scale), round(RSRD_IMAGE_WIDTH * self.image_scale))
 
 
 @dataclass
@@ -94,7 +98,7 @@ class Config:
         return dataclasses.asdict(self)
 
     def save(self, path: str | Path) -> None:
-        from .io import atomic_write_text
+        from .fileio import atomic_write_text
 
         atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
 
@@ -120,6 +124,36 @@ def get_preset(name: str) -> Config:
         return PRESETS[name]()
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+
+
+#: Fields that must be at least 1 when they are overridden.
+POSITIVE_FIELDS = {("train", "epochs"), ("train", "batch_size"), ("model", "texture_factor"),
+                   ("model", "gaussian_upsample")}
+SECTIONS = ("data", "model", "train")
+
+
+def apply_overrides(cfg: Config, overrides: dict | None) -> Config:
+    """Set the given fields of ``cfg`` in place and return it: the one way a preset or a
+    run's config is changed (by the command line, by ``bevgs ablate``, on resume).
+
+    ``overrides`` is ``{"data" | "model" | "train": {field: value}}``; a value of None
+    means "not given" and leaves the field as it is. Unknown sections and fields are
+    refused, and so are counts below 1.
+    """
+    for section, values in (overrides or {}).items():
+        if section not in SECTIONS:
+            raise ValueError(f"unknown config section {section!r}; expected one of {SECTIONS}")
+        sub = getattr(cfg, section)
+        names = {f.name for f in dataclasses.fields(sub)}
+        for name, value in values.items():
+            if name not in names:
+                raise ValueError(f"unknown {section} field {name!r}; expected one of {sorted(names)}")
+            if value is None:
+                continue
+            if (section, name) in POSITIVE_FIELDS and value < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive")
+            setattr(sub, name, value)
+    return cfg
 
 
 def config_from_dict(d: dict, source: str = "config") -> Config:

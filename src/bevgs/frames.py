@@ -1,6 +1,6 @@
 """Frames, grids and cameras: the one definition every part of bevgs derives from.
 
-Conventions (RSRD / RoadBEV, see SPEC section 2):
+Conventions (RSRD / RoadBEV, see docs/frames.md):
 
 * Camera frame: x right, y down, z forward, metres. Pinhole K, rectified images,
   OpenCV pixel convention (pixel centres at integer coordinates).
@@ -93,7 +93,7 @@ class Grid:
     def cell_index(self, x, z):
         """(row, col, inside) of points; ``inside`` says the point lies in the grid.
 
-        This is SPEC section 3's binning: col = floor((x - x_min) / cell),
+        This is the binning of docs/rsrd_layout.md: col = floor((x - x_min) / cell),
         row = nz - 1 - floor((z - z_min) / cell).
         """
         x = np.asarray(x, dtype=np.float64)
@@ -227,7 +227,7 @@ def rot_z(a: float) -> np.ndarray:
 
 
 HALF_PI = 1.5708  # RSRD's value in "pitch = a - 1.5708"; kept so GT built from RSRD matches
-#: RSRD's degree -> radian factor (SPEC section 3). Used in both directions, so
+#: RSRD's degree -> radian factor (docs/formulas.md). Used in both directions, so
 #: records written by bevgs round-trip exactly.
 RSRD_DEG2RAD = 0.017453
 
@@ -272,7 +272,7 @@ def vert2cam(pitch: float, roll: float) -> np.ndarray:
 
 
 def ins_pose(record: dict, R_l2c: np.ndarray):
-    """(pitch, roll, R_vert2cam, R_cur2enu) of one INS record (SPEC section 3)."""
+    """(pitch, roll, R_vert2cam, R_cur2enu) of one INS record (docs/formulas.md)."""
     R_cur2enu = ins_rotation(record["yaw"], record["pitch"], record["roll"])
     pitch, roll = camera_pitch_roll(R_l2c, R_cur2enu)
     return pitch, roll, vert2cam(pitch, roll), R_cur2enu
@@ -329,7 +329,7 @@ def _earth_radius(lat_rad, alt_m):
 
 
 def lla_to_enu(lon, lat, alt, lon_ref, lat_ref, alt_ref) -> np.ndarray:
-    """ENU offset (m) of a point from a reference point (SPEC section 3).
+    """ENU offset (m) of a point from a reference point (docs/formulas.md).
 
     lon/lat in degrees, alt in metres. Ec is evaluated at the current point.
     """

@@ -1,8 +1,10 @@
-"""Losses of the texture branch: masked SSIM and the colour loss (paper eq. 8, SPEC section 4).
+"""The training losses (docs/formulas.md): the geometry branch's smooth-L1 elevation loss,
+and the texture branch's masked SSIM and colour loss (paper eq. 8).
 
+    L_ele = smooth-L1 (beta 1 cm) of H - H_gt over the valid cells (docs/frames.md),
     L_rgb = sum over views of  lambda * L1 + (1 - lambda) * (1 - SSIM),   lambda = 0.5,
 
-both terms over the SPLATTED pixels only: where the rendered alpha reaches
+both colour terms over the SPLATTED pixels only: where the rendered alpha reaches
 ``SPLAT_ALPHA``. Pixels no Gaussian covers (sky, kerb, car bonnet) say nothing
 about the road's texture and must not pull its colours.
 
@@ -24,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+#: smooth-L1 transition point of the elevation loss (cm).
+SMOOTH_L1_BETA_CM = 1.0
 #: A pixel is "splatted" when the rendered alpha reaches this.
 SPLAT_ALPHA = 0.5
 SSIM_WINDOW = 11
@@ -32,6 +36,14 @@ SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
 #: Windows whose masked weight is below this (of a full window's 1.0) give no SSIM value.
 MIN_WINDOW_WEIGHT = 1e-3
+
+
+def elevation_loss(pred: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
+    """Smooth-L1 (beta 1 cm) between pred and gt [B, 164, 64] cm, over the valid cells."""
+    valid = valid.bool()
+    if not valid.any():
+        return pred.sum() * 0.0  # keeps the graph; nothing to learn from this batch
+    return F.smooth_l1_loss(pred.float()[valid], gt.float()[valid], beta=SMOOTH_L1_BETA_CM)
 
 
 def to_chw(image: Tensor) -> Tensor:

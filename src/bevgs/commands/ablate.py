@@ -17,6 +17,8 @@ import json
 import sys
 from pathlib import Path
 
+from ._args import add_texture_arguments, overrides_from_args, set_threads, val_split
+
 VARIANTS = {
     "full": ("bevgs", "full model: separate E_t, elevation-guided query"),
     "shared-backbone": ("shared", "shared backbone: E_g's (frozen) features drive the texture branch"),
@@ -26,8 +28,6 @@ VARIANTS = {
 
 
 def register(sub):
-    from .train_texture import add_texture_arguments
-
     p = sub.add_parser("ablate", help="the paper's texture ablations (train + evaluate), one command each",
                        description=__doc__.split("\n\n")[0])
     kinds = p.add_subparsers(dest="variant", metavar="VARIANT")
@@ -46,23 +46,22 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..evaluate_texture import run_full_eval
-    from ..train.texture import train_texture
-    from ..train.trainer import resolve_device
-    from .train import set_threads
-    from .train_texture import overrides_from
+    from ..device import resolve_device
+    from ..eval import run_full_eval
+    from ..fileio import atomic_write_text
+    from ..train import train_texture
 
     set_threads(args)
     arch, text = VARIANTS[args.variant]
     out = Path(args.out)
-    overrides = overrides_from(args)
+    overrides = overrides_from_args(args, "texture")
     if args.variant == "grid":
         if args.texture_factor is None and args.gaussian_upsample is None:
             raise ValueError("ablate grid needs --texture-factor and/or --gaussian-upsample")
         if args.gaussian_scale is None and args.geometry:
             # Keep the Gaussians' size in proportion to their spacing (both presets use
             # scale = 0.533 x spacing), so a coarser grid still covers the road.
-            from ..train.checkpoint import load_checkpoint
+            from ..model.checkpoint import load_checkpoint
 
             cfg = load_checkpoint(args.geometry, branch="geometry")["config"]
             f_old = cfg.model.texture_factor * cfg.model.gaussian_upsample
@@ -70,8 +69,7 @@ def run(args) -> int:
                                                                           cfg.model.gaussian_upsample)
             overrides["model"]["gaussian_scale"] = cfg.model.gaussian_scale * f_old / f_new
     res = train_texture(args.data, args.geometry, out / "run", texture_arch=arch, overrides=overrides,
-                        resume=args.resume, device=args.device,
-                        val_split=None if args.val_split == "none" else args.val_split, cache=not args.no_cache,
+                        resume=args.resume, device=args.device, val_split=val_split(args), cache=not args.no_cache,
                         limit=args.limit, val_limit=args.val_limit, max_steps_per_epoch=args.max_steps_per_epoch,
                         argv=["bevgs", *sys.argv[1:]])
     r = run_full_eval(args.data, out / "eval", out / "run", split=args.eval_split,
@@ -80,8 +78,6 @@ def run(args) -> int:
            "gaussian_grid": r["gaussian_grid"], "train_time_s": res.train_time_s, "epochs": res.epochs,
            "steps": res.step, "aae_cm": r["aae_cm"], "right": r["right"], "next": r["next"],
            "eval": str(out / "eval")}
-    from ..io import atomic_write_text
-
     atomic_write_text(out / "summary.json", json.dumps(row, indent=2) + "\n")
     print(format_table([row]))
     return 0
@@ -114,7 +110,7 @@ def format_table(rows) -> str:
 
 
 def run_table(args) -> int:
-    from ..io import atomic_write_text
+    from ..fileio import atomic_write_text
 
     text = format_table([_load_row(Path(d)) for d in args.evals]) + "\n"
     if args.out:

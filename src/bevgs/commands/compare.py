@@ -11,18 +11,16 @@ given by ``--run NAME=RUN_DIR``. It writes ``OUT/comparison.{md,json,csv}``,
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 from pathlib import Path
+
+from ._args import add_budget_arguments, overrides_from_args, set_threads
 
 LEARNED = ("bevgs", "roadbev")
 LABELS = {"bevgs": "BEV-GS geometry", "roadbev": "RoadBEV-style head", "flat": "flat road (H = 0)"}
 
 
 def register(sub):
-    from .train import add_budget_arguments
-
     p = sub.add_parser("compare", help="write the geometry comparison table (BEV-GS vs baselines)",
                        description=__doc__.split("\n\n", 1)[1].replace("``", "'"))
     p.add_argument("--data", required=True, help="dataset root in the RSRD layout")
@@ -64,12 +62,12 @@ def run(args) -> int:
     import matplotlib.pyplot as plt
     import torch
 
-    from ..config import get_preset, load_config
-    from ..evaluate import _segment_figure, run_geometry_eval
-    from ..io import atomic_save_figure, atomic_write_text
-    from ..train.geometry import train_geometry
-    from ..train.trainer import resolve_device
-    from .train import apply_budget, set_threads
+    from ..config import apply_overrides, get_preset, load_config
+    from ..device import resolve_device
+    from ..eval import run_geometry_eval
+    from ..eval.report import segment_figure
+    from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
+    from ..train import train_geometry
 
     set_threads(args)
     out = Path(args.out)
@@ -84,7 +82,7 @@ def run(args) -> int:
         for arch in LEARNED:
             run_dir = out / "runs" / arch
             cfg = load_config(run_dir) if (run_dir / "config.json").is_file() else get_preset(args.preset or "cpu")
-            apply_budget(cfg, args)
+            apply_overrides(cfg, overrides_from_args(args, "geometry"))
             print(f"== training {arch} into {run_dir}")
             train_geometry(args.data, cfg, run_dir, arch=arch, resume=True, device=str(device),
                            cache=not args.no_cache, limit=args.limit, argv=["bevgs", *sys.argv[1:]])
@@ -117,7 +115,7 @@ def run(args) -> int:
 
     n = {r["n_samples"] for r in rows}
     md = (f"Geometry on the '{args.split}' split of {args.data} (preset {preset}, "
-          f"{'/'.join(str(v) for v in sorted(n))} frames), per-sample metrics averaged (SPEC section 5).\n\n"
+          f"{'/'.join(str(v) for v in sorted(n))} frames), per-sample metrics averaged (docs/formulas.md).\n\n"
           + _table(rows))
     cmds = [f"- {r['label']}: `{r['train_command']}`" for r in rows if r.get("train_command")]
     if cmds:
@@ -126,14 +124,12 @@ def run(args) -> int:
     atomic_write_text(out / "comparison.md", md)
     atomic_write_text(out / "comparison.json", json.dumps({"preset": preset, "split": args.split, "rows": rows},
                                                           indent=2) + "\n")
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(["name", "aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "parameters", "epochs", "train_time_s"])
-    for r in rows:
-        w.writerow([r["name"], f"{r['aae_cm']:.6f}", f"{r['rmse_cm']:.6f}", f"{r['over_5mm_pct']:.4f}",
-                    r["n_samples"], r["parameters"], r["epochs"] or "", r["train_time_s"] or ""])
-    atomic_write_text(out / "comparison.csv", buf.getvalue())
-    fig = _segment_figure({r["label"]: r["segment_aae_cm"] for r in rows})
+    atomic_write_csv(out / "comparison.csv",
+                     ["name", "aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "parameters", "epochs", "train_time_s"],
+                     ([r["name"], r["aae_cm"], r["rmse_cm"], r["over_5mm_pct"], r["n_samples"], r["parameters"],
+                       r["epochs"] or None, r["train_time_s"] or None] for r in rows),
+                     formats={"over_5mm_pct": ".4f", "train_time_s": ".1f"})
+    fig = segment_figure({r["label"]: r["segment_aae_cm"] for r in rows})
     atomic_save_figure(out / "segment_aae.png", fig)
     plt.close(fig)
     print(md)

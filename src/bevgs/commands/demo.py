@@ -1,8 +1,23 @@
-"""``bevgs demo [--out DIR]``: the main job on the embedded default."""
+"""``bevgs demo [--out DIR]``: the main job on the embedded default, end to end, with a report.
+
+Stages (each prints progress and writes under OUT):
+  1. ``data/``         synthetic sequences in RSRD layout (``bevgs synth``)
+  2. ``inspect/``      dataset statistics and ROI/GT check figures (``bevgs inspect``)
+  3. ``eval/``         the shipped model on the test split: AAE, RMSE, >5mm, distance-wise
+                       AAE, novel-view PSNR/SSIM/LPIPS (``bevgs eval``)
+  4. ``reconstruct/``  one test frame reconstructed (``bevgs reconstruct``)
+  5. ``report.md``     a short report with every figure
+"""
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
+
+import numpy as np
+
+from ..fileio import atomic_write_text
 
 
 def register(sub):
@@ -20,7 +35,147 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..demo import run_demo
-
     run_demo(Path(args.out), args.sequences, args.frames, args.seed, args.ckpt, args.video_frames)
     return 0
+
+
+STAGES = 5
+
+
+def _stage(k: int, text: str) -> None:
+    print(f"[{k}/{STAGES}] {text}", flush=True)
+
+
+def run_demo(out: Path, sequences: int = 3, frames: int = 6, seed: int = 7, ckpt: str | None = None,
+             video_frames: int = 24) -> Path:
+    from tqdm import tqdm
+
+    from ..data.inspect import dataset_statistics, save_statistics, write_figures
+    from ..data.synth import SynthConfig, write_dataset
+
+    out = Path(out)
+    timings = {}
+    t = time.perf_counter()
+    _stage(1, f"synthetic data ({sequences} sequences x {frames} frames) -> {out / 'data'}")
+    cfg = SynthConfig(sequences=sequences, frames=frames, chunk=max(1, frames // 2), seed=seed, test_fraction=0.5)
+    bar = tqdm(total=sequences * frames, unit="frame", desc="synth")
+    write_dataset(out / "data", cfg, lambda done, total, s: (setattr(bar, "n", done), bar.refresh()))
+    bar.close()
+    timings["synth_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    _stage(2, f"dataset statistics and check figures -> {out / 'inspect'}")
+    stats = dataset_statistics(out / "data")
+    save_statistics(stats, out / "inspect" / "stats.json")
+    figures = write_figures(out / "data", out / "inspect", "test", 1)
+    timings["inspect_s"] = time.perf_counter() - t
+
+    from ..model import shipped_model_path
+
+    metrics = summary = None
+    if ckpt is None and not shipped_model_path().is_file():
+        print(f"no shipped model in this installation ({shipped_model_path()}): skipping evaluation and "
+              "reconstruction; pass --ckpt MODEL to run them")
+    else:
+        t = time.perf_counter()
+        _stage(3, f"evaluating the {'shipped model' if ckpt is None else ckpt} on the test split -> {out / 'eval'}")
+        from ..eval import run_full_eval
+
+        metrics = run_full_eval(out / "data", out / "eval", ckpt)
+        timings["eval_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        _stage(4, f"reconstructing one test frame -> {out / 'reconstruct'}")
+        summary = _reconstruct_one(out / "data", out / "reconstruct", ckpt, video_frames)
+        timings["reconstruct_s"] = time.perf_counter() - t
+
+    _stage(5, f"report -> {out / 'report.md'}")
+    report = _write_report(out, stats, figures, metrics, summary, timings)
+    print(f"report: {report}")
+    if metrics is not None:
+        print(f"evaluation: {out / 'eval' / 'metrics.json'}")
+        print(f"reconstruction: {out / 'reconstruct'} (elevation.npy, gaussians.ply, renders, fly_forward.mp4)")
+    return report
+
+
+def _reconstruct_one(data_root: Path, out: Path, ckpt, video_frames: int) -> dict:
+    from ..data import RSRDDataset
+    from ..infer.camera_file import camera_from_rsrd
+    from ..infer.reconstruct import load_user_image, predict, prepare_input, write_outputs, write_summary
+    from ..model import load_model
+
+    ds = RSRDDataset(data_root, "test")
+    frame = ds.frames[0]
+    time_ = frame.record["time"]
+    spec = camera_from_rsrd(ds.layout.calib_path(time_[:8]), frame.record)
+    loaded = load_model(ckpt)
+    model, cfg = loaded.model, loaded.config
+    image_path = ds.layout.image_path("test", frame.sequence, time_)
+    x, camera, note = prepare_input(load_user_image(image_path), spec, cfg)
+    rec = predict(model, x, camera)
+    real = {"left": x[0].permute(1, 2, 0).numpy()}
+    xr, _, _ = prepare_input(load_user_image(ds.layout.image_path("test", frame.sequence, time_, "right")), spec, cfg)
+    real["right"] = xr[0].permute(1, 2, 0).numpy()
+    written = write_outputs(rec, out, real, video_frames=video_frames)
+    gt = ds[0]
+    err = np.abs(rec.elevation - gt["ele_gt"].numpy())[gt["valid"].numpy() & np.isfinite(rec.elevation)]
+    meta = {"image": str(image_path), "input": note, "model": loaded.describe(), "preset": cfg.preset,
+            "camera": spec.to_dict(), "aae_cm_this_frame": float(err.mean()) if err.size else None}
+    write_summary(out, rec, meta, written)
+    return json.loads((out / "summary.json").read_text())
+
+
+def _fmt(v, spec=".3f"):
+    return "n/a" if v is None else format(v, spec)
+
+
+def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
+    from ..data.inspect import format_statistics
+
+    rel = lambda p: Path(p).relative_to(out).as_posix()  # noqa: E731
+    ev = out / "eval"
+    lines = ["# bevgs demo report", "",
+             "Synthetic roads in the RSRD layout, the shipped cpu-preset model, the paper's metrics.", "",
+             "## Data", "", "```", format_statistics(stats), "```", ""]
+    lines += [f"![{Path(p).stem}]({rel(p)})" for p in figures]
+    if metrics is None:
+        lines += ["", "No model was run: this installation has no shipped model (pass --ckpt MODEL).", "",
+                  "## Timings (s)", "", "```", json.dumps({k: round(v, 1) for k, v in timings.items()}, indent=2),
+                  "```", ""]
+        report = out / "report.md"
+        atomic_write_text(report, "\n".join(lines))
+        return report
+    lines += ["", f"## Geometry on the test split ({metrics['n_samples']} frames)", "",
+              "| AAE (cm) | RMSE (cm) | >5mm (%) |", "|---|---|---|",
+              f"| {_fmt(metrics['aae_cm'])} | {_fmt(metrics['rmse_cm'])} | {_fmt(metrics['over_5mm_pct'], '.1f')} |", "",
+              "Distance-wise AAE (near -> far, 15 segments of 33 cm): "
+              + ", ".join(_fmt(v, ".2f") for v in metrics["segment_aae_cm"]), ""]
+    for name in ("segment_aae.png",):
+        if (ev / name).is_file():
+            lines.append(f"![distance-wise AAE]({rel(ev / name)})")
+    lines += [""] + [f"![{p.stem}]({rel(p)})" for p in sorted((ev / "examples").glob("*.png"))]
+    lines += ["", "## Novel views", "", "| view | PSNR (dB) | SSIM | LPIPS |", "|---|---|---|---|"]
+    reasons = set()
+    for view in ("right", "next"):
+        v = metrics.get(view) or {}
+        if v.get("lpips") is None and v.get("lpips_unavailable"):
+            reasons.add(v["lpips_unavailable"])
+        lines.append(f"| {view} | {_fmt(v.get('psnr'), '.2f')} | {_fmt(v.get('ssim'))} | {_fmt(v.get('lpips'))} |")
+    lines += [""] + [f"LPIPS not computed: {r}" for r in sorted(reasons)]
+    rec = out / "reconstruct"
+    lines += ["", "## One frame reconstructed", "",
+              f"Elevation range {summary['elevation_cm']['min']:.2f} .. {summary['elevation_cm']['max']:.2f} cm; "
+              f"AAE on this frame {_fmt(summary.get('aae_cm_this_frame'))} cm; prediction "
+              f"{summary['timings_s']['predict_s'] * 1000:.0f} ms.", ""]
+    for name, title in (("elevation.png", "elevation"), ("uncertainty.png", "uncertainty"),
+                        ("surface.png", "3D surface"), ("render_right.png", "right view: real | rendered"),
+                        ("render_next.png", "next frame (1 m ahead), rendered"), ("render_bev.png", "bird's-eye view"),
+                        ("fly_forward.gif", "fly-forward")):
+        if (rec / name).is_file():
+            lines.append(f"![{title}]({rel(rec / name)})")
+    lines += ["", f"Video: [{rel(rec / 'fly_forward.mp4')}]({rel(rec / 'fly_forward.mp4')}); Gaussians: "
+              f"[{rel(rec / 'gaussians.ply')}]({rel(rec / 'gaussians.ply')}) (standard 3DGS PLY)", "",
+              "## Timings (s)", "", "```", json.dumps({k: round(v, 1) for k, v in timings.items()}, indent=2), "```", ""]
+    report = out / "report.md"
+    atomic_write_text(report, "\n".join(lines))
+    return report

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ._args import set_threads
+
 
 def register(sub):
     p = sub.add_parser("eval", help="evaluate a run (AAE, RMSE, >5mm, distance-wise AAE; novel-view PSNR/SSIM/LPIPS for a full model)",
@@ -29,16 +31,15 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..evaluate import run_geometry_eval
-    from ..train.trainer import resolve_device
-    from .train import set_threads
+    from ..device import resolve_device
+    from ..eval import run_full_eval, run_geometry_eval
+    from ..model.checkpoint import load_checkpoint
+    from ..model.loading import model_source
 
     set_threads(args)
     if not args.baseline:
-        from ..evaluate_texture import checkpoint_branch, run_full_eval
-
-        model_file = args.ckpt is None or args.ckpt.endswith(".safetensors")  # None: the shipped model
-        if model_file or checkpoint_branch(args.ckpt) == "texture":  # a full model: geometry + novel views
+        full = model_source(args.ckpt) != "checkpoint" or load_checkpoint(args.ckpt).get("branch") == "texture"
+        if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
                               lpips_weights=args.lpips_weights)

@@ -24,21 +24,19 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..evaluate_texture import load_bevgs
-    from ..shipped import export_model
+    from ..model import export_model, load_model
 
-    model, cfg, ckpt = load_bevgs(args.run)
+    loaded = load_model(args.run, branch="texture")
+    model, cfg = loaded.model, loaded.config
     meta = {"name": args.name or Path(args.out).stem, "source_run": str(args.run),
-            "train_meta": {k: v for k, v in ckpt.get("meta", {}).items() if isinstance(v, (str, int, float, bool))}}
+            "train_meta": {k: v for k, v in loaded.meta.items() if isinstance(v, (str, int, float, bool))}}
     if args.geometry:
-        from ..evaluate import load_geometry_model
-
-        geometry, g_cfg, g_ck = load_geometry_model(args.geometry)
-        if g_cfg.preset != cfg.preset:
-            raise ValueError(f"{args.geometry} is a '{g_cfg.preset}' run, the texture run is '{cfg.preset}'")
-        model.geometry.load_state_dict(geometry.state_dict())
+        geo = load_model(args.geometry, branch="geometry")
+        if geo.config.preset != cfg.preset:
+            raise ValueError(f"{args.geometry} is a '{geo.config.preset}' run, the texture run is '{cfg.preset}'")
+        model.geometry.load_state_dict(geo.model.state_dict())
         meta["geometry_run"] = str(args.geometry)
-        meta["geometry_checkpoint"] = str(g_ck["path"])
+        meta["geometry_checkpoint"] = str(geo.path)
         meta["note"] = ("geometry weights from geometry_run; the texture branch was trained on the frozen "
                         "geometry recorded in train_meta")
     metrics = {}
@@ -52,11 +50,11 @@ def run(args) -> int:
     if not args.no_reference:
         import tempfile
 
-        from ..shipped import load_model, reference_metrics
+        from ..eval.reference import reference_metrics
 
-        exported, cfg2, _ = load_model(path)  # measure the float16 weights as shipped
+        exported = load_model(path)  # measure the float16 weights as shipped
         with tempfile.TemporaryDirectory() as tmp:
-            meta["reference"] = reference_metrics(exported, cfg2, tmp)
+            meta["reference"] = reference_metrics(exported.model, exported.config, tmp)
         path = export_model(model, cfg, args.out, meta)
         print(f"reference set: {meta['reference']}")
     size = path.stat().st_size / 1e6

@@ -8,7 +8,7 @@ import json
 def register(sub):
     p = sub.add_parser("preprocess", help="build ground-truth elevation maps from LiDAR point clouds",
                        description="Bin every indexed frame's point cloud into the [164, 64] grid "
-                                   "(SPEC section 3) and write preprocessed/<split>/<time>.pkl.")
+                                   "(docs/rsrd_layout.md) and write preprocessed/<split>/<time>.pkl.")
     p.add_argument("root", help="dataset root (RSRD layout)")
     p.add_argument("--split", choices=["train", "test", "both"], default="both")
     p.add_argument("--keep-existing", action="store_true", help="do not overwrite existing GT files")

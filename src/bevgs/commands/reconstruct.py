@@ -31,7 +31,8 @@ def register(sub):
 
 
 def camera_spec(args):
-    from ..camera_file import CameraFileError, camera_from_rsrd, load_camera_file
+    from ..infer.camera_file import CameraFileError, camera_from_rsrd, load_camera_file
+
     if args.camera:
         if args.calib or args.ins or args.index:
             raise CameraFileError("give either --camera or --calib with --ins/--index, not both")
@@ -64,13 +65,14 @@ def run(args) -> int:
 
     import numpy as np
 
-    from ..reconstruct import (height_note, load_user_image, predict, prepare_input, world_scale, write_outputs,
-                               write_summary)
-    from .model_arg import load_any_model
+    from ..infer.reconstruct import (height_note, load_user_image, predict, prepare_input, world_scale,
+                                     write_outputs, write_summary)
+    from ..model import load_model
 
     t0 = time.perf_counter()
     spec = camera_spec(args)
-    model, cfg, model_meta = load_any_model(args.ckpt)
+    loaded = load_model(args.ckpt)
+    model, cfg = loaded.model, loaded.config
     image = load_user_image(Path(args.image))
     x, camera, note = prepare_input(image, spec, cfg)
     print(f"input: {note}; network input {cfg.data.input_size[1]}x{cfg.data.input_size[0]} ({cfg.preset} preset)")
@@ -87,7 +89,7 @@ def run(args) -> int:
     if args.refine > 0:
         if rec.gaussians is None:
             raise ValueError("--refine needs a full model (geometry + texture)")
-        from ..refine import RefineConfig, refine
+        from ..infer.refine import RefineConfig, refine
 
         result = refine(rec.gaussians, camera, x[0], RefineConfig(iterations=args.refine, backend=args.backend))
         rec.gaussians = result.gaussians
@@ -96,7 +98,7 @@ def run(args) -> int:
     out = Path(args.out)
     written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
     rec.timings["total_s"] = time.perf_counter() - t0
-    meta = {"image": str(args.image), "input": note, "model": model_meta, "preset": cfg.preset,
+    meta = {"image": str(args.image), "input": note, "model": loaded.describe(), "preset": cfg.preset,
             "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else []}
     summary = write_summary(out, rec, meta, written)
     e = rec.elevation[np.isfinite(rec.elevation)]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ._args import set_threads
+
 
 def register(sub):
     p = sub.add_parser(
@@ -54,28 +56,24 @@ def _curve_figure(curves: dict):
     return fig
 
 
-def _csv(curve) -> str:
-    keys = list(curve[0].keys())
-    return "\n".join([",".join(keys)] + [",".join(f"{r[k]:.6g}" for k in keys) for r in curve]) + "\n"
-
-
 def run(args) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from ..evaluate_texture import load_bevgs
-    from ..io import atomic_save_figure, atomic_write_text
-    from ..refine import RefineConfig, refine_sample
+    import torch
+
+    from ..data.samples import open_samples
+    from ..device import resolve_device
+    from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
+    from ..infer.refine import RefineConfig, refine_sample
+    from ..model import load_model
     from ..render import save_ply
-    from ..render.gaussians import GridGaussians
-    from ..train.texture import open_texture_split
-    from ..train.trainer import resolve_device
-    from .train import set_threads
 
     set_threads(args)
     device = resolve_device(args.device)
-    model, cfg, ck = load_bevgs(args.ckpt, device=device)
-    ds = open_texture_split(args.data, cfg, args.split, with_next=True)
+    loaded = load_model(args.ckpt, device=device, branch="texture")
+    model, cfg = loaded.model, loaded.config
+    ds = open_samples(args.data, cfg, args.split, "texture", with_next=True)
     if args.time is not None:
         times = [ds.base.frames[i].record["time"] for i in range(len(ds))]
         if args.time not in times:
@@ -103,17 +101,16 @@ def run(args) -> int:
         d = out / name
         atomic_write_text(d / "curve.json", json.dumps({"time": name, "ms_per_iteration": res.ms_per_iteration,
                                                          "curve": res.curve}, indent=1) + "\n")
-        atomic_write_text(d / "curve.csv", _csv(res.curve))
+        keys = list(res.curve[0])
+        atomic_write_csv(d / "curve.csv", keys, ([r[k] for k in keys] for r in res.curve), float_format=".6g")
         views = [k[5:] for k in res.curve[0] if k.startswith("psnr_")]
         fig = _curve_figure({v: [r[f"psnr_{v}"] for r in res.curve] for v in views})
         atomic_save_figure(d / "curve.png", fig)
         plt.close(fig)
         if not args.no_ply:
-            with __import__("torch").no_grad():
+            with torch.no_grad():
                 o = model(s["image"][None].to(device), s["K"][None].to(device), s["R_vert2cam"][None].to(device))
-            g = o["gaussians"]
-            save_ply(d / "predicted.ply", GridGaussians(g.means[0], g.quats[0], g.scales[0], g.opacities[0],
-                                                        g.sh[0], g.grid))
+            save_ply(d / "predicted.ply", o["gaussians"].scene(0))
             save_ply(d / "refined.ply", res.gaussians)
         per_frame.append({"time": name, "ms_per_iteration": res.ms_per_iteration, "curve": res.curve})
         for v in views:
@@ -122,7 +119,7 @@ def run(args) -> int:
         print(f"{name}: {msg}  ({res.ms_per_iteration:.0f} ms/iteration)")
     mean = {v: np.nanmean(np.array(c), axis=0).tolist() for v, c in curves.items()}
     report_at = [0] + [int(x) for x in args.report_at.split(",") if x.strip() and int(x) <= args.iterations]
-    summary = {"checkpoint": ck["path"], "split": args.split, "frames": [f["time"] for f in per_frame],
+    summary = {"checkpoint": loaded.path, "split": args.split, "frames": [f["time"] for f in per_frame],
                "iterations": args.iterations, "learning_rates": {"sh0": rc.lr_sh0, "sh_rest": rc.lr_sh_rest,
                                                                  "rotation": rc.lr_rotation, "opacity": rc.lr_opacity},
                "ms_per_iteration": float(np.mean([f["ms_per_iteration"] for f in per_frame])),

@@ -8,17 +8,21 @@ import numpy as np
 
 from ..config import DataConfig
 from ..frames import ins_pose, valid_elevation_mask
-from ..io import atomic_save_figure, atomic_write_text
-from .rsrd import SPLITS, RSRDDataset, load_gt
+from ..fileio import atomic_save_figure, atomic_write_text
+from ..figures import elevation_figure, roi_overlay_figure
+from .rsrd import SPLITS, RSRDDataset, RSRDLayout, load_gt
 
 
-def dataset_statistics(root, splits=SPLITS) -> dict:
-    """Frames, sequences, elevation range, valid-cell share, pitch/roll range per split."""
+def dataset_statistics(root, splits=SPLITS, layout: RSRDLayout | None = None) -> dict:
+    """Frames, sequences, elevation range, valid-cell share, pitch/roll range per split
+    (the splits that have an index folder). ``layout`` places the dataset's folders
+    apart (default: all under ``root``)."""
+    layout = layout or RSRDLayout(root)
     stats = {}
     for split in splits:
-        if not (Path(root) / "filenames" / split).is_dir():
+        if not (layout.filenames / split).is_dir():
             continue
-        ds = RSRDDataset(root, split, DataConfig(skip_bad=True))
+        ds = RSRDDataset(split=split, config=DataConfig(skip_bad=True), layout=layout)
         elev, valid_share, pitch, roll = [], [], [], []
         for i, frame in enumerate(ds.frames):
             gt, mask = load_gt(ds.layout.gt_path(split, frame.record["time"]))
@@ -47,14 +51,14 @@ def dataset_statistics(root, splits=SPLITS) -> dict:
     return stats
 
 
-def write_figures(root, out: Path, split: str = "train", count: int = 3) -> list[Path]:
+def write_figures(root, out: Path, split: str = "train", count: int = 3,
+                  layout: RSRDLayout | None = None) -> list[Path]:
     """For ``count`` frames spread over the split: the image (left and right) with the
     projected ROI grid drawn on the GT surface, and the GT elevation map."""
     import matplotlib.pyplot as plt
 
-    from ..viz import elevation_figure, roi_overlay_figure
-
-    ds = RSRDDataset(root, split, DataConfig())
+    out = Path(out)
+    ds = RSRDDataset(split=split, config=DataConfig(), layout=layout or RSRDLayout(root))
     written = []
     for i in np.linspace(0, len(ds) - 1, min(count, len(ds))).round().astype(int):
         s = ds[int(i)]

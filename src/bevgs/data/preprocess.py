@@ -1,4 +1,4 @@
-"""Ground truth from LiDAR point clouds (SPEC section 3, vectorised).
+"""Ground truth from LiDAR point clouds (docs/rsrd_layout.md, vectorised).
 
 Points go LiDAR -> camera (calibration R, T) -> vertical frame (R_cam2vert from the
 INS record); points with y in [0.5, 1.5] inside the ROI are binned into the
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..frames import GEOMETRY_GRID, cam2vert, ins_pose, y_to_elevation
-from ..io import atomic_save_pickle
+from ..fileio import atomic_save_pickle
 from .pcd import read_pcd
 from .rsrd import SPLITS, DatasetError, RSRDLayout, load_calibration, load_index
 

@@ -1,4 +1,4 @@
-"""Reading the RSRD dataset (SPEC section 3), or any data written in its layout.
+"""Reading the RSRD dataset, or any data written in its layout (docs/rsrd_layout.md).
 
 ```
 <root>/train/<sequence>/left_half/<time>.jpg     960x540 rectified left image
@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ..config import RSRD_IMAGE_SIZE, DataConfig
+from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH, DataConfig
+from ..fileio import safe_pickle_load
 from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
                       valid_elevation_mask)
-from ..io import safe_pickle_load
 
 SPLITS = ("train", "test")
 RECORD_KEYS = {"time": str, "lon": numbers.Real, "lat": numbers.Real, "alt": numbers.Real,
@@ -278,9 +278,9 @@ class RSRDDataset(torch.utils.data.Dataset):
             if not path.is_file():
                 raise DatasetError(f"{path}: no calibration for date {date} (needed by frame {time})")
             cal = load_calibration(path)
-            if (cal.width, cal.height) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
+            if (cal.width, cal.height) != (RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT):
                 raise DatasetError(f"{path}: calibration is for {cal.width}x{cal.height} images; bevgs reads "
-                                   f"RSRD half-resolution {RSRD_IMAGE_SIZE[1]}x{RSRD_IMAGE_SIZE[0]} frames "
+                                   f"RSRD half-resolution {RSRD_IMAGE_WIDTH}x{RSRD_IMAGE_HEIGHT} frames "
                                    "(resize your images and scale K to match)")
             self._calib[date] = cal
         return self._calib[date]
@@ -339,39 +339,3 @@ class RSRDDataset(torch.utils.data.Dataset):
         R, T = frame_relative_pose(frame.record, nxt, cal.R, cal.T)
         return {"has_next": torch.tensor(True), "next_image": self._image(frame, nxt["time"], "left"),
                 "next_R": torch.tensor(R, dtype=torch.float32), "next_T": torch.tensor(T, dtype=torch.float32)}
-
-
-IMAGE_KEYS = ("image", "right_image", "next_image")
-
-
-def photometric_augment(sample: dict, generator: torch.Generator | None = None) -> dict:
-    """Jitter exposure, contrast, saturation, white balance and gamma, then add blur and
-    noise, identically on every image of the sample (so stereo/next-frame colour
-    targets stay consistent with the input). Geometry is untouched. In place."""
-
-    def u(lo, hi, n=()):
-        return lo + (hi - lo) * torch.rand(n, generator=generator)
-
-    gain, contrast, sat, gamma = u(0.7, 1.3), u(0.75, 1.25), u(0.6, 1.4), u(0.8, 1.25)
-    wb = u(0.9, 1.1, (3,)).view(3, 1, 1)
-    noise_std = float(u(0.0, 0.02))
-    blur = float(u(0.0, 1.0)) if float(u(0, 1)) < 0.3 else 0.0
-    for key in IMAGE_KEYS:
-        if key not in sample:
-            continue
-        img = sample[key]
-        mean = img.mean()
-        img = (img - mean) * contrast + mean
-        grey = img.mean(dim=0, keepdim=True)
-        img = (grey + (img - grey) * sat) * wb * gain
-        img = img.clamp(0, 1) ** gamma
-        if blur > 0.05:
-            r = max(1, int(2.5 * blur + 0.5))
-            x = torch.arange(-r, r + 1, dtype=img.dtype)
-            k = torch.exp(-x ** 2 / (2 * blur ** 2))
-            k = (k / k.sum())
-            img = torch.nn.functional.conv2d(torch.nn.functional.pad(img[:, None], (r, r, r, r), mode="replicate"),
-                                             (k[:, None] * k[None])[None, None])[:, 0]
-        img = img + noise_std * torch.randn(img.shape, generator=generator)
-        sample[key] = img.clamp(0, 1)
-    return sample

@@ -39,7 +39,7 @@ import torch
 
 from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, decompose_xyz, enu_to_lla, ins_angles,
                       ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
-from ..io import atomic_save_image, atomic_save_pickle, atomic_write_text
+from ..fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
 from .pcd import write_pcd
 from .raycast import render
 from .scene import DETAIL_RES, Appearance, RoadScene

@@ -101,7 +101,7 @@ def camera_of(batch: dict, i: int) -> StereoCamera:
 def view_matrices(batch: dict, views=("left", "right")) -> torch.Tensor:
     """[B, V, 4, 4] vertical-frame -> camera matrices of each sample's ``views``:
     "left", "right" (stereo partner) or "next" (the next frame's left camera, from
-    ``next_R``, ``next_T``; SPEC section 3's relative pose)."""
+    ``next_R``, ``next_T``; the relative pose of docs/formulas.md)."""
     B = batch["image"].shape[0]
     mats = []
     for i in range(B):

@@ -1,4 +1,4 @@
-"""The geometry branch of BEV-GS (paper section 3.1, SPEC section 4).
+"""The geometry branch of BEV-GS (paper section 3.1, docs/formulas.md).
 
     image --E_g--> F_pv [C, H/4, W/4]
           --view transform (voxel anchors -> K, R_vert2cam -> bilinear)--> F_vox [C, 164, 64, N_z]

@@ -1,4 +1,4 @@
-"""The texture branch of BEV-GS (paper section 3.2, SPEC section 4).
+"""The texture branch of BEV-GS (paper section 3.2, docs/formulas.md).
 
     image --E_t--> F_pv^t [C, H/4, W/4]                       (MobileNetV3, separate from E_g)
           --elevation-guided query: one bilinear sample per texture cell, at the
@@ -33,13 +33,12 @@ from torch import nn
 
 from ..config import ModelConfig
 from ..frames import GEOMETRY_GRID, anchor_ys, elevation_to_y
+from ..render import SH_C0
 from .backbones import FeatureEncoder
 from .geometry import MBConv, HeightFusion, feature_intrinsics, sample_features
 
 #: Texture query modes: the paper's elevation guidance, and the anchor ablation.
 QUERIES = ("elevation", "anchors")
-#: The degree-0 SH basis constant: colour = C0 * DC + 0.5 (+ higher degrees).
-SH_C0 = 0.28209479177387814
 
 
 def upsample_to(grid_map: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:

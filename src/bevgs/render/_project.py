@@ -34,12 +34,15 @@ EXTEND = 3.33
 #: Largest box half-size (px) kept, far beyond any image.
 MAX_RADIUS = 2.0**24
 
+#: The Jacobian is evaluated at the mean clamped to (1 + this) x the half field of view.
+FOV_MARGIN = 0.3
+
 # Real spherical-harmonics basis constants, degrees 0..3 (the 3DGS ordering).
-_C0 = 0.28209479177387814
-_C1 = 0.4886025119029199
-_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
+SH_C0 = 0.28209479177387814
+SH_C1 = 0.4886025119029199
+SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
        0.5462742152960396)
-_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
        -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 MAX_SH_DEGREE = 3
 
@@ -81,10 +84,10 @@ def perspective_projection(means_c: Tensor, covars_c: Tensor, Ks: Tensor, width:
     fx, fy = Ks[:, None, 0, 0], Ks[:, None, 1, 1]  # [I, 1]
     cx, cy = Ks[:, None, 0, 2], Ks[:, None, 1, 2]
     tx, ty, tz = means_c.unbind(-1)  # [I, N]
-    lim_x_pos = (width - cx) / fx + 0.3 * (0.5 * width / fx)
-    lim_x_neg = cx / fx + 0.3 * (0.5 * width / fx)
-    lim_y_pos = (height - cy) / fy + 0.3 * (0.5 * height / fy)
-    lim_y_neg = cy / fy + 0.3 * (0.5 * height / fy)
+    lim_x_pos = (width - cx) / fx + FOV_MARGIN * (0.5 * width / fx)
+    lim_x_neg = cx / fx + FOV_MARGIN * (0.5 * width / fx)
+    lim_y_pos = (height - cy) / fy + FOV_MARGIN * (0.5 * height / fy)
+    lim_y_neg = cy / fy + FOV_MARGIN * (0.5 * height / fy)
     u = torch.maximum(torch.minimum(tx / tz, lim_x_pos), -lim_x_neg)
     v = torch.maximum(torch.minimum(ty / tz, lim_y_pos), -lim_y_neg)
     zero = torch.zeros_like(tz)
@@ -101,17 +104,17 @@ def sh_basis(degree: int, dirs: Tensor) -> Tensor:
     if not 0 <= degree <= MAX_SH_DEGREE:
         raise ValueError(f"SH degree must be in [0, {MAX_SH_DEGREE}], got {degree}")
     x, y, z = dirs.unbind(-1)
-    out = [torch.full_like(x, _C0)]
+    out = [torch.full_like(x, SH_C0)]
     if degree >= 1:
-        out += [-_C1 * y, _C1 * z, -_C1 * x]
+        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
     if degree >= 2:
         xx, yy, zz = x * x, y * y, z * z
-        out += [_C2[0] * x * y, _C2[1] * y * z, _C2[2] * (2 * zz - xx - yy), _C2[3] * x * z,
-                _C2[4] * (xx - yy)]
+        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z,
+                SH_C2[4] * (xx - yy)]
     if degree >= 3:
-        out += [_C3[0] * y * (3 * xx - yy), _C3[1] * x * y * z, _C3[2] * y * (4 * zz - xx - yy),
-                _C3[3] * z * (2 * zz - 3 * xx - 3 * yy), _C3[4] * x * (4 * zz - xx - yy),
-                _C3[5] * z * (xx - yy), _C3[6] * x * (xx - 3 * yy)]
+        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z, SH_C3[2] * y * (4 * zz - xx - yy),
+                SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy), SH_C3[4] * x * (4 * zz - xx - yy),
+                SH_C3[5] * z * (xx - yy), SH_C3[6] * x * (xx - 3 * yy)]
     return torch.stack(out, dim=-1)
 
 

@@ -88,6 +88,17 @@ class GridGaussians:
         return replace(self, **{f.name: fn(getattr(self, f.name)) for f in fields(self)
                                 if f.name != "grid"})
 
+    def scene(self, i: int = 0) -> "GridGaussians":
+        """Scene ``i`` of batched Gaussians [B, N, ...] -> [N, ...] (a view, no copy); an
+        unbatched scene is returned as it is when ``i`` is 0."""
+        if self.means.dim() == 2:
+            if i != 0:
+                raise IndexError(f"these Gaussians are one scene; scene {i} does not exist")
+            return self
+        if self.means.dim() != 3:
+            raise ValueError(f"scene() takes one batch dimension; means are {tuple(self.means.shape)}")
+        return self._map(lambda t: t[i])
+
     def to(self, *args, **kwargs) -> "GridGaussians":
         """Move/cast every tensor (``torch.Tensor.to`` arguments)."""
         return self._map(lambda t: t.to(*args, **kwargs))

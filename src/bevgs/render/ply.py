@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
-from ..io import atomic_open
+from ..fileio import atomic_open
 from .gaussians import GridGaussians
 
 #: Opacities are clamped to [eps, 1 - eps] before the logit, so 1.0 stays finite.

@@ -1,9 +1,11 @@
 """Training: a generic trainer (AdamW, linear LR decay, clipping, AMP, checkpoints,
-resume, curves) and the geometry branch's task. The texture branch plugs its own
-``Task`` into the same ``Trainer``."""
+resume, curves) and one task per branch: ``geometry`` (the elevation map) and
+``texture`` (the grid Gaussians' colours, geometry frozen). Checkpoints are written
+in the format of ``bevgs.model.checkpoint``."""
 
-from .checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_checkpoint
+from .geometry import GeometryTask, train_geometry
+from .texture import TextureTask, train_texture
 from .trainer import Task, Trainer, TrainResult, lr_factor
 
-__all__ = ["CheckpointError", "load_checkpoint", "resolve_checkpoint", "save_checkpoint", "Task", "Trainer",
-           "TrainResult", "lr_factor"]
+__all__ = ["GeometryTask", "train_geometry", "TextureTask", "train_texture", "Task", "Trainer", "TrainResult",
+           "lr_factor"]

@@ -2,42 +2,26 @@
 
 ``train_geometry(data_root, cfg, run, arch="bevgs")`` is what ``bevgs train
 geometry`` calls: smooth-L1 between the predicted and GT elevation over the
-valid cells, validation with the paper's metrics after every epoch.
+valid cells (``losses.elevation_loss``), validation with the paper's metrics after
+every epoch (``bevgs.eval.evaluate``, the loop ``bevgs eval`` runs).
 """
 
 from __future__ import annotations
 
-import json
-import platform
-import sys
 import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import Dataset
 
-from .. import __version__
 from ..config import Config
-from ..data.rsrd import photometric_augment
-from ..io import atomic_write_text
-from ..metrics import GeometryMetrics
-from .trainer import Trainer, TrainResult
-
-#: Sample keys the geometry branch reads (the rest, e.g. the right image, is dropped).
-GEOMETRY_KEYS = ("image", "K", "R_vert2cam", "ele_gt", "valid", "time", "sequence")
-#: smooth-L1 transition point (cm).
-SMOOTH_L1_BETA_CM = 1.0
-
-
-def elevation_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Smooth-L1 (beta 1 cm) between pred and gt [B, 164, 64] cm, over the valid cells."""
-    valid = valid.bool()
-    if not valid.any():
-        return pred.sum() * 0.0  # keeps the graph; nothing to learn from this batch
-    return F.smooth_l1_loss(pred.float()[valid], gt.float()[valid], beta=SMOOTH_L1_BETA_CM)
-
+from ..data.samples import open_samples
+from ..eval.loop import evaluate
+from ..losses import elevation_loss
+from ..model import build_geometry_model, count_parameters
+from ..model.checkpoint import init_from_checkpoint
+from .trainer import Trainer, TrainResult, write_run_info
 
 
 class GeometryTask:
@@ -52,54 +36,18 @@ class GeometryTask:
         return loss, {"aae_cm": aae}
 
     def validate(self, model: nn.Module, loader, device) -> dict:
-        from .trainer import move_to
-
-        acc = GeometryMetrics()
         losses = []
-        for batch in loader:
-            batch = move_to(batch, device)
-            out = model(batch["image"], batch["K"], batch["R_vert2cam"])
+
+        def add_loss(batch, out, start):
             losses.append(float(elevation_loss(out["elevation"], batch["ele_gt"], batch["valid"])))
-            acc.update(out["elevation"], batch["ele_gt"], batch["valid"], names=batch.get("time"))
-        s = acc.summary()
+
+        s = evaluate(model, loader, device, on_batch=add_loss).geometry.summary()
         return {"loss": sum(losses) / max(1, len(losses)), "aae_cm": s["aae_cm"], "rmse_cm": s["rmse_cm"],
                 "over_5mm_pct": s["over_5mm_pct"]}
 
 
-class GeometrySamples(Dataset):
-    """A view of a dataset keeping only the geometry keys, optionally cached in memory
-    (the synthetic sets are small; decoding JPEGs every epoch dominates CPU training)."""
-
-    def __init__(self, base: Dataset, cache: bool = False, limit: int | None = None, augment: bool = False):
-        self.base = base
-        self.n = len(base) if limit is None else min(limit, len(base))
-        self.cache = {} if cache else None
-        self.augment = augment  # photometric augmentation, applied after the cache (fresh every epoch)
-
-    def __len__(self):
-        return self.n
-
-    def __getitem__(self, i):
-        if self.cache is not None and i in self.cache:
-            s = self.cache[i]
-        else:
-            s = self.base[i]
-            s = {k: s[k] for k in GEOMETRY_KEYS if k in s}
-            if self.cache is not None:
-                self.cache[i] = s
-        return photometric_augment(dict(s)) if self.augment else s
-
-
-def open_split(data_root, cfg: Config, split: str, cache: bool = False, limit: int | None = None) -> GeometrySamples:
-    from ..data import RSRDDataset
-
-    return GeometrySamples(RSRDDataset(data_root, split=split, config=cfg.data), cache=cache, limit=limit,
-                           augment=cfg.data.augment and split == "train")
-
-
 def build_model(arch: str, cfg: Config) -> nn.Module:
-    from ..model import build_geometry_model
-
+    """A fresh geometry model of ``arch``, initialised from ``cfg.train.seed``."""
     torch.manual_seed(cfg.train.seed)
     return build_geometry_model(arch, cfg.model, cfg.data.input_size)
 
@@ -122,9 +70,9 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     if not resume and (run / "checkpoints" / "last.pt").exists():
         raise ValueError(f"{run} already holds a trained run; pass --resume to continue it or choose another --out")
     if train_set is None:
-        train_set = open_split(data_root, cfg, "train", cache=cache, limit=limit)
+        train_set = open_samples(data_root, cfg, "train", "geometry", cache=cache, limit=limit)
     if val_set is None and val_split:
-        val_set = open_split(data_root, cfg, val_split, cache=cache)
+        val_set = open_samples(data_root, cfg, val_split, "geometry", cache=cache)
     model = build_model(arch, cfg)
     meta = {"arch": arch, "pretrained_backbone": bool(cfg.model.pretrained), "data_root": str(data_root),
             "val_split": val_split, "n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0}
@@ -133,23 +81,11 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     if resume and (run / "checkpoints" / "last.pt").exists():
         trainer.resume()
     elif init is not None:
-        from .checkpoint import init_from_checkpoint
-
         ck = init_from_checkpoint(model, init, "geometry", cfg.preset, meta_must_match={"arch": arch})
         trainer.meta["init_from"] = ck["path"]
     t0 = time.time()
     result = trainer.fit()
-    from ..model import count_parameters
-
-    info = {
-        "bevgs_version": __version__, "branch": "geometry", "arch": arch, "preset": cfg.preset,
-        "pretrained_backbone": bool(cfg.model.pretrained), "backbone": cfg.model.geometry_backbone,
-        "parameters": count_parameters(model), "epochs": result.epochs, "steps": result.step,
-        "batch_size": cfg.train.batch_size, "n_train": len(train_set),
-        "train_time_s": round(result.train_time_s, 1), "wall_time_this_call_s": round(time.time() - t0, 1),
-        "device": str(trainer.device), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-        "python": platform.python_version(), "command": argv if argv is not None else sys.argv,
-        "final": result.history["epochs"][-1] if result.history["epochs"] else None,
-    }
-    atomic_write_text(run / "run.json", json.dumps(info, indent=2) + "\n")
+    write_run_info(trainer, result, {
+        "arch": arch, "preset": cfg.preset, "pretrained_backbone": bool(cfg.model.pretrained),
+        "backbone": cfg.model.geometry_backbone, "parameters": count_parameters(model)}, t0, argv)
     return result

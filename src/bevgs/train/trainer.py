@@ -1,4 +1,4 @@
-"""A generic trainer, shared by the geometry branch and (later) the texture branch.
+"""A generic trainer, shared by the geometry and the texture branch.
 
 What a branch supplies is a ``Task``: how to compute the loss of a batch and
 how to validate. The trainer owns everything else, the same way for every
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import platform
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,9 +27,11 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from .. import __version__
 from ..config import Config
-from ..io import atomic_write_text
-from .checkpoint import LAST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
+from ..device import move_to, resolve_device
+from ..fileio import atomic_write_text
+from ..model.checkpoint import LAST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
 
 
 class Task(Protocol):
@@ -50,25 +53,6 @@ def lr_factor(step: int, total_steps: int, final_ratio: float) -> float:
         return 1.0
     t = min(max(step, 0), total_steps - 1) / (total_steps - 1)
     return 1.0 - (1.0 - final_ratio) * t
-
-
-def move_to(batch, device):
-    if isinstance(batch, torch.Tensor):
-        return batch.to(device, non_blocking=True)
-    if isinstance(batch, dict):
-        return {k: move_to(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)) and batch and isinstance(batch[0], torch.Tensor):
-        return type(batch)(move_to(v, device) for v in batch)
-    return batch
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but CUDA is not available")
-    return dev
 
 
 @dataclass
@@ -284,3 +268,20 @@ class Trainer:
             if tb:
                 tb.flush()
         return TrainResult(self.run, self.epoch, self.step, self.history, self.train_time_s)
+
+
+def write_run_info(trainer: Trainer, result: TrainResult, fields: dict, started: float, argv=None) -> dict:
+    """Write ``RUN/run.json``: the bevgs version and branch, the branch's own ``fields``,
+    then the budget, timings, machine and command line of the run (same keys for every
+    branch). ``started`` is the ``time.time()`` this call began."""
+    info = {
+        "bevgs_version": __version__, "branch": trainer.task.branch, **fields,
+        "epochs": result.epochs, "steps": result.step, "batch_size": trainer.tc.batch_size,
+        "n_train": len(trainer.train_set), "train_time_s": round(result.train_time_s, 1),
+        "wall_time_this_call_s": round(time.time() - started, 1), "device": str(trainer.device),
+        "torch_threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
+        "command": argv if argv is not None else sys.argv,
+        "final": result.history["epochs"][-1] if result.history["epochs"] else None,
+    }
+    atomic_write_text(trainer.run / "run.json", json.dumps(info, indent=2) + "\n")
+    return info

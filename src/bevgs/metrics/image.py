@@ -1,4 +1,4 @@
-"""Novel-view image metrics over the splatted region (SPEC section 5, "Texture").
+"""Novel-view image metrics over the splatted region (docs/formulas.md, "Metrics").
 
 * PSNR  = 10 log10(1 / MSE) over the splatted pixels (images in [0, 1]).
 * SSIM  = the masked SSIM of ``bevgs.losses`` (statistics over splatted pixels only).
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .losses import masked_ssim
+from ..losses import masked_ssim
 
 #: LPIPS input grey for pixels outside the splatted region (0.5 maps to 0 in LPIPS' [-1, 1]).
 LPIPS_FILL = 0.5

@@ -1,15 +1,17 @@
-"""Atomic output and safe input.
+"""Atomic output and safe input (named ``fileio`` so it never shadows the standard ``io``).
 
 Every file bevgs writes goes through ``atomic_write*``: it is written to a temporary
 file in the same directory and renamed into place, so a crash never leaves a
-half-written output. Pickles come from outside (RSRD) and are read with
-``safe_pickle_load``, which only builds plain containers, numbers, strings and
-NumPy arrays.
+half-written output. Tables are written by ``atomic_write_csv``, the one CSV writer.
+Pickles come from outside (RSRD) and are read with ``safe_pickle_load``, which only
+builds plain containers, numbers, strings and NumPy arrays.
 """
 
 from __future__ import annotations
 
+import csv
 import io
+import math
 import os
 import pickle
 import tempfile
@@ -74,6 +76,32 @@ def atomic_save_figure(path: str | Path, fig) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=fig.dpi, bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
+
+
+def csv_text(header: list[str], rows, float_format: str = ".6f", formats: dict | None = None) -> str:
+    """A CSV table: ``rows`` are sequences in ``header``'s order. Floats are written with
+    ``formats[column]`` (a format spec) or ``float_format``; None and non-finite floats
+    are written as empty cells (a missing value, not a number)."""
+    formats = formats or {}
+    specs = [formats.get(name, float_format) for name in header]
+
+    def cell(v, spec):
+        if v is None or (isinstance(v, float) and not math.isfinite(v)):
+            return ""
+        return format(v, spec) if isinstance(v, float) else v
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    for r in rows:
+        w.writerow([cell(v, spec) for v, spec in zip(r, specs)])
+    return buf.getvalue()
+
+
+def atomic_write_csv(path: str | Path, header: list[str], rows, float_format: str = ".6f",
+                     formats: dict | None = None) -> None:
+    """Write ``csv_text(header, rows, ...)`` atomically to ``path``."""
+    atomic_write_text(path, csv_text(header, rows, float_format, formats))
 
 
 # ------------------------------------------------------------ restricted pickle

@@ -1,4 +1,5 @@
-"""What a reconstruction writes: maps, figures, novel views and the fly-forward video."""
+"""What a reconstruction writes besides its figures (``bevgs.figures``): the maps, the
+novel-view cameras and renders, and the fly-forward video."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, rigid
-from .io import atomic_open, atomic_save_figure, atomic_save_image, atomic_save_npy
+from ..fileio import atomic_open, atomic_save_image, atomic_save_npy
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, rigid
 
 BEV_PIXELS_PER_M = 200.0  # bird's-eye render resolution
 BEV_DISTANCE = 20.0  # m above the road (near-orthographic)
@@ -30,50 +31,6 @@ def save_map(path: Path, values: np.ndarray, mask: np.ndarray | None = None) -> 
         out[~mask] = np.nan
     atomic_save_npy(path, out)
     return out
-
-
-def map_figure(path: Path, values: np.ndarray, title: str, label: str, cmap="viridis", vmin=None, vmax=None,
-               scale: float = 1.0):
-    """A colour map of a [164, 64] map with a colour bar (cm) and a 1 m scale bar;
-    ``scale`` (m per grid metre) is the grid's stretch for a camera at another height."""
-    import matplotlib.pyplot as plt
-
-    from .viz import plot_elevation
-
-    finite = values[np.isfinite(values)]
-    if vmin is None:
-        vmin, vmax = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99))) if finite.size else (0, 1)
-    fig, ax = plt.subplots(figsize=(3.6, 6.0))
-    plot_elevation(ax, values, None, vmin, vmax, cmap, label, scale)
-    g = GEOMETRY_GRID
-    x0, z0 = scale * g.x_min + 0.1, scale * g.z_min + 0.15
-    ax.plot([x0, x0 + 1.0], [z0, z0], "w-", lw=4)
-    ax.plot([x0, x0 + 1.0], [z0, z0], "k-", lw=2)
-    ax.text(x0 + 0.5, z0 + 0.08, "1 m", ha="center", color="k", fontsize=8,
-            bbox=dict(facecolor="white", alpha=0.7, lw=0))
-    ax.set_title(title)
-    atomic_save_figure(path, fig)
-    plt.close(fig)
-
-
-def surface_figure(path: Path, elevation_cm: np.ndarray, title: str = "reconstructed surface", scale: float = 1.0):
-    """A 3D surface plot of the elevation map (vertical exaggeration stated on the axis)."""
-    import matplotlib.pyplot as plt
-
-    x, z = GEOMETRY_GRID.centres()
-    x, z = x * scale, z * scale
-    fig = plt.figure(figsize=(7, 5))
-    ax = fig.add_subplot(projection="3d")
-    e = np.where(np.isfinite(elevation_cm), elevation_cm, np.nan)
-    ax.plot_surface(x, z, e, cmap="viridis", linewidth=0, antialiased=True, rstride=2, cstride=2)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m, forward)")
-    ax.set_zlabel("elevation (cm)")
-    ax.set_box_aspect((1.92, 4.92, 1.2))  # the same shape at every scale
-    ax.view_init(elev=35, azim=-120)
-    ax.set_title(title)
-    atomic_save_figure(path, fig)
-    plt.close(fig)
 
 
 # ------------------------------------------------------------------ novel views

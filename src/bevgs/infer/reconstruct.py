@@ -36,10 +36,15 @@ import numpy as np
 import torch
 from PIL import Image
 
+from .. import figures
+from ..config import Config
+from ..fileio import atomic_write_text
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, scale_intrinsics, vert2cam
+from ..losses import SPLAT_ALPHA, splat_mask
+from ..metrics import masked_psnr, masked_ssim_metric
+from ..render import save_ply
+from . import outputs as O
 from .camera_file import CameraSpec, plan_view
-from .config import Config
-from .frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, scale_intrinsics, vert2cam
-from .io import atomic_write_text
 
 DEFAULT_BASELINE = 0.1188  # m, RSRD's, for the right-camera render when the camera has none
 DEFAULT_NEXT_DISTANCE = 1.0  # m ahead for the next-frame render (5 m/s at 5 Hz)
@@ -119,8 +124,6 @@ def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
 def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0) -> Reconstruction:
     """Run a geometry-only or full model on one prepared image; ``scale`` is
     ``world_scale`` of the camera (the maps come back in real centimetres)."""
-    from .outputs import visible_cells
-
     t = time.perf_counter()
     K = torch.as_tensor(camera.K, dtype=torch.float32)[None]
     R = torch.as_tensor(camera.R_vert2cam, dtype=torch.float32)[None]
@@ -128,13 +131,13 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
     with torch.no_grad():
         out = model(image, K, R)
     elevation = out["elevation"][0].float().cpu().numpy()
-    seen = visible_cells(camera, elevation)
+    seen = O.visible_cells(camera, elevation)
     rec = Reconstruction((scale * np.where(seen, elevation, np.nan)).astype(np.float32),
                          (scale * out["uncertainty"][0].float().cpu().numpy()).astype(np.float32), camera,
                          scale=float(scale))
     if "gaussians" in out:
         g = out["gaussians"]
-        rec.gaussians = g._map(lambda v: v[0]) if g.means.dim() == 3 else g
+        rec.gaussians = g.scene(0)
     rec.timings["predict_s"] = time.perf_counter() - t
     return rec
 
@@ -142,9 +145,6 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
 def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next_distance: float = DEFAULT_NEXT_DISTANCE,
                   video_frames: int = 40, backend: str = "auto", progress=print) -> list[Path]:
     """Write every output of a reconstruction into ``out``; returns the paths written."""
-    from . import outputs as O
-    from .render import save_ply
-
     out.mkdir(parents=True, exist_ok=True)
     real = real or {}
     written = []
@@ -153,12 +153,12 @@ def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next
     O.save_map(out / "elevation.npy", rec.elevation)
     O.save_map(out / "uncertainty.npy", rec.uncertainty, mask)
     lim = float(np.nanmax(np.abs(rec.elevation))) if mask.any() else 1.0
-    O.map_figure(out / "elevation.png", rec.elevation, "elevation (cm)", "elevation (cm)", "RdBu_r", -lim, lim,
+    figures.map_figure(out / "elevation.png", rec.elevation, "elevation (cm)", "elevation (cm)", "RdBu_r", -lim, lim,
                  scale=rec.scale)
-    O.map_figure(out / "uncertainty.png", np.where(mask, rec.uncertainty, np.nan), "uncertainty (cm)",
+    figures.map_figure(out / "uncertainty.png", np.where(mask, rec.uncertainty, np.nan), "uncertainty (cm)",
                  "bin spread (cm)", "magma", 0.0, None if not mask.any() else float(np.nanpercentile(rec.uncertainty, 99)),
                  scale=rec.scale)
-    O.surface_figure(out / "surface.png", rec.elevation, scale=rec.scale)
+    figures.surface_figure(out / "surface.png", rec.elevation, scale=rec.scale)
     written += [out / n for n in ("elevation.npy", "uncertainty.npy", "elevation.png", "uncertainty.png", "surface.png")]
     rec.timings["maps_s"] = time.perf_counter() - t
     if rec.gaussians is None:
@@ -190,9 +190,6 @@ def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next
 
 def view_scores(rendered: np.ndarray, alpha: np.ndarray, real: np.ndarray) -> dict:
     """PSNR and SSIM of a render [H, W, 3] against the real image over its splatted pixels."""
-    from .image_metrics import masked_psnr, masked_ssim_metric
-    from .losses import SPLAT_ALPHA, splat_mask
-
     pred = torch.from_numpy(np.ascontiguousarray(rendered)).permute(2, 0, 1).float()
     target = torch.from_numpy(np.ascontiguousarray(real)).permute(2, 0, 1).float()
     mask = splat_mask(torch.from_numpy(alpha))

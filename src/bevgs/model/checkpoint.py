@@ -1,4 +1,5 @@
-"""Checkpoints: one self-describing file per epoch.
+"""Training checkpoints: one self-describing file per epoch (written by ``bevgs.train``,
+read by ``bevgs.model.loading`` and on resume).
 
 A checkpoint holds the model weights, the optimiser, LR-scheduler and AMP-scaler
 states, the full config dict, the bevgs version, the architecture name, the
@@ -21,7 +22,7 @@ import torch
 
 from .. import __version__
 from ..config import Config, config_from_dict
-from ..io import atomic_open
+from ..fileio import atomic_open
 
 FORMAT = "bevgs-checkpoint-1"
 LAST = "last.pt"

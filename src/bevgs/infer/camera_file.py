@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import RSRD_CROP_ROWS, RSRD_IMAGE_SIZE
-from .frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, ins_pose, scale_intrinsics, vert2cam
+from ..config import RSRD_CROP_ROWS, RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
+from ..data.rsrd import load_calibration
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, ins_pose, scale_intrinsics, vert2cam
 
-NETWORK_WIDTH = RSRD_IMAGE_SIZE[1]  # images are brought to RSRD's 960 px width
+NETWORK_WIDTH = RSRD_IMAGE_WIDTH  # images are brought to RSRD's 960 px width
 
 
 class CameraFileError(ValueError):
@@ -100,8 +101,6 @@ def load_camera_file(path: str | Path) -> CameraSpec:
 
 def camera_from_rsrd(calib_path: str | Path, record: dict) -> CameraSpec:
     """The camera of one RSRD frame: calibration pickle + INS record (dict)."""
-    from .data.rsrd import load_calibration
-
     cal = load_calibration(Path(calib_path))
     for key in ("yaw", "pitch", "roll"):
         if key not in record:
@@ -139,17 +138,17 @@ def plan_view(spec: CameraSpec, image_size: tuple[int, int], rows: int = RSRD_CR
                               f"than the {rows} the network needs (aspect ratio wider than {NETWORK_WIDTH}:{rows})")
     K = scale_intrinsics(spec.K, s)
     top = 0
-    if (w, h) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
+    if (w, h) != (RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT):
         cam = StereoCamera(K, vert2cam(spec.pitch, spec.roll), 0.0, NETWORK_WIDTH, hs)
         x, z = GEOMETRY_GRID.centres()
-        # The ROI scaled with the camera height projects where the 1.1 m ROI does (see reconstruct).
+        # The ROI scaled with the camera height projects where the 1.1 m ROI does (see infer.reconstruct).
         uv, _ = cam.project_vertical(np.stack([x, np.full_like(x, REF_PLANE_Y), z], -1))
         centre = 0.5 * (np.nanmin(uv[..., 1]) + np.nanmax(uv[..., 1]))
         top = int(np.clip(round(centre - rows / 2), 0, hs - rows))
     K = K.copy()
     K[1, 2] -= top
     note = "RSRD framing: top 528 rows kept"
-    if (w, h) != (RSRD_IMAGE_SIZE[1], RSRD_IMAGE_SIZE[0]):
+    if (w, h) != (RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT):
         note = (f"image {w}x{h} scaled by {s:.4f} to {NETWORK_WIDTH}x{hs}, rows {top}..{top + rows - 1} kept "
                 "(the band centred on the road region); K scaled and cy shifted to match")
     return PreparedView(s, top, K, note)

@@ -1,4 +1,4 @@
-"""Test-time optimisation (paper section 4.4, SPEC section 4): refine one frame's Gaussians.
+"""Test-time optimisation (paper section 4.4, docs/formulas.md): refine one frame's Gaussians.
 
 Starting from the feed-forward prediction, Adam optimises - on the CURRENT
 frame's left image only, with the colour loss of training (0.5 L1 + 0.5 (1 -
@@ -19,7 +19,7 @@ prediction); that is the curve the paper plots. The time per iteration counts th
 
 Python::
 
-    from bevgs.refine import refine, refine_sample
+    from bevgs.infer.refine import refine, refine_sample
     res = refine_sample(model, sample, iterations=60)   # a dataset sample (with_next=True)
     res.curve                # [{"iteration", "loss", "psnr_left", "psnr_next", "psnr_right"}, ...]
     res.ms_per_iteration
@@ -34,11 +34,12 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from .frames import StereoCamera
-from .image_metrics import masked_psnr
-from .losses import colour_loss, splat_mask
-from .render import GridGaussians, opencv_to_pixel_centre_K, rasterize
-from .render.ply import OPACITY_EPS
+from ..frames import StereoCamera
+from ..losses import colour_loss, splat_mask
+from ..metrics import masked_psnr
+from ..model.bevgs import camera_of
+from ..render import GridGaussians, opencv_to_pixel_centre_K, rasterize
+from ..render.ply import OPACITY_EPS
 
 
 @dataclass
@@ -165,8 +166,6 @@ def loss_on(gaussians: GridGaussians, camera: StereoCamera, image: Tensor, view:
 def sample_views(sample: dict) -> tuple[StereoCamera, dict]:
     """(camera, held-out eval views) of one dataset sample: the right image, and the next
     frame when the sample has one (``DataConfig(with_next=True)``)."""
-    from .model.bevgs import camera_of
-
     batch = {k: (v[None] if isinstance(v, Tensor) else [v]) for k, v in sample.items()}
     cam = camera_of(batch, 0)
     views = {"right": (cam.viewmat_right(), sample["right_image"])}
@@ -184,7 +183,5 @@ def refine_sample(model, sample: dict, cfg: RefineConfig | None = None, device="
     with torch.no_grad():
         out = model(sample["image"][None].to(device), sample["K"][None].to(device),
                     sample["R_vert2cam"][None].to(device))
-    g = out["gaussians"]
-    one = GridGaussians(g.means[0], g.quats[0], g.scales[0], g.opacities[0], g.sh[0], g.grid)
     cam, views = sample_views(sample)
-    return refine(one, cam, sample["image"], cfg, eval_views=views, callback=callback, **overrides)
+    return refine(out["gaussians"].scene(0), cam, sample["image"], cfg, eval_views=views, callback=callback, **overrides)

@@ -1,9 +1,16 @@
-"""Figures a user looks at: the ROI grid over the image, elevation maps."""
+"""Figures of the road: the ROI grid over the image, elevation maps, the 3D surface.
+
+Used by ``bevgs inspect`` (calibration checks) and ``bevgs reconstruct`` (maps of a
+prediction). Map figures are drawn in metric vertical-frame axes, far at the top.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from .fileio import atomic_save_figure
 from .frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera
 
 
@@ -50,7 +57,7 @@ def roi_overlay_figure(image: np.ndarray, camera: StereoCamera, elevation_cm=Non
 
 def elevation_extent(scale: float = 1.0):
     """imshow extent (x left/right, z near/far) of a [164, 64] map with row 0 far;
-    ``scale`` stretches the grid (a camera at another height, see ``reconstruct``)."""
+    ``scale`` stretches the grid (a camera at another height, see ``infer.reconstruct``)."""
     g = GEOMETRY_GRID
     return tuple(scale * v for v in (g.x_min, g.x_max, g.z_min, g.z_max))
 
@@ -81,3 +88,43 @@ def elevation_figure(maps: list[tuple[str, np.ndarray, np.ndarray | None]], vmin
         ax.set_title(title)
     fig.tight_layout()
     return fig
+
+
+def map_figure(path: Path, values: np.ndarray, title: str, label: str, cmap="viridis", vmin=None, vmax=None,
+               scale: float = 1.0):
+    """Save a colour map of a [164, 64] map with a colour bar (cm) and a 1 m scale bar;
+    ``scale`` (m per grid metre) is the grid's stretch for a camera at another height."""
+    plt = _plt()
+    finite = values[np.isfinite(values)]
+    if vmin is None:
+        vmin, vmax = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99))) if finite.size else (0, 1)
+    fig, ax = plt.subplots(figsize=(3.6, 6.0))
+    plot_elevation(ax, values, None, vmin, vmax, cmap, label, scale)
+    g = GEOMETRY_GRID
+    x0, z0 = scale * g.x_min + 0.1, scale * g.z_min + 0.15
+    ax.plot([x0, x0 + 1.0], [z0, z0], "w-", lw=4)
+    ax.plot([x0, x0 + 1.0], [z0, z0], "k-", lw=2)
+    ax.text(x0 + 0.5, z0 + 0.08, "1 m", ha="center", color="k", fontsize=8,
+            bbox=dict(facecolor="white", alpha=0.7, lw=0))
+    ax.set_title(title)
+    atomic_save_figure(path, fig)
+    plt.close(fig)
+
+
+def surface_figure(path: Path, elevation_cm: np.ndarray, title: str = "reconstructed surface", scale: float = 1.0):
+    """Save a 3D surface plot of the elevation map (vertical exaggeration stated on the axis)."""
+    plt = _plt()
+    x, z = GEOMETRY_GRID.centres()
+    x, z = x * scale, z * scale
+    fig = plt.figure(figsize=(7, 5))
+    ax = fig.add_subplot(projection="3d")
+    e = np.where(np.isfinite(elevation_cm), elevation_cm, np.nan)
+    ax.plot_surface(x, z, e, cmap="viridis", linewidth=0, antialiased=True, rstride=2, cstride=2)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m, forward)")
+    ax.set_zlabel("elevation (cm)")
+    ax.set_box_aspect((1.92, 4.92, 1.2))  # the same shape at every scale
+    ax.view_init(elev=35, azim=-120)
+    ax.set_title(title)
+    atomic_save_figure(path, fig)
+    plt.close(fig)

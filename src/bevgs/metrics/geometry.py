@@ -1,6 +1,6 @@
-"""Evaluation metrics, exactly as the paper measures them (SPEC section 5).
+"""Geometry metrics, exactly as the paper measures them (docs/formulas.md, "Metrics").
 
-Geometry (this module, now): over the valid cells of each sample,
+Over the valid cells of each sample,
 
 * AAE   = mean |H - H_gt|                 (cm)
 * RMSE  = sqrt(mean (H - H_gt)^2)         (cm)
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: Rows per distance segment and the number of segments (SPEC section 5).
+#: Rows per distance segment and the number of segments (docs/formulas.md).
 SEGMENT_ROWS = 11
 N_SEGMENTS = 15
 #: The ">5mm" threshold (cm).
@@ -90,19 +90,22 @@ def _nanmean(values) -> float:
 class GeometryMetrics:
     """Accumulates per-sample geometry errors over a data set.
 
-    ``update`` takes batches ([B, 164, 64] arrays or tensors) and optional names;
-    ``summary`` gives the averages, ``rows`` the per-sample table.
+    ``update`` takes batches ([B, 164, 64] arrays or tensors) and optional names
+    (frame times) and sequences; ``summary`` gives the averages, ``rows`` the
+    per-sample table.
     """
 
     rows: list = field(default_factory=list)
 
-    def update(self, pred, gt, valid, names=None) -> None:
+    def update(self, pred, gt, valid, names=None, sequences=None) -> None:
         pred, gt, valid = (_to_numpy(a) for a in (pred, gt, valid))
         if pred.ndim == 2:
             pred, gt, valid = pred[None], gt[None], valid[None]
         for i in range(pred.shape[0]):
             r = sample_geometry_errors(pred[i], gt[i], valid[i])
             r["name"] = str(names[i]) if names is not None else str(len(self.rows))
+            if sequences is not None:
+                r["sequence"] = str(sequences[i])
             self.rows.append(r)
 
     def summary(self) -> dict:

@@ -1,0 +1,87 @@
+"""Options shared by several sub-commands, and the one translation of the command
+line into config overrides (``overrides_from_args``; applied by ``config.apply_overrides``)."""
+
+from __future__ import annotations
+
+
+def add_budget_arguments(p) -> None:
+    """Options that override the preset's training budget (train geometry/texture, compare, ablate)."""
+    p.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
+    p.add_argument("--batch-size", type=int, help="batch size (default: the preset's)")
+    p.add_argument("--lr", type=float, help="maximum learning rate; decays linearly to lr/20")
+    p.add_argument("--seed", type=int, help="random seed (model init and shuffling)")
+    p.add_argument("--grad-clip", type=float, help="max gradient norm, 0 disables")
+    p.add_argument("--amp", action="store_true", help="mixed precision (CUDA only)")
+    p.add_argument("--workers", type=int, help="data-loader worker processes")
+    p.add_argument("--backbone", help="timm name of the encoder E_g (default tf_efficientnet_lite0)")
+    p.add_argument("--no-pretrained", action="store_true", help="random encoder weights instead of ImageNet")
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--no-cache", action="store_true", help="do not keep decoded samples in memory")
+    p.add_argument("--limit", type=int, help="use only the first N training frames (quick runs)")
+    p.add_argument("--augment", action="store_true",
+                   help="photometric augmentation of training frames (exposure, contrast, colour, gamma, "
+                        "blur, noise; the same on every image of a sample)")
+
+
+def add_texture_arguments(p, arch: bool = True) -> None:
+    """Options shared by ``bevgs train texture`` and ``bevgs ablate``."""
+    p.add_argument("--data", required=True, help="dataset root in the RSRD layout (real or 'bevgs synth')")
+    p.add_argument("--geometry", help="trained geometry run (or checkpoint) to freeze; its config (input size, "
+                                      "channels) is the texture run's starting point. Not needed with --resume")
+    p.add_argument("--out", required=True, help="run directory")
+    if arch:
+        p.add_argument("--arch", default="bevgs", choices=["bevgs", "shared", "anchors"],
+                       help="bevgs: the paper's texture branch; shared: E_g's features drive it (ablation); "
+                            "anchors: no elevation guidance (ablation)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    if arch:
+        p.add_argument("--init", help="start the texture branch from this texture run's weights (same preset "
+                                      "and --arch; fine-tuning: optimiser and LR schedule start fresh)")
+    p.add_argument("--val-split", default="test", help="split whose novel views are scored after every epoch "
+                                                       "('none' to skip); it never selects the checkpoint")
+    p.add_argument("--val-limit", type=int, help="score only the first N frames of the validation split")
+    p.add_argument("--texture-factor", type=int, help="texture grid cells per geometry cell, per axis "
+                                                      "(default: the preset's; 4 in the paper, 1 in cpu)")
+    p.add_argument("--gaussian-upsample", type=int, help="Gaussian grid cells per texture cell, per axis (2)")
+    p.add_argument("--gaussian-scale", type=float, help="isotropic Gaussian scale (m); default the preset's")
+    p.add_argument("--texture-backbone", help="timm name of E_t (default mobilenetv3_large_100)")
+    p.add_argument("--max-steps-per-epoch", type=int, help="cap optimiser steps per epoch (quick runs)")
+    add_budget_arguments(p)
+
+
+def overrides_from_args(args, branch: str) -> dict:
+    """The config overrides the command line asks for, ``{"data"|"model"|"train": {field: value}}``
+    with None for options not given (``config.apply_overrides`` skips them).
+
+    ``branch`` is the branch being trained: ``--no-pretrained`` and ``--backbone`` name
+    E_g for "geometry" and E_t's weights for "texture" (where E_g is frozen).
+    """
+    get = lambda name: getattr(args, name, None)  # noqa: E731  (not every command has every option)
+    train = {"epochs": get("epochs"), "batch_size": get("batch_size"), "lr": get("lr"), "seed": get("seed"),
+             "grad_clip": get("grad_clip"), "num_workers": get("workers"), "amp": True if get("amp") else None}
+    data = {"augment": True if get("augment") else None}
+    if branch == "geometry":
+        model = {"geometry_backbone": get("backbone") or None, "pretrained": False if get("no_pretrained") else None}
+    elif branch == "texture":
+        if get("backbone"):
+            raise ValueError("--backbone names E_g, which is frozen here; use --texture-backbone for E_t")
+        model = {"texture_factor": get("texture_factor"), "gaussian_upsample": get("gaussian_upsample"),
+                 "gaussian_scale": get("gaussian_scale"), "texture_backbone": get("texture_backbone"),
+                 "texture_pretrained": False if get("no_pretrained") else None}
+    else:
+        raise ValueError(f"unknown branch {branch!r}")
+    return {"data": data, "model": model, "train": train}
+
+
+def val_split(args) -> str | None:
+    """``--val-split``, with 'none' for no validation."""
+    return None if args.val_split == "none" else args.val_split
+
+
+def set_threads(args) -> None:
+    """``--threads``: torch's CPU threads."""
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)

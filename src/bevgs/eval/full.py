@@ -1,0 +1,144 @@
+"""Evaluation of a full BEV-GS model: the geometry metrics plus novel views.
+
+``run_full_eval`` is what ``bevgs eval`` calls for a full model (a texture run, a
+model file, the shipped model). On top of the geometry report (``bevgs.eval.report``:
+same files, same keys) it renders every test frame's predicted Gaussians into two
+novel views,
+
+* ``right`` - the other camera of the stereo pair (baseline ~0.12 m),
+* ``next``  - the next frame's left camera (the relative pose of docs/formulas.md;
+  frames without a next frame in their chunk are left out of this view),
+
+and scores them against the real images over the splatted region. It adds to
+``metrics.json``: ``right`` and ``next``, each {``psnr``, ``ssim``, ``lpips``
+(null, with ``lpips_unavailable`` saying why, when LPIPS' backbone weights are
+not on disk), ``n_samples``, ``splat_fraction``}; and writes ``novel_view.csv``
+(per frame and view) and ``examples/novel_<view>_<best|median|worst>_<time>.png``
+(real, rendered and error images side by side, frames picked by PSNR).
+
+The texture trainer's validation scores its split with the same ``NovelViewScorer``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, default_collate
+
+from ..data.samples import open_samples
+from ..device import move_to
+from ..fileio import atomic_save_figure, atomic_write_csv
+from ..losses import colour_loss, splat_mask
+from ..metrics import LPIPSMetric, NovelViewMetrics
+from ..model import load_model
+from ..model.bevgs import render_views, target_views
+from .loop import evaluate
+from .report import novel_view_figure, pick_examples, write_geometry_report
+
+NOVEL_VIEWS = ("right", "next")
+#: Where each view is in ``("left",) + NOVEL_VIEWS`` renders.
+VIEW_SLOT = {"left": 0, "right": 1, "next": 2}
+
+
+@torch.no_grad()
+def predict_views(model: nn.Module, batch: dict, views=("left",) + NOVEL_VIEWS, backend: str = "auto"):
+    """Model output and renders of ``views`` of one batch -> (out, rgb [B, V, 3, H, W] in [0, 1], alpha [B, V, H, W])."""
+    out = model(batch["image"], batch["K"], batch["R_vert2cam"])
+    rgb, alpha = render_views(out["gaussians"], batch, views, backend=backend)
+    return out, rgb.clamp(0, 1), alpha
+
+
+class NovelViewScorer:
+    """``on_batch`` of the evaluation loop: renders each batch's predicted Gaussians into
+    the left, right and (where the batch has the next frame) next views, and scores the
+    novel ones against the real images over the splatted region.
+
+    With ``l1_weight`` it also records each batch's colour loss, summed over the left and
+    right views (the training loss). ``rows()`` gives the per-image rows with their
+    dataset index.
+    """
+
+    def __init__(self, lpips: LPIPSMetric | None = None, backend: str = "auto", l1_weight: float | None = None):
+        self.metrics = NovelViewMetrics(lpips=lpips, views=NOVEL_VIEWS)
+        self.index = {v: [] for v in NOVEL_VIEWS}
+        self.backend = backend
+        self.l1_weight = l1_weight
+        self.losses: list[float] = []
+
+    def __call__(self, batch: dict, out: dict, start: int) -> None:
+        views = ("left",) + NOVEL_VIEWS if "next_R" in batch else ("left", "right")
+        rgb, alpha = render_views(out["gaussians"], batch, views, backend=self.backend)
+        target = target_views(batch, views).to(rgb)
+        masks = splat_mask(alpha)
+        if self.l1_weight is not None:
+            self.losses.append(float(sum(colour_loss(rgb[:, v], target[:, v], masks[:, v], self.l1_weight)[0]
+                                         for v in (0, 1))))
+        rgb = rgb.clamp(0, 1)
+        B = rgb.shape[0]
+        names = [str(t) for t in batch["time"]]
+        keep = {"right": torch.ones(B, dtype=torch.bool, device=rgb.device)}
+        if "next" in views:
+            keep["next"] = batch["has_next"].bool()
+        for v, view in enumerate(views[1:], start=1):
+            k = keep[view]
+            if k.any():
+                self.metrics.update(view, rgb[k, v].cpu(), target[k, v].cpu(), masks[k, v].cpu(),
+                                    names=[n for n, kk in zip(names, k.tolist()) if kk])
+                self.index[view] += [start + i for i in range(B) if bool(k[i])]
+
+    def rows(self) -> dict:
+        """{view: [row with ``index``, the sample's position in the dataset]}."""
+        return {v: [dict(r, index=i) for r, i in zip(self.metrics.rows[v], self.index[v])] for v in NOVEL_VIEWS}
+
+
+def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = "test", device="cpu",
+                  batch_size: int = 4, progress: bool = True, limit: int | None = None,
+                  lpips_weights: str | None = None, backend: str = "auto") -> dict:
+    """Evaluate a full model (``ckpt``: a texture run, a model file, or None for the
+    shipped model): geometry metrics + novel-view PSNR/SSIM/LPIPS; write the report to ``out``."""
+    out = Path(out)
+    loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
+    model, cfg, meta = loaded.model, loaded.config, loaded.meta
+    dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
+    scorer = NovelViewScorer(LPIPSMetric(device=device, weights=lpips_weights), backend)
+    pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
+    summary = scorer.metrics.summary()
+    rows = scorer.rows()
+    report_meta = {
+        "checkpoint": loaded.path, "arch": "bevgs-full", "texture_arch": meta.get("texture_arch", "bevgs"),
+        "geometry_run": meta.get("geometry_run"), "epoch": loaded.epoch, "step": loaded.step,
+        "train_time_s": loaded.train_time_s, "preset": cfg.preset, "split": split, "data_root": str(data_root),
+        "texture_grid": list(model.texture.texture_grid.shape), "gaussian_grid": list(model.gaussian_grid.shape),
+        "texture_pretrained": meta.get("texture_pretrained"),
+        "novel_view_region": "splatted pixels (rendered alpha >= 0.5)",
+        **{v: summary[v] for v in NOVEL_VIEWS},
+    }
+    cfg.save(out / "config.json")
+    report = write_geometry_report(out, pred, dataset, report_meta, label=f"BEV-GS ({report_meta['texture_arch']})")
+    atomic_write_csv(out / "novel_view.csv", ["view", "index", "time", "psnr", "ssim", "lpips", "splat_fraction"],
+                     ([view, r["index"], r["name"], r["psnr"], r["ssim"], r["lpips"], r["splat_fraction"]]
+                      for view, rs in rows.items() for r in rs))
+    write_novel_examples(out, model, dataset, rows, device, backend)
+    return report
+
+
+def write_novel_examples(out: Path, model, dataset, rows: dict, device, backend: str = "auto") -> None:
+    """``examples/novel_<view>_<best|median|worst>_<time>.png`` of each novel view, frames picked by PSNR."""
+    import matplotlib.pyplot as plt
+
+    for view in NOVEL_VIEWS:
+        for kind, pos in pick_examples(rows[view], "psnr", higher_is_better=True).items():
+            r = rows[view][pos]
+            batch = move_to(default_collate([dataset[r["index"]]]), device)
+            _, rgb, alpha = predict_views(model, batch, ("left",) + NOVEL_VIEWS, backend=backend)
+            slot = VIEW_SLOT[view]
+            real = target_views(batch, ("left",) + NOVEL_VIEWS)[0, slot].cpu().numpy()
+            mask = splat_mask(alpha)[0, slot].cpu().numpy()
+            lp = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
+            fig = novel_view_figure(real, rgb[0, slot].cpu().numpy(), mask,
+                                    f"{view} view, {kind} frame {r['name']}: PSNR {r['psnr']:.2f} dB, "
+                                    f"SSIM {r['ssim']:.3f}, LPIPS {lp}")
+            atomic_save_figure(out / "examples" / f"novel_{view}_{kind}_{r['name']}.png", fig)
+            plt.close(fig)
