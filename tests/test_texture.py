@@ -250,3 +250,19 @@ def test_cli_train_texture_augment_takes_effect(synth_root, tmp_path, monkeypatc
     assert len(calls) == 2  # both training frames of the one step were augmented
     ck = torch.load(tmp_path / "aug" / "checkpoints" / "last.pt", weights_only=True)
     assert ck["config"]["data"]["augment"] is True
+
+
+def test_loading_a_geometry_run_keeps_its_config(synth_root, tmp_path):
+    """The networks are built without ImageNet weights (the checkpoint has them), but the
+    loaded config, and the config.json an evaluation writes, stay as the run was trained."""
+    from bevgs.eval import run_geometry_eval
+    from bevgs.model import load_model
+
+    run = make_geometry_run(tmp_path / "geo")
+    ck = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    ck["config"]["model"]["pretrained"] = True  # as a run trained from ImageNet weights records it
+    torch.save(ck, run / "checkpoints" / "last.pt")
+    loaded = load_model(run, branch="geometry")
+    assert loaded.config.model.pretrained is True and loaded.source == "geometry run"
+    run_geometry_eval(synth_root, tmp_path / "eval", ckpt=run, limit=1, progress=False, examples=False)
+    assert json.loads((tmp_path / "eval" / "config.json").read_text())["model"]["pretrained"] is True
