@@ -1,15 +1,22 @@
 """What one image cannot tell: the camera-height floor of a synthetic dataset.
 
-Not a speed benchmark but an accuracy bound. ``bevgs synth`` puts the camera
-1.1 m +- ``height_jitter`` above the road (per sequence) and the GT elevation is
-relative to 1.1 m, so each frame's GT carries minus that offset in every cell.
-The road's texture scale is random, so no single image reveals it: a predictor
-that got every cell right except that offset would still have
+Not a speed benchmark but an accuracy bound. The GT elevation is relative to the
+plane the nominal camera height below the camera, and no single image shows how
+far the camera really is above the road (the road's texture scale is random), so
+each frame's GT carries minus that offset in every cell:
+
+* ``--pose rest`` (the default of ``bevgs synth``): the car rests on the road and
+  the mount fixes the height, so the offset is the suspension bounce (plus the
+  rig spread ``height_jitter``, 0 by default);
+* ``--pose free``: the camera is 1.1 m +- ``height_jitter`` above the road per
+  sequence, independently of the road.
+
+A predictor that got every cell right except that offset would still have
 AAE = mean |offset|. This script reports that floor next to the flat road's AAE
 on the same split, and the ratio the two give.
 
     python bench/geometry_floor.py ROOT [--split test]   # ROOT/synth.json gives the settings
-    python bench/geometry_floor.py ROOT --seed 1 --frames 10   # datasets written before synth.json
+    python bench/geometry_floor.py ROOT --seed 1 --frames 10   # datasets written before synth.json (free)
 """
 
 import argparse
@@ -19,19 +26,17 @@ from pathlib import Path
 import numpy as np
 
 from bevgs.data import RSRDDataset
-from bevgs.data.synth import MANIFEST, SynthConfig, camera_height_offsets
+from bevgs.data.synth import MANIFEST, SynthConfig, camera_height_offsets, config_from_manifest
 
 
 def synth_config(root: Path, args) -> SynthConfig:
     path = root / MANIFEST
     if path.is_file():
-        d = json.loads(path.read_text())
-        d["pitch_range"] = tuple(d["pitch_range"])
-        return SynthConfig(sequences=_count_sequences(root), **d)
+        return config_from_manifest(json.loads(path.read_text()), _count_sequences(root))
     if args.seed is None:
         raise SystemExit(f"{path} is missing: give --seed and --frames (and the other synth settings used)")
     return SynthConfig(sequences=_count_sequences(root), frames=args.frames, chunk=args.chunk, seed=args.seed,
-                       height_jitter=args.height_jitter, pitch_range=tuple(args.pitch_range))
+                       height_jitter=args.height_jitter, pitch_range=tuple(args.pitch_range), pose="free")
 
 
 def main():
@@ -58,7 +63,7 @@ def main():
         floor.append(abs(offsets[str(s["time"])]))
         flat.append(float(np.abs(s["ele_gt"].numpy()[valid]).mean()))
     res = {"root": str(root), "split": args.split, "n_samples": len(floor),
-           "height_jitter_m": cfg.height_jitter, "floor_aae_cm": float(np.mean(floor)),
+           "pose": cfg.pose, "height_jitter_m": cfg.height_jitter, "floor_aae_cm": float(np.mean(floor)),
            "flat_aae_cm": float(np.mean(flat)), "floor_over_flat": float(np.mean(floor) / np.mean(flat))}
     print(json.dumps(res, indent=2))
     if args.out:

@@ -197,6 +197,11 @@ def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geome
         assert m[view]["lpips"] is None and "not found" in m[view]["lpips_unavailable"]
     assert 5 < m["right"]["psnr"] < 60 and 0 < m["right"]["ssim"] <= 1
     assert m["next"]["n_samples"] >= 1 and "aae_cm" in m and r["texture_arch"] == "bevgs"
+    # the warp baseline beside the model, over the same pixels
+    for view in ("right", "next"):
+        w = m["warp"][view]
+        assert w["n_samples"] == m[view]["n_samples"] and 0.5 < w["coverage"] <= 1.0
+        assert 10 < w["psnr"] < 60
     assert list(out.glob("examples/novel_right_best_*.png")) and list(out.glob("examples/novel_next_worst_*.png"))
     assert (out / "novel_view.csv").read_text().startswith("view,index,time,psnr")
 

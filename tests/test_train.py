@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from bevgs.config import get_preset
-from bevgs.frames import scale_intrinsics, vert2cam
+from bevgs.frames import HALF_PI, rot_x, scale_intrinsics, vert2cam
 from bevgs.model.checkpoint import CheckpointError, load_checkpoint
 from bevgs.train import Trainer, lr_factor
 from bevgs.losses import elevation_loss
@@ -37,9 +37,11 @@ class FakeRoads(torch.utils.data.Dataset):
             valid = torch.rand(164, 64, generator=g) > 0.3
             img = torch.rand(3, H, W, generator=g) * 0.2 + 0.4
             img[:, H // 2:, :] += 0.1 * tilt  # the image says something about the tilt
+            R_vert2cam = vert2cam(np.deg2rad(17 + i % 4), 0.01 * (i % 3))
             self.items.append({
                 "image": img.clamp(0, 1), "K": torch.tensor(scale_intrinsics(RSRD_K, scale), dtype=torch.float32),
-                "R_vert2cam": torch.tensor(vert2cam(np.deg2rad(17 + i % 4), 0.01 * (i % 3)), dtype=torch.float32),
+                "R_vert2cam": torch.tensor(R_vert2cam, dtype=torch.float32),
+                "R_l2c": torch.tensor(R_vert2cam @ rot_x(HALF_PI), dtype=torch.float32),  # a level car
                 "ele_gt": ele, "ele_mask": valid, "valid": valid, "time": f"20230317{i:06d}.000",
                 "sequence": f"seq{i % 2}"})
 
@@ -270,9 +272,14 @@ def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
 
     cmp_dir = tmp_path / "cmp"
     assert main(["compare", "--data", "fake", "--out", str(cmp_dir), "--run", f"bevgs={run}",
-                 "--no-examples"]) == 0
+                 "--baselines", "flat,car-plane,plane-fit", "--no-examples"]) == 0
     table = json.loads((cmp_dir / "comparison.json").read_text())
-    assert [r["name"] for r in table["rows"]] == ["bevgs", "flat"]
+    assert [r["name"] for r in table["rows"]] == ["bevgs", "flat", "car-plane", "plane-fit"]
+    by_name = {r["name"]: r for r in table["rows"]}
+    # a level car at the nominal height: the car plane is the reference plane, as the flat road
+    assert by_name["car-plane"]["aae_cm"] == pytest.approx(by_name["flat"]["aae_cm"], abs=0.05)
+    assert by_name["plane-fit"]["aae_cm"] < by_name["flat"]["aae_cm"]  # the oracle knows each frame's tilt
+    assert "oracle" in (cmp_dir / "comparison.md").read_text()
     assert table["rows"][0]["aae_cm"] == pytest.approx(m["aae_cm"])
     assert "| BEV-GS geometry |" in (cmp_dir / "comparison.md").read_text()
 

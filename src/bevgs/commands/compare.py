@@ -3,8 +3,10 @@
 With ``--train`` it first trains every learned model (``bevgs`` and
 ``roadbev``) with the same preset and budget into ``OUT/runs/<arch>``
 (resuming an unfinished run, keeping a finished one), then evaluates them and
-the flat road on the same split. Without ``--train`` it evaluates the runs
-given by ``--run NAME=RUN_DIR``. It writes ``OUT/comparison.{md,json,csv}``,
+the baselines on the same split. Without ``--train`` it evaluates the runs
+given by ``--run NAME=RUN_DIR``. Beside them it evaluates the parameter-free
+baselines of ``--baselines`` (default: flat, car-plane, plane-fit, warp; the
+plane fit is an oracle, the warp adds novel-view PSNR/SSIM). It writes ``OUT/comparison.{md,json,csv}``,
 ``OUT/segment_aae.png`` (all models) and each model's full report under
 ``OUT/eval/<name>/``.
 """
@@ -17,7 +19,8 @@ from pathlib import Path
 from ._args import add_budget_arguments, overrides_from_args, set_threads
 
 LEARNED = ("bevgs", "roadbev")
-LABELS = {"bevgs": "BEV-GS geometry", "roadbev": "RoadBEV-style head", "flat": "flat road (H = 0)"}
+LABELS = {"bevgs": "BEV-GS geometry", "roadbev": "RoadBEV-style head"}
+BASELINE_NAMES = ("flat", "car-plane", "plane-fit", "warp")
 
 
 def register(sub):
@@ -32,16 +35,29 @@ def register(sub):
     p.add_argument("--preset", choices=["cpu", "paper"], default=None,
                    help="preset for --train and the flat road (default: the runs' preset, else cpu)")
     p.add_argument("--split", default="test", help="evaluation split (default test)")
-    p.add_argument("--no-flat", action="store_true", help="leave the flat-road baseline out")
+    p.add_argument("--baselines", default=",".join(BASELINE_NAMES),
+                   help="comma-separated parameter-free baselines to add as rows (default: all of "
+                        f"{','.join(BASELINE_NAMES)}; 'none' for none)")
+    p.add_argument("--camera-height", type=float,
+                   help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     p.add_argument("--eval-batch-size", type=int, default=4)
     p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")
     add_budget_arguments(p)
     p.set_defaults(func=run)
 
 
+def _views(r) -> str:
+    cells = []
+    for view in ("right", "next"):
+        v = r.get(view) or {}
+        cells.append(f"{v['psnr']:.2f} / {v['ssim']:.3f}" if v.get("psnr") is not None else "-")
+    return " | ".join(cells)
+
+
 def _table(rows) -> str:
     head = "| model | AAE (cm) | RMSE (cm) | >5mm (%) | AAE / flat | mean abs bias (cm) | plane-free AAE (cm) " \
-           "| params | epochs | train time |\n|---|---|---|---|---|---|---|---|---|---|\n"
+           "| right PSNR / SSIM | next PSNR / SSIM | params | epochs | train time |\n" \
+           "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     flat = next((r["aae_cm"] for r in rows if r["arch"] == "flat"), None)
     lines = []
     for r in rows:
@@ -52,7 +68,7 @@ def _table(rows) -> str:
         diag = " | ".join(f"{r[k]:.3f}" if r.get(k) is not None else "-"
                           for k in ("mean_abs_bias_cm", "plane_free_aae_cm"))
         lines.append(f"| {r['label']} | {r['aae_cm']:.3f} | {r['rmse_cm']:.3f} | {r['over_5mm_pct']:.1f} | {rel} "
-                     f"| {diag} | {params} | {r.get('epochs') or '-'} | {tt} |")
+                     f"| {diag} | {_views(r)} | {params} | {r.get('epochs') or '-'} | {tt} |")
     return head + "\n".join(lines) + "\n"
 
 
@@ -87,8 +103,12 @@ def run(args) -> int:
             train_geometry(args.data, cfg, run_dir, arch=arch, resume=True, device=str(device),
                            cache=not args.no_cache, limit=args.limit, argv=["bevgs", *sys.argv[1:]])
             runs.setdefault(arch, run_dir)
-    if not runs and args.no_flat:
-        raise ValueError("nothing to compare: give --run NAME=RUN, --train, or keep the flat baseline")
+    baselines = [] if args.baselines == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
+    unknown = sorted(set(baselines) - set(BASELINE_NAMES))
+    if unknown:
+        raise ValueError(f"unknown baselines {unknown}; expected some of {list(BASELINE_NAMES)} or 'none'")
+    if not runs and not baselines:
+        raise ValueError("nothing to compare: give --run NAME=RUN, --train, or --baselines")
     presets = {load_config(r).preset for r in runs.values() if (Path(r) / "config.json").is_file()}
     if len(presets) > 1:
         raise ValueError(f"the runs use different presets {sorted(presets)}; compare like with like")
@@ -107,16 +127,21 @@ def run(args) -> int:
                                        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))),
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
-    if not args.no_flat:
-        rep = run_geometry_eval(args.data, out / "eval" / "flat", baseline="flat", preset=preset, split=args.split,
-                                device=device, batch_size=args.eval_batch_size, examples=not args.no_examples)
-        rows.append({"name": "flat", "arch": "flat", "label": LABELS["flat"], **_pick(rep), "parameters": 0,
-                     "epochs": None, "train_time_s": None, "train_command": None, "run": None})
+    for name in baselines:
+        rep = run_geometry_eval(args.data, out / "eval" / name, baseline=name, preset=preset, split=args.split,
+                                device=device, batch_size=args.eval_batch_size, examples=not args.no_examples,
+                                camera_height=args.camera_height)
+        rows.append({"name": name, "arch": name, "label": rep["label"], **_pick(rep), "parameters": 0,
+                     "epochs": None, "train_time_s": None, "train_command": None, "run": None,
+                     **{v: rep[v] for v in ("right", "next") if v in rep}})
 
     n = {r["n_samples"] for r in rows}
     md = (f"Geometry on the '{args.split}' split of {args.data} (preset {preset}, "
           f"{'/'.join(str(v) for v in sorted(n))} frames), per-sample metrics averaged (docs/formulas.md).\n\n"
-          + _table(rows))
+          + _table(rows)
+          + "\nThe plane fit is an oracle (it is fitted to each frame's own GT): it says how much of an error is "
+            "the road's shape rather than its plane. Novel views are scored over the splatted pixels of a model, "
+            "over the road patch the warp reaches for the warp.\n")
     cmds = [f"- {r['label']}: `{r['train_command']}`" for r in rows if r.get("train_command")]
     if cmds:
         md += "\nTraining commands:\n" + "\n".join(cmds) + "\n"
@@ -125,9 +150,11 @@ def run(args) -> int:
     atomic_write_text(out / "comparison.json", json.dumps({"preset": preset, "split": args.split, "rows": rows},
                                                           indent=2) + "\n")
     atomic_write_csv(out / "comparison.csv",
-                     ["name", "aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "parameters", "epochs", "train_time_s"],
+                     ["name", "aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "parameters", "epochs", "train_time_s",
+                      "right_psnr", "right_ssim", "next_psnr", "next_ssim"],
                      ([r["name"], r["aae_cm"], r["rmse_cm"], r["over_5mm_pct"], r["n_samples"], r["parameters"],
-                       r["epochs"] or None, r["train_time_s"] or None] for r in rows),
+                       r["epochs"] or None, r["train_time_s"] or None,
+                       *((r.get(v) or {}).get(k) for v in ("right", "next") for k in ("psnr", "ssim"))] for r in rows),
                      formats={"over_5mm_pct": ".4f", "train_time_s": ".1f"})
     fig = segment_figure({r["label"]: r["segment_aae_cm"] for r in rows})
     atomic_save_figure(out / "segment_aae.png", fig)

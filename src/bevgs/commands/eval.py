@@ -1,4 +1,4 @@
-"""``bevgs eval``: the paper's geometry metrics for a trained run or the flat-road baseline."""
+"""``bevgs eval``: the paper's geometry metrics for a trained run or a baseline."""
 
 from __future__ import annotations
 
@@ -15,7 +15,15 @@ def register(sub):
     src = p.add_mutually_exclusive_group()
     src.add_argument("--ckpt", help="run directory (uses checkpoints/last.pt), checkpoint file or .safetensors "
                                     "model file (default: the shipped model)")
-    src.add_argument("--baseline", choices=["flat"], help="evaluate the flat-road baseline (H = 0) instead")
+    src.add_argument("--baseline", choices=["flat", "car-plane", "plane-fit", "warp"],
+                     help="evaluate a parameter-free baseline instead, from the dataset's own files: flat (H = 0); "
+                          "car-plane (the plane the nominal camera height below the camera along the car's up axis, "
+                          "from calibration + INS); plane-fit (each frame's least-squares plane of its own GT: an "
+                          "oracle); warp (the car plane, plus the right and next views warped from the left image "
+                          "through it)")
+    p.add_argument("--camera-height", type=float,
+                   help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
+                        "else 1.1 as RSRD)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--preset", choices=["cpu", "paper"],
                    help="with --ckpt: refuse a checkpoint of another preset; with --baseline: input size")
@@ -50,12 +58,23 @@ def run(args) -> int:
                 ps = f"{v['psnr']:.2f} dB" if v["psnr"] is not None else "n/a"
                 ss = f"{v['ssim']:.3f}" if v["ssim"] is not None else "n/a"
                 print(f"  {view:5s} view ({v['n_samples']} frames): PSNR {ps}, SSIM {ss}, LPIPS {lp}")
+            for view in ("right", "next"):
+                w = r["warp"][view]
+                if w["psnr"] is not None:
+                    print(f"  warp baseline, {view:5s} view, same pixels ({100 * w.get('coverage', 0):.0f} % reached): "
+                          f"PSNR {w['psnr']:.2f} dB, SSIM {w['ssim']:.3f}")
             print(f"report: {args.out}/metrics.json")
             return 0
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
-                          limit=args.limit, examples=not args.no_examples)
-    print(f"{r['arch']} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
+                          limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height)
+    print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
+    for view in ("right", "next"):
+        if view in r:
+            v = r[view]
+            ps = f"{v['psnr']:.2f} dB" if v["psnr"] is not None else "n/a"
+            ss = f"{v['ssim']:.3f}" if v["ssim"] is not None else "n/a"
+            print(f"  {view:5s} view ({v['n_samples']} frames): PSNR {ps}, SSIM {ss}")
     print(f"report: {args.out}/metrics.json")
     return 0

@@ -318,6 +318,7 @@ class RSRDDataset(torch.utils.data.Dataset):
             "K": torch.tensor(K, dtype=torch.float32),
             "baseline": torch.tensor(cal.baseline_m, dtype=torch.float32),
             "R_vert2cam": torch.tensor(R_vert2cam, dtype=torch.float32),
+            "R_l2c": torch.tensor(cal.R, dtype=torch.float32),  # the mount: the car's up axis is R_l2c @ e_z
             "pitch": torch.tensor(pitch, dtype=torch.float32),
             "roll": torch.tensor(roll, dtype=torch.float32),
             "ele_gt": torch.from_numpy(gt),

@@ -20,9 +20,10 @@ from .augment import IMAGE_KEYS, photometric_augment
 from .rsrd import RSRDDataset
 
 #: Sample keys the geometry branch reads (the rest, e.g. the right image, is dropped).
-GEOMETRY_KEYS = ("image", "K", "R_vert2cam", "ele_gt", "valid", "time", "sequence")
+GEOMETRY_KEYS = ("image", "K", "R_vert2cam", "R_l2c", "ele_gt", "valid", "time", "sequence")
 #: Sample keys the texture branch (and the full model's evaluation) reads.
-TEXTURE_KEYS = ("image", "right_image", "K", "baseline", "R_vert2cam", "ele_gt", "valid", "time", "sequence")
+TEXTURE_KEYS = ("image", "right_image", "K", "baseline", "R_vert2cam", "R_l2c", "ele_gt", "valid", "time",
+                "sequence")
 #: Keys of the next frame, present where the dataset loads it (``with_next``).
 NEXT_KEYS = ("has_next", "next_image", "next_R", "next_T")
 #: Which keys each branch reads.

@@ -633,6 +633,23 @@ def manifest_settings(cfg: SynthConfig) -> dict:
     return settings
 
 
+def nominal_camera_height(root) -> float:
+    """The rig's nominal camera height (m) of the dataset at ``root``: its ``synth.json``'s
+    ``camera_height`` for a synthetic set, else RSRD's 1.1 m (``REF_PLANE_Y``)."""
+    from pathlib import Path
+
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        return REF_PLANE_Y
+    try:
+        h = json.loads(path.read_text()).get("camera_height", REF_PLANE_Y)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: unreadable settings manifest ({e})") from e
+    if not isinstance(h, (int, float)) or not 0.3 <= h <= 3.0:
+        raise ValueError(f"{path}: camera_height must be a number of metres in [0.3, 3], got {h!r}")
+    return float(h)
+
+
 def config_from_manifest(d: dict, sequences: int) -> SynthConfig:
     """The SynthConfig of a ``synth.json`` (settings it predates take their legacy values)."""
     d = {**LEGACY_SETTINGS, **d}

@@ -16,6 +16,12 @@ not on disk), ``n_samples``, ``splat_fraction``}; and writes ``novel_view.csv``
 (per frame and view) and ``examples/novel_<view>_<best|median|worst>_<time>.png``
 (real, rendered and error images side by side, frames picked by PSNR).
 
+Beside the model's scores it puts the ``warp`` baseline's (``metrics.json``:
+``warp`` {``right``, ``next``}): the left image warped through the car plane into
+each view (``bevgs.model.car_plane``), with no learning, scored over the same
+pixels as the model (those of them the warp reaches; ``coverage`` says what share).
+``bevgs eval --baseline warp`` scores the warp alone, over the road patch it covers.
+
 The texture trainer's validation scores its split with the same ``NovelViewScorer``.
 """
 
@@ -28,12 +34,15 @@ from torch import nn
 from torch.utils.data import DataLoader, default_collate
 
 from ..data.samples import open_samples
+from ..data.synth import nominal_camera_height
 from ..device import move_to
 from ..fileio import atomic_save_figure, atomic_write_csv
 from ..losses import colour_loss, splat_mask
 from ..metrics import LPIPSMetric, NovelViewMetrics
+from ..frames import REF_PLANE_Y
 from ..model import load_model
 from ..model.bevgs import render_views, target_views
+from ..model.car_plane import warp_views
 from .loop import evaluate
 from .report import novel_view_figure, pick_examples, write_geometry_report
 
@@ -50,6 +59,63 @@ def predict_views(model: nn.Module, batch: dict, views=("left",) + NOVEL_VIEWS, 
     return out, rgb.clamp(0, 1), alpha
 
 
+class WarpScores:
+    """Novel-view scores of the car-plane warp, per view, over given pixels (``score``)."""
+
+    def __init__(self, height: float = REF_PLANE_Y, lpips: LPIPSMetric | None = None):
+        self.height = height
+        self.metrics = NovelViewMetrics(lpips=lpips, views=NOVEL_VIEWS)
+        self.coverage = {v: [] for v in NOVEL_VIEWS}
+
+    def score(self, batch: dict, views, keep: dict, masks: dict | None = None) -> None:
+        """Warp ``batch``'s left images into ``views`` and score the samples ``keep[view]``
+        [B] selects, over ``masks[view]`` [B, H, W] where the warp reaches (over all the
+        pixels it reaches when ``masks`` is None)."""
+        rgb, valid = warp_views(batch, views, self.height)
+        target = target_views(batch, views).to(rgb)
+        names = [str(t) for t in batch["time"]]
+        for v, view in enumerate(views):
+            k = keep[view]
+            if not k.any():
+                continue
+            region = valid[k, v] if masks is None else masks[view][k] & valid[k, v]
+            if masks is not None:
+                want = masks[view][k].sum(dim=(1, 2)).clamp(min=1)
+                self.coverage[view] += (region.sum(dim=(1, 2)) / want).tolist()
+            self.metrics.update(view, rgb[k, v].clamp(0, 1).cpu(), target[k, v].cpu(), region.cpu(),
+                                names=[n for n, kk in zip(names, k.tolist()) if kk])
+
+    def summary(self) -> dict:
+        out = self.metrics.summary()
+        for view, cov in self.coverage.items():
+            if cov:
+                out[view]["coverage"] = float(sum(cov) / len(cov))
+        out["height_m"] = self.height
+        out["method"] = "left image warped through the car plane (calibration + INS, nominal height), no learning"
+        return out
+
+
+def novel_views_of(batch: dict) -> tuple[tuple[str, ...], dict]:
+    """(the novel views a batch has, {view: [B] bool, the samples that have it})."""
+    B = batch["image"].shape[0]
+    keep = {"right": torch.ones(B, dtype=torch.bool, device=batch["image"].device)}
+    if "next_R" in batch:
+        keep["next"] = batch["has_next"].bool()
+    return tuple(keep), keep
+
+
+class WarpScorer:
+    """``on_batch`` of the evaluation loop for ``bevgs eval --baseline warp``: scores the
+    car-plane warp over the pixels it reaches."""
+
+    def __init__(self, height: float = REF_PLANE_Y, lpips: LPIPSMetric | None = None):
+        self.warp = WarpScores(height, lpips)
+
+    def __call__(self, batch: dict, out: dict, start: int) -> None:
+        views, keep = novel_views_of(batch)
+        self.warp.score(batch, views, keep)
+
+
 class NovelViewScorer:
     """``on_batch`` of the evaluation loop: renders each batch's predicted Gaussians into
     the left, right and (where the batch has the next frame) next views, and scores the
@@ -60,8 +126,10 @@ class NovelViewScorer:
     dataset index.
     """
 
-    def __init__(self, lpips: LPIPSMetric | None = None, backend: str = "auto", l1_weight: float | None = None):
+    def __init__(self, lpips: LPIPSMetric | None = None, backend: str = "auto", l1_weight: float | None = None,
+                 warp: WarpScores | None = None):
         self.metrics = NovelViewMetrics(lpips=lpips, views=NOVEL_VIEWS)
+        self.warp = warp  # when given, the warp baseline is scored over the same pixels
         self.index = {v: [] for v in NOVEL_VIEWS}
         self.backend = backend
         self.l1_weight = l1_weight
@@ -78,9 +146,9 @@ class NovelViewScorer:
         rgb = rgb.clamp(0, 1)
         B = rgb.shape[0]
         names = [str(t) for t in batch["time"]]
-        keep = {"right": torch.ones(B, dtype=torch.bool, device=rgb.device)}
-        if "next" in views:
-            keep["next"] = batch["has_next"].bool()
+        _, keep = novel_views_of(batch)
+        if self.warp is not None:
+            self.warp.score(batch, views[1:], keep, {view: masks[:, v] for v, view in enumerate(views)})
         for v, view in enumerate(views[1:], start=1):
             k = keep[view]
             if k.any():
@@ -102,7 +170,8 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
     model, cfg, meta = loaded.model, loaded.config, loaded.meta
     dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
-    scorer = NovelViewScorer(LPIPSMetric(device=device, weights=lpips_weights), backend)
+    lpips = LPIPSMetric(device=device, weights=lpips_weights)
+    scorer = NovelViewScorer(lpips, backend, warp=WarpScores(nominal_camera_height(data_root), lpips))
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
     summary = scorer.metrics.summary()
     rows = scorer.rows()
@@ -114,6 +183,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
         "texture_pretrained": meta.get("texture_pretrained"),
         "novel_view_region": "splatted pixels (rendered alpha >= 0.5)",
         **{v: summary[v] for v in NOVEL_VIEWS},
+        "warp": scorer.warp.summary(),
     }
     cfg.save(out / "config.json")
     report = write_geometry_report(out, pred, dataset, report_meta, label=f"BEV-GS ({report_meta['texture_arch']})")

@@ -16,6 +16,7 @@ from torch import nn
 
 from ..device import move_to
 from ..metrics import GeometryMetrics
+from ..model.baselines import model_inputs
 
 
 @dataclass
@@ -43,7 +44,7 @@ def evaluate(model: nn.Module, batches: Iterable[dict], device="cpu", progress: 
     start = 0
     for batch in tqdm(batches, desc="eval", unit="batch", disable=not progress):
         batch = move_to(batch, device)
-        out = model(batch["image"], batch["K"], batch["R_vert2cam"])
+        out = model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch))
         ele = out["elevation"].float().cpu()
         acc.update(ele, batch["ele_gt"].cpu(), batch["valid"].cpu(), names=batch.get("time"),
                    sequences=batch.get("sequence"))

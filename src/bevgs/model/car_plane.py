@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from bevgs.frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, StereoCamera
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, StereoCamera
 
 #: A normal whose length differs from 1 by more than this is refused.
 UNIT_TOLERANCE = 1e-6
