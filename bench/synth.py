@@ -2,8 +2,12 @@
 
 Times the whole per-frame work of ``bevgs synth`` (left + right ray casting, GT,
 point cloud, JPEG/pickle/PCD writing) after one warm-up sequence, and writes JSON.
+Several ``--appearance`` looks are timed side by side in one run, interleaved
+over ``--repeats`` rounds (the machine's load then affects them alike), and their
+speed ratios to the first look are reported.
 
-    python bench/synth.py [--frames 10] [--threads 2] [--out bench/results/synth.json]
+    python bench/synth.py [--frames 10] [--sequences 1] [--appearance rsrd broad] [--repeats 1]
+                          [--threads 2] [--out bench/results/synth.json]
 """
 
 import argparse
@@ -21,25 +25,41 @@ from bevgs.data.synth import SynthConfig, write_dataset
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=10, help="frames per sequence")
+    ap.add_argument("--sequences", type=int, default=1, help="sequences (each draws its own look)")
+    ap.add_argument("--appearance", nargs="+", default=["rsrd"], help="looks to time (side by side)")
+    ap.add_argument("--repeats", type=int, default=1, help="interleaved rounds over the looks")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--supersample", type=int, default=1)
     ap.add_argument("--out", default="bench/results/synth.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    seconds = {look: 0.0 for look in args.appearance}
     with tempfile.TemporaryDirectory() as tmp:
-        write_dataset(Path(tmp) / "warm", SynthConfig(sequences=1, frames=2, chunk=2, seed=99))
-        cfg = SynthConfig(sequences=1, frames=args.frames, chunk=args.frames, seed=1, supersample=args.supersample)
-        t = time.perf_counter()
-        write_dataset(Path(tmp) / "run", cfg)
-        seconds = time.perf_counter() - t
+        for look in args.appearance:
+            write_dataset(Path(tmp) / f"warm_{look}", SynthConfig(sequences=1, frames=2, chunk=2, seed=99,
+                                                                   appearance=look))
+        for r in range(args.repeats):
+            order = args.appearance if r % 2 == 0 else args.appearance[::-1]
+            for look in order:
+                cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.frames, seed=1,
+                                  supersample=args.supersample, appearance=look)
+                t = time.perf_counter()
+                write_dataset(Path(tmp) / f"run_{look}_{r}", cfg)
+                seconds[look] += time.perf_counter() - t
+    frames = args.sequences * args.frames * args.repeats
+    looks = {look: {"stereo_frames_per_second": frames / s, "seconds_per_frame": s / frames}
+             for look, s in seconds.items()}
+    first = args.appearance[0]
     result = {
-        "stereo_frames_per_second": args.frames / seconds,
-        "seconds_per_frame": seconds / args.frames,
-        "frames": args.frames, "image": "960x540", "supersample": args.supersample,
+        **looks[first], "appearance": first,
+        "frames": frames, "sequences": args.sequences, "image": "960x540", "supersample": args.supersample,
         "threads": args.threads, "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(), "torch": torch.__version__,
     }
+    if len(looks) > 1:
+        result["looks"] = {look: {**v, f"speed_vs_{first}": v["stereo_frames_per_second"]
+                                  / looks[first]["stereo_frames_per_second"]} for look, v in looks.items()}
     print(json.dumps(result, indent=2))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

@@ -54,8 +54,49 @@ class NoiseBank:
 
 
 @dataclass
+class Material:
+    """A road surface material of the ``broad`` look (``looks.py`` draws them).
+
+    Albedo = ``albedo`` x (1 + 0.5 aggregate) x (1 + macro) x feature tone, where
+    aggregate and macro are sums of noise octaves (``octaves``: (period m, weight);
+    periods under ``AGGREGATE_PERIOD`` are aggregate, the rest macro mottling), each
+    faded to its mean where the pixel footprint exceeds its period. On top:
+    exposed bright stones, dark voids, concrete joints, brushing, patches and
+    crack sealant; ``specular`` / ``shininess`` set the sun's specular lobe."""
+
+    family: str
+    albedo: tuple[float, float, float]  # linear RGB of the binder / base
+    octaves: tuple[tuple[float, float], ...]  # (period m, weight), finest first
+    stones: float = 0.0  # 0..1: share of the aggregate that shows as bright exposed stones
+    stone_albedo: tuple[float, float, float] = (0.35, 0.34, 0.32)
+    voids: float = 0.0  # 0..1: darkness of the voids between stones (open-graded)
+    joints: tuple[float, float, float, float] | None = None  # (spacing along m, spacing across m, width m, darkness)
+    brushed: float = 0.0  # contrast of transverse brushing / tining grooves (concrete)
+    patches: tuple[float, float, float] | None = None  # (cell size m, share of cells patched, tone factor)
+    sealant: float = 0.0  # density (0..1) of dark glossy crack-sealant lines
+    wetness: float = 0.0  # wetness of the whole surface (0 dry .. 1 soaked), added to the wet patches
+    specular: float = 0.0  # strength of the sun's specular reflection on the dry surface
+    shininess: float = 10.0  # Blinn-Phong exponent of the dry lobe (higher: tighter, glossier)
+
+
+#: Octaves with a shorter period are "aggregate" (stones, voids), longer "macro" (mottling).
+AGGREGATE_PERIOD = 0.03  # m
+#: Specular strength and Blinn-Phong exponent of fully wet or sealed surface.
+WET_SPECULAR, WET_SHININESS = 0.6, 120.0
+SEALANT_SPECULAR, SEALANT_SHININESS = 0.3, 60.0
+#: Octaves of this period and longer (and the broad look's cast shadows) are evaluated
+#: every ``MACRO_SUBSAMPLE`` pixels of an image and interpolated.
+MACRO_PERIOD = 0.08  # m
+MACRO_SUBSAMPLE = 4
+
+
+@dataclass
 class Appearance:
-    """Per-sequence look: material, lighting, camera response."""
+    """Per-sequence look: material, lighting, camera response.
+
+    The fields after ``markers`` are those of the ``broad`` look; their defaults
+    reproduce the original renderer exactly (the ``rsrd`` and ``wide`` looks
+    leave them alone, so their datasets keep their bytes)."""
 
     albedo: tuple[float, float, float]  # linear RGB of the base material
     aggregate: float  # contrast of the mm-scale aggregate
@@ -73,6 +114,20 @@ class Appearance:
     blur_sigma: float  # px
     markings: list = field(default_factory=list)  # (x_centre, width, dash_len, gap_len, rgb, wear)
     markers: list = field(default_factory=list)  # (X, Y, radius, rgb): test targets
+    material: Material | None = None  # None: the original model (albedo, aggregate, grain, tone_var)
+    sun_colour: tuple[float, float, float] = (1.0, 1.0, 1.0)  # RGB factor of the sun irradiance
+    ambient_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # RGB factor of the ambient irradiance
+    shadow_edges: tuple[float, float] = (0.3, 0.8)  # noise levels where a cast shadow begins / is full
+    haze_distance: float = 120.0  # m, distance of 1/e haze
+    vignette: float = 0.0  # linear darkening of the image corners (0: none, 0.3: corners at 70 %)
+    tone_curve: str = "gamma"  # "gamma" or "filmic" (a highlight shoulder before the gamma)
+    gamma: float = 2.2
+    contrast: float = 0.0  # S-curve on the encoded values: > 0 more contrast, < 0 flatter
+    black_level: float = 0.0  # encoded value of black (lifted shadows)
+    shot_noise: float = 0.0  # signal-dependent noise: variance shot_noise x value, on top of noise_std
+    jpeg_quality: int | None = None  # None: the writer's setting
+    right_gain: float = 1.0  # right camera's exposure relative to the left
+    right_white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)  # right camera's RGB relative to the left
 
 
 class RoadScene:
@@ -170,18 +225,188 @@ class RoadScene:
         rgb = rgb * (1.0 - 0.45 * wet)
         return rgb, wet
 
-    def _paint(self, rgb, X, Y, footprint, paint_raster):
+    # ------------------------------------------------- materials of the broad look
+    def _octave(self, k: int, X, Y, footprint, period: float, stretch: float = 1.0):
+        """Noise octave ``k`` (unit std) with features of ``period`` metres (``stretch``
+        times longer across the road), faded to zero where the footprint exceeds the
+        period -> (rows, noise x fade, fade or None for 1) on ``rows`` of the points.
+        For an image-shaped [H, W] point set, ``rows`` are those where the octave is
+        not faded out everywhere (the fine octaves cost only where they are seen)."""
+        ratio = footprint / period
+        rows = slice(None)
+        if X.dim() == 2:
+            live = torch.nonzero((ratio < 1.0).any(dim=1)).flatten()
+            if live.numel() == 0:
+                return None, None, None
+            rows = slice(int(live[0]), int(live[-1]) + 1)
+            ratio = ratio[rows]
+        # decorrelate octaves that share one of the bank's textures
+        shift = 17.31 * (k // len(self.noise.tex)) + 3.7 * k
+        n = self.noise.sample(k % len(self.noise.tex), X[rows] / stretch + shift, Y[rows] - shift,
+                              period * NOISE_TEXELS_PER_FEATURE)
+        if float(ratio.max()) <= 0.35:
+            return rows, n, None
+        fade = 1.0 - _smoothstep(0.35, 1.0, ratio)
+        return rows, n * fade, fade
+
+    @staticmethod
+    def low_res(fn, X, Y, footprint=None):
+        """``fn(X, Y[, footprint])`` of an image-shaped [H, W] point set evaluated every
+        ``MACRO_SUBSAMPLE`` pixels (with that much larger a footprint) and interpolated
+        bilinearly: for what is smooth at the pixel scale. Other shapes: evaluated as is."""
+        s = MACRO_SUBSAMPLE
+        extra = () if footprint is None else (footprint,)
+        if X.dim() != 2 or min(X.shape) < 4 * s:
+            return fn(X, Y, *extra)
+        c = slice(s // 2, None, s)
+        extra = () if footprint is None else (footprint[c, c] * s,)
+        low = fn(X[c, c], Y[c, c], *extra)
+        return F.interpolate(low[None, None], size=tuple(X.shape), mode="bilinear", align_corners=False)[0, 0]
+
+    def _mean_coverage(self, k: int, lo: float, hi: float) -> float:
+        """Mean of smoothstep(lo, hi, noise k) over the texture: what a thresholded
+        octave averages to where the footprint has faded it."""
+        return float(_smoothstep(lo, hi, self.noise.tex[k % len(self.noise.tex)]).mean())
+
+    def _octave_sum(self, X, Y, footprint, octaves, keep: int | None = None):
+        """Sum of weighted octaves ((k, period, weight), ...) at the points, and the
+        ``_octave`` result of octave ``keep`` (None if not asked for)."""
+        out = torch.zeros_like(X)
+        kept = None
+        for k, period, weight in octaves:
+            rows, n, fade = self._octave(k, X, Y, footprint, period)
+            if k == keep:
+                kept = (rows, n, fade)
+            if rows is not None:
+                out[rows] += weight * n
+        return out, kept
+
+    def material_albedo(self, X: torch.Tensor, Y: torch.Tensor, footprint: torch.Tensor):
+        """The ``broad`` look's surface (``look.material``): linear RGB albedo [3, ...],
+        wetness [...], specular strength [...] and Blinn-Phong exponent [...] at surface
+        points seen with a pixel ``footprint`` (m); see ``Material``. On an image-shaped
+        [H, W] point set the octaves of ``MACRO_PERIOD`` and longer (smooth at the pixel
+        scale) are evaluated every ``MACRO_SUBSAMPLE`` pixels and interpolated."""
+        mat = self.look.material
+        m = self.sample_maps(X, Y, slice(3, 6))
+        tone, wet, paint = m[0], m[1], m[2]
+        fine = [(k, p, w) for k, (p, w) in enumerate(mat.octaves) if w > 0 and p < AGGREGATE_PERIOD]
+        mid = [(k, p, w) for k, (p, w) in enumerate(mat.octaves) if w > 0 and AGGREGATE_PERIOD <= p < MACRO_PERIOD]
+        coarse = [(k, p, w) for k, (p, w) in enumerate(mat.octaves) if w > 0 and p >= MACRO_PERIOD]
+        # the dominant aggregate octave also makes the stones and voids
+        stone_k = max(fine, key=lambda o: o[2])[0] if fine and (mat.stones > 0 or mat.voids > 0) else None
+        agg, kept = self._octave_sum(X, Y, footprint, fine, keep=stone_k)
+        macro, _ = self._octave_sum(X, Y, footprint, mid)
+        macro = macro + self.low_res(lambda x, y, f: self._octave_sum(x, y, f, coarse)[0], X, Y, footprint)
+        shade = (1.0 + 0.5 * agg.clamp(-2.5, 2.5)) * (1.0 + macro.clamp(-0.8, 2.0)) * tone
+        rgb = torch.stack([c * shade for c in mat.albedo])
+        if kept is not None:  # stones and voids; beyond the octave's fade, their mean
+            k = stone_k
+            rows, n, fade = kept
+            if rows is not None:
+                if fade is None:
+                    fade = torch.ones_like(n)
+                n = n / fade.clamp(min=1e-3)  # the unfaded noise where the octave is visible
+                sub = rgb[:, rows]
+                if mat.stones > 0:  # bright exposed stones
+                    st = fade * _smoothstep(0.4, 1.2, n) + (1 - fade) * self._mean_coverage(k, 0.4, 1.2)
+                    st = mat.stones * st
+                    stones = torch.tensor(mat.stone_albedo).view(3, *([1] * X.dim())) * tone[rows][None]
+                    sub = sub * (1 - st) + stones * st
+                if mat.voids > 0:  # dark voids between the stones (open-graded)
+                    v = fade * _smoothstep(0.3, 1.1, -n) + (1 - fade) * self._mean_coverage(k, -1.1, -0.3)
+                    sub = sub * (1 - 0.8 * mat.voids * v)
+                rgb[:, rows] = sub
+        if mat.brushed > 0:  # transverse grooves: 1 cm along the road, 6 x longer across
+            rows, n, _ = self._octave(len(mat.octaves), X, Y, footprint, 0.01, stretch=6.0)
+            if rows is not None:
+                rgb[:, rows] *= 1.0 + mat.brushed * n.clamp(-2.5, 2.5)
+        if mat.patches is not None:
+            rgb = rgb * self._patches(X, Y, footprint, *mat.patches)[None]
+        glossy = torch.zeros_like(X)  # sealed joints and cracks: dark and shiny
+        if mat.joints is not None:
+            along, across, width, dark = mat.joints
+            a = torch.maximum(self._lines(Y, along, width, footprint),
+                              self._lines(X - 0.37 * across, across, width, footprint))
+            rgb = rgb * (1 - dark * a)
+            glossy = torch.maximum(glossy, a * dark)
+        if mat.sealant > 0:
+            a = self._sealant(X, Y, footprint, mat.sealant)
+            rgb = rgb * (1 - 0.75 * a)
+            glossy = torch.maximum(glossy, a)
+        rgb = rgb.clamp(0.0, 1.0)
+        rgb = self._paint(rgb, X, Y, footprint, paint, sparse=True)
+        if mat.wetness > 0:
+            wet = (wet + mat.wetness).clamp(0.0, 1.0)
+        rgb = rgb * (1.0 - 0.45 * wet)
+        spec = mat.specular + SEALANT_SPECULAR * glossy + WET_SPECULAR * wet
+        shininess = mat.shininess + (SEALANT_SHININESS - mat.shininess) * glossy
+        shininess = shininess + (WET_SHININESS - shininess) * wet
+        return rgb, wet, spec, shininess
+
+    @staticmethod
+    def _lines(coord, spacing: float, width: float, footprint):
+        """Coverage of lines of ``width`` every ``spacing`` m along ``coord``, filtered
+        over the footprint (wider and fainter when unresolved, same mean)."""
+        r = torch.remainder(coord, spacing)
+        dist = torch.minimum(r, spacing - r)
+        eff = torch.clamp(footprint, min=width)
+        return (width / eff) * (1.0 - _smoothstep(0.5 * (eff - footprint), 0.5 * (eff + footprint), dist))
+
+    def _patches(self, X, Y, footprint, cell: float, share: float, tone: float):
+        """Tone factor of rectangular patches: a share of the cells of a cell x 1.7 cell
+        grid holds a patch inset by a random margin, each with its own tone around ``tone``."""
+        u, v = X / cell + 0.5, Y / (1.7 * cell)
+        iu, iv = torch.floor(u), torch.floor(v)
+
+        def hash01(salt):
+            return torch.frac(torch.sin(iu * 127.1 + iv * 311.7 + salt) * 43758.5453).abs()
+
+        fu, fv = u - iu, v - iv
+        mu, mv = 0.05 + 0.3 * hash01(1.3), 0.05 + 0.3 * hash01(2.9)
+        eu, ev = footprint / cell, footprint / (1.7 * cell)
+        inside = ((_smoothstep(mu - eu, mu, fu) * (1 - _smoothstep(1 - mu, 1 - mu + eu, fu)))
+                  * (_smoothstep(mv - ev, mv, fv) * (1 - _smoothstep(1 - mv, 1 - mv + ev, fv))))
+        alpha = inside * (hash01(0.0) < share).float()
+        return 1.0 + alpha * (tone * (0.8 + 0.4 * hash01(4.1)) - 1.0)
+
+    def _sealant(self, X, Y, footprint, density: float):
+        """Coverage of winding crack-sealant lines (2.5 cm wide along the zero set of a
+        0.7 m noise), present where a 4 m noise exceeds a level set by ``density``."""
+        feature, width = 0.7, 0.025
+        n = self.noise.sample(2, X + 5.3, Y - 2.1, feature * NOISE_TEXELS_PER_FEATURE)
+        eff = torch.clamp(footprint, min=width)
+        line = (width / eff) * torch.exp(-(n * feature / eff) ** 2)
+        where = self.noise.sample(0, X * 0.5 - 11.0, Y * 0.5 + 7.0, 2.0 * NOISE_TEXELS_PER_FEATURE)
+        return line * _smoothstep(1.0 - 2.0 * density, 1.4 - 2.0 * density, where)
+
+    def _marking_alpha(self, X, Y, footprint, xc, width, dash, gap, wear):
+        half = width / 2 + 0.5 * footprint
+        across = 1.0 - _smoothstep(half - footprint, half, (X - xc).abs())
+        if dash > 0:
+            phase = torch.remainder(Y, dash + gap)
+            along = _smoothstep(-footprint, 0.0, phase) * (1.0 - _smoothstep(dash - footprint, dash, phase))
+        else:
+            along = torch.ones_like(Y)
+        worn = (self.noise.sample(2, X, Y, 0.05 * NOISE_TEXELS_PER_FEATURE) * 0.5 + 0.5 - wear).clamp(0, 1) * 2
+        return across * along * worn.clamp(0, 1)
+
+    def _paint(self, rgb, X, Y, footprint, paint_raster, sparse: bool = False):
+        """Lane markings, the paint raster and test markers over ``rgb``. ``sparse``:
+        evaluate each marking only where it can cover (the same values, less work)."""
         look = self.look
         for xc, width, dash, gap, colour, wear in look.markings:
-            half = width / 2 + 0.5 * footprint
-            across = 1.0 - _smoothstep(half - footprint, half, (X - xc).abs())
-            if dash > 0:
-                phase = torch.remainder(Y, dash + gap)
-                along = _smoothstep(-footprint, 0.0, phase) * (1.0 - _smoothstep(dash - footprint, dash, phase))
-            else:
-                along = torch.ones_like(Y)
-            worn = (self.noise.sample(2, X, Y, 0.05 * NOISE_TEXELS_PER_FEATURE) * 0.5 + 0.5 - wear).clamp(0, 1) * 2
-            alpha = (across * along * worn.clamp(0, 1))
+            if sparse:
+                idx = ((X - xc).abs() < width / 2 + 0.5 * footprint).flatten().nonzero().squeeze(1)
+                if idx.numel() == 0:
+                    continue
+                pick = [t.flatten().index_select(0, idx) for t in (X, Y, footprint)]
+                alpha = self._marking_alpha(*pick, xc, width, dash, gap, wear)
+                flat = rgb.view(3, -1)
+                painted = flat.index_select(1, idx) * (1 - alpha) + torch.tensor(colour)[:, None] * alpha
+                flat.index_copy_(1, idx, painted)
+                continue
+            alpha = self._marking_alpha(X, Y, footprint, xc, width, dash, gap, wear)
             rgb = rgb * (1 - alpha) + torch.tensor(colour).view(3, *([1] * X.dim())) * alpha
         grey = torch.full_like(rgb, 0.75)
         rgb = rgb * (1 - paint_raster) + grey * paint_raster
@@ -197,4 +422,4 @@ class RoadScene:
         if look.shadow_amount <= 0:
             return torch.zeros_like(X)
         n = self.noise.sample(3, X, Y, look.shadow_period * NOISE_TEXELS_PER_FEATURE)
-        return look.shadow_amount * _smoothstep(0.3, 0.8, n)
+        return look.shadow_amount * _smoothstep(*look.shadow_edges, n)
