@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from bevgs import frames as F
+from bevgs.config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from bevgs.data import RSRDDataset
 from bevgs.data.preprocess import preprocess_dataset
 from bevgs.data.raycast import render
 from bevgs.data.rsrd import load_gt
-from bevgs.data.synth import (IMAGE_SIZE, SynthConfig, calibration_for, ins_record, make_sequence,
+from bevgs.data.synth import (SynthConfig, calibration_for, ins_record, make_sequence,
                               surface_in_vertical)
 
 MARKER = (1.0, 0.0, 0.0)  # pure red: nothing else in the scene is
@@ -47,12 +48,12 @@ def test_marker_at_a_cell_appears_where_the_camera_model_projects_it(marked_sequ
     # the camera as the loader sees it: through the written INS record and the pose formula
     rec = ins_record(seq, pose, calib)
     _, _, R_vert2cam, _ = F.ins_pose(rec, calib["R"])
-    cam = F.StereoCamera(calib["K"], R_vert2cam, calib["B"] / 1000, *IMAGE_SIZE)
+    cam = F.StereoCamera(calib["K"], R_vert2cam, calib["B"] / 1000, RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT)
     R = pose.cam_from_road()
     B = calib["B"] / 1000
     for right in (False, True):
         centre = pose.centre + (R.T @ np.array([B, 0, 0]) if right else 0)
-        img = render(seq.scene, calib["K"], R, centre, *IMAGE_SIZE)
+        img = render(seq.scene, calib["K"], R, centre, RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT)
         uv, _ = cam.project_vertical(p_vert[None], right=right)
         assert np.linalg.norm(_marker_centroid(img) - uv[0]) < 1.0
 
@@ -70,7 +71,7 @@ def test_next_frame_pose_maps_a_road_point_to_where_the_next_image_shows_it(mark
     R_rel, T_rel = F.frame_relative_pose(rec0, rec1, calib["R"], calib["T"])
     p_next = R_rel @ (R_vert2cam @ p_vert) + T_rel
     uv, _ = F.project(calib["K"], p_next[None])
-    img = render(seq.scene, calib["K"], p1.cam_from_road(), p1.centre, *IMAGE_SIZE)
+    img = render(seq.scene, calib["K"], p1.cam_from_road(), p1.centre, RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT)
     assert np.linalg.norm(_marker_centroid(img) - uv[0]) < 1.0
     # and the marker really moved: the current frame shows it elsewhere
     uv_cur, _ = F.project(calib["K"], (R_vert2cam @ p_vert)[None])

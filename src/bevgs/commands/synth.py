@@ -31,8 +31,8 @@ def register(sub):
                         "calibration dates' camera mounts are spread over for --pose rest")
     p.add_argument("--no-suspension", action="store_true",
                    help="--pose rest: no suspension pitch, roll or bounce (the body rests exactly on its plane)")
-    p.add_argument("--appearance", choices=["rsrd", "wide", "broad"], default="rsrd",
-                   help="rsrd: an RSRD-like look; wide: much wider materials, lighting, exposure, white balance, "
+    p.add_argument("--appearance", choices=["rsrd", "wide", "broad"], default="broad",
+                   help="broad (default), rsrd: an RSRD-like look; wide: much wider materials, lighting, exposure, white balance, "
                         "noise and blur (for models meant for other cameras); broad: material families (asphalt "
                         "of several gradings, concrete, sealed, patched, worn, fresh), coloured skies, specular "
                         "sun, tone curves, vignetting and a stereo mismatch (for models meant for other renderers)")

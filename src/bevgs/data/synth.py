@@ -40,13 +40,14 @@ import torch
 from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, decompose_xyz, enu_to_lla, ins_angles,
                       ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
 from ..fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
+from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from .pcd import write_pcd
+from .rsrd import RSRDLayout
 from .raycast import render
 from .scene import DETAIL_RES, Appearance, RoadScene
 
 FRAME_DT = 0.2  # s, 5 Hz
 GT_SUBSAMPLES = 4  # per cell and axis
-IMAGE_SIZE = (960, 540)  # width, height of RSRD half-resolution frames
 #: Calibration dates. The ``free`` pose model uses the first two (as it always did);
 #: ``rest`` uses all six, with the camera mounts spread over ``pitch_range``.
 DATES = ("20230317", "20230408", "20230422", "20230509", "20230524", "20230612")
@@ -84,7 +85,9 @@ class SynthConfig:
     height_jitter: float | None = None
     #: deg down: ``free``: the camera pitch incl. vibration; ``rest``: the mounts' range
     pitch_range: tuple[float, float] = (16.0, 22.0)
-    appearance: str = "rsrd"  # a key of APPEARANCE_RANGES ("wide" for models that must meet other cameras) or "broad"
+    #: "broad" (``looks.random_broad_appearance``: for models meant for other renderers' roads) or a
+    #: key of APPEARANCE_RANGES ("rsrd": one RSRD-like camera; "wide": for models meant for other cameras)
+    appearance: str = "broad"
     jpeg_quality: int = 95
     pose: str = "rest"  # a pose model of POSE_MODELS
     #: m, the rig's nominal camera height above the road it rests on (RSRD: 1.1 m). The
@@ -134,7 +137,7 @@ def calibration_for(date_index: int, seed: int, cfg: SynthConfig | None = None) 
     R = rot_x(mount_pitch + HALF_PI) @ rot_y(np.deg2rad(rng.uniform(-0.5, 0.5))) @ rot_z(np.deg2rad(rng.uniform(-1, 1)))
     T = np.array([0.05, -0.28, -0.12]) + rng.uniform(-0.01, 0.01, 3)
     return {"K": K, "B": 118.8 + rng.uniform(-0.1, 0.1), "R": R, "T": T,
-            "Width": IMAGE_SIZE[0], "Height": IMAGE_SIZE[1]}
+            "Width": RSRD_IMAGE_WIDTH, "Height": RSRD_IMAGE_HEIGHT}
 
 
 # --------------------------------------------------------------------- the road
@@ -601,11 +604,11 @@ def render_frame(seq: Sequence, pose: FramePose, calib: dict, cfg: SynthConfig, 
     """(left, right) uint8 images of one frame."""
     R = pose.cam_from_road()
     exposure = 1.0 + float(torch.randn((), generator=gen)) * 0.03
-    w, h = IMAGE_SIZE
+    w, h = RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT
     B = calib["B"] / 1000.0
     left = render(seq.scene, calib["K"], R, pose.centre, w, h, cfg.supersample, exposure, gen)
     right_centre = pose.centre + R.T @ np.array([B, 0.0, 0.0])
-    right = render(seq.scene, calib["K"], R, right_centre, w, h, cfg.supersample, exposure, gen)
+    right = render(seq.scene, calib["K"], R, right_centre, w, h, cfg.supersample, exposure, gen, camera="right")
     return left, right
 
 
@@ -685,7 +688,7 @@ def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
     out = Path(out)
     _check_manifest(out, cfg)
     for i, date in enumerate(cfg.dates):
-        path = out / "calib" / f"calib_{date}_half.pkl"
+        path = RSRDLayout(out).calib_path(date)
         if not path.exists():
             atomic_save_pickle(path, calibration_for(i, cfg.seed, cfg))
     chunks_per_seq = -(-cfg.frames // cfg.chunk)
@@ -694,7 +697,8 @@ def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
     done, rendered, t_start = 0, 0, _time.perf_counter()
     for s in range(cfg.sequences):
         seq_splits = splits[s * chunks_per_seq:(s + 1) * chunks_per_seq]
-        index_paths = [out / "filenames" / sp / f"seq{s:04d}_chunk{c:02d}.pkl" for c, sp in enumerate(seq_splits)]
+        index_paths = [RSRDLayout(out).filenames / sp / f"seq{s:04d}_chunk{c:02d}.pkl"
+                       for c, sp in enumerate(seq_splits)]
         if all(p.exists() for p in index_paths):
             done += cfg.frames
             continue
@@ -714,18 +718,20 @@ def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
     calib = calibration_for(seq.date_index, cfg.seed, cfg)
     rng = np.random.default_rng([cfg.seed, s, 1])
     gen = torch.Generator().manual_seed(cfg.seed * 100003 + s)
+    layout = RSRDLayout(out)
     records = []
     for k, pose in enumerate(seq.poses):
         split = seq_splits[k // cfg.chunk]
         left, right = render_frame(seq, pose, calib, cfg, gen)
-        seq_dir = out / "train" / seq.name
-        atomic_save_image(seq_dir / "left_half" / f"{pose.time}.jpg", left, cfg.jpeg_quality)
-        atomic_save_image(seq_dir / "right_half" / f"{pose.time}.jpg", right, cfg.jpeg_quality)
+        quality = seq.scene.look.jpeg_quality or cfg.jpeg_quality  # the broad look draws its own
+        for side, image in (("left", left), ("right", right)):  # images of every split live under train/
+            atomic_save_image(layout.image_path("train", seq.name, pose.time, side), image, quality)
         gt, mask, samples = frame_ground_truth(seq.scene, pose, rng)
-        atomic_save_pickle(out / "preprocessed" / split / f"{pose.time}.pkl", [gt, mask])
+        atomic_save_pickle(layout.gt_path(split, pose.time), [gt, mask])
         if cfg.pcd:
             pts = np.concatenate([samples, clutter_points(rng)])
-            write_pcd(seq_dir / "pcd" / f"{pose.time}.pcd", vertical_to_lidar(pts, pose, calib), cfg.pcd_binary)
+            write_pcd(layout.pcd_path("train", seq.name, pose.time), vertical_to_lidar(pts, pose, calib),
+                      cfg.pcd_binary)
         records.append(ins_record(seq, pose, calib))
         yield k
     # index chunks last: their presence marks the sequence as complete

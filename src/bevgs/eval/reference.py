@@ -16,7 +16,7 @@ from ..metrics import GeometryMetrics, masked_psnr
 #: A small fixed synthetic set (a seed not used for training), with every generator setting
 #: that decides the data pinned, so the set never drifts with the generator's defaults.
 REFERENCE_SET = {"sequences": 2, "frames": 4, "chunk": 4, "seed": 4242, "test_fraction": 0.5, "pcd": False,
-                 "pose": "free"}
+                 "pose": "free", "appearance": "rsrd"}
 
 
 def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> dict:
