@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from bevgs import frames as F
-from bevgs.model.baselines import BASELINES, CarPlaneRoad, PlaneFitOracle, fit_planes, model_inputs
+from bevgs.model.baselines import BASELINES, CarPlaneRoad, PlaneFitOracle, fit_planes
+from bevgs.model.inputs import model_inputs
 from bevgs.model.car_plane import CarPlane
 
 

@@ -47,7 +47,8 @@ def test_geometry_net_shapes_at_both_presets(preset):
     assert out["offset_logits"].shape == (1, cfg.model.offset_bins, 164, 64)
     r = cfg.model.offset_range_cm
     assert out["h_ref"].abs().max() <= r and out["h_off"].abs().max() <= r
-    torch.testing.assert_close(out["elevation"], out["h_ref"][:, None, None] + out["h_off"])
+    torch.testing.assert_close(out["elevation"], out["prior"] + out["h_ref_map"] + out["h_off"])
+    torch.testing.assert_close(out["h_ref"], out["h_ref_map"].mean(dim=(1, 2)))
     assert (out["uncertainty"] >= 0).all()
     # The RSRD camera sees the whole ROI at every anchor height.
     assert out["visible"].all()

@@ -154,6 +154,7 @@ def test_fit_writes_checkpoints_config_and_curves(tmp_path):
 
 class CrashAt(GeometryTask):
     def __init__(self, step):
+        super().__init__()
         self.calls, self.crash = 0, step
 
     def loss(self, model, batch):
@@ -258,6 +259,9 @@ def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
     assert len(list((ev / "examples").glob("*.png"))) == 3 and (ev / "segment_aae.png").stat().st_size > 0
 
     assert main(["eval", "--data", "fake", "--ckpt", str(run), "--preset", "paper", "--out", str(ev)]) == 2
+    assert "--overwrite" in capsys.readouterr().err  # an earlier result is never mixed with a new one
+    assert main(["eval", "--data", "fake", "--ckpt", str(run), "--preset", "paper", "--out", str(ev),
+                 "--overwrite"]) == 2
     assert "preset 'cpu'" in capsys.readouterr().err
     assert main(["eval", "--data", "fake", "--ckpt", str(tmp_path / "missing"), "--out", str(ev)]) == 2
     assert "not found" in capsys.readouterr().err

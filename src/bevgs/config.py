@@ -5,11 +5,11 @@ Two presets:
 * ``paper`` - the paper's exact sizes: 528x960 input, C = 128, 64x164x20 geometry
   voxels, 256x656 texture grid, 512x1312 Gaussians, batch 8, 50 epochs.
 * ``cpu``   - a reduced model that trains in minutes on 2 CPU cores: the input is
-  down-scaled by 2 (264x480), C = 32, 10 height anchors, the texture grid equals
-  the geometry grid (64x164) and the Gaussian grid is 128x328. The geometry
-  output is always the full [164, 64] map at 3 cm, so metrics are comparable.
-  Gaussians are 8 mm instead of 2 mm so that the coarser Gaussian grid (15 mm
-  spacing) still covers the road without holes, as 2 mm does at 3.75 mm spacing.
+  down-scaled by 2 (264x480), C = 32, 10 height anchors, the texture grid is twice
+  the geometry grid (128x328, 1.5 cm cells) and the Gaussian grid is 256x656 (7.5 mm
+  apart). The geometry output is always the full [164, 64] map at 3 cm, so metrics
+  are comparable. Gaussians are 4 mm instead of 2 mm so that the coarser Gaussian
+  grid still covers the road without holes, as 2 mm does at 3.75 mm spacing.
 
 Every run writes its config as ``config.json`` beside its outputs, and everything
 that reads a run reloads it from there (``load_config``). Changes to a preset (the
@@ -46,18 +46,34 @@ class DataConfig:
         return (round(self.crop_rows * self.image_scale), round(RSRD_IMAGE_WIDTH * self.image_scale))
 
 
+#: Plane priors of the geometry branch (``bevgs.model.geometry``): the car plane from the
+#: calibration and INS, or none (the paper's exact head).
+GEOMETRY_PRIORS = ("car-plane", "none")
+
+
 @dataclass
 class ModelConfig:
     channels: int = 128  # C: feature channels of both encoders
     n_anchors: int = 20  # N_z: height anchors per geometry cell
     geometry_backbone: str = "tf_efficientnet_lite0"  # timm name of E_g
-    texture_backbone: str = "mobilenetv3_large_100"  # timm name of E_t
-    # E_t starts from timm ImageNet weights when the user has them; texture training sets this
+    # timm name of E_t: a second, separate EfficientNet-Lite0 whose ImageNet weights load offline;
+    # "mobilenetv3_large_100" (the paper's) when its timm weights are in the user's cache.
+    texture_backbone: str = "tf_efficientnet_lite0"
+    # E_t starts from ImageNet weights when they can be had; texture training sets this
     # false (and says so) when they cannot be had offline, so the run records which it used.
     texture_pretrained: bool = True
+    # Colour skip of the texture branch (model/texture.py): "colour" - every Gaussian starts from
+    # the input image's RGB where it projects (as SH DC), and D_t, which also reads a small RGB
+    # patch per texture cell, predicts a residual; "none" - the paper's exact branch (and what
+    # configs written before the skip existed mean: their weights have no skip inputs).
+    texture_skip: str = "none"
+    texture_patch: int = 3  # side (px) of the RGB patch the colour skip samples per texture cell
     pretrained: bool = True  # load ImageNet weights where they are available offline
     offset_bins: int = 40  # N_b: classes of the offset head H_off
     offset_range_cm: float = 10.0  # H_off and H_ref span [-r, r] cm
+    # P of H = P + H_ref + H_off: "none" (the paper; what configs written before the prior mean)
+    # or "car-plane" (the presets)
+    geometry_prior: str = "none"
     texture_factor: int = 4  # texture grid cells per geometry cell, per axis
     gaussian_upsample: int = 2  # Gaussian grid cells per texture cell, per axis
     sh_degree: int = 1  # L: spherical-harmonics degree of the Gaussian colours
@@ -85,6 +101,13 @@ class TrainConfig:
     amp: bool = False  # mixed precision (CUDA only)
     num_workers: int = 0
     l1_weight: float = 0.5  # lambda of the colour loss
+    # weight of the offset bins' cross-entropy on the GT (calibrates the uncertainty); 0 is the
+    # paper's loss and what configs written before it mean
+    bin_weight: float = 0.0
+    # texture training: the right view's render is mapped onto its target by the closed-form
+    # per-channel gain and offset (bevgs.model.exposure) before the colour loss, so the texture
+    # branch is not taught the other camera's exposure
+    exposure_fit: bool = True
 
 
 @dataclass
@@ -104,15 +127,19 @@ class Config:
 
 
 def paper_preset() -> Config:
-    return Config(preset="paper")
+    return Config(preset="paper", model=ModelConfig(geometry_prior="car-plane", texture_skip="colour"),
+                  train=TrainConfig(bin_weight=0.1))
 
 
 def cpu_preset() -> Config:
     return Config(
         preset="cpu",
         data=DataConfig(image_scale=0.5),
-        model=ModelConfig(channels=32, n_anchors=10, texture_factor=1, gaussian_scale=0.008),
-        train=TrainConfig(epochs=12, batch_size=4, lr=1e-3),
+        # texture grid 2x the geometry grid (1.5 cm cells), Gaussians 7.5 mm apart and 4 mm
+        # (0.533 x their spacing, as at the paper preset)
+        model=ModelConfig(channels=32, n_anchors=10, texture_factor=2, gaussian_scale=0.004,
+                          geometry_prior="car-plane", texture_skip="colour"),
+        train=TrainConfig(epochs=12, batch_size=4, lr=1e-3, bin_weight=0.1),
     )
 
 

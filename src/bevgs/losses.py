@@ -46,6 +46,30 @@ def elevation_loss(pred: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
     return F.smooth_l1_loss(pred.float()[valid], gt.float()[valid], beta=SMOOTH_L1_BETA_CM)
 
 
+def offset_bin_loss(logits: Tensor, target_offset: Tensor, valid: Tensor, centres: Tensor) -> Tensor:
+    """Cross-entropy of the offset-bin distribution against the GT offset, the calibration
+    term of the geometry loss: logits [B, N_b, 164, 64], target_offset [B, 164, 64] cm
+    (GT minus the prior and the reference plane), bin centres [N_b] cm (equal widths).
+
+    The target is split between its two nearest bins in proportion to its distance
+    from their centres (so the distribution's mean can hit it exactly), which makes a
+    spread that matches how far the prediction can be trusted. Cells whose target lies
+    outside the bins' range are left out."""
+    n = centres.numel()
+    width = float(centres[1] - centres[0])
+    pos = (target_offset.float() - float(centres[0])) / width  # bin-centre units
+    use = valid.bool() & (pos >= -0.5) & (pos <= n - 0.5)
+    if not use.any():
+        return logits.sum() * 0.0
+    pos = pos.clamp(0, n - 1)
+    lo = pos.floor().clamp(max=n - 2)
+    frac = (pos - lo).unsqueeze(1)
+    logp = logits.float().log_softmax(dim=1)
+    idx = lo.long().unsqueeze(1)
+    ce = -((1 - frac) * logp.gather(1, idx) + frac * logp.gather(1, idx + 1)).squeeze(1)
+    return ce[use].mean()
+
+
 def to_chw(image: Tensor) -> Tensor:
     """[..., H, W, 3] (renderer layout) -> [..., 3, H, W]."""
     return image.movedim(-1, -3)

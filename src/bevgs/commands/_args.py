@@ -42,10 +42,15 @@ def add_texture_arguments(p, arch: bool = True) -> None:
                                                        "('none' to skip); it never selects the checkpoint")
     p.add_argument("--val-limit", type=int, help="score only the first N frames of the validation split")
     p.add_argument("--texture-factor", type=int, help="texture grid cells per geometry cell, per axis "
-                                                      "(default: the preset's; 4 in the paper, 1 in cpu)")
+                                                      "(default: the preset's; 4 in the paper, 2 in cpu)")
     p.add_argument("--gaussian-upsample", type=int, help="Gaussian grid cells per texture cell, per axis (2)")
     p.add_argument("--gaussian-scale", type=float, help="isotropic Gaussian scale (m); default the preset's")
-    p.add_argument("--texture-backbone", help="timm name of E_t (default mobilenetv3_large_100)")
+    p.add_argument("--texture-backbone", help="timm name of E_t (default tf_efficientnet_lite0, whose ImageNet "
+                                              "weights load offline; mobilenetv3_large_100 when its timm weights "
+                                              "are in your cache)")
+    p.add_argument("--texture-skip", choices=["colour", "none"],
+                   help="colour: every Gaussian starts from the image's RGB where it projects, D_t predicts a "
+                        "residual (the presets); none: the paper's exact texture branch (ablation)")
     p.add_argument("--max-steps-per-epoch", type=int, help="cap optimiser steps per epoch (quick runs)")
     add_budget_arguments(p)
 
@@ -62,12 +67,15 @@ def overrides_from_args(args, branch: str) -> dict:
              "grad_clip": get("grad_clip"), "num_workers": get("workers"), "amp": True if get("amp") else None}
     data = {"augment": True if get("augment") else None}
     if branch == "geometry":
-        model = {"geometry_backbone": get("backbone") or None, "pretrained": False if get("no_pretrained") else None}
+        model = {"geometry_backbone": get("backbone") or None, "pretrained": False if get("no_pretrained") else None,
+                 "geometry_prior": get("prior")}
+        train["bin_weight"] = get("bin_weight")
     elif branch == "texture":
         if get("backbone"):
             raise ValueError("--backbone names E_g, which is frozen here; use --texture-backbone for E_t")
         model = {"texture_factor": get("texture_factor"), "gaussian_upsample": get("gaussian_upsample"),
                  "gaussian_scale": get("gaussian_scale"), "texture_backbone": get("texture_backbone"),
+                 "texture_skip": get("texture_skip"),
                  "texture_pretrained": False if get("no_pretrained") else None}
     else:
         raise ValueError(f"unknown branch {branch!r}")

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+
+from ..validate import arg_float, arg_int
 
 
 def register(sub):
@@ -15,6 +16,8 @@ def register(sub):
                     "with the frame's INS record (--calib with --ins, or --index and --time).")
     p.add_argument("image", help="JPEG/PNG image of the road ahead")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier result in --out (the files bevgs wrote there are removed first)")
     p.add_argument("--camera", help="camera file (YAML/JSON): K, width, height, camera_height, pitch_deg, roll_deg")
     p.add_argument("--calib", help="RSRD calibration pickle (calib_<date>_half.pkl)")
     p.add_argument("--ins", help="the frame's INS record as JSON (keys yaw, pitch, roll in degrees)")
@@ -22,16 +25,18 @@ def register(sub):
     p.add_argument("--time", help="the frame's time string in --index (default: the image file name)")
     p.add_argument("--right", help="the real right image, shown beside the rendered right view")
     p.add_argument("--next", dest="next_image", help="the real next frame, shown beside the rendered next view")
-    p.add_argument("--next-distance", type=float, default=1.0, help="metres ahead of the next-frame view (default 1.0)")
+    p.add_argument("--next-distance", type=arg_float(0.0, 50.0, open_lo=True), default=1.0,
+                   help="metres ahead of the next-frame view (default 1.0)")
     p.add_argument("--ckpt", help="model: a .safetensors model file or a training run (default: the shipped model)")
-    p.add_argument("--refine", type=int, default=0, metavar="N", help="test-time optimisation iterations (default 0)")
-    p.add_argument("--video-frames", type=int, default=40)
+    p.add_argument("--refine", type=arg_int(0, 100000), default=0, metavar="N",
+                   help="test-time optimisation iterations (default 0)")
+    p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
     p.add_argument("--backend", default="auto", help="renderer backend: auto, cpu, torch, gsplat")
     p.set_defaults(func=run)
 
 
 def camera_spec(args):
-    from ..infer.camera_file import CameraFileError, camera_from_rsrd, load_camera_file
+    from ..infer.camera_file import CameraFileError, camera_from_rsrd, load_camera_file, load_ins_record
 
     if args.camera:
         if args.calib or args.ins or args.index:
@@ -40,13 +45,7 @@ def camera_spec(args):
     if not args.calib:
         raise CameraFileError("no camera: give --camera FILE, or --calib PKL with --ins JSON or --index PKL")
     if args.ins:
-        path = Path(args.ins)
-        if not path.is_file():
-            raise CameraFileError(f"{path}: INS record file not found")
-        try:
-            record = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise CameraFileError(f"{path}: not valid JSON ({e})") from None
+        record = load_ins_record(args.ins)
     elif args.index:
         from ..data.rsrd import load_index
 
@@ -61,6 +60,13 @@ def camera_spec(args):
 
 
 def run(args) -> int:
+    from ..outdir import result_folder
+
+    with result_folder(args.out, "reconstruct", args.overwrite) as out:
+        return _reconstruct(args, out)
+
+
+def _reconstruct(args, out: Path) -> int:
     import time
 
     import numpy as np
@@ -79,7 +85,7 @@ def run(args) -> int:
     warning = height_note(spec)
     if warning:
         print(f"warning: {warning}")
-    rec = predict(model, x, camera, scale=world_scale(spec))
+    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=spec.R_l2c)
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:
@@ -95,7 +101,6 @@ def run(args) -> int:
         rec.gaussians = result.gaussians
         rec.timings["refine_s"] = result.total_s
         rec.timings["refine_ms_per_iteration"] = result.ms_per_iteration
-    out = Path(args.out)
     written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
     rec.timings["total_s"] = time.perf_counter() - t0
     meta = {"image": str(args.image), "input": note, "model": loaded.describe(), "preset": cfg.preset,

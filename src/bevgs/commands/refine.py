@@ -61,12 +61,14 @@ def run(args) -> int:
     import numpy as np
 
     import torch
+    from torch.utils.data import default_collate
 
     from ..data.samples import open_samples
-    from ..device import resolve_device
+    from ..device import move_to, resolve_device
     from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
     from ..infer.refine import RefineConfig, refine_sample
     from ..model import load_model
+    from ..model.inputs import run_model
     from ..render import save_ply
 
     set_threads(args)
@@ -109,7 +111,7 @@ def run(args) -> int:
         plt.close(fig)
         if not args.no_ply:
             with torch.no_grad():
-                o = model(s["image"][None].to(device), s["K"][None].to(device), s["R_vert2cam"][None].to(device))
+                o = run_model(model, move_to(default_collate([s]), device))
             save_ply(d / "predicted.ply", o["gaussians"].scene(0))
             save_ply(d / "refined.ply", res.gaussians)
         per_frame.append({"time": name, "ms_per_iteration": res.ms_per_iteration, "curve": res.curve})

@@ -29,7 +29,16 @@ def register(sub):
                                   "fine-tuning: optimiser and LR schedule start fresh)")
     g.add_argument("--val-split", default="test", help="split watched after every epoch ('none' to skip); "
                                                        "it never selects the checkpoint")
+    g.add_argument("--prior", choices=["car-plane", "none"],
+                   help="plane prior of the bevgs head (default car-plane: H = car plane + plane correction + "
+                        "offsets, anchors around the car plane; none: the paper's exact head, scalar H_ref)")
+    g.add_argument("--bin-weight", type=float,
+                   help="weight of the offset bins' cross-entropy on the GT, which calibrates the uncertainty "
+                        "(default: the preset's 0.1; 0: the paper's loss)")
     add_budget_arguments(g)
+    g.add_argument("--override", action="store_true",
+                   help="with --resume: accept settings other than the run's (batch size, lr, ...); the changes "
+                        "are recorded in run.json")
     g.set_defaults(func=run_geometry)
     t = branches.add_parser(
         "texture", help="train the texture branch (geometry frozen) with the colour loss",
@@ -38,6 +47,9 @@ def register(sub):
                     "splatted pixels. Same optimiser, LR schedule, checkpoints and resume as geometry training; "
                     "novel-view PSNR/SSIM (right image, next frame) of the validation split after every epoch.")
     add_texture_arguments(t)
+    t.add_argument("--override", action="store_true",
+                   help="with --resume: accept settings other than the run's (batch size, lr, ...); the changes "
+                        "are recorded in run.json")
     t.set_defaults(func=run_texture)
 
 
@@ -54,6 +66,13 @@ def geometry_config(out: Path, preset: str | None, resume: bool):
 
 
 def run_geometry(args) -> int:
+    from ..train.resume import allow_overrides
+
+    with allow_overrides(args.override):
+        return _train_geometry(args)
+
+
+def _train_geometry(args) -> int:
     from ..config import apply_overrides
     from ..train import train_geometry
 
@@ -69,6 +88,13 @@ def run_geometry(args) -> int:
 
 
 def run_texture(args) -> int:
+    from ..train.resume import allow_overrides
+
+    with allow_overrides(args.override):
+        return _train_texture(args)
+
+
+def _train_texture(args) -> int:
     from ..train import train_texture
 
     set_threads(args)

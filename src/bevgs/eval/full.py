@@ -22,6 +22,11 @@ each view (``bevgs.model.car_plane``), with no learning, scored over the same
 pixels as the model (those of them the warp reaches; ``coverage`` says what share).
 ``bevgs eval --baseline warp`` scores the warp alone, over the road patch it covers.
 
+Every novel view is also scored after the closed-form per-view exposure and white-balance
+fit (``bevgs.model.exposure``: per-channel gain and offset of the render onto the target
+over the same pixels): ``psnr_exposure_corrected`` and ``ssim_exposure_corrected`` beside
+the uncorrected ``psnr`` and ``ssim`` (the paper's), for the model and the warp alike.
+
 The texture trainer's validation scores its split with the same ``NovelViewScorer``.
 """
 
@@ -43,10 +48,23 @@ from ..frames import REF_PLANE_Y
 from ..model import load_model
 from ..model.bevgs import render_views, target_views
 from ..model.car_plane import warp_views
+from ..model.exposure import exposure_corrected
+from ..model.inputs import run_model
 from .loop import evaluate
 from .report import novel_view_figure, pick_examples, write_geometry_report
 
 NOVEL_VIEWS = ("right", "next")
+#: Keys the exposure-corrected scores get in each view's summary.
+CORRECTED_KEYS = {"psnr": "psnr_exposure_corrected", "ssim": "ssim_exposure_corrected"}
+
+
+def with_corrected(summary: dict, corrected: NovelViewMetrics) -> dict:
+    """``summary`` ({view: {psnr, ssim, ...}}) with the exposure-corrected PSNR and SSIM added."""
+    fixed = corrected.summary()
+    for view, d in fixed.items():
+        if view in summary:
+            summary[view].update({new: d[old] for old, new in CORRECTED_KEYS.items()})
+    return summary
 #: Where each view is in ``("left",) + NOVEL_VIEWS`` renders.
 VIEW_SLOT = {"left": 0, "right": 1, "next": 2}
 
@@ -54,7 +72,7 @@ VIEW_SLOT = {"left": 0, "right": 1, "next": 2}
 @torch.no_grad()
 def predict_views(model: nn.Module, batch: dict, views=("left",) + NOVEL_VIEWS, backend: str = "auto"):
     """Model output and renders of ``views`` of one batch -> (out, rgb [B, V, 3, H, W] in [0, 1], alpha [B, V, H, W])."""
-    out = model(batch["image"], batch["K"], batch["R_vert2cam"])
+    out = run_model(model, batch)
     rgb, alpha = render_views(out["gaussians"], batch, views, backend=backend)
     return out, rgb.clamp(0, 1), alpha
 
@@ -65,6 +83,7 @@ class WarpScores:
     def __init__(self, height: float = REF_PLANE_Y, lpips: LPIPSMetric | None = None):
         self.height = height
         self.metrics = NovelViewMetrics(lpips=lpips, views=NOVEL_VIEWS)
+        self.corrected = NovelViewMetrics(lpips=None, views=NOVEL_VIEWS)
         self.coverage = {v: [] for v in NOVEL_VIEWS}
 
     def score(self, batch: dict, views, keep: dict, masks: dict | None = None) -> None:
@@ -82,11 +101,14 @@ class WarpScores:
             if masks is not None:
                 want = masks[view][k].sum(dim=(1, 2)).clamp(min=1)
                 self.coverage[view] += (region.sum(dim=(1, 2)) / want).tolist()
-            self.metrics.update(view, rgb[k, v].clamp(0, 1).cpu(), target[k, v].cpu(), region.cpu(),
+            pred = rgb[k, v].clamp(0, 1)
+            self.metrics.update(view, pred.cpu(), target[k, v].cpu(), region.cpu(),
                                 names=[n for n, kk in zip(names, k.tolist()) if kk])
+            self.corrected.update(view, exposure_corrected(pred, target[k, v], region).clamp(0, 1).cpu(),
+                                  target[k, v].cpu(), region.cpu())
 
     def summary(self) -> dict:
-        out = self.metrics.summary()
+        out = with_corrected(self.metrics.summary(), self.corrected)
         for view, cov in self.coverage.items():
             if cov:
                 out[view]["coverage"] = float(sum(cov) / len(cov))
@@ -129,6 +151,7 @@ class NovelViewScorer:
     def __init__(self, lpips: LPIPSMetric | None = None, backend: str = "auto", l1_weight: float | None = None,
                  warp: WarpScores | None = None):
         self.metrics = NovelViewMetrics(lpips=lpips, views=NOVEL_VIEWS)
+        self.corrected = NovelViewMetrics(lpips=None, views=NOVEL_VIEWS)  # after the exposure fit
         self.warp = warp  # when given, the warp baseline is scored over the same pixels
         self.index = {v: [] for v in NOVEL_VIEWS}
         self.backend = backend
@@ -154,7 +177,13 @@ class NovelViewScorer:
             if k.any():
                 self.metrics.update(view, rgb[k, v].cpu(), target[k, v].cpu(), masks[k, v].cpu(),
                                     names=[n for n, kk in zip(names, k.tolist()) if kk])
+                self.corrected.update(view, exposure_corrected(rgb[k, v], target[k, v], masks[k, v]).clamp(0, 1)
+                                      .cpu(), target[k, v].cpu(), masks[k, v].cpu())
                 self.index[view] += [start + i for i in range(B) if bool(k[i])]
+
+    def summary(self) -> dict:
+        """{view: {psnr, ssim, lpips, ..., psnr_exposure_corrected, ssim_exposure_corrected}}."""
+        return with_corrected(self.metrics.summary(), self.corrected)
 
     def rows(self) -> dict:
         """{view: [row with ``index``, the sample's position in the dataset]}."""
@@ -173,7 +202,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
     lpips = LPIPSMetric(device=device, weights=lpips_weights)
     scorer = NovelViewScorer(lpips, backend, warp=WarpScores(nominal_camera_height(data_root), lpips))
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
-    summary = scorer.metrics.summary()
+    summary = scorer.summary()
     rows = scorer.rows()
     report_meta = {
         "checkpoint": loaded.path, "arch": "bevgs-full", "texture_arch": meta.get("texture_arch", "bevgs"),

@@ -15,8 +15,8 @@ import torch
 from torch import nn
 
 from ..device import move_to
-from ..metrics import GeometryMetrics
-from ..model.baselines import model_inputs
+from ..metrics import GeometryMetrics, UncertaintyCalibration
+from ..model.inputs import run_model
 
 
 @dataclass
@@ -26,6 +26,7 @@ class Predictions:
     geometry: GeometryMetrics  # per-sample rows (``name`` = frame time, ``sequence``) and the summary
     elevation: np.ndarray  # [N, 164, 64] cm, predicted
     uncertainty: np.ndarray  # [N, 164, 64] cm (zeros for models without one)
+    calibration: UncertaintyCalibration | None = None  # spread against |error| over the valid cells
 
 
 @torch.no_grad()
@@ -40,19 +41,21 @@ def evaluate(model: nn.Module, batches: Iterable[dict], device="cpu", progress: 
 
     model.eval()
     acc = GeometryMetrics()
+    calibration = UncertaintyCalibration()
     preds, uncs = [], []
     start = 0
     for batch in tqdm(batches, desc="eval", unit="batch", disable=not progress):
         batch = move_to(batch, device)
-        out = model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch))
+        out = run_model(model, batch)
         ele = out["elevation"].float().cpu()
         acc.update(ele, batch["ele_gt"].cpu(), batch["valid"].cpu(), names=batch.get("time"),
                    sequences=batch.get("sequence"))
         preds.append(ele.numpy())
         uncs.append(out["uncertainty"].float().cpu().numpy() if "uncertainty" in out else np.zeros_like(preds[-1]))
+        calibration.update(preds[-1], uncs[-1], batch["ele_gt"].cpu(), batch["valid"].cpu())
         if on_batch is not None:
             on_batch(batch, out, start)
         start += len(ele)
     if not preds:
         raise ValueError("the evaluation split is empty")
-    return Predictions(acc, np.concatenate(preds), np.concatenate(uncs))
+    return Predictions(acc, np.concatenate(preds), np.concatenate(uncs), calibration)

@@ -6,12 +6,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+from torch.utils.data import default_collate
 
 from ..config import Config
 from ..data import RSRDDataset
 from ..data.synth import SynthConfig, write_dataset
 from ..losses import splat_mask
 from ..metrics import GeometryMetrics, masked_psnr
+from ..model.inputs import run_model
 
 #: A small fixed synthetic set (a seed not used for training), with every generator setting
 #: that decides the data pinned, so the set never drifts with the generator's defaults.
@@ -31,7 +33,7 @@ def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> 
         for i in range(len(ds)):
             s = ds[i]
             with torch.no_grad():
-                out = model(s["image"][None], s["K"][None], s["R_vert2cam"][None])
+                out = run_model(model, default_collate([s]))
                 acc.update(out["elevation"], s["ele_gt"][None], s["valid"][None])
                 if "gaussians" in out:
                     rgb, alpha = out["gaussians"].scene(0).render(ds.camera(i), view="right")

@@ -7,6 +7,9 @@
 * ``per_sample.csv`` one row per frame (time, sequence, valid cells, the three
   metrics, bias and plane-free AAE, the 15 segment AAEs near -> far)
 * ``segment_aae.png`` the distance-wise AAE
+* ``uncertainty_calibration.png`` mean |error| against the predicted spread per decile of
+  the spread, and ``uncertainty_calibration`` in ``metrics.json`` (Spearman's rho of
+  spread and |error| over the valid cells, the deciles); for models with an uncertainty
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
 """
@@ -132,20 +135,46 @@ def novel_view_figure(real, rendered, mask, title: str):
     return fig
 
 
+def calibration_figure(calibration: dict, label: str):
+    """Mean |error| against the mean predicted spread, per decile of the spread."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.6, 4), dpi=120)
+    d = calibration["deciles"]
+    s, e = [r["spread_cm"] for r in d], [r["abs_error_cm"] for r in d]
+    ax.plot(s, e, marker="o", label=label)
+    top = max(max(s), max(e)) * 1.05
+    ax.plot([0, top], [0, top], color="0.6", lw=0.8, ls="--", label="|error| = spread")
+    ax.set_xlabel("predicted spread (cm), decile mean")
+    ax.set_ylabel("|error| (cm), decile mean")
+    ax.set_title(f"Uncertainty calibration (Spearman rho {calibration['spearman_rho']:.2f})", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def write_geometry_report(out, pred: Predictions, dataset, meta: dict, label: str = "model",
                           examples: bool = True) -> dict:
     """Write ``metrics.json`` (the summary, ``meta`` and the bevgs version),
-    ``per_sample.csv``, ``segment_aae.png`` and the example figures; returns the report."""
+    ``per_sample.csv``, ``segment_aae.png``, ``uncertainty_calibration.png`` (models with
+    an uncertainty) and the example figures; returns the report."""
     out = Path(out)
     acc = pred.geometry
     summary = acc.summary()
+    calibration = pred.calibration.summary() if pred.calibration is not None else None
     report = {**summary, "segment_distance_m": segment_distances(), **meta, "bevgs_version": __version__}
+    if calibration is not None:
+        report["uncertainty_calibration"] = calibration
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
     write_per_sample_csv(out / "per_sample.csv", acc.rows)
     plt = _plt()
     fig = segment_figure({label: summary["segment_aae_cm"]})
     atomic_save_figure(out / "segment_aae.png", fig)
     plt.close(fig)
+    if calibration is not None and calibration["deciles"]:
+        fig = calibration_figure(calibration, label)
+        atomic_save_figure(out / "uncertainty_calibration.png", fig)
+        plt.close(fig)
     for kind, i in (pick_examples(acc.rows) if examples else {}).items():
         s = dataset[i]
         r = acc.rows[i]

@@ -10,7 +10,9 @@ A camera file (YAML or JSON; see ``examples/camera.yaml``)::
     roll_deg: 0.0         # rotation about the optical axis
     baseline: 0.1188      # m, optional: a right camera this far to the right (stereo)
 
-K uses the OpenCV convention (pixel centres at integer coordinates).
+K uses the OpenCV convention (pixel centres at integer coordinates). Every value must
+be finite and within the physical ranges of ``bevgs.validate.LIMITS``; the error
+names the file, the key, the value and the range.
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ import numpy as np
 from ..config import RSRD_CROP_ROWS, RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from ..data.rsrd import load_calibration
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, ins_pose, scale_intrinsics, vert2cam
+from .. import validate as V
 
 NETWORK_WIDTH = RSRD_IMAGE_WIDTH  # images are brought to RSRD's 960 px width
 
 
-class CameraFileError(ValueError):
+class CameraFileError(V.InputError):
     """A camera description that cannot be used; the message says why."""
 
 
@@ -41,6 +44,9 @@ class CameraSpec:
     roll: float  # rad
     camera_height: float = REF_PLANE_Y  # m
     baseline: float | None = None  # m
+    #: [3, 3] the calibration's LiDAR/body -> camera rotation (RSRD): the car's up axis for
+    #: the geometry's car-plane prior; None (a camera file): the car is level
+    R_l2c: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {"K": self.K.tolist(), "width": self.width, "height": self.height,
@@ -48,18 +54,17 @@ class CameraSpec:
                 "camera_height": self.camera_height, "baseline": self.baseline}
 
 
-def _number(d: dict, key: str, path, default=None, lo=None, hi=None) -> float:
+def _number(d: dict, key: str, path, default=None, limit: str | V.Range | None = None,
+            integer: bool = False) -> float:
+    """``d[key]``, finite and within ``limit`` (a ``validate.LIMITS`` name or a Range)."""
     if key not in d:
         if default is not None:
             return default
         raise CameraFileError(f"{path}: missing '{key}'")
-    try:
-        v = float(d[key])
-    except (TypeError, ValueError):
-        raise CameraFileError(f"{path}: '{key}' must be a number, got {d[key]!r}") from None
-    if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise CameraFileError(f"{path}: '{key}' = {v} is outside the plausible range [{lo}, {hi}]")
-    return v
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise CameraFileError(f"{path}: '{key}' must be a number, got {V.describe(v)}")
+    return V.number(v, key, path, limit, integer=integer, error=CameraFileError)
 
 
 def load_camera_file(path: str | Path) -> CameraSpec:
@@ -67,7 +72,12 @@ def load_camera_file(path: str | Path) -> CameraSpec:
     path = Path(path)
     if not path.is_file():
         raise CameraFileError(f"{path}: camera file not found")
-    text = path.read_text()
+    if path.stat().st_size > V.MAX_SMALL_FILE:
+        raise CameraFileError(f"{path}: {path.stat().st_size} bytes, too large for a camera file")
+    try:
+        text = path.read_text()
+    except (UnicodeDecodeError, OSError) as e:
+        raise CameraFileError(f"{path}: not a readable text file ({type(e).__name__})") from None
     try:
         if path.suffix.lower() == ".json":
             d = json.loads(text)
@@ -75,38 +85,51 @@ def load_camera_file(path: str | Path) -> CameraSpec:
             import yaml
 
             d = yaml.safe_load(text)
-    except Exception as e:
-        raise CameraFileError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({e})") from None
+    except Exception as e:  # RecursionError included: a deeply nested document
+        msg = str(e)[:300]
+        raise CameraFileError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({msg})") from None
     if not isinstance(d, dict):
-        raise CameraFileError(f"{path}: expected a mapping of camera parameters")
+        raise CameraFileError(f"{path}: expected a mapping of camera parameters, got {V.describe(d)}")
+    width = _number(d, "width", path, limit="image_side_px", integer=True)
+    height = _number(d, "height", path, limit="image_side_px", integer=True)
     if "K" in d:
-        try:
-            K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)
-        except (TypeError, ValueError):
-            raise CameraFileError(f"{path}: 'K' must be a 3x3 matrix") from None
+        if V.numbers_of(d["K"], 9) is None:
+            raise CameraFileError(f"{path}: 'K' must be a 3x3 matrix of numbers, got {V.describe(d['K'])}")
+        K = V.matrix(d["K"], (3, 3), "K", path, error=CameraFileError)
     else:
-        fx = _number(d, "fx", path, lo=1.0)
+        fx = _number(d, "fx", path, limit="focal_px")
         K = np.array([[fx, 0.0, _number(d, "cx", path)], [0.0, _number(d, "fy", path, default=fx), _number(d, "cy", path)],
                       [0.0, 0.0, 1.0]])
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise CameraFileError(f"{path}: 'K' is not a pinhole intrinsic matrix: {K.tolist()}")
-    width = int(_number(d, "width", path, lo=16))
-    height = int(_number(d, "height", path, lo=16))
-    pitch = np.deg2rad(_number(d, "pitch_deg", path, lo=-10, hi=60))
-    roll = np.deg2rad(_number(d, "roll_deg", path, default=0.0, lo=-15, hi=15))
-    cam_h = _number(d, "camera_height", path, default=REF_PLANE_Y, lo=0.3, hi=3.0)
-    baseline = _number(d, "baseline", path, lo=0.0, hi=2.0) if d.get("baseline") is not None else None
+    V.intrinsics(K, path, size=(width, height), error=CameraFileError)
+    pitch = np.deg2rad(_number(d, "pitch_deg", path, limit="camera_pitch_deg"))
+    roll = np.deg2rad(_number(d, "roll_deg", path, default=0.0, limit="camera_roll_deg"))
+    cam_h = _number(d, "camera_height", path, default=REF_PLANE_Y, limit="camera_height_m")
+    baseline = _number(d, "baseline", path, limit="baseline_m") if d.get("baseline") is not None else None
     return CameraSpec(K, width, height, float(pitch), float(roll), cam_h, baseline)
+
+
+def load_ins_record(path: str | Path) -> dict:
+    """A frame's INS record from a JSON file (``--ins``): yaw, pitch and roll in degrees,
+    finite and within ``validate.LIMITS``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CameraFileError(f"{path}: INS record file not found")
+    if path.stat().st_size > V.MAX_SMALL_FILE:
+        raise CameraFileError(f"{path}: {path.stat().st_size} bytes, too large for an INS record")
+    try:
+        record = json.loads(path.read_text())
+    except (ValueError, RecursionError, OSError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise CameraFileError(f"{path}: not valid JSON ({str(e)[:200]})") from None
+    return V.ins_record(record, f"{path}: INS record", keys=V.ATTITUDE_KEYS, error=CameraFileError)
 
 
 def camera_from_rsrd(calib_path: str | Path, record: dict) -> CameraSpec:
     """The camera of one RSRD frame: calibration pickle + INS record (dict)."""
     cal = load_calibration(Path(calib_path))
-    for key in ("yaw", "pitch", "roll"):
-        if key not in record:
-            raise CameraFileError(f"INS record is missing '{key}'")
+    record = V.ins_record(record, "INS record", keys=V.ATTITUDE_KEYS, error=CameraFileError)
     pitch, roll, _, _ = ins_pose(record, cal.R)
-    return CameraSpec(cal.K, cal.width, cal.height, pitch, roll, REF_PLANE_Y, cal.baseline_m)
+    V.camera_attitude(pitch, roll, f"{calib_path} with the INS record", error=CameraFileError)
+    return CameraSpec(cal.K, cal.width, cal.height, pitch, roll, REF_PLANE_Y, cal.baseline_m, R_l2c=cal.R)
 
 
 @dataclass

@@ -96,9 +96,14 @@ def height_note(spec: CameraSpec) -> str | None:
 def load_user_image(path: Path) -> Image.Image:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: image not found")
+    from ..validate import InputError, image_mode
+
     try:
         with Image.open(path) as im:
+            image_mode(im, path)  # a 16-bit or float image would be clipped, not read
             return im.convert("RGB")
+    except InputError:
+        raise
     except Exception as e:
         raise ValueError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
 
@@ -121,15 +126,21 @@ def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
     return x, cam, view.note
 
 
-def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0) -> Reconstruction:
+def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0,
+            R_l2c: np.ndarray | None = None) -> Reconstruction:
     """Run a geometry-only or full model on one prepared image; ``scale`` is
-    ``world_scale`` of the camera (the maps come back in real centimetres)."""
+    ``world_scale`` of the camera (the maps come back in real centimetres); ``R_l2c``
+    the calibration's rotation where there is one (the car-plane prior reads it; without
+    it the car is taken as level)."""
     t = time.perf_counter()
-    K = torch.as_tensor(camera.K, dtype=torch.float32)[None]
-    R = torch.as_tensor(camera.R_vert2cam, dtype=torch.float32)[None]
+    batch = {"image": image, "K": torch.as_tensor(camera.K, dtype=torch.float32)[None],
+             "R_vert2cam": torch.as_tensor(camera.R_vert2cam, dtype=torch.float32)[None]}
+    if R_l2c is not None:
+        batch["R_l2c"] = torch.as_tensor(R_l2c, dtype=torch.float32)[None]
     model.eval()
     with torch.no_grad():
-        out = model(image, K, R)
+        out = model(batch["image"], batch["K"], batch["R_vert2cam"],
+                    **{k: batch[k] for k in getattr(model, "extra_inputs", ()) if k in batch})
     elevation = out["elevation"][0].float().cpu().numpy()
     seen = O.visible_cells(camera, elevation)
     rec = Reconstruction((scale * np.where(seen, elevation, np.nan)).astype(np.float32),

@@ -33,11 +33,14 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
+from torch.utils.data import default_collate
 
+from ..device import move_to
 from ..frames import StereoCamera
 from ..losses import colour_loss, splat_mask
 from ..metrics import masked_psnr
 from ..model.bevgs import camera_of
+from ..model.inputs import run_model
 from ..render import GridGaussians, opencv_to_pixel_centre_K, rasterize
 from ..render.ply import OPACITY_EPS
 
@@ -181,7 +184,6 @@ def refine_sample(model, sample: dict, cfg: RefineConfig | None = None, device="
     next frame and the right image after every iteration."""
     model.eval()
     with torch.no_grad():
-        out = model(sample["image"][None].to(device), sample["K"][None].to(device),
-                    sample["R_vert2cam"][None].to(device))
+        out = run_model(model, move_to(default_collate([sample]), device))
     cam, views = sample_views(sample)
     return refine(out["gaussians"].scene(0), cam, sample["image"], cfg, eval_views=views, callback=callback, **overrides)

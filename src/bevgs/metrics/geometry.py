@@ -129,3 +129,60 @@ def _to_numpy(a):
     if hasattr(a, "detach"):
         a = a.detach().float().cpu().numpy() if a.dtype.is_floating_point else a.detach().cpu().numpy()
     return np.asarray(a)
+
+
+# ------------------------------------------------------- uncertainty calibration
+
+#: Bins of the calibration table: deciles of the predicted spread.
+CALIBRATION_BINS = 10
+
+
+def _ranks(a: np.ndarray) -> np.ndarray:
+    """Ranks of ``a`` (1-based), ties sharing their average rank."""
+    order = np.argsort(a, kind="stable")
+    sorted_a = a[order]
+    first = np.r_[True, sorted_a[1:] != sorted_a[:-1]]
+    group = np.cumsum(first) - 1
+    starts = np.flatnonzero(first)
+    ends = np.r_[starts[1:], a.size]
+    avg = (starts + ends + 1) / 2.0  # average of the 1-based positions start+1 .. end
+    ranks = np.empty(a.size, dtype=np.float64)
+    ranks[order] = avg[group]
+    return ranks
+
+
+def spearman_rho(x: np.ndarray, y: np.ndarray) -> float | None:
+    """Spearman's rank correlation of two samples (None when either is constant)."""
+    x, y = np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return None
+    rx, ry = _ranks(x), _ranks(y)
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+class UncertaintyCalibration:
+    """Does the predicted spread rank the errors? Collects (spread, |error|) over the
+    valid cells of every sample (``update``); ``summary()`` gives Spearman's rho and the
+    mean |error| and spread per decile of the spread (None for a constant spread)."""
+
+    def __init__(self):
+        self.spread: list[np.ndarray] = []
+        self.error: list[np.ndarray] = []
+
+    def update(self, pred, unc, gt, valid) -> None:
+        p, u, g, v = (_to_numpy(a) for a in (pred, unc, gt, valid))
+        v = v.astype(bool)
+        self.spread.append(u[v].astype(np.float32))
+        self.error.append(np.abs(p[v] - g[v]).astype(np.float32))
+
+    def summary(self) -> dict:
+        s = np.concatenate(self.spread) if self.spread else np.zeros(0, np.float32)
+        e = np.concatenate(self.error) if self.error else np.zeros(0, np.float32)
+        rho = spearman_rho(s, e)
+        if rho is None:
+            return {"spearman_rho": None, "deciles": None, "n_cells": int(s.size)}
+        edges = np.quantile(s, np.linspace(0, 1, CALIBRATION_BINS + 1))
+        which = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, CALIBRATION_BINS - 1)
+        deciles = [{"spread_cm": float(s[which == k].mean()), "abs_error_cm": float(e[which == k].mean()),
+                    "n_cells": int((which == k).sum())} for k in range(CALIBRATION_BINS) if (which == k).any()]
+        return {"spearman_rho": rho, "deciles": deciles, "n_cells": int(s.size)}

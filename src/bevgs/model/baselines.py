@@ -113,14 +113,6 @@ BASELINES = {
 }
 
 
-def model_inputs(model: nn.Module, batch: dict) -> dict:
-    """The keyword inputs a model reads from a batch beyond image, K and R_vert2cam."""
-    missing = [k for k in getattr(model, "extra_inputs", ()) if k not in batch]
-    if missing:
-        raise KeyError(f"{type(model).__name__} needs the batch keys {missing}")
-    return {k: batch[k] for k in getattr(model, "extra_inputs", ())}
-
-
 class RoadBEVNet(nn.Module):
     """RoadBEV-style head: anchors concatenated into channels, 80-class soft-argmax."""
 

@@ -29,7 +29,7 @@ from ..render import GridGaussians, opencv_to_pixel_centre_K, rasterize
 from .texture import TextureNet
 
 TEXTURE_ARCHS = {
-    "bevgs": "separate MobileNetV3 E_t, elevation-guided query (the paper's model)",
+    "bevgs": "separate E_t (EfficientNet-Lite0 or MobileNetV3), elevation-guided query (the paper's model)",
     "shared": "ablation: E_g's features drive the texture branch (shared backbone)",
     "anchors": "ablation: no elevation guidance (features over the height anchors, softmax fusion)",
 }
@@ -76,16 +76,22 @@ class BEVGS(nn.Module):
             self.geometry.eval()
         return self
 
-    def forward(self, image, K, R_vert2cam) -> dict:
+    @property
+    def extra_inputs(self) -> tuple[str, ...]:
+        """Batch keys the geometry branch reads beyond image, K and R_vert2cam (``model.inputs``)."""
+        return tuple(getattr(self.geometry, "extra_inputs", ()))
+
+    def forward(self, image, K, R_vert2cam, **geometry_inputs) -> dict:
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_geometry):
-            geo = self.geometry(image, K, R_vert2cam)
+            geo = self.geometry(image, K, R_vert2cam, **geometry_inputs)
             feats = self.geometry.encoder(image) if self.texture_arch == "shared" else None
         elevation = geo["elevation"].float()
         tex = self.texture(image, K, R_vert2cam, elevation, features=feats)
         gaussians = GridGaussians.from_elevation(elevation, tex["sh"], grid=self.gaussian_grid,
                                                  scale=self.cfg.gaussian_scale, opacity=self.cfg.gaussian_opacity)
         return {"elevation": elevation, "uncertainty": geo.get("uncertainty", torch.zeros_like(elevation)),
-                "gaussians": gaussians, "sh": tex["sh"], "query_valid": tex["query_valid"]}
+                "gaussians": gaussians, "sh": tex["sh"], "query_valid": tex["query_valid"],
+                **{k: tex[k] for k in ("base_rgb", "base_valid") if k in tex}}  # the colour skip's base
 
 
 # ------------------------------------------------------------------ views

@@ -4,7 +4,19 @@
           --view transform (voxel anchors -> K, R_vert2cam -> bilinear)--> F_vox [C, 164, 64, N_z]
           --height fusion (3D convs -> softmax over anchors -> weighted sum)--> F_bev [C, 164, 64]
           --D_g (MBConv blocks)--> H_ref (pool -> MLP -> tanh) + H_off (N_b-bin soft-argmax)
-          --> H = H_ref + H_off   [164, 64] cm
+          --> H = P + H_ref + H_off   [164, 64] cm
+
+``P`` is the plane prior (``ModelConfig.geometry_prior``):
+
+* ``car-plane`` (the presets' default): the car plane of ``bevgs.model.car_plane``,
+  the road the calibration (``R_l2c``) and the INS attitude (``R_vert2cam``) place
+  under the car. The anchors follow it (they span ``PRIOR_ANCHOR_SPAN`` around P,
+  so the 3D convolutions spend them where the road is), and H_ref is a per-frame
+  plane correction a + b x + c z (an offset and two tilts) rather than an offset.
+  Without ``R_l2c`` the car is taken as level (its up axis vertical), as for a
+  camera file.
+* ``none``: the paper's exact head: P = 0, anchors at fixed heights
+  (``frames.ANCHOR_Y_RANGE``), scalar H_ref.
 
 BEV maps are kept in the elevation map's layout, rows = z (row 0 the far edge),
 cols = x, so no transpose is ever needed between the network and the labels.
@@ -21,12 +33,22 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import ModelConfig
-from ..frames import GEOMETRY_GRID, anchor_ys, scale_intrinsics
+from ..config import GEOMETRY_PRIORS, ModelConfig
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, anchor_ys, elevation_to_y, rot_x, scale_intrinsics
 from .backbones import FeatureEncoder
+from .car_plane import car_plane_elevation
 
 #: Points closer than this to the camera plane (m) are never projected.
 MIN_DEPTH = 0.1
+#: Vertical span (m) of the voxel anchors around the plane prior (``car-plane``): the
+#: road's shape departs from the car plane by potholes, humps and the grade's change.
+PRIOR_ANCHOR_SPAN = 0.24
+#: Bound (cm per m) of the two tilts of the per-frame plane correction H_ref (``car-plane``):
+#: the suspension's tenths of a degree and the grade's change ahead of the car.
+PLANE_TILT_RANGE = 3.0
+#: R_l2c of a level car (its up axis the vertical) seen from the vertical frame: the
+#: car-plane prior of a frame without a calibration is the reference plane.
+LEVEL_CAR_FROM_VERTICAL = rot_x(np.pi / 2)
 
 # ------------------------------------------------------------ view transform
 
@@ -100,6 +122,29 @@ def anchor_points(n_anchors: int) -> torch.Tensor:
     pts = np.stack(np.broadcast_arrays(x[..., None], y[None, None, :], z[..., None]), axis=-1)
     assert pts.shape == (nz, nx, n_anchors, 3)
     return torch.from_numpy(pts.astype(np.float32))
+
+
+def prior_anchor_offsets(n_anchors: int, span: float = PRIOR_ANCHOR_SPAN) -> torch.Tensor:
+    """[N_z] vertical offsets (m, y down) of the anchors from the prior, top (up) first,
+    equally spaced cell centres over ``span``."""
+    return -span / 2 + (torch.arange(n_anchors, dtype=torch.float32) + 0.5) * span / n_anchors
+
+
+def prior_anchor_points(prior_cm: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Anchors that follow a prior: prior elevation [B, 164, 64] cm and offsets [N_z] m ->
+    [B, 164, 64, N_z, 3] vertical-frame points, y = y(prior) + offset."""
+    x, z = (torch.as_tensor(v, dtype=prior_cm.dtype, device=prior_cm.device) for v in GEOMETRY_GRID.centres())
+    y = elevation_to_y(prior_cm)[..., None] + offsets.to(prior_cm)  # [B, 164, 64, N_z]
+    B, n = prior_cm.shape[0], offsets.numel()
+    return torch.stack([x[None, ..., None].expand(B, -1, -1, n), y, z[None, ..., None].expand(B, -1, -1, n)], dim=-1)
+
+
+def plane_prior(R_vert2cam: torch.Tensor, R_l2c: torch.Tensor | None) -> torch.Tensor:
+    """[B, 164, 64] cm: the car-plane prior of each frame (a level car without R_l2c)."""
+    R = R_vert2cam.double()
+    if R_l2c is None:
+        R_l2c = R @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=R.dtype, device=R.device)
+    return car_plane_elevation(R_l2c.double(), R, REF_PLANE_Y).float()
 
 
 def bin_centres(n_bins: int, lo: float, hi: float) -> torch.Tensor:
@@ -225,17 +270,21 @@ class GeometryNet(nn.Module):
     """BEV-GS geometry branch.
 
     ``forward(image [B, 3, H, W] in [0, 1], K [B, 3, 3] for that image,
-    R_vert2cam [B, 3, 3])`` returns a dict:
+    R_vert2cam [B, 3, 3], R_l2c [B, 3, 3] or None)`` returns a dict:
 
-    * ``elevation``   [B, 164, 64] cm, H = H_ref + H_off (row 0 the far edge)
+    * ``elevation``   [B, 164, 64] cm, H = P + H_ref + H_off (row 0 the far edge)
     * ``uncertainty`` [B, 164, 64] cm, std of each cell's offset-bin distribution
-    * ``h_ref``       [B] cm, the global reference plane, in [-r, r]
+    * ``prior``       [B, 164, 64] cm, the plane prior P (zeros for ``none``)
+    * ``h_ref``       [B] cm, the reference plane's offset, in [-r, r]
+    * ``h_ref_map``   [B, 164, 64] cm, H_ref over the grid (``car-plane``: a + b x + c z,
+      tilts within +-PLANE_TILT_RANGE cm/m)
     * ``h_off``       [B, 164, 64] cm, the per-cell offset, in [-r, r]
     * ``offset_logits`` [B, N_b, 164, 64]
     * ``anchor_weights`` [B, 164, 64, N_z], the height-fusion softmax
     * ``visible``     [B, 164, 64] bool, cells with at least one anchor in the image
 
-    Each frame of a batch may have its own K and R_vert2cam.
+    Each frame of a batch may have its own K, R_vert2cam and R_l2c. ``extra_inputs``
+    names what the model reads from a batch beyond the image, K and R_vert2cam.
     """
 
     def __init__(self, cfg: ModelConfig, image_size: tuple[int, int]):
@@ -243,13 +292,23 @@ class GeometryNet(nn.Module):
         C = cfg.channels
         self.cfg = cfg
         self.image_size = tuple(int(s) for s in image_size)
+        if cfg.geometry_prior not in GEOMETRY_PRIORS:
+            raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}; expected one of {GEOMETRY_PRIORS}")
+        self.prior = cfg.geometry_prior
+        self.extra_inputs = ("R_l2c",) if self.prior == "car-plane" else ()
         self.encoder = FeatureEncoder(cfg.geometry_backbone, C, cfg.pretrained)
         self.register_buffer("anchors", anchor_points(cfg.n_anchors), persistent=False)
+        self.register_buffer("anchor_offsets", prior_anchor_offsets(cfg.n_anchors), persistent=False)
         self.fusion = HeightFusion(C, norm="group")
         self.decoder = BEVDecoder(C, norm="group")
         r = cfg.offset_range_cm
+        # H_ref: an offset (paper), or an offset and two tilts (car-plane prior)
         self.ref_head = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(2 * C, C), nn.ReLU(inplace=True),
-                                      nn.Linear(C, 1), nn.Tanh())
+                                      nn.Linear(C, 3 if self.prior == "car-plane" else 1), nn.Tanh())
+        x, z = GEOMETRY_GRID.centres()
+        # centred cell coordinates (m): the plane correction's offset is its mean over the grid
+        self.register_buffer("plane_coords", torch.tensor(np.stack([x - x.mean(), z - z.mean()]),
+                                                          dtype=torch.float32), persistent=False)
         self.offset_head = nn.Conv2d(C, cfg.offset_bins, 1)
         self.register_buffer("bins", bin_centres(cfg.offset_bins, -r, r), persistent=False)
 
@@ -263,26 +322,44 @@ class GeometryNet(nn.Module):
         if K.shape != (B, 3, 3) or R.shape != (B, 3, 3):
             raise ValueError(f"K and R_vert2cam must be [B, 3, 3] with B = {B}, got {tuple(K.shape)}, {tuple(R.shape)}")
 
-    def lift(self, image, K, R_vert2cam):
+    def voxel_anchors(self, prior: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """[B, 164, 64, N_z, 3] anchor centres: around the prior [B, 164, 64] cm, or fixed."""
+        if prior is None:
+            return self.anchors.expand(batch, *self.anchors.shape)
+        return prior_anchor_points(prior, self.anchor_offsets)
+
+    def lift(self, image, K, R_vert2cam, prior: torch.Tensor | None = None):
         """Encoder + view transform + height fusion -> (F_bev [B, C, 164, 64], weights, valid)."""
         self._check_inputs(image, K, R_vert2cam)
         feats = self.encoder(image)
         K_feat = feature_intrinsics(K.float(), self.image_size, feats.shape[-2:])
-        anchors = self.anchors.expand(image.shape[0], *self.anchors.shape)
-        f_vox, valid = sample_features(feats, anchors, K_feat, R_vert2cam.float())
+        f_vox, valid = sample_features(feats, self.voxel_anchors(prior, image.shape[0]), K_feat, R_vert2cam.float())
         f_bev, weights = self.fusion(f_vox, valid)
         return f_bev, weights, valid
 
-    def forward(self, image, K, R_vert2cam):
-        f_bev, weights, valid = self.lift(image, K, R_vert2cam)
+    def reference_plane(self, deep: torch.Tensor) -> torch.Tensor:
+        """H_ref [B, 164, 64] cm from the deepest BEV features [B, 2C, 41, 16]."""
+        out = self.ref_head(deep).float()
+        h = out[:, :1, None] * self.cfg.offset_range_cm  # [B, 1, 1]
+        if self.prior != "car-plane":
+            return h.expand(-1, *GEOMETRY_GRID.shape)
+        tilts = out[:, 1:] * PLANE_TILT_RANGE  # [B, 2] cm per m along x and z
+        return h + torch.einsum("bk,khw->bhw", tilts, self.plane_coords)
+
+    def forward(self, image, K, R_vert2cam, R_l2c=None):
+        prior = plane_prior(R_vert2cam, R_l2c) if self.prior == "car-plane" else None
+        f_bev, weights, valid = self.lift(image, K, R_vert2cam, prior)
         x, deep = self.decoder(f_bev)
-        h_ref = self.ref_head(deep).squeeze(1).float() * self.cfg.offset_range_cm
+        h_ref = self.reference_plane(deep)
         logits = self.offset_head(x)
         h_off, spread = soft_argmax(logits, self.bins)
+        base = h_ref if prior is None else prior + h_ref
         return {
-            "elevation": h_ref[:, None, None] + h_off,
+            "elevation": base + h_off,
             "uncertainty": spread,
-            "h_ref": h_ref,
+            "prior": torch.zeros_like(h_off) if prior is None else prior,
+            "h_ref": h_ref.mean(dim=(1, 2)),
+            "h_ref_map": h_ref,
             "h_off": h_off,
             "offset_logits": logits,
             "anchor_weights": weights,

@@ -18,22 +18,32 @@ from torch.utils.data import Dataset
 from ..config import Config
 from ..data.samples import open_samples
 from ..eval.loop import evaluate
-from ..losses import elevation_loss
+from ..losses import elevation_loss, offset_bin_loss
 from ..model import build_geometry_model, count_parameters
 from ..model.checkpoint import init_from_checkpoint
+from ..model.inputs import run_model
 from .trainer import Trainer, TrainResult, write_run_info
 
 
 class GeometryTask:
     branch = "geometry"
 
+    def __init__(self, bin_weight: float = 0.0):
+        self.bin_weight = bin_weight  # weight of the offset bins' calibration term (0: the paper's loss)
+
     def loss(self, model: nn.Module, batch: dict):
-        out = model(batch["image"], batch["K"], batch["R_vert2cam"])
+        out = run_model(model, batch)
         loss = elevation_loss(out["elevation"], batch["ele_gt"], batch["valid"])
+        logs = {}
+        if self.bin_weight > 0 and "offset_logits" in out:
+            base = (out["elevation"] - out["h_off"]).detach()  # prior + reference plane
+            ce = offset_bin_loss(out["offset_logits"], batch["ele_gt"] - base, batch["valid"], model.bins)
+            loss = loss + self.bin_weight * ce
+            logs["bin_ce"] = float(ce.detach())
         with torch.no_grad():
             v = batch["valid"].bool()
             aae = (out["elevation"].float() - batch["ele_gt"])[v].abs().mean().item() if v.any() else float("nan")
-        return loss, {"aae_cm": aae}
+        return loss, {"aae_cm": aae, **logs}
 
     def validate(self, model: nn.Module, loader, device) -> dict:
         losses = []
@@ -76,7 +86,7 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     model = build_model(arch, cfg)
     meta = {"arch": arch, "pretrained_backbone": bool(cfg.model.pretrained), "data_root": str(data_root),
             "val_split": val_split, "n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0}
-    trainer = Trainer(model, GeometryTask(), cfg, run, train_set, val_set, device=device, meta=meta,
+    trainer = Trainer(model, GeometryTask(cfg.train.bin_weight), cfg, run, train_set, val_set, device=device, meta=meta,
                       meta_must_match=("arch",), progress=progress, max_steps_per_epoch=max_steps_per_epoch)
     if resume and (run / "checkpoints" / "last.pt").exists():
         trainer.resume()

@@ -14,8 +14,18 @@ so ``bevgs eval`` and ``bevgs refine`` need only this run. Its ``meta`` records
 the texture architecture and the geometry run it was trained on.
 
 Its config starts from the geometry run's (same input size, channels, anchors); the
-texture fields, the training budget and ``data.augment`` are the texture run's own
-(``overrides``), never inherited from the geometry run.
+texture fields (``TEXTURE_FIELDS``: encoder, colour skip, grids, Gaussian scale) come
+from the current preset of the geometry run's name, and they, the training budget and
+``data.augment`` are the texture run's own (``overrides``), never inherited from the
+geometry run. The geometry may be a geometry run or a full model (a model file;
+``shipped`` for the shipped model): its geometry branch is frozen and the texture
+branch is trained anew.
+
+With ``train.exposure_fit`` the right view's render is mapped onto its target by the
+closed-form per-channel gain and offset (``bevgs.model.exposure``, fitted without
+gradients over the splatted pixels) before the colour loss: the other camera's
+exposure cannot be predicted from the left image, and fitting it would only blur the
+texture between the two.
 """
 
 from __future__ import annotations
@@ -27,7 +37,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..config import Config, apply_overrides, load_config
+from ..config import PRESETS, Config, apply_overrides, get_preset, load_config
 from ..data.samples import open_samples
 from ..eval.full import NovelViewScorer
 from ..eval.loop import evaluate
@@ -37,25 +47,40 @@ from ..model import count_parameters, load_model
 from ..model.backbones import BackboneError
 from ..model.bevgs import BEVGS, render_views, target_views
 from ..model.checkpoint import init_from_checkpoint, load_checkpoint
-from ..model.loading import build_full_model
+from ..model.inputs import run_model
+from ..model.exposure import exposure_corrected
+from ..model.loading import build_full_model, model_source
 from .trainer import Trainer, TrainResult, write_run_info
 
 #: Views the colour loss is applied to (the current frame's stereo pair).
 TRAIN_VIEWS = ("left", "right")
 #: Config sections a resumed run may change (the model's shapes are fixed by its checkpoint).
 RESUMABLE_SECTIONS = ("data", "train")
+#: ModelConfig fields of the texture branch: a new texture run takes them from the preset
+#: (then its overrides), not from the geometry run it freezes.
+TEXTURE_FIELDS = ("texture_backbone", "texture_pretrained", "texture_skip", "texture_patch", "texture_factor",
+                  "gaussian_upsample", "sh_degree", "gaussian_scale", "gaussian_opacity")
+#: Views whose render is exposure-fitted to its target before the loss (``train.exposure_fit``).
+EXPOSURE_FIT_VIEWS = ("right", "next")
 
 
-def stereo_colour_loss(model: nn.Module, batch: dict, l1_weight: float, views=TRAIN_VIEWS):
-    """Predict, render ``views`` and sum the masked colour loss over them -> (loss, logs, out)."""
-    out = model(batch["image"], batch["K"], batch["R_vert2cam"])
+def stereo_colour_loss(model: nn.Module, batch: dict, l1_weight: float, views=TRAIN_VIEWS,
+                       exposure_fit: bool = False):
+    """Predict, render ``views`` and sum the masked colour loss over them -> (loss, logs, out).
+
+    With ``exposure_fit`` the renders of ``EXPOSURE_FIT_VIEWS`` are first mapped onto their
+    targets by the closed-form gain and offset (constants: no gradient through the fit)."""
+    out = run_model(model, batch)
     rgb, alpha = render_views(out["gaussians"], batch, views)
     target = target_views(batch, views).to(rgb)
     total = rgb.new_zeros(())
     logs = {}
     for v, name in enumerate(views):
         mask = splat_mask(alpha[:, v])
-        loss, parts = colour_loss(rgb[:, v], target[:, v], mask, l1_weight)
+        pred = rgb[:, v]
+        if exposure_fit and name in EXPOSURE_FIT_VIEWS:
+            pred = exposure_corrected(pred, target[:, v], mask)
+        loss, parts = colour_loss(pred, target[:, v], mask, l1_weight)
         total = total + loss
         logs[f"l1_{name}"] = parts["l1"]
         logs[f"ssim_{name}"] = parts["ssim"]
@@ -69,11 +94,12 @@ def stereo_colour_loss(model: nn.Module, batch: dict, l1_weight: float, views=TR
 class TextureTask:
     branch = "texture"
 
-    def __init__(self, l1_weight: float = 0.5):
+    def __init__(self, l1_weight: float = 0.5, exposure_fit: bool = False):
         self.l1_weight = l1_weight
+        self.exposure_fit = exposure_fit
 
     def loss(self, model: nn.Module, batch: dict):
-        loss, logs, _ = stereo_colour_loss(model, batch, self.l1_weight)
+        loss, logs, _ = stereo_colour_loss(model, batch, self.l1_weight, exposure_fit=self.exposure_fit)
         return loss, logs
 
     def validate(self, model: nn.Module, loader, device) -> dict:
@@ -97,6 +123,10 @@ def texture_config(geometry_cfg: Config, pretrained_geometry: bool, overrides: d
     (``{"data" | "model" | "train": {field: value}}``, see ``config.apply_overrides``)."""
     cfg = copy.deepcopy(geometry_cfg)
     cfg.model.pretrained = bool(pretrained_geometry)
+    if cfg.preset in PRESETS:
+        preset = get_preset(cfg.preset).model
+        for name in TEXTURE_FIELDS:
+            setattr(cfg.model, name, getattr(preset, name))
     cfg.data.with_next = False
     cfg.data.augment = False  # the texture run's own choice (--augment), not the geometry run's
     return apply_overrides(cfg, overrides)
@@ -118,6 +148,19 @@ def build_bevgs(cfg: Config, geometry: nn.Module, texture_arch: str, log=print) 
         cfg.model.texture_pretrained = False
         torch.manual_seed(cfg.train.seed)
         return BEVGS(cfg.model, cfg.data.input_size, geometry=geometry, texture_arch=texture_arch)
+
+
+def load_geometry(geometry_run):
+    """(LoadedModel, its geometry module) of ``--geometry``: a geometry run or checkpoint, or a
+    full model (a ``.safetensors`` model file; ``shipped`` for the shipped model) whose
+    geometry branch is taken (and frozen)."""
+    if str(geometry_run) == "shipped":
+        geometry_run = None
+    elif model_source(geometry_run) == "checkpoint":
+        geo = load_model(geometry_run, device="cpu", branch="geometry")
+        return geo, geo.model
+    full = load_model(geometry_run, device="cpu", branch="texture")
+    return full, full.model.geometry
 
 
 def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", overrides: dict | None = None,
@@ -144,12 +187,14 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
         model = build_full_model(cfg, texture_arch, meta.get("geometry_arch", "bevgs"))  # weights: from resume
     else:
         if geometry_run is None:
-            raise ValueError("--geometry RUN (a trained geometry run) is required for a new texture run")
-        geo = load_model(geometry_run, device="cpu", branch="geometry")
+            raise ValueError("--geometry RUN (a trained geometry run, or a model file) is required for a new "
+                             "texture run")
+        geo, geometry = load_geometry(geometry_run)
         cfg = texture_config(geo.config, geo.meta.get("pretrained_backbone", True), overrides)
-        model = build_bevgs(cfg, geo.model, texture_arch, log=log)
+        model = build_bevgs(cfg, geometry, texture_arch, log=log)
         meta = {"texture_arch": texture_arch, "geometry_run": str(geometry_run), "geometry_checkpoint": geo.path,
-                "geometry_arch": geo.arch, "geometry_epoch": geo.epoch,
+                "geometry_arch": geo.meta.get("geometry_arch", "bevgs") if geo.branch == "texture" else geo.arch,
+                "geometry_epoch": geo.epoch,
                 "texture_pretrained": bool(cfg.model.texture_pretrained and cfg.model.pretrained
                                            and texture_arch != "shared"),
                 "data_root": str(data_root), "val_split": val_split}
@@ -161,7 +206,8 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
     val_set = open_samples(data_root, cfg, val_split, "texture", with_next=True, cache=cache, limit=val_limit) \
         if val_split else None
     meta.update({"n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0})
-    trainer = Trainer(model, TextureTask(cfg.train.l1_weight), cfg, run, train_set, val_set, device=device,
+    trainer = Trainer(model, TextureTask(cfg.train.l1_weight, cfg.train.exposure_fit), cfg, run, train_set,
+                      val_set, device=device,
                       meta=meta, meta_must_match=("texture_arch",), progress=progress, log=log,
                       max_steps_per_epoch=max_steps_per_epoch)
     if resume and has_ckpt:
@@ -171,7 +217,8 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
     write_run_info(trainer, result, {
         "texture_arch": texture_arch, "preset": cfg.preset,
         "texture_backbone": cfg.model.texture_backbone if texture_arch != "shared" else cfg.model.geometry_backbone,
-        "texture_pretrained": meta.get("texture_pretrained"), "geometry_run": meta.get("geometry_run"),
+        "texture_pretrained": meta.get("texture_pretrained"), "texture_skip": cfg.model.texture_skip,
+        "geometry_run": meta.get("geometry_run"),
         "texture_grid": list(model.texture.texture_grid.shape), "gaussian_grid": list(model.gaussian_grid.shape),
         "gaussian_scale_m": cfg.model.gaussian_scale,
         "parameters_texture": count_parameters(model.texture), "parameters_total": count_parameters(model)},

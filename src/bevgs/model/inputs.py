@@ -1,0 +1,25 @@
+"""What a model reads from a batch.
+
+Every model takes the image [B, 3, H, W], K [B, 3, 3] and R_vert2cam [B, 3, 3]. A
+model that reads more (the car-plane prior reads the calibration's ``R_l2c``; the
+plane-fit oracle the GT) names those batch keys in its ``extra_inputs`` and takes
+them as keyword arguments. ``run_model`` is the one way to call a model on a batch.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+
+def model_inputs(model: nn.Module, batch: dict) -> dict:
+    """The keyword inputs ``model`` reads from ``batch`` beyond image, K and R_vert2cam."""
+    keys = tuple(getattr(model, "extra_inputs", ()))
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise KeyError(f"{type(model).__name__} needs the batch keys {missing}")
+    return {k: batch[k] for k in keys}
+
+
+def run_model(model: nn.Module, batch: dict) -> dict:
+    """``model``'s output on a batch (a dict of tensors with the keys it reads)."""
+    return model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch))

@@ -1,0 +1,190 @@
+"""The geometry branch's car-plane prior: H = P + H_ref + H_off."""
+
+import numpy as np
+import pytest
+import torch
+
+from bevgs import frames as F
+from bevgs.config import get_preset
+from bevgs.model.car_plane import CarPlane
+from bevgs.model.geometry import (PLANE_TILT_RANGE, PRIOR_ANCHOR_SPAN, GeometryNet, plane_prior,
+                                  prior_anchor_offsets, prior_anchor_points)
+from bevgs.model.inputs import run_model
+
+
+def _graded_frame(grade=0.02, crossfall=-0.015, mount_pitch_deg=19.0):
+    """(R_l2c, R_vert2cam) of a car resting on a graded, cross-sloped road."""
+    R_l2c = F.rot_x(np.deg2rad(mount_pitch_deg) + F.HALF_PI) @ F.rot_y(0.003) @ F.rot_z(-0.008)
+    body = F.rot_x(np.arctan(grade)) @ F.rot_y(np.arctan(crossfall))
+    rec = dict(zip(("yaw", "pitch", "roll"), F.ins_angles(F.rot_z(2.0) @ body)))
+    _, _, R_vert2cam, _ = F.ins_pose(rec, R_l2c)
+    return R_l2c, R_vert2cam
+
+
+def _net(prior="car-plane"):
+    cfg = get_preset("cpu")
+    cfg.model.pretrained = False
+    cfg.model.channels, cfg.model.n_anchors = 8, 6
+    cfg.model.geometry_prior = prior
+    cfg.data.image_scale = 0.25
+    torch.manual_seed(0)
+    return GeometryNet(cfg.model, cfg.data.input_size).eval(), cfg
+
+
+def _batch(cfg, R_l2c, R_vert2cam):
+    H, W = cfg.data.input_size
+    K = F.scale_intrinsics(np.array([[1000.0, 0, 498], [0, 1000.0, 260], [0, 0, 1]]), cfg.data.image_scale)
+    t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
+    return {"image": torch.rand(1, 3, H, W), "K": t(K), "R_vert2cam": t(R_vert2cam), "R_l2c": t(R_l2c)}
+
+
+def test_the_prior_is_the_car_plane_of_a_frame_with_a_known_attitude():
+    R_l2c, R_vert2cam = _graded_frame()
+    prior = plane_prior(torch.tensor(R_vert2cam)[None], torch.tensor(R_l2c)[None])[0].numpy()
+    expect = CarPlane.from_calibration(R_l2c, R_vert2cam).elevation_map()
+    np.testing.assert_allclose(prior, expect, atol=1e-4)
+    assert np.ptp(expect) > 8  # a 2 % grade over the 5 m patch: a ramp
+    # without a calibration the car is level: the prior is the reference plane
+    level = plane_prior(torch.tensor(F.vert2cam(0.33, 0.01))[None], None)
+    assert level.abs().max() < 1e-4
+
+
+def test_with_the_prior_and_zero_heads_the_model_outputs_the_car_plane():
+    net, cfg = _net()
+    with torch.no_grad():
+        net.ref_head[-2].weight.zero_()
+        net.ref_head[-2].bias.zero_()
+        net.offset_head.weight.zero_()
+        net.offset_head.bias.zero_()  # equal logits: the symmetric bins' mean is 0
+    R_l2c, R_vert2cam = _graded_frame()
+    batch = _batch(cfg, R_l2c, R_vert2cam)
+    assert net.extra_inputs == ("R_l2c",)
+    with torch.no_grad():
+        out = run_model(net, batch)
+    expect = CarPlane.from_calibration(R_l2c, R_vert2cam).elevation_map()
+    np.testing.assert_allclose(out["elevation"][0].numpy(), expect, atol=1e-3)
+    np.testing.assert_allclose(out["prior"][0].numpy(), expect, atol=1e-4)
+
+
+def test_the_anchors_bracket_the_prior():
+    R_l2c, R_vert2cam = _graded_frame(grade=-0.02, crossfall=0.025)
+    prior = plane_prior(torch.tensor(R_vert2cam)[None], torch.tensor(R_l2c)[None])
+    offsets = prior_anchor_offsets(10)
+    pts = prior_anchor_points(prior, offsets)  # [1, 164, 64, 10, 3]
+    y_prior = F.elevation_to_y(prior)
+    assert (pts[..., 0, 1] < y_prior).all() and (pts[..., -1, 1] > y_prior).all()  # above and below the road
+    span = pts[..., -1, 1] - pts[..., 0, 1]
+    torch.testing.assert_close(span, torch.full_like(span, PRIOR_ANCHOR_SPAN * 9 / 10))
+    x, z = F.GEOMETRY_GRID.centres()
+    torch.testing.assert_close(pts[0, ..., 3, 0], torch.tensor(x, dtype=torch.float32))
+    torch.testing.assert_close(pts[0, ..., 3, 2], torch.tensor(z, dtype=torch.float32))
+
+
+def test_the_plane_correction_is_an_offset_and_two_bounded_tilts():
+    net, cfg = _net()
+    R_l2c, R_vert2cam = _graded_frame()
+    with torch.no_grad():
+        out = run_model(net, _batch(cfg, R_l2c, R_vert2cam))
+    h = out["h_ref_map"][0].numpy().astype(np.float64)
+    x, z = F.GEOMETRY_GRID.centres()
+    A = np.stack([np.ones(x.size), x.ravel(), z.ravel()], 1)
+    coef, res, *_ = np.linalg.lstsq(A, h.ravel(), rcond=None)
+    assert np.abs(A @ coef - h.ravel()).max() < 1e-4  # exactly a plane
+    assert np.all(np.abs(coef[1:]) <= PLANE_TILT_RANGE + 1e-6)
+
+
+def test_the_paper_head_without_prior_keeps_a_scalar_reference_plane():
+    net, cfg = _net("none")
+    assert net.extra_inputs == ()
+    R_l2c, R_vert2cam = _graded_frame()
+    with torch.no_grad():
+        out = run_model(net, _batch(cfg, R_l2c, R_vert2cam))
+    assert (out["prior"] == 0).all()
+    h = out["h_ref_map"][0]
+    assert torch.allclose(h, h[0, 0].expand_as(h))
+    assert net.ref_head[-2].out_features == 1
+
+
+def test_an_unknown_prior_is_refused():
+    with pytest.raises(ValueError, match="unknown geometry prior"):
+        _net("sky")
+
+
+# ------------------------------------------------------------ uncertainty
+
+
+def test_spearman_rho_ranks_with_ties():
+    from bevgs.metrics import spearman_rho
+
+    x = np.array([1.0, 2.0, 2.0, 3.0, 4.0])
+    assert spearman_rho(x, x ** 3) == pytest.approx(1.0)
+    assert spearman_rho(x, -x) == pytest.approx(-1.0)
+    assert spearman_rho(x, np.ones(5)) is None  # a constant spread ranks nothing
+    # ties share their average rank: ranks of x are 1, 2.5, 2.5, 4, 5
+    y = np.array([5.0, 1.0, 2.0, 3.0, 4.0])
+    rx, ry = np.array([1, 2.5, 2.5, 4, 5]), np.array([5, 1, 2, 3, 4.0])
+    assert spearman_rho(x, y) == pytest.approx(np.corrcoef(rx, ry)[0, 1])
+
+
+def test_offset_bin_loss_is_least_at_the_target_split_between_its_bins():
+    from bevgs.losses import offset_bin_loss
+
+    centres = torch.arange(-9.5, 10.0, 1.0)  # 20 bins of 1 cm
+    target = torch.full((1, 2, 2), 2.3)
+    valid = torch.ones(1, 2, 2, dtype=torch.bool)
+    best = torch.full((1, 20, 2, 2), -30.0)
+    best[:, 11], best[:, 12] = np.log(0.2), np.log(0.8)  # 1.5 and 2.5 cm: 2.3 = 0.2 * 1.5 + 0.8 * 2.5
+    worse = best.clone()
+    worse[:, 11], worse[:, 12] = np.log(0.5), np.log(0.5)
+    assert offset_bin_loss(best, target, valid, centres) < offset_bin_loss(worse, target, valid, centres)
+    far = torch.full((1, 2, 2), 50.0)  # outside the bins: left out
+    assert offset_bin_loss(best, far, valid, centres) == 0
+
+
+def test_the_calibration_loss_lowers_the_spread_on_confident_cells_in_a_short_run():
+    """Cells whose GT the features predict (confident) beside cells whose GT is noise: with
+    the calibration term the head's spread tells them apart; with the L1 loss alone it does not."""
+    from bevgs.losses import elevation_loss, offset_bin_loss
+    from bevgs.model.geometry import bin_centres, soft_argmax
+
+    bins = bin_centres(40, -10.0, 10.0)
+    confident = torch.zeros(1, 164, 64, dtype=torch.bool)
+    confident[:, :, :32] = True
+    x = torch.stack([confident[0].float(), torch.ones(164, 64)])[None]  # features say which cells are which
+    valid = torch.ones(1, 164, 64, dtype=torch.bool)
+    ratio = {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        head = torch.nn.Conv2d(2, 40, 1)
+        opt = torch.optim.Adam(head.parameters(), lr=0.05)
+        g = torch.Generator().manual_seed(0)
+        for _ in range(150):
+            target = torch.where(confident, torch.tensor(1.3), 1.3 + 3.0 * torch.randn(1, 164, 64, generator=g))
+            logits = head(x)
+            mean, _ = soft_argmax(logits, bins)
+            loss = elevation_loss(mean, target, valid) + weight * offset_bin_loss(logits, target, valid, bins)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            mean, spread = soft_argmax(head(x), bins)
+        assert float((mean[confident] - 1.3).abs().mean()) < 0.3  # both learn the confident cells' value
+        ratio[weight] = float(spread[~confident].mean() / spread[confident].mean())
+        if weight:
+            assert float(spread[confident].mean()) < 1.0
+    assert ratio[1.0] > 2.0 and ratio[1.0] > ratio[0.0] + 1.0, ratio
+
+
+def test_the_geometry_task_adds_the_calibration_term():
+    from bevgs.train.geometry import GeometryTask
+
+    net, cfg = _net()
+    R_l2c, R_vert2cam = _graded_frame()
+    batch = _batch(cfg, R_l2c, R_vert2cam)
+    batch["ele_gt"] = plane_prior(batch["R_vert2cam"], batch["R_l2c"]) + 2.0
+    batch["valid"] = torch.ones(1, 164, 64, dtype=torch.bool)
+    with torch.no_grad():
+        plain, logs0 = GeometryTask(0.0).loss(net, batch)
+        both, logs1 = GeometryTask(0.5).loss(net, batch)
+    assert "bin_ce" not in logs0 and logs1["bin_ce"] > 0
+    assert float(both) == pytest.approx(float(plain) + 0.5 * logs1["bin_ce"], rel=1e-5)
