@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..validate import arg_float, arg_int
 from ._args import set_threads
 
 
@@ -21,17 +22,19 @@ def register(sub):
                           "from calibration + INS); plane-fit (each frame's least-squares plane of its own GT: an "
                           "oracle); warp (the car plane, plus the right and next views warped from the left image "
                           "through it)")
-    p.add_argument("--camera-height", type=float,
+    p.add_argument("--camera-height", type=arg_float(0.3, 3.0),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier result in --out (the files bevgs wrote there are removed first)")
     p.add_argument("--preset", choices=["cpu", "paper"],
                    help="with --ckpt: refuse a checkpoint of another preset; with --baseline: input size")
     p.add_argument("--split", default="test", help="split to evaluate (default test)")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--threads", type=int, help="torch CPU threads")
-    p.add_argument("--limit", type=int, help="evaluate only the first N frames")
+    p.add_argument("--batch-size", type=arg_int(1), default=4)
+    p.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
+    p.add_argument("--limit", type=arg_int(1), help="evaluate only the first N frames")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
@@ -39,6 +42,20 @@ def register(sub):
 
 
 def run(args) -> int:
+    from ..outdir import result_folder
+
+    with result_folder(args.out, "eval", args.overwrite):
+        return _evaluate(args)
+
+
+def _empty_note(r: dict) -> None:
+    """Say which frames had no valid GT cell (they are left out of the averages)."""
+    if r.get("n_skipped_empty"):
+        print(f"note: {r['n_skipped_empty']} frame(s) have no valid GT cell and are not in the averages "
+              "(their rows in per_sample.csv are empty); check their point clouds")
+
+
+def _evaluate(args) -> int:
     from ..device import resolve_device
     from ..eval import run_full_eval, run_geometry_eval
     from ..model.checkpoint import load_checkpoint
@@ -52,6 +69,7 @@ def run(args) -> int:
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
                               lpips_weights=args.lpips_weights)
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
+            _empty_note(r)
             for view in ("right", "next"):
                 v = r[view]
                 lp = f"{v['lpips']:.3f}" if v["lpips"] is not None else "n/a (" + v["lpips_unavailable"] + ")"
@@ -70,6 +88,7 @@ def run(args) -> int:
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
+    _empty_note(r)
     for view in ("right", "next"):
         if view in r:
             v = r[view]

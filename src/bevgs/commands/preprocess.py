@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 
 def register(sub):
@@ -30,7 +31,14 @@ def run(args) -> int:
 
     stats = preprocess_dataset(args.root, splits, overwrite=not args.keep_existing, progress=progress)
     bar.close()
-    print(json.dumps(stats, indent=2))
+    print(json.dumps({k: v for k, v in stats.items() if k != "skipped"} | {"skipped": len(stats["skipped"])},
+                     indent=2))
     if stats["missing_pcd"]:
         print(f"note: {stats['missing_pcd']} indexed frame(s) have no point cloud and were not processed")
+    for reason in stats["skipped"]:
+        print(f"skipped: {reason}")
+    if stats["skipped"]:
+        print(f"bevgs preprocess: error: {len(stats['skipped'])} frame(s) skipped (listed above); their GT was "
+              "not written", file=sys.stderr)
+        return 2
     return 0

@@ -10,7 +10,7 @@ from ..config import DataConfig
 from ..frames import ins_pose, valid_elevation_mask
 from ..fileio import atomic_save_figure, atomic_write_text
 from ..figures import elevation_figure, roi_overlay_figure
-from .rsrd import SPLITS, RSRDDataset, RSRDLayout, load_gt
+from .rsrd import SPLITS, DatasetError, RSRDDataset, RSRDLayout, load_gt
 
 
 def dataset_statistics(root, splits=SPLITS, layout: RSRDLayout | None = None) -> dict:
@@ -47,8 +47,22 @@ def dataset_statistics(root, splits=SPLITS, layout: RSRDLayout | None = None) ->
             "roll_deg": [float(np.rad2deg(min(roll))), float(np.rad2deg(max(roll)))] if roll else None,
         }
         if ds.skipped.reasons:
-            stats[split]["skip_reasons"] = ds.skipped.reasons[:20]
+            stats[split]["skip_reasons"] = ds.skipped.reasons
     return stats
+
+
+def figure_split(stats: dict, asked: str | None = None) -> str:
+    """The split to draw figures from: ``asked`` when it exists, else the first split with
+    frames (a dataset may have only a test split)."""
+    if asked is not None:
+        if asked not in stats:
+            raise DatasetError(f"no '{asked}' split to draw figures from; this dataset has "
+                               f"{', '.join(stats) or 'no split'}")
+        return asked
+    for split, s in stats.items():
+        if s["frames"]:
+            return split
+    return next(iter(stats))
 
 
 def write_figures(root, out: Path, split: str = "train", count: int = 3,
@@ -58,7 +72,7 @@ def write_figures(root, out: Path, split: str = "train", count: int = 3,
     import matplotlib.pyplot as plt
 
     out = Path(out)
-    ds = RSRDDataset(split=split, config=DataConfig(), layout=layout or RSRDLayout(root))
+    ds = RSRDDataset(split=split, config=DataConfig(skip_bad=True), layout=layout or RSRDLayout(root))
     written = []
     for i in np.linspace(0, len(ds) - 1, min(count, len(ds))).round().astype(int):
         s = ds[int(i)]
@@ -80,7 +94,9 @@ def write_figures(root, out: Path, split: str = "train", count: int = 3,
     return written
 
 
-def format_statistics(stats: dict) -> str:
+def format_statistics(stats: dict, max_reasons: int = 20) -> str:
+    """The console summary, with every skipped frame's reason (the first ``max_reasons``
+    per split; ``stats.json`` has them all)."""
     lines = []
     for split, s in stats.items():
         e = s["elevation_cm"]
@@ -92,6 +108,11 @@ def format_statistics(stats: dict) -> str:
         if s["pitch_deg"]:
             lines.append(f"  camera pitch {s['pitch_deg'][0]:.2f} .. {s['pitch_deg'][1]:.2f} deg, "
                          f"roll {s['roll_deg'][0]:.2f} .. {s['roll_deg'][1]:.2f} deg")
+        reasons = s.get("skip_reasons", [])
+        for r in reasons[:max_reasons]:
+            lines.append(f"  skipped: {r}")
+        if len(reasons) > max_reasons:
+            lines.append(f"  ... and {len(reasons) - max_reasons} more skipped frame(s) (stats.json lists them all)")
     return "\n".join(lines)
 
 

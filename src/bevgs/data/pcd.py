@@ -1,4 +1,11 @@
-"""Point Cloud Data (PCD) files: ASCII and binary, read and written (x, y, z only)."""
+"""Point Cloud Data (PCD) files: ASCII and binary, read and written (x, y, z only).
+
+``read_pcd`` checks the header (``validate.pcd_header``: one SIZE, TYPE and COUNT per
+field, POINTS agreeing with WIDTH x HEIGHT) and that the data holds exactly the
+points the header announces, neither fewer nor more; points that are not finite
+(LiDARs write NaN for no return) or absurdly far are dropped, and a cloud with none
+left is refused (``validate.point_cloud``).
+"""
 
 from __future__ import annotations
 
@@ -7,23 +14,31 @@ from pathlib import Path
 import numpy as np
 
 from ..fileio import atomic_write_bytes
+from ..validate import PCDError, pcd_header, point_cloud
 
-_NUMPY_TYPES = {("F", 4): np.float32, ("F", 8): np.float64, ("I", 1): np.int8, ("I", 2): np.int16,
-                ("I", 4): np.int32, ("I", 8): np.int64, ("U", 1): np.uint8, ("U", 2): np.uint16,
-                ("U", 4): np.uint32, ("U", 8): np.uint64}
+#: Longest PCD header read (bytes); real headers are ~200.
+MAX_HEADER = 64 << 10
+#: Largest PCD file read (bytes): 50 M points of x, y, z, intensity as float32.
+MAX_FILE = 1 << 30
 
 
 def read_pcd(path: str | Path) -> np.ndarray:
-    """Read the x, y, z fields of a PCD file -> float64 [N, 3]. ASCII and binary are
-    supported (binary_compressed is not, and says so)."""
+    """Read the x, y, z fields of a PCD file -> float64 [N, 3] of its finite points.
+    ASCII and binary are supported (binary_compressed is not, and says so). Raises
+    PCDError (an InputError) naming the file and what is wrong."""
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: point cloud not found")
+    size = path.stat().st_size
+    if size > MAX_FILE:
+        raise PCDError(f"{path}: the point cloud is {size} bytes, more than the {MAX_FILE >> 20} MiB bevgs reads")
     raw = path.read_bytes()
     header: dict[str, list[str]] = {}
     pos = 0
     while True:
-        end = raw.find(b"\n", pos)
+        end = raw.find(b"\n", pos, MAX_HEADER)
         if end < 0:
-            raise ValueError(f"{path}: PCD header ended before its DATA line")
+            raise PCDError(f"{path}: PCD header ended before its DATA line (or is longer than {MAX_HEADER} bytes)")
         line = raw[pos:end].decode("ascii", errors="replace").strip()
         pos = end + 1
         if not line or line.startswith("#"):
@@ -32,38 +47,31 @@ def read_pcd(path: str | Path) -> np.ndarray:
         header[key.upper()] = values
         if key.upper() == "DATA":
             break
-    try:
-        fields = header["FIELDS"]
-        sizes = [int(s) for s in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
-        n_points = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
-        data_kind = header["DATA"][0].lower()
-    except (KeyError, ValueError, IndexError) as e:
-        raise ValueError(f"{path}: malformed PCD header ({e!r}); need FIELDS, SIZE, TYPE, POINTS/WIDTH, DATA") from None
-    missing = [f for f in "xyz" if f not in fields]
-    if missing:
-        raise ValueError(f"{path}: PCD has fields {fields}, missing {missing}")
-    dtype = np.dtype([(f if c == 1 else f"{f}_{i}", _NUMPY_TYPES[(t.upper(), s)])
-                      for f, s, t, c in zip(fields, sizes, types, counts) for i in range(c)])
-    names = [f if c == 1 else f"{f}_0" for f, c in zip(fields, counts)]
-    if data_kind == "ascii":
+    h = pcd_header(header, path)
+    dtype = h.dtype
+    if h.data == "ascii":
         text = raw[pos:].decode("ascii", errors="replace")
+        lines = [ln for ln in text.splitlines() if ln.strip()]
+        if len(lines) != h.points:
+            raise PCDError(f"{path}: header says {h.points} points, the data has {len(lines)} lines")
         try:
-            table = np.loadtxt(text.splitlines(), dtype=np.float64, ndmin=2) if n_points else np.zeros((0, len(dtype)))
+            table = np.loadtxt(lines, dtype=np.float64, ndmin=2) if h.points else np.zeros((0, len(dtype)))
         except ValueError as e:
-            raise ValueError(f"{path}: unreadable ASCII PCD data ({e})") from None
-        if table.shape[0] != n_points:
-            raise ValueError(f"{path}: header says {n_points} points, data has {table.shape[0]}")
-        cols = [dtype.names.index(names[fields.index(f)]) for f in "xyz"]
-        return table[:, cols]
-    if data_kind == "binary":
-        need = n_points * dtype.itemsize
-        if len(raw) - pos < need:
-            raise ValueError(f"{path}: binary PCD truncated: need {need} bytes of data, found {len(raw) - pos}")
-        rec = np.frombuffer(raw, dtype=dtype, count=n_points, offset=pos)
-        return np.stack([rec[names[fields.index(f)]].astype(np.float64) for f in "xyz"], axis=1)
-    raise ValueError(f"{path}: PCD DATA '{data_kind}' is not supported (use ascii or binary)")
+            raise PCDError(f"{path}: unreadable ASCII PCD data ({str(e)[:200]})") from None
+        if table.shape[1] != len(dtype):
+            raise PCDError(f"{path}: ASCII PCD rows have {table.shape[1]} values, the header describes "
+                           f"{len(dtype)} per point")
+        cols = [dtype.names.index(h.names[f]) for f in "xyz"]
+        return point_cloud(table[:, cols], path)
+    need = h.points * dtype.itemsize
+    have = len(raw) - pos
+    if have != need:
+        what = "truncated" if have < need else "longer than its header says"
+        raise PCDError(f"{path}: binary PCD {what}: header says {h.points} points of {dtype.itemsize} bytes "
+                       f"({need} bytes of data), the file holds {have} bytes"
+                       + (f" ({have / dtype.itemsize:.0f} points)" if have > need else ""))
+    rec = np.frombuffer(raw, dtype=dtype, count=h.points, offset=pos)
+    return point_cloud(np.stack([rec[h.names[f]].astype(np.float64) for f in "xyz"], axis=1), path)
 
 
 def write_pcd(path: str | Path, points: np.ndarray, binary: bool = True) -> None:

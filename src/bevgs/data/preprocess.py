@@ -4,6 +4,10 @@ Points go LiDAR -> camera (calibration R, T) -> vertical frame (R_cam2vert from 
 INS record); points with y in [0.5, 1.5] inside the ROI are binned into the
 [164, 64] grid; a cell's elevation is 110 - mean(100 y), its mask is count > 0.
 Counts are int64 (RoadBEV's int8 counter overflows past 127 points).
+
+A frame whose point cloud, calibration or INS record cannot be used, or whose points
+leave no cell of the ROI with a value, gets no GT file: it is skipped and listed with
+the reason (``stats["skipped"]``), never written as an empty map.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import numpy as np
 
 from ..frames import GEOMETRY_GRID, cam2vert, ins_pose, y_to_elevation
 from ..fileio import atomic_save_pickle
+from ..validate import InputError, camera_attitude
 from .pcd import read_pcd
 from .rsrd import SPLITS, DatasetError, RSRDLayout, load_calibration, load_index
 
@@ -39,9 +44,10 @@ def bin_elevation(points_vert: np.ndarray, grid=GEOMETRY_GRID):
 
 
 def preprocess_dataset(root, splits=SPLITS, overwrite: bool = True, progress=None) -> dict:
-    """Write ``preprocessed/<split>/<time>.pkl`` for every indexed frame with a point cloud."""
+    """Write ``preprocessed/<split>/<time>.pkl`` for every indexed frame with a usable point
+    cloud; ``stats["skipped"]`` lists the frames that could not be used, with the reason."""
     layout = RSRDLayout(root=root)
-    stats = {"written": 0, "missing_pcd": 0}
+    stats = {"written": 0, "missing_pcd": 0, "skipped": []}
     todo = []
     for split in splits:
         d = layout.filenames / split
@@ -58,15 +64,23 @@ def preprocess_dataset(root, splits=SPLITS, overwrite: bool = True, progress=Non
         if not pcd.is_file():
             stats["missing_pcd"] += 1
             continue
-        date = rec["time"][:8]
-        if date not in calibs:
-            calibs[date] = load_calibration(layout.calib_path(date))
-        cal = calibs[date]
         out = layout.gt_path(split, rec["time"])
         if out.exists() and not overwrite:
             continue
-        pitch, roll, _, _ = ins_pose(rec, cal.R)
-        ele, mask, _ = bin_elevation(points_to_vertical(read_pcd(pcd), cal.R, cal.T, pitch, roll))
+        try:
+            date = rec["time"][:8]
+            if date not in calibs:
+                calibs[date] = load_calibration(layout.find_calibration(date, needed_by=rec["time"]))
+            cal = calibs[date]
+            pitch, roll, _, _ = ins_pose(rec, cal.R)
+            camera_attitude(pitch, roll, f"frame {rec['time']}")
+            ele, mask, _ = bin_elevation(points_to_vertical(read_pcd(pcd), cal.R, cal.T, pitch, roll))
+            if not mask.any():
+                raise InputError(f"{pcd}: none of its points falls in the ROI at road height (check the "
+                                 "calibration R, T and the INS record); no GT written")
+        except InputError as e:
+            stats["skipped"].append(str(e))
+            continue
         atomic_save_pickle(out, [ele, mask])
         stats["written"] += 1
         if progress:

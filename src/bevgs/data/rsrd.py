@@ -15,7 +15,6 @@ Image folders are looked up under ``<root>/<split>/<sequence>`` first and then u
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,17 +24,16 @@ from PIL import Image
 
 from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH, DataConfig
 from ..fileio import safe_pickle_load
+from .. import validate as V
 from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
                       valid_elevation_mask)
 
 SPLITS = ("train", "test")
-RECORD_KEYS = {"time": str, "lon": numbers.Real, "lat": numbers.Real, "alt": numbers.Real,
-               "vel_e": numbers.Real, "vel_n": numbers.Real, "yaw": numbers.Real, "roll": numbers.Real,
-               "pitch": numbers.Real, "path": str}
+RECORD_KEYS = tuple(V.RECORD_FIELDS)  # checked by ``validate.ins_record``
 CALIB_KEYS = ("K", "B", "R", "T", "Width", "Height")
 
 
-class DatasetError(ValueError):
+class DatasetError(V.InputError):
     """Bad input in an RSRD-layout dataset; the message names the file and the problem."""
 
 
@@ -64,6 +62,21 @@ class RSRDLayout:
 
     def calib_path(self, date: str) -> Path:
         return self.calib / f"calib_{date}_half.pkl"
+
+    def find_calibration(self, date: str, needed_by: str = "") -> Path:
+        """The one calibration file of ``date``; refuses a date with none, or with several
+        files it could mean (``calib_<date>*.pkl``: which one applies would be a guess)."""
+        path = self.calib_path(date)
+        others = sorted(p for p in self.calib.glob(f"calib_{date}*.pkl") if p != path) if self.calib.is_dir() else []
+        by = f" (needed by frame {needed_by})" if needed_by else ""
+        if not path.is_file():
+            hint = f"; found {', '.join(p.name for p in others)}: rename the one that applies" if others else ""
+            raise DatasetError(f"{path}: no calibration for date {date}{by}{hint}")
+        if others:
+            raise DatasetError(f"{self.calib}: {len(others) + 1} calibration files for date {date}{by}: "
+                               f"{', '.join(p.name for p in [path, *others])}; bevgs reads {path.name}, so keep "
+                               "only that one (move the others out of the folder)")
+        return path
 
     def sequence_dir(self, split: str, sequence: str) -> Path:
         own = self.images / split / sequence
@@ -98,59 +111,47 @@ class Calibration:
     height: int
 
 
-def _matrix(value, shape, what: str, path: Path) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DatasetError(f"{path}: '{what}' is not numeric") from None
-    if arr.size != int(np.prod(shape)):
-        raise DatasetError(f"{path}: '{what}' has shape {arr.shape}, expected {shape}")
-    arr = arr.reshape(shape)
-    if not np.all(np.isfinite(arr)):
-        raise DatasetError(f"{path}: '{what}' contains non-finite values")
-    return arr
-
-
 def load_calibration(path: Path) -> Calibration:
+    """Read and check a calibration pickle: K a pinhole matrix for the image size, B a
+    baseline in mm, R a proper rotation, T finite, all within ``validate.LIMITS``."""
     if not path.is_file():
         raise DatasetError(f"{path}: calibration file not found")
     d = safe_pickle_load(path)
     if not isinstance(d, dict):
-        raise DatasetError(f"{path}: calibration must be a dict with keys {CALIB_KEYS}, got {type(d).__name__}")
+        raise DatasetError(f"{path}: calibration must be a dict with keys {CALIB_KEYS}, got {V.describe(d)}")
     missing = [k for k in CALIB_KEYS if k not in d]
     if missing:
         raise DatasetError(f"{path}: calibration is missing key(s) {missing}; expected {list(CALIB_KEYS)}")
-    K = _matrix(d["K"], (3, 3), "K", path)
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0):
-        raise DatasetError(f"{path}: 'K' is not a pinhole intrinsic matrix: {K.tolist()}")
-    B = float(_matrix(d["B"], (1,), "B", path)[0])
-    if not 1.0 < B < 5000.0:
-        raise DatasetError(f"{path}: baseline B = {B} is not in millimetres (expected ~119 for RSRD)")
-    R = _matrix(d["R"], (3, 3), "R", path)
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
-        raise DatasetError(f"{path}: 'R' is not a rotation matrix")
-    T = _matrix(d["T"], (3,), "T", path)
-    return Calibration(K, B / 1000.0, R, T, int(d["Width"]), int(d["Height"]))
+    err = DatasetError
+    width = V.number(d["Width"], "Width", path, "image_side_px", integer=True, error=err)
+    height = V.number(d["Height"], "Height", path, "image_side_px", integer=True, error=err)
+    K = V.intrinsics(V.matrix(d["K"], (3, 3), "K", path, error=err), path, size=(width, height), error=err)
+    B = V.number(float(V.matrix(d["B"], (1,), "B", path, error=err)[0]), "B", path, "baseline_mm", error=err)
+    R = V.rotation(V.matrix(d["R"], (3, 3), "R", path, error=err), path, error=err)
+    T = V.matrix(d["T"], (3,), "T", path, error=err)
+    for i, t in enumerate(T):
+        V.number(t, f"T[{i}]", path, "lidar_offset_m", error=err)
+    return Calibration(K, B / 1000.0, R, T, width, height)
 
 
 def load_index(path: Path) -> list[dict]:
+    """Read and check an index pickle: a list of INS records (``validate.ins_record``)."""
     records = safe_pickle_load(path)
     if not isinstance(records, (list, tuple)):
-        raise DatasetError(f"{path}: index must be a list of frame records, got {type(records).__name__}")
+        raise DatasetError(f"{path}: index must be a list of frame records, got {V.describe(records)}")
+    out = []
     for i, rec in enumerate(records):
         if not isinstance(rec, dict):
-            raise DatasetError(f"{path}: record {i} is a {type(rec).__name__}, expected a dict")
-        for key, typ in RECORD_KEYS.items():
-            if key not in rec:
-                raise DatasetError(f"{path}: record {i} is missing key '{key}'; expected keys {sorted(RECORD_KEYS)}")
-            if not isinstance(rec[key], typ) or isinstance(rec[key], bool):
-                raise DatasetError(f"{path}: record {i} key '{key}' is {type(rec[key]).__name__} "
-                                   f"({rec[key]!r}), expected {'str' if typ is str else 'a number'}")
+            raise DatasetError(f"{path}: record {i} is a {V.describe(rec)}, expected a dict")
+        rec = V.ins_record(rec, f"{path}: record {i}", error=DatasetError)
         if len(rec["time"]) < 8 or not rec["time"][:8].isdigit():
-            raise DatasetError(f"{path}: record {i} time {rec['time']!r} does not start with a YYYYMMDD date")
+            raise DatasetError(f"{path}: record {i} time {V.describe(rec['time'])} does not start with a "
+                               "YYYYMMDD date")
         if "/" not in rec["path"]:
-            raise DatasetError(f"{path}: record {i} path {rec['path']!r} is not of the form 'dense/<sequence>'")
-    return list(records)
+            raise DatasetError(f"{path}: record {i} path {V.describe(rec['path'])} is not of the form "
+                               "'dense/<sequence>'")
+        out.append(rec)
+    return out
 
 
 def load_gt(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -158,9 +159,10 @@ def load_gt(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise DatasetError(f"{path}: ground-truth file not found")
     obj = safe_pickle_load(path)
-    if not isinstance(obj, (list, tuple)) or len(obj) != 2:
-        raise DatasetError(f"{path}: ground truth must be [ele_gt, ele_mask], got {type(obj).__name__}")
-    gt, mask = (np.asarray(o) for o in obj)
+    if not isinstance(obj, (list, tuple)) or len(obj) != 2 or \
+            not all(isinstance(o, np.ndarray) for o in obj):
+        raise DatasetError(f"{path}: ground truth must be [ele_gt, ele_mask] (two arrays), got {V.describe(obj)}")
+    gt, mask = obj
     shape = GEOMETRY_GRID.shape
     if gt.shape != shape or mask.shape != shape:
         raise DatasetError(f"{path}: ele_gt {gt.shape} / ele_mask {mask.shape}, expected {shape} each")
@@ -168,6 +170,12 @@ def load_gt(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise DatasetError(f"{path}: ele_gt has dtype {gt.dtype}, expected float32 (cm)")
     if mask.dtype != np.bool_:
         raise DatasetError(f"{path}: ele_mask has dtype {mask.dtype}, expected bool")
+    rng = V.LIMITS["elevation_cm"]
+    bad = mask & ~(np.isfinite(gt) & (np.abs(gt) <= rng.hi))
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise DatasetError(f"{path}: ele_gt has {int(bad.sum())} masked cell(s) that are not {rng.text()}, "
+                           f"first [{r}, {c}] = {V.describe(float(gt[r, c]))}")
     return gt.astype(np.float32), mask
 
 
@@ -177,7 +185,10 @@ def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
         raise DatasetError(f"{path}: image not found")
     try:
         with Image.open(path) as im:
+            V.image_mode(im, path, error=DatasetError)
             im = im.convert("RGB")
+    except DatasetError:
+        raise
     except Exception as e:
         raise DatasetError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
     if im.size != tuple(size):
@@ -267,16 +278,18 @@ class RSRDDataset(torch.utils.data.Dataset):
         return frames
 
     def _check_frame(self, frame: Frame) -> None:
-        self.calibration(frame.record["time"])
+        rec = frame.record
+        cal = self.calibration(rec["time"])
+        pitch, roll, _, _ = ins_pose(rec, cal.R)
+        V.camera_attitude(pitch, roll, f"{self.layout.filenames / self.split / frame.chunk}.pkl: frame {rec['time']} "
+                          f"with {self.layout.calib_path(rec['time'][:8]).name}", error=DatasetError)
         if not self.layout.gt_path(self.split, frame.record["time"]).is_file():
             raise DatasetError(f"{self.layout.gt_path(self.split, frame.record['time'])}: ground-truth file not found")
 
     def calibration(self, time: str) -> Calibration:
         date = time[:8]
         if date not in self._calib:
-            path = self.layout.calib_path(date)
-            if not path.is_file():
-                raise DatasetError(f"{path}: no calibration for date {date} (needed by frame {time})")
+            path = self.layout.find_calibration(date, needed_by=time)
             cal = load_calibration(path)
             if (cal.width, cal.height) != (RSRD_IMAGE_WIDTH, RSRD_IMAGE_HEIGHT):
                 raise DatasetError(f"{path}: calibration is for {cal.width}x{cal.height} images; bevgs reads "

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..fileio import atomic_open, atomic_save_image, atomic_save_npy
+from ..fileio import atomic_open, atomic_save_image, atomic_save_npy, write_error
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, rigid
 
 BEV_PIXELS_PER_M = 200.0  # bird's-eye render resolution
@@ -80,8 +80,15 @@ def fly_forward(gaussians, camera: StereoCamera, path_mp4: Path, path_gif: Path,
     # ffmpeg writes by file name: write a temporary file beside the target, then rename
     path_mp4.parent.mkdir(parents=True, exist_ok=True)
     tmp_mp4 = path_mp4.with_name(f".{path_mp4.name}.partial.mp4")
-    imageio.mimwrite(tmp_mp4, pad, fps=fps, codec="libx264", quality=7, macro_block_size=2)
-    tmp_mp4.replace(path_mp4)
+    try:
+        imageio.mimwrite(tmp_mp4, pad, fps=fps, codec="libx264", quality=7, macro_block_size=2)
+        tmp_mp4.replace(path_mp4)
+    except OSError as e:  # no partial video is left behind
+        tmp_mp4.unlink(missing_ok=True)
+        raise write_error(path_mp4, e) from None
+    except BaseException:
+        tmp_mp4.unlink(missing_ok=True)
+        raise
     from PIL import Image
 
     frames_pil = [Image.fromarray(img) for img in images]

@@ -99,7 +99,11 @@ def load_model(ckpt: str | Path | None = None, expected_preset: str | None = Non
         state, cfg, info = read_model_file(path, expected_preset)
         texture_arch = info.get("texture_arch") or "bevgs"
         model = build_full_model(cfg, texture_arch)
-        missing, unexpected = model.load_state_dict(state, strict=False)
+        try:
+            missing, unexpected = model.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # a tensor of another shape
+            raise ModelFileError(f"{path.with_suffix('.safetensors')}: weights do not fit the model of its config "
+                                 f"({str(e).splitlines()[-1][:300]})") from None
         if missing or unexpected:
             raise ModelFileError(f"{path.with_suffix('.safetensors')}: weights do not fit the model of its config "
                                  f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
@@ -117,6 +121,10 @@ def load_model(ckpt: str | Path | None = None, expected_preset: str | None = Non
         model = build_geometry_model(arch, weights_config(cfg), cfg.data.input_size)
     else:
         raise CheckpointError(f"{ck['path']}: unknown branch {kind!r}")
-    model.load_state_dict(ck["model"])
+    try:
+        model.load_state_dict(ck["model"])
+    except (RuntimeError, TypeError) as e:  # another architecture or grid
+        raise CheckpointError(f"{ck['path']}: its weights do not fit the model of its config "
+                              f"({str(e).splitlines()[-1][:300]})") from None
     return LoadedModel(model.to(device).eval(), cfg, f"{kind} run", ck["path"], str(ckpt), kind, arch, meta,
                        ck.get("epoch"), ck.get("step"), ck.get("train_time_s"))

@@ -17,13 +17,14 @@ import torch
 
 from ..config import Config, config_from_dict
 from ..fileio import atomic_open, atomic_write_text
+from ..validate import MAX_SMALL_FILE, InputError, describe
 
 ASSETS = Path(__file__).parent.parent / "assets"
 SHIPPED_NAME = "bevgs_cpu"
 FORMAT = "bevgs-model-1"
 
 
-class ModelFileError(ValueError):
+class ModelFileError(InputError):
     """A model file that is missing, incomplete or for another configuration."""
 
 
@@ -50,7 +51,14 @@ def read_model_meta(path: str | Path) -> dict:
     path = Path(path).with_suffix(".json")
     if not path.is_file():
         raise ModelFileError(f"{path}: model metadata not found (it must lie beside the .safetensors file)")
-    meta = json.loads(path.read_text())
+    if path.stat().st_size > 16 * MAX_SMALL_FILE:
+        raise ModelFileError(f"{path}: {path.stat().st_size} bytes, too large for model metadata")
+    try:
+        meta = json.loads(path.read_text())
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
+        raise ModelFileError(f"{path}: model metadata is not valid JSON ({str(e)[:200]})") from None
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{path}: model metadata is {describe(meta)}, expected a JSON object")
     if meta.get("format") != FORMAT:
         raise ModelFileError(f"{path}: not a bevgs model file (format {meta.get('format')!r}, expected {FORMAT!r})")
     return meta
@@ -65,8 +73,26 @@ def read_model_file(path: str | Path, expected_preset: str | None = None) -> tup
     if not weights.is_file():
         raise ModelFileError(f"{weights}: model weights not found")
     meta = read_model_meta(weights)
-    cfg = config_from_dict(meta["config"], source=str(weights.with_suffix(".json")))
+    source = str(weights.with_suffix(".json"))
+    if not isinstance(meta.get("config"), dict):
+        raise ModelFileError(f"{source}: 'config' is {describe(meta.get('config'))}, expected the model's config")
+    try:
+        cfg = config_from_dict(meta["config"], source=source)
+    except (TypeError, ValueError) as e:
+        raise ModelFileError(f"{source}: unusable config ({str(e)[:300]})") from None
     if expected_preset and cfg.preset != expected_preset:
         raise ModelFileError(f"{weights}: the model is for the '{cfg.preset}' preset, not '{expected_preset}'")
-    state = {k: v.float() if v.is_floating_point() else v for k, v in load_file(weights).items()}
+    try:
+        tensors = load_file(weights)
+    except Exception as e:  # SafetensorError, OSError: truncated, corrupt or not a safetensors file
+        raise ModelFileError(f"{weights}: not a readable safetensors file ({type(e).__name__}: "
+                             f"{str(e)[:200]}); export or download it again") from None
+    state = {}
+    for k, v in tensors.items():
+        if v.is_floating_point():
+            v = v.float()
+            if not bool(torch.isfinite(v).all()):
+                raise ModelFileError(f"{weights}: weight '{k[:100]}' {tuple(v.shape)} holds NaN or inf values; "
+                                     "the model file is corrupt")
+        state[k] = v
     return state, cfg, meta

@@ -32,6 +32,7 @@ from ..config import Config
 from ..device import move_to, resolve_device
 from ..fileio import atomic_write_text
 from ..model.checkpoint import LAST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
+from .resume import resume_overrides
 
 
 class Task(Protocol):
@@ -143,7 +144,9 @@ class Trainer:
         """Continue from a checkpoint (default: this run's ``last.pt``).
 
         The checkpoint's preset and branch must match; epochs may be raised to
-        train longer (the LR schedule is then stretched over the new total).
+        train longer (the LR schedule is then stretched over the new total). Other
+        changed settings are refused unless the command line allows them
+        (``resume.allow_overrides``); they are then recorded in ``meta["overrides"]``.
         """
         ckpt = load_checkpoint(run_or_file or self.run, expected_preset=self.cfg.preset, branch=self.task.branch,
                                map_location=self.device)
@@ -151,6 +154,9 @@ class Trainer:
             if ckpt.get("meta", {}).get(k) != self.meta.get(k):
                 raise CheckpointError(f"{ckpt['path']}: {k} is {ckpt.get('meta', {}).get(k)!r}, "
                                       f"but this run asks for {self.meta.get(k)!r}")
+        overrides = resume_overrides(ckpt, self.cfg, ckpt["path"])
+        if overrides:
+            self.meta["overrides"] = overrides
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
@@ -282,6 +288,7 @@ def write_run_info(trainer: Trainer, result: TrainResult, fields: dict, started:
         "torch_threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
         "command": argv if argv is not None else sys.argv,
         "final": result.history["epochs"][-1] if result.history["epochs"] else None,
+        "overrides": trainer.meta.get("overrides", []),  # settings changed on --resume --override
     }
     atomic_write_text(trainer.run / "run.json", json.dumps(info, indent=2) + "\n")
     return info

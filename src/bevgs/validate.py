@@ -1,0 +1,414 @@
+"""One validation layer for everything bevgs reads from outside.
+
+RSRD and users' own data arrive as pickles, point clouds, images, calibration and
+camera files. Every value taken from them passes through a check here before it is
+used: numbers must be finite and within the physical ranges of ``LIMITS`` (the one
+place they are declared), matrices must have their shape (a rotation must be a
+proper one), headers must agree with the data they describe. A failed check raises
+an ``InputError`` whose message names the file, the field, the value and what was
+expected; a value is described by type and size (``describe``), never by a repr
+that could be gigabytes long.
+
+The ranges are generous but finite: they hold every real rig and every frame of
+``bevgs synth`` (camera pitch 14-24 deg, INS pitch a few degrees), and refuse
+values no camera or car produces (a NaN pitch, a 70 deg INS pitch, a reflection
+as calibration R), which would otherwise give an empty or all-NaN map and a run
+that "succeeds".
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class InputError(ValueError):
+    """Bad input from outside (a file, a record, an option); the message says what and why.
+
+    The readers' own errors (``DatasetError``, ``CameraFileError``, ``ModelFileError``,
+    ``UnsafePickleError``, ``PCDError``) are InputErrors; the command line prints them
+    without a traceback and exits with status 2.
+    """
+
+
+class PCDError(InputError):
+    """A point cloud whose header or data cannot be used."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """An open or closed interval of plausible values, with its unit and meaning."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    what: str = ""
+    open_lo: bool = False  # lo itself is refused (e.g. a focal length of 0)
+
+    def contains(self, v: float) -> bool:
+        return (self.lo < v if self.open_lo else self.lo <= v) and v <= self.hi
+
+    def text(self) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        return f"a finite number in {'(' if self.open_lo else '['}{self.lo:g}, {self.hi:g}]{unit}" + \
+            (f" ({self.what})" if self.what else "")
+
+
+#: Every physical range a value read from outside must lie in, in one place.
+LIMITS = {
+    # cameras (camera files, calibration pickles)
+    "focal_px": Range(50.0, 20000.0, "px", "fx, fy of the image the intrinsics refer to"),
+    "image_side_px": Range(16, 20000, "px", "image width or height"),
+    "camera_pitch_deg": Range(-10.0, 60.0, "deg", "downward tilt of the optical axis", open_lo=True),
+    "camera_roll_deg": Range(-15.0, 15.0, "deg", "rotation about the optical axis"),
+    "camera_height_m": Range(0.3, 3.0, "m", "camera above the road"),
+    "baseline_m": Range(0.01, 2.0, "m", "stereo baseline"),
+    "baseline_mm": Range(10.0, 2000.0, "mm", "stereo baseline B of an RSRD calibration"),
+    "lidar_offset_m": Range(-10.0, 10.0, "m", "each component of T, LiDAR -> camera"),
+    # INS records (RSRD index pickles, --ins)
+    "ins_pitch_deg": Range(-30.0, 30.0, "deg", "INS pitch of a car on a road"),
+    "ins_roll_deg": Range(-30.0, 30.0, "deg", "INS roll of a car on a road"),
+    "ins_yaw_deg": Range(-720.0, 720.0, "deg", "INS heading"),
+    "lon_deg": Range(-180.0, 180.0, "deg", "longitude"),
+    "lat_deg": Range(-90.0, 90.0, "deg", "latitude"),
+    "alt_mm": Range(-1e6, 1e7, "mm", "altitude"),
+    "velocity_mm_s": Range(-1e5, 1e5, "mm/s", "velocity component (100 m/s at most)"),
+    # point clouds and ground truth
+    "point_m": Range(-1000.0, 1000.0, "m", "LiDAR point coordinate"),
+    "elevation_cm": Range(-100.0, 100.0, "cm", "ground-truth elevation of a valid cell"),
+}
+
+#: Largest point count a PCD header may announce (a LiDAR frame holds ~10^5-10^6).
+MAX_PCD_POINTS = 50_000_000
+#: Longest string field of an INS record (time, path).
+MAX_RECORD_STRING = 512
+#: Image modes read as 8-bit colour (``convert("RGB")`` keeps their values).
+EIGHT_BIT_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr", "LAB", "HSV"}
+#: Largest camera file / INS record file read (bytes).
+MAX_SMALL_FILE = 1 << 20
+
+
+# ------------------------------------------------------------------ describing values
+
+
+def describe(value) -> str:
+    """A short description of ``value``: numbers as they are, everything else by type
+    and size (a string by its first characters). Never longer than ~80 characters."""
+    if isinstance(value, bool) or value is None:
+        return repr(value)
+    if isinstance(value, numbers.Number) and not isinstance(value, np.ndarray):
+        try:
+            return repr(float(value)) if not isinstance(value, numbers.Integral) else _short_int(int(value))
+        except (TypeError, ValueError, OverflowError):
+            return type(value).__name__
+    if isinstance(value, str):
+        return repr(value) if len(value) <= 40 else f"str of {len(value)} characters ({value[:24]!r}...)"
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"{type(value).__name__} of {len(value)} bytes"
+    if isinstance(value, np.ndarray):
+        return f"array {value.dtype} {tuple(value.shape)}"
+    if isinstance(value, (list, tuple, dict, set, frozenset)):
+        return f"{type(value).__name__} of {len(value)} items"
+    return type(value).__name__
+
+
+def _short_int(v: int) -> str:
+    s = str(v) if abs(v) < 10 ** 30 else f"an integer of {v.bit_length()} bits"
+    return s
+
+
+def fail(source, field: str | None, value, expected: str, problem: str = "") -> InputError:
+    """The InputError "<source>: '<field>' = <value> <problem>: expected <expected>"."""
+    where = f"{source}: " if source else ""
+    what = f"'{field}' = {describe(value)}" if field else describe(value)
+    return InputError(f"{where}{what}{' ' + problem if problem else ''}: expected {expected}")
+
+
+# ------------------------------------------------------------------ numbers and matrices
+
+
+def number(value, field: str, source, limit: str | Range | None = None, integer: bool = False,
+           error=InputError) -> float:
+    """``value`` as a float (an int with ``integer``), finite and within ``LIMITS[limit]``."""
+    rng = LIMITS[limit] if isinstance(limit, str) else limit
+    expected = rng.text() if rng else "a finite number"
+    if integer:
+        expected = expected.replace("a finite number", "a whole number")
+    if isinstance(value, bool) or not isinstance(value, (numbers.Real, np.ndarray)):
+        raise error(str(fail(source, field, value, expected)))
+    if isinstance(value, np.ndarray):
+        if value.shape != () and value.size != 1:
+            raise error(str(fail(source, field, value, expected)))
+        value = value.reshape(()).item()
+        if isinstance(value, bool):
+            raise error(str(fail(source, field, value, expected)))
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise error(str(fail(source, field, value, expected))) from None
+    problem = ("is not finite" if not math.isfinite(v) else
+               "is outside the plausible range" if rng is not None and not rng.contains(v) else
+               "is not a whole number" if integer and v != round(v) else "")
+    if problem:
+        raise error(str(fail(source, field, value, expected, problem)))
+    return int(round(v)) if integer else v
+
+
+def matrix(value, shape: tuple[int, ...], field: str, source, error=InputError) -> np.ndarray:
+    """``value`` (nested lists or an array) as a finite float64 array of ``shape``.
+
+    The structure is checked before it is converted, so a huge or deeply nested value
+    is refused without being expanded."""
+    expected = "a finite number" if shape == (1,) else f"a finite {'x'.join(map(str, shape))} matrix of numbers"
+    if isinstance(value, np.ndarray):
+        if value.size != math.prod(shape) or value.dtype.kind not in "biuf":
+            raise error(str(fail(source, field, value, expected)))
+        arr = value.astype(np.float64).reshape(shape)
+    else:
+        flat = numbers_of(value, math.prod(shape))
+        if flat is None:
+            raise error(str(fail(source, field, value, expected)))
+        arr = np.array(flat, dtype=np.float64).reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise error(f"{source}: '{field}' holds non-finite values (NaN or inf): expected {expected}")
+    return arr
+
+
+def numbers_of(value, n: int) -> list | None:
+    """The numbers of a nested list/tuple holding exactly ``n`` of them (at most 3 levels),
+    else None. Stops as soon as the count is exceeded."""
+    out = []
+    stack = [(value, 0)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, (list, tuple)):
+            if depth >= 3 or len(v) > n:
+                return None
+            stack.extend((x, depth + 1) for x in reversed(v))
+        elif isinstance(v, numbers.Real) and not isinstance(v, bool):
+            out.append(v)
+            if len(out) > n:
+                return None
+        elif isinstance(v, np.ndarray) and v.size == 1 and v.dtype.kind in "iuf":
+            out.append(v.item())
+        else:
+            return None
+    if len(out) != n:
+        return None
+    try:
+        return [float(x) for x in out]
+    except (OverflowError, TypeError, ValueError):
+        return None
+
+
+def intrinsics(K: np.ndarray, source, field: str = "K", size: tuple[int, int] | None = None,
+               error=InputError) -> np.ndarray:
+    """Check a pinhole K [3, 3]: focal lengths in ``LIMITS['focal_px']``, last row (0, 0, 1),
+    the principal point inside the image of ``size`` = (width, height) when given."""
+    if abs(K[2, 2] - 1.0) > 1e-9 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
+        raise error(f"{source}: '{field}' is not a pinhole intrinsic matrix (expected [[fx, 0, cx], "
+                    f"[0, fy, cy], [0, 0, 1]]), got {np.round(K, 4).tolist()}")
+    number(K[0, 0], f"{field} fx", source, "focal_px", error=error)
+    number(K[1, 1], f"{field} fy", source, "focal_px", error=error)
+    if size is not None:
+        w, h = size
+        number(K[0, 2], f"{field} cx", source, Range(0.0, float(w), "px", "inside the image width"), error=error)
+        number(K[1, 2], f"{field} cy", source, Range(0.0, float(h), "px", "inside the image height"), error=error)
+    return K
+
+
+def rotation(R: np.ndarray, source, field: str = "R", error=InputError) -> np.ndarray:
+    """Check R [3, 3] is a proper rotation: orthonormal and det +1 (not a reflection)."""
+    with np.errstate(all="ignore"):  # a huge entry overflows: err is then inf or nan, refused below
+        err = float(np.abs(R @ R.T - np.eye(3)).max())
+    if not err <= 1e-4:
+        raise error(f"{source}: '{field}' is not a rotation matrix (R R^T differs from I by {err:.3g}; "
+                    "expected an orthonormal 3x3 matrix)")
+    det = float(np.linalg.det(R))
+    if det < 0:
+        raise error(f"{source}: '{field}' is a reflection (det {det:.4f}), expected a proper rotation (det +1); "
+                    "an axis of the calibration is flipped")
+    return R
+
+
+# ------------------------------------------------------------------ records
+
+
+#: INS record keys: (type, range name or None).
+RECORD_FIELDS = {"time": (str, None), "lon": (float, "lon_deg"), "lat": (float, "lat_deg"),
+                 "alt": (float, "alt_mm"), "vel_e": (float, "velocity_mm_s"), "vel_n": (float, "velocity_mm_s"),
+                 "yaw": (float, "ins_yaw_deg"), "roll": (float, "ins_roll_deg"), "pitch": (float, "ins_pitch_deg"),
+                 "path": (str, None)}
+#: What reconstruct's ``--ins`` record needs (the attitude).
+ATTITUDE_KEYS = ("yaw", "pitch", "roll")
+
+
+def ins_record(rec, source, keys=tuple(RECORD_FIELDS), error=InputError) -> dict:
+    """Check one INS record (a dict) for ``keys``: strings are short strings, numbers are
+    finite and within their ``LIMITS`` range. Returns the record with numbers as floats."""
+    if not isinstance(rec, dict):
+        raise error(f"{source}: {describe(rec)}, expected a dict (an INS record)")
+    out = dict(rec)
+    for key in keys:
+        typ, limit = RECORD_FIELDS[key]
+        if key not in rec:
+            raise error(f"{source} is missing key '{key}'; expected keys {sorted(keys)}")
+        v = rec[key]
+        if typ is str:
+            if not isinstance(v, str):
+                raise error(f"{source} key '{key}' is {describe(v)}, expected str")
+            if len(v) > MAX_RECORD_STRING:
+                raise error(str(fail(source, key, v, f"a string of at most {MAX_RECORD_STRING} characters")))
+        else:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                raise error(f"{source} key '{key}' is {type(v).__name__} ({describe(v)}), expected a number "
+                            f"({LIMITS[limit].text()})")
+            out[key] = number(v, key, source, limit, error=error)
+    return out
+
+
+def camera_attitude(pitch_rad: float, roll_rad: float, source, error=InputError) -> None:
+    """The camera pitch and roll a calibration and an INS record give must be a camera's."""
+    number(float(np.rad2deg(pitch_rad)), "camera pitch (from R and the INS record)", source, "camera_pitch_deg",
+           error=error)
+    number(float(np.rad2deg(roll_rad)), "camera roll (from R and the INS record)", source, "camera_roll_deg",
+           error=error)
+
+
+# ------------------------------------------------------------------ point clouds
+
+
+#: PCD (TYPE, SIZE) pairs and their NumPy types (the PCD spec: F is 4 or 8 bytes).
+PCD_TYPES = {("F", 4): np.float32, ("F", 8): np.float64, ("I", 1): np.int8, ("I", 2): np.int16,
+             ("I", 4): np.int32, ("I", 8): np.int64, ("U", 1): np.uint8, ("U", 2): np.uint16,
+             ("U", 4): np.uint32, ("U", 8): np.uint64}
+
+
+@dataclass
+class PCDHeader:
+    fields: list[str]
+    dtype: np.dtype  # one record
+    names: dict[str, str]  # x/y/z -> their column in ``dtype``
+    points: int
+    data: str  # "ascii" or "binary"
+
+
+def pcd_header(header: dict[str, list[str]], path) -> PCDHeader:
+    """Check a parsed PCD header (KEY -> values) and build the record type it describes."""
+    for key in ("FIELDS", "SIZE", "TYPE", "DATA"):
+        if not header.get(key):
+            raise PCDError(f"{path}: PCD header has no {key} line; expected FIELDS, SIZE, TYPE, "
+                           "POINTS (or WIDTH and HEIGHT) and DATA")
+    fields, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
+    counts = header.get("COUNT") or ["1"] * len(fields)
+    for key, values in (("SIZE", sizes), ("TYPE", types), ("COUNT", counts)):
+        if len(values) != len(fields):
+            raise PCDError(f"{path}: PCD header {key} has {len(values)} entries for {len(fields)} FIELDS "
+                           f"({' '.join(fields)[:80]}); expected one per field")
+    if len(set(fields)) != len(fields):
+        raise PCDError(f"{path}: PCD header FIELDS repeats a name ({' '.join(fields)[:80]})")
+    missing = [f for f in "xyz" if f not in fields]
+    if missing:
+        raise PCDError(f"{path}: PCD has fields {fields[:12]}, missing {missing}")
+    cols = []
+    for f, s, t, c in zip(fields, sizes, types, counts):
+        size = _header_int(s, "SIZE", path, 1, 8)
+        count = _header_int(c, "COUNT", path, 1, 1 << 16)
+        np_type = PCD_TYPES.get((t.upper(), size))
+        if np_type is None:
+            raise PCDError(f"{path}: PCD field '{f}' has TYPE {t} SIZE {size}; expected F with SIZE 4 or 8, "
+                           "or I/U with SIZE 1, 2, 4 or 8")
+        if f in "xyz" and count != 1:
+            raise PCDError(f"{path}: PCD field '{f}' has COUNT {count}, expected 1")
+        cols += [(f if count == 1 else f"{f}_{i}", np_type) for i in range(count)]
+    dtype = np.dtype(cols)
+    width = _header_int(header["WIDTH"][0], "WIDTH", path, 0, MAX_PCD_POINTS) if header.get("WIDTH") else None
+    height = _header_int(header["HEIGHT"][0], "HEIGHT", path, 0, MAX_PCD_POINTS) if header.get("HEIGHT") else None
+    points = _header_int(header["POINTS"][0], "POINTS", path, 0, MAX_PCD_POINTS) if header.get("POINTS") else None
+    if points is None:
+        if width is None or height is None:
+            raise PCDError(f"{path}: PCD header has neither POINTS nor WIDTH and HEIGHT")
+        points = width * height
+    elif width is not None and height is not None and width * height != points:
+        raise PCDError(f"{path}: PCD header says POINTS {points} but WIDTH x HEIGHT = {width} x {height} = "
+                       f"{width * height}; expected them to agree")
+    if points > MAX_PCD_POINTS:
+        raise PCDError(f"{path}: PCD header announces {points} points, more than the {MAX_PCD_POINTS} bevgs reads")
+    data = header["DATA"][0].lower()
+    if data not in ("ascii", "binary"):
+        raise PCDError(f"{path}: PCD DATA '{header['DATA'][0][:40]}' is not supported (use ascii or binary)")
+    return PCDHeader(list(fields), dtype, {f: f for f in "xyz"}, points, data)
+
+
+def _header_int(text: str, key: str, path, lo: int, hi: int) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise PCDError(f"{path}: PCD header {key} is {text[:40]!r}, expected a whole number") from None
+    if not lo <= v <= hi:
+        raise PCDError(f"{path}: PCD header {key} is {v}, expected a whole number in [{lo}, {hi}]")
+    return v
+
+
+def point_cloud(points: np.ndarray, path) -> np.ndarray:
+    """Keep the points with finite coordinates within ``LIMITS['point_m']`` (LiDARs write
+    NaN for no return); refuse a cloud with none left."""
+    rng = LIMITS["point_m"]
+    keep = np.all(np.isfinite(points), axis=1) & np.all(np.abs(points) <= rng.hi, axis=1)
+    if not keep.any():
+        what = "the point cloud has no points" if len(points) == 0 else \
+            f"none of the cloud's {len(points)} points is finite and within +-{rng.hi:g} m"
+        raise PCDError(f"{path}: {what}; expected LiDAR points (x, y, z in m)")
+    return points[keep]
+
+
+# ------------------------------------------------------------------ images
+
+
+def image_mode(im, path, error=InputError) -> None:
+    """Refuse images that ``convert("RGB")`` would clip or misread (16-bit, float, 1-bit)."""
+    if im.mode not in EIGHT_BIT_MODES:
+        depth = {"I;16": "16-bit", "I;16B": "16-bit", "I;16L": "16-bit", "I;16N": "16-bit", "I": "32-bit integer",
+                 "F": "32-bit float", "1": "1-bit"}.get(im.mode, f"mode {im.mode!r}")
+        raise error(f"{path}: a {depth} image (mode {im.mode!r}); expected an 8-bit colour image (RGB JPEG or PNG)"
+                    "; convert it to 8 bits per channel first")
+
+
+# ------------------------------------------------------------------ command-line values
+
+
+def arg_int(lo: int, hi: int | None = None):
+    """An argparse ``type``: a whole number in [lo, hi]."""
+    def parse(text: str) -> int:
+        import argparse
+
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{v} is outside [{lo}, {hi if hi is not None else 'inf'}]")
+        return v
+    parse.__name__ = "int"
+    return parse
+
+
+def arg_float(lo: float, hi: float, open_lo: bool = False):
+    """An argparse ``type``: a finite number in [lo, hi] ((lo, hi] with ``open_lo``)."""
+    rng = Range(lo, hi, open_lo=open_lo)
+
+    def parse(text: str) -> float:
+        import argparse
+
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(v) or not rng.contains(v):
+            raise argparse.ArgumentTypeError(f"{text} is not {rng.text()}")
+        return v
+    parse.__name__ = "float"
+    return parse
