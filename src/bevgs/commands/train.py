@@ -32,6 +32,7 @@ def register(sub):
     g.add_argument("--prior", choices=["car-plane", "none"],
                    help="plane prior of the bevgs head (default car-plane: H = car plane + plane correction + "
                         "offsets, anchors around the car plane; none: the paper's exact head, scalar H_ref)")
+    g.add_argument("--max-steps-per-epoch", type=int, help="cap optimiser steps per epoch (quick runs)")
     g.add_argument("--bin-weight", type=float,
                    help="weight of the offset bins' cross-entropy on the GT, which calibrates the uncertainty "
                         "(default: the preset's 0.1; 0: the paper's loss)")
@@ -81,7 +82,8 @@ def _train_geometry(args) -> int:
     cfg = apply_overrides(geometry_config(out, args.preset, args.resume), overrides_from_args(args, "geometry"))
     res = train_geometry(args.data, cfg, out, arch=args.arch, resume=args.resume, device=args.device,
                          val_split=val_split(args), cache=not args.no_cache, limit=args.limit,
-                         argv=["bevgs", *sys.argv[1:]], init=args.init)
+                         argv=["bevgs", *sys.argv[1:]], init=args.init,
+                         max_steps_per_epoch=args.max_steps_per_epoch)
     print(f"trained {res.epochs} epochs ({res.step} steps, {res.train_time_s:.0f} s); "
           f"checkpoint: {out / 'checkpoints' / 'last.pt'}")
     return 0
