@@ -16,8 +16,8 @@ import traceback
 from . import __version__
 
 #: Sub-command modules under ``bevgs.commands``, in the order ``--help`` lists them.
-COMMANDS = ("demo", "reconstruct", "export", "synth", "inspect", "preprocess", "train", "eval", "compare", "refine",
-            "ablate")
+COMMANDS = ("demo", "reconstruct", "map", "view", "export", "synth", "inspect", "preprocess", "train", "eval",
+            "compare", "refine", "ablate")
 
 
 class CLIError(Exception):

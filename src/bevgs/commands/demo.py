@@ -6,7 +6,8 @@ Stages (each prints progress and writes under OUT):
   3. ``eval/``         the shipped model on the test split: AAE, RMSE, >5mm, distance-wise
                        AAE, novel-view PSNR/SSIM/LPIPS (``bevgs eval``)
   4. ``reconstruct/``  one test frame reconstructed (``bevgs reconstruct``)
-  5. ``report.md``     a short report with every figure
+  5. ``map/``          the test sequence fused into one road map (``bevgs map``; ``bevgs view`` shows it)
+  6. ``report.md``     a short report with every figure
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def run(args) -> int:
     return 0
 
 
-STAGES = 5
+STAGES = 6
 
 
 def _stage(k: int, text: str) -> None:
@@ -89,7 +90,14 @@ def run_demo(out: Path, sequences: int = 3, frames: int = 6, seed: int = 7, ckpt
         summary = _reconstruct_one(out / "data", out / "reconstruct", ckpt, video_frames)
         timings["reconstruct_s"] = time.perf_counter() - t
 
-    _stage(5, f"report -> {out / 'report.md'}")
+        t = time.perf_counter()
+        _stage(5, f"fusing the test sequence into one road map -> {out / 'map'}")
+        from .map import demo_map
+
+        demo_map(out / "data", out / "map", ckpt)
+        timings["map_s"] = time.perf_counter() - t
+
+    _stage(6, f"report -> {out / 'report.md'}")
     report = _write_report(out, stats, figures, metrics, summary, timings)
     print(f"report: {report}")
     if metrics is not None:
@@ -127,6 +135,12 @@ def _reconstruct_one(data_root: Path, out: Path, ckpt, video_frames: int) -> dic
 
 def _fmt(v, spec=".3f"):
     return "n/a" if v is None else format(v, spec)
+
+
+def _map_lines(out: Path) -> list[str]:
+    from .map import map_report_lines
+
+    return map_report_lines(out)
 
 
 def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
@@ -175,7 +189,8 @@ def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
             lines.append(f"![{title}]({rel(rec / name)})")
     lines += ["", f"Video: [{rel(rec / 'fly_forward.mp4')}]({rel(rec / 'fly_forward.mp4')}); Gaussians: "
               f"[{rel(rec / 'gaussians.ply')}]({rel(rec / 'gaussians.ply')}) (standard 3DGS PLY)", "",
-              "## Timings (s)", "", "```", json.dumps({k: round(v, 1) for k, v in timings.items()}, indent=2), "```", ""]
+              *_map_lines(out), "## Timings (s)", "", "```", json.dumps({k: round(v, 1) for k, v in timings.items()},
+                                                                     indent=2), "```", ""]
     report = out / "report.md"
     atomic_write_text(report, "\n".join(lines))
     return report

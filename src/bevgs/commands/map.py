@@ -1,0 +1,185 @@
+"""``bevgs map``: every frame of a drive reconstructed and fused into one georeferenced road map."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub):
+    p = sub.add_parser(
+        "map", help="fuse every frame of a drive into one georeferenced road map (elevation, colour, Gaussians)",
+        description="Run the model on every frame of a drive, place each frame's elevation map and Gaussians "
+                    "with its INS/GNSS pose (LLA -> local ENU, attitude) and fuse them per 3 cm cell, weighted by "
+                    "the predicted uncertainty. Frames are streamed: memory grows with the map, not the drive. "
+                    "Writes map.npy, uncertainty.npy, count.npy, map.tif (GeoTIFF), orthophoto.png/.tif, map.ply "
+                    "(3DGS), overview.png, poses.json, frames.csv and summary.json (with the fused map's AAE "
+                    "against the fused GT beside the single frames', when the data has GT).")
+    src = p.add_argument_group("the drive: an RSRD-layout dataset, or your own images")
+    src.add_argument("--data", help="dataset root in the RSRD layout (RSRD or bevgs synth)")
+    src.add_argument("--sequence", help="sequence to map (default: the dataset's only one); its frames are "
+                                        "gathered from the train and test index chunks alike")
+    src.add_argument("--images", help="folder of your drive's images, each named by its time")
+    src.add_argument("--ins", help="INS records of --images: .json (a list), .csv (header row) or an RSRD index .pkl; "
+                                   "keys time, lon, lat, alt (mm) or alt_m, yaw, pitch, roll (deg, RSRD convention)")
+    src.add_argument("--camera", help="camera file of --images (YAML/JSON, see examples/camera.yaml); its pitch_deg "
+                                      "and roll_deg are the mount on the vehicle, the INS is taken at the camera")
+    src.add_argument("--calib", help="or an RSRD calibration pickle of --images (K, B, R, T)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--ckpt", help="model (.safetensors or a run; default: the shipped model)")
+    p.add_argument("--align", choices=["drive", "north"], default="drive",
+                   help="map axes: drive (default): y along the drive's mean heading, a tight map of a long drive; "
+                        "north: y north, x east")
+    p.add_argument("--crs", choices=["utm", "local"], default="utm",
+                   help="GeoTIFF CRS: utm (the origin's WGS 84 UTM zone, default) or local (transverse Mercator "
+                        "centred on the origin)")
+    p.add_argument("--max-gap", type=float, help="longest accepted interval between frames (s; default 2.5x the median)")
+    p.add_argument("--skip-unposed", action="store_true", help="drop images without INS records instead of refusing")
+    p.add_argument("--start", type=int, default=0, help="first frame (index in time order)")
+    p.add_argument("--end", type=int, help="stop before this frame")
+    p.add_argument("--sigma-floor", type=float, help="cm added in quadrature to the predicted uncertainty in the "
+                                                     "weights (default 0.2)")
+    p.add_argument("--max-cells", type=int, help="largest map accepted (cells; default 60M, ~6 GB)")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.set_defaults(func=run)
+
+
+def drive_of(args):
+    from ..infer.drive_map import DriveError, drive_from_dataset, drive_from_images
+
+    if args.data and args.images:
+        raise DriveError("give either --data (an RSRD-layout dataset) or --images with --ins, not both")
+    if args.data:
+        if args.ins or args.camera or args.calib:
+            raise DriveError("--ins, --camera and --calib go with --images; a dataset has its own index and calibration")
+        return drive_from_dataset(args.data, args.sequence)
+    if args.images:
+        if not args.ins:
+            raise DriveError("--images needs --ins: the INS/GNSS records that place each image")
+        return drive_from_images(args.images, args.ins, args.camera, args.calib)
+    raise DriveError("no drive: give --data ROOT [--sequence SEQ], or --images DIR --ins FILE --camera FILE")
+
+
+def run(args) -> int:
+    import time
+
+    from ..infer import drive_map as dm
+    from ..infer.map_outputs import write_map_outputs, write_poses
+    from ..model import load_model
+    from ..fileio import atomic_write_text
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    drive = drive_of(args)
+    timing = dm.check_drive(drive, args.max_gap, args.skip_unposed, args.start, args.end)
+    grid = dm.plan_grid(drive, args.align, args.max_cells or dm.MAX_CELLS)
+    lon, lat, alt = grid.origin_lla
+    print(f"drive {drive.name}: {len(drive.frames)} frames, {timing['median_dt_s'] or 0:.2f} s apart; map "
+          f"{grid.rows} x {grid.cols} cells of {100 * grid.cell:.0f} cm ({grid.rows * grid.cell:.1f} m x "
+          f"{grid.cols * grid.cell:.1f} m), origin lon {lon:.7f} lat {lat:.7f} alt {alt:.2f} m", flush=True)
+    for note in drive.notes:
+        print(f"note: {note}")
+    loaded = load_model(args.ckpt)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def progress(k, n, row):
+        if k == 1 or k == n or k % 25 == 0:
+            aae = row["frame_aae_cm"]
+            print(f"frame {k}/{n} {row['time']}: {row['model_ms']:.0f} ms model, {row['fuse_ms']:.0f} ms fusion"
+                  + (f", AAE {aae:.2f} cm" if aae is not None else "") + f", RSS {row['rss_mb']:.0f} MB", flush=True)
+
+    kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
+    fused, rows, timings = dm.build_map(drive, loaded.model, loaded.config, grid, out / "frames.csv", progress, **kw)
+    t = time.perf_counter()
+    written = write_map_outputs(out, fused, args.crs, f"{drive.name}: ")
+    write_poses(out / "poses.json", dm.camera_poses(grid, drive, rows))
+    timings["outputs_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+    accuracy = fused.accuracy()
+    aae = [r["frame_aae_cm"] for r in rows if r["frame_aae_cm"] is not None]
+    if accuracy is not None and aae:
+        accuracy["frame_grid_aae_cm"] = sum(aae) / len(aae)
+        accuracy["frame_grid_aae_definition"] = ("mean over frames of each frame's AAE on its own [164, 64] grid "
+                                                 "(valid, seen cells), as bevgs eval computes it")
+    seen = fused.count > 0
+    summary = {
+        "kind": "bevgs map", "command": "bevgs " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("bevgs") else None,
+        "drive": drive.name, "source": {k: v for k, v in drive.source.items() if k != "unposed_images"},
+        "frames": len(drive.frames), "timing": timing, "notes": drive.notes,
+        "model": loaded.describe(), "preset": loaded.config.preset,
+        "grid": grid.to_dict(), **written,
+        "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
+                               "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
+                               "height.npy (m) = fused ENU up from the origin",
+        "fusion": {"weights": f"1 / (sigma^2 + {kw.get('sigma_floor', dm.SIGMA_FLOOR_CM)}^2 cm^2), sigma the "
+                              "predicted uncertainty; each frame averages its own samples in a cell first",
+                   "samples_per_cell_axis": dm.SUPERSAMPLE,
+                   "uncertainty": "uncertainty.npy = 1 / sqrt(sum of weights) (cm; independent frames); spread.npy = "
+                                  "the frames' weighted standard deviation (cm)",
+                   "gt": "GT maps placed and binned like the predictions, equal weights"},
+        "cells_seen": int(seen.sum()), "mean_frames_per_cell": float(fused.count[seen].mean()) if seen.any() else 0,
+        "accuracy": accuracy,
+        "timings_s": {k: round(v, 4) for k, v in timings.items()},
+        "memory": {"peak_rss_mb": round(dm.peak_rss_mb(), 1), "accumulator_mb": round(timings["accumulator_mb"], 1),
+                   "rss_first_frame_mb": round(rows[0]["rss_mb"], 1), "rss_last_frame_mb": round(rows[-1]["rss_mb"], 1)},
+        "view": f"bevgs view {out}",
+    }
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    print(f"{len(drive.frames)} frames in {timings['wall_s']:.1f} s ({1000 * timings['per_frame_s']:.0f} ms per "
+          f"frame: {1000 * timings['model_per_frame_s']:.0f} model, {1000 * timings['fuse_per_frame_s']:.0f} fusion); "
+          f"peak RSS {summary['memory']['peak_rss_mb']:.0f} MB, map sums {timings['accumulator_mb']:.0f} MB")
+    if accuracy and accuracy.get("cells"):
+        print(f"accuracy on {accuracy['cells']} cells: fused AAE {accuracy['fused_aae_cm']:.3f} cm vs mean "
+              f"single-frame AAE {accuracy['single_frame_aae_cm']:.3f} cm (equal-weight fusion "
+              f"{accuracy['fused_equal_weights_aae_cm']:.3f} cm)")
+    print(f"wrote {out} ({', '.join(sorted(written['files'].values()))}, poses.json, frames.csv, summary.json)")
+    print(f"view it: bevgs view {out}")
+    return 0
+
+
+def demo_map(data_root: Path, out: Path, ckpt=None) -> dict:
+    """``bevgs map`` on the demo's test sequence (the sequence of its first test frame, all its
+    frames from both splits); returns the map's summary."""
+    import pickle
+
+    test = sorted((Path(data_root) / "filenames" / "test").glob("*.pkl"))
+    sequence = pickle.loads(test[0].read_bytes())[0]["path"].split("/", 1)[1] if test else None
+    argv = ["map", "--data", str(data_root), "--out", str(out)] + (["--sequence", sequence] if sequence else []) \
+        + (["--ckpt", str(ckpt)] if ckpt else [])
+    from ..cli import build_parser
+
+    args = build_parser().parse_args(argv)
+    run(args)
+    summary = json.loads((Path(out) / "summary.json").read_text())
+    summary["command"] = "bevgs " + " ".join(argv)
+    return summary
+
+
+def map_report_lines(demo_out: Path) -> list[str]:
+    """The demo report's section on the drive map (empty when the demo made none)."""
+    path = Path(demo_out) / "map" / "summary.json"
+    if not path.is_file():
+        return []
+    s = json.loads(path.read_text())
+    g, a, tm = s["grid"], s.get("accuracy") or {}, s["timings_s"]
+    lines = ["## The test sequence as one road map", "",
+             f"`bevgs map` fused the {s['frames']} frames of {s['drive']} into one map of "
+             f"{g['shape'][0]} x {g['shape'][1]} cells of {100 * g['cell_m']:.0f} cm "
+             f"({g['shape'][0] * g['cell_m']:.1f} m along the drive), each frame placed by its INS/GNSS pose; "
+             f"{s['mean_frames_per_cell']:.1f} frames per cell on average, {1000 * tm['per_frame_s']:.0f} ms per "
+             f"frame, peak memory {s['memory']['peak_rss_mb']:.0f} MB. GeoTIFF `map/map.tif` ({s['georeference']['crs']}).",
+             ""]
+    if a.get("cells"):
+        lines += ["| AAE on the same cells (cm) | fused (uncertainty weights) | fused (equal weights) | single frames |",
+                  "|---|---|---|---|",
+                  f"| {a['cells']} cells | {a['fused_aae_cm']:.3f} | {a['fused_equal_weights_aae_cm']:.3f} | "
+                  f"{a['single_frame_aae_cm']:.3f} |", ""]
+    lines += ["![drive map overview](map/overview.png)", "",
+              "Look at it in the browser (Gaussians, the elevation surface, the camera poses, click to read the "
+              "elevation):", "", "```", f"bevgs view {Path(demo_out) / 'map'}", "```", ""]
+    return lines

@@ -1,0 +1,183 @@
+"""``bevgs map``: frames placed by their INS poses and fused into one georeferenced map."""
+
+import json
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from bevgs.cli import main
+from bevgs.infer import drive_map as dm
+
+
+def _sequence(root) -> str:
+    """The sequence whose chunks the fixture splits between train and test."""
+    test = sorted((root / "filenames" / "test").glob("*.pkl"))[0]
+    return pickle.loads(test.read_bytes())[0]["path"].split("/", 1)[1]
+
+
+def test_a_sequence_is_gathered_from_both_splits_in_time_order(synth_root):
+    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
+    assert len(drive.frames) == 4 and set(drive.source["splits"]) == {"train", "test"}
+    assert [f.seconds for f in drive.frames] == sorted(f.seconds for f in drive.frames)
+    assert all(f.gt is not None and f.image.is_file() for f in drive.frames)
+
+
+def test_placed_gt_maps_of_different_frames_agree(synth_root):
+    """The pose chain is exact: the GT of two frames, each placed by its own INS record,
+    gives the same heights where they overlap (synthetic GT is the one true surface)."""
+    from bevgs.data.rsrd import load_gt
+    from bevgs.frames import valid_elevation_mask
+
+    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = dm.plan_grid(drive)
+    heights = []
+    for f in drive.frames[:2]:
+        gt, mask = load_gt(f.gt)
+        valid = valid_elevation_mask(gt, mask)
+        acc = dm.MapAccumulator(grid)
+        acc.add(dm.FrameMaps(np.where(valid, gt, np.nan), np.ones_like(gt), 1.0, 1.1),
+                dm.FramePlacement.of(f.record, drive.R_l2c, drive.T_l2c, grid.origin_lla))
+        heights.append(acc.result().height_m)
+    d = 100 * (heights[0] - heights[1])
+    d = d[np.isfinite(d)]
+    assert d.size > 1000
+    assert np.abs(d).mean() < 0.05 and abs(d.mean()) < 0.02  # cm
+
+
+def test_fusion_is_the_inverse_variance_weighted_mean(synth_root):
+    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = dm.plan_grid(drive)
+    pl = dm.FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+    acc = dm.MapAccumulator(grid, sigma_floor=0.0)
+    shape = (164, 64)
+    for h, sigma in ((1.0, 1.0), (4.0, 2.0)):
+        acc.add(dm.FrameMaps(np.full(shape, h, np.float32), np.full(shape, sigma, np.float32), 1.0, 1.1), pl)
+    fused = acc.result()
+    both = fused.count == 2
+    assert both.sum() > 5000 and fused.count.max() == 2
+    w1, w2 = 1.0, 0.25
+    expected_cm = (w1 * 1.0 + w2 * 4.0) / (w1 + w2)
+    np.testing.assert_allclose(fused.elevation_cm[both], expected_cm, atol=1e-3)
+    np.testing.assert_allclose(fused.uncertainty_cm[both], 1 / np.sqrt(w1 + w2), rtol=1e-5)
+    np.testing.assert_allclose(fused.height_equal_m[both] - fused.height_m[both], (2.5 - expected_cm) / 100, atol=1e-5)
+
+
+def test_degree_one_sh_turns_with_the_gaussians():
+    """Colour seen along d in the old frame = colour seen along R d in the new one (the
+    project's SH evaluation, not the rotation's own formula)."""
+    import torch
+
+    from bevgs.frames import rot_x, rot_z
+    from bevgs.render._project import eval_sh
+
+    rng = np.random.default_rng(0)
+    sh = rng.normal(size=(5, 4, 3))
+    R = rot_z(0.7) @ rot_x(-0.4)
+    d = rng.normal(size=(5, 3))
+    old = eval_sh(1, torch.from_numpy(d), torch.from_numpy(sh))
+    new = eval_sh(1, torch.from_numpy(d @ R.T), torch.from_numpy(dm.rotate_sh_degree1(sh, R)))
+    torch.testing.assert_close(new, old)
+
+
+def test_gaps_and_repeated_times_are_refused():
+    frames = [dm.DriveFrame(str(t), t, None, {}) for t in (0.0, 0.2, 0.4, 0.6, 1.6, 1.8)]
+    with pytest.raises(dm.DriveError, match=r"1 gap\(s\) in time: 1.00 s between frames 0.6 and 1.6.*--max-gap 1.0"):
+        dm.check_timing(frames)
+    assert dm.check_timing(frames, max_gap=1.0)["max_dt_s"] == pytest.approx(1.0)
+    with pytest.raises(dm.DriveError, match="same time"):
+        dm.check_timing(frames[:2] + [dm.DriveFrame("0.2b", 0.2, None, {})])
+
+
+@pytest.fixture(scope="module")
+def own_drive(synth_root, tmp_path_factory):
+    """A user's drive: the fixture sequence's images in one folder, its INS records as JSON."""
+    seq = _sequence(synth_root)
+    drive = dm.drive_from_dataset(synth_root, seq)
+    d = tmp_path_factory.mktemp("own")
+    (d / "images").mkdir()
+    for f in drive.frames:
+        shutil.copy(f.image, d / "images" / f.image.name)
+    records = [{k: f.record[k] for k in ("time", "lon", "lat", "alt", "yaw", "pitch", "roll")} for f in drive.frames]
+    (d / "ins.json").write_text(json.dumps(records))
+    calib = synth_root / "calib" / f"calib_{drive.frames[0].time[:8]}_half.pkl"
+    return d, records, calib
+
+
+def test_own_drive_bad_input_gets_clear_errors(own_drive, tmp_path, capsys):
+    d, records, calib = own_drive
+    (tmp_path / "ins.json").write_text(json.dumps(records[:1] + records[2:]))
+    code = main(["map", "--images", str(d / "images"), "--ins", str(tmp_path / "ins.json"), "--calib", str(calib),
+                 "--out", str(tmp_path / "m")])
+    assert code == 2 and "1 image(s) have no INS record" in capsys.readouterr().err
+    # dropping that frame leaves a gap in time
+    code = main(["map", "--images", str(d / "images"), "--ins", str(tmp_path / "ins.json"), "--calib", str(calib),
+                 "--out", str(tmp_path / "m"), "--skip-unposed", "--max-gap", "0.3"])
+    assert code == 2 and "gap(s) in time: 0.40 s" in capsys.readouterr().err
+    cam = tmp_path / "camera.yaml"
+    cam.write_text("width: 1280\nheight: 720\nfx: 1300\ncx: 640\ncy: 360\ncamera_height: 1.1\npitch_deg: 18\n")
+    code = main(["map", "--images", str(d / "images"), "--ins", str(d / "ins.json"), "--camera", str(cam),
+                 "--out", str(tmp_path / "m")])
+    err = capsys.readouterr().err
+    assert code == 2 and "the image is 960x540 but the camera is for 1280x720 images" in err
+    code = main(["map", "--data", str(d), "--out", str(tmp_path / "m")])
+    assert code == 2 and "no index chunks" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def drive_map(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("map") / "m"
+    assert main(["map", "--data", str(synth_root), "--sequence", _sequence(synth_root), "--out", str(out)]) == 0
+    return out
+
+
+def test_bevgs_map_writes_a_georeferenced_map(drive_map):
+    import rasterio
+    from rasterio.warp import transform as warp
+
+    from bevgs.frames import enu_to_lla
+    from bevgs.render import load_ply
+
+    s = json.loads((drive_map / "summary.json").read_text())
+    for name in ("map.npy", "height.npy", "uncertainty.npy", "spread.npy", "count.npy", "gt_map.npy", "map.tif",
+                 "orthophoto.png", "orthophoto.tif", "map.ply", "overview.png", "poses.json", "frames.csv"):
+        assert (drive_map / name).is_file(), name
+    count = np.load(drive_map / "count.npy")
+    elev = np.load(drive_map / "map.npy")
+    assert count.max() >= 3 and s["frames"] == 4 and np.isfinite(elev[count > 0]).all()
+    acc = s["accuracy"]
+    assert acc["cells"] > 5000 and 0 < acc["fused_aae_cm"] < 10 and 0 < acc["single_frame_aae_cm"] < 10
+    assert s["memory"]["accumulator_mb"] < 50 and s["timings_s"]["per_frame_s"] > 0
+    # the GeoTIFF puts a cell where the LLA of its map-frame centre says it is
+    g = s["grid"]
+    with rasterio.open(drive_map / "map.tif") as src:
+        assert src.crs.to_epsg() // 100 in (326, 327) and src.count == 4 and src.shape == tuple(g["shape"])
+        r, c = np.argwhere(count > 0)[len(np.argwhere(count > 0)) // 2]
+        X, Y = src.transform @ (c + 0.5, r + 0.5)
+        np.testing.assert_allclose(src.read(1)[r, c], elev[r, c], atol=1e-4)
+    lon, lat = (v[0] for v in warp(src.crs, "EPSG:4326", [X], [Y]))
+    heading = np.radians(g["heading_deg_from_east"])
+    x = g["x_range_m"][0] + (c + 0.5) * g["cell_m"]
+    y = g["y_range_m"][1] - (r + 0.5) * g["cell_m"]
+    e = x * np.sin(heading) + y * np.cos(heading)
+    n = -x * np.cos(heading) + y * np.sin(heading)
+    o = g["origin"]
+    lon2, lat2, _ = enu_to_lla((e, n, 0.0), o["lon_deg"], o["lat_deg"], o["alt_m"])
+    assert abs(lon - lon2) * 111e3 * np.cos(np.radians(lat)) < 0.01 and abs(lat - lat2) * 111e3 < 0.01  # < 1 cm
+    ply = load_ply(drive_map / "map.ply")
+    with_height = int(np.isfinite(np.load(drive_map / "height.npy")).sum())
+    assert 0.98 * with_height <= len(ply) <= with_height  # one Gaussian per cell with a height and a colour
+
+
+def test_memory_is_the_maps_not_the_drives(synth_root):
+    """The sums are allocated once, for the map; adding frames does not grow them."""
+    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = dm.plan_grid(drive)
+    acc = dm.MapAccumulator(grid, with_gt=True)
+    before = acc.nbytes()
+    pl = dm.FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+    for _ in range(3):
+        acc.add(dm.FrameMaps(np.zeros((164, 64), np.float32), np.ones((164, 64), np.float32), 1.0, 1.1), pl)
+    assert acc.nbytes() == before and acc.frames == 3
+    assert before < 200 * grid.rows * grid.cols
