@@ -89,19 +89,19 @@ def test_the_viewer_page_loads_in_a_headless_browser(reconstruction, tmp_path):
 
     if find_chromium() is None:
         pytest.skip("chromium is not installed (apt-get install -y chromium); CI installs it in .ci/run")
-    scene = viewer.load_scene(reconstruction[0])
+    scene = viewer.load_scene(reconstruction[0], max_gaussians=8000)  # software WebGL: keep it light
     server = viewer.serve(scene, "127.0.0.1", _free_port())
     connected = []
     server.on_client_connect(lambda client: connected.append(client.client_id))
     try:
         assert server.get_host() == "127.0.0.1"
         png, ready = screenshot(f"http://127.0.0.1:{server.get_port()}", tmp_path / "view.png",
-                                ready_js=viewer.scene_ready_js(scene), wait_s=4.0, width=900, height=600)
+                                ready_js=viewer.scene_ready_js(scene), wait_s=2.0, width=720, height=480)
     finally:
         server.stop()
     assert ready, "the page never showed the scene's panel"
     assert connected, "no client connected to the server"
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    canvas = img[150:, : img.shape[1] * 2 // 3]  # left of the side panel, below the notices
+    canvas = img[img.shape[0] // 2:, 80:]  # below the notice and the side panel, right of the axes gizmo
     drawn = (np.abs(canvas - 255).sum(-1) > 60).mean()
     assert drawn > 0.02, f"only {drawn:.3%} of the canvas differs from the background"
