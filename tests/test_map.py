@@ -181,3 +181,15 @@ def test_memory_is_the_maps_not_the_drives(synth_root):
         acc.add(dm.FrameMaps(np.zeros((164, 64), np.float32), np.ones((164, 64), np.float32), 1.0, 1.1), pl)
     assert acc.nbytes() == before and acc.frames == 3
     assert before < 200 * grid.rows * grid.cols
+
+
+def test_own_drive_maps_like_the_dataset(own_drive, drive_map, tmp_path):
+    """The same frames as a user's drive (images + INS JSON + calibration) give the same map."""
+    d, _, calib = own_drive
+    out = tmp_path / "own"
+    assert main(["map", "--images", str(d / "images"), "--ins", str(d / "ins.json"), "--calib", str(calib),
+                 "--out", str(out)]) == 0
+    a, b = np.load(out / "height.npy"), np.load(drive_map / "height.npy")
+    assert a.shape == b.shape and np.array_equal(np.isfinite(a), np.isfinite(b))
+    np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], atol=1e-4)
+    assert json.loads((out / "summary.json").read_text())["accuracy"] is None  # no GT for a user's drive
