@@ -74,7 +74,7 @@ def test_reconstruct_writes_every_output(synth_root, model_file, tmp_path):
     assert names[:3] == ["x", "y", "z"] and names[3:6] == ["f_dc_0", "f_dc_1", "f_dc_2"]
     for n in ("opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"):
         assert n in names
-    assert len(ply["vertex"]) == 128 * 328
+    assert len(ply["vertex"]) == 256 * 656  # the shipped model's Gaussian grid
 
 
 def test_reconstruct_refuses_a_mismatched_camera(synth_root, model_file, tmp_path, capsys):

@@ -109,8 +109,16 @@ def test_bevgs_outputs_gaussians_on_the_predicted_surface():
     x, z = GEOMETRY_GRID.refined(2).centres()
     torch.testing.assert_close(g.means[0, :, 0], torch.tensor(x, dtype=torch.float32).reshape(-1))
     torch.testing.assert_close(g.means[0, :, 2], torch.tensor(z, dtype=torch.float32).reshape(-1))
-    # A fresh model renders a mid-grey road: SH start near zero (colour = C0 DC + 0.5).
-    assert g.sh.abs().max() < 0.2
+    # A fresh model renders the input image's colours (the colour skip: colour = C0 DC + 0.5),
+    # with no view dependence yet; without the skip, a mid-grey road (SH near zero).
+    from bevgs.render import SH_C0
+
+    assert (g.sh[..., 0, :] * SH_C0 + 0.5 - out["base_rgb"]).abs().max() < 0.05
+    assert g.sh[..., 1:, :].abs().max() < 0.2
+    cfg.model.texture_skip = "none"
+    with torch.no_grad():
+        plain = BEVGS(cfg.model, (H, W), geometry=model.geometry).eval()(image, Kt, Rt)
+    assert plain["sh"].abs().max() < 0.2 and "base_rgb" not in plain
 
 
 def test_frozen_geometry_stays_in_eval_mode_and_gets_no_gradient():
@@ -271,3 +279,31 @@ def test_loading_a_geometry_run_keeps_its_config(synth_root, tmp_path):
     assert loaded.config.model.pretrained is True and loaded.source == "geometry run"
     run_geometry_eval(synth_root, tmp_path / "eval", ckpt=run, limit=1, progress=False, examples=False)
     assert json.loads((tmp_path / "eval" / "config.json").read_text())["model"]["pretrained"] is True
+
+
+def test_texture_run_on_a_model_files_geometry_and_refusing_another_preset(synth_root, geometry_run, tmp_path):
+    """``--geometry`` takes a model file (its geometry frozen, the texture trained anew, the
+    texture fields from the preset); ``--init`` of a run of another preset is refused."""
+    from bevgs.model import export_model, load_model
+    from bevgs.model.checkpoint import CheckpointError
+    from bevgs.train import train_texture
+
+    geo = load_model(geometry_run, branch="geometry")
+    full = BEVGS(geo.config.model, geo.config.data.input_size, geometry=geo.model)
+    path = export_model(full, geo.config, tmp_path / "m.safetensors")
+    run = tmp_path / "tex"
+    res = train_texture(synth_root, path, run, overrides={"train": {"epochs": 1, "batch_size": 2}}, val_split=None,
+                        limit=2, progress=False, log=lambda *_: None)
+    assert res.step == 1
+    trained = load_model(run)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["model"]["texture_skip"] == "colour" and cfg["model"]["texture_backbone"] == "tf_efficientnet_lite0"
+    assert cfg["model"]["texture_pretrained"] is True  # E_t starts from the offline EfficientNet-Lite0 weights
+    for k, v in geo.model.state_dict().items():  # the model file's geometry, frozen
+        torch.testing.assert_close(trained.model.geometry.state_dict()[k], v.half().float(), msg=k)
+    ck = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    ck["config"]["preset"] = "paper"
+    torch.save(ck, tmp_path / "paper.pt")
+    with pytest.raises(CheckpointError, match="preset"):
+        train_texture(synth_root, geometry_run, tmp_path / "tex2", init=tmp_path / "paper.pt", val_split=None,
+                      limit=2, progress=False, log=lambda *_: None)

@@ -4,6 +4,8 @@
     bevgs ablate shared-backbone       E_g's features drive the texture branch (paper table 4 a)
     bevgs ablate no-elevation-guidance texture features over the height anchors (paper table 4 b)
     bevgs ablate grid --texture-factor F --gaussian-upsample U   grid resolutions (appendix table)
+    bevgs ablate no-colour-skip        the paper's exact texture branch (no RGB skip)
+    bevgs ablate no-pretrained-encoder E_t from random weights
     bevgs ablate table EVAL_DIR ...    one Markdown table of the rows' metrics.json
 
 Each variant trains into OUT/run (the same optimiser, schedule and budget
@@ -24,7 +26,11 @@ VARIANTS = {
     "shared-backbone": ("shared", "shared backbone: E_g's (frozen) features drive the texture branch"),
     "no-elevation-guidance": ("anchors", "without elevation guidance: features over the height anchors"),
     "grid": ("bevgs", "texture / Gaussian grid resolution (--texture-factor, --gaussian-upsample)"),
+    "no-colour-skip": ("bevgs", "without the colour skip: the paper's exact texture branch"),
+    "no-pretrained-encoder": ("bevgs", "E_t from random weights instead of ImageNet"),
 }
+#: The config each variant fixes (beyond its texture architecture).
+VARIANT_MODEL = {"no-colour-skip": {"texture_skip": "none"}, "no-pretrained-encoder": {"texture_pretrained": False}}
 
 
 def register(sub):
@@ -55,15 +61,18 @@ def run(args) -> int:
     arch, text = VARIANTS[args.variant]
     out = Path(args.out)
     overrides = overrides_from_args(args, "texture")
+    overrides["model"].update(VARIANT_MODEL.get(args.variant, {}))
     if args.variant == "grid":
         if args.texture_factor is None and args.gaussian_upsample is None:
             raise ValueError("ablate grid needs --texture-factor and/or --gaussian-upsample")
         if args.gaussian_scale is None and args.geometry:
             # Keep the Gaussians' size in proportion to their spacing (both presets use
-            # scale = 0.533 x spacing), so a coarser grid still covers the road.
-            from ..model.checkpoint import load_checkpoint
+            # scale = 0.533 x spacing), so a coarser grid still covers the road. The
+            # texture fields are the preset's (``train.texture.texture_config``).
+            from ..config import get_preset
+            from ..train.texture import load_geometry
 
-            cfg = load_checkpoint(args.geometry, branch="geometry")["config"]
+            cfg = get_preset(load_geometry(args.geometry)[0].config.preset)
             f_old = cfg.model.texture_factor * cfg.model.gaussian_upsample
             f_new = (args.texture_factor or cfg.model.texture_factor) * (args.gaussian_upsample or
                                                                           cfg.model.gaussian_upsample)
@@ -77,7 +86,8 @@ def run(args) -> int:
     row = {"variant": args.variant, "description": text, "texture_arch": arch, "texture_grid": r["texture_grid"],
            "gaussian_grid": r["gaussian_grid"], "train_time_s": res.train_time_s, "epochs": res.epochs,
            "steps": res.step, "aae_cm": r["aae_cm"], "right": r["right"], "next": r["next"],
-           "eval": str(out / "eval")}
+           "warp": r.get("warp"), "texture_skip": r.get("texture_skip"),
+           "texture_pretrained": r.get("texture_pretrained"), "eval": str(out / "eval")}
     atomic_write_text(out / "summary.json", json.dumps(row, indent=2) + "\n")
     print(format_table([row]))
     return 0
@@ -90,7 +100,7 @@ def _load_row(d: Path) -> dict:
     m = json.loads((d / "metrics.json").read_text())
     return {"variant": m.get("texture_arch", d.name), "texture_grid": m.get("texture_grid"),
             "gaussian_grid": m.get("gaussian_grid"), "train_time_s": m.get("train_time_s"),
-            "aae_cm": m.get("aae_cm"), "right": m["right"], "next": m["next"]}
+            "aae_cm": m.get("aae_cm"), "right": m["right"], "next": m["next"], "warp": m.get("warp")}
 
 
 def format_table(rows) -> str:
@@ -98,13 +108,18 @@ def format_table(rows) -> str:
         return "-" if v is None else f"{v:.{nd}f}"
 
     head = ("| variant | texture grid | Gaussian grid | AAE cm | right PSNR | right SSIM | right LPIPS | "
-            "next PSNR | next SSIM | next LPIPS | train s |")
-    lines = [head, "|" + "---|" * 11]
+            "next PSNR | next SSIM | next LPIPS | right / next PSNR exposure-corrected | "
+            "warp right / next PSNR | train s |")
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         g = lambda k: "x".join(str(v) for v in (r.get(k) or [])[::-1])  # noqa: E731  (cols x rows, as the paper)
+        c = lambda v: f(r[v].get("psnr_exposure_corrected"), 2)  # noqa: E731
+        w = r.get("warp") or {}
+        wp = lambda v: f((w.get(v) or {}).get("psnr"), 2)  # noqa: E731
         lines.append(f"| {r['variant']} | {g('texture_grid')} | {g('gaussian_grid')} | {f(r.get('aae_cm'), 3)} | "
                      f"{f(r['right']['psnr'], 2)} | {f(r['right']['ssim'], 3)} | {f(r['right']['lpips'], 3)} | "
                      f"{f(r['next']['psnr'], 2)} | {f(r['next']['ssim'], 3)} | {f(r['next']['lpips'], 3)} | "
+                     f"{c('right')} / {c('next')} | {wp('right')} / {wp('next')} | "
                      f"{f(r.get('train_time_s'), 0)} |")
     return "\n".join(lines)
 
