@@ -392,16 +392,25 @@ def plan_grid(drive: Drive, align: str = "drive", max_cells: int = MAX_CELLS) ->
         raise DriveError(f"unknown --align {align!r}; expected 'drive' or 'north'")
     origin = record_origin(drive.frames[0].record)
     corners = _roi_corners(drive.camera.camera_height)
-    pts, fwd = [], np.zeros(2)
+    pts, fwd, centres = [], np.zeros(2), []
     for f in drive.frames:
         pl = FramePlacement.of(f.record, drive.R_l2c, drive.T_l2c, origin)
         pts.append(pl.to_enu(corners))
+        centres.append(pl.t[:2])
         d = pl.A[:2, 2]  # the vertical frame's forward (z) axis in ENU, horizontal part
         fwd += d / max(np.linalg.norm(d), 1e-9)
     fwd /= len(drive.frames)
     heading = math.pi / 2
     if align == "drive" and np.linalg.norm(fwd) > 0.5:  # a loop has no one direction: north-up then
         heading = math.atan2(fwd[1], fwd[0])
+        # Over a long drive the path's own direction is what keeps the map narrow (a camera
+        # mounted 1 deg off the car's axis would widen a 1 km map by 17 m): the principal
+        # axis of the camera positions, pointing the way the car drove.
+        c = np.array(centres)
+        if np.linalg.norm(c[-1] - c[0]) > GEOMETRY_GRID.z_max:
+            axis = np.linalg.svd(c - c.mean(0), full_matrices=False)[2][0]
+            axis = axis if axis @ (c[-1] - c[0]) > 0 else -axis
+            heading = math.atan2(axis[1], axis[0])
     pts = np.concatenate(pts)
     probe = MapGrid(origin, heading, 0.0, 0.0, CELL, 1, 1)
     q = probe.to_map(pts)
