@@ -299,8 +299,9 @@ def test_texture_run_on_a_model_files_geometry_and_refusing_another_preset(synth
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["model"]["texture_skip"] == "colour" and cfg["model"]["texture_backbone"] == "tf_efficientnet_lite0"
     assert cfg["model"]["texture_pretrained"] is True  # E_t starts from the offline EfficientNet-Lite0 weights
-    for k, v in geo.model.state_dict().items():  # the model file's geometry, frozen
-        torch.testing.assert_close(trained.model.geometry.state_dict()[k], v.half().float(), msg=k)
+    for k, v in geo.model.state_dict().items():  # the model file's geometry (float16), frozen
+        if v.is_floating_point():
+            torch.testing.assert_close(trained.model.geometry.state_dict()[k], v.half().float(), msg=k)
     ck = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
     ck["config"]["preset"] = "paper"
     torch.save(ck, tmp_path / "paper.pt")
