@@ -18,7 +18,7 @@ from ..model.inputs import run_model
 #: A small fixed synthetic set (a seed not used for training), with every generator setting
 #: that decides the data pinned, so the set never drifts with the generator's defaults.
 REFERENCE_SET = {"sequences": 2, "frames": 4, "chunk": 4, "seed": 4242, "test_fraction": 0.5, "pcd": False,
-                 "pose": "free", "appearance": "rsrd"}
+                 "pose": "rest", "appearance": "broad"}
 
 
 def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> dict:

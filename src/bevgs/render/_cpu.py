@@ -18,19 +18,7 @@ against the PyTorch code, which is tested against gsplat's own reference.
 The kernels live in two files: ``_cpu_project`` (projection) and ``_cpu_raster``
 (binning and compositing); this module puts them together per image.
 
-Layout of the work (as in 3DGS / gsplat, run on CPU threads instead of CUDA blocks):
-
-* binning: visible Gaussians are put in depth order (stable), then listed in every
-  16x16 tile their pixel box touches, so each tile's list is front to back;
-* forward: one tile per task; Gaussians in list order, each updating only the
-  pixels of its box (alpha is below 1/255 outside it for opacities <= 1); per pixel
-  we keep the final transmittance and the list position of the last contributor;
-* backward: the same lists back to front, recovering T_i = T_{i+1} / (1 - alpha_i)
-  in float64; each list entry's gradient is summed over its pixels in float64 and
-  entries are reduced per Gaussian afterwards (no races, deterministic).
-
-Arithmetic in the forward is float32 for float32 inputs, like gsplat's kernels,
-so the threshold tests decide the same way as the reference does.
+The layout of the work (binning, forward, backward) is described in ``_cpu_raster``.
 """
 
 from __future__ import annotations
