@@ -4,9 +4,11 @@ Times the whole per-frame work of ``bevgs synth`` (left + right ray casting, GT,
 point cloud, JPEG/pickle/PCD writing) after one warm-up sequence, and writes JSON.
 Several ``--appearance`` looks are timed side by side in one run, interleaved
 over ``--repeats`` rounds (the machine's load then affects them alike), and their
-speed ratios to the first look are reported.
+speed ratios to the first look are reported. A look may name its pose model too,
+``POSE/LOOK`` (default pose: ``rest``), e.g. the earlier default ``free/rsrd`` beside
+the present ``rest/broad``.
 
-    python bench/synth.py [--frames 10] [--sequences 1] [--appearance rsrd broad] [--repeats 1]
+    python bench/synth.py [--frames 10] [--sequences 1] [--appearance free/rsrd rest/broad] [--repeats 1]
                           [--threads 2] [--out bench/results/synth.json]
 """
 
@@ -23,11 +25,18 @@ import torch
 from bevgs.data.synth import SynthConfig, write_dataset
 
 
+def _variant(name: str) -> dict:
+    """SynthConfig settings of a ``LOOK`` or ``POSE/LOOK`` name."""
+    pose, _, look = name.rpartition("/")
+    return {"appearance": look, "pose": pose or "rest"}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=10, help="frames per sequence")
     ap.add_argument("--sequences", type=int, default=1, help="sequences (each draws its own look)")
-    ap.add_argument("--appearance", nargs="+", default=["rsrd"], help="looks to time (side by side)")
+    ap.add_argument("--appearance", nargs="+", default=["rest/broad"],
+                    help="looks to time (side by side), each LOOK or POSE/LOOK")
     ap.add_argument("--repeats", type=int, default=1, help="interleaved rounds over the looks")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--supersample", type=int, default=1)
@@ -37,15 +46,15 @@ def main():
     seconds = {look: 0.0 for look in args.appearance}
     with tempfile.TemporaryDirectory() as tmp:
         for look in args.appearance:
-            write_dataset(Path(tmp) / f"warm_{look}", SynthConfig(sequences=1, frames=2, chunk=2, seed=99,
-                                                                   appearance=look))
+            write_dataset(Path(tmp) / f"warm_{look.replace('/', '_')}",
+                          SynthConfig(sequences=1, frames=2, chunk=2, seed=99, **_variant(look)))
         for r in range(args.repeats):
             order = args.appearance if r % 2 == 0 else args.appearance[::-1]
             for look in order:
                 cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.frames, seed=1,
-                                  supersample=args.supersample, appearance=look)
+                                  supersample=args.supersample, **_variant(look))
                 t = time.perf_counter()
-                write_dataset(Path(tmp) / f"run_{look}_{r}", cfg)
+                write_dataset(Path(tmp) / f"run_{look.replace('/', '_')}_{r}", cfg)
                 seconds[look] += time.perf_counter() - t
     frames = args.sequences * args.frames * args.repeats
     looks = {look: {"stereo_frames_per_second": frames / s, "seconds_per_frame": s / frames}
