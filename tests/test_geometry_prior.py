@@ -188,3 +188,23 @@ def test_the_geometry_task_adds_the_calibration_term():
         both, logs1 = GeometryTask(0.5).loss(net, batch)
     assert "bin_ce" not in logs0 and logs1["bin_ce"] > 0
     assert float(both) == pytest.approx(float(plain) + 0.5 * logs1["bin_ce"], rel=1e-5)
+
+
+def test_predict_gives_the_prior_the_calibration_when_there_is_one():
+    """Reconstruct and the drive map call the model through ``predict``: with the
+    calibration's R_l2c the prior is the graded car plane, without it a level car."""
+    from bevgs.infer.reconstruct import predict
+
+    net, cfg = _net()
+    R_l2c, R_vert2cam = _graded_frame()
+    batch = _batch(cfg, R_l2c, R_vert2cam)
+    H, W = cfg.data.input_size
+    cam = F.StereoCamera(batch["K"][0].double().numpy(), R_vert2cam, 0.12, W, H)
+    with torch.no_grad():
+        want = run_model(net, batch)["elevation"][0].numpy()
+    got = predict(net, batch["image"], cam, R_l2c=R_l2c).elevation
+    seen = np.isfinite(got)
+    assert seen.mean() > 0.5
+    np.testing.assert_allclose(got[seen], want[seen], atol=1e-4)
+    level = predict(net, batch["image"], cam).elevation
+    assert np.nanmax(np.abs(level - got)) > 1.0  # the level-car prior differs on a graded road

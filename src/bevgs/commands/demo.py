@@ -120,7 +120,7 @@ def _reconstruct_one(data_root: Path, out: Path, ckpt, video_frames: int) -> dic
     model, cfg = loaded.model, loaded.config
     image_path = ds.layout.image_path("test", frame.sequence, time_)
     x, camera, note = prepare_input(load_user_image(image_path), spec, cfg)
-    rec = predict(model, x, camera)
+    rec = predict(model, x, camera, R_l2c=spec.R_l2c)
     real = {"left": x[0].permute(1, 2, 0).numpy()}
     xr, _, _ = prepare_input(load_user_image(ds.layout.image_path("test", frame.sequence, time_, "right")), spec, cfg)
     real["right"] = xr[0].permute(1, 2, 0).numpy()

@@ -700,7 +700,7 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     spec = replace(drive.camera, pitch=pl.pitch, roll=pl.roll)
     x, camera, _ = prepare_input(load_user_image(frame.image), spec, cfg)
     s = world_scale(spec)
-    rec = predict(model, x, camera, scale=s)
+    rec = predict(model, x, camera, scale=s, R_l2c=drive.R_l2c)  # the car-plane prior reads the mount
     maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height)
     if rec.gaussians is not None:
         g = rec.gaussians
