@@ -412,3 +412,9 @@ def arg_float(lo: float, hi: float, open_lo: bool = False):
         return v
     parse.__name__ = "float"
     return parse
+
+
+def arg_limit(name: str):
+    """An argparse ``type``: a finite number within ``LIMITS[name]``."""
+    rng = LIMITS[name]
+    return arg_float(rng.lo, rng.hi, rng.open_lo)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..validate import arg_limit
 from ._args import add_budget_arguments, overrides_from_args, set_threads
 
 LEARNED = ("bevgs", "roadbev")
@@ -38,7 +39,7 @@ def register(sub):
     p.add_argument("--baselines", default=",".join(BASELINE_NAMES),
                    help="comma-separated parameter-free baselines to add as rows (default: all of "
                         f"{','.join(BASELINE_NAMES)}; 'none' for none)")
-    p.add_argument("--camera-height", type=float,
+    p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     p.add_argument("--eval-batch-size", type=int, default=4)
     p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")

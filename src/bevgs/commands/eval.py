@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..validate import arg_float, arg_int
+from ..validate import arg_float, arg_int, arg_limit
 from ._args import set_threads
 
 
@@ -22,7 +22,7 @@ def register(sub):
                           "from calibration + INS); plane-fit (each frame's least-squares plane of its own GT: an "
                           "oracle); warp (the car plane, plus the right and next views warped from the left image "
                           "through it)")
-    p.add_argument("--camera-height", type=arg_float(0.3, 3.0),
+    p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")
     p.add_argument("--out", required=True, help="output directory")

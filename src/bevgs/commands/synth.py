@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+from ..frames import REF_PLANE_Y
+from ..validate import arg_limit
+
 
 def register(sub):
     p = sub.add_parser("synth", help="write synthetic road sequences in the RSRD layout",
@@ -21,7 +24,7 @@ def register(sub):
                    help="rest (default): the rig is bolted to a car resting on the road (body on the footprint's "
                         "plane, suspension motion, INS = body attitude); free: the earlier model, camera height and "
                         "pitch drawn independently of the road")
-    p.add_argument("--camera-height", type=float, default=1.1,
+    p.add_argument("--camera-height", type=arg_limit("camera_height_m"), default=REF_PLANE_Y,
                    help="the rig's nominal camera height above the road in m (default 1.1, as RSRD)")
     p.add_argument("--height-jitter", type=float, default=None,
                    help="the rig's height is --camera-height +- this many metres per sequence "
@@ -55,8 +58,6 @@ def run(args) -> int:
                       camera_height=args.camera_height, suspension=not args.no_suspension)
     if not 0 <= cfg.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
-    if not 0.3 <= args.camera_height <= 3.0:
-        raise ValueError(f"--camera-height must be within [0.3, 3] m, got {args.camera_height}")
     if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:
         raise ValueError("--pitch-range needs 0 < LO < HI < 45 degrees")
     bar = tqdm(total=cfg.sequences * cfg.frames, desc="synth", unit="frame")

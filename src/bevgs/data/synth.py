@@ -37,13 +37,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
+from ..fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
 from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, decompose_xyz, enu_to_lla, ins_angles,
                       ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
-from ..fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
-from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
+from ..validate import number
 from .pcd import write_pcd
-from .rsrd import RSRDLayout
 from .raycast import render
+from .rsrd import RSRDLayout
 from .scene import DETAIL_RES, Appearance, RoadScene
 
 FRAME_DT = 0.2  # s, 5 Hz
@@ -648,9 +649,7 @@ def nominal_camera_height(root) -> float:
         h = json.loads(path.read_text()).get("camera_height", REF_PLANE_Y)
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: unreadable settings manifest ({e})") from e
-    if not isinstance(h, (int, float)) or not 0.3 <= h <= 3.0:
-        raise ValueError(f"{path}: camera_height must be a number of metres in [0.3, 3], got {h!r}")
-    return float(h)
+    return number(h, "camera_height", path, "camera_height_m")
 
 
 def config_from_manifest(d: dict, sequences: int) -> SynthConfig:

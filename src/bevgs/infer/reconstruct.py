@@ -42,6 +42,7 @@ from ..fileio import atomic_write_text
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, scale_intrinsics, vert2cam
 from ..losses import SPLAT_ALPHA, splat_mask
 from ..metrics import masked_psnr, masked_ssim_metric
+from ..model.inputs import run_model
 from ..render import save_ply
 from . import outputs as O
 from .camera_file import CameraSpec, plan_view
@@ -139,8 +140,7 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
         batch["R_l2c"] = torch.as_tensor(R_l2c, dtype=torch.float32)[None]
     model.eval()
     with torch.no_grad():
-        out = model(batch["image"], batch["K"], batch["R_vert2cam"],
-                    **{k: batch[k] for k in getattr(model, "extra_inputs", ()) if k in batch})
+        out = run_model(model, batch, missing_ok=True)
     elevation = out["elevation"][0].float().cpu().numpy()
     seen = O.visible_cells(camera, elevation)
     rec = Reconstruction((scale * np.where(seen, elevation, np.nan)).astype(np.float32),

@@ -11,15 +11,18 @@ from __future__ import annotations
 from torch import nn
 
 
-def model_inputs(model: nn.Module, batch: dict) -> dict:
-    """The keyword inputs ``model`` reads from ``batch`` beyond image, K and R_vert2cam."""
+def model_inputs(model: nn.Module, batch: dict, missing_ok: bool = False) -> dict:
+    """The keyword inputs ``model`` reads from ``batch`` beyond image, K and R_vert2cam.
+
+    A key the batch lacks is an error, unless ``missing_ok``: then it is left out and the
+    model uses its default (the car-plane prior without ``R_l2c``: a level car)."""
     keys = tuple(getattr(model, "extra_inputs", ()))
     missing = [k for k in keys if k not in batch]
-    if missing:
+    if missing and not missing_ok:
         raise KeyError(f"{type(model).__name__} needs the batch keys {missing}")
-    return {k: batch[k] for k in keys}
+    return {k: batch[k] for k in keys if k in batch}
 
 
-def run_model(model: nn.Module, batch: dict) -> dict:
+def run_model(model: nn.Module, batch: dict, missing_ok: bool = False) -> dict:
     """``model``'s output on a batch (a dict of tensors with the keys it reads)."""
-    return model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch))
+    return model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch, missing_ok))
