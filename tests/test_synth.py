@@ -139,6 +139,20 @@ def test_synth_is_deterministic_and_resumes(tmp_path):
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
 
 
+def test_parallel_workers_write_the_same_bytes(tmp_path):
+    from bevgs.data.synth import write_dataset
+
+    cfg = SynthConfig(sequences=2, frames=1, chunk=1, seed=5, pcd=False)
+    seen = []
+    one = write_dataset(tmp_path / "one", cfg)
+    two = write_dataset(tmp_path / "two", cfg, progress=lambda d, t, s: seen.append((d, t)), workers=2)
+    assert one["rendered"] == two["rendered"] == 2 and seen[-1] == (2, 2)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    assert len(files) > 5
+    for rel in files:
+        assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "two" / rel).read_bytes(), rel
+
+
 def test_resume_with_other_settings_is_refused(tmp_path):
     from bevgs.data.synth import write_dataset
 

@@ -41,6 +41,9 @@ def register(sub):
                         "sun, tone curves, vignetting and a stereo mismatch (for models meant for other renderers)")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
+    p.add_argument("--workers", type=int, default=1,
+                   help="sequences rendered at once in separate processes (default 1); the data are the "
+                        "same bytes for any number")
     p.set_defaults(func=run)
 
 
@@ -49,8 +52,8 @@ def run(args) -> int:
 
     from ..data.synth import SynthConfig, write_dataset
 
-    if args.sequences < 1 or args.frames < 1 or args.chunk < 1:
-        raise ValueError("--sequences, --frames and --chunk must be positive")
+    if args.sequences < 1 or args.frames < 1 or args.chunk < 1 or args.workers < 1:
+        raise ValueError("--sequences, --frames, --chunk and --workers must be positive")
     cfg = SynthConfig(sequences=args.sequences, frames=args.frames, chunk=args.chunk,
                       test_fraction=args.test_fraction, seed=args.seed, supersample=args.supersample,
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
@@ -66,7 +69,7 @@ def run(args) -> int:
         bar.n = done
         bar.refresh()
 
-    stats = write_dataset(args.out, cfg, progress)
+    stats = write_dataset(args.out, cfg, progress, workers=args.workers)
     bar.n = bar.total
     bar.close()
     print(json.dumps(stats, indent=2))

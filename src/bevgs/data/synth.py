@@ -675,13 +675,16 @@ def _check_manifest(out, cfg: SynthConfig) -> None:
         atomic_write_text(path, json.dumps(settings, indent=2) + "\n")
 
 
-def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
+def write_dataset(out, cfg: SynthConfig, progress=None, workers: int = 1) -> dict:
     """Write ``cfg.sequences`` sequences to ``out`` in RSRD layout; returns statistics.
 
     A sequence whose index chunks already exist is skipped (resume); ``out/synth.json``
     records the generator settings, and a resume with other settings is refused
     (it would mix two datasets). ``progress`` is called with (frames_done,
-    frames_total, seconds) after each frame."""
+    frames_total, seconds) after each frame (after each sequence with ``workers`` > 1).
+    ``workers`` > 1 renders that many sequences at once in separate processes, each
+    with its share of the CPU threads; every sequence is seeded by its index alone, so
+    the bytes do not depend on ``workers``."""
     from pathlib import Path
 
     out = Path(out)
@@ -694,21 +697,55 @@ def write_dataset(out, cfg: SynthConfig, progress=None) -> dict:
     splits = chunk_splits(cfg.sequences * chunks_per_seq, cfg)
     total = cfg.sequences * cfg.frames
     done, rendered, t_start = 0, 0, _time.perf_counter()
+    todo = []
     for s in range(cfg.sequences):
         seq_splits = splits[s * chunks_per_seq:(s + 1) * chunks_per_seq]
         index_paths = [RSRDLayout(out).filenames / sp / f"seq{s:04d}_chunk{c:02d}.pkl"
                        for c, sp in enumerate(seq_splits)]
         if all(p.exists() for p in index_paths):
             done += cfg.frames
-            continue
-        for _ in _write_sequence(out, s, cfg, seq_splits, index_paths):
-            done += 1
-            rendered += 1
-            if progress:
-                progress(done, total, _time.perf_counter() - t_start)
+        else:
+            todo.append((s, seq_splits, index_paths))
+
+    def tick(n):
+        nonlocal done, rendered
+        done, rendered = done + n, rendered + n
+        if progress:
+            progress(done, total, _time.perf_counter() - t_start)
+
+    if workers > 1 and len(todo) > 1:
+        _write_parallel(out, cfg, todo, workers, tick)
+    else:
+        for s, seq_splits, index_paths in todo:
+            for _ in _write_sequence(out, s, cfg, seq_splits, index_paths):
+                tick(1)
     return {"sequences": cfg.sequences, "frames": total, "rendered": rendered,
             "seconds": _time.perf_counter() - t_start,
             "train_chunks": splits.count("train"), "test_chunks": splits.count("test")}
+
+
+def _write_parallel(out, cfg: SynthConfig, todo, workers: int, tick) -> None:
+    """Render the sequences of ``todo`` in ``workers`` spawned processes."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import os
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                initializer=torch.set_num_threads, initargs=(threads,)) as pool:
+        jobs = [pool.submit(_write_sequence_job, out, s, cfg, sp, ip) for s, sp, ip in todo]
+        try:
+            for job in cf.as_completed(jobs):
+                tick(job.result())
+        except BaseException:
+            for job in jobs:
+                job.cancel()
+            raise
+
+
+def _write_sequence_job(out, s: int, cfg: SynthConfig, seq_splits, index_paths) -> int:
+    """One sequence, whole, in a worker process; returns its frame count."""
+    return sum(1 for _ in _write_sequence(out, s, cfg, seq_splits, index_paths))
 
 
 def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
