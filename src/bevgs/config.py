@@ -85,8 +85,14 @@ class ModelConfig:
         return GEOMETRY_GRID.refined(self.texture_factor).shape
 
     @property
+    def gaussian_grid(self):
+        """The grid the Gaussians lie on (``frames.Grid``): the geometry grid refined
+        ``texture_factor * gaussian_upsample`` times per axis."""
+        return GEOMETRY_GRID.refined(self.texture_factor * self.gaussian_upsample)
+
+    @property
     def gaussian_grid_shape(self) -> tuple[int, int]:
-        return GEOMETRY_GRID.refined(self.texture_factor * self.gaussian_upsample).shape
+        return self.gaussian_grid.shape
 
 
 @dataclass

@@ -226,6 +226,11 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+#: R_l2c of a level car (its up axis the vertical) seen from the vertical frame, as
+#: ``R_vert2cam @ LEVEL_CAR_FROM_VERTICAL``: the car-plane prior of a frame without a
+#: calibration is then the reference plane.
+LEVEL_CAR_FROM_VERTICAL = rot_x(np.pi / 2)
+
 HALF_PI = 1.5708  # RSRD's value in "pitch = a - 1.5708"; kept so GT built from RSRD matches
 #: RSRD's degree -> radian factor (docs/formulas.md). Used in both directions, so
 #: records written by bevgs round-trip exactly.

@@ -1,4 +1,5 @@
-"""``bevgs export RUN --out MODEL.safetensors``: a trained full model as a model file."""
+"""``bevgs export RUN --out MODEL.safetensors``: a trained full model as a model file;
+``bevgs export RUN|MODEL --format onnx --out M.onnx``: the whole predictor as an ONNX graph."""
 
 from __future__ import annotations
 
@@ -7,12 +8,20 @@ from pathlib import Path
 
 
 def register(sub):
-    p = sub.add_parser("export", help="write a trained full model (texture run) as a .safetensors model file",
-                       description="Write the geometry + texture weights of a texture run as NAME.safetensors "
-                                   "(float16) with NAME.json (config, architecture, metrics, commands) beside it: "
-                                   "the format of the shipped model, loaded by every --ckpt.")
-    p.add_argument("run", help="texture run directory or checkpoint file")
-    p.add_argument("--out", required=True, help="output .safetensors path")
+    p = sub.add_parser("export", help="write a trained model as a .safetensors model file or an ONNX graph",
+                       description="--format safetensors (default): write the geometry + texture weights of a "
+                                   "texture run as NAME.safetensors (float16) with NAME.json (config, architecture, "
+                                   "metrics, commands) beside it: the format of the shipped model, loaded by every "
+                                   "--ckpt. --format onnx: write the whole predictor of a run, a model file or "
+                                   "'shipped' as one ONNX graph (image, K, R_vert2cam[, R_l2c] -> elevation, "
+                                   "uncertainty[, sh]) with its config inside, checked against PyTorch on "
+                                   "onnxruntime; 'bevgs reconstruct --ckpt M.onnx' runs it.")
+    p.add_argument("run", help="texture run directory or checkpoint file (--format onnx: also a geometry run, "
+                               "a .safetensors model file, or 'shipped')")
+    p.add_argument("--out", required=True, help="output path: .safetensors, or .onnx with --format onnx")
+    p.add_argument("--format", choices=["safetensors", "onnx"], default="safetensors",
+                   help="safetensors (default): a bevgs model file; onnx: the predictor for onnxruntime")
+    p.add_argument("--opset", type=int, default=None, help="--format onnx: the ONNX opset (default 17; 16-20)")
     p.add_argument("--geometry", help="geometry run whose weights replace the texture run's frozen geometry "
                                       "(recorded in the metadata)")
     p.add_argument("--name", help="model name recorded in the metadata")
@@ -24,6 +33,10 @@ def register(sub):
 
 
 def run(args) -> int:
+    if args.format == "onnx":
+        return _export_onnx(args)
+    if args.opset is not None:
+        raise ValueError("--opset is for --format onnx")
     from ..model import export_model, load_model
 
     loaded = load_model(args.run, branch="texture")
@@ -59,4 +72,21 @@ def run(args) -> int:
         print(f"reference set: {meta['reference']}")
     size = path.stat().st_size / 1e6
     print(f"wrote {path} ({size:.1f} MB) and {path.with_suffix('.json')}")
+    return 0
+
+
+def _export_onnx(args) -> int:
+    from ..deploy.onnx_export import DEFAULT_OPSET, export_onnx
+    from ..model import load_model
+
+    for flag in ("geometry", "name", "commands"):
+        if getattr(args, flag):
+            raise ValueError(f"--{flag} is for --format safetensors")
+    loaded = load_model(None if args.run == "shipped" else args.run)
+    source = {**loaded.describe(), "branch": loaded.branch, "arch": loaded.arch, "preset": loaded.config.preset}
+    meta = export_onnx(loaded.model, loaded.config, args.out, args.opset or DEFAULT_OPSET, source=source)
+    size = Path(args.out).stat().st_size / 1e6
+    diffs = ", ".join(f"{k} {v:.2e}" for k, v in meta["parity"].items())
+    print(f"wrote {args.out} ({size:.1f} MB, opset {meta['opset']}, inputs {meta['inputs']}, outputs {meta['outputs']})")
+    print(f"onnxruntime against PyTorch, largest differences: {diffs}")
     return 0

@@ -27,7 +27,8 @@ def register(sub):
     p.add_argument("--next", dest="next_image", help="the real next frame, shown beside the rendered next view")
     p.add_argument("--next-distance", type=arg_float(0.0, 50.0, open_lo=True), default=1.0,
                    help="metres ahead of the next-frame view (default 1.0)")
-    p.add_argument("--ckpt", help="model: a .safetensors model file or a training run (default: the shipped model)")
+    p.add_argument("--ckpt", help="model: a .safetensors model file, a training run, or an .onnx predictor "
+                                  "(bevgs export --format onnx; run by onnxruntime) (default: the shipped model)")
     p.add_argument("--refine", type=arg_int(0, 100000), default=0, metavar="N",
                    help="test-time optimisation iterations (default 0)")
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
@@ -77,7 +78,7 @@ def _reconstruct(args, out: Path) -> int:
 
     t0 = time.perf_counter()
     spec = camera_spec(args)
-    loaded = load_model(args.ckpt)
+    loaded = load_model(args.ckpt, onnx_ok=True)
     model, cfg = loaded.model, loaded.config
     image = load_user_image(Path(args.image))
     x, camera, note = prepare_input(image, spec, cfg)

@@ -34,7 +34,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..config import GEOMETRY_PRIORS, ModelConfig
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y, anchor_ys, elevation_to_y, rot_x, scale_intrinsics
+from ..frames import (GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, anchor_ys, elevation_to_y,
+                      scale_intrinsics)
 from .backbones import FeatureEncoder
 from .car_plane import car_plane_elevation
 
@@ -46,9 +47,6 @@ PRIOR_ANCHOR_SPAN = 0.24
 #: Bound (cm per m) of the two tilts of the per-frame plane correction H_ref (``car-plane``):
 #: the suspension's tenths of a degree and the grade's change ahead of the car.
 PLANE_TILT_RANGE = 3.0
-#: R_l2c of a level car (its up axis the vertical) seen from the vertical frame: the
-#: car-plane prior of a frame without a calibration is the reference plane.
-LEVEL_CAR_FROM_VERTICAL = rot_x(np.pi / 2)
 
 # ------------------------------------------------------------ view transform
 

@@ -1,11 +1,14 @@
 """Loading a model: the one way every command, evaluation and trainer gets one.
 
-A model comes from one of three sources, told apart in one place (``model_source``):
+A model comes from one of four sources, told apart in one place (``model_source``):
 
 * nothing (None): the model shipped inside the package (``model_file.shipped_model_path``);
 * a ``.safetensors`` model file (the format of ``bevgs export``, ``model_file``);
 * a training run directory or checkpoint file (``checkpoint``): a geometry run, or a
-  texture run, which holds the whole model (frozen geometry included).
+  texture run, which holds the whole model (frozen geometry included);
+* an ``.onnx`` predictor (``bevgs export --format onnx``), run by onnxruntime
+  (``bevgs.deploy``): only where the caller says it can take one (``onnx_ok``), as it
+  gives the predictor's outputs and nothing of the networks inside.
 
 Every weight comes from the file, so the networks are built without ImageNet weights
 (``weights_config``); the loaded config itself is left as it was trained, so what an
@@ -31,13 +34,15 @@ from .model_file import ModelFileError, read_model_file, shipped_model_path
 from .registry import build_geometry_model
 
 #: Where a model can come from (``model_source``).
-SOURCES = ("shipped", "model file", "checkpoint")
+SOURCES = ("shipped", "model file", "checkpoint", "onnx model")
 
 
 def model_source(ckpt: str | Path | None) -> str:
     """Which of ``SOURCES`` ``ckpt`` (a ``--ckpt`` value) names."""
     if ckpt is None:
         return "shipped"
+    if str(ckpt).endswith(".onnx"):
+        return "onnx model"
     return "model file" if str(ckpt).endswith(".safetensors") else "checkpoint"
 
 
@@ -73,22 +78,25 @@ class LoadedModel:
 
     def describe(self) -> dict:
         """What ``summary.json`` files record of the model."""
-        if self.source in ("shipped", "model file"):
+        if self.source in ("shipped", "model file", "onnx model"):
             return {"source": self.source, "path": self.path, "name": self.info.get("name")}
         return {"source": self.source, "path": str(self.given)}
 
 
 def load_model(ckpt: str | Path | None = None, expected_preset: str | None = None, device="cpu",
-               branch: str | None = None) -> LoadedModel:
+               branch: str | None = None, onnx_ok: bool = False) -> LoadedModel:
     """Load the model ``ckpt`` names (see the module docstring).
 
     ``expected_preset`` refuses a model of another preset; ``branch`` ("geometry" or
-    "texture") refuses a model of the other kind (model files always hold full models).
-    Raises ModelFileError / CheckpointError / FileNotFoundError with the reason.
+    "texture") refuses a model of the other kind (model files always hold full models);
+    an ``.onnx`` file is refused unless ``onnx_ok``.
+    Raises ModelFileError / CheckpointError / OnnxModelError / FileNotFoundError with the reason.
     """
     if branch not in (None, "geometry", "texture"):
         raise ValueError(f"unknown branch {branch!r}; expected 'geometry' or 'texture'")
     source = model_source(ckpt)
+    if source == "onnx model":
+        return _load_onnx(Path(ckpt), expected_preset, branch, onnx_ok)
     if source != "checkpoint":
         if branch == "geometry":
             raise ModelFileError(f"{ckpt or shipped_model_path()}: a model file holds a full model; "
@@ -128,3 +136,20 @@ def load_model(ckpt: str | Path | None = None, expected_preset: str | None = Non
                               f"({str(e).splitlines()[-1][:300]})") from None
     return LoadedModel(model.to(device).eval(), cfg, f"{kind} run", ck["path"], str(ckpt), kind, arch, meta,
                        ck.get("epoch"), ck.get("step"), ck.get("train_time_s"))
+
+
+def _load_onnx(path: Path, expected_preset: str | None, branch: str | None, onnx_ok: bool) -> LoadedModel:
+    if not onnx_ok:
+        raise ModelFileError(f"{path}: an ONNX predictor gives elevation, uncertainty and SH only, and runs in "
+                             "'bevgs reconstruct'; this command needs the model's networks: give its "
+                             ".safetensors model file or its training run")
+    from ..deploy import OnnxModel
+
+    m = OnnxModel(path)
+    if expected_preset and m.config.preset != expected_preset:
+        raise ModelFileError(f"{path}: the model is for the '{m.config.preset}' preset, not '{expected_preset}'")
+    if branch and m.branch != branch:
+        raise ModelFileError(f"{path}: a {m.branch} model; a {branch} model was asked for")
+    arch = m.meta.get("texture_arch") or m.meta.get("source", {}).get("arch") or "bevgs"
+    return LoadedModel(m, m.config, "onnx model", str(path), str(path), m.branch, arch, m.meta.get("source", {}),
+                       info={"name": path.stem, **m.meta})

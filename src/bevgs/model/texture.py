@@ -201,7 +201,7 @@ class TextureNet(nn.Module):
         if skip == "colour" and (self.patch < 1 or self.patch % 2 == 0):
             raise ValueError(f"texture_patch must be an odd number of pixels >= 1, got {self.patch}")
         self.texture_grid = GEOMETRY_GRID.refined(cfg.texture_factor)
-        self.gaussian_grid = GEOMETRY_GRID.refined(cfg.texture_factor * cfg.gaussian_upsample)
+        self.gaussian_grid = cfg.gaussian_grid
         pretrained = bool(cfg.pretrained and cfg.texture_pretrained)
         self.encoder = FeatureEncoder(cfg.texture_backbone, C, pretrained) if encoder else None
         if query == "anchors":
