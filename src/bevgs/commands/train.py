@@ -1,7 +1,13 @@
-"""``bevgs train geometry|texture``: train a branch of BEV-GS."""
+"""``bevgs train geometry|texture``: train a branch of BEV-GS.
+
+In several processes: ``torchrun --nproc_per_node N -m bevgs.cli train ...``, or
+``--nproc N``, which starts torchrun on this machine with the same command line
+(``bevgs.train.distributed``). ``--batch-size`` is then the global batch.
+"""
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -40,6 +46,7 @@ def register(sub):
     g.add_argument("--override", action="store_true",
                    help="with --resume: accept settings other than the run's (batch size, lr, ...); the changes "
                         "are recorded in run.json")
+    add_nproc_argument(g)
     g.set_defaults(func=run_geometry)
     t = branches.add_parser(
         "texture", help="train the texture branch (geometry frozen) with the colour loss",
@@ -51,7 +58,59 @@ def register(sub):
     t.add_argument("--override", action="store_true",
                    help="with --resume: accept settings other than the run's (batch size, lr, ...); the changes "
                         "are recorded in run.json")
+    add_nproc_argument(t)
     t.set_defaults(func=run_texture)
+
+
+def add_nproc_argument(p) -> None:
+    p.add_argument("--nproc", type=int,
+                   help="train in N processes on this machine (DistributedDataParallel, started through torchrun: "
+                        "one per GPU on CUDA, gloo on the CPU); --batch-size is the global batch, split evenly "
+                        "over them. For several machines run torchrun yourself (README)")
+
+
+def torchrun_args(nproc: int, argv: list[str]):
+    """torchrun's options for ``python -m bevgs.cli argv`` in ``nproc`` processes on this machine.
+
+    ``argv`` is set after parsing: torchrun's own parser would take bevgs options for
+    abbreviations of its own (``--nproc`` for ``--nproc-per-node``)."""
+    from torch.distributed.run import parse_args
+
+    args = parse_args(["--standalone", "--nproc-per-node", str(nproc), "-m", "bevgs.cli"])
+    args.training_script_args = list(argv)
+    return args
+
+
+def start_torchrun(args) -> int:
+    """Run torchrun (``torch.distributed.run``) with ``args`` here -> the exit status of the
+    first process that failed (each has printed its error), else 0."""
+    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
+    from torch.distributed.run import run
+
+    try:
+        run(args)
+    except ChildFailedError as e:
+        code = e.get_first_failure()[1].exitcode
+        return code if code > 0 else 1
+    return 0
+
+
+def launch(args) -> int | None:
+    """``--nproc N``: run this command line under torchrun (its exit status), or None to
+    train in this process (no ``--nproc``, N = 1, or this is one of torchrun's processes)."""
+    n = getattr(args, "nproc", None)
+    if n is None:
+        return None
+    if n < 1:
+        raise ValueError(f"--nproc {n}: expected at least 1 process")
+    if "LOCAL_WORLD_SIZE" in os.environ:  # started by torchrun, maybe by --nproc itself
+        if int(os.environ["LOCAL_WORLD_SIZE"]) != n:
+            raise ValueError(f"--nproc {n}, but torchrun started {os.environ['LOCAL_WORLD_SIZE']} processes on "
+                             "this machine; under torchrun leave --nproc out")
+        return None
+    if n == 1:
+        return None
+    return start_torchrun(torchrun_args(n, sys.argv[1:]))
 
 
 def geometry_config(out: Path, preset: str | None, resume: bool):
@@ -67,45 +126,48 @@ def geometry_config(out: Path, preset: str | None, resume: bool):
 
 
 def run_geometry(args) -> int:
-    from ..train.resume import allow_overrides
-
-    with allow_overrides(args.override):
-        return _train_geometry(args)
-
-
-def _train_geometry(args) -> int:
-    from ..config import apply_overrides
-    from ..train import train_geometry
-
-    set_threads(args)
-    out = Path(args.out)
-    cfg = apply_overrides(geometry_config(out, args.preset, args.resume), overrides_from_args(args, "geometry"))
-    res = train_geometry(args.data, cfg, out, arch=args.arch, resume=args.resume, device=args.device,
-                         val_split=val_split(args), cache=not args.no_cache, limit=args.limit,
-                         argv=["bevgs", *sys.argv[1:]], init=args.init,
-                         max_steps_per_epoch=args.max_steps_per_epoch)
-    print(f"trained {res.epochs} epochs ({res.step} steps, {res.train_time_s:.0f} s); "
-          f"checkpoint: {out / 'checkpoints' / 'last.pt'}")
-    return 0
+    return _run(args, _train_geometry)
 
 
 def run_texture(args) -> int:
+    return _run(args, _train_texture)
+
+
+def _run(args, train) -> int:
+    """``train(args, device)`` in this process (one of torchrun's, in its process group), or
+    the command line again under torchrun for ``--nproc``."""
+    from ..train import distributed
     from ..train.resume import allow_overrides
 
-    with allow_overrides(args.override):
-        return _train_texture(args)
+    status = launch(args)
+    if status is not None:
+        return status
+    set_threads(args)
+    with allow_overrides(args.override), distributed.session(args.device) as device:
+        res = train(args, device)
+        if distributed.is_main():
+            print(f"trained {res.epochs} epochs ({res.step} steps, {res.train_time_s:.0f} s); "
+                  f"checkpoint: {Path(args.out) / 'checkpoints' / 'last.pt'}")
+    return 0
 
 
-def _train_texture(args) -> int:
+def _train_geometry(args, device):
+    from ..config import apply_overrides
+    from ..train import train_geometry
+
+    out = Path(args.out)
+    cfg = apply_overrides(geometry_config(out, args.preset, args.resume), overrides_from_args(args, "geometry"))
+    return train_geometry(args.data, cfg, out, arch=args.arch, resume=args.resume, device=device,
+                          val_split=val_split(args), cache=not args.no_cache, limit=args.limit,
+                          argv=["bevgs", *sys.argv[1:]], init=args.init,
+                          max_steps_per_epoch=args.max_steps_per_epoch)
+
+
+def _train_texture(args, device):
     from ..train import train_texture
 
-    set_threads(args)
-    out = Path(args.out)
-    res = train_texture(args.data, args.geometry, out, texture_arch=args.arch,
-                        overrides=overrides_from_args(args, "texture"), resume=args.resume, device=args.device,
-                        val_split=val_split(args), cache=not args.no_cache, limit=args.limit,
-                        val_limit=args.val_limit, max_steps_per_epoch=args.max_steps_per_epoch,
-                        argv=["bevgs", *sys.argv[1:]], init=args.init)
-    print(f"trained {res.epochs} epochs ({res.step} steps, {res.train_time_s:.0f} s); "
-          f"checkpoint: {out / 'checkpoints' / 'last.pt'}")
-    return 0
+    return train_texture(args.data, args.geometry, Path(args.out), texture_arch=args.arch,
+                         overrides=overrides_from_args(args, "texture"), resume=args.resume, device=device,
+                         val_split=val_split(args), cache=not args.no_cache, limit=args.limit,
+                         val_limit=args.val_limit, max_steps_per_epoch=args.max_steps_per_epoch,
+                         argv=["bevgs", *sys.argv[1:]], init=args.init)

@@ -45,6 +45,12 @@ class GeometryTask:
             aae = (out["elevation"].float() - batch["ele_gt"])[v].abs().mean().item() if v.any() else float("nan")
         return loss, {"aae_cm": aae, **logs}
 
+    def loss_weight(self, batch: dict) -> float:
+        """What the loss averages over, the batch's valid cells (processes weight their losses
+        by it: exactly the global batch's smooth-L1 and AAE; the bins' term averages over the
+        valid cells within the bins' range, nearly all of them)."""
+        return float(batch["valid"].bool().sum())
+
     def validate(self, model: nn.Module, loader, device) -> dict:
         losses = []
 

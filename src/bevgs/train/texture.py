@@ -50,6 +50,7 @@ from ..model.checkpoint import init_from_checkpoint, load_checkpoint
 from ..model.inputs import run_model
 from ..model.exposure import exposure_corrected
 from ..model.loading import build_full_model, model_source
+from .distributed import main_only
 from .trainer import Trainer, TrainResult, write_run_info
 
 #: Views the colour loss is applied to (the current frame's stereo pair).
@@ -101,6 +102,11 @@ class TextureTask:
     def loss(self, model: nn.Module, batch: dict):
         loss, logs, _ = stereo_colour_loss(model, batch, self.l1_weight, exposure_fit=self.exposure_fit)
         return loss, logs
+
+    def loss_weight(self, batch: dict) -> float:
+        """What the loss averages over, the batch's images (per view, those with splatted
+        pixels: all of them where the road is seen by both cameras)."""
+        return float(len(batch["image"]))
 
     def validate(self, model: nn.Module, loader, device) -> dict:
         scorer = NovelViewScorer(lpips=None, l1_weight=self.l1_weight)
@@ -176,6 +182,7 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
     the geometry still comes from ``geometry_run``.
     """
     run = Path(run)
+    log = main_only(log)  # under torchrun, rank 0 alone speaks
     has_ckpt = (run / "checkpoints" / "last.pt").exists()
     if not resume and has_ckpt:
         raise ValueError(f"{run} already holds a trained run; pass --resume to continue it or choose another --out")

@@ -10,6 +10,12 @@ loss and ETA, a checkpoint every epoch, ``resume``, and the curves
 Runs are reproducible: the model is built after seeding, and the shuffle order
 of epoch e depends only on (seed, e), so a resumed run sees the same batches as
 an uninterrupted one.
+
+Under torchrun (``bevgs.train.distributed``) the same trainer runs in every process:
+``batch_size`` is the global batch, each process takes its share of every global
+batch, DDP averages the gradients of the losses weighted by their shares
+(``Task.loss_weight``), and rank 0 alone writes the run and logs. N processes then
+train as one process on the same global batches.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from ..config import Config
 from ..device import move_to, resolve_device
 from ..fileio import atomic_write_text
 from ..model.checkpoint import LAST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
+from . import distributed
 from .resume import resume_overrides
 
 
@@ -46,6 +53,18 @@ class Task(Protocol):
 
     def validate(self, model: nn.Module, loader: DataLoader, device: torch.device) -> dict:
         """Model in eval mode -> dict of floats (e.g. aae_cm)."""
+
+    # Optional: ``loss_weight(batch) -> float``, what the loss of a batch averages over (the
+    # valid cells of a per-cell mean). Several processes weight their losses by it so that
+    # they train on the mean over the global batch; without it, the samples of the batch.
+
+
+def loss_weight(task: Task, batch: dict) -> float:
+    """What ``task``'s loss of ``batch`` averages over: ``task.loss_weight(batch)``, else
+    the batch's samples."""
+    if hasattr(task, "loss_weight"):
+        return float(task.loss_weight(batch))
+    return float(next(len(v) for v in batch.values() if isinstance(v, torch.Tensor)))
 
 
 def lr_factor(step: int, total_steps: int, final_ratio: float) -> float:
@@ -77,30 +96,36 @@ class Trainer:
                  val_set: Dataset | None = None, device: str | torch.device = "auto", meta: dict | None = None,
                  meta_must_match: tuple[str, ...] = (), progress: bool = True, log: Callable[[str], None] = print,
                  max_steps_per_epoch: int | None = None):
+        distributed.require_group()
         self.cfg = cfg
         self.tc = cfg.train
         self.run = Path(run)
         self.device = resolve_device(device) if isinstance(device, str) else device
-        self.model = model.to(self.device)
+        self.world = distributed.world_size()
+        self.main = distributed.is_main()  # rank 0: writes the run, logs, shows the progress bar
         self.task = task
         self.train_set = train_set
         self.val_set = val_set
         self.meta = dict(meta or {})
         self.meta_must_match = meta_must_match
-        self.progress = progress
-        self.log = log
+        self.progress = progress and self.main
+        self.log = distributed.main_only(log)
         self.amp = bool(self.tc.amp) and self.device.type == "cuda"
         if self.tc.amp and not self.amp:
-            log("note: mixed precision (amp) is only used on CUDA; training in float32")
+            self.log("note: mixed precision (amp) is only used on CUDA; training in float32")
         n = len(train_set)
         if n == 0:
             raise ValueError("the training set is empty")
+        distributed.local_batch(self.tc.batch_size, self.world)  # refuses a batch the processes cannot share
+        self.model, note = distributed.sync_batchnorm(model.to(self.device), self.device)
+        if note:
+            self.log(note)
         self.steps_per_epoch = n // self.tc.batch_size if n >= self.tc.batch_size else 1
         if max_steps_per_epoch:
             self.steps_per_epoch = min(self.steps_per_epoch, max_steps_per_epoch)
         self.total_steps = self.steps_per_epoch * self.tc.epochs
-        decay = [p for n_, p in model.named_parameters() if p.requires_grad and p.ndim > 1]
-        no_decay = [p for n_, p in model.named_parameters() if p.requires_grad and p.ndim <= 1]
+        decay = [p for n_, p in self.model.named_parameters() if p.requires_grad and p.ndim > 1]
+        no_decay = [p for n_, p in self.model.named_parameters() if p.requires_grad and p.ndim <= 1]
         if not decay and not no_decay:
             raise ValueError("the model has no trainable parameters")
         self.optimizer = torch.optim.AdamW(
@@ -114,6 +139,7 @@ class Trainer:
         self.history = {"train": [], "epochs": []}
         self.train_time_s = 0.0
         self._tb = None
+        self.net = distributed.wrap(self.model, self.device)  # what the steps call: DDP under torchrun
 
     # ------------------------------------------------------------ checkpoints
 
@@ -172,11 +198,19 @@ class Trainer:
     # --------------------------------------------------------------- training
 
     def _loader(self, dataset, shuffle: bool, epoch: int = 0) -> DataLoader:
-        g = torch.Generator()
-        g.manual_seed(self.tc.seed * 100003 + epoch)
-        return DataLoader(dataset, batch_size=self.tc.batch_size, shuffle=shuffle, drop_last=shuffle and
-                          len(dataset) >= self.tc.batch_size, num_workers=self.tc.num_workers, generator=g,
-                          pin_memory=self.device.type == "cuda", persistent_workers=False)
+        """Training (``shuffle``): this process's share of epoch ``epoch``'s global batches.
+        Validation: the whole set in order (rank 0 validates alone)."""
+        pin = self.device.type == "cuda"
+        if not shuffle:
+            g = torch.Generator()
+            g.manual_seed(distributed.shuffle_seed(self.tc.seed, epoch))
+            return DataLoader(dataset, batch_size=self.tc.batch_size, shuffle=False, num_workers=self.tc.num_workers,
+                              generator=g, pin_memory=pin, persistent_workers=False)
+        batches = distributed.GlobalBatches(len(dataset), self.tc.batch_size, self.tc.seed, distributed.rank(),
+                                            self.world, drop_last=len(dataset) >= self.tc.batch_size)
+        batches.set_epoch(epoch)
+        return DataLoader(dataset, batch_sampler=batches, num_workers=self.tc.num_workers,
+                          generator=batches.generator, pin_memory=pin, persistent_workers=False)
 
     def _tensorboard(self):
         if self._tb is None:
@@ -191,13 +225,28 @@ class Trainer:
     def _write_curves(self) -> None:
         atomic_write_text(self.run / "stats" / "curves.json", json.dumps(self.history, indent=1) + "\n")
 
+    def _global_loss(self, loss: torch.Tensor, logs: dict, batch: dict) -> tuple[torch.Tensor, float, dict]:
+        """(the loss to back-propagate, the global batch's loss, its logs).
+
+        Alone: the loss as it is. Under DDP, which averages the gradients over the N
+        processes, each loss is scaled by N w / W (w its weight, W the global weight) so
+        that the average is the loss of the global batch; the logged loss and logs are
+        the weighted means over the processes (the same numbers one process logs)."""
+        if self.world == 1:
+            return loss, float(loss.detach()), logs
+        w = loss_weight(self.task, batch)
+        means, total = distributed.global_means({"loss": float(loss.detach()), **logs}, w)
+        share = w * self.world / total if total else 0.0
+        return loss * share, means.pop("loss"), means
+
     def train_step(self, batch: dict) -> tuple[float, dict]:
-        self.model.train()
+        self.net.train()
         batch = move_to(batch, self.device)
         with torch.autocast("cuda", dtype=torch.float16, enabled=self.amp):
-            loss, logs = self.task.loss(self.model, batch)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite loss {loss.item()} at step {self.step}")
+            loss, logs = self.task.loss(self.net, batch)
+        loss, value, logs = self._global_loss(loss, logs, batch)
+        if not math.isfinite(value):  # the global loss: every process stops here together
+            raise FloatingPointError(f"non-finite loss {value} at step {self.step}")
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         if self.tc.grad_clip and self.tc.grad_clip > 0:
@@ -207,10 +256,11 @@ class Trainer:
         self.scaler.update()
         self.scheduler.step()
         self.step += 1
-        return float(loss.detach()), logs
+        return value, logs
 
     def validate(self) -> dict:
-        if self.val_set is None or len(self.val_set) == 0:
+        """The task's validation on rank 0 (the others get {})."""
+        if self.val_set is None or len(self.val_set) == 0 or not self.main:
             return {}
         self.model.eval()
         with torch.no_grad(), torch.autocast("cuda", dtype=torch.float16, enabled=self.amp):
@@ -219,20 +269,23 @@ class Trainer:
     def fit(self) -> TrainResult:
         from tqdm import tqdm
 
-        self.run.mkdir(parents=True, exist_ok=True)
-        self.cfg.save(self.run / "config.json")
+        distributed.check_same([self.epoch, self.step], "where the run stands (epoch, step)")
+        if self.main:
+            self.run.mkdir(parents=True, exist_ok=True)
+            self.cfg.save(self.run / "config.json")
         if self.epoch >= self.tc.epochs:
             self.log(f"{self.run}: already trained for {self.epoch} of {self.tc.epochs} epochs; nothing to do")
             return TrainResult(self.run, self.epoch, self.step, self.history, self.train_time_s)
         tty = sys.stderr.isatty()
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not self.progress, dynamic_ncols=True,
                    mininterval=0.5 if tty else 30.0, unit="step", desc=f"train {self.task.branch}")
-        tb = self._tensorboard()
+        tb = self._tensorboard() if self.main else None
         log_every = max(1, self.steps_per_epoch // 20)
         try:
             while self.epoch < self.tc.epochs:
                 t0 = time.time()
-                torch.manual_seed(self.tc.seed * 7919 + self.epoch)  # augmentations / dropout per epoch
+                # augmentations / dropout per epoch, each process its own draws (rank 0: those of one process)
+                torch.manual_seed(self.tc.seed * 7919 + self.epoch + 1000003 * distributed.rank())
                 losses = []
                 loader = self._loader(self.train_set, shuffle=True, epoch=self.epoch)
                 for i, batch in enumerate(loader):
@@ -263,8 +316,10 @@ class Trainer:
                     for k, v in val.items():
                         if isinstance(v, (int, float)) and math.isfinite(v):
                             tb.add_scalar(f"val/{k}", v, self.step)
-                self.save()
-                self._write_curves()
+                if self.main:
+                    self.save()
+                    self._write_curves()
+                distributed.barrier()  # a resume, on any rank, finds this epoch's checkpoint
                 vtxt = "  ".join(f"{k} {v:.4f}" for k, v in val.items() if isinstance(v, float))
                 msg = f"epoch {self.epoch}/{self.tc.epochs} step {self.step} loss {rec['train_loss']:.4f} {vtxt} " \
                       f"({epoch_time:.0f} s)"
@@ -279,10 +334,11 @@ class Trainer:
 def write_run_info(trainer: Trainer, result: TrainResult, fields: dict, started: float, argv=None) -> dict:
     """Write ``RUN/run.json``: the bevgs version and branch, the branch's own ``fields``,
     then the budget, timings, machine and command line of the run (same keys for every
-    branch). ``started`` is the ``time.time()`` this call began."""
+    branch). ``started`` is the ``time.time()`` this call began. Rank 0 alone writes it."""
     info = {
         "bevgs_version": __version__, "branch": trainer.task.branch, **fields,
         "epochs": result.epochs, "steps": result.step, "batch_size": trainer.tc.batch_size,
+        "processes": trainer.world,  # batch_size is the global batch, shared by the processes
         "n_train": len(trainer.train_set), "train_time_s": round(result.train_time_s, 1),
         "wall_time_this_call_s": round(time.time() - started, 1), "device": str(trainer.device),
         "torch_threads": torch.get_num_threads(), "torch": torch.__version__, "python": platform.python_version(),
@@ -290,5 +346,6 @@ def write_run_info(trainer: Trainer, result: TrainResult, fields: dict, started:
         "final": result.history["epochs"][-1] if result.history["epochs"] else None,
         "overrides": trainer.meta.get("overrides", []),  # settings changed on --resume --override
     }
-    atomic_write_text(trainer.run / "run.json", json.dumps(info, indent=2) + "\n")
+    if trainer.main:
+        atomic_write_text(trainer.run / "run.json", json.dumps(info, indent=2) + "\n")
     return info
