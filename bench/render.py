@@ -5,7 +5,7 @@
 
 Scenes: grid Gaussians on a synthetic bumpy road (``bevgs.render.testing.road_scene``)
 seen by the RSRD-like camera: the paper preset is 512 x 1312 = 671,744 Gaussians at
-960 x 528; the cpu preset 128 x 328 = 41,984 Gaussians at 480 x 264.
+960 x 528; the cpu preset 256 x 656 = 167,936 Gaussians at 480 x 264.
 
 Measured, per backend: ``forward`` (rendering, no gradient: inference / evaluation) and
 ``forward_backward`` (render, then back-propagate a loss into every Gaussian input:
@@ -18,8 +18,10 @@ On a shared machine (other jobs on the same cores) run it as
 ``OMP_WAIT_POLICY=passive python bench/render.py``: OpenMP threads that spin at
 barriers while a sibling thread is descheduled make both torch and numba 2-8x slower.
 
-Targets (render issue): cpu >= 20x torch for forward+backward at the paper preset; cpu
-paper-preset forward < 0.25 s on 2 cores; gsplat on a GPU: the paper reports 2061 FPS.
+Targets (render issues): cpu >= 20x torch for forward+backward at the paper preset; cpu
+paper-preset forward <= 0.1 s on 2 cores (issue #15; it was 0.18-0.24 s on an idle 2-core
+machine before the forward-only path, ``bevgs.render._cpu_forward``); gsplat on a GPU:
+the paper reports 2061 FPS.
 """
 
 from __future__ import annotations
@@ -149,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     paper = result["presets"].get("paper", {}).get("backends", {})
     if "cpu" in paper:
         result["targets"] = {
-            "cpu_forward_under_0.25s": paper["cpu"]["forward"]["min_s"] < 0.25,
+            "cpu_forward_at_most_0.1s": paper["cpu"]["forward"]["min_s"] <= 0.1,
         }
         if "torch" in paper:
             speedup = paper["cpu"]["speedup_forward_backward"]
@@ -159,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
         result.setdefault("targets", {})["gsplat_forward_fps_paper_reports_2061"] = fps
     result["machine"]["load_average_after"] = os.getloadavg()
     print(table(result))
+    for name, value in result.get("targets", {}).items():
+        print(f"target {name}: {value}")
+    print("load average before / after: {} / {}".format(
+        *(", ".join(f"{x:.2f}" for x in result["machine"][k])
+          for k in ("load_average", "load_average_after"))))
     text = json.dumps(result, indent=2)
     if args.out:
         from bevgs.fileio import atomic_write_text

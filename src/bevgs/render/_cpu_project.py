@@ -52,6 +52,96 @@ def _sh_channel(sh, i, ch, deg, x, y, z):
     return s
 
 
+@njit(cache=True, inline="always")
+def camera_of(K, width, height):
+    """(fx, fy, cx, cy, skew, lim_xp, lim_xn, lim_yp, lim_yn) of K: the limits that the
+    Jacobian's x/z and y/z are clamped to (``FOV_MARGIN`` beyond the image)."""
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    tanx = HALF * width / fx
+    tany = HALF * height / fy
+    return (fx, fy, cx, cy, skew, (width - cx) / fx + _FOV_MARGIN * tanx,
+            cx / fx + _FOV_MARGIN * tanx, (height - cy) / fy + _FOV_MARGIN * tany,
+            cy / fy + _FOV_MARGIN * tany)
+
+
+@njit(cache=True, inline="always")
+def project_one(i, means, quats, scales, opacities, V, cam, width, height, eps2d, near_plane,
+                far_plane):
+    """Gaussian i projected: (kept, mx, my, conic a, b, c, depth, rx, ry); kept is False
+    (and the rest meaningless) when it is culled. ``cam`` is ``camera_of(K, ...)``."""
+    fx, fy, cx, cy, skew, lim_xp, lim_xn, lim_yp, lim_yn = cam
+    one, two, zero = F32(1), F32(2), F32(0)
+    culled = (False, zero, zero, zero, zero, zero, zero, zero, zero)
+    tz = V[2, 0] * means[i, 0] + V[2, 1] * means[i, 1] + V[2, 2] * means[i, 2] + V[2, 3]
+    op = opacities[i]
+    if not (tz > near_plane and tz < far_plane) or op < ALPHA_MIN:
+        return culled
+    tx = V[0, 0] * means[i, 0] + V[0, 1] * means[i, 1] + V[0, 2] * means[i, 2] + V[0, 3]
+    ty = V[1, 0] * means[i, 0] + V[1, 1] * means[i, 1] + V[1, 2] * means[i, 2] + V[1, 3]
+    qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
+    qn = max(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), F32(1e-12))
+    qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+    r00 = one - two * (qy * qy + qz * qz)
+    r01 = two * (qx * qy - qw * qz)
+    r02 = two * (qx * qz + qw * qy)
+    r10 = two * (qx * qy + qw * qz)
+    r11 = one - two * (qx * qx + qz * qz)
+    r12 = two * (qy * qz - qw * qx)
+    r20 = two * (qx * qz - qw * qy)
+    r21 = two * (qy * qz + qw * qx)
+    r22 = one - two * (qx * qx + qy * qy)
+    u = max(min(tx / tz, lim_xp), -lim_xn)
+    v = max(min(ty / tz, lim_yp), -lim_yn)
+    # Rows of J V_R (J the EWA Jacobian, V_R the view rotation); cov2d = (J V_R R S)(...)^T.
+    j0 = fx / tz
+    j1 = fy / tz
+    ax = j0 * V[0, 0] - j0 * u * V[2, 0]
+    ay = j0 * V[0, 1] - j0 * u * V[2, 1]
+    az = j0 * V[0, 2] - j0 * u * V[2, 2]
+    bx = j1 * V[1, 0] - j1 * v * V[2, 0]
+    by = j1 * V[1, 1] - j1 * v * V[2, 1]
+    bz = j1 * V[1, 2] - j1 * v * V[2, 2]
+    s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
+    # (J V_R) R S, columns scaled by s.
+    a0 = (ax * r00 + ay * r10 + az * r20) * s0
+    a1 = (ax * r01 + ay * r11 + az * r21) * s1
+    a2 = (ax * r02 + ay * r12 + az * r22) * s2
+    b0 = (bx * r00 + by * r10 + bz * r20) * s0
+    b1 = (bx * r01 + by * r11 + bz * r21) * s1
+    b2 = (bx * r02 + by * r12 + bz * r22) * s2
+    c00 = a0 * a0 + a1 * a1 + a2 * a2 + eps2d
+    c01 = a0 * b0 + a1 * b1 + a2 * b2
+    c11 = b0 * b0 + b1 * b1 + b2 * b2 + eps2d
+    det = c00 * c11 - c01 * c01
+    if not det > 0:
+        return culled
+    mx = (fx * tx + skew * ty) / tz + cx
+    my = (fy * ty) / tz + cy
+    extend = min(_EXTEND, np.sqrt(two * np.log(op / ALPHA_MIN)))
+    rx = min(np.ceil(extend * np.sqrt(c00)), _MAX_RADIUS)
+    ry = min(np.ceil(extend * np.sqrt(c11)), _MAX_RADIUS)
+    if not (rx > 0 and ry > 0 and mx + rx > 0 and mx - rx < width and my + ry > 0
+            and my - ry < height):
+        return culled
+    return True, mx, my, c11 / det, -c01 / det, c00 / det, tz, rx, ry
+
+
+@njit(cache=True, inline="always")
+def sh_colour(i, means, sh, sh_degree, campos):
+    """Colour (r, g, b) of Gaussian i: max(SH + 0.5, 0) along the camera -> Gaussian
+    direction."""
+    dx = means[i, 0] - campos[0]
+    dy = means[i, 1] - campos[1]
+    dz = means[i, 2] - campos[2]
+    dn = max(np.sqrt(dx * dx + dy * dy + dz * dz), F32(1e-12))
+    x, y, z = dx / dn, dy / dn, dz / dn
+    r = _sh_channel(sh, i, 0, sh_degree, x, y, z) + HALF
+    g = _sh_channel(sh, i, 1, sh_degree, x, y, z) + HALF
+    b = _sh_channel(sh, i, 2, sh_degree, x, y, z) + HALF
+    zero = F32(0)
+    return r if r > 0 else zero, g if g > 0 else zero, b if b > 0 else zero
+
+
 @njit(parallel=True, cache=True)
 def _project_forward(means, quats, scales, opacities, sh, sh_degree, V, K, campos, width,
                      height, eps2d, near_plane, far_plane):
@@ -62,83 +152,22 @@ def _project_forward(means, quats, scales, opacities, sh, sh_degree, V, K, campo
     colors = np.zeros((n, 3), dtype=dt)
     depths = np.zeros(n, dtype=dt)
     radii = np.zeros((n, 2), dtype=np.int32)
-    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    tanx = HALF * width / fx
-    tany = HALF * height / fy
-    lim_xp = (width - cx) / fx + _FOV_MARGIN * tanx
-    lim_xn = cx / fx + _FOV_MARGIN * tanx
-    lim_yp = (height - cy) / fy + _FOV_MARGIN * tany
-    lim_yn = cy / fy + _FOV_MARGIN * tany
-    one, two = F32(1), F32(2)
+    cam = camera_of(K, width, height)
     for i in prange(n):
-        tz = V[2, 0] * means[i, 0] + V[2, 1] * means[i, 1] + V[2, 2] * means[i, 2] + V[2, 3]
-        op = opacities[i]
-        if not (tz > near_plane and tz < far_plane) or op < ALPHA_MIN:
-            continue
-        tx = V[0, 0] * means[i, 0] + V[0, 1] * means[i, 1] + V[0, 2] * means[i, 2] + V[0, 3]
-        ty = V[1, 0] * means[i, 0] + V[1, 1] * means[i, 1] + V[1, 2] * means[i, 2] + V[1, 3]
-        qw, qx, qy, qz = quats[i, 0], quats[i, 1], quats[i, 2], quats[i, 3]
-        qn = max(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), F32(1e-12))
-        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        r00 = one - two * (qy * qy + qz * qz)
-        r01 = two * (qx * qy - qw * qz)
-        r02 = two * (qx * qz + qw * qy)
-        r10 = two * (qx * qy + qw * qz)
-        r11 = one - two * (qx * qx + qz * qz)
-        r12 = two * (qy * qz - qw * qx)
-        r20 = two * (qx * qz - qw * qy)
-        r21 = two * (qy * qz + qw * qx)
-        r22 = one - two * (qx * qx + qy * qy)
-        u = max(min(tx / tz, lim_xp), -lim_xn)
-        v = max(min(ty / tz, lim_yp), -lim_yn)
-        # Rows of J V_R (J the EWA Jacobian, V_R the view rotation); cov2d = (J V_R R S)(...)^T.
-        j0 = fx / tz
-        j1 = fy / tz
-        ax = j0 * V[0, 0] - j0 * u * V[2, 0]
-        ay = j0 * V[0, 1] - j0 * u * V[2, 1]
-        az = j0 * V[0, 2] - j0 * u * V[2, 2]
-        bx = j1 * V[1, 0] - j1 * v * V[2, 0]
-        by = j1 * V[1, 1] - j1 * v * V[2, 1]
-        bz = j1 * V[1, 2] - j1 * v * V[2, 2]
-        s0, s1, s2 = scales[i, 0], scales[i, 1], scales[i, 2]
-        # (J V_R) R S, columns scaled by s.
-        a0 = (ax * r00 + ay * r10 + az * r20) * s0
-        a1 = (ax * r01 + ay * r11 + az * r21) * s1
-        a2 = (ax * r02 + ay * r12 + az * r22) * s2
-        b0 = (bx * r00 + by * r10 + bz * r20) * s0
-        b1 = (bx * r01 + by * r11 + bz * r21) * s1
-        b2 = (bx * r02 + by * r12 + bz * r22) * s2
-        c00 = a0 * a0 + a1 * a1 + a2 * a2 + eps2d
-        c01 = a0 * b0 + a1 * b1 + a2 * b2
-        c11 = b0 * b0 + b1 * b1 + b2 * b2 + eps2d
-        det = c00 * c11 - c01 * c01
-        if not det > 0:
-            continue
-        mx = (fx * tx + skew * ty) / tz + cx
-        my = (fy * ty) / tz + cy
-        extend = min(_EXTEND, np.sqrt(two * np.log(op / ALPHA_MIN)))
-        rx = min(np.ceil(extend * np.sqrt(c00)), _MAX_RADIUS)
-        ry = min(np.ceil(extend * np.sqrt(c11)), _MAX_RADIUS)
-        if not (rx > 0 and ry > 0 and mx + rx > 0 and mx - rx < width and my + ry > 0
-                and my - ry < height):
+        kept, mx, my, ca, cb, cc, tz, rx, ry = project_one(
+            i, means, quats, scales, opacities, V, cam, width, height, eps2d, near_plane,
+            far_plane)
+        if not kept:
             continue
         means2d[i, 0] = mx
         means2d[i, 1] = my
-        conics[i, 0] = c11 / det
-        conics[i, 1] = -c01 / det
-        conics[i, 2] = c00 / det
+        conics[i, 0] = ca
+        conics[i, 1] = cb
+        conics[i, 2] = cc
         depths[i] = tz
         radii[i, 0] = np.int32(rx)
         radii[i, 1] = np.int32(ry)
-        # Colour: SH along the camera -> Gaussian direction, max(SH + 0.5, 0).
-        dx = means[i, 0] - campos[0]
-        dy = means[i, 1] - campos[1]
-        dz = means[i, 2] - campos[2]
-        dn = max(np.sqrt(dx * dx + dy * dy + dz * dz), F32(1e-12))
-        for ch in range(3):
-            c = _sh_channel(sh, i, ch, sh_degree, dx / dn, dy / dn, dz / dn) + HALF
-            if c > 0:
-                colors[i, ch] = c
+        colors[i, 0], colors[i, 1], colors[i, 2] = sh_colour(i, means, sh, sh_degree, campos)
     return means2d, conics, colors, depths, radii
 
 

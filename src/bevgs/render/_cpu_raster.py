@@ -3,10 +3,13 @@
 Layout of the work (as in 3DGS / gsplat, run on CPU threads instead of CUDA blocks):
 
 * binning: visible Gaussians are put in depth order (stable), then listed in every
-  16x16 tile their pixel box touches, so each tile's list is front to back;
+  16x16 tile their pixel box touches, so each tile's list is front to back. The box is
+  the 3-sigma box (``pixel_box``) cut down to the ellipse where alpha can reach 1/255
+  (``ellipse_box``): only pixels and tiles where nothing can be drawn are left out;
 * forward: one tile per task; Gaussians in list order, each updating only the
   pixels of its box (alpha is below 1/255 outside it for opacities <= 1); per pixel
-  we keep the final transmittance and the list position of the last contributor;
+  we keep the final transmittance and the list position of the last contributor
+  (``_cpu_forward`` has the forward-only variant, which keeps neither);
 * backward: the same lists back to front, recovering T_i = T_{i+1} / (1 - alpha_i)
   in float64; each list entry's gradient is summed over its pixels in float64 and
   entries are reduced per Gaussian afterwards (no races, deterministic).
@@ -36,55 +39,114 @@ SMALL_PROBLEM = 20_000
 F32 = np.float32
 HALF = F32(0.5)
 ALPHA_MIN = F32(ALPHA_THRESHOLD)
-_ALPHA_MAX = F32(ALPHA_MAX)
-_T_MIN = F32(T_THRESHOLD)
-_ONE = F32(1.0)
+ALPHA_CAP = F32(ALPHA_MAX)
+T_MIN = F32(T_THRESHOLD)
+ONE = F32(1.0)
 
 
-@njit(cache=True)
-def _pixel_boxes(means2d, radii, width, height):
-    """[N, 4] inclusive pixel box (x0, y0, x1, y1) of each Gaussian, clipped to the
-    image; x0 > x1 when it covers no pixel centre. A centre j + 0.5 is in the box
-    when |j + 0.5 - mx| <= rx (a margin of 1e-3 px guards rounding)."""
-    n = means2d.shape[0]
-    boxes = np.empty((n, 4), dtype=np.int64)
-    for g in range(n):
-        rx = radii[g, 0]
-        ry = radii[g, 1]
-        if rx <= 0 or ry <= 0:
-            boxes[g, 0] = 0
-            boxes[g, 1] = 0
-            boxes[g, 2] = -1
-            boxes[g, 3] = -1
-            continue
-        mx = np.float64(means2d[g, 0])
-        my = np.float64(means2d[g, 1])
-        boxes[g, 0] = max(0, int(math.ceil(mx - rx - 0.5 - 1e-3)))
-        boxes[g, 1] = max(0, int(math.ceil(my - ry - 0.5 - 1e-3)))
-        boxes[g, 2] = min(width - 1, int(math.floor(mx + rx - 0.5 + 1e-3)))
-        boxes[g, 3] = min(height - 1, int(math.floor(my + ry - 0.5 + 1e-3)))
-    return boxes
+@njit(cache=True, inline="always")
+def pixel_box(mx, my, rx, ry, width, height):
+    """Inclusive pixel box (x0, y0, x1, y1) of a Gaussian at (mx, my) with box half-sizes
+    (rx, ry) > 0, clipped to the image; x0 > x1 when it covers no pixel centre. A centre
+    j + 0.5 is in the box when |j + 0.5 - mx| <= rx (a margin of 1e-3 px guards rounding)."""
+    mx = np.float64(mx)
+    my = np.float64(my)
+    return (max(0, int(math.ceil(mx - rx - 0.5 - 1e-3))),
+            max(0, int(math.ceil(my - ry - 0.5 - 1e-3))),
+            min(width - 1, int(math.floor(mx + rx - 0.5 + 1e-3))),
+            min(height - 1, int(math.floor(my + ry - 0.5 + 1e-3))))
+
+
+@njit(cache=True, inline="always")
+def sigma_cut(op):
+    """A sigma beyond which ``op * exp(-sigma) < 1/255`` for sure (1e-3 margin over
+    rounding), so the exp can be skipped; nearer the cut the exact test decides."""
+    return np.log(max(op, ALPHA_MIN) / ALPHA_MIN) + F32(1e-3)
+
+
+#: ``ellipse_box``'s allowance for the float32 rounding of sigma, relative to the size
+#: of its terms (about 4x the worst case of the 8 roundings), and absolute.
+_SIGMA_ROUNDING = 1e-6
+_SIGMA_SLACK = 0.01
+
+
+@njit(cache=True, inline="always")
+def ellipse_box(x0, y0, x1, y1, mx, my, ca, cb, cc, cut):
+    """The pixel box (x0, y0, x1, y1) cut down to the bounding box of the ellipse
+    ``sigma <= cut`` of conic (ca, cb, cc) at (mx, my), widened for rounding: at any pixel
+    centre outside it the compositing's float32 sigma exceeds ``cut`` for sure, so leaving
+    those pixels (and tiles) out changes no result.
+
+    Why it holds: beyond |dx| = sqrt(2 s Sigma_xx) (Sigma the covariance, the inverse
+    conic) the exact sigma exceeds s for every dy, and the rounding error of sigma is at
+    most ``_SIGMA_ROUNDING`` times the size of its terms, itself at most k times the exact
+    sigma; s is chosen so that s (1 - ``_SIGMA_ROUNDING`` k) > cut. Unchanged where k is
+    too large (needle-thin ellipses) for the bound to help."""
+    a, b, c = np.float64(ca), np.float64(cb), np.float64(cc)
+    det = a * c - b * b
+    if not (det > 0 and a > 0 and c > 0):
+        return x0, y0, x1, y1
+    inv = 1 / det
+    sxx, syy = c * inv, a * inv
+    k = (a + abs(b)) * sxx + (c + abs(b)) * syy  # >= a sxx + c syy + 2 |b| sqrt(sxx syy)
+    if not _SIGMA_ROUNDING * k < 0.5:
+        return x0, y0, x1, y1
+    s = (np.float64(cut) + _SIGMA_SLACK) * (1 + 2 * _SIGMA_ROUNDING * k)
+    ex = math.sqrt(2 * s * sxx) + 1e-3
+    ey = math.sqrt(2 * s * syy) + 1e-3
+    mx, my = np.float64(mx), np.float64(my)
+    return (max(x0, int(math.ceil(mx - ex - 0.5))), max(y0, int(math.ceil(my - ey - 0.5))),
+            min(x1, int(math.floor(mx + ex - 0.5))), min(y1, int(math.floor(my + ey - 0.5))))
 
 
 @njit(parallel=True, cache=True)
-def _bin(order, boxes, tile, tiles_x, tiles_y):
+def _pixel_boxes(means2d, conics, opacities, radii, width, height):
+    """[N, 4] ``pixel_box`` of each Gaussian cut down by ``ellipse_box``; culled ones
+    (radii 0) get an empty box."""
+    n = means2d.shape[0]
+    boxes = np.empty((n, 4), dtype=np.int32)
+    for g in prange(n):
+        rx = radii[g, 0]
+        ry = radii[g, 1]
+        if rx <= 0 or ry <= 0:
+            boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = 0, 0, -1, -1
+            continue
+        mx, my = means2d[g, 0], means2d[g, 1]
+        x0, y0, x1, y1 = pixel_box(mx, my, rx, ry, width, height)
+        boxes[g, 0], boxes[g, 1], boxes[g, 2], boxes[g, 3] = ellipse_box(
+            x0, y0, x1, y1, mx, my, conics[g, 0], conics[g, 1], conics[g, 2],
+            sigma_cut(opacities[g]))
+    return boxes
+
+
+@njit(cache=True, inline="always")
+def _tiles_of_box(boxes, g, tile_of):
+    """(tx0, ty0, tx1, ty1): the inclusive range of tiles that box g touches, empty
+    (tx0 > tx1) for an empty box. ``tile_of[p] = p // tile`` (a table: a division per
+    box corner would cost more than the rest of the binning)."""
+    if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
+        return 1, 1, 0, 0
+    return tile_of[boxes[g, 0]], tile_of[boxes[g, 1]], tile_of[boxes[g, 2]], tile_of[boxes[g, 3]]
+
+
+@njit(parallel=True, cache=True)
+def tile_lists(order, boxes, tile, tiles_x, tiles_y, parts):
     """Tile lists: (offsets [n_tiles + 1], ids [M]); ``order`` = Gaussians front to back.
 
-    A parallel counting sort: ``order`` is cut into consecutive parts; each part counts
+    A parallel counting sort: ``order`` is cut into ``parts`` consecutive parts (one per
+    thread: fewer parts, fewer write streams into ids); each part counts
     its entries per tile, then writes them after those of the parts before it, so every
     tile's list stays front to back.
     """
     n_tiles = tiles_x * tiles_y
     n = order.shape[0]
-    parts = 8
+    tile_of = np.arange(max(tiles_x, tiles_y) * tile) // tile
     counts = np.zeros((parts, n_tiles), dtype=np.int64)
     for p in prange(parts):
         for j in range(p * n // parts, (p + 1) * n // parts):
-            g = order[j]
-            if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
-                continue
-            for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
-                for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
+            tx0, ty0, tx1, ty1 = _tiles_of_box(boxes, order[j], tile_of)
+            for ty in range(ty0, ty1 + 1):
+                for tx in range(tx0, tx1 + 1):
                     counts[p, ty * tiles_x + tx] += 1
     offsets = np.zeros(n_tiles + 1, dtype=np.int64)
     fill = np.empty((parts, n_tiles), dtype=np.int64)  # next free slot, per part and tile
@@ -94,14 +156,13 @@ def _bin(order, boxes, tile, tiles_x, tiles_y):
             fill[p, t] = at
             at += counts[p, t]
         offsets[t + 1] = at
-    ids = np.empty(offsets[n_tiles], dtype=np.int64)
+    ids = np.empty(offsets[n_tiles], dtype=np.int32)  # N < 2^31
     for p in prange(parts):
         for j in range(p * n // parts, (p + 1) * n // parts):
             g = order[j]
-            if boxes[g, 0] > boxes[g, 2] or boxes[g, 1] > boxes[g, 3]:
-                continue
-            for ty in range(boxes[g, 1] // tile, boxes[g, 3] // tile + 1):
-                for tx in range(boxes[g, 0] // tile, boxes[g, 2] // tile + 1):
+            tx0, ty0, tx1, ty1 = _tiles_of_box(boxes, g, tile_of)
+            for ty in range(ty0, ty1 + 1):
+                for tx in range(tx0, tx1 + 1):
                     t = ty * tiles_x + tx
                     ids[fill[p, t]] = g
                     fill[p, t] += 1
@@ -109,7 +170,7 @@ def _bin(order, boxes, tile, tiles_x, tiles_y):
 
 
 @njit(cache=True)
-def _tile_order(n_tiles):
+def tile_order(n_tiles):
     """A permutation of the tiles that spreads neighbouring (similarly loaded) tiles over
     the contiguous chunks each thread receives from ``prange``."""
     stride = 1
@@ -123,13 +184,6 @@ def _tile_order(n_tiles):
     return perm
 
 
-@njit(cache=True, inline="always")
-def _sigma_cut(op):
-    """A sigma beyond which ``op * exp(-sigma) < 1/255`` for sure (1e-3 margin over
-    rounding), so the exp can be skipped; nearer the cut the exact test decides."""
-    return np.log(max(op, ALPHA_MIN) / ALPHA_MIN) + F32(1e-3)
-
-
 @njit(parallel=True, cache=True)
 def forward_kernel(means2d, conics, colors, opacities, boxes, offsets, ids, width, height, tile,
              tiles_x, centres):
@@ -138,7 +192,7 @@ def forward_kernel(means2d, conics, colors, opacities, boxes, offsets, ids, widt
     rgb = np.zeros((height, width, 3), dtype=dt)
     T_final = np.ones((height, width), dtype=dt)
     last = np.full((height, width), -1, dtype=np.int64)
-    perm = _tile_order(n_tiles)
+    perm = tile_order(n_tiles)
     for it in prange(n_tiles):
         t = perm[it]
         x0 = (t % tiles_x) * tile
@@ -161,7 +215,7 @@ def forward_kernel(means2d, conics, colors, opacities, boxes, offsets, ids, widt
             cb = conics[g, 1]
             cc = conics[g, 2]
             op = opacities[g]
-            cut = _sigma_cut(op)
+            cut = sigma_cut(op)
             for py in range(max(boxes[g, 1], y0), min(boxes[g, 3], y1 - 1) + 1):
                 dy = my - centres[py]
                 for px in range(max(boxes[g, 0], x0), min(boxes[g, 2], x1 - 1) + 1):
@@ -172,11 +226,11 @@ def forward_kernel(means2d, conics, colors, opacities, boxes, offsets, ids, widt
                     sigma = HALF * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
                     if sigma < 0 or sigma > cut:
                         continue
-                    alpha = min(_ALPHA_MAX, op * np.exp(-sigma))
+                    alpha = min(ALPHA_CAP, op * np.exp(-sigma))
                     if alpha < ALPHA_MIN:
                         continue
-                    T_next = T[l] * (_ONE - alpha)
-                    if T_next <= _T_MIN:
+                    T_next = T[l] * (ONE - alpha)
+                    if T_next <= T_MIN:
                         done[l] = True
                         n_done += 1
                         continue
@@ -203,7 +257,7 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
     """Per list entry k, d loss / d (mx, my, a, b, c, r, g, b, opacity) summed over its pixels."""
     n_tiles = offsets.shape[0] - 1
     G = np.zeros((ids.shape[0], 9), dtype=np.float64)
-    perm = _tile_order(n_tiles)
+    perm = tile_order(n_tiles)
     for it in prange(n_tiles):
         t = perm[it]
         x0 = (t % tiles_x) * tile
@@ -238,7 +292,7 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
             cb = conics[g, 1]
             cc = conics[g, 2]
             op = opacities[g]
-            cut = _sigma_cut(op)
+            cut = sigma_cut(op)
             c0 = np.float64(colors[g, 0])
             c1 = np.float64(colors[g, 1])
             c2 = np.float64(colors[g, 2])
@@ -263,7 +317,7 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
                     if sigma < 0 or sigma > cut:
                         continue
                     vis = np.exp(-sigma)
-                    alpha = min(_ALPHA_MAX, op * vis)
+                    alpha = min(ALPHA_CAP, op * vis)
                     if alpha < ALPHA_MIN:
                         continue
                     a64 = np.float64(alpha)
@@ -283,7 +337,7 @@ def _backward(means2d, conics, colors, opacities, boxes, offsets, ids, width, he
                     behind[l, 1] += c1 * w
                     behind[l, 2] += c2 * w
                     T[l] = T_before
-                    if op * vis <= _ALPHA_MAX:  # alpha not clamped: it depends on op and sigma
+                    if op * vis <= ALPHA_CAP:  # alpha not clamped: it depends on op and sigma
                         v64 = np.float64(vis)
                         s_op += v64 * v_alpha
                         v_sigma = -np.float64(op) * v64 * v_alpha
@@ -345,13 +399,14 @@ def _stable_argsort_positive(x: np.ndarray) -> np.ndarray:
     return (np.sort(keys) & np.uint64(0xFFFFFFFF)).astype(np.int64)
 
 
-def bin_tiles(means2d: np.ndarray, radii: np.ndarray, depths: np.ndarray, width: int,
-              height: int, tile: int):
+def bin_tiles(means2d: np.ndarray, conics: np.ndarray, opacities: np.ndarray, radii: np.ndarray,
+              depths: np.ndarray, width: int, height: int, tile: int):
     """(boxes, offsets, ids): pixel boxes and front-to-back tile lists of one image."""
-    boxes = _pixel_boxes(means2d, radii, width, height)
+    boxes = _pixel_boxes(means2d, conics, opacities, radii, width, height)
     visible = np.nonzero((radii[:, 0] > 0) & (radii[:, 1] > 0))[0]
     order = visible[_stable_argsort_positive(depths[visible])]
-    offsets, ids = _bin(order, boxes, tile, math.ceil(width / tile), math.ceil(height / tile))
+    offsets, ids = tile_lists(order, boxes, tile, math.ceil(width / tile), math.ceil(height / tile),
+                              numba.get_num_threads())
     return boxes, offsets, ids
 
 
@@ -363,8 +418,8 @@ class RasterizeCPU(torch.autograd.Function):
         tiles_x = math.ceil(width / tile)
         centres = (np.arange(max(width, height)) + 0.5).astype(dtype)
         with threads_for(arrays[0].shape[0], width * height):
-            boxes, offsets, ids = bin_tiles(arrays[0], as_numpy(radii), as_numpy(depths), width, height,
-                                            tile)
+            boxes, offsets, ids = bin_tiles(arrays[0], arrays[1], arrays[3], as_numpy(radii),
+                                            as_numpy(depths), width, height, tile)
             rgb, T_final, last = forward_kernel(*arrays, boxes, offsets, ids, width, height, tile,
                                           tiles_x, centres)
         ctx.state = (arrays, boxes, offsets, ids, width, height, tile, tiles_x, centres, T_final,
