@@ -28,8 +28,8 @@ import numpy as np
 from numba import njit, prange
 
 from ._cpu_project import camera_of, project_one, sh_colour
-from ._cpu_raster import (ALPHA_CAP, ALPHA_MIN, HALF, ONE, T_MIN, ellipse_box, pixel_box,
-                          sigma_cut, tile_lists, tile_order)
+from ._cpu_raster import (ALPHA_CAP, ALPHA_MIN, HALF, ONE, T_MIN, cut_of_log, ellipse_box,
+                          pixel_box, tile_lists, tile_order)
 
 #: Record fields of a projected Gaussian, in ``_project_pack``'s ``rec`` [N, 10]: mean (px),
 #: conic, opacity, its ``sigma_cut``, colour (3).
@@ -52,12 +52,12 @@ def _project_pack(means, quats, scales, opacities, sh, sh_degree, V, K, campos, 
     depth = np.empty(n, dtype=means.dtype)
     cam = camera_of(K, wf, hf)
     for i in prange(n):
-        kept, mx, my, ca, cb, cc, tz, rx, ry = project_one(
+        kept, mx, my, ca, cb, cc, tz, rx, ry, log_op = project_one(
             i, means, quats, scales, opacities, V, cam, wf, hf, eps2d, near_plane, far_plane)
         depth[i] = np.inf
         if not kept:
             continue
-        cut = sigma_cut(opacities[i])
+        cut = cut_of_log(log_op)  # sigma_cut(op), without a second log
         x0, y0, x1, y1 = pixel_box(mx, my, rx, ry, width, height)
         x0, y0, x1, y1 = ellipse_box(x0, y0, x1, y1, mx, my, ca, cb, cc, cut)
         if x0 > x1 or y0 > y1:

@@ -67,11 +67,12 @@ def camera_of(K, width, height):
 @njit(cache=True, inline="always")
 def project_one(i, means, quats, scales, opacities, V, cam, width, height, eps2d, near_plane,
                 far_plane):
-    """Gaussian i projected: (kept, mx, my, conic a, b, c, depth, rx, ry); kept is False
-    (and the rest meaningless) when it is culled. ``cam`` is ``camera_of(K, ...)``."""
+    """Gaussian i projected: (kept, mx, my, conic a, b, c, depth, rx, ry, log(op * 255));
+    kept is False (and the rest meaningless) when it is culled. ``cam`` is
+    ``camera_of(K, ...)``."""
     fx, fy, cx, cy, skew, lim_xp, lim_xn, lim_yp, lim_yn = cam
     one, two, zero = F32(1), F32(2), F32(0)
-    culled = (False, zero, zero, zero, zero, zero, zero, zero, zero)
+    culled = (False, zero, zero, zero, zero, zero, zero, zero, zero, zero)
     tz = V[2, 0] * means[i, 0] + V[2, 1] * means[i, 1] + V[2, 2] * means[i, 2] + V[2, 3]
     op = opacities[i]
     if not (tz > near_plane and tz < far_plane) or op < ALPHA_MIN:
@@ -117,13 +118,14 @@ def project_one(i, means, quats, scales, opacities, V, cam, width, height, eps2d
         return culled
     mx = (fx * tx + skew * ty) / tz + cx
     my = (fy * ty) / tz + cy
-    extend = min(_EXTEND, np.sqrt(two * np.log(op / ALPHA_MIN)))
+    log_op = np.log(op / ALPHA_MIN)  # >= 0: op >= ALPHA_MIN here
+    extend = min(_EXTEND, np.sqrt(two * log_op))
     rx = min(np.ceil(extend * np.sqrt(c00)), _MAX_RADIUS)
     ry = min(np.ceil(extend * np.sqrt(c11)), _MAX_RADIUS)
     if not (rx > 0 and ry > 0 and mx + rx > 0 and mx - rx < width and my + ry > 0
             and my - ry < height):
         return culled
-    return True, mx, my, c11 / det, -c01 / det, c00 / det, tz, rx, ry
+    return True, mx, my, c11 / det, -c01 / det, c00 / det, tz, rx, ry, log_op
 
 
 @njit(cache=True, inline="always")
@@ -154,7 +156,7 @@ def _project_forward(means, quats, scales, opacities, sh, sh_degree, V, K, campo
     radii = np.zeros((n, 2), dtype=np.int32)
     cam = camera_of(K, width, height)
     for i in prange(n):
-        kept, mx, my, ca, cb, cc, tz, rx, ry = project_one(
+        kept, mx, my, ca, cb, cc, tz, rx, ry, _ = project_one(
             i, means, quats, scales, opacities, V, cam, width, height, eps2d, near_plane,
             far_plane)
         if not kept:

@@ -61,7 +61,13 @@ def pixel_box(mx, my, rx, ry, width, height):
 def sigma_cut(op):
     """A sigma beyond which ``op * exp(-sigma) < 1/255`` for sure (1e-3 margin over
     rounding), so the exp can be skipped; nearer the cut the exact test decides."""
-    return np.log(max(op, ALPHA_MIN) / ALPHA_MIN) + F32(1e-3)
+    return cut_of_log(np.log(max(op, ALPHA_MIN) / ALPHA_MIN))
+
+
+@njit(cache=True, inline="always")
+def cut_of_log(log_op):
+    """``sigma_cut`` from log(op / (1/255)) (for op >= 1/255, which the projection has)."""
+    return log_op + F32(1e-3)
 
 
 #: ``ellipse_box``'s allowance for the float32 rounding of sigma, relative to the size
