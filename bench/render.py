@@ -22,6 +22,13 @@ Targets (render issues): cpu >= 20x torch for forward+backward at the paper pres
 paper-preset forward <= 0.1 s on 2 cores (issue #15; it was 0.18-0.24 s on an idle 2-core
 machine before the forward-only path, ``bevgs.render._cpu_forward``); gsplat on a GPU:
 the paper reports 2061 FPS.
+
+Measured for issue #15, cpu backend, the code before and after the forward-only path run
+in alternating processes (4 each, minimum of 5 runs) on 2 cores that a 2-process
+background job kept busy (1-minute load average 4.2-4.8, so wall time equalled CPU time):
+paper forward 0.239 -> 0.173 s, forward+backward 0.764 -> 0.688 s; cpu preset forward
+0.061 -> 0.043 s, forward+backward 0.195 -> 0.178 s. The 0.1 s target was not reached
+under that load; the images are unchanged (alpha bit for bit).
 """
 
 from __future__ import annotations
