@@ -28,7 +28,7 @@ in alternating processes (4 each, minimum of 5 runs) on 2 cores that a 2-process
 background job kept busy (1-minute load average 4.2-4.8, so wall time equalled CPU time):
 paper forward 0.239 -> 0.173 s, forward+backward 0.764 -> 0.688 s; cpu preset forward
 0.061 -> 0.043 s, forward+backward 0.195 -> 0.178 s. The 0.1 s target was not reached
-under that load; the images are unchanged (alpha bit for bit).
+under that load. Images and gradients are bit for bit those of the code before.
 """
 
 from __future__ import annotations
