@@ -31,7 +31,7 @@ class OnnxModelError(InputError):
     """An ONNX file that is missing, unreadable or not a bevgs predictor."""
 
 
-def _session(path: Path, threads: int | None):
+def _session(path: Path, threads: int | None, spinning: bool = False):
     try:
         import onnxruntime as ort
     except ImportError:
@@ -40,6 +40,7 @@ def _session(path: Path, threads: int | None):
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads or os.cpu_count() or 1)
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     try:
         return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime's InvalidGraph, InvalidProtobuf, NoSuchFile, ...
@@ -65,14 +66,16 @@ def read_metadata(session, path: Path) -> dict:
 class OnnxModel:
     """A bevgs predictor exported to ONNX, on onnxruntime's CPU provider.
 
-    ``threads``: onnxruntime's intra-op threads (default: every core).
+    ``threads``: onnxruntime's intra-op threads (default: every core). ``spinning``: let
+    idle threads spin between operators, onnxruntime's own default (off here: on 2 cores
+    shared with other work, spinning took 1.27x the wall time, ``bench/model.py``).
     """
 
-    def __init__(self, path: str | Path, threads: int | None = None):
+    def __init__(self, path: str | Path, threads: int | None = None, spinning: bool = False):
         self.path = Path(path)
         if not self.path.is_file():
             raise OnnxModelError(f"{self.path}: ONNX model not found")
-        self.session = _session(self.path, threads)
+        self.session = _session(self.path, threads, spinning)
         self.meta = read_metadata(self.session, self.path)
         try:
             self.config: Config = config_from_dict(self.meta["config"], source=f"{self.path} metadata")

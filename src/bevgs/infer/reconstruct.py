@@ -132,7 +132,11 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
     """Run a geometry-only or full model on one prepared image; ``scale`` is
     ``world_scale`` of the camera (the maps come back in real centimetres); ``R_l2c``
     the calibration's rotation where there is one (the car-plane prior reads it; without
-    it the car is taken as level)."""
+    it the car is taken as level). A torch model runs as its inference copy
+    (``bevgs.model.inference.inference_model``: the same outputs to float rounding, made once
+    per state of the weights)."""
+    from ..model.inference import inference_model
+
     t = time.perf_counter()
     batch = {"image": image, "K": torch.as_tensor(camera.K, dtype=torch.float32)[None],
              "R_vert2cam": torch.as_tensor(camera.R_vert2cam, dtype=torch.float32)[None]}
@@ -140,7 +144,7 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
         batch["R_l2c"] = torch.as_tensor(R_l2c, dtype=torch.float32)[None]
     model.eval()
     with torch.no_grad():
-        out = run_model(model, batch, missing_ok=True)
+        out = run_model(inference_model(model), batch, missing_ok=True)
     elevation = out["elevation"][0].float().cpu().numpy()
     seen = O.visible_cells(camera, elevation)
     rec = Reconstruction((scale * np.where(seen, elevation, np.nan)).astype(np.float32),

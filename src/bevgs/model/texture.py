@@ -245,14 +245,19 @@ class TextureNet(nn.Module):
         w = self.kernel_delta[:, None, None] + KERNEL_GAIN * self.kernel[:, None, None] + MODULATION_GAIN * modulation
         return (patch.reshape(B, 3, k2, nz, nx) * w[:, None]).sum(dim=2)
 
+    def image_features(self, image, features=None):
+        """E_t's features [B, C, h, w] of ``image``, or ``features`` where the caller gives them."""
+        if features is not None:
+            return features
+        if self.encoder is None:
+            raise ValueError("this texture branch has no encoder of its own (shared backbone): pass features=")
+        if tuple(image.shape[-2:]) != self.image_size:
+            raise ValueError(f"this model takes {self.image_size[0]}x{self.image_size[1]} images, "
+                             f"got {image.shape[-2]}x{image.shape[-1]}")
+        return self.encoder(image)
+
     def forward(self, image, K, R_vert2cam, elevation, features=None):
-        if features is None:
-            if self.encoder is None:
-                raise ValueError("this texture branch has no encoder of its own (shared backbone): pass features=")
-            if tuple(image.shape[-2:]) != self.image_size:
-                raise ValueError(f"this model takes {self.image_size[0]}x{self.image_size[1]} images, "
-                                 f"got {image.shape[-2]}x{image.shape[-1]}")
-            features = self.encoder(image)
+        features = self.image_features(image, features)
         f_bev, valid = self.query(features, K, R_vert2cam, elevation)
         parts = [f_bev, valid[:, None].to(f_bev.dtype)]
         base = None
