@@ -9,9 +9,9 @@ float32.
 
 Runtimes: ``eager`` the model's own modules; ``fast`` its inference copy
 (``bevgs.model.inference.fuse_for_inference``, what ``bevgs reconstruct`` runs: BatchNorms
-folded, channels_last, activations inside oneDNN's convolutions, the lean height fusion,
-the split SH head); ``onnx`` the exported graph on onnxruntime (``--onnx-spinning``: with
-its threads spinning, onnxruntime's own default).
+folded, channels_last, the lean height fusion, the split SH head); ``onnx`` the exported
+graph on onnxruntime (``--onnx-spinning``: with its threads spinning, onnxruntime's own
+default).
 
 The cpu preset runs the shipped model, the paper preset an untrained model of its
 shapes (speed does not depend on the weights). The input is the fixed check input of
@@ -32,6 +32,35 @@ colour skip); ``other`` is what is left (the prior, the soft-argmax, the image p
 the colour skip's base colour, the Gaussians).
 
 Goals (issue: real-time CPU inference, 2 cores): cpu preset >= 10 FPS, paper preset >= 2 FPS.
+
+Measured (2 cores shared with a training run, load average 3.1-3.7, OMP_WAIT_POLICY=passive,
+torch 2.14.1, onnxruntime 1.32.0; medians, side by side):
+
+* cpu preset (12.2 GFLOP a frame), 10 rounds: eager 537 ms (1.86 FPS), fast 387 ms
+  (2.58 FPS, x1.39; CPU time x1.40), onnx 555 ms (x0.97). fast - eager, largest:
+  elevation 2.4e-6 cm, uncertainty 3.6e-6 cm, SH 1.8e-5. CPU ms by part, eager -> fast:
+  texture decoder 119 -> 70, SH head 98 -> 50, encoders 78 -> 49 and 74 -> 48, sampling
+  43 -> 45, geometry decoder 38 -> 41 (GroupNorm: nothing to fold), height fusion
+  35 -> 23, other 42 -> 58 (the DC step moved out of the head, the channels_last inputs);
+  total 527 -> 383.
+* paper preset (373 GFLOP a frame, 3 rounds): eager 10.7 s, fast 6.6 s (x1.62). Half of
+  that is the page faults of glibc handing large blocks back to the kernel: with
+  ``MALLOC_MMAP_THRESHOLD_=4294967296 MALLOC_TRIM_THRESHOLD_=68719476736`` in the
+  environment eager takes 5.8 s and fast 4.4 s (x1.34).
+* onnxruntime: threads spinning (its default) 761 ms, sleeping 564 ms (x1.35, now the
+  default of ``OnnxModel``); the inference copy exported gives the same time as the
+  model's own graph (563 ms), onnxruntime making its own fusions.
+* Tried and left out: ``torch.compile`` (inductor) of the copy, 102 s to compile, 446 ms
+  against 369 ms eager; TorchScript freeze + ``optimize_for_inference``, slower per part
+  (texture decoder 126 ms against 72); activations inside oneDNN's convolutions
+  (``torch.ops.mkldnn._convolution_pointwise``), 1 % in the whole model (the encoders
+  4 %), not worth a private operator; 3x3 patches gathered at the points instead of
+  unfolding the image, 3-10x slower in eager PyTorch than unfold + grid_sample; a
+  channels_last patch map for grid_sample, slower on the real (coherent) points; weights
+  prepacked for oneDNN, 3 % on an encoder.
+
+Neither goal is in reach of the same weights on 2 cores: 10 FPS at the cpu preset is
+122 GFLOP/s of small and depthwise convolutions, 2 FPS at the paper preset 745 GFLOP/s.
 """
 
 from __future__ import annotations
@@ -52,7 +81,7 @@ import torch
 from bevgs.config import get_preset
 from bevgs.deploy.onnx_export import check_inputs, export_onnx
 from bevgs.model import load_model
-from bevgs.model.inference import fuse_for_inference, onednn_available
+from bevgs.model.inference import fuse_for_inference
 from bevgs.model.loading import build_full_model
 
 INPUTS = ("image", "K", "R_vert2cam", "R_l2c")
@@ -174,7 +203,7 @@ def conditions(threads: int) -> dict:
     return {"threads": threads, "torch_threads": torch.get_num_threads(), "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "load_average": list(os.getloadavg()), "torch": torch.__version__,
             "onnxruntime": onnxruntime.__version__, "python": sys.version.split()[0], "batch": 1, "dtype": "float32",
-            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY"), "oneDNN fusion": onednn_available()}
+            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY")}
 
 
 def bench_preset(preset: str, runtimes, repeats: int, warmup: int, threads: int, want_profile: bool,

@@ -7,19 +7,16 @@ import copy
 
 import pytest
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from bevgs.config import get_preset
 from bevgs.deploy.onnx_export import check_inputs
 from bevgs.model import BEVGS, FeatureEncoder, TextureNet, load_model
 from bevgs.model.geometry import HeightFusion
-from bevgs.model.inference import (ConvAct, InferenceTexture, LeanHeightFusion, SplitConv2d, channels_last,
-                                   channels_last_cat, channels_last_shift, fold_batchnorm, fuse_for_inference,
-                                   fuse_activations, inference_model, onednn_available)
+from bevgs.model.inference import (InferenceTexture, LeanHeightFusion, SplitConv2d, channels_last, channels_last_cat,
+                                   channels_last_shift, fold_batchnorm, fuse_for_inference, inference_model)
 
 torch.set_num_threads(2)
-needs_onednn = pytest.mark.skipif(not onednn_available(), reason="this PyTorch has no oneDNN fused convolution")
 
 
 def close(a, b, atol, rtol=0.0):
@@ -83,31 +80,6 @@ def test_folding_holds_for_timm_blocks_and_3d_convolutions():
     with torch.no_grad():
         close(f_enc(x), enc(x), atol=1e-4, rtol=1e-4)
         close(f_fusion(v), fusion(v), atol=1e-5)
-
-
-@needs_onednn
-@pytest.mark.parametrize("act", [nn.SiLU(), nn.ReLU(), nn.ReLU6(), nn.Sigmoid(), nn.Hardswish()])
-@pytest.mark.parametrize("stride,groups", [(1, 1), (2, 1), (1, 6)])
-def test_an_activation_inside_the_convolution_gives_conv_then_activation(act, stride, groups):
-    conv = nn.Conv2d(6, 6, 3, stride=stride, padding=1, groups=groups)
-    x = torch.randn(2, 6, 13, 10)
-    with torch.no_grad():
-        close(ConvAct(conv, act)(x), act(conv(x)), atol=1e-5)
-        xl = x.contiguous(memory_format=torch.channels_last)
-        close(ConvAct(channels_last(copy.deepcopy(conv)), act)(xl), act(conv(x)), atol=1e-5)
-
-
-@needs_onednn
-def test_tf_same_padding_survives_the_activation_fusion():
-    from timm.layers import Conv2dSame
-
-    conv = Conv2dSame(4, 8, 3, stride=2)
-    x = torch.randn(1, 4, 14, 23)
-    with torch.no_grad():
-        close(ConvAct(conv, nn.ReLU6())(x), F.relu6(conv(x)), atol=1e-5)
-    seq = nn.Sequential(nn.Conv2d(4, 4, 1), nn.Identity(), nn.SiLU(), nn.GroupNorm(2, 4), nn.SiLU())
-    assert fuse_activations(seq) == 1  # the SiLU after the GroupNorm stays where it is
-    assert isinstance(seq[0], ConvAct) and isinstance(seq[2], nn.Identity) and isinstance(seq[4], nn.SiLU)
 
 
 def test_a_split_convolution_is_the_convolution_of_the_concatenation():
@@ -253,3 +225,18 @@ def test_predict_runs_the_inference_copy_made_once(shipped, monkeypatch):
     assert seen.sum() > 1000
     np.testing.assert_allclose(recs[1].elevation[seen], ref["elevation"][0].numpy()[seen], atol=1e-4)
     torch.testing.assert_close(recs[1].gaussians.sh, ref["sh"][0], atol=1e-4, rtol=0)
+
+
+def test_the_copy_exports_to_onnx(shipped, tmp_path):
+    pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
+    pytest.importorskip("onnx", reason="the onnx extra is not installed")
+    from bevgs.deploy import OnnxModel
+    from bevgs.deploy.onnx_export import export_onnx
+
+    export_onnx(fuse_for_inference(shipped.model), shipped.config, tmp_path / "fast.onnx")
+    inp = camera_inputs(shipped.config)
+    got = OnnxModel(tmp_path / "fast.onnx").run(*(inp[k].numpy() for k in ("image", "K", "R_vert2cam", "R_l2c")))
+    with torch.no_grad():
+        ref = shipped.model(inp["image"], inp["K"], inp["R_vert2cam"], R_l2c=inp["R_l2c"])
+    close(torch.from_numpy(got["elevation"]), ref["elevation"], atol=1e-4)
+    close(torch.from_numpy(got["sh"]), ref["sh"], atol=1e-4)

@@ -250,14 +250,18 @@ class HeightFusion(nn.Module):
             nn.Conv3d(hidden, 1, 1),
         )
 
-    def forward(self, f_vox, valid):
-        score = self.score(f_vox).squeeze(1).float()
-        score = score.masked_fill(~valid, float("-inf"))
+    @staticmethod
+    def anchor_weights(score: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Scores [B, 164, 64, N_z] -> softmax weights over each cell's visible anchors."""
+        score = score.float().masked_fill(~valid, float("-inf"))
         # A cell with no visible anchor has all-zero features: give it uniform weights
         # rather than the NaN of a softmax over nothing.
         none = ~valid.any(-1, keepdim=True)
         score = torch.where(none, torch.zeros_like(score), score)
-        weights = score.softmax(dim=-1)
+        return score.softmax(dim=-1)
+
+    def forward(self, f_vox, valid):
+        weights = self.anchor_weights(self.score(f_vox).squeeze(1), valid)
         return (f_vox * weights.unsqueeze(1).to(f_vox.dtype)).sum(-1), weights
 
 

@@ -5,20 +5,21 @@
     fast = inference_model(model)        # the same copy, made once per state of the weights
 
 The copy computes what the model computes in eval mode; only the order of the float
-operations changes. What it changes, each measured on 2 CPU cores (``bench/model.py``):
+operations changes. What it changes, with the shipped model's prediction time after each
+step, measured side by side (CPU time, 2 threads, a shared machine, ``bench/model.py``):
 
 * every BatchNorm is folded into the convolution before it (``fold_batchnorm``): the
-  running statistics and the affine become the convolution's weight and bias;
+  running statistics and the affine become the convolution's weight and bias (x1.04);
 * the 2D convolutions' weights are channels_last (``channels_last``), so the encoders and
-  decoders run without a layout change between layers;
+  decoders run without a layout change between layers (x1.16 in all);
 * the height fusion's 1x1x1 convolutions are matrix products and its weighted sum over the
-  anchors an einsum (``LeanHeightFusion``);
+  anchors an einsum (``LeanHeightFusion``; x1.21);
 * with the colour skip, the texture branch assembles the decoder's input channels_last and
   never forms the SH head's 59-channel concatenation on the Gaussian grid: the head's first
   convolution is split into one over the up-sampled features and one over the skip's
-  patches (``SplitConv2d``, a convolution of a concatenation is the sum of the
+  patches (``SplitConv2d``: a convolution of a concatenation is the sum of the
   convolutions of its parts); the SH come out of the channels_last head already in the
-  Gaussians' order (``InferenceTexture``).
+  Gaussians' order (``InferenceTexture``; x1.46).
 
 The plain modules stay the reference: ``tests/test_inference.py`` holds every fast part
 and the whole copy to them. A training model is never changed (the copy's BatchNorms
@@ -87,77 +88,6 @@ def fold_batchnorm(module: nn.Module) -> int:
             parent._modules[bn_name] = after_norm(bn)
             folded += 1
     return folded
-
-
-# ------------------------------------------------------------ activations inside the convolution
-
-
-def onednn_activation(act: nn.Module) -> tuple[str, list[float]] | None:
-    """oneDNN's name and scalars of an activation module (None: not one it fuses)."""
-    if isinstance(act, nn.Hardtanh):  # ReLU6 too
-        return "hardtanh", [float(act.min_val), float(act.max_val)]
-    names = {nn.SiLU: "swish", nn.ReLU: "relu", nn.Sigmoid: "sigmoid", nn.Hardswish: "hardswish"}
-    name = names.get(type(act))
-    return None if name is None else (name, [])
-
-
-def onednn_available() -> bool:
-    """Whether this PyTorch has oneDNN's fused convolution (``torch.ops.mkldnn._convolution_pointwise``,
-    the CPU kernel ``torch.compile`` uses for a convolution and its activation)."""
-    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
-
-
-class ConvAct(nn.Module):
-    """A 2D convolution with its activation applied inside oneDNN's convolution (one pass over
-    the output instead of two; CPU tensors). timm's ``Conv2dSame`` keeps its TF "same" padding."""
-
-    def __init__(self, conv: nn.Conv2d, act: nn.Module):
-        super().__init__()
-        fused = onednn_activation(act)
-        if fused is None or not fusable_conv(conv):
-            raise ValueError(f"cannot fuse {type(act).__name__} into {conv}")
-        self.conv = conv
-        self.attr, self.scalars = fused
-        self.same = type(conv).__name__ == "Conv2dSame"
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        c = self.conv
-        if self.same:
-            from timm.layers import pad_same
-
-            x = pad_same(x, c.kernel_size, c.stride, c.dilation)
-        return torch.ops.mkldnn._convolution_pointwise(x, c.weight, c.bias, list(c.padding), list(c.stride),
-                                                      list(c.dilation), c.groups, self.attr, self.scalars, "")
-
-
-def fusable_conv(conv: nn.Module) -> bool:
-    """A plain 2D convolution oneDNN can run with a post-op (numeric zero padding)."""
-    return (isinstance(conv, nn.Conv2d) and conv.padding_mode == "zeros" and not isinstance(conv.padding, str)
-            and type(conv).__name__ in ("Conv2d", "Conv2dSame"))
-
-
-def conv_act_pairs(module: nn.Module) -> list[tuple[str, str]]:
-    """(convolution, activation) children of ``module`` that run one after the other: in an
-    ``nn.Sequential`` with nothing but identities between them; in timm's blocks the slot of
-    a folded BatchNorm, which holds its activation."""
-    if isinstance(module, nn.Sequential):
-        names = [n for n, m in module._modules.items() if not isinstance(m, nn.Identity)]
-        return list(zip(names, names[1:]))
-    return conv_bn_pairs(module)
-
-
-def fuse_activations(module: nn.Module) -> int:
-    """Move every activation that follows a 2D convolution into it (``ConvAct``), in place;
-    the activation's slot becomes an identity. Returns how many."""
-    fused = 0
-    for parent in module.modules():
-        for conv_name, act_name in conv_act_pairs(parent):
-            conv, act = parent._modules[conv_name], parent._modules[act_name]
-            if fusable_conv(conv) and onednn_activation(act) is not None:
-                parent._modules[conv_name] = ConvAct(conv, act)
-                parent._modules[act_name] = nn.Identity()
-                fused += 1
-    return fused
 
 
 # ------------------------------------------------------------ layout
@@ -260,11 +190,7 @@ class LeanHeightFusion(nn.Module):
 
     def forward(self, f_vox, valid):
         hidden = self.body(self.project(self.w_in, self.b_in, f_vox))
-        score = self.project(self.w_out, self.b_out, hidden).squeeze(1).float()
-        score = score.masked_fill(~valid, float("-inf"))
-        none = ~valid.any(-1, keepdim=True)  # no visible anchor: uniform weights (HeightFusion's rule)
-        score = torch.where(none, torch.zeros_like(score), score)
-        weights = score.softmax(dim=-1)
+        weights = HeightFusion.anchor_weights(self.project(self.w_out, self.b_out, hidden).squeeze(1), valid)
         B, C, nz, nx, n = f_vox.shape
         f_bev = torch.einsum("bcpn,bpn->bcp", f_vox.reshape(B, C, nz * nx, n),
                              weights.to(f_vox.dtype).reshape(B, nz * nx, n))
@@ -359,26 +285,18 @@ def replace_modules(root: nn.Module, cls: type, make) -> int:
     return len(targets)
 
 
-def on_cpu(model: nn.Module) -> bool:
-    return all(t.device.type == "cpu" for t in itertools.chain(model.parameters(), model.buffers()))
-
-
-def fuse_for_inference(model: nn.Module, onednn: bool | None = None) -> nn.Module:
+def fuse_for_inference(model: nn.Module) -> nn.Module:
     """An inference copy of ``model`` (eval mode, no gradients): BatchNorms folded, 2D
-    convolutions channels_last, the lean height fusion, for a full model with the colour
-    skip the ``InferenceTexture``, and with ``onednn`` the activations inside the
-    convolutions (``ConvAct``; default: where oneDNN has the kernel and the model is on the
-    CPU; an ONNX export wants it off). ``model`` itself is not changed."""
+    convolutions channels_last, the lean height fusion, and for a full model with the colour
+    skip the ``InferenceTexture``. The copy traces to ONNX too (``export_onnx`` takes it;
+    onnxruntime, which makes its own fusions, ran it no faster than the model's own graph).
+    ``model`` itself is not changed."""
     fast = copy.deepcopy(model).eval()
     fast.requires_grad_(False)
     fold_batchnorm(fast)
     replace_modules(fast, HeightFusion, LeanHeightFusion)
     if isinstance(fast, BEVGS) and fast.texture.skip == "colour" and fast.texture.query_mode == "elevation":
         fast.texture = InferenceTexture(fast.texture)
-    if onednn is None:
-        onednn = onednn_available() and on_cpu(fast)
-    if onednn:
-        fuse_activations(fast)
     return channels_last(fast)
 
 
