@@ -12,10 +12,10 @@ from bevgs.config import get_preset
 from bevgs.frames import GEOMETRY_GRID, StereoCamera, elevation_to_y, project, scale_intrinsics, vert2cam
 from bevgs.model.bevgs import BEVGS, view_matrices
 from bevgs.model.texture import TextureNet, surface_points, upsample_to
+from bevgs.render.testing import RSRD_K  # the RSRD-like camera of every render test
 
 torch.set_num_threads(2)
 
-RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
 SCALE = 0.125  # 66 x 120 input
 
 

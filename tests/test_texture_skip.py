@@ -12,10 +12,10 @@ from bevgs.losses import splat_mask
 from bevgs.model.exposure import apply_exposure, exposure_corrected, fit_exposure
 from bevgs.model.texture import TextureNet
 from bevgs.render import SH_C0, GridGaussians
+from bevgs.render.testing import RSRD_K  # the RSRD-like camera of every render test
 
 torch.set_num_threads(2)
 
-RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
 SCALE = 0.125  # 66 x 120 input
 
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from ..fileio import atomic_write_bytes
-from ..frames import LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, rot_x, vert2cam
+from ..frames import LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, rot_x
 from .onnx_model import BASE_INPUTS, METADATA_KEY, ONNX_FORMAT, OnnxModel
 
 #: The opset written by default; grid_sample (the view transform) needs 16 or later.
@@ -59,21 +59,20 @@ class PredictorGraph(nn.Module):
 
 
 def check_inputs(image_size: tuple[int, int], batch: int = 1, seed: int = 0) -> dict[str, torch.Tensor]:
-    """A fixed input for the parity check: a seeded smooth random image, an RSRD-like camera
-    19 deg down with a 0.3 deg roll (``examples/camera.yaml`` at the network's size), a car
+    """A fixed input for the parity check: a seeded smooth random image, the RSRD-like camera
+    of the render tests (``render.testing.rsrd_camera``) at the network's size, and a car
     tilted 0.3 deg against the INS (so the prior is not the reference plane)."""
+    from ..render.testing import rsrd_camera
+
     H, W = image_size
     g = torch.Generator().manual_seed(seed)
     image = torch.nn.functional.interpolate(torch.rand(batch, 3, H // 8, W // 8, generator=g), size=(H, W),
                                             mode="bilinear", align_corners=False)
     image = (image + 0.05 * torch.rand(batch, 3, H, W, generator=g)).clamp(0, 1)
-    f = 1.043 * W
-    K = torch.tensor([[f, 0.0, 0.52 * W], [0.0, f, 0.49 * H], [0.0, 0.0, 1.0]]).expand(batch, 3, 3)
-    R_np = vert2cam(math.radians(19.0), math.radians(0.3))
-    R = torch.tensor(R_np, dtype=torch.float32).expand(batch, 3, 3)
-    R_l2c = torch.tensor(R_np @ rot_x(math.radians(0.3)) @ LEVEL_CAR_FROM_VERTICAL,
-                         dtype=torch.float32).expand(batch, 3, 3)
-    return {"image": image, "K": K.contiguous(), "R_vert2cam": R.contiguous(), "R_l2c": R_l2c.contiguous()}
+    cam = rsrd_camera(W / 960)
+    R_l2c = cam.R_vert2cam @ rot_x(math.radians(0.3)) @ LEVEL_CAR_FROM_VERTICAL
+    as_batch = lambda m: torch.tensor(m, dtype=torch.float32).expand(batch, 3, 3).contiguous()  # noqa: E731
+    return {"image": image, "K": as_batch(cam.K), "R_vert2cam": as_batch(cam.R_vert2cam), "R_l2c": as_batch(R_l2c)}
 
 
 def _trace(graph: PredictorGraph, inputs: dict, opset: int) -> bytes:
