@@ -208,3 +208,19 @@ def test_predict_gives_the_prior_the_calibration_when_there_is_one():
     np.testing.assert_allclose(got[seen], want[seen], atol=1e-4)
     level = predict(net, batch["image"], cam).elevation
     assert np.nanmax(np.abs(level - got)) > 1.0  # the level-car prior differs on a graded road
+
+
+def test_the_geometry_task_adds_the_shape_term():
+    from bevgs.train.geometry import GeometryTask
+
+    net, cfg = _net()
+    R_l2c, R_vert2cam = _graded_frame()
+    batch = _batch(cfg, R_l2c, R_vert2cam)
+    gt = plane_prior(batch["R_vert2cam"], batch["R_l2c"]) + 2.0
+    gt[:, 90:100, 20:30] -= 4.0  # a pothole
+    batch["ele_gt"], batch["valid"] = gt, torch.ones(1, 164, 64, dtype=torch.bool)
+    with torch.no_grad():
+        plain, logs0 = GeometryTask(0.0, 0.0).loss(net, batch)
+        both, logs1 = GeometryTask(0.0, 2.0).loss(net, batch)
+    assert "shape" not in logs0 and logs1["shape"] > 0
+    assert float(both) == pytest.approx(float(plain) + 2.0 * logs1["shape"], rel=1e-5)

@@ -134,3 +134,55 @@ def test_lpips_with_local_backbone_file_scores_images(tmp_path):
     torch.save({"features.0.weight": torch.zeros(3)}, bad)
     lpb = LPIPSMetric(weights=bad)
     assert not lpb.available and "could not load" in lpb.reason
+
+
+def test_remove_error_plane_matches_the_metrics_plane_free_aae():
+    from bevgs.losses import remove_error_plane
+    from bevgs.metrics.geometry import plane_diagnostics
+
+    gen = torch.Generator().manual_seed(3)
+    err = torch.randn(2, 164, 64, generator=gen)
+    valid = torch.rand(2, 164, 64, generator=gen) > 0.4
+    resid = remove_error_plane(err, valid)
+    for b in range(2):
+        _, plane_free = plane_diagnostics(err[b].numpy(), valid[b].numpy())
+        assert float(resid[b][valid[b]].abs().mean()) == pytest.approx(plane_free, rel=1e-5)
+
+
+def test_shape_loss_ignores_the_error_plane_and_sees_the_shape():
+    """Adding any plane a + b row + c col to the prediction leaves the shape term as it
+    is; a pothole the prediction misses raises it. The elevation loss sees both."""
+    from bevgs.losses import elevation_loss, shape_loss
+
+    rows, cols = torch.meshgrid(torch.arange(164.0), torch.arange(64.0), indexing="ij")
+    gt = torch.zeros(1, 164, 64)
+    gt[0, 100:110, 30:40] = -3.0  # a 3 cm pothole
+    valid = torch.ones(1, 164, 64, dtype=torch.bool)
+    valid[0, :20] = False
+    tilted = (2.0 + 0.03 * rows - 0.05 * cols)[None]
+    exact = gt + tilted
+    assert float(shape_loss(exact, gt, valid)) < 1e-5
+    assert float(elevation_loss(exact, gt, valid)) > 1.0
+    missed = torch.zeros(1, 164, 64) + tilted
+    assert float(shape_loss(missed, gt, valid)) > 0.02  # 100 cells of 3 cm over 9,216: 0.033
+    # a frame with no valid cell gives zero and keeps the graph
+    pred = torch.zeros(1, 164, 64, requires_grad=True)
+    zero = shape_loss(pred, gt, torch.zeros_like(valid))
+    zero.backward()
+    assert float(zero) == 0.0 and pred.grad is not None
+
+
+def test_shape_loss_gradient_has_no_plane_component():
+    """The term's gradient is orthogonal to every plane over the valid cells, so it cannot
+    move the reference plane H_ref: only the offsets learn from it."""
+    from bevgs.losses import shape_loss
+
+    gen = torch.Generator().manual_seed(5)
+    gt = torch.randn(1, 164, 64, generator=gen)
+    valid = torch.rand(1, 164, 64, generator=gen) > 0.3
+    pred = torch.randn(1, 164, 64, generator=gen).requires_grad_(True)
+    shape_loss(pred, gt, valid).backward()
+    g = pred.grad[0][valid[0]].double()
+    rows, cols = torch.nonzero(valid[0], as_tuple=True)
+    for basis in (torch.ones_like(g), rows.double(), cols.double()):
+        assert abs(float(g @ basis)) < 1e-6 * float(g.norm() * basis.norm())

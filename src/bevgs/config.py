@@ -110,6 +110,9 @@ class TrainConfig:
     # weight of the offset bins' cross-entropy on the GT (calibrates the uncertainty); 0 is the
     # paper's loss and what configs written before it mean
     bin_weight: float = 0.0
+    # weight of the shape term (losses.shape_loss: the error less its plane); 0 is the paper's
+    # loss and what configs written before it mean
+    shape_weight: float = 0.0
     # texture training: the right view's render is mapped onto its target by the closed-form
     # per-channel gain and offset (bevgs.model.exposure) before the colour loss, so the texture
     # branch is not taught the other camera's exposure
@@ -134,7 +137,7 @@ class Config:
 
 def paper_preset() -> Config:
     return Config(preset="paper", model=ModelConfig(geometry_prior="car-plane", texture_skip="colour"),
-                  train=TrainConfig(bin_weight=0.1))
+                  train=TrainConfig(bin_weight=0.1, shape_weight=1.0))
 
 
 def cpu_preset() -> Config:
@@ -145,7 +148,7 @@ def cpu_preset() -> Config:
         # (0.533 x their spacing, as at the paper preset)
         model=ModelConfig(channels=32, n_anchors=10, texture_factor=2, gaussian_scale=0.004,
                           geometry_prior="car-plane", texture_skip="colour"),
-        train=TrainConfig(epochs=12, batch_size=4, lr=1e-3, bin_weight=0.1),
+        train=TrainConfig(epochs=12, batch_size=4, lr=1e-3, bin_weight=0.1, shape_weight=1.0),
     )
 
 

@@ -28,6 +28,9 @@ from torch import Tensor
 
 #: smooth-L1 transition point of the elevation loss (cm).
 SMOOTH_L1_BETA_CM = 1.0
+#: smooth-L1 transition point of the shape term (cm): the road's shape departs from its
+#: plane by millimetres over most cells, so the term is an L1 down to a millimetre.
+SHAPE_BETA_CM = 0.1
 #: A pixel is "splatted" when the rendered alpha reaches this.
 SPLAT_ALPHA = 0.5
 SSIM_WINDOW = 11
@@ -44,6 +47,40 @@ def elevation_loss(pred: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
     if not valid.any():
         return pred.sum() * 0.0  # keeps the graph; nothing to learn from this batch
     return F.smooth_l1_loss(pred.float()[valid], gt.float()[valid], beta=SMOOTH_L1_BETA_CM)
+
+
+def remove_error_plane(err: Tensor, valid: Tensor) -> Tensor:
+    """Error maps [B, 164, 64] cm less their own least-squares plane a + b row + c col over
+    each frame's valid cells (the plane ``metrics.geometry.plane_diagnostics`` removes).
+    Differentiable: the plane is a linear function of the error. Cells outside ``valid``
+    are returned as they came; a frame with fewer than 3 valid cells is left as it is."""
+    B, H, W = err.shape
+    rows, cols = torch.meshgrid(torch.linspace(-1, 1, H, device=err.device),
+                                torch.linspace(-1, 1, W, device=err.device), indexing="ij")
+    A = torch.stack([torch.ones_like(rows), rows, cols], -1).reshape(H * W, 3).double()  # centred: well conditioned
+    w = valid.reshape(B, H * W).double()
+    e = err.reshape(B, H * W).double()
+    AtA = torch.einsum("bn,ni,nj->bij", w, A, A)
+    enough = w.sum(1) >= 3
+    AtA = torch.where(enough[:, None, None], AtA, torch.eye(3, dtype=AtA.dtype, device=AtA.device).expand(B, 3, 3))
+    coef = torch.linalg.solve(AtA, torch.einsum("bn,ni,bn->bi", w, A, e)) * enough[:, None]
+    return (e - coef @ A.T).reshape(B, H, W).to(err.dtype)
+
+
+def shape_loss(pred: Tensor, gt: Tensor, valid: Tensor, beta: float = SHAPE_BETA_CM) -> Tensor:
+    """The road's shape alone: smooth-L1 (beta ``SHAPE_BETA_CM``) of the error left after
+    removing each frame's error plane (``remove_error_plane``), over the valid cells.
+
+    The car plane's per-frame offset and tilts (the suspension, the grade's change) are
+    centimetres; the potholes, humps and ruts are millimetres over most of the grid. In
+    ``elevation_loss`` the plane's error sets the sign of most cells' gradients; here it
+    is gone, so the offsets H_off learn the shape whatever the plane's error. Its mean is
+    the plane-free AAE of the metrics (within smooth-L1's millimetre)."""
+    valid = valid.bool()
+    if not valid.any():
+        return pred.sum() * 0.0
+    resid = remove_error_plane(pred.float() - gt.float(), valid)
+    return F.smooth_l1_loss(resid[valid], torch.zeros_like(resid[valid]), beta=beta)
 
 
 def offset_bin_loss(logits: Tensor, target_offset: Tensor, valid: Tensor, centres: Tensor) -> Tensor:

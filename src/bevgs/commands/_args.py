@@ -70,6 +70,7 @@ def overrides_from_args(args, branch: str) -> dict:
         model = {"geometry_backbone": get("backbone") or None, "pretrained": False if get("no_pretrained") else None,
                  "geometry_prior": get("prior")}
         train["bin_weight"] = get("bin_weight")
+        train["shape_weight"] = get("shape_weight")
     elif branch == "texture":
         if get("backbone"):
             raise ValueError("--backbone names E_g, which is frozen here; use --texture-backbone for E_t")

@@ -42,6 +42,10 @@ def register(sub):
     g.add_argument("--bin-weight", type=float,
                    help="weight of the offset bins' cross-entropy on the GT, which calibrates the uncertainty "
                         "(default: the preset's 0.1; 0: the paper's loss)")
+    g.add_argument("--shape-weight", type=float,
+                   help="weight of the shape term, the smooth-L1 of the elevation error less its own plane, "
+                        "which teaches the offsets the road's shape whatever the plane's error "
+                        "(default: the preset's 1.0; 0: the paper's loss)")
     add_budget_arguments(g)
     g.add_argument("--override", action="store_true",
                    help="with --resume: accept settings other than the run's (batch size, lr, ...); the changes "

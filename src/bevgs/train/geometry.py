@@ -18,7 +18,7 @@ from torch.utils.data import Dataset
 from ..config import Config
 from ..data.samples import open_samples
 from ..eval.loop import evaluate
-from ..losses import elevation_loss, offset_bin_loss
+from ..losses import elevation_loss, offset_bin_loss, shape_loss
 from ..model import build_geometry_model, count_parameters
 from ..model.checkpoint import init_from_checkpoint
 from ..model.inputs import run_model
@@ -28,13 +28,18 @@ from .trainer import Trainer, TrainResult, write_run_info
 class GeometryTask:
     branch = "geometry"
 
-    def __init__(self, bin_weight: float = 0.0):
+    def __init__(self, bin_weight: float = 0.0, shape_weight: float = 0.0):
         self.bin_weight = bin_weight  # weight of the offset bins' calibration term (0: the paper's loss)
+        self.shape_weight = shape_weight  # weight of the plane-free shape term (0: the paper's loss)
 
     def loss(self, model: nn.Module, batch: dict):
         out = run_model(model, batch)
         loss = elevation_loss(out["elevation"], batch["ele_gt"], batch["valid"])
         logs = {}
+        if self.shape_weight > 0:
+            shape = shape_loss(out["elevation"], batch["ele_gt"], batch["valid"])
+            loss = loss + self.shape_weight * shape
+            logs["shape"] = float(shape.detach())
         if self.bin_weight > 0 and "offset_logits" in out:
             base = (out["elevation"] - out["h_off"]).detach()  # prior + reference plane
             ce = offset_bin_loss(out["offset_logits"], batch["ele_gt"] - base, batch["valid"], model.bins)
@@ -92,7 +97,7 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     model = build_model(arch, cfg)
     meta = {"arch": arch, "pretrained_backbone": bool(cfg.model.pretrained), "data_root": str(data_root),
             "val_split": val_split, "n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0}
-    trainer = Trainer(model, GeometryTask(cfg.train.bin_weight), cfg, run, train_set, val_set, device=device, meta=meta,
+    trainer = Trainer(model, GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight), cfg, run, train_set, val_set, device=device, meta=meta,
                       meta_must_match=("arch",), progress=progress, max_steps_per_epoch=max_steps_per_epoch)
     if resume and (run / "checkpoints" / "last.pt").exists():
         trainer.resume()
