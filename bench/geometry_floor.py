@@ -15,6 +15,18 @@ A predictor that got every cell right except that offset would still have
 AAE = mean |offset|. This script reports that floor next to the flat road's AAE
 on the same split, and the ratio the two give.
 
+For ``rest`` it also reports the suspension floor. The suspension pitches and rolls
+the body about its rest on the road (``SUSPENSION_SIGMAS``): the INS sees that in the
+body's attitude, but not that the road did not move with it, so the car plane is
+tilted by those angles about the ground point under the camera. Unless the image
+shows the camera's pitch against the road to a tenth of a degree, a predictor built
+on the car plane keeps, in each cell (x right, z ahead, m),
+
+    bounce + 100 (pitch z - roll x)   cm,
+
+to first order in the angles; ``suspension_floor_aae_cm`` is its AAE over the
+valid cells.
+
     python bench/geometry_floor.py ROOT [--split test]   # ROOT/synth.json gives the settings
     python bench/geometry_floor.py ROOT --seed 1 --frames 10   # datasets written before synth.json (free)
 """
@@ -26,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from bevgs.data import RSRDDataset
-from bevgs.data.synth import MANIFEST, SynthConfig, camera_height_offsets, config_from_manifest
+from bevgs.data.synth import MANIFEST, SynthConfig, config_from_manifest, suspension_motion
+from bevgs.frames import GEOMETRY_GRID
 
 
 def synth_config(root: Path, args) -> SynthConfig:
@@ -53,18 +66,23 @@ def main():
     root = Path(args.root)
     ds = RSRDDataset(root, split=args.split)
     cfg = synth_config(root, args)
-    offsets = camera_height_offsets(cfg)
-    floor, flat = [], []
+    motion = suspension_motion(cfg)
+    x, z = GEOMETRY_GRID.centres()
+    floor, flat, suspension = [], [], []
     for i in range(len(ds)):
         s = ds[i]
         valid = s["valid"].numpy().astype(bool)
         if not valid.any():
             continue
-        floor.append(abs(offsets[str(s["time"])]))
+        bounce, pitch, roll = motion[str(s["time"])]
+        floor.append(abs(bounce))
         flat.append(float(np.abs(s["ele_gt"].numpy()[valid]).mean()))
+        suspension.append(float(np.abs(bounce + 100.0 * (pitch * z - roll * x))[valid].mean()))
     res = {"root": str(root), "split": args.split, "n_samples": len(floor),
            "pose": cfg.pose, "height_jitter_m": cfg.height_jitter, "floor_aae_cm": float(np.mean(floor)),
            "flat_aae_cm": float(np.mean(flat)), "floor_over_flat": float(np.mean(floor) / np.mean(flat))}
+    if cfg.pose == "rest":
+        res["suspension_floor_aae_cm"] = float(np.mean(suspension))
     print(json.dumps(res, indent=2))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

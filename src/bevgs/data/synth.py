@@ -336,6 +336,9 @@ class FramePose:
     height_offset: float = 0.0
     #: ``rest``: [3, 3] road frame -> car body (= LiDAR/INS) frame; the INS record is its attitude
     body_from_road: np.ndarray | None = None
+    #: ``rest``: (pitch, roll) rad of the suspension's motion of the body about its rest on the
+    #: footprint plane; the INS sees it in the body's attitude, one image hardly does
+    suspension: tuple[float, float] = (0.0, 0.0)
 
     def cam_from_road(self) -> np.ndarray:
         return rot_x(self.pitch + HALF_PI) @ rot_y(self.roll) @ rot_z(self.yaw)
@@ -485,7 +488,8 @@ def rest_poses(scene: RoadScene, rng, cfg: SynthConfig, calib: dict, path: Drive
         centre = ground + (h_rig + bounce) * road_from_body[:, 2]
         a, roll, yaw = decompose_xyz(np.asarray(calib["R"]) @ road_from_body.T)  # cam_from_road
         poses.append(FramePose(_time_string(date, start + k * FRAME_DT), centre, a - HALF_PI, roll, yaw,
-                               height_offset=h_rig + bounce - cfg.camera_height, body_from_road=road_from_body.T))
+                               height_offset=h_rig + bounce - cfg.camera_height, body_from_road=road_from_body.T,
+                               suspension=(float(d_pitch), float(d_roll))))
     return poses
 
 
@@ -498,10 +502,18 @@ def camera_height_offsets(cfg: SynthConfig) -> dict[str, float]:
     how well any single-image method can do on the data (``bench/geometry_floor.py``).
     ``free``: the camera's height above the road's base plane minus the nominal;
     ``rest``: the rig spread plus the suspension bounce."""
+    return {t: h for t, (h, _, _) in suspension_motion(cfg).items()}
+
+
+def suspension_motion(cfg: SynthConfig) -> dict[str, tuple[float, float, float]]:
+    """{frame time: (height offset cm, suspension pitch rad, suspension roll rad)} for every
+    frame of the dataset ``cfg`` describes (the generator's own numbers; the angles are zero
+    for ``free``). The car plane assumes the road parallel to the body: the suspension's
+    pitch and roll tilt it by that much about the ground point under the camera."""
     out = {}
     for i in range(cfg.sequences):
         for p in make_sequence(i, cfg).poses:
-            out[p.time] = 100.0 * p.height_offset
+            out[p.time] = (100.0 * p.height_offset, *p.suspension)
     return out
 
 
