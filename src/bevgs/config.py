@@ -79,6 +79,9 @@ class ModelConfig:
     sh_degree: int = 1  # L: spherical-harmonics degree of the Gaussian colours
     gaussian_scale: float = 0.002  # m, isotropic scale of every grid Gaussian
     gaussian_opacity: float = 1.0
+    # render with the antialiasing opacity compensation (render.rasterize(antialiased=True)):
+    # False is the paper's classic 3DGS rendering and what configs written before it mean
+    gaussian_antialiased: bool = False
 
     @property
     def texture_grid_shape(self) -> tuple[int, int]:

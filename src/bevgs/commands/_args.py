@@ -3,6 +3,8 @@ line into config overrides (``overrides_from_args``; applied by ``config.apply_o
 
 from __future__ import annotations
 
+import argparse
+
 
 def add_budget_arguments(p) -> None:
     """Options that override the preset's training budget (train geometry/texture, compare, ablate)."""
@@ -45,6 +47,9 @@ def add_texture_arguments(p, arch: bool = True) -> None:
                                                       "(default: the preset's; 4 in the paper, 2 in cpu)")
     p.add_argument("--gaussian-upsample", type=int, help="Gaussian grid cells per texture cell, per axis (2)")
     p.add_argument("--gaussian-scale", type=float, help="isotropic Gaussian scale (m); default the preset's")
+    p.add_argument("--antialiased", action=argparse.BooleanOptionalAction, default=None,
+                   help="render with the antialiasing opacity compensation of sub-pixel Gaussians "
+                        "(default: the preset's; --no-antialiased is the paper's classic rendering)")
     p.add_argument("--texture-backbone", help="timm name of E_t (default tf_efficientnet_lite0, whose ImageNet "
                                               "weights load offline; mobilenetv3_large_100 when its timm weights "
                                               "are in your cache)")
@@ -76,6 +81,7 @@ def overrides_from_args(args, branch: str) -> dict:
             raise ValueError("--backbone names E_g, which is frozen here; use --texture-backbone for E_t")
         model = {"texture_factor": get("texture_factor"), "gaussian_upsample": get("gaussian_upsample"),
                  "gaussian_scale": get("gaussian_scale"), "texture_backbone": get("texture_backbone"),
+                 "gaussian_antialiased": get("antialiased"),
                  "texture_skip": get("texture_skip"),
                  "texture_pretrained": False if get("no_pretrained") else None}
     else:

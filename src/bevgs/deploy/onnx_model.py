@@ -120,7 +120,8 @@ class OnnxModel:
         if "sh" in out:
             mc = self.config.model
             out["gaussians"] = GridGaussians.from_elevation(out["elevation"], out["sh"], grid=mc.gaussian_grid,
-                                                            scale=mc.gaussian_scale, opacity=mc.gaussian_opacity)
+                                                            scale=mc.gaussian_scale, opacity=mc.gaussian_opacity,
+                                                            antialiased=mc.gaussian_antialiased)
         return out
 
 

@@ -67,11 +67,11 @@ class RefineResult:
         return float(self.curve[iteration][f"psnr_{view}"])
 
 
-def _render(params: dict, means, scales, viewmat, K, width, height, backend):
+def _render(params: dict, means, scales, viewmat, K, width, height, backend, antialiased=False):
     quats = params["quats"] / params["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     sh = torch.cat([params["sh0"], params["sh_rest"]], dim=-2)
     rgb, alpha = rasterize(means, quats, scales, torch.sigmoid(params["opacity_logit"]), sh, viewmat, K, width,
-                           height, backend=backend)
+                           height, backend=backend, antialiased=antialiased)
     return rgb.movedim(-1, -3), alpha  # [3, H, W], [H, W]
 
 
@@ -118,17 +118,17 @@ def refine(gaussians: GridGaussians, camera: StereoCamera, image: Tensor, cfg: R
     def score(record):
         """Loss and PSNR of the CURRENT parameters (after ``record['iteration']`` updates)."""
         with torch.no_grad():
-            rgb, alpha = _render(params, g.means, g.scales, V, K, W, H, cfg.backend)
+            rgb, alpha = _render(params, g.means, g.scales, V, K, W, H, cfg.backend, g.antialiased)
             mask = splat_mask(alpha)
             record["loss"] = float(colour_loss(rgb[None], target[None], mask[None], cfg.l1_weight)[0])
             record["psnr_left"] = float(masked_psnr(rgb[None], target[None], mask[None])[0])
             for name, (Ve, im) in evals.items():
-                rgb, alpha = _render(params, g.means, g.scales, Ve, K, W, H, cfg.backend)
+                rgb, alpha = _render(params, g.means, g.scales, Ve, K, W, H, cfg.backend, g.antialiased)
                 record[f"psnr_{name}"] = float(masked_psnr(rgb[None], im[None], splat_mask(alpha)[None])[0])
         return record
 
     def step_loss():
-        rgb, alpha = _render(params, g.means, g.scales, V, K, W, H, cfg.backend)
+        rgb, alpha = _render(params, g.means, g.scales, V, K, W, H, cfg.backend, g.antialiased)
         mask = splat_mask(alpha)
         loss, _ = colour_loss(rgb[None], target[None], mask[None], cfg.l1_weight)
         return loss, rgb, mask
@@ -153,7 +153,7 @@ def refine(gaussians: GridGaussians, camera: StereoCamera, image: Tensor, cfg: R
     with torch.no_grad():
         q = params["quats"] / params["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
         out = GridGaussians(g.means, q.detach(), g.scales, torch.sigmoid(params["opacity_logit"]).detach(),
-                            torch.cat([params["sh0"], params["sh_rest"]], dim=-2).detach(), g.grid)
+                            torch.cat([params["sh0"], params["sh_rest"]], dim=-2).detach(), g.grid, g.antialiased)
     return RefineResult(out, curve, 1000 * t_total / cfg.iterations if cfg.iterations else float("nan"), t_total)
 
 

@@ -88,7 +88,8 @@ class BEVGS(nn.Module):
         elevation = geo["elevation"].float()
         tex = self.texture(image, K, R_vert2cam, elevation, features=feats)
         gaussians = GridGaussians.from_elevation(elevation, tex["sh"], grid=self.gaussian_grid,
-                                                 scale=self.cfg.gaussian_scale, opacity=self.cfg.gaussian_opacity)
+                                                 scale=self.cfg.gaussian_scale, opacity=self.cfg.gaussian_opacity,
+                                                 antialiased=getattr(self.cfg, "gaussian_antialiased", False))
         return {"elevation": elevation, "uncertainty": geo.get("uncertainty", torch.zeros_like(elevation)),
                 "gaussians": gaussians, "sh": tex["sh"], "query_valid": tex["query_valid"],
                 **{k: tex[k] for k in ("base_rgb", "base_valid") if k in tex}}  # the colour skip's base
@@ -138,7 +139,7 @@ def render_views(gaussians: GridGaussians, batch: dict, views=("left", "right"),
     K = opencv_to_pixel_centre_K(batch["K"].float().to(dev))[:, None]  # [B, 1, 3, 3]
     g = gaussians
     rgb, alpha = rasterize(g.means[:, None], g.quats[:, None], g.scales[:, None], g.opacities[:, None],
-                           g.sh[:, None], V, K, int(W), int(H), backend=backend)
+                           g.sh[:, None], V, K, int(W), int(H), backend=backend, antialiased=g.antialiased)
     return rgb.movedim(-1, -3), alpha
 
 

@@ -151,6 +151,31 @@ class Projected:
     radii: Tensor  # [I, N, 2] int32 box half-size (px); 0 = culled
 
 
+def antialias_compensation(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor,
+                           width: int, height: int, eps2d: float = 0.3, near_plane: float = 0.01) -> Tensor:
+    """[I, N] factor sqrt(det Sigma' / det(Sigma' + eps2d I)) of the opacities for antialiased
+    rendering (gsplat's ``rasterize_mode="antialiased"``, after Mip-Splatting's 2D filter).
+
+    The 2D blur keeps a Gaussian smaller than a pixel from falling between pixel centres,
+    but it also makes it cover the pixel at full opacity. Grid Gaussians on a road seen at a
+    grazing angle are far below a pixel along the image's columns (12 rows of 7.5 mm
+    Gaussians share a pixel at 7 m), so without the factor each pixel shows the NEAREST of
+    them (front to back) instead of their mean, shifting and aliasing the texture. With it,
+    a Gaussian's integral over the image is what its own footprint gives, and the many
+    Gaussians a pixel covers average. Differentiable in means, quats and scales (autograd);
+    Gaussians at or behind the near plane get 1 (they are culled anyway)."""
+    means_c, covars_c = world_to_camera(means, covariance_3d(quats, scales), viewmats)
+    in_front = (means_c[..., 2:] > near_plane).detach()
+    safe_c = torch.where(in_front, means_c, torch.tensor([0.0, 0.0, 1.0]).to(means_c))
+    _, cov2d = perspective_projection(safe_c, covars_c, Ks, width, height)
+    a, c = cov2d[..., 0, 0], cov2d[..., 1, 1]
+    b = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
+    det = (a * c - b * b).clamp_min(0.0)
+    det_blur = (a + eps2d) * (c + eps2d) - b * b
+    comp = torch.sqrt(det / det_blur.clamp_min(1e-20))
+    return torch.where(in_front[..., 0], comp, torch.ones_like(comp))
+
+
 def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, sh: Tensor,
                       viewmats: Tensor, Ks: Tensor, width: int, height: int, sh_degree: int,
                       eps2d: float = 0.3, near_plane: float = 0.01,

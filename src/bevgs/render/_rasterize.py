@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from . import _gsplat
-from ._project import project_gaussians, sh_degree_of
+from ._project import antialias_compensation, project_gaussians, sh_degree_of
 
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
 
@@ -54,7 +54,7 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
               viewmat: Tensor, K: Tensor, width: int, height: int, sh_degree: int | None = None,
               backend: str = "auto", background: Tensor | None = None, *, eps2d: float = 0.3,
               near_plane: float = 0.01, far_plane: float = 1e10,
-              tile_size: int = 16) -> tuple[Tensor, Tensor]:
+              tile_size: int = 16, antialiased: bool = False) -> tuple[Tensor, Tensor]:
     """Render 3D Gaussians, differentiably, with gsplat's conventions.
 
     Args:
@@ -73,6 +73,10 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
         backend: "auto" (gsplat on CUDA, else cpu), "torch" (plain reference), "cpu"
             (numba), "gsplat".
         background: [..., 3] colour behind the Gaussians; None = black.
+        antialiased: scale each Gaussian's opacity, per camera, by
+            sqrt(det Sigma' / det(Sigma' + eps2d I)) (``_project.antialias_compensation``;
+            gsplat's ``rasterize_mode="antialiased"``), the same on every backend. Off: the
+            classic 3DGS rendering (the paper's).
 
     The leading ``...`` dims of the Gaussians, ``viewmat``, ``K`` and ``background``
     broadcast together: Gaussians [N, ...] with viewmat [C, 4, 4] render one scene from C
@@ -107,6 +111,10 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
     args = (flat(means, (n, 3)), flat(quats, (n, 4)), flat(scales, (n, 3)),
             flat(opacities, (n,)), flat(sh, (n, sh.shape[-2], 3)), flat(viewmat, (4, 4)),
             flat(K, (3, 3)))
+    if antialiased and n and I:
+        Ks = args[6]
+        comp = antialias_compensation(args[0], args[1], args[2], args[5], Ks, width, height, eps2d, near_plane)
+        args = args[:3] + (args[3] * comp.to(args[3].dtype),) + args[4:]
     name = resolve_backend(backend, means.device)
     if n == 0 or I == 0:
         rgb = means.new_zeros((I, height, width, 3))

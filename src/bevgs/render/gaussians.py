@@ -38,10 +38,13 @@ class GridGaussians:
     opacities: Tensor  # [..., N] in [0, 1]
     sh: Tensor  # [..., N, K, 3] SH coefficients, K = (degree + 1)^2
     grid: Grid | None = None  # the grid the Gaussians sit on, when they came from one
+    #: render with the antialiasing opacity compensation (``rasterize(antialiased=True)``)
+    antialiased: bool = False
 
     @classmethod
     def from_elevation(cls, elevation_cm: Tensor, sh: Tensor, grid: Grid | None = None,
-                       scale: float = 0.002, opacity: float = 1.0) -> "GridGaussians":
+                       scale: float = 0.002, opacity: float = 1.0,
+                       antialiased: bool = False) -> "GridGaussians":
         """Grid Gaussians on an elevation map (paper section 3.3).
 
         Args:
@@ -52,6 +55,7 @@ class GridGaussians:
             grid: the Gaussian grid; default: the refinement of the geometry grid with N cells.
             scale: isotropic scale (m); the config's ``model.gaussian_scale``.
             opacity: the config's ``model.gaussian_opacity``.
+            antialiased: the config's ``model.gaussian_antialiased``: how they are rendered.
         """
         if sh.dim() < 3 or sh.shape[-1] != 3:
             raise ValueError(f"sh must be [..., N, K, 3], got {tuple(sh.shape)}")
@@ -75,7 +79,7 @@ class GridGaussians:
         ones = means.new_ones(lead + (n,))
         quats = torch.stack([ones, 0 * ones, 0 * ones, 0 * ones], dim=-1)
         return cls(means, quats, (ones * scale)[..., None].repeat_interleave(3, dim=-1),
-                   ones * opacity, sh.expand(lead + sh.shape[-3:]), grid)
+                   ones * opacity, sh.expand(lead + sh.shape[-3:]), grid, bool(antialiased))
 
     def __len__(self) -> int:
         return self.means.shape[-2]
@@ -86,7 +90,7 @@ class GridGaussians:
 
     def _map(self, fn) -> "GridGaussians":
         return replace(self, **{f.name: fn(getattr(self, f.name)) for f in fields(self)
-                                if f.name != "grid"})
+                                if f.name not in ("grid", "antialiased")})
 
     def scene(self, i: int = 0) -> "GridGaussians":
         """Scene ``i`` of batched Gaussians [B, N, ...] -> [N, ...] (a view, no copy); an
@@ -108,7 +112,9 @@ class GridGaussians:
 
     def rasterize(self, viewmat: Tensor, K: Tensor, width: int, height: int,
                   **kwargs) -> tuple[Tensor, Tensor]:
-        """``rasterize`` these Gaussians; K in the renderer's pixel-centre convention."""
+        """``rasterize`` these Gaussians; K in the renderer's pixel-centre convention.
+        ``antialiased`` defaults to the Gaussians' own setting."""
+        kwargs.setdefault("antialiased", self.antialiased)
         return rasterize(self.means, self.quats, self.scales, self.opacities, self.sh, viewmat,
                          K, width, height, **kwargs)
 
