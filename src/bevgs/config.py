@@ -9,7 +9,9 @@ Two presets:
   the geometry grid (128x328, 1.5 cm cells) and the Gaussian grid is 256x656 (7.5 mm
   apart). The geometry output is always the full [164, 64] map at 3 cm, so metrics
   are comparable. Gaussians are 4 mm instead of 2 mm so that the coarser Gaussian
-  grid still covers the road without holes, as 2 mm does at 3.75 mm spacing.
+  grid still covers the road without holes, as 2 mm does at 3.75 mm spacing. They are
+  rendered antialiased (``render.rasterize(antialiased=True)``: +0.3 dB on the right view
+  at the same budget); the paper preset keeps the paper's classic rendering.
 
 Every run writes its config as ``config.json`` beside its outputs, and everything
 that reads a run reloads it from there (``load_config``). Changes to a preset (the
@@ -150,7 +152,7 @@ def cpu_preset() -> Config:
         # texture grid 2x the geometry grid (1.5 cm cells), Gaussians 7.5 mm apart and 4 mm
         # (0.533 x their spacing, as at the paper preset)
         model=ModelConfig(channels=32, n_anchors=10, texture_factor=2, gaussian_scale=0.004,
-                          geometry_prior="car-plane", texture_skip="colour"),
+                          geometry_prior="car-plane", texture_skip="colour", gaussian_antialiased=True),
         train=TrainConfig(epochs=12, batch_size=4, lr=1e-3, bin_weight=0.1, shape_weight=1.0),
     )
 
