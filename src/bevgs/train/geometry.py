@@ -2,7 +2,8 @@
 
 ``train_geometry(data_root, cfg, run, arch="bevgs")`` is what ``bevgs train
 geometry`` calls: smooth-L1 between the predicted and GT elevation over the
-valid cells (``losses.elevation_loss``), validation with the paper's metrics after
+valid cells (``losses.elevation_loss``), plus the presets' shape term
+(``losses.shape_loss``) and offset-bin cross-entropy, validation with the paper's metrics after
 every epoch (``bevgs.eval.evaluate``, the loop ``bevgs eval`` runs).
 """
 
@@ -97,7 +98,8 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     model = build_model(arch, cfg)
     meta = {"arch": arch, "pretrained_backbone": bool(cfg.model.pretrained), "data_root": str(data_root),
             "val_split": val_split, "n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0}
-    trainer = Trainer(model, GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight), cfg, run, train_set, val_set, device=device, meta=meta,
+    task = GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight)
+    trainer = Trainer(model, task, cfg, run, train_set, val_set, device=device, meta=meta,
                       meta_must_match=("arch",), progress=progress, max_steps_per_epoch=max_steps_per_epoch)
     if resume and (run / "checkpoints" / "last.pt").exists():
         trainer.resume()
