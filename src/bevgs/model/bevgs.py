@@ -89,7 +89,7 @@ class BEVGS(nn.Module):
         tex = self.texture(image, K, R_vert2cam, elevation, features=feats)
         gaussians = GridGaussians.from_elevation(elevation, tex["sh"], grid=self.gaussian_grid,
                                                  scale=self.cfg.gaussian_scale, opacity=self.cfg.gaussian_opacity,
-                                                 antialiased=getattr(self.cfg, "gaussian_antialiased", False))
+                                                 antialiased=self.cfg.gaussian_antialiased)
         return {"elevation": elevation, "uncertainty": geo.get("uncertainty", torch.zeros_like(elevation)),
                 "gaussians": gaussians, "sh": tex["sh"], "query_valid": tex["query_valid"],
                 **{k: tex[k] for k in ("base_rgb", "base_valid") if k in tex}}  # the colour skip's base

@@ -151,6 +151,19 @@ class Projected:
     radii: Tensor  # [I, N, 2] int32 box half-size (px); 0 = culled
 
 
+def camera_covariances(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor,
+                       width: int, height: int, near_plane: float = 0.01):
+    """(means_c [I, N, 3], in_front [I, N, 1], means2d [I, N, 2], Sigma' [I, N, 2, 2] before
+    the blur) of Gaussians [I, N, ...] in their cameras."""
+    means_c, covars_c = world_to_camera(means, covariance_3d(quats, scales), viewmats)
+    # Gaussians at or behind the near plane are culled; give them a harmless depth before
+    # dividing by it, or 0 * inf would put NaN into the gradients of the others' inputs.
+    in_front = (means_c[..., 2:] > near_plane).detach()
+    safe_c = torch.where(in_front, means_c, torch.tensor([0.0, 0.0, 1.0]).to(means_c))
+    means2d, cov2d = perspective_projection(safe_c, covars_c, Ks, width, height)
+    return means_c, in_front, means2d, cov2d
+
+
 def antialias_compensation(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor,
                            width: int, height: int, eps2d: float = 0.3, near_plane: float = 0.01) -> Tensor:
     """[I, N] factor sqrt(det Sigma' / det(Sigma' + eps2d I)) of the opacities for antialiased
@@ -164,10 +177,7 @@ def antialias_compensation(means: Tensor, quats: Tensor, scales: Tensor, viewmat
     a Gaussian's integral over the image is what its own footprint gives, and the many
     Gaussians a pixel covers average. Differentiable in means, quats and scales (autograd);
     Gaussians at or behind the near plane get 1 (they are culled anyway)."""
-    means_c, covars_c = world_to_camera(means, covariance_3d(quats, scales), viewmats)
-    in_front = (means_c[..., 2:] > near_plane).detach()
-    safe_c = torch.where(in_front, means_c, torch.tensor([0.0, 0.0, 1.0]).to(means_c))
-    _, cov2d = perspective_projection(safe_c, covars_c, Ks, width, height)
+    _, in_front, _, cov2d = camera_covariances(means, quats, scales, viewmats, Ks, width, height, near_plane)
     a, c = cov2d[..., 0, 0], cov2d[..., 1, 1]
     b = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
     det = (a * c - b * b).clamp_min(0.0)
@@ -181,13 +191,7 @@ def project_gaussians(means: Tensor, quats: Tensor, scales: Tensor, opacities: T
                       eps2d: float = 0.3, near_plane: float = 0.01,
                       far_plane: float = 1e10) -> Projected:
     """Project Gaussians [I, N, ...] into their cameras (viewmats [I, 4, 4], Ks [I, 3, 3])."""
-    covars = covariance_3d(quats, scales)  # [I, N, 3, 3]
-    means_c, covars_c = world_to_camera(means, covars, viewmats)
-    # Gaussians at or behind the near plane are culled; give them a harmless depth before
-    # dividing by it, or 0 * inf would put NaN into the gradients of the others' inputs.
-    in_front = (means_c[..., 2:] > near_plane).detach()
-    safe_c = torch.where(in_front, means_c, torch.tensor([0.0, 0.0, 1.0]).to(means_c))
-    means2d, cov2d = perspective_projection(safe_c, covars_c, Ks, width, height)
+    means_c, _, means2d, cov2d = camera_covariances(means, quats, scales, viewmats, Ks, width, height, near_plane)
     a = cov2d[..., 0, 0] + eps2d
     b = 0.5 * (cov2d[..., 0, 1] + cov2d[..., 1, 0])
     c = cov2d[..., 1, 1] + eps2d

@@ -112,8 +112,7 @@ def rasterize(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, s
             flat(opacities, (n,)), flat(sh, (n, sh.shape[-2], 3)), flat(viewmat, (4, 4)),
             flat(K, (3, 3)))
     if antialiased and n and I:
-        Ks = args[6]
-        comp = antialias_compensation(args[0], args[1], args[2], args[5], Ks, width, height, eps2d, near_plane)
+        comp = antialias_compensation(args[0], args[1], args[2], args[5], args[6], width, height, eps2d, near_plane)
         args = args[:3] + (args[3] * comp.to(args[3].dtype),) + args[4:]
     name = resolve_backend(backend, means.device)
     if n == 0 or I == 0:
