@@ -42,7 +42,7 @@ def pipeline_fps(dataset, frames: int, batch: int) -> float:
 
 
 def train_fps(model, dataset, cfg, steps: int, warmup: int) -> float:
-    task = GeometryTask(cfg.train.bin_weight)
+    task = GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     loader = DataLoader(dataset, batch_size=cfg.train.batch_size, shuffle=True,
                         generator=torch.Generator().manual_seed(0))

@@ -126,6 +126,38 @@ def test_spearman_rho_ranks_with_ties():
     assert spearman_rho(x, y) == pytest.approx(np.corrcoef(rx, ry)[0, 1])
 
 
+def test_calibration_separates_the_frames_plane_from_the_cells_it_ranks():
+    from bevgs.metrics import UncertaintyCalibration
+
+    rng = np.random.default_rng(0)
+    rows, cols = np.mgrid[0:164, 0:64].astype(np.float64)
+    cal, gts, preds, spreads, valids = UncertaintyCalibration(), [], [], [], []
+    for i in range(6):
+        spread = rng.uniform(0.1, 1.0, (164, 64))
+        shape = spread * rng.choice([-1.0, 1.0], (164, 64))  # |shape error| = spread
+        plane = 3.0 * (i - 2.5) + 0.01 * rows - 0.02 * cols  # each frame's own plane error, mostly an offset
+        gt = rng.normal(0, 2, (164, 64))
+        valid = rng.random((164, 64)) > 0.2
+        gts.append(gt), preds.append(gt + plane + shape), spreads.append(spread), valids.append(valid)
+    cal.update(np.stack(preds[:4]), np.stack(spreads[:4]), np.stack(gts[:4]), np.stack(valids[:4]))  # a batch
+    for k in (4, 5):  # and single samples
+        cal.update(preds[k], spreads[k], gts[k], valids[k])
+    out = cal.summary()
+    assert out["n_cells"] == sum(int(v.sum()) for v in valids)
+    assert out["plane_free_spearman_rho"] > 0.9  # the spread is the shape error
+    assert out["spearman_rho"] < 0.3  # the frames' planes swamp it over all cells
+    frame_rhos = []
+    for p_, s_, g_, v_ in zip(preds, spreads, gts, valids):
+        from bevgs.metrics import spearman_rho
+        frame_rhos.append(spearman_rho(s_[v_], np.abs(p_ - g_)[v_]))
+    assert out["frame_spearman_rho"] == pytest.approx(np.mean(frame_rhos))
+    assert len(out["deciles"]) == 10
+    assert [d["spread_cm"] for d in out["deciles"]] == sorted(d["spread_cm"] for d in out["deciles"])
+    flat = UncertaintyCalibration()
+    flat.update(preds[0], np.ones((164, 64)), gts[0], valids[0])
+    assert flat.summary()["spearman_rho"] is None and flat.summary()["frame_spearman_rho"] is None
+
+
 def test_offset_bin_loss_is_least_at_the_target_split_between_its_bins():
     from bevgs.losses import offset_bin_loss
 

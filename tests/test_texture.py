@@ -308,3 +308,18 @@ def test_texture_run_on_a_model_files_geometry_and_refusing_another_preset(synth
     with pytest.raises(CheckpointError, match="preset"):
         train_texture(synth_root, geometry_run, tmp_path / "tex2", init=tmp_path / "paper.pt", val_split=None,
                       limit=2, progress=False, log=lambda *_: None)
+
+
+def test_texture_fields_come_from_the_preset_and_the_command_line_not_the_geometry_run():
+    from bevgs.train.texture import TEXTURE_FIELDS, texture_config
+
+    geo = get_preset("cpu")
+    geo.model.gaussian_antialiased = False  # as written by a geometry run trained before the preset said True
+    geo.model.texture_patch = 7
+    geo.model.channels = 48  # a geometry setting: kept
+    cfg = texture_config(geo, pretrained_geometry=True)
+    preset = get_preset("cpu").model
+    assert all(getattr(cfg.model, f) == getattr(preset, f) for f in TEXTURE_FIELDS)
+    assert cfg.model.gaussian_antialiased is True and cfg.model.texture_patch == 3 and cfg.model.channels == 48
+    asked = texture_config(geo, True, {"model": {"texture_patch": 5, "gaussian_antialiased": False}})
+    assert asked.model.texture_patch == 5 and asked.model.gaussian_antialiased is False

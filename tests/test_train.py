@@ -315,3 +315,22 @@ def test_init_starts_a_new_run_from_another_runs_weights(tmp_path):
         init_from_checkpoint(TinyGeo(), tmp_path / "src", "geometry", "cpu")
     with pytest.raises(CheckpointError, match="preset"):
         init_from_checkpoint(TinyGeo(), tmp_path / "src", "geometry", "paper")
+
+
+def test_cli_sets_the_geometry_runs_channels_and_input_size(capsys):
+    from bevgs.cli import build_parser, main
+    from bevgs.commands._args import overrides_from_args
+    from bevgs.config import apply_overrides
+
+    args = build_parser().parse_args(["train", "geometry", "--data", "d", "--out", "o", "--channels", "48",
+                                      "--image-scale", "0.75"])
+    cfg = apply_overrides(get_preset("cpu"), overrides_from_args(args, "geometry"))
+    assert cfg.model.channels == 48 and cfg.data.input_size == (396, 720)
+    unset = apply_overrides(get_preset("cpu"), overrides_from_args(
+        build_parser().parse_args(["train", "geometry", "--data", "d", "--out", "o"]), "geometry"))
+    assert unset.model.channels == 32 and unset.data.input_size == (264, 480)  # the preset's
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "geometry", "--data", "d", "--out", "o", "--image-scale", "1.5"])
+    assert "must be in (0, 1]" in capsys.readouterr().err
+    assert main(["train", "geometry", "--data", "d", "--out", "o", "--channels", "0"]) == 2
+    assert "--channels must be positive" in capsys.readouterr().err

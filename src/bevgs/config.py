@@ -168,7 +168,7 @@ def get_preset(name: str) -> Config:
 
 
 #: Fields that must be at least 1 when they are overridden.
-POSITIVE_FIELDS = {("train", "epochs"), ("train", "batch_size"), ("model", "texture_factor"),
+POSITIVE_FIELDS = {("train", "epochs"), ("train", "batch_size"), ("model", "channels"), ("model", "texture_factor"),
                    ("model", "gaussian_upsample")}
 SECTIONS = ("data", "model", "train")
 

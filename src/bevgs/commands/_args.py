@@ -56,6 +56,9 @@ def add_texture_arguments(p, arch: bool = True) -> None:
     p.add_argument("--texture-skip", choices=["colour", "none"],
                    help="colour: every Gaussian starts from the image's RGB where it projects, D_t predicts a "
                         "residual (the presets); none: the paper's exact texture branch (ablation)")
+    p.add_argument("--texture-patch", type=int,
+                   help="side (px, odd) of the RGB patch the colour skip reads around every texture cell and "
+                        "Gaussian, and of its learned resampling kernel (default: the preset's 3)")
     p.add_argument("--max-steps-per-epoch", type=int, help="cap optimiser steps per epoch (quick runs)")
     add_budget_arguments(p)
 
@@ -73,7 +76,8 @@ def overrides_from_args(args, branch: str) -> dict:
     data = {"augment": True if get("augment") else None}
     if branch == "geometry":
         model = {"geometry_backbone": get("backbone") or None, "pretrained": False if get("no_pretrained") else None,
-                 "geometry_prior": get("prior")}
+                 "geometry_prior": get("prior"), "channels": get("channels")}
+        data["image_scale"] = get("image_scale")
         train["bin_weight"] = get("bin_weight")
         train["shape_weight"] = get("shape_weight")
     elif branch == "texture":
@@ -82,7 +86,7 @@ def overrides_from_args(args, branch: str) -> dict:
         model = {"texture_factor": get("texture_factor"), "gaussian_upsample": get("gaussian_upsample"),
                  "gaussian_scale": get("gaussian_scale"), "texture_backbone": get("texture_backbone"),
                  "gaussian_antialiased": get("antialiased"),
-                 "texture_skip": get("texture_skip"),
+                 "texture_skip": get("texture_skip"), "texture_patch": get("texture_patch"),
                  "texture_pretrained": False if get("no_pretrained") else None}
     else:
         raise ValueError(f"unknown branch {branch!r}")

@@ -7,6 +7,7 @@ In several processes: ``torchrun --nproc_per_node N -m bevgs.cli train ...``, or
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from pathlib import Path
@@ -46,6 +47,11 @@ def register(sub):
                    help="weight of the shape term, the smooth-L1 of the elevation error less its own plane, "
                         "which teaches the offsets the road's shape whatever the plane's error "
                         "(default: the preset's 1.0; 0: the paper's loss)")
+    g.add_argument("--channels", type=int,
+                   help="C, the feature channels of both encoders (default: the preset's; cpu 32, paper 128)")
+    g.add_argument("--image-scale", type=image_scale,
+                   help="resize factor of the cropped image, in (0, 1] (default: the preset's; cpu 0.5, i.e. "
+                        "264x480 inputs; 0.75: 396x720; 1: 528x960)")
     add_budget_arguments(g)
     g.add_argument("--override", action="store_true",
                    help="with --resume: accept settings other than the run's (batch size, lr, ...); the changes "
@@ -64,6 +70,14 @@ def register(sub):
                         "are recorded in run.json")
     add_nproc_argument(t)
     t.set_defaults(func=run_texture)
+
+
+def image_scale(text: str) -> float:
+    """argparse type of ``--image-scale``: a float in (0, 1]."""
+    value = float(text)
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
+    return value
 
 
 def add_nproc_argument(p) -> None:

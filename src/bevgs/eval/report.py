@@ -9,7 +9,8 @@
 * ``segment_aae.png`` the distance-wise AAE
 * ``uncertainty_calibration.png`` mean |error| against the predicted spread per decile of
   the spread, and ``uncertainty_calibration`` in ``metrics.json`` (Spearman's rho of
-  spread and |error| over the valid cells, the deciles); for models with an uncertainty
+  spread and |error| over the valid cells; within each frame, averaged; against the
+  error less each frame's plane; the deciles); for models with an uncertainty
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
 """
@@ -146,7 +147,11 @@ def calibration_figure(calibration: dict, label: str):
     ax.plot([0, top], [0, top], color="0.6", lw=0.8, ls="--", label="|error| = spread")
     ax.set_xlabel("predicted spread (cm), decile mean")
     ax.set_ylabel("|error| (cm), decile mean")
-    ax.set_title(f"Uncertainty calibration (Spearman rho {calibration['spearman_rho']:.2f})", fontsize=9)
+    title = f"Uncertainty calibration: Spearman rho {calibration['spearman_rho']:.2f}"
+    extra = [f"{name} {calibration[key]:.2f}" for key, name in
+             (("frame_spearman_rho", "within frames"), ("plane_free_spearman_rho", "plane-free"))
+             if calibration.get(key) is not None]
+    ax.set_title(title + (f"\n({', '.join(extra)})" if extra else ""), fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -71,13 +71,23 @@ def plane_diagnostics(signed_err: np.ndarray, valid: np.ndarray) -> tuple[float,
     """(mean signed error, AAE after removing the error's least-squares plane in
     (row, col), which is a plane in (z, x)) over the valid cells; NaN when fewer
     than 3 cells are valid."""
+    e = signed_err[valid.astype(bool)]
+    resid = plane_free_residual(signed_err, valid)
+    if resid is None:
+        return math.nan, math.nan
+    return float(e.mean()), float(np.abs(resid).mean())
+
+
+def plane_free_residual(signed_err: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
+    """The valid cells' signed errors (row-major order, as ``signed_err[valid]``) less
+    their least-squares plane in (row, col); None when fewer than 3 cells are valid."""
     rows, cols = np.nonzero(valid)
     if rows.size < 3:
-        return math.nan, math.nan
-    e = signed_err[rows, cols]
+        return None
+    e = signed_err[rows, cols].astype(np.float64)
     A = np.stack([np.ones_like(e), rows.astype(np.float64), cols.astype(np.float64)], 1)
     coef, *_ = np.linalg.lstsq(A, e, rcond=None)
-    return float(e.mean()), float(np.abs(e - A @ coef).mean())
+    return e - A @ coef
 
 
 def _nanmean(values) -> float:
@@ -162,27 +172,55 @@ def spearman_rho(x: np.ndarray, y: np.ndarray) -> float | None:
 
 class UncertaintyCalibration:
     """Does the predicted spread rank the errors? Collects (spread, |error|) over the
-    valid cells of every sample (``update``); ``summary()`` gives Spearman's rho and the
-    mean |error| and spread per decile of the spread (None for a constant spread)."""
+    valid cells of every sample (``update``, one sample [164, 64] or a batch [B, 164, 64]).
+
+    ``summary()`` gives Spearman's rho over all cells (``spearman_rho``, the headline)
+    and the mean |error| and spread per decile of the spread (None for a constant
+    spread), and two views of what it ranks:
+
+    * ``frame_spearman_rho``: the mean over samples of rho within one sample, i.e.
+      whether the spread says which cells of a map to trust;
+    * ``plane_free_spearman_rho``: rho over all cells against the error less its
+      sample's least-squares plane, the shape error the offset bins can know about.
+
+    They differ from the headline when most of the error is each frame's plane
+    (``bench/geometry_floor.py``): shared by all cells of a frame, it is ranked only by
+    a spread that knows which frames are off."""
 
     def __init__(self):
         self.spread: list[np.ndarray] = []
         self.error: list[np.ndarray] = []
+        self.plane_free_error: list[np.ndarray] = []
 
     def update(self, pred, unc, gt, valid) -> None:
         p, u, g, v = (_to_numpy(a) for a in (pred, unc, gt, valid))
-        v = v.astype(bool)
-        self.spread.append(u[v].astype(np.float32))
-        self.error.append(np.abs(p[v] - g[v]).astype(np.float32))
+        if p.ndim == 2:
+            p, u, g, v = p[None], u[None], g[None], v[None]
+        for pi, ui, gi, vi in zip(p, u, g, v):
+            vi = vi.astype(bool)
+            if not vi.any():
+                continue
+            self.spread.append(ui[vi].astype(np.float32))
+            self.error.append(np.abs(pi[vi] - gi[vi]).astype(np.float32))
+            resid = plane_free_residual(pi - gi, vi)
+            self.plane_free_error.append(np.abs(resid).astype(np.float32) if resid is not None
+                                         else np.full(int(vi.sum()), np.nan, np.float32))
 
     def summary(self) -> dict:
         s = np.concatenate(self.spread) if self.spread else np.zeros(0, np.float32)
         e = np.concatenate(self.error) if self.error else np.zeros(0, np.float32)
         rho = spearman_rho(s, e)
         if rho is None:
-            return {"spearman_rho": None, "deciles": None, "n_cells": int(s.size)}
+            return {"spearman_rho": None, "frame_spearman_rho": None, "plane_free_spearman_rho": None,
+                    "deciles": None, "n_cells": int(s.size)}
         edges = np.quantile(s, np.linspace(0, 1, CALIBRATION_BINS + 1))
         which = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, CALIBRATION_BINS - 1)
         deciles = [{"spread_cm": float(s[which == k].mean()), "abs_error_cm": float(e[which == k].mean()),
                     "n_cells": int((which == k).sum())} for k in range(CALIBRATION_BINS) if (which == k).any()]
-        return {"spearman_rho": rho, "deciles": deciles, "n_cells": int(s.size)}
+        per_frame = [spearman_rho(si, ei) for si, ei in zip(self.spread, self.error)]
+        per_frame = [r for r in per_frame if r is not None]
+        pf = np.concatenate(self.plane_free_error)
+        keep = ~np.isnan(pf)
+        return {"spearman_rho": rho, "frame_spearman_rho": float(np.mean(per_frame)) if per_frame else None,
+                "plane_free_spearman_rho": spearman_rho(s[keep], pf[keep]), "deciles": deciles,
+                "n_cells": int(s.size)}

@@ -60,7 +60,7 @@ RESUMABLE_SECTIONS = ("data", "train")
 #: ModelConfig fields of the texture branch: a new texture run takes them from the preset
 #: (then its overrides), not from the geometry run it freezes.
 TEXTURE_FIELDS = ("texture_backbone", "texture_pretrained", "texture_skip", "texture_patch", "texture_factor",
-                  "gaussian_upsample", "sh_degree", "gaussian_scale", "gaussian_opacity")
+                  "gaussian_upsample", "sh_degree", "gaussian_scale", "gaussian_opacity", "gaussian_antialiased")
 #: Views whose render is exposure-fitted to its target before the loss (``train.exposure_fit``).
 EXPOSURE_FIT_VIEWS = ("right", "next")
 
@@ -125,7 +125,9 @@ class TextureTask:
 
 def texture_config(geometry_cfg: Config, pretrained_geometry: bool, overrides: dict | None = None) -> Config:
     """A new texture run's config: the geometry run's (same input size, channels,
-    anchors), without its augmentation setting, with ``overrides`` applied
+    anchors), without its augmentation setting, the preset's ``TEXTURE_FIELDS`` (a
+    geometry run's copy of them is whatever its preset said when it was trained), with
+    ``overrides`` applied
     (``{"data" | "model" | "train": {field: value}}``, see ``config.apply_overrides``)."""
     cfg = copy.deepcopy(geometry_cfg)
     cfg.model.pretrained = bool(pretrained_geometry)
