@@ -203,7 +203,7 @@ def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geome
     for view in ("right", "next"):
         assert set(m[view]) >= {"psnr", "ssim", "lpips", "n_samples"}
         assert m[view]["lpips"] is None and "not found" in m[view]["lpips_unavailable"]
-    assert 5 < m["right"]["psnr"] < 60 and 0 < m["right"]["ssim"] <= 1
+    assert 5 < m["right"]["psnr"] < 60 and 0 < m["right"]["ssim"] <= 1 and 5 < m["right"]["psnr_common"] < 60
     assert m["next"]["n_samples"] >= 1 and "aae_cm" in m and r["texture_arch"] == "bevgs"
     # the warp baseline beside the model, over the same pixels
     for view in ("right", "next"):
@@ -323,3 +323,40 @@ def test_texture_fields_come_from_the_preset_and_the_command_line_not_the_geomet
     assert cfg.model.gaussian_antialiased is True and cfg.model.texture_patch == 3 and cfg.model.channels == 48
     asked = texture_config(geo, True, {"model": {"texture_patch": 5, "gaussian_antialiased": False}})
     assert asked.model.texture_patch == 5 and asked.model.gaussian_antialiased is False
+
+
+def test_the_models_common_score_is_over_exactly_the_pixels_the_warp_is_scored_on(synth_root):
+    from torch.utils.data import DataLoader
+
+    from bevgs.data.samples import open_samples
+    from bevgs.data.synth import nominal_camera_height
+    from bevgs.eval.full import NovelViewScorer, WarpScores, predict_views
+    from bevgs.eval.loop import evaluate
+    from bevgs.losses import splat_mask
+    from bevgs.metrics.image import masked_psnr
+    from bevgs.model.bevgs import target_views
+    from bevgs.model.car_plane import warp_views
+
+    cfg = tiny_cfg()
+    torch.manual_seed(0)
+    model = BEVGS(cfg.model, cfg.data.input_size).eval()
+    dataset = open_samples(synth_root, cfg, "test", "texture", with_next=True, limit=2)
+    height = nominal_camera_height(synth_root)
+    scorer = NovelViewScorer(None, "auto", warp=WarpScores(height))
+    with torch.no_grad():
+        evaluate(model, DataLoader(dataset, batch_size=2), "cpu", False, scorer)
+    # the same numbers by hand: the model's render over (splatted & reached by the warp)
+    batch = next(iter(DataLoader(dataset, batch_size=2)))
+    _, rgb, alpha = predict_views(model, batch, ("left", "right"))
+    mask = splat_mask(alpha)[:, 1]
+    _, valid = warp_views(batch, ("right",), height)
+    region = mask & valid[:, 0]
+    assert 0 < region.sum() < mask.sum()  # the warp misses part of the splatted pixels: the test bites
+    want = masked_psnr(rgb[:, 1], target_views(batch, ("right",))[:, 0], region)
+    got = torch.tensor([r["psnr"] for r in scorer.common.rows["right"]])
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
+    s = scorer.summary()["right"]
+    assert s["psnr_common"] == pytest.approx(float(want.mean()), abs=1e-4)
+    assert s["psnr"] == pytest.approx(float(masked_psnr(rgb[:, 1], target_views(batch, ("right",))[:, 0],
+                                                         mask).mean()), abs=1e-4)
+    assert 0 < s["ssim_common"] <= 1

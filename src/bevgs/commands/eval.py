@@ -80,7 +80,8 @@ def _evaluate(args) -> int:
                 w = r["warp"][view]
                 if w["psnr"] is not None:
                     print(f"  warp baseline, {view:5s} view, same pixels ({100 * w.get('coverage', 0):.0f} % reached): "
-                          f"PSNR {w['psnr']:.2f} dB, SSIM {w['ssim']:.3f}")
+                          f"PSNR {w['psnr']:.2f} dB, SSIM {w['ssim']:.3f}; the model over these pixels: "
+                          f"PSNR {r[view]['psnr_common']:.2f} dB, SSIM {r[view]['ssim_common']:.3f}")
             print(f"report: {args.out}/metrics.json")
             return 0
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,

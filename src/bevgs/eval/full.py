@@ -19,8 +19,12 @@ not on disk), ``n_samples``, ``splat_fraction``}; and writes ``novel_view.csv``
 Beside the model's scores it puts the ``warp`` baseline's (``metrics.json``:
 ``warp`` {``right``, ``next``}): the left image warped through the car plane into
 each view (``bevgs.model.car_plane``), with no learning, scored over the same
-pixels as the model (those of them the warp reaches; ``coverage`` says what share).
-``bevgs eval --baseline warp`` scores the warp alone, over the road patch it covers.
+pixels as the model (those of them the warp reaches; ``coverage`` says what share),
+and the model's own scores over exactly those pixels (``psnr_common``, ``ssim_common`` in
+``right`` and ``next``): the like-for-like comparison, since the pixels the warp does not
+reach are mostly the rim of partly covered pixels along the ROI's edges, which the
+background darkens in the model's render. ``bevgs eval --baseline warp`` scores the warp
+alone, over the road patch it covers.
 
 Every novel view is also scored after the closed-form per-view exposure and white-balance
 fit (``bevgs.model.exposure``: per-channel gain and offset of the render onto the target
@@ -56,14 +60,16 @@ from .report import novel_view_figure, pick_examples, write_geometry_report
 NOVEL_VIEWS = ("right", "next")
 #: Keys the exposure-corrected scores get in each view's summary.
 CORRECTED_KEYS = {"psnr": "psnr_exposure_corrected", "ssim": "ssim_exposure_corrected"}
+#: Keys the model's scores over the warp's pixels get in each view's summary.
+COMMON_KEYS = {"psnr": "psnr_common", "ssim": "ssim_common"}
 
 
-def with_corrected(summary: dict, corrected: NovelViewMetrics) -> dict:
-    """``summary`` ({view: {psnr, ssim, ...}}) with the exposure-corrected PSNR and SSIM added."""
-    fixed = corrected.summary()
-    for view, d in fixed.items():
+def with_scores(summary: dict, other: NovelViewMetrics, keys: dict = CORRECTED_KEYS) -> dict:
+    """``summary`` ({view: {psnr, ssim, ...}}) with ``other``'s PSNR and SSIM added under ``keys``
+    (by default the exposure-corrected ones)."""
+    for view, d in other.summary().items():
         if view in summary:
-            summary[view].update({new: d[old] for old, new in CORRECTED_KEYS.items()})
+            summary[view].update({new: d[old] for old, new in keys.items()})
     return summary
 #: Where each view is in ``("left",) + NOVEL_VIEWS`` renders.
 VIEW_SLOT = {"left": 0, "right": 1, "next": 2}
@@ -86,18 +92,23 @@ class WarpScores:
         self.corrected = NovelViewMetrics(lpips=None, views=NOVEL_VIEWS)
         self.coverage = {v: [] for v in NOVEL_VIEWS}
 
-    def score(self, batch: dict, views, keep: dict, masks: dict | None = None) -> None:
+    def score(self, batch: dict, views, keep: dict, masks: dict | None = None) -> dict:
         """Warp ``batch``'s left images into ``views`` and score the samples ``keep[view]``
         [B] selects, over ``masks[view]`` [B, H, W] where the warp reaches (over all the
-        pixels it reaches when ``masks`` is None)."""
+        pixels it reaches when ``masks`` is None).
+
+        Returns {view: [n_kept, H, W] bool}, the pixels each kept sample was scored over.
+        """
         rgb, valid = warp_views(batch, views, self.height)
         target = target_views(batch, views).to(rgb)
         names = [str(t) for t in batch["time"]]
+        regions = {}
         for v, view in enumerate(views):
             k = keep[view]
             if not k.any():
                 continue
             region = valid[k, v] if masks is None else masks[view][k] & valid[k, v]
+            regions[view] = region
             if masks is not None:
                 want = masks[view][k].sum(dim=(1, 2)).clamp(min=1)
                 self.coverage[view] += (region.sum(dim=(1, 2)) / want).tolist()
@@ -106,9 +117,10 @@ class WarpScores:
                                 names=[n for n, kk in zip(names, k.tolist()) if kk])
             self.corrected.update(view, exposure_corrected(pred, target[k, v], region).clamp(0, 1).cpu(),
                                   target[k, v].cpu(), region.cpu())
+        return regions
 
     def summary(self) -> dict:
-        out = with_corrected(self.metrics.summary(), self.corrected)
+        out = with_scores(self.metrics.summary(), self.corrected)
         for view, cov in self.coverage.items():
             if cov:
                 out[view]["coverage"] = float(sum(cov) / len(cov))
@@ -143,9 +155,14 @@ class NovelViewScorer:
     the left, right and (where the batch has the next frame) next views, and scores the
     novel ones against the real images over the splatted region.
 
-    With ``l1_weight`` it also records each batch's colour loss, summed over the left and
-    right views (the training loss). ``rows()`` gives the per-image rows with their
-    dataset index.
+    With ``warp`` it scores the car-plane warp over the same pixels (those of them it
+    reaches), and the model once more over exactly the warp's pixels (``psnr_common``,
+    ``ssim_common``): the model's splatted region has a rim of partly covered pixels
+    (alpha between 0.5 and 1, darkened by the background) along the ROI's edges, which the
+    warp, cut sharply at the ROI, does not reach, so only the common pixels compare the two
+    on equal terms. With ``l1_weight`` it also records each batch's colour loss, summed
+    over the left and right views (the training loss). ``rows()`` gives the per-image
+    rows with their dataset index.
     """
 
     def __init__(self, lpips: LPIPSMetric | None = None, backend: str = "auto", l1_weight: float | None = None,
@@ -153,6 +170,7 @@ class NovelViewScorer:
         self.metrics = NovelViewMetrics(lpips=lpips, views=NOVEL_VIEWS)
         self.corrected = NovelViewMetrics(lpips=None, views=NOVEL_VIEWS)  # after the exposure fit
         self.warp = warp  # when given, the warp baseline is scored over the same pixels
+        self.common = NovelViewMetrics(lpips=None, views=NOVEL_VIEWS)  # the model over the warp's pixels
         self.index = {v: [] for v in NOVEL_VIEWS}
         self.backend = backend
         self.l1_weight = l1_weight
@@ -170,10 +188,13 @@ class NovelViewScorer:
         B = rgb.shape[0]
         names = [str(t) for t in batch["time"]]
         _, keep = novel_views_of(batch)
+        common = {}
         if self.warp is not None:
-            self.warp.score(batch, views[1:], keep, {view: masks[:, v] for v, view in enumerate(views)})
+            common = self.warp.score(batch, views[1:], keep, {view: masks[:, v] for v, view in enumerate(views)})
         for v, view in enumerate(views[1:], start=1):
             k = keep[view]
+            if view in common:
+                self.common.update(view, rgb[k, v].cpu(), target[k, v].cpu(), common[view].cpu())
             if k.any():
                 self.metrics.update(view, rgb[k, v].cpu(), target[k, v].cpu(), masks[k, v].cpu(),
                                     names=[n for n, kk in zip(names, k.tolist()) if kk])
@@ -182,8 +203,10 @@ class NovelViewScorer:
                 self.index[view] += [start + i for i in range(B) if bool(k[i])]
 
     def summary(self) -> dict:
-        """{view: {psnr, ssim, lpips, ..., psnr_exposure_corrected, ssim_exposure_corrected}}."""
-        return with_corrected(self.metrics.summary(), self.corrected)
+        """{view: {psnr, ssim, lpips, ..., psnr_exposure_corrected, ssim_exposure_corrected}},
+        with ``psnr_common`` and ``ssim_common`` when the warp is scored beside."""
+        out = with_scores(self.metrics.summary(), self.corrected)
+        return with_scores(out, self.common, COMMON_KEYS) if self.warp is not None else out
 
     def rows(self) -> dict:
         """{view: [row with ``index``, the sample's position in the dataset]}."""
