@@ -97,3 +97,43 @@ def test_plane_diagnostics_split_the_error_into_plane_and_shape():
     assert 0 < m["plane_free_aae_cm"] < 0.2 * m["aae_cm"]
     assert m["bias_cm"] == pytest.approx((plane + bump)[valid].mean())
     assert np.isnan(plane_diagnostics(plane, np.zeros_like(valid))[0])
+
+
+def test_relief_is_the_shape_without_height_and_tilt():
+    from bevgs.metrics.geometry import relief
+
+    rows, cols = np.mgrid[0:164, 0:64].astype(np.float64)
+    valid = np.ones((164, 64), bool)
+    valid[:, :4] = False
+    plane = -3.0 + 0.02 * rows + 0.05 * cols
+    pothole = np.zeros((164, 64))
+    pothole[100:110, 30:40] = -7.0
+    r = relief(plane + pothole, valid)
+    assert np.isnan(r[~valid]).all() and np.isfinite(r[valid]).all()
+    # any plane added leaves the relief unchanged; on a flat road the pothole stands out at nearly its depth
+    np.testing.assert_allclose(r[valid], relief(pothole, valid)[valid], atol=1e-9)
+    assert np.nanmin(r) == pytest.approx(-7.0, abs=0.2) and np.nanmax(np.abs(relief(plane, valid))) < 1e-9
+    m = sample_geometry_errors(np.zeros((164, 64)), plane + pothole, valid)
+    assert m["gt_relief_cm"] == pytest.approx(float(np.nanmax(np.abs(r))))
+    assert np.isnan(relief(plane, np.zeros_like(valid))).all()
+
+
+def test_the_report_draws_the_frame_with_the_deepest_feature(tmp_path):
+    import torch
+
+    from bevgs.eval.loop import Predictions
+    from bevgs.eval.report import write_geometry_report
+
+    valid = np.ones((164, 64), bool)
+    flat = np.zeros((164, 64), np.float32)
+    hump = flat.copy()
+    hump[40:60, 10:30] = 4.0
+    gts = [flat, hump, flat + 1.0]
+    acc = GeometryMetrics()
+    acc.update(np.stack([g + 0.3 for g in gts]), np.stack(gts), np.stack([valid] * 3), names=["a", "b", "c"])
+    dataset = [{"image": torch.rand(3, 33, 60), "ele_gt": torch.from_numpy(g), "valid": torch.from_numpy(valid)}
+               for g in gts]
+    pred = Predictions(acc, np.stack(gts) + 0.3, np.zeros((3, 164, 64)))
+    write_geometry_report(tmp_path, pred, dataset, {"arch": "test"})
+    assert [p.name for p in (tmp_path / "examples").glob("relief_*.png")] == ["relief_b.png"]
+    assert "gt_relief_cm" in (tmp_path / "per_sample.csv").read_text().splitlines()[0]

@@ -71,6 +71,8 @@ def with_scores(summary: dict, other: NovelViewMetrics, keys: dict = CORRECTED_K
         if view in summary:
             summary[view].update({new: d[old] for old, new in keys.items()})
     return summary
+
+
 #: Where each view is in ``("left",) + NOVEL_VIEWS`` renders.
 VIEW_SLOT = {"left": 0, "right": 1, "next": 2}
 

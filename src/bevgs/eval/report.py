@@ -5,7 +5,7 @@
   ``mean_abs_bias_cm`` and ``plane_free_aae_cm`` (``bevgs.metrics.geometry``) and
   where they came from
 * ``per_sample.csv`` one row per frame (time, sequence, valid cells, the three
-  metrics, bias and plane-free AAE, the 15 segment AAEs near -> far)
+  metrics, bias and plane-free AAE, the GT's deepest relief, the 15 segment AAEs near -> far)
 * ``segment_aae.png`` the distance-wise AAE
 * ``uncertainty_calibration.png`` mean |error| against the predicted spread per decile of
   the spread, and ``uncertainty_calibration`` in ``metrics.json`` (Spearman's rho of
@@ -13,6 +13,10 @@
   error less each frame's plane; the deciles); for models with an uncertainty
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
+* ``examples/relief_<time>.png`` the frame with the deepest feature (the GT's largest
+  |relief|, ``bevgs.metrics.geometry.relief``: the map less its plane): input image, GT
+  relief, predicted relief and their difference, on one scale, so potholes and humps show
+  whether or not the plane is right
 """
 
 from __future__ import annotations
@@ -27,11 +31,12 @@ from .. import __version__
 from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
 from ..frames import GEOMETRY_GRID
 from ..metrics import N_SEGMENTS, SEGMENT_ROWS
+from ..metrics.geometry import relief
 from .loop import Predictions
 
 #: Columns of ``per_sample.csv``.
 PER_SAMPLE_COLUMNS = (["index", "time", "sequence", "n_valid", "aae_cm", "rmse_cm", "over_5mm_pct", "bias_cm",
-                       "plane_free_aae_cm"] + [f"seg{k + 1:02d}_aae_cm" for k in range(N_SEGMENTS)])
+                       "plane_free_aae_cm", "gt_relief_cm"] + [f"seg{k + 1:02d}_aae_cm" for k in range(N_SEGMENTS)])
 
 
 def _plt():
@@ -56,7 +61,7 @@ def pick_examples(rows, key: str = "aae_cm", higher_is_better: bool = False) -> 
 def write_per_sample_csv(path, rows) -> None:
     atomic_write_csv(path, PER_SAMPLE_COLUMNS,
                      ([i, r["name"], r.get("sequence", ""), r["n_valid"], r["aae_cm"], r["rmse_cm"],
-                       r["over_5mm_pct"], r["bias_cm"], r["plane_free_aae_cm"], *r["segment_aae_cm"]]
+                       r["over_5mm_pct"], r["bias_cm"], r["plane_free_aae_cm"], r["gt_relief_cm"], *r["segment_aae_cm"]]
                       for i, r in enumerate(rows)))
 
 
@@ -104,6 +109,31 @@ def example_figure(image, gt, valid, pred, unc, title):
     for ax, (arr, name, cmap, vmin, vmax) in zip(axes[1:], panels):
         cm = plt.get_cmap(cmap).with_extremes(bad="0.85")  # cells without valid GT: grey, not a colour of the scale
         im = ax.imshow(arr, extent=extent, cmap=cm, vmin=vmin, vmax=vmax, aspect="equal")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("x (m)")
+        fig.colorbar(im, ax=ax, fraction=0.08)
+    axes[1].set_ylabel("z (m)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def relief_figure(image, gt, valid, pred, title):
+    """Input image, GT relief, predicted relief (each map less its own plane over the valid
+    cells) and predicted less GT relief, on one symmetric scale (cm)."""
+    plt = _plt()
+    g = GEOMETRY_GRID
+    extent = (g.x_min, g.x_max, g.z_min, g.z_max)  # row 0 (top) is the far edge
+    gt_r, pred_r = relief(gt, valid), relief(pred, valid)
+    lim = max(0.5, float(np.nanpercentile(np.abs(gt_r), 99.5)) if valid.any() else 0.5)
+    fig, axes = plt.subplots(1, 4, figsize=(13, 4.6), dpi=100, gridspec_kw={"width_ratios": [2.6, 1, 1, 1]})
+    axes[0].imshow(np.clip(image.transpose(1, 2, 0), 0, 1))
+    axes[0].set_title("input")
+    axes[0].axis("off")
+    cm = plt.get_cmap("RdBu_r").with_extremes(bad="0.85")
+    for ax, (arr, name) in zip(axes[1:], [(gt_r, "GT relief (cm)"), (pred_r, "predicted relief (cm)"),
+                                          (pred_r - gt_r, "predicted - GT relief (cm)")]):
+        im = ax.imshow(arr, extent=extent, cmap=cm, vmin=-lim, vmax=lim, aspect="equal")
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("x (m)")
         fig.colorbar(im, ax=ax, fraction=0.08)
@@ -187,5 +217,14 @@ def write_geometry_report(out, pred: Predictions, dataset, meta: dict, label: st
                              pred.uncertainty[i], f"{label}: {kind} frame {r['name']} (AAE {r['aae_cm']:.2f} cm, "
                              f"RMSE {r['rmse_cm']:.2f} cm, >5mm {r['over_5mm_pct']:.1f} %)")
         atomic_save_figure(out / "examples" / f"{kind}_{r['name']}.png", fig)
+        plt.close(fig)
+    deepest = pick_examples(acc.rows, "gt_relief_cm", higher_is_better=True).get("best") if examples else None
+    if deepest is not None:
+        s = dataset[deepest]
+        r = acc.rows[deepest]
+        fig = relief_figure(s["image"].numpy(), s["ele_gt"].numpy(), s["valid"].numpy(), pred.elevation[deepest],
+                            f"{label}: the deepest feature, frame {r['name']} (GT relief up to {r['gt_relief_cm']:.1f} "
+                            f"cm; plane-free AAE {r['plane_free_aae_cm']:.2f} cm)")
+        atomic_save_figure(out / "examples" / f"relief_{r['name']}.png", fig)
         plt.close(fig)
     return report

@@ -15,7 +15,9 @@ enter the average: an empty sample has no error to report.
 Two diagnostics (not the paper's) split the error of a sample: ``bias_cm``, the
 mean signed error, and ``plane_free_aae_cm``, the AAE left after removing the
 least-squares plane a + b x + c z of the error, i.e. the error of the road's
-shape once the global reference plane (height and tilt) is right. From one image
+shape once the global reference plane (height and tilt) is right (``relief`` gives a
+map's shape itself: the map less its plane; ``gt_relief_cm`` in each sample's row is
+the GT's deepest feature, max |relief|). From one image
 the plane is the hard part: the camera height above the road and the road's slope
 are only weakly visible, while bumps and potholes are.
 """
@@ -44,7 +46,8 @@ def sample_geometry_errors(pred, gt, valid) -> dict:
 
     Returns ``aae_cm``, ``rmse_cm``, ``over_5mm_pct``, ``n_valid`` and
     ``segment_aae_cm`` (15 values, NEAR -> FAR, NaN where a segment has no valid
-    cell); the three scalars are NaN when the sample has no valid cell.
+    cell), ``bias_cm``, ``plane_free_aae_cm`` and ``gt_relief_cm`` (the GT's largest
+    |relief|); the scalars are NaN when the sample has no valid cell.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
@@ -63,8 +66,10 @@ def sample_geometry_errors(pred, gt, valid) -> dict:
         m = valid[sl]
         segs.append(float(err[sl][m].mean()) if m.any() else math.nan)
     bias, plane_free = plane_diagnostics(pred - gt, valid)
+    gt_relief = relief(gt, valid)
     return {"aae_cm": aae, "rmse_cm": rmse, "over_5mm_pct": over, "n_valid": n, "segment_aae_cm": segs[::-1],
-            "bias_cm": bias, "plane_free_aae_cm": plane_free}
+            "bias_cm": bias, "plane_free_aae_cm": plane_free,
+            "gt_relief_cm": float(np.nanmax(np.abs(gt_relief))) if np.isfinite(gt_relief).any() else math.nan}
 
 
 def plane_diagnostics(signed_err: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
@@ -88,6 +93,18 @@ def plane_free_residual(signed_err: np.ndarray, valid: np.ndarray) -> np.ndarray
     A = np.stack([np.ones_like(e), rows.astype(np.float64), cols.astype(np.float64)], 1)
     coef, *_ = np.linalg.lstsq(A, e, rcond=None)
     return e - A @ coef
+
+
+def relief(elevation: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """[164, 64] elevation (cm) less its least-squares plane over the valid cells: the
+    road's shape (potholes, humps, ruts) without its height and tilt; NaN outside the
+    valid cells (everywhere when fewer than 3 are valid)."""
+    valid = np.asarray(valid, dtype=bool)
+    out = np.full(valid.shape, np.nan)
+    resid = plane_free_residual(np.asarray(elevation, dtype=np.float64), valid)
+    if resid is not None:
+        out[valid] = resid
+    return out
 
 
 def _nanmean(values) -> float:
