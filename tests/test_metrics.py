@@ -114,7 +114,11 @@ def test_relief_is_the_shape_without_height_and_tilt():
     np.testing.assert_allclose(r[valid], relief(pothole, valid)[valid], atol=1e-9)
     assert np.nanmin(r) == pytest.approx(-7.0, abs=0.2) and np.nanmax(np.abs(relief(plane, valid))) < 1e-9
     m = sample_geometry_errors(np.zeros((164, 64)), plane + pothole, valid)
-    assert m["gt_relief_cm"] == pytest.approx(float(np.nanmax(np.abs(r))))
+    assert m["gt_relief_cm"] == pytest.approx(float(np.nanpercentile(np.abs(r), 99.9)))
+    assert 6.5 < m["gt_relief_cm"] <= 7.0  # the pothole's 100 cells count, ...
+    spike = plane + pothole
+    spike[20, 20] = 30.0
+    assert sample_geometry_errors(np.zeros((164, 64)), spike, valid)["gt_relief_cm"] < 8.0  # ... one stray cell not
     assert np.isnan(relief(plane, np.zeros_like(valid))).all()
 
 

@@ -13,8 +13,8 @@
   error less each frame's plane; the deciles); for models with an uncertainty
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
-* ``examples/relief_<time>.png`` the frame with the deepest feature (the GT's largest
-  |relief|, ``bevgs.metrics.geometry.relief``: the map less its plane): input image, GT
+* ``examples/relief_<time>.png`` the frame with the deepest feature (the largest
+  ``gt_relief_cm``; relief = the map less its plane, ``bevgs.metrics.geometry.relief``): input image, GT
   relief, predicted relief and their difference, on one scale, so potholes and humps show
   whether or not the plane is right
 """
@@ -223,7 +223,7 @@ def write_geometry_report(out, pred: Predictions, dataset, meta: dict, label: st
         s = dataset[deepest]
         r = acc.rows[deepest]
         fig = relief_figure(s["image"].numpy(), s["ele_gt"].numpy(), s["valid"].numpy(), pred.elevation[deepest],
-                            f"{label}: the deepest feature, frame {r['name']} (GT relief up to {r['gt_relief_cm']:.1f} "
+                            f"{label}: the deepest feature, frame {r['name']} (GT relief {r['gt_relief_cm']:.1f} "
                             f"cm; plane-free AAE {r['plane_free_aae_cm']:.2f} cm)")
         atomic_save_figure(out / "examples" / f"relief_{r['name']}.png", fig)
         plt.close(fig)

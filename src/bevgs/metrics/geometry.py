@@ -17,7 +17,7 @@ mean signed error, and ``plane_free_aae_cm``, the AAE left after removing the
 least-squares plane a + b x + c z of the error, i.e. the error of the road's
 shape once the global reference plane (height and tilt) is right (``relief`` gives a
 map's shape itself: the map less its plane; ``gt_relief_cm`` in each sample's row is
-the GT's deepest feature, max |relief|). From one image
+the depth of the GT's deepest feature). From one image
 the plane is the hard part: the camera height above the road and the road's slope
 are only weakly visible, while bumps and potholes are.
 """
@@ -34,6 +34,9 @@ SEGMENT_ROWS = 11
 N_SEGMENTS = 15
 #: The ">5mm" threshold (cm).
 OVER_THRESHOLD_CM = 0.5
+#: ``gt_relief_cm`` is this percentile of the GT's |relief|: the depth of its deepest
+#: feature, over at least 0.1 % of the valid cells (~10 cells: one stray cell does not count).
+RELIEF_PERCENTILE = 99.9
 
 
 def segment_slices(n_rows: int = 164, rows: int = SEGMENT_ROWS) -> list[slice]:
@@ -46,8 +49,9 @@ def sample_geometry_errors(pred, gt, valid) -> dict:
 
     Returns ``aae_cm``, ``rmse_cm``, ``over_5mm_pct``, ``n_valid`` and
     ``segment_aae_cm`` (15 values, NEAR -> FAR, NaN where a segment has no valid
-    cell), ``bias_cm``, ``plane_free_aae_cm`` and ``gt_relief_cm`` (the GT's largest
-    |relief|); the scalars are NaN when the sample has no valid cell.
+    cell), ``bias_cm``, ``plane_free_aae_cm`` and ``gt_relief_cm`` (the depth of the GT's
+    deepest feature: ``RELIEF_PERCENTILE`` of its |relief|); the scalars are NaN when the
+    sample has no valid cell.
     """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
@@ -69,7 +73,8 @@ def sample_geometry_errors(pred, gt, valid) -> dict:
     gt_relief = relief(gt, valid)
     return {"aae_cm": aae, "rmse_cm": rmse, "over_5mm_pct": over, "n_valid": n, "segment_aae_cm": segs[::-1],
             "bias_cm": bias, "plane_free_aae_cm": plane_free,
-            "gt_relief_cm": float(np.nanmax(np.abs(gt_relief))) if np.isfinite(gt_relief).any() else math.nan}
+            "gt_relief_cm": float(np.nanpercentile(np.abs(gt_relief), RELIEF_PERCENTILE))
+            if np.isfinite(gt_relief).any() else math.nan}
 
 
 def plane_diagnostics(signed_err: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
