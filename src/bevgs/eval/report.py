@@ -90,22 +90,17 @@ def segment_figure(series: dict[str, list[float]]):
     return fig
 
 
-def example_figure(image, gt, valid, pred, unc, title):
-    """Input image, GT, prediction, |error| and uncertainty maps of one frame."""
+def map_panels_figure(image, panels, title):
+    """The input image beside BEV maps on the ROI, one panel each: ``panels`` is a list of
+    (array [164, 64], title, colour map, vmin, vmax); NaN cells are grey."""
     plt = _plt()
     g = GEOMETRY_GRID
     extent = (g.x_min, g.x_max, g.z_min, g.z_max)  # row 0 (top) is the far edge
-    gt_m = np.where(valid, gt, np.nan)
-    err = np.where(valid, np.abs(pred - gt), np.nan)
-    finite = gt[valid] if valid.any() else pred.ravel()
-    lo, hi = np.percentile(np.concatenate([finite, pred.ravel()]), [1, 99])
-    fig, axes = plt.subplots(1, 5, figsize=(15, 4.6), dpi=100, gridspec_kw={"width_ratios": [2.6, 1, 1, 1, 1]})
+    fig, axes = plt.subplots(1, 1 + len(panels), figsize=(5 + 2.5 * len(panels), 4.6), dpi=100,
+                             gridspec_kw={"width_ratios": [2.6] + [1] * len(panels)})
     axes[0].imshow(np.clip(image.transpose(1, 2, 0), 0, 1))
     axes[0].set_title("input")
     axes[0].axis("off")
-    panels = [(gt_m, "GT elevation (cm)", "terrain", lo, hi), (pred, "predicted (cm)", "terrain", lo, hi),
-              (err, "|error| (cm)", "magma", 0, max(1.0, float(np.nanpercentile(err, 99)) if valid.any() else 1.0)),
-              (unc, "uncertainty (cm)", "viridis", 0, max(0.5, float(np.percentile(unc, 99))))]
     for ax, (arr, name, cmap, vmin, vmax) in zip(axes[1:], panels):
         cm = plt.get_cmap(cmap).with_extremes(bad="0.85")  # cells without valid GT: grey, not a colour of the scale
         im = ax.imshow(arr, extent=extent, cmap=cm, vmin=vmin, vmax=vmax, aspect="equal")
@@ -118,29 +113,26 @@ def example_figure(image, gt, valid, pred, unc, title):
     return fig
 
 
+def example_figure(image, gt, valid, pred, unc, title):
+    """Input image, GT, prediction, |error| and uncertainty maps of one frame."""
+    gt_m = np.where(valid, gt, np.nan)
+    err = np.where(valid, np.abs(pred - gt), np.nan)
+    finite = gt[valid] if valid.any() else pred.ravel()
+    lo, hi = np.percentile(np.concatenate([finite, pred.ravel()]), [1, 99])
+    return map_panels_figure(image, [
+        (gt_m, "GT elevation (cm)", "terrain", lo, hi), (pred, "predicted (cm)", "terrain", lo, hi),
+        (err, "|error| (cm)", "magma", 0, max(1.0, float(np.nanpercentile(err, 99)) if valid.any() else 1.0)),
+        (unc, "uncertainty (cm)", "viridis", 0, max(0.5, float(np.percentile(unc, 99))))], title)
+
+
 def relief_figure(image, gt, valid, pred, title):
     """Input image, GT relief, predicted relief (each map less its own plane over the valid
     cells) and predicted less GT relief, on one symmetric scale (cm)."""
-    plt = _plt()
-    g = GEOMETRY_GRID
-    extent = (g.x_min, g.x_max, g.z_min, g.z_max)  # row 0 (top) is the far edge
     gt_r, pred_r = relief(gt, valid), relief(pred, valid)
     lim = max(0.5, float(np.nanpercentile(np.abs(gt_r), 99.5)) if valid.any() else 0.5)
-    fig, axes = plt.subplots(1, 4, figsize=(13, 4.6), dpi=100, gridspec_kw={"width_ratios": [2.6, 1, 1, 1]})
-    axes[0].imshow(np.clip(image.transpose(1, 2, 0), 0, 1))
-    axes[0].set_title("input")
-    axes[0].axis("off")
-    cm = plt.get_cmap("RdBu_r").with_extremes(bad="0.85")
-    for ax, (arr, name) in zip(axes[1:], [(gt_r, "GT relief (cm)"), (pred_r, "predicted relief (cm)"),
-                                          (pred_r - gt_r, "predicted - GT relief (cm)")]):
-        im = ax.imshow(arr, extent=extent, cmap=cm, vmin=-lim, vmax=lim, aspect="equal")
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("x (m)")
-        fig.colorbar(im, ax=ax, fraction=0.08)
-    axes[1].set_ylabel("z (m)")
-    fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+    return map_panels_figure(image, [(gt_r, "GT relief (cm)", "RdBu_r", -lim, lim),
+                                     (pred_r, "predicted relief (cm)", "RdBu_r", -lim, lim),
+                                     (pred_r - gt_r, "predicted - GT relief (cm)", "RdBu_r", -lim, lim)], title)
 
 
 def novel_view_figure(real, rendered, mask, title: str):
