@@ -256,7 +256,8 @@ def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
     rows = list(csv.DictReader((ev / "per_sample.csv").open()))
     assert len(rows) == 2
     assert m["aae_cm"] == pytest.approx(np.mean([float(r["aae_cm"]) for r in rows]), rel=1e-5)
-    assert len(list((ev / "examples").glob("*.png"))) == 3 and (ev / "segment_aae.png").stat().st_size > 0
+    examples = sorted(p.name.split("_")[0] for p in (ev / "examples").glob("*.png"))
+    assert examples == ["best", "median", "relief", "worst"] and (ev / "segment_aae.png").stat().st_size > 0
 
     assert main(["eval", "--data", "fake", "--ckpt", str(run), "--preset", "paper", "--out", str(ev)]) == 2
     assert "--overwrite" in capsys.readouterr().err  # an earlier result is never mixed with a new one
