@@ -14,9 +14,9 @@
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
 * ``examples/relief_<time>.png`` the frame with the deepest feature (the largest
-  ``gt_relief_cm``; relief = the map less its plane, ``bevgs.metrics.geometry.relief``): input image, GT
-  relief, predicted relief and their difference, on one scale, so potholes and humps show
-  whether or not the plane is right
+  ``gt_relief_cm``; relief = the map less its plane, ``bevgs.metrics.geometry.relief``):
+  input image, GT relief, predicted relief and their difference, on one scale, so
+  potholes and humps show whether or not the plane is right
 """
 
 from __future__ import annotations
