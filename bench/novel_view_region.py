@@ -37,7 +37,6 @@ from bevgs.model.car_plane import warp_views
 from bevgs.model.loading import load_model
 
 VIEWS = ("right", "next")
-REGIONS = ("splatted", "common", "interior")
 
 
 def frame_scores(rgb, warp, target, alpha, reached, interior: float) -> dict:
