@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -172,16 +173,49 @@ def test_shape_loss_ignores_the_error_plane_and_sees_the_shape():
     assert float(zero) == 0.0 and pred.grad is not None
 
 
-def test_shape_loss_gradient_has_no_plane_component():
+def test_relief_weighting_counts_a_missed_pothole_by_its_depth():
+    """With ``relief_weight`` w a missed pothole's cells weigh 1 + w x their depth (cm),
+    capped at ``RELIEF_WEIGHT_CAP_CM``; a flat error weighs as before, and a plane added
+    to the prediction still changes nothing."""
+    from bevgs.losses import RELIEF_WEIGHT_CAP_CM, SHAPE_BETA_CM, shape_loss
+    from bevgs.metrics.geometry import relief
+
+    rows, cols = torch.meshgrid(torch.arange(164.0), torch.arange(64.0), indexing="ij")
+    valid = torch.ones(1, 164, 64, dtype=torch.bool)
+    flat = torch.zeros(1, 164, 64)
+    noise = 0.05 * torch.sign(torch.randn(1, 164, 64, generator=torch.Generator().manual_seed(0)))
+    # on a flat GT the weights are all 1: the weighted term is the unweighted one
+    assert float(shape_loss(noise, flat, valid, relief_weight=2.0)) == pytest.approx(
+        float(shape_loss(noise, flat, valid)), rel=1e-6)
+    for depth in (3.0, 30.0):
+        gt = flat.clone()
+        gt[0, 100:110, 30:40] = -depth
+        missed = (1.0 + 0.02 * rows - 0.04 * cols)[None]  # the car plane, no pothole
+        weighted = float(shape_loss(missed, gt, valid, relief_weight=1.0))
+        # by hand, with the metrics' own (numpy) plane fit
+        v = valid[0].numpy()
+        weight = 1.0 + np.minimum(np.abs(relief(gt[0].numpy(), v)), RELIEF_WEIGHT_CAP_CM)
+        r = np.abs(relief((missed - gt)[0].numpy(), v))
+        per_cell = np.where(r < SHAPE_BETA_CM, 0.5 * r * r / SHAPE_BETA_CM, r - 0.5 * SHAPE_BETA_CM)
+        assert weighted == pytest.approx(float((weight * per_cell)[v].mean()), rel=1e-4)
+        # the pothole's cells weigh by their depth up to the cap: the term is well above the plain one
+        assert weighted > 2.5 * float(shape_loss(missed, gt, valid))
+        assert float(shape_loss(missed + 2.0 - 0.01 * rows, gt, valid, relief_weight=1.0)) == pytest.approx(
+            weighted, rel=1e-4)
+
+
+@pytest.mark.parametrize("relief_weight", [0.0, 1.0])
+def test_shape_loss_gradient_has_no_plane_component(relief_weight):
     """The term's gradient is orthogonal to every plane over the valid cells, so it cannot
-    move the reference plane H_ref: only the offsets learn from it."""
+    move the reference plane H_ref: only the offsets learn from it (weighted by the GT's
+    relief or not)."""
     from bevgs.losses import shape_loss
 
     gen = torch.Generator().manual_seed(5)
     gt = torch.randn(1, 164, 64, generator=gen)
     valid = torch.rand(1, 164, 64, generator=gen) > 0.3
     pred = torch.randn(1, 164, 64, generator=gen).requires_grad_(True)
-    shape_loss(pred, gt, valid).backward()
+    shape_loss(pred, gt, valid, relief_weight=relief_weight).backward()
     g = pred.grad[0][valid[0]].double()
     rows, cols = torch.nonzero(valid[0], as_tuple=True)
     for basis in (torch.ones_like(g), rows.double(), cols.double()):

@@ -118,6 +118,9 @@ class TrainConfig:
     # weight of the shape term (losses.shape_loss: the error less its plane); 0 is the paper's
     # loss and what configs written before it mean
     shape_weight: float = 0.0
+    # relief weighting of the shape term (losses.shape_loss: cells weigh 1 + w |GT relief| / cm);
+    # 0 is the unweighted term and what configs written before it mean
+    relief_weight: float = 0.0
     # texture training: the right view's render is mapped onto its target by the closed-form
     # per-channel gain and offset (bevgs.model.exposure) before the colour loss, so the texture
     # branch is not taught the other camera's exposure

@@ -31,6 +31,9 @@ SMOOTH_L1_BETA_CM = 1.0
 #: smooth-L1 transition point of the shape term (cm): the road's shape departs from its
 #: plane by millimetres over most cells, so the term is an L1 down to a millimetre.
 SHAPE_BETA_CM = 0.1
+#: The shape term's relief weighting (``shape_loss``'s ``relief_weight``) counts a cell's
+#: |GT relief| up to this depth (cm): a pothole weighs by its depth, a LiDAR outlier no more.
+RELIEF_WEIGHT_CAP_CM = 5.0
 #: A pixel is "splatted" when the rendered alpha reaches this.
 SPLAT_ALPHA = 0.5
 SSIM_WINDOW = 11
@@ -67,7 +70,8 @@ def remove_error_plane(err: Tensor, valid: Tensor) -> Tensor:
     return (e - coef @ A.T).reshape(B, H, W).to(err.dtype)
 
 
-def shape_loss(pred: Tensor, gt: Tensor, valid: Tensor, beta: float = SHAPE_BETA_CM) -> Tensor:
+def shape_loss(pred: Tensor, gt: Tensor, valid: Tensor, beta: float = SHAPE_BETA_CM,
+               relief_weight: float = 0.0) -> Tensor:
     """The road's shape alone: smooth-L1 (beta ``SHAPE_BETA_CM``) of the error left after
     removing each frame's error plane (``remove_error_plane``), over the valid cells.
 
@@ -75,12 +79,24 @@ def shape_loss(pred: Tensor, gt: Tensor, valid: Tensor, beta: float = SHAPE_BETA
     centimetres; the potholes, humps and ruts are millimetres over most of the grid. In
     ``elevation_loss`` the plane's error sets the sign of most cells' gradients; here it
     is gone, so the offsets H_off learn the shape whatever the plane's error. Its mean is
-    the plane-free AAE of the metrics (within smooth-L1's millimetre)."""
+    the plane-free AAE of the metrics (within smooth-L1's millimetre).
+
+    ``relief_weight`` w > 0 weighs each cell by 1 + w min(|GT relief| / 1 cm,
+    ``RELIEF_WEIGHT_CAP_CM``), the GT's relief being the GT less its own plane: the few
+    cells of a pothole or hump (6 % of the cells deviate from their frame's plane by more
+    than 1 cm, and hold a third of the plane-free error) count by their depth, where the
+    unweighted term is led by the flat majority. The weights are the GT's alone, so the
+    gradient still has no plane component. 0 (the default) is the unweighted term."""
     valid = valid.bool()
     if not valid.any():
         return pred.sum() * 0.0
     resid = remove_error_plane(pred.float() - gt.float(), valid)
-    return F.smooth_l1_loss(resid[valid], torch.zeros_like(resid[valid]), beta=beta)
+    per_cell = F.smooth_l1_loss(resid[valid], torch.zeros_like(resid[valid]), beta=beta, reduction="none")
+    if relief_weight > 0:
+        with torch.no_grad():
+            depth = remove_error_plane(gt.float(), valid)[valid].abs().clamp(max=RELIEF_WEIGHT_CAP_CM)
+        per_cell = per_cell * (1.0 + relief_weight * depth)
+    return per_cell.mean()
 
 
 def offset_bin_loss(logits: Tensor, target_offset: Tensor, valid: Tensor, centres: Tensor) -> Tensor:

@@ -47,6 +47,10 @@ def register(sub):
                    help="weight of the shape term, the smooth-L1 of the elevation error less its own plane, "
                         "which teaches the offsets the road's shape whatever the plane's error "
                         "(default: the preset's 1.0; 0: the paper's loss)")
+    g.add_argument("--relief-weight", type=float,
+                   help="weigh each cell of the shape term by 1 + W x its GT relief (cm, the GT less its own "
+                        "plane, counted up to 5 cm), so that potholes and humps count by their depth "
+                        "(default 0: unweighted)")
     g.add_argument("--channels", type=int,
                    help="C, the feature channels of both encoders (default: the preset's; cpu 32, paper 128)")
     g.add_argument("--image-scale", type=image_scale,

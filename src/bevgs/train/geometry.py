@@ -29,16 +29,17 @@ from .trainer import Trainer, TrainResult, write_run_info
 class GeometryTask:
     branch = "geometry"
 
-    def __init__(self, bin_weight: float = 0.0, shape_weight: float = 0.0):
+    def __init__(self, bin_weight: float = 0.0, shape_weight: float = 0.0, relief_weight: float = 0.0):
         self.bin_weight = bin_weight  # weight of the offset bins' calibration term (0: the paper's loss)
         self.shape_weight = shape_weight  # weight of the plane-free shape term (0: the paper's loss)
+        self.relief_weight = relief_weight  # the shape term's weighting by the GT's relief (0: none)
 
     def loss(self, model: nn.Module, batch: dict):
         out = run_model(model, batch)
         loss = elevation_loss(out["elevation"], batch["ele_gt"], batch["valid"])
         logs = {}
         if self.shape_weight > 0:
-            shape = shape_loss(out["elevation"], batch["ele_gt"], batch["valid"])
+            shape = shape_loss(out["elevation"], batch["ele_gt"], batch["valid"], relief_weight=self.relief_weight)
             loss = loss + self.shape_weight * shape
             logs["shape"] = float(shape.detach())
         if self.bin_weight > 0 and "offset_logits" in out:
@@ -98,7 +99,7 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     model = build_model(arch, cfg)
     meta = {"arch": arch, "pretrained_backbone": bool(cfg.model.pretrained), "data_root": str(data_root),
             "val_split": val_split, "n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0}
-    task = GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight)
+    task = GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight, cfg.train.relief_weight)
     trainer = Trainer(model, task, cfg, run, train_set, val_set, device=device, meta=meta,
                       meta_must_match=("arch",), progress=progress, max_steps_per_epoch=max_steps_per_epoch)
     if resume and (run / "checkpoints" / "last.pt").exists():
