@@ -7,12 +7,13 @@ with the GT's tilt against the car plane (``tilt_gt``: the z-coefficient of the
 least-squares plane of GT - car plane over the valid cells, cm/m).
 
 A frame is ``gated`` when the markings gave a tilt with a standard error below
-``--max-se`` and |tilt| below ``--max-abs``. On the gated frames the script reports the
+``--max-se`` and |tilt| below ``--max-abs`` (by default ``LanePitch.usable``'s bounds). On the gated frames the script reports the
 correlation of tilt and tilt_gt and the least-squares gain k of tilt_gt ~ k tilt. With
 ``--ckpt`` it also evaluates that geometry model and gives its AAE on the gated frames as it
 is and with ``LanePitch.correction`` added (the tilt shrunk by its posterior weight under
 the ``--prior`` spread, times z), or with ``--gain k``: k x tilt x z (k fitted on training
-frames).
+frames); and, without ``--gain``, run again with the mount turned by the shrunk tilt
+(``LanePitch.mount``: the model's car-plane prior then carries it).
 
     OMP_WAIT_POLICY=passive python bench/lane_pitch.py data/g_train --split train --every 8
     OMP_WAIT_POLICY=passive python bench/lane_pitch.py data/f_test --ckpt runs/geo_shape2
@@ -34,7 +35,8 @@ from bevgs.data.samples import open_samples
 from bevgs.eval.loop import evaluate
 from bevgs.frames import GEOMETRY_GRID
 from bevgs.model.car_plane import car_plane_elevation
-from bevgs.model.lane_pitch import PITCH_PRIOR_CM_PER_M, lane_pitch
+from bevgs.model.lane_pitch import PITCH_PRIOR_CM_PER_M, USABLE_ABS_CM_PER_M, USABLE_SE_CM_PER_M, lane_pitch
+from bevgs.model.inputs import run_model
 from bevgs.model.loading import load_model
 
 
@@ -68,7 +70,7 @@ def model_aae(ckpt: str, root: str, split: str, rows: list[dict], found: dict, p
     subset = Subset(open_samples(root, loaded.config, split, "geometry"), [r["index"] for r in rows])
     pred = evaluate(loaded.model, DataLoader(subset, batch_size=4), "cpu").elevation
     z = np.asarray(GEOMETRY_GRID.centres()[1])
-    before, after = [], []
+    before, after, via_mount = [], [], []
     for i, (p, r) in enumerate(zip(pred, rows)):
         s = subset[i]
         if s["time"] != r["time"]:
@@ -78,9 +80,16 @@ def model_aae(ckpt: str, root: str, split: str, rows: list[dict], found: dict, p
         lp = found[r["index"]]
         fix = lp.correction(prior_cm_per_m=prior) if gain is None else gain * lp.tilt_cm_per_m * z
         after.append(np.abs(p + fix - gt)[v].mean())
+        if gain is None:  # the model run again with the mount turned by the tilt (its prior carries it)
+            batch = {k: (t[None] if torch.is_tensor(t) else [t]) for k, t in s.items()}
+            batch["R_l2c"] = lp.mount(s["R_l2c"], prior)[None]
+            with torch.no_grad():
+                q = run_model(loaded.model, batch)["elevation"][0].numpy()
+            via_mount.append(np.abs(q - gt)[v].mean())
     how = {"prior_cm_per_m": prior} if gain is None else {"gain": gain}
     return {"ckpt": loaded.path, **how, "aae_cm": float(np.mean(before)),
-            "aae_corrected_cm": float(np.mean(after))}
+            "aae_corrected_cm": float(np.mean(after)),
+            **({"aae_via_mount_cm": float(np.mean(via_mount))} if via_mount else {})}
 
 
 def main():
@@ -89,8 +98,8 @@ def main():
     ap.add_argument("--split", default="test")
     ap.add_argument("--every", type=int, default=1, help="every Nth frame of the split")
     ap.add_argument("--image-scale", type=float, default=1.0, help="of the cropped image (1: 528x960)")
-    ap.add_argument("--max-se", type=float, default=0.25, help="gate: largest standard error (cm/m)")
-    ap.add_argument("--max-abs", type=float, default=1.2, help="gate: largest |tilt| (cm/m)")
+    ap.add_argument("--max-se", type=float, default=USABLE_SE_CM_PER_M, help="gate: largest standard error (cm/m)")
+    ap.add_argument("--max-abs", type=float, default=USABLE_ABS_CM_PER_M, help="gate: largest |tilt| (cm/m)")
     ap.add_argument("--prior", type=float, default=PITCH_PRIOR_CM_PER_M, help="the tilt's prior spread (cm/m)")
     ap.add_argument("--ckpt", help="a geometry model to correct on the gated frames")
     ap.add_argument("--gain", type=float, help="correct by gain x tilt x z instead of the shrunk tilt (a gain "

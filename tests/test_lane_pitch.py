@@ -3,13 +3,15 @@ planar road with straight stripes whose tilt against the car plane is known."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 import torch
 
-from bevgs.frames import GEOMETRY_GRID, REF_PLANE_Y
+from bevgs.frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, vert2cam
+from bevgs.model.car_plane import car_plane_elevation
 from bevgs.model.lane_pitch import LanePitch, lane_pitch
 
 H, W = 528, 960
@@ -17,34 +19,30 @@ K = torch.tensor([[1000.0, 0.0, 480.0], [0.0, 1000.0, 200.0], [0.0, 0.0, 1.0]])
 PITCH = math.radians(18.0)  # the camera looks down at the road
 
 
-def camera():
-    """(R_vert2cam, R_l2c) of a level car: the car's up axis is the vertical frame's."""
-    c, s = math.cos(PITCH), math.sin(PITCH)
-    R_vert2cam = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-    up_cam = R_vert2cam @ torch.tensor([0.0, -1.0, 0.0])
-    # any mount whose third column is the car's up axis in the camera frame
-    a = torch.tensor([1.0, 0.0, 0.0])
-    b = torch.linalg.cross(up_cam, a)
-    return R_vert2cam, torch.stack([a, b / b.norm(), up_cam], 1)
+def camera(pitch: float = PITCH):
+    """(R_vert2cam, R_l2c) of a level car, with the product's own conventions."""
+    R_vert2cam = torch.as_tensor(vert2cam(pitch, 0.0), dtype=torch.float32)
+    return R_vert2cam, R_vert2cam @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=torch.float32)
 
 
-def render(tilt_cm_per_m: float, stripes=(-0.8, 0.7), width=0.15, yaw=0.02, seed=0) -> torch.Tensor:
+def render(tilt_cm_per_m: float, stripes=(-0.8, 0.7), width=0.15, yaw=0.02, seed=0, K=K, size=(H, W),
+           pitch: float = PITCH) -> torch.Tensor:
     """[3, H, W]: the road y = h - tilt z / 100 (elevation tilt z cm above the car plane y = h)
-    seen by ``camera()``; grey asphalt with noise, bright stripes x = x_i + yaw z."""
-    R_vert2cam, _ = camera()
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    seen by ``camera(pitch)``; grey asphalt with noise, bright stripes x = x_i + yaw z."""
+    R_vert2cam, _ = camera(pitch)
+    h, w = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     rays = np.linalg.inv(K.double().numpy()) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
     d = R_vert2cam.double().numpy().T @ rays  # vertical frame
-    dy, dz = d[1], d[2]
-    denom = dy + tilt_cm_per_m / 100.0 * dz
+    denom = d[1] + tilt_cm_per_m / 100.0 * d[2]
     s = np.where(denom > 1e-6, REF_PLANE_Y / np.maximum(denom, 1e-6), np.inf)
-    x, z = s * d[0], s * dz
+    x, z = s * d[0], s * d[2]
     paint = np.zeros(u.size, dtype=bool)
     for xc in stripes:
         paint |= np.abs(x - (xc + yaw * z)) < width / 2
     rng = np.random.default_rng(seed)
     grey = np.where(np.isfinite(s), np.where(paint, 0.8, 0.3), 0.6) + rng.normal(0, 0.02, u.size)
-    return torch.from_numpy(np.clip(grey, 0, 1).reshape(1, H, W).repeat(3, 0).astype(np.float32))
+    return torch.from_numpy(np.clip(grey, 0, 1).reshape(1, h, w).repeat(3, 0).astype(np.float32))
 
 
 @pytest.mark.parametrize("tilt", [-0.6, 0.0, 0.5])
@@ -70,6 +68,10 @@ def test_the_correction_is_the_shrunk_tilt_times_distance():
     np.testing.assert_allclose(lp.correction(prior_cm_per_m=0.3), shrunk * z)
     # a tight prior keeps the car plane
     assert abs(lp.shrunk(1e-4)) < 1e-3
+    # the turned mount gives a car plane raised by the same map
+    turned = car_plane_elevation(lp.mount(R_l2c, 0.3)[None].double(), R_vert2cam[None].double())[0].numpy()
+    plain = car_plane_elevation(R_l2c[None].double(), R_vert2cam[None].double())[0].numpy()
+    np.testing.assert_allclose(turned - plain, shrunk * z, atol=3e-3)
 
 
 @pytest.mark.parametrize("stripes", [(), (0.3,)])
@@ -84,3 +86,79 @@ def test_fewer_than_two_markings_say_nothing(stripes):
 def test_nothing_found_is_an_empty_result():
     lp = LanePitch(None, None, ())
     assert not lp.found and lp.correction().shape == GEOMETRY_GRID.shape
+
+
+# ------------------------------------------------------------------ bevgs reconstruct --lane-pitch
+
+CAMERA_K = [[1001.46162, 0.0, 499.22937], [0.0, 1001.46162, 260.07991], [0.0, 0.0, 1.0]]
+
+
+@pytest.fixture(scope="module")
+def marked_road(tmp_path_factory):
+    """An RSRD-sized (960 x 540) image of a road 0.5 cm/m steeper than the car plane, with
+    two markings, and its camera file (the example camera's K, looking down 19 deg)."""
+    from PIL import Image
+
+    d = tmp_path_factory.mktemp("marked")
+    img = render(0.5, K=torch.tensor(CAMERA_K), size=(540, 960), pitch=math.radians(19.0))
+    Image.fromarray((img.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)).save(d / "road.png")
+    (d / "camera.json").write_text(json.dumps({"width": 960, "height": 540, "K": CAMERA_K, "camera_height": 1.1,
+                                               "pitch_deg": 19.0, "roll_deg": 0.0}))
+    return d / "road.png", d / "camera.json"
+
+
+def test_lane_pitch_mount_carries_the_markings_tilt_into_the_car_plane(marked_road):
+    from PIL import Image
+
+    from bevgs.config import get_preset
+    from bevgs.infer.camera_file import load_camera_file
+    from bevgs.infer.reconstruct import lane_pitch_mount
+
+    spec = load_camera_file(marked_road[1])
+    R_l2c, lanes = lane_pitch_mount(Image.open(marked_road[0]).convert("RGB"), spec, get_preset("cpu"))
+    assert lanes.usable and lanes.tilt_cm_per_m == pytest.approx(0.5, abs=0.1)
+    R_vert2cam = torch.as_tensor(vert2cam(spec.pitch, spec.roll), dtype=torch.float64)
+    level = R_vert2cam @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=torch.float64)
+    rise = (car_plane_elevation(torch.as_tensor(R_l2c)[None], R_vert2cam[None])
+            - car_plane_elevation(level[None], R_vert2cam[None]))[0].numpy()
+    z = np.asarray(GEOMETRY_GRID.centres()[1])
+    np.testing.assert_allclose(rise, lanes.shrunk() * z, atol=3e-3)
+
+
+def test_reconstruct_with_lane_pitch_records_what_it_gave_the_model(marked_road, tmp_path, capsys):
+    from bevgs.cli import main
+
+    image, cam = marked_road
+    out = {}
+    for name, extra in (("plain", []), ("lanes", ["--lane-pitch"])):
+        assert main(["reconstruct", str(image), "--camera", str(cam), "--out", str(tmp_path / name),
+                     "--video-frames", "2"] + extra) == 0
+        out[name] = json.loads((tmp_path / name / "summary.json").read_text())
+    assert "lane_pitch" not in out["plain"]
+    lp = out["lanes"]["lane_pitch"]
+    assert lp["usable"] and lp["lines"] == 2 and lp["tilt_cm_per_m"] == pytest.approx(0.5, abs=0.1)
+    assert 0.3 < lp["applied_cm_per_m"] <= lp["tilt_cm_per_m"]
+    assert "cm/m given to the car plane" in capsys.readouterr().out
+    # the shipped model follows its prior: the map rises with distance by about the applied tilt
+    rise = np.load(tmp_path / "lanes" / "elevation.npy") - np.load(tmp_path / "plain" / "elevation.npy")
+    z = np.broadcast_to(np.asarray(GEOMETRY_GRID.centres()[1]), rise.shape)
+    seen = np.isfinite(rise)
+    slope = np.polyfit(z[seen], rise[seen], 1)[0]
+    assert slope == pytest.approx(lp["applied_cm_per_m"], rel=0.3)
+
+
+def test_lane_pitch_is_refused_for_a_model_without_the_car_plane_prior(marked_road, tmp_path, capsys):
+    from bevgs.cli import main
+    from bevgs.config import get_preset
+    from bevgs.model import export_model
+    from bevgs.model.bevgs import BEVGS
+
+    cfg = get_preset("cpu")
+    cfg.model.pretrained, cfg.model.geometry_prior = False, "none"
+    torch.manual_seed(0)
+    path = export_model(BEVGS(cfg.model, cfg.data.input_size), cfg, tmp_path / "none.safetensors", {"name": "t"})
+    image, cam = marked_road
+    code = main(["reconstruct", str(image), "--camera", str(cam), "--ckpt", str(path), "--out", str(tmp_path / "r"),
+                 "--lane-pitch"])
+    assert code != 0
+    assert "--lane-pitch corrects the car-plane prior" in capsys.readouterr().err

@@ -29,6 +29,10 @@ def register(sub):
                    help="metres ahead of the next-frame view (default 1.0)")
     p.add_argument("--ckpt", help="model: a .safetensors model file, a training run, or an .onnx predictor "
                                   "(bevgs export --format onnx; run by onnxruntime) (default: the shipped model)")
+    p.add_argument("--lane-pitch", action="store_true",
+                   help="read the road's pitch against the car plane from two or more lane markings in the "
+                        "image and give it to the model's car-plane prior where it is usable (bevgs.model."
+                        "lane_pitch); needs a model with the car-plane prior")
     p.add_argument("--refine", type=arg_int(0, 100000), default=0, metavar="N",
                    help="test-time optimisation iterations (default 0)")
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
@@ -60,6 +64,16 @@ def camera_spec(args):
     return camera_from_rsrd(args.calib, record)
 
 
+def lane_note(lanes) -> str:
+    """One line on what ``--lane-pitch`` found and did."""
+    if not lanes.found:
+        return f"{len(lanes.lines)} line(s), fewer than two: the car plane as it is"
+    said = f"{len(lanes.lines)} lines, tilt {lanes.tilt_cm_per_m:+.2f} +- {lanes.se_cm_per_m:.2f} cm/m"
+    if not lanes.usable:
+        return said + ": too uncertain, the car plane as it is"
+    return said + f": {lanes.to_dict()['applied_cm_per_m']:+.2f} cm/m given to the car plane"
+
+
 def run(args) -> int:
     from ..outdir import result_folder
 
@@ -72,8 +86,8 @@ def _reconstruct(args, out: Path) -> int:
 
     import numpy as np
 
-    from ..infer.reconstruct import (height_note, load_user_image, predict, prepare_input, world_scale,
-                                     write_outputs, write_summary)
+    from ..infer.reconstruct import (height_note, lane_pitch_mount, load_user_image, predict, prepare_input,
+                                     world_scale, write_outputs, write_summary)
     from ..model import load_model
 
     t0 = time.perf_counter()
@@ -86,7 +100,14 @@ def _reconstruct(args, out: Path) -> int:
     warning = height_note(spec)
     if warning:
         print(f"warning: {warning}")
-    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=spec.R_l2c)
+    R_l2c, lanes = spec.R_l2c, None
+    if args.lane_pitch:
+        if cfg.model.geometry_prior != "car-plane":
+            raise ValueError(f"--lane-pitch corrects the car-plane prior, and this model has none "
+                             f"(geometry prior {cfg.model.geometry_prior!r})")
+        R_l2c, lanes = lane_pitch_mount(image, spec, cfg)
+        print(f"lane pitch: {lane_note(lanes)}")
+    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c)
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:
@@ -106,6 +127,8 @@ def _reconstruct(args, out: Path) -> int:
     rec.timings["total_s"] = time.perf_counter() - t0
     meta = {"image": str(args.image), "input": note, "model": loaded.describe(), "preset": cfg.preset,
             "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else []}
+    if lanes is not None:
+        meta["lane_pitch"] = lanes.to_dict()
     summary = write_summary(out, rec, meta, written)
     e = rec.elevation[np.isfinite(rec.elevation)]
     if e.size:

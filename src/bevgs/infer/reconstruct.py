@@ -27,6 +27,7 @@ distances divided by ``scale``.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import dataclass, field, replace
@@ -125,6 +126,24 @@ def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
     cam = StereoCamera(K, vert2cam(spec.pitch, spec.roll), (spec.baseline or DEFAULT_BASELINE) / world_scale(spec),
                        w, h)
     return x, cam, view.note
+
+
+def lane_pitch_mount(image: Image.Image, spec: CameraSpec, cfg: Config):
+    """(R_l2c [3, 3] to give a car-plane model, ``LanePitch``): the road's tilt against the
+    car plane read from the lane markings of ``image`` (at the full crop's resolution,
+    ``bevgs.model.lane_pitch``) and, where it is usable, the mount (the calibration's, or a
+    level car's for a camera file) turned so that the model's car-plane prior carries it."""
+    from ..frames import LEVEL_CAR_FROM_VERTICAL
+    from ..model.lane_pitch import lane_pitch
+
+    full = copy.deepcopy(cfg)
+    full.data.image_scale = 1.0
+    x, camera, _ = prepare_input(image, spec, full)
+    R_vert2cam = torch.as_tensor(camera.R_vert2cam, dtype=torch.float64)
+    R_l2c = (torch.as_tensor(spec.R_l2c, dtype=torch.float64) if spec.R_l2c is not None
+             else R_vert2cam @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=torch.float64))
+    found = lane_pitch(x[0], torch.as_tensor(camera.K, dtype=torch.float32), R_vert2cam, R_l2c)
+    return (found.mount(R_l2c) if found.usable else R_l2c).numpy(), found
 
 
 def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0,

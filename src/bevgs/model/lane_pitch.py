@@ -16,7 +16,9 @@ their positions (weighted by each slope's standard error) and returns the tilt w
 standard error. ``LanePitch.shrunk`` is its posterior mean under a zero-mean Gaussian prior
 of spread ``prior_cm_per_m`` (how far the suspension pitches the car plane off the road;
 ``PITCH_PRIOR_CM_PER_M`` is that of the synthetic data's ``rest`` pose), and
-``LanePitch.correction`` the elevation map (cm) to add to a car-plane model's prediction.
+``LanePitch.correction`` the elevation map (cm) to add to a car-plane model's prediction;
+``LanePitch.mount`` turns the calibration's mount instead, so that a car-plane model's prior
+itself carries the tilt.
 
 The search, step by step (the constants below):
 
@@ -35,6 +37,7 @@ GT's tilt and what it does to a model's AAE.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -62,6 +65,9 @@ Z_REF = 5.0
 #: Spread (cm/m) of the car plane's tilt against the road on the synthetic ``rest`` pose
 #: data: the sd of the z-tilt of GT - car plane over 642 training frames is 0.39 cm/m.
 PITCH_PRIOR_CM_PER_M = 0.39
+#: A tilt is used (``LanePitch.usable``) when its standard error is below the first and its
+#: size below the second (cm/m): larger ones are false lines more often than pitch.
+USABLE_SE_CM_PER_M, USABLE_ABS_CM_PER_M = 0.25, 1.2
 
 
 @dataclass(frozen=True)
@@ -91,6 +97,18 @@ class LanePitch:
     def found(self) -> bool:
         return self.tilt_cm_per_m is not None
 
+    @property
+    def usable(self) -> bool:
+        """Found, with a standard error below ``USABLE_SE_CM_PER_M`` and a size below
+        ``USABLE_ABS_CM_PER_M``."""
+        return (self.found and self.se_cm_per_m < USABLE_SE_CM_PER_M
+                and abs(self.tilt_cm_per_m) < USABLE_ABS_CM_PER_M)
+
+    def to_dict(self, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> dict:
+        return {"tilt_cm_per_m": self.tilt_cm_per_m, "se_cm_per_m": self.se_cm_per_m, "lines": len(self.lines),
+                "usable": self.usable, "prior_cm_per_m": prior_cm_per_m,
+                "applied_cm_per_m": self.shrunk(prior_cm_per_m) if self.usable else 0.0}
+
     def shrunk(self, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> float:
         """The tilt's posterior mean under a N(0, prior^2) prior: 0 when nothing was found."""
         if not self.found:
@@ -102,6 +120,15 @@ class LanePitch:
         """[nz, nx] cm to add to a car-plane model's elevation map: shrunk tilt x z."""
         z = np.asarray(grid.centres()[1], dtype=np.float64)
         return self.shrunk(prior_cm_per_m) * z
+
+    def mount(self, R_l2c: torch.Tensor, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> torch.Tensor:
+        """``R_l2c`` [3, 3] turned about the camera's x axis so that the car plane it gives
+        rises by the shrunk tilt per m of distance (to 2e-3 cm over the grid at 0.5 cm/m):
+        the mount to give a car-plane model, whose prior, anchors and Gaussians then follow."""
+        a = math.atan(self.shrunk(prior_cm_per_m) / 100.0)
+        c, s = math.cos(a), math.sin(a)
+        turn = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=R_l2c.dtype, device=R_l2c.device)
+        return turn @ R_l2c
 
 
 def birds_eye_grey(image: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor, R_l2c: torch.Tensor,
