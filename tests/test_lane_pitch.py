@@ -162,3 +162,53 @@ def test_lane_pitch_is_refused_for_a_model_without_the_car_plane_prior(marked_ro
                  "--lane-pitch"])
     assert code != 0
     assert "--lane-pitch corrects the car-plane prior" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ bevgs eval --lane-pitch
+
+
+def test_eval_samples_carry_a_usable_tilt_and_leave_the_other_frames(synth_root, monkeypatch):
+    """``LanePitchSamples`` turns the mount of the frames whose markings gave a usable tilt,
+    read on the same frame at full resolution, and leaves the others as they were."""
+    import bevgs.eval.lane as lane_mod
+    from bevgs.config import get_preset
+    from bevgs.data.samples import open_samples
+    from bevgs.model.lane_pitch import Line
+
+    cfg = get_preset("cpu")
+    plain = open_samples(synth_root, cfg, "train", "geometry")
+    two = (Line(-0.8, 0.0, 1e-3), Line(0.7, 0.0, 1e-3))
+    answers = [LanePitch(0.5, 0.05, two), LanePitch(2.5, 0.05, two), LanePitch(None, None, two[:1])]
+    seen_sizes = []
+
+    def fake(image, K, R_vert2cam, R_l2c):
+        seen_sizes.append(tuple(image.shape[-2:]))
+        return answers[min(len(seen_sizes) - 1, 2)]
+
+    monkeypatch.setattr(lane_mod, "lane_pitch", fake)
+    samples = lane_mod.LanePitchSamples(plain, synth_root, "train", cfg)
+    got = [samples[i] for i in range(3)]
+    assert seen_sizes[0] == (528, 960)  # read at the full crop, whatever the model's input size
+    expected = answers[0].mount(plain[0]["R_l2c"].double()).float()
+    torch.testing.assert_close(got[0]["R_l2c"], expected)
+    assert not torch.equal(got[0]["R_l2c"], plain[0]["R_l2c"])
+    for i in (1, 2):  # too steep to be pitch; fewer than two lines
+        torch.testing.assert_close(got[i]["R_l2c"], plain[i]["R_l2c"])
+    torch.testing.assert_close(got[0]["image"], plain[0]["image"])
+    summary = samples.summary()
+    assert (summary["frames"], summary["with_two_lines"], summary["used"]) == (3, 2, 1)
+    assert summary["mean_abs_applied_cm_per_m"] == pytest.approx(answers[0].shrunk())
+
+
+def test_eval_with_lane_pitch_reports_it_and_refuses_a_baseline(synth_root, tmp_path, capsys):
+    from bevgs.cli import main
+
+    out = tmp_path / "ev"
+    assert main(["eval", "--data", str(synth_root), "--split", "train", "--limit", "2", "--out", str(out),
+                 "--lane-pitch", "--no-examples"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["lane_pitch"]["frames"] == 2 and len(metrics["lane_pitch"]["per_frame"]) == 2
+    assert "lane pitch: usable on" in capsys.readouterr().out
+    code = main(["eval", "--data", str(synth_root), "--baseline", "car-plane", "--out", str(tmp_path / "b"),
+                 "--lane-pitch"])
+    assert code != 0 and "a baseline has none" in capsys.readouterr().err

@@ -35,6 +35,10 @@ def register(sub):
     p.add_argument("--batch-size", type=arg_int(1), default=4)
     p.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
     p.add_argument("--limit", type=arg_int(1), help="evaluate only the first N frames")
+    p.add_argument("--lane-pitch", action="store_true",
+                   help="give the model each frame's road tilt read from two or more lane markings, where it is "
+                        "usable (bevgs.model.lane_pitch; models with the car-plane prior); metrics.json says "
+                        "on how many frames (lane_pitch)")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
@@ -55,6 +59,13 @@ def _empty_note(r: dict) -> None:
               "(their rows in per_sample.csv are empty); check their point clouds")
 
 
+def _lane_note(r: dict) -> None:
+    lp = r.get("lane_pitch")
+    if lp:
+        print(f"  lane pitch: usable on {lp['used']} of {lp['frames']} frames ({lp['with_two_lines']} with two lines "
+              "or more), given to the car-plane prior there")
+
+
 def _evaluate(args) -> int:
     from ..device import resolve_device
     from ..eval import run_full_eval, run_geometry_eval
@@ -67,9 +78,10 @@ def _evaluate(args) -> int:
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
-                              lpips_weights=args.lpips_weights)
+                              lpips_weights=args.lpips_weights, lane_pitch=args.lane_pitch)
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
             _empty_note(r)
+            _lane_note(r)
             for view in ("right", "next"):
                 v = r[view]
                 lp = f"{v['lpips']:.3f}" if v["lpips"] is not None else "n/a (" + v["lpips_unavailable"] + ")"
@@ -86,10 +98,12 @@ def _evaluate(args) -> int:
             return 0
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
-                          limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height)
+                          limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
+                          lane_pitch=args.lane_pitch)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     _empty_note(r)
+    _lane_note(r)
     for view in ("right", "next"):
         if view in r:
             v = r[view]

@@ -19,18 +19,21 @@ from ..data.synth import nominal_camera_height
 from ..model import load_model
 from ..model.baselines import BASELINES, CarPlaneRoad
 from .full import NOVEL_VIEWS, WarpScorer
+from .lane import LanePitchSamples
 from .loop import evaluate
 from .report import write_geometry_report
 
 
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
-                      limit: int | None = None, examples: bool = True, camera_height: float | None = None) -> dict:
+                      limit: int | None = None, examples: bool = True, camera_height: float | None = None,
+                      lane_pitch: bool = False) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
     ``camera_height``: the nominal height of the car-plane baselines (default: the
-    dataset's, ``nominal_camera_height``)."""
+    dataset's, ``nominal_camera_height``). ``lane_pitch``: give the model each frame's lane
+    tilt (``bevgs.eval.lane``)."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
     scorer = None
@@ -45,14 +48,29 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
         model = model.to(device).eval()
     dataset = open_samples(data_root, cfg, split, "texture" if scorer else "geometry", with_next=scorer is not None,
                            limit=limit)
+    if lane_pitch:
+        dataset = lane_pitch_samples(dataset, data_root, split, cfg, baseline)
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
     cfg.save(Path(out) / "config.json")
     meta.update({"preset": cfg.preset, "split": split, "data_root": str(data_root)})
+    if lane_pitch:
+        meta["lane_pitch"] = dataset.summary()
     if scorer is not None:
         meta.update({k: v for k, v in scorer.warp.summary().items() if k in NOVEL_VIEWS},
                     novel_view_region="the road patch (ROI) the warp reaches in each view")
     return write_geometry_report(out, pred, dataset, meta, label=meta.get("label", meta["arch"]),
                                  examples=examples)
+
+
+def lane_pitch_samples(dataset, data_root, split: str, cfg, baseline: str | None = None):
+    """``dataset`` with each frame's lane tilt given to the model (``eval.lane``); refused for
+    a baseline and for a model without the car-plane prior, which have nothing to give it to."""
+    if baseline is not None:
+        raise ValueError("--lane-pitch corrects a model's car-plane prior; a baseline has none")
+    if cfg.model.geometry_prior != "car-plane":
+        raise ValueError(f"--lane-pitch corrects the car-plane prior, and this model has none "
+                         f"(geometry prior {cfg.model.geometry_prior!r})")
+    return LanePitchSamples(dataset, data_root, split, cfg)
 
 
 def _baseline(name: str, data_root, camera_height: float | None):

@@ -1,0 +1,64 @@
+"""Evaluation with the road's pitch read from lane markings (``bevgs eval --lane-pitch``).
+
+``LanePitchSamples`` wraps the split a model is evaluated on: for each frame it reads the
+road's tilt against the car plane from the lane markings of the same frame at the full
+crop's resolution (``bevgs.model.lane_pitch``) and, where the tilt is usable, gives the
+model the calibration's mount turned by it (``LanePitch.mount``), so that the model's
+car-plane prior, and with it the map and the Gaussians, carry it. Frames without a usable
+tilt are evaluated as they are. ``summary()`` says how many frames had one and what was
+given; it goes into ``metrics.json`` as ``lane_pitch``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from ..config import Config
+from ..data.rsrd import RSRDDataset
+from ..model.lane_pitch import PITCH_PRIOR_CM_PER_M, LanePitch, lane_pitch
+
+
+class LanePitchSamples(Dataset):
+    """``samples`` (a split as a model reads it) with each frame's ``R_l2c`` turned by the
+    tilt its lane markings show, where it is usable (the module docstring)."""
+
+    def __init__(self, samples: Dataset, data_root, split: str, cfg: Config,
+                 prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M):
+        self.samples = samples
+        self.full = RSRDDataset(data_root, split, dataclasses.replace(cfg.data, image_scale=1.0, with_next=False))
+        self.prior = prior_cm_per_m
+        self.found: dict[int, LanePitch] = {}
+
+    def __len__(self):
+        return len(self.samples)
+
+    def lanes(self, i: int) -> LanePitch:
+        if i not in self.found:
+            f = self.full[i]
+            self.found[i] = lane_pitch(f["image"], f["K"], f["R_vert2cam"], f["R_l2c"])
+        return self.found[i]
+
+    def __getitem__(self, i):
+        s = dict(self.samples[i])
+        if s["time"] != self.full.frames[i].record["time"]:
+            raise RuntimeError(f"frame {i}: the split read at full resolution is out of step "
+                               f"({self.full.frames[i].record['time']} against {s['time']})")
+        lp = self.lanes(i)
+        if lp.usable:
+            s["R_l2c"] = lp.mount(s["R_l2c"].double(), self.prior).to(s["R_l2c"].dtype)
+        return s
+
+    def camera(self, i):
+        return self.samples.camera(i)
+
+    def summary(self) -> dict:
+        found = list(self.found.values())
+        used = [lp.shrunk(self.prior) for lp in found if lp.usable]
+        return {"frames": len(found), "with_two_lines": sum(lp.found for lp in found), "used": len(used),
+                "prior_cm_per_m": self.prior,
+                "mean_abs_applied_cm_per_m": float(np.mean(np.abs(used))) if used else None,
+                "per_frame": {self.full.frames[i].record["time"]: lp.to_dict(self.prior)
+                              for i, lp in sorted(self.found.items())}}
