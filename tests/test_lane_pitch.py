@@ -12,7 +12,7 @@ import torch
 
 from bevgs.frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, vert2cam
 from bevgs.model.car_plane import car_plane_elevation
-from bevgs.model.lane_pitch import LanePitch, lane_pitch
+from bevgs.model.lane_pitch import SE_FLOOR_CM_PER_M, LanePitch, lane_pitch
 
 H, W = 528, 960
 K = torch.tensor([[1000.0, 0.0, 480.0], [0.0, 1000.0, 200.0], [0.0, 0.0, 1.0]])
@@ -63,7 +63,7 @@ def test_the_correction_is_the_shrunk_tilt_times_distance():
     assert len(lp.lines) == 3
     z = np.asarray(GEOMETRY_GRID.centres()[1])
     shrunk = lp.shrunk(0.3)
-    assert shrunk == pytest.approx(lp.tilt_cm_per_m * 0.09 / (0.09 + lp.se_cm_per_m ** 2))
+    assert shrunk == pytest.approx(lp.tilt_cm_per_m * 0.09 / (0.09 + lp.se_cm_per_m ** 2 + SE_FLOOR_CM_PER_M ** 2))
     assert 0 < shrunk < lp.tilt_cm_per_m
     np.testing.assert_allclose(lp.correction(prior_cm_per_m=0.3), shrunk * z)
     # a tight prior keeps the car plane
@@ -137,7 +137,9 @@ def test_reconstruct_with_lane_pitch_records_what_it_gave_the_model(marked_road,
     assert "lane_pitch" not in out["plain"]
     lp = out["lanes"]["lane_pitch"]
     assert lp["usable"] and lp["lines"] == 2 and lp["tilt_cm_per_m"] == pytest.approx(0.5, abs=0.1)
-    assert 0.3 < lp["applied_cm_per_m"] <= lp["tilt_cm_per_m"]
+    p2 = lp["prior_cm_per_m"] ** 2
+    weight = p2 / (p2 + lp["se_cm_per_m"] ** 2 + SE_FLOOR_CM_PER_M ** 2)
+    assert lp["applied_cm_per_m"] == pytest.approx(weight * lp["tilt_cm_per_m"]) and lp["applied_cm_per_m"] > 0.2
     assert "cm/m given to the car plane" in capsys.readouterr().out
     # the shipped model follows its prior: the map rises with distance by about the applied tilt
     rise = np.load(tmp_path / "lanes" / "elevation.npy") - np.load(tmp_path / "plain" / "elevation.npy")

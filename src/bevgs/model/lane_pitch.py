@@ -15,7 +15,8 @@ their lateral position x,
 their positions (weighted by each slope's standard error) and returns the tilt with its
 standard error. ``LanePitch.shrunk`` is its posterior mean under a zero-mean Gaussian prior
 of spread ``prior_cm_per_m`` (how far the suspension pitches the car plane off the road;
-``PITCH_PRIOR_CM_PER_M`` is that of the synthetic data's ``rest`` pose), and
+``PITCH_PRIOR_CM_PER_M`` is that of the synthetic data's ``rest`` pose), with the error the
+standard error does not count (``SE_FLOOR_CM_PER_M``) added to it, and
 ``LanePitch.correction`` the elevation map (cm) to add to a car-plane model's prediction;
 ``LanePitch.mount`` turns the calibration's mount instead, so that a car-plane model's prior
 itself carries the tilt.
@@ -65,6 +66,12 @@ Z_REF = 5.0
 #: Spread (cm/m) of the car plane's tilt against the road on the synthetic ``rest`` pose
 #: data: the sd of the z-tilt of GT - car plane over 642 training frames is 0.39 cm/m.
 PITCH_PRIOR_CM_PER_M = 0.39
+#: Error (cm/m) of a tilt beyond its own standard error, added to it in quadrature where the
+#: tilt is shrunk: the estimate's errors are correlated along a line (the standard error takes
+#: them as independent) and the markings and the GT's plane do not measure quite the same
+#: tilt. Fitted on the 73 usable frames of every 8th training frame (least squares of the GT's
+#: tilt against the shrunk one); with it the mean weight there is 0.52, without it 0.88.
+SE_FLOOR_CM_PER_M = 0.34
 #: A tilt is used (``LanePitch.usable``) when its standard error is below the first and its
 #: size below the second (cm/m): larger ones are false lines more often than pitch.
 USABLE_SE_CM_PER_M, USABLE_ABS_CM_PER_M = 0.25, 1.2
@@ -110,11 +117,12 @@ class LanePitch:
                 "applied_cm_per_m": self.shrunk(prior_cm_per_m) if self.usable else 0.0}
 
     def shrunk(self, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> float:
-        """The tilt's posterior mean under a N(0, prior^2) prior: 0 when nothing was found."""
+        """The tilt's posterior mean under a N(0, prior^2) prior, its error being the standard
+        error and ``SE_FLOOR_CM_PER_M`` in quadrature: 0 when nothing was found."""
         if not self.found:
             return 0.0
         p2 = prior_cm_per_m ** 2
-        return self.tilt_cm_per_m * p2 / (p2 + self.se_cm_per_m ** 2)
+        return self.tilt_cm_per_m * p2 / (p2 + self.se_cm_per_m ** 2 + SE_FLOOR_CM_PER_M ** 2)
 
     def correction(self, grid: Grid = GEOMETRY_GRID, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> np.ndarray:
         """[nz, nx] cm to add to a car-plane model's elevation map: shrunk tilt x z."""
