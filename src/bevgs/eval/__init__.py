@@ -1,7 +1,7 @@
 """Evaluation with the paper's protocol: one loop over a split (``loop``), the geometry
 report (``geometry``), the full model's novel views on top of it (``full``), the files
-both write (``report``), and the fixed reference set every model file records
-(``reference``)."""
+both write (``report``), the fixed reference set every model file records
+(``reference``), and the split with each frame's lane tilt given to the model (``lane``)."""
 
 from .full import run_full_eval
 from .geometry import run_geometry_eval

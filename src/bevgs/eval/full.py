@@ -54,6 +54,7 @@ from ..model.bevgs import render_views, target_views
 from ..model.car_plane import warp_views
 from ..model.exposure import exposure_corrected
 from ..model.inputs import run_model
+from .lane import lane_pitch_samples
 from .loop import evaluate
 from .report import novel_view_figure, pick_examples, write_geometry_report
 
@@ -226,8 +227,6 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
     model, cfg, meta = loaded.model, loaded.config, loaded.meta
     dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
     if lane_pitch:
-        from .geometry import lane_pitch_samples
-
         dataset = lane_pitch_samples(dataset, data_root, split, cfg)
     lpips = LPIPSMetric(device=device, weights=lpips_weights)
     scorer = NovelViewScorer(lpips, backend, warp=WarpScores(nominal_camera_height(data_root), lpips))

@@ -19,7 +19,7 @@ from ..data.synth import nominal_camera_height
 from ..model import load_model
 from ..model.baselines import BASELINES, CarPlaneRoad
 from .full import NOVEL_VIEWS, WarpScorer
-from .lane import LanePitchSamples
+from .lane import lane_pitch_samples
 from .loop import evaluate
 from .report import write_geometry_report
 
@@ -60,17 +60,6 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                     novel_view_region="the road patch (ROI) the warp reaches in each view")
     return write_geometry_report(out, pred, dataset, meta, label=meta.get("label", meta["arch"]),
                                  examples=examples)
-
-
-def lane_pitch_samples(dataset, data_root, split: str, cfg, baseline: str | None = None):
-    """``dataset`` with each frame's lane tilt given to the model (``eval.lane``); refused for
-    a baseline and for a model without the car-plane prior, which have nothing to give it to."""
-    if baseline is not None:
-        raise ValueError("--lane-pitch corrects a model's car-plane prior; a baseline has none")
-    if cfg.model.geometry_prior != "car-plane":
-        raise ValueError(f"--lane-pitch corrects the car-plane prior, and this model has none "
-                         f"(geometry prior {cfg.model.geometry_prior!r})")
-    return LanePitchSamples(dataset, data_root, split, cfg)
 
 
 def _baseline(name: str, data_root, camera_height: float | None):

@@ -18,7 +18,7 @@ from torch.utils.data import Dataset
 
 from ..config import Config
 from ..data.rsrd import RSRDDataset
-from ..model.lane_pitch import PITCH_PRIOR_CM_PER_M, LanePitch, lane_pitch
+from ..model.lane_pitch import PITCH_PRIOR_CM_PER_M, LanePitch, lane_pitch, require_car_plane_prior
 
 
 class LanePitchSamples(Dataset):
@@ -62,3 +62,12 @@ class LanePitchSamples(Dataset):
                 "mean_abs_applied_cm_per_m": float(np.mean(np.abs(used))) if used else None,
                 "per_frame": {self.full.frames[i].record["time"]: lp.to_dict(self.prior)
                               for i, lp in sorted(self.found.items())}}
+
+
+def lane_pitch_samples(dataset: Dataset, data_root, split: str, cfg: Config, baseline: str | None = None):
+    """``dataset`` with each frame's lane tilt given to the model; refused for a baseline and
+    for a model without the car-plane prior, which have nothing to give it to."""
+    if baseline is not None:
+        raise ValueError("--lane-pitch corrects a model's car-plane prior; a baseline has none")
+    require_car_plane_prior(cfg.model)
+    return LanePitchSamples(dataset, data_root, split, cfg)

@@ -265,3 +265,11 @@ def lane_pitch(image: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor, R
     lines = fit_lines(stripe_points(birds_eye_grey(image, K, R_vert2cam, R_l2c, height)))
     got = tilt_from_lines(lines, height)
     return LanePitch(*(got if got else (None, None)), tuple(lines))
+
+
+def require_car_plane_prior(model_cfg) -> None:
+    """Raise ValueError unless the model (its ``ModelConfig``) has the car-plane prior, which
+    is what the lane tilt is given to."""
+    if model_cfg.geometry_prior != "car-plane":
+        raise ValueError(f"--lane-pitch corrects the car-plane prior, and this model has none "
+                         f"(geometry prior {model_cfg.geometry_prior!r})")
