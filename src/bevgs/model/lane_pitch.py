@@ -45,9 +45,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import maximum_filter1d, uniform_filter1d
 
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, rot_x
 from .car_plane import car_plane_normal
 from .geometry import project_points
 
@@ -133,10 +133,8 @@ class LanePitch:
         """``R_l2c`` [3, 3] turned about the camera's x axis so that the car plane it gives
         rises by the shrunk tilt per m of distance (to 2e-3 cm over the grid at 0.5 cm/m):
         the mount to give a car-plane model, whose prior, anchors and Gaussians then follow."""
-        a = math.atan(self.shrunk(prior_cm_per_m) / 100.0)
-        c, s = math.cos(a), math.sin(a)
-        turn = torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=R_l2c.dtype, device=R_l2c.device)
-        return turn @ R_l2c
+        turn = rot_x(math.atan(self.shrunk(prior_cm_per_m) / 100.0))
+        return torch.as_tensor(turn, dtype=R_l2c.dtype, device=R_l2c.device) @ R_l2c
 
 
 def birds_eye_grey(image: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor, R_l2c: torch.Tensor,
@@ -183,10 +181,11 @@ def stripe_points(bev: np.ndarray) -> np.ndarray:
         noise = 1.4826 * np.median(np.abs(r[seen] - np.median(r[seen])))
         threshold = max(STRIPE_MIN_RESPONSE, STRIPE_SIGMAS * noise)
         z = BEV_Z[i] + 0.5 * (BAND_ROWS - 1) * dz
-        for j in range(FLANK // 2, len(r) - FLANK // 2):
-            if r[j] > threshold and r[j] >= r[j - 2 * half:j + 2 * half + 1].max():
-                w = np.clip(r[j - half:j + half + 1], 0, None)
-                points.append((z, float((BEV_X[j - half:j + half + 1] * w).sum() / w.sum())))
+        peak = (r > threshold) & (r >= maximum_filter1d(r, 4 * half + 1))
+        peak[:FLANK // 2] = peak[len(r) - FLANK // 2:] = False
+        at = np.nonzero(peak)[0][:, None] + np.arange(-half, half + 1)  # each peak's window
+        w = np.clip(r[at], 0, None)
+        points.extend((z, float(x)) for x in (BEV_X[at] * w).sum(1) / w.sum(1))
     return np.array(points, dtype=np.float64).reshape(-1, 2)
 
 
