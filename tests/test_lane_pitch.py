@@ -202,7 +202,7 @@ def test_eval_samples_carry_a_usable_tilt_and_leave_the_other_frames(synth_root,
     assert summary["mean_abs_applied_cm_per_m"] == pytest.approx(answers[0].shrunk())
 
 
-def test_eval_with_lane_pitch_reports_it_and_refuses_a_baseline(synth_root, tmp_path, capsys):
+def test_eval_with_lane_pitch_reports_it_and_refuses_a_model_without_a_mount(synth_root, tmp_path, capsys):
     from bevgs.cli import main
 
     out = tmp_path / "ev"
@@ -211,6 +211,6 @@ def test_eval_with_lane_pitch_reports_it_and_refuses_a_baseline(synth_root, tmp_
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["lane_pitch"]["frames"] == 2 and len(metrics["lane_pitch"]["per_frame"]) == 2
     assert "lane pitch: usable on" in capsys.readouterr().out
-    code = main(["eval", "--data", str(synth_root), "--baseline", "car-plane", "--out", str(tmp_path / "b"),
+    code = main(["eval", "--data", str(synth_root), "--baseline", "flat", "--out", str(tmp_path / "b"),
                  "--lane-pitch"])
-    assert code != 0 and "a baseline has none" in capsys.readouterr().err
+    assert code != 0 and "the 'flat' baseline reads none" in capsys.readouterr().err

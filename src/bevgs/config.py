@@ -121,6 +121,10 @@ class TrainConfig:
     # relief weighting of the shape term (losses.shape_loss: cells weigh 1 + w |GT relief| / cm);
     # 0 is the unweighted term and what configs written before it mean
     relief_weight: float = 0.0
+    # geometry training: each frame's mount is turned by the tilt the drive's later poses show
+    # (bevgs.model.track_plane), the prior the model is then evaluated with (``--track-plane``);
+    # False is the car plane of the frame's own INS record and what configs written before it mean
+    track_plane: bool = False
     # texture training: the right view's render is mapped onto its target by the closed-form
     # per-channel gain and offset (bevgs.model.exposure) before the colour loss, so the texture
     # branch is not taught the other camera's exposure

@@ -81,6 +81,7 @@ def overrides_from_args(args, branch: str) -> dict:
         train["bin_weight"] = get("bin_weight")
         train["shape_weight"] = get("shape_weight")
         train["relief_weight"] = get("relief_weight")
+        train["track_plane"] = True if get("track_plane") else None
     elif branch == "texture":
         if get("backbone"):
             raise ValueError("--backbone names E_g, which is frozen here; use --texture-backbone for E_t")

@@ -22,6 +22,10 @@ from ._args import add_budget_arguments, overrides_from_args, set_threads
 LEARNED = ("bevgs", "roadbev")
 LABELS = {"bevgs": "BEV-GS geometry", "roadbev": "RoadBEV-style head"}
 BASELINE_NAMES = ("flat", "car-plane", "plane-fit", "warp")
+#: Baselines that read the car plane's mount (and so take ``--track-plane``).
+MOUNTED_BASELINES = ("car-plane", "warp")
+#: Row names and labels of the ``--track-plane`` rows.
+TILT_SUFFIX = {"track": "+track"}
 
 
 def register(sub):
@@ -41,6 +45,9 @@ def register(sub):
                         f"{','.join(BASELINE_NAMES)}; 'none' for none)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
+    p.add_argument("--track-plane", action="store_true",
+                   help="also evaluate every run and baseline that reads the car plane's mount with each frame's "
+                        "tilt from the drive's later poses ('bevgs eval --track-plane'), as extra rows")
     p.add_argument("--eval-batch-size", type=int, default=4)
     p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")
     add_budget_arguments(p)
@@ -82,6 +89,7 @@ def run(args) -> int:
     from ..config import apply_overrides, get_preset, load_config
     from ..device import resolve_device
     from ..eval import run_geometry_eval
+    from ..eval.geometry import TILT_LABELS
     from ..eval.report import segment_figure
     from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
     from ..train import train_geometry
@@ -116,23 +124,29 @@ def run(args) -> int:
     preset = args.preset or (presets.pop() if presets else "cpu")
 
     rows = []
-    for name, run_dir in runs.items():
-        rep = run_geometry_eval(args.data, out / "eval" / name, ckpt=run_dir, preset=preset, split=args.split,
-                                device=device, batch_size=args.eval_batch_size, examples=not args.no_examples)
+    tilts = [None, "track"] if args.track_plane else [None]
+    learned = [(name, run_dir, tilt) for name, run_dir in runs.items() for tilt in tilts
+               if tilt is None or _reads_the_mount(run_dir)]
+    for name, run_dir, tilt in learned:
+        rep = run_geometry_eval(args.data, out / "eval" / (name + TILT_SUFFIX.get(tilt, "")), ckpt=run_dir,
+                                preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
+                                examples=not args.no_examples, tilt=tilt)
         info = {}
         if (Path(run_dir) / "run.json").is_file():
             info = json.loads((Path(run_dir) / "run.json").read_text())
         ck = torch.load(rep["checkpoint"], map_location="cpu", weights_only=True)
-        rows.append({"name": name, "arch": rep["arch"], "label": LABELS.get(name, name), **_pick(rep),
+        rows.append({"name": name + TILT_SUFFIX.get(tilt, ""), "arch": rep["arch"],
+                     "label": LABELS.get(name, name) + TILT_LABELS.get(tilt, ""), **_pick(rep),
                      "parameters": sum(v.numel() for k, v in ck["model"].items()
                                        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))),
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
-    for name in baselines:
-        rep = run_geometry_eval(args.data, out / "eval" / name, baseline=name, preset=preset, split=args.split,
-                                device=device, batch_size=args.eval_batch_size, examples=not args.no_examples,
-                                camera_height=args.camera_height)
-        rows.append({"name": name, "arch": name, "label": rep["label"], **_pick(rep), "parameters": 0,
+    for name, tilt in [(b, t) for b in baselines for t in tilts if t is None or b in MOUNTED_BASELINES]:
+        rep = run_geometry_eval(args.data, out / "eval" / (name + TILT_SUFFIX.get(tilt, "")), baseline=name,
+                                preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
+                                examples=not args.no_examples, camera_height=args.camera_height, tilt=tilt)
+        rows.append({"name": name + TILT_SUFFIX.get(tilt, ""), "arch": name, "label": rep["label"], **_pick(rep),
+                     "parameters": 0,
                      "epochs": None, "train_time_s": None, "train_command": None, "run": None,
                      **{v: rep[v] for v in ("right", "next") if v in rep}})
 
@@ -162,6 +176,14 @@ def run(args) -> int:
     plt.close(fig)
     print(md)
     return 0
+
+
+def _reads_the_mount(run_dir) -> bool:
+    """Whether the geometry run's model takes the mount (the car-plane prior of the bevgs head)."""
+    from ..eval.tilt import reads_the_mount
+    from ..model import load_model
+
+    return reads_the_mount(load_model(run_dir, branch="geometry").model)
 
 
 def _pick(rep: dict) -> dict:

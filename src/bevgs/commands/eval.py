@@ -35,10 +35,16 @@ def register(sub):
     p.add_argument("--batch-size", type=arg_int(1), default=4)
     p.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
     p.add_argument("--limit", type=arg_int(1), help="evaluate only the first N frames")
-    p.add_argument("--lane-pitch", action="store_true",
-                   help="give the model each frame's road tilt read from two or more lane markings, where it is "
-                        "usable (bevgs.model.lane_pitch; models with the car-plane prior); metrics.json says "
-                        "on how many frames (lane_pitch)")
+    tilt = p.add_mutually_exclusive_group()
+    tilt.add_argument("--lane-pitch", dest="tilt", action="store_const", const="lanes",
+                      help="give the model each frame's road tilt read from two or more lane markings, where it is "
+                           "usable (bevgs.model.lane_pitch; models with the car-plane prior); metrics.json says "
+                           "on how many frames (lane_pitch)")
+    tilt.add_argument("--track-plane", dest="tilt", action="store_const", const="track",
+                      help="give the model (or the car-plane/warp baseline) each frame's road tilt fitted to the "
+                           "road under the later frames of its drive (bevgs.model.track_plane: a recorded drive, "
+                           "not one frame as it comes; the last frame of a drive keeps its car plane); "
+                           "metrics.json says what was given (track_plane)")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
@@ -59,11 +65,15 @@ def _empty_note(r: dict) -> None:
               "(their rows in per_sample.csv are empty); check their point clouds")
 
 
-def _lane_note(r: dict) -> None:
+def _tilt_note(r: dict) -> None:
     lp = r.get("lane_pitch")
     if lp:
         print(f"  lane pitch: usable on {lp['used']} of {lp['frames']} frames ({lp['with_two_lines']} with two lines "
               "or more), given to the car-plane prior there")
+    tp = r.get("track_plane")
+    if tp:
+        print(f"  track plane: a later frame on {tp['used']} of {tp['frames']} frames, its tilt given to the "
+              "car-plane prior there")
 
 
 def _evaluate(args) -> int:
@@ -78,10 +88,10 @@ def _evaluate(args) -> int:
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
-                              lpips_weights=args.lpips_weights, lane_pitch=args.lane_pitch)
+                              lpips_weights=args.lpips_weights, tilt=args.tilt)
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
             _empty_note(r)
-            _lane_note(r)
+            _tilt_note(r)
             for view in ("right", "next"):
                 v = r[view]
                 lp = f"{v['lpips']:.3f}" if v["lpips"] is not None else "n/a (" + v["lpips_unavailable"] + ")"
@@ -99,11 +109,11 @@ def _evaluate(args) -> int:
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
-                          lane_pitch=args.lane_pitch)
+                          tilt=args.tilt)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     _empty_note(r)
-    _lane_note(r)
+    _tilt_note(r)
     for view in ("right", "next"):
         if view in r:
             v = r[view]

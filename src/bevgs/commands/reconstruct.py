@@ -102,9 +102,9 @@ def _reconstruct(args, out: Path) -> int:
         print(f"warning: {warning}")
     R_l2c, lanes = spec.R_l2c, None
     if args.lane_pitch:
-        from ..model.lane_pitch import require_car_plane_prior
+        from ..model.car_plane import require_car_plane_prior
 
-        require_car_plane_prior(cfg.model)
+        require_car_plane_prior(cfg.model, "--lane-pitch")
         R_l2c, lanes = lane_pitch_mount(image, spec, cfg)
         print(f"lane pitch: {lane_note(lanes)}")
     rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c)

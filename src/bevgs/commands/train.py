@@ -51,6 +51,9 @@ def register(sub):
                    help="weigh each cell of the shape term by 1 + W x its GT relief (cm, the GT less its own "
                         "plane, counted up to 5 cm), so that potholes and humps count by their depth "
                         "(default 0: unweighted)")
+    g.add_argument("--track-plane", action="store_true",
+                   help="give each training frame the mount turned by the road tilt the drive's later poses show "
+                        "(bevgs.model.track_plane; the car-plane prior), as 'bevgs eval --track-plane' gives it")
     g.add_argument("--channels", type=int,
                    help="C, the feature channels of both encoders (default: the preset's; cpu 32, paper 128)")
     g.add_argument("--image-scale", type=image_scale,

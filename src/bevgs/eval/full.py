@@ -54,7 +54,7 @@ from ..model.bevgs import render_views, target_views
 from ..model.car_plane import warp_views
 from ..model.exposure import exposure_corrected
 from ..model.inputs import run_model
-from .lane import lane_pitch_samples
+from .tilt import TILT_SOURCES, tilted_samples
 from .loop import evaluate
 from .report import novel_view_figure, pick_examples, write_geometry_report
 
@@ -218,16 +218,17 @@ class NovelViewScorer:
 
 def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = "test", device="cpu",
                   batch_size: int = 4, progress: bool = True, limit: int | None = None,
-                  lpips_weights: str | None = None, backend: str = "auto", lane_pitch: bool = False) -> dict:
+                  lpips_weights: str | None = None, backend: str = "auto", tilt: str | None = None) -> dict:
     """Evaluate a full model (``ckpt``: a texture run, a model file, or None for the
     shipped model): geometry metrics + novel-view PSNR/SSIM/LPIPS; write the report to ``out``.
-    ``lane_pitch``: give the model each frame's lane tilt (``bevgs.eval.lane``)."""
+    ``tilt``: give the model each frame's tilt from the lane markings (``lanes``) or the
+    drive's later poses (``track``; ``bevgs.eval.mounts``)."""
     out = Path(out)
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
     model, cfg, meta = loaded.model, loaded.config, loaded.meta
     dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
-    if lane_pitch:
-        dataset = lane_pitch_samples(dataset, data_root, split, cfg)
+    if tilt:
+        dataset = tilted_samples(tilt, dataset, data_root, split, cfg, model, "this model")
     lpips = LPIPSMetric(device=device, weights=lpips_weights)
     scorer = NovelViewScorer(lpips, backend, warp=WarpScores(nominal_camera_height(data_root), lpips))
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
@@ -243,7 +244,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
         "novel_view_region": "splatted pixels (rendered alpha >= 0.5)",
         **{v: summary[v] for v in NOVEL_VIEWS},
         "warp": scorer.warp.summary(),
-        **({"lane_pitch": dataset.summary()} if lane_pitch else {}),
+        **({TILT_SOURCES[tilt]: dataset.summary()} if tilt else {}),
     }
     cfg.save(out / "config.json")
     report = write_geometry_report(out, pred, dataset, report_meta, label=f"BEV-GS ({report_meta['texture_arch']})")

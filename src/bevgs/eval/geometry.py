@@ -19,7 +19,10 @@ from ..data.synth import nominal_camera_height
 from ..model import load_model
 from ..model.baselines import BASELINES, CarPlaneRoad
 from .full import NOVEL_VIEWS, WarpScorer
-from .lane import lane_pitch_samples
+from .tilt import TILT_SOURCES, tilted_samples
+
+#: What a baseline's label says of the tilt it was given.
+TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", turned by the drive's later poses"}
 from .loop import evaluate
 from .report import write_geometry_report
 
@@ -27,13 +30,14 @@ from .report import write_geometry_report
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
                       limit: int | None = None, examples: bool = True, camera_height: float | None = None,
-                      lane_pitch: bool = False) -> dict:
+                      tilt: str | None = None) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
     ``camera_height``: the nominal height of the car-plane baselines (default: the
-    dataset's, ``nominal_camera_height``). ``lane_pitch``: give the model each frame's lane
-    tilt (``bevgs.eval.lane``)."""
+    dataset's, ``nominal_camera_height``). ``tilt``: give the model (or the car-plane
+    baseline, for ``track``) each frame's tilt from the lane markings (``lanes``,
+    ``bevgs.eval.lane``) or the drive's later poses (``track``, ``bevgs.eval.track``)."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
     scorer = None
@@ -48,13 +52,16 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
         model = model.to(device).eval()
     dataset = open_samples(data_root, cfg, split, "texture" if scorer else "geometry", with_next=scorer is not None,
                            limit=limit)
-    if lane_pitch:
-        dataset = lane_pitch_samples(dataset, data_root, split, cfg, baseline)
+    if tilt:
+        dataset = tilted_samples(tilt, dataset, data_root, split, cfg, model,
+                                 f"the {baseline!r} baseline" if baseline else "this model", camera_height)
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
     cfg.save(Path(out) / "config.json")
     meta.update({"preset": cfg.preset, "split": split, "data_root": str(data_root)})
-    if lane_pitch:
-        meta["lane_pitch"] = dataset.summary()
+    if tilt:
+        meta[TILT_SOURCES[tilt]] = dataset.summary()
+        if baseline is not None:
+            meta["label"] += TILT_LABELS[tilt]
     if scorer is not None:
         meta.update({k: v for k, v in scorer.warp.summary().items() if k in NOVEL_VIEWS},
                     novel_view_region="the road patch (ROI) the warp reaches in each view")

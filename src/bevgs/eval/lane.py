@@ -18,22 +18,23 @@ from torch.utils.data import Dataset
 
 from ..config import Config
 from ..data.rsrd import RSRDDataset
-from ..model.lane_pitch import PITCH_PRIOR_CM_PER_M, LanePitch, lane_pitch, require_car_plane_prior
+from ..model.lane_pitch import PITCH_PRIOR_CM_PER_M, LanePitch, lane_pitch
+from .mounts import TurnedMountSamples
 
 
-class LanePitchSamples(Dataset):
+class LanePitchSamples(TurnedMountSamples):
     """``samples`` (a split as a model reads it) with each frame's ``R_l2c`` turned by the
     tilt its lane markings show, where it is usable (the module docstring)."""
 
     def __init__(self, samples: Dataset, data_root, split: str, cfg: Config,
                  prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M):
-        self.samples = samples
+        super().__init__(samples)
         self.full = RSRDDataset(data_root, split, dataclasses.replace(cfg.data, image_scale=1.0, with_next=False))
         self.prior = prior_cm_per_m
         self.found: dict[int, LanePitch] = {}
 
-    def __len__(self):
-        return len(self.samples)
+    def time(self, i: int) -> str:
+        return self.full.frames[i].record["time"]
 
     def lanes(self, i: int) -> LanePitch:
         if i not in self.found:
@@ -41,18 +42,9 @@ class LanePitchSamples(Dataset):
             self.found[i] = lane_pitch(f["image"], f["K"], f["R_vert2cam"], f["R_l2c"])
         return self.found[i]
 
-    def __getitem__(self, i):
-        s = dict(self.samples[i])
-        if s["time"] != self.full.frames[i].record["time"]:
-            raise RuntimeError(f"frame {i}: the split read at full resolution is out of step "
-                               f"({self.full.frames[i].record['time']} against {s['time']})")
+    def turned_mount(self, i: int, R_l2c):
         lp = self.lanes(i)
-        if lp.usable:
-            s["R_l2c"] = lp.mount(s["R_l2c"].double(), self.prior).to(s["R_l2c"].dtype)
-        return s
-
-    def camera(self, i):
-        return self.samples.camera(i)
+        return lp.mount(R_l2c, self.prior) if lp.usable else None
 
     def summary(self) -> dict:
         found = list(self.found.values())
@@ -62,12 +54,3 @@ class LanePitchSamples(Dataset):
                 "mean_abs_applied_cm_per_m": float(np.mean(np.abs(used))) if used else None,
                 "per_frame": {self.full.frames[i].record["time"]: lp.to_dict(self.prior)
                               for i, lp in sorted(self.found.items())}}
-
-
-def lane_pitch_samples(dataset: Dataset, data_root, split: str, cfg: Config, baseline: str | None = None):
-    """``dataset`` with each frame's lane tilt given to the model; refused for a baseline and
-    for a model without the car-plane prior, which have nothing to give it to."""
-    if baseline is not None:
-        raise ValueError("--lane-pitch corrects a model's car-plane prior; a baseline has none")
-    require_car_plane_prior(cfg.model)
-    return LanePitchSamples(dataset, data_root, split, cfg)

@@ -29,13 +29,14 @@ batched versions and the tests hold the two together.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, StereoCamera
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, StereoCamera, rot_x
 
 #: A normal whose length differs from 1 by more than this is refused.
 UNIT_TOLERANCE = 1e-6
@@ -43,8 +44,8 @@ UNIT_TOLERANCE = 1e-6
 #: ``from_calibration`` normalises the up axis and refuses anything worse.
 ROTATION_TOLERANCE = 1e-3
 
-__all__ = ["CarPlane", "car_plane_normal", "car_plane_elevation", "plane_elevation",
-           "warp_through_plane", "warp_views"]
+__all__ = ["CarPlane", "car_plane_normal", "car_plane_elevation", "plane_elevation", "tilted_mount",
+           "require_car_plane_prior", "warp_through_plane", "warp_views"]
 
 
 # ------------------------------------------------------------------ validation
@@ -177,6 +178,22 @@ def car_plane_elevation(R_l2c: torch.Tensor, R_vert2cam: torch.Tensor, height=RE
     ``height``: float or Tensor [B] (m). Same dtype/device as the inputs.
     """
     return plane_elevation(car_plane_normal(R_l2c, R_vert2cam), height, grid)
+
+
+def tilted_mount(R_l2c: torch.Tensor, tilt_cm_per_m: float) -> torch.Tensor:
+    """``R_l2c`` [3, 3] turned about the camera's x axis so that the car plane it gives rises
+    by ``tilt_cm_per_m`` per m of distance (to 2e-3 cm over the grid at 0.5 cm/m): the mount
+    to give a car-plane model, whose prior, anchors and Gaussians then follow."""
+    turn = rot_x(math.atan(tilt_cm_per_m / 100.0))
+    return torch.as_tensor(turn, dtype=R_l2c.dtype, device=R_l2c.device) @ R_l2c
+
+
+def require_car_plane_prior(model_cfg, option: str) -> None:
+    """Raise ValueError unless the model (its ``ModelConfig``) has the car-plane prior, which
+    is what ``option`` (a command-line flag that turns the mount) corrects."""
+    if model_cfg.geometry_prior != "car-plane":
+        raise ValueError(f"{option} corrects the car-plane prior, and this model has none "
+                         f"(geometry prior {model_cfg.geometry_prior!r})")
 
 
 # ------------------------------------------------------------------ the warp

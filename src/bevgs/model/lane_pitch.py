@@ -38,7 +38,6 @@ GT's tilt and what it does to a model's AAE.
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -47,8 +46,8 @@ import torch
 import torch.nn.functional as F
 from scipy.ndimage import maximum_filter1d, uniform_filter1d
 
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, rot_x
-from .car_plane import car_plane_normal
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid
+from .car_plane import car_plane_normal, tilted_mount
 from .geometry import project_points
 
 #: The bird's-eye view's sample positions (m): across and along the road.
@@ -133,8 +132,7 @@ class LanePitch:
         """``R_l2c`` [3, 3] turned about the camera's x axis so that the car plane it gives
         rises by the shrunk tilt per m of distance (to 2e-3 cm over the grid at 0.5 cm/m):
         the mount to give a car-plane model, whose prior, anchors and Gaussians then follow."""
-        turn = rot_x(math.atan(self.shrunk(prior_cm_per_m) / 100.0))
-        return torch.as_tensor(turn, dtype=R_l2c.dtype, device=R_l2c.device) @ R_l2c
+        return tilted_mount(R_l2c, self.shrunk(prior_cm_per_m))
 
 
 def birds_eye_grey(image: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor, R_l2c: torch.Tensor,
@@ -264,11 +262,3 @@ def lane_pitch(image: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor, R
     lines = fit_lines(stripe_points(birds_eye_grey(image, K, R_vert2cam, R_l2c, height)))
     got = tilt_from_lines(lines, height)
     return LanePitch(*(got if got else (None, None)), tuple(lines))
-
-
-def require_car_plane_prior(model_cfg) -> None:
-    """Raise ValueError unless the model (its ``ModelConfig``) has the car-plane prior, which
-    is what the lane tilt is given to."""
-    if model_cfg.geometry_prior != "car-plane":
-        raise ValueError(f"--lane-pitch corrects the car-plane prior, and this model has none "
-                         f"(geometry prior {model_cfg.geometry_prior!r})")

@@ -1,0 +1,92 @@
+"""Not a speed benchmark: how well the drive's own later poses correct the car plane.
+
+For every frame of a split, ``bevgs.model.track_plane`` fits the car plane's offset and
+tilt to the road under the later frames' cameras. This script scores, against the GT,
+the car plane, the car plane turned by the fitted tilt (what ``bevgs eval --track-plane``
+gives a model), the car plane with the offset too, and the plane-fit oracle; and, with
+``--ckpt``, a geometry model given the turned mount. It also reports how the fitted tilt
+follows the GT's own tilt against the car plane (correlation, and the least-squares gain
+of the GT's tilt on it) and the share of frames with a later frame to read.
+
+    python bench/track_plane.py data/g_train --split train --every 4
+    python bench/track_plane.py data/f_test [--ckpt runs/geo_shape2]
+"""
+
+import argparse
+import json
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+from bevgs.data import RSRDDataset
+from bevgs.data.synth import nominal_camera_height
+from bevgs.frames import GEOMETRY_GRID, ins_pose, valid_elevation_mask
+from bevgs.model.car_plane import CarPlane
+from bevgs.model.track_plane import track_planes
+
+
+def gt_tilt(err: np.ndarray, v: np.ndarray, gx, gz) -> float:
+    """The z-tilt (cm/m) of the least-squares plane of ``err`` over the valid cells."""
+    A = np.stack([np.ones(v.sum()), gx[v], gz[v]], 1)
+    return float(np.linalg.lstsq(A, err[v], rcond=None)[0][2])
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("root")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--every", type=int, default=1, help="score every N-th frame (all are read)")
+    ap.add_argument("--ckpt", help="also score this geometry model (car-plane prior) given the turned mount")
+    ap.add_argument("--out", help="write the numbers as JSON here")
+    args = ap.parse_args()
+    ds = RSRDDataset(args.root, args.split)
+    height = nominal_camera_height(args.root)
+    records = [f.record for f in ds.frames]
+    planes = track_planes(records, ds.calibration, height)
+    model = None
+    if args.ckpt:
+        from bevgs.data.samples import open_samples
+        from bevgs.model import load_model
+
+        loaded = load_model(args.ckpt, branch="geometry")
+        model, samples = loaded.model.eval(), open_samples(args.root, loaded.config, args.split, "geometry")
+    gx, gz = GEOMETRY_GRID.centres()
+    errs, tilts = defaultdict(list), []
+    for i in range(0, len(records), args.every):
+        rec, tp = records[i], planes[i]
+        cal = ds.calibration(rec["time"])
+        _, _, R_v2c, _ = ins_pose(rec, cal.R)
+        base = CarPlane.from_calibration(cal.R, R_v2c, height).elevation_map()
+        s = ds[i] if model is None else samples[i]
+        gt, v = s["ele_gt"].numpy(), s["valid"].numpy()
+        turned = CarPlane.from_calibration(tp.mount(torch.as_tensor(cal.R)).numpy(), R_v2c, height).elevation_map()
+        errs["car plane"].append(np.abs(base - gt)[v])
+        errs["car plane, track tilt"].append(np.abs(turned - gt)[v])
+        errs["car plane, track offset and tilt"].append(np.abs(turned + tp.offset_cm - gt)[v])
+        A = np.stack([np.ones(v.sum()), gx[v], gz[v]], 1)
+        errs["plane-fit oracle"].append(np.abs(A @ np.linalg.lstsq(A, gt[v], rcond=None)[0] - gt[v]))
+        if model is not None:
+            batch = {k: s[k][None] for k in ("image", "K", "R_vert2cam", "R_l2c")}
+            with torch.no_grad():
+                for name, R in (("model", batch["R_l2c"]), ("model, track tilt", tp.mount(batch["R_l2c"][0].double()).float()[None])):
+                    pred = model(batch["image"], batch["K"], batch["R_vert2cam"], R.reshape(1, 3, 3))["elevation"][0].numpy()
+                    errs[name].append(np.abs(pred - gt)[v])
+        if tp.usable:
+            tilts.append((tp.tilt_cm_per_m, gt_tilt(gt - base, v, gx, gz)))
+    t = np.array(tilts)
+    result = {"frames": len(errs["car plane"]), "with_track": len(t),
+              "corr": float(np.corrcoef(t[:, 0], t[:, 1])[0, 1]),
+              "gain": float(t[:, 0] @ t[:, 1] / (t[:, 0] @ t[:, 0])),
+              "aae_cm": {k: float(np.concatenate(e).mean()) for k, e in errs.items()}}
+    print(f"{result['frames']} frames scored, {result['with_track']} with a later frame; track tilt against the "
+          f"GT's: corr {result['corr']:.3f}, gain {result['gain']:.3f}")
+    for name, a in result["aae_cm"].items():
+        print(f"  {name:>34}: AAE {a:.3f} cm")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

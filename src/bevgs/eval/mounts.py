@@ -1,0 +1,45 @@
+"""A split whose frames' mounts are turned by a per-frame estimate of the road's tilt.
+
+The car plane's error is mostly each frame's tilt (the suspension pitches the body against
+the road). ``bevgs eval --lane-pitch`` reads it from the lane markings (``bevgs.eval.lane``),
+``--track-plane`` from the drive's later poses (``bevgs.eval.track``). Either way the model
+is given the calibration's mount turned by that tilt where it is usable, so that its
+car-plane prior, and with it the map and the Gaussians, carry it. ``TurnedMountSamples``
+is what the two share; a subclass gives each frame's turned mount (``turned_mount``, None
+where it has no usable tilt) and its time in the split (``time``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.data import Dataset
+
+
+class TurnedMountSamples(Dataset):
+    """``samples`` with each frame's ``R_l2c`` replaced by ``turned_mount`` where it gives one."""
+
+    def __init__(self, samples: Dataset):
+        self.samples = samples
+
+    def __len__(self):
+        return len(self.samples)
+
+    def turned_mount(self, i: int, R_l2c: torch.Tensor) -> torch.Tensor | None:
+        """Frame ``i``'s mount [3, 3] float64 turned by its tilt, or None."""
+        raise NotImplementedError
+
+    def time(self, i: int) -> str:
+        raise NotImplementedError
+
+    def __getitem__(self, i):
+        s = dict(self.samples[i])
+        if s["time"] != self.time(i):
+            raise RuntimeError(f"frame {i}: the split the tilts were read from is out of step "
+                               f"({self.time(i)} against {s['time']})")
+        turned = self.turned_mount(i, s["R_l2c"].double())
+        if turned is not None:
+            s["R_l2c"] = turned.to(s["R_l2c"].dtype)
+        return s
+
+    def camera(self, i):
+        return self.samples.camera(i)

@@ -1,0 +1,34 @@
+"""Which tilt a model's mount is given in an evaluation (``bevgs eval --lane-pitch`` or
+``--track-plane``), and the check that the model takes a mount at all."""
+
+from __future__ import annotations
+
+from torch.utils.data import Dataset
+
+from .lane import LanePitchSamples
+from .track import TrackPlaneSamples
+
+#: ``tilt`` values of the evaluations: where each frame's tilt comes from, and the key of
+#: ``metrics.json`` that records what was given.
+TILT_SOURCES = {"lanes": "lane_pitch", "track": "track_plane"}
+
+
+def reads_the_mount(model) -> bool:
+    """Whether ``model`` (a bevgs model or baseline) takes the calibration's mount ``R_l2c``."""
+    return "R_l2c" in tuple(getattr(model, "extra_inputs", ()))
+
+
+def tilted_samples(tilt: str, dataset: Dataset, data_root, split: str, cfg, model, name: str,
+                   height: float | None = None):
+    """``dataset`` with each frame's tilt from ``tilt`` (a key of ``TILT_SOURCES``) given to
+    the mount of ``model`` (``name``: what to call it in an error); ``height``: the nominal
+    camera height of the track's fit. Refused for a model that takes no mount."""
+    if tilt not in TILT_SOURCES:
+        raise ValueError(f"unknown tilt source {tilt!r}; expected one of {sorted(TILT_SOURCES)}")
+    if not reads_the_mount(model):
+        flag = "--lane-pitch" if tilt == "lanes" else "--track-plane"
+        raise ValueError(f"{flag} turns the car plane's mount, and {name} reads none (give it to a model with "
+                         "the car-plane prior, or to the car-plane or warp baseline)")
+    if tilt == "lanes":
+        return LanePitchSamples(dataset, data_root, split, cfg)
+    return TrackPlaneSamples(dataset, data_root, split, cfg, height)

@@ -1,0 +1,47 @@
+"""Evaluation with the road's tilt read from the drive's later poses (``bevgs eval --track-plane``).
+
+``TrackPlaneSamples`` wraps the split a model is evaluated on: for each frame it fits the
+car plane's tilt to the road under the later frames of the same drive
+(``bevgs.model.track_plane``) and gives the model the calibration's mount turned by it, so
+that its car-plane prior, the map and the Gaussians carry it. The last frame of a drive has
+nothing ahead of it and is evaluated as it is. ``summary()`` goes into ``metrics.json`` as
+``track_plane``. The car-plane baseline takes it too: the car plane turned by the track's
+tilt, with no learning.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from ..config import Config
+from ..data.rsrd import RSRDDataset
+from ..data.synth import nominal_camera_height
+from ..model.track_plane import TrackPlane, track_planes
+from .mounts import TurnedMountSamples
+
+class TrackPlaneSamples(TurnedMountSamples):
+    """``samples`` with each frame's ``R_l2c`` turned by the tilt the drive's later poses
+    show, where there is a later frame (the module docstring)."""
+
+    def __init__(self, samples: Dataset, data_root, split: str, cfg: Config, height: float | None = None):
+        super().__init__(samples)
+        index = RSRDDataset(data_root, split, cfg.data)
+        self.records = [f.record for f in index.frames]
+        self.height = nominal_camera_height(data_root) if height is None else float(height)
+        self.planes: list[TrackPlane] = track_planes(self.records, index.calibration, self.height)
+
+    def time(self, i: int) -> str:
+        return self.records[i]["time"]
+
+    def turned_mount(self, i: int, R_l2c):
+        tp = self.planes[i]
+        return tp.mount(R_l2c) if tp.usable else None
+
+    def summary(self) -> dict:
+        n = len(self.samples)
+        used = [tp for tp in self.planes[:n] if tp.usable]
+        return {"frames": n, "used": len(used), "camera_height_m": self.height,
+                "given": "the tilt (the offset is fitted and reported, not given)",
+                "mean_abs_tilt_cm_per_m": float(np.mean([abs(tp.tilt_cm_per_m) for tp in used])) if used else None,
+                "per_frame": {self.records[i]["time"]: self.planes[i].to_dict() for i in range(n)}}

@@ -1,0 +1,123 @@
+"""The road's tilt against the car plane, read from the drive's own later poses.
+
+A car-plane model trusts the body's attitude, and the suspension pitches the body against
+the road (``bench/geometry_floor.py``): most of its error is each frame's plane. On a
+recorded drive the later frames say where the road ahead really is. The car rests on the
+road, so the road under every later frame's camera lies the nominal camera height below
+it, along that frame's up axis (give or take its suspension's bounce, a few mm). Moved
+into the vertical frame of the frame at hand with the INS records (``frames.frame_relative_pose``),
+those points are the road's elevation at positions ahead of it, on the car's path;
+their differences from the frame's car plane give the plane's error there.
+
+``track_plane`` fits that error with an offset and a tilt along z (cm, cm/m; a ridge fit
+with the priors below; the path is one line, so it says nothing of the roll) and returns
+a ``TrackPlane``; ``TrackPlane.mount`` turns the calibration's mount so that a car-plane
+model's prior carries the tilt (as ``LanePitch.mount`` does). The offset is fitted so
+that the tilt is not bent by it, and reported, but not given to a model: its prior is at
+the nominal height.
+
+It needs the drive's later frames, so it serves a recorded drive (offline
+reconstruction, evaluation, mapping), not a car reading one frame as it comes; the last
+frame of a drive has nothing ahead of it and keeps its car plane. ``bench/track_plane.py``
+measures it against the GT.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..frames import REF_PLANE_Y, frame_relative_pose, ins_pose
+from .car_plane import CarPlane, tilted_mount
+
+#: Later frames used: at most this many, and those whose ground point is at most this far
+#: ahead (m along z in the frame's vertical frame).
+TRACK_FRAMES, TRACK_MAX_Z_M = 9, 25.0
+#: Error (cm) of one track point's elevation: the suspension bounce (0.3 cm) and the
+#: footprint plane's smoothing of the road under the car.
+TRACK_POINT_NOISE_CM = 0.4
+#: Priors of the fit (1 sigma): the car plane is off at the camera's foot by the bounce
+#: alone (cm), and its tilt spread is the suspension's (cm/m; ``PITCH_PRIOR_CM_PER_M``
+#: of ``lane_pitch``, the sd on the synthetic training frames).
+OFFSET_PRIOR_CM, TILT_PRIOR_CM_PER_M = 0.3, 0.39
+
+
+@dataclass(frozen=True)
+class TrackPlane:
+    """What the drive's later poses say of one frame's car plane: the road's elevation above
+    it is ``offset_cm`` + ``tilt_cm_per_m`` z (z ahead, m), from ``points`` track points
+    (0: nothing ahead; then both are 0)."""
+
+    offset_cm: float
+    tilt_cm_per_m: float
+    se_cm_per_m: float
+    points: int
+
+    @property
+    def usable(self) -> bool:
+        return self.points > 0
+
+    def to_dict(self) -> dict:
+        return {"offset_cm": self.offset_cm, "tilt_cm_per_m": self.tilt_cm_per_m,
+                "se_cm_per_m": self.se_cm_per_m, "points": self.points}
+
+    def mount(self, R_l2c: torch.Tensor) -> torch.Tensor:
+        """``R_l2c`` [3, 3] turned so that the car plane it gives rises by the tilt."""
+        return tilted_mount(R_l2c, self.tilt_cm_per_m)
+
+
+def track_points(record: dict, later: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> np.ndarray:
+    """[M, 3] (x, z m; elevation cm) of the road under each later frame's camera, in the
+    vertical frame of ``record``'s frame. ``later``: INS records of the same drive;
+    ``R_l2c``, ``T_l2c``: the calibration; ``height``: the nominal camera height (m)."""
+    R_l2c = np.asarray(R_l2c, dtype=np.float64)
+    _, _, R_vert2cam, _ = ins_pose(record, R_l2c)
+    out = []
+    for rec in later:
+        R, T = frame_relative_pose(rec, record, R_l2c, T_l2c)  # later camera -> this camera
+        ground = R_vert2cam.T @ (T - height * (R @ R_l2c[:, 2]))
+        out.append((ground[0], ground[2], 100.0 * (height - ground[1])))
+    return np.asarray(out, dtype=np.float64).reshape(-1, 3)
+
+
+def track_plane(record: dict, later: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> TrackPlane:
+    """The car plane's error (offset and tilt) that the drive's later poses show; ``later``
+    in drive order, the frames after ``record``'s (the first ``TRACK_FRAMES`` within
+    ``TRACK_MAX_Z_M`` ahead are used)."""
+    pts = track_points(record, later[:TRACK_FRAMES], R_l2c, T_l2c, height)
+    pts = pts[(pts[:, 1] > 0) & (pts[:, 1] <= TRACK_MAX_Z_M)]
+    if not len(pts):
+        return TrackPlane(0.0, 0.0, TILT_PRIOR_CM_PER_M, 0)
+    _, _, R_vert2cam, _ = ins_pose(record, np.asarray(R_l2c, dtype=np.float64))
+    plane = CarPlane.from_calibration(R_l2c, R_vert2cam, height)
+    x, z, e = pts.T
+    d = e - 100.0 * (height - plane.y_at(x, z))
+    A = np.stack([np.ones_like(z), z], axis=1) / TRACK_POINT_NOISE_CM
+    precision = A.T @ A + np.diag([OFFSET_PRIOR_CM ** -2, TILT_PRIOR_CM_PER_M ** -2])
+    cov = np.linalg.inv(precision)
+    a, t = cov @ (A.T @ (d / TRACK_POINT_NOISE_CM))
+    return TrackPlane(float(a), float(t), float(math.sqrt(cov[1, 1])), len(pts))
+
+
+def drive_order(records: list[dict]) -> dict[str, list[int]]:
+    """{drive (the record's ``path``): indices into ``records`` in time order}."""
+    out: dict[str, list[int]] = {}
+    for i, rec in enumerate(records):
+        out.setdefault(rec["path"], []).append(i)
+    for idx in out.values():
+        idx.sort(key=lambda i: records[i]["time"])
+    return out
+
+
+def track_planes(records: list[dict], calibration, height: float = REF_PLANE_Y) -> list[TrackPlane]:
+    """``track_plane`` of every record, each from the later records of its own drive;
+    ``calibration(time)`` -> an object with ``R`` and ``T`` (``RSRDDataset.calibration``)."""
+    out: list[TrackPlane | None] = [None] * len(records)
+    for idx in drive_order(records).values():
+        for j, i in enumerate(idx):
+            cal = calibration(records[i]["time"])
+            out[i] = track_plane(records[i], [records[m] for m in idx[j + 1:]], cal.R, cal.T, height)
+    return out

@@ -1,0 +1,193 @@
+"""The road's tilt against the car plane from the drive's later poses (bevgs.model.track_plane),
+on INS records written here for a car on a graded planar road, and through ``bevgs eval``."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bevgs.frames import (LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, enu_to_lla, ins_angles, ins_pose, rot_x, rot_z,
+                          vert2cam)
+from bevgs.model.car_plane import CarPlane
+from bevgs.model.track_plane import TRACK_FRAMES, drive_order, track_plane, track_planes
+
+LLA_REF = (116.3, 39.9, 50.0)
+#: The calibration: a camera pitched 18 deg down on a level car, LiDAR at the camera.
+R_L2C = vert2cam(math.radians(18.0), 0.0) @ LEVEL_CAR_FROM_VERTICAL
+T_L2C = np.zeros(3)
+
+
+def drive(grade: float, heading: float, suspension: list[float], step: float = 1.2, path: str = "dense/a",
+          start: int = 0) -> list[dict]:
+    """INS records of a car resting on the plane rising ``grade`` (rad) along ``heading`` (rad
+    from north towards east), a frame every ``step`` m; frame k's body is pitched
+    ``suspension[k]`` (rad) about its ground point on top of the road's grade."""
+    along = rot_z(-heading) @ np.array([0.0, math.cos(grade), math.sin(grade)])
+    out = []
+    for k, d in enumerate(suspension):
+        body = rot_z(-heading) @ rot_x(grade + d)  # LiDAR (x right, y forward, z up) -> ENU
+        camera = (start + k) * step * along + REF_PLANE_Y * body[:, 2]
+        lon, lat, alt = enu_to_lla(camera, *LLA_REF)
+        yaw, pitch, roll = ins_angles(body)
+        out.append({"time": f"20230317{start + k:06d}.000", "lon": lon, "lat": lat, "alt": alt * 1000.0,
+                    "yaw": yaw, "pitch": pitch, "roll": roll, "path": path})
+    return out
+
+
+def road_elevation(record: dict, delta: float) -> np.ndarray:
+    """[164, 64] cm: the road under a frame whose body is pitched ``delta`` against it (the
+    car plane of the un-pitched body, in the frame's own vertical frame)."""
+    _, _, R_v2c, _ = ins_pose(record, R_L2C)
+    return CarPlane.from_calibration(R_L2C @ rot_x(-delta), R_v2c).elevation_map()
+
+
+@pytest.mark.parametrize("delta_deg, grade, heading", [(0.3, 0.03, 0.4), (-0.2, -0.05, 2.0), (0.0, 0.0, 0.0)])
+def test_the_later_poses_give_the_tilt_the_suspension_put_on_the_car_plane(delta_deg, grade, heading):
+    delta = math.radians(delta_deg)
+    records = drive(grade, heading, [delta] + [0.0] * 6)
+    tp = track_plane(records[0], records[1:], R_L2C, T_L2C)
+    assert tp.usable and tp.points == 6
+    # to the fit's priors (they shrink a tilt by about 2 % with six points)
+    assert tp.tilt_cm_per_m == pytest.approx(-100 * math.tan(delta), abs=0.015)
+    assert tp.offset_cm == pytest.approx(0.0, abs=0.05)
+    # the turned mount's car plane is the road, over the whole grid
+    _, _, R_v2c, _ = ins_pose(records[0], R_L2C)
+    turned = CarPlane.from_calibration(tp.mount(torch.as_tensor(R_L2C)).numpy(), R_v2c).elevation_map()
+    truth = road_elevation(records[0], delta)
+    assert np.abs(turned - truth).max() < 0.12
+    if delta_deg:
+        plain = CarPlane.from_calibration(R_L2C, R_v2c).elevation_map()
+        assert np.abs(plain - truth).max() > 2.0  # what it corrected
+
+
+def test_the_last_frame_keeps_its_car_plane():
+    records = drive(0.02, 0.0, [0.001, 0.0, 0.0])
+    tp = track_plane(records[-1], [], R_L2C, T_L2C)
+    assert not tp.usable and tp.tilt_cm_per_m == 0.0 and tp.offset_cm == 0.0
+    R = torch.as_tensor(R_L2C)
+    torch.testing.assert_close(tp.mount(R), R)
+
+
+def test_only_frames_ahead_and_the_first_few_are_read():
+    records = drive(0.0, 0.0, [0.0] * (TRACK_FRAMES + 4))
+    assert track_plane(records[0], records[1:], R_L2C, T_L2C).points == TRACK_FRAMES
+    behind = track_plane(records[5], records[:5], R_L2C, T_L2C)  # given earlier frames: none is ahead
+    assert not behind.usable
+
+
+def test_each_frame_reads_the_later_frames_of_its_own_drive():
+    a = drive(0.0, 0.0, [math.radians(0.3), 0.0, 0.0], path="dense/a")
+    b = drive(0.04, 1.0, [0.0, math.radians(-0.3), 0.0], path="dense/b", start=10)
+    records = [a[2], b[0], a[0], b[2], a[1], b[1]]  # interleaved, out of order
+    order = drive_order(records)
+    assert order == {"dense/a": [2, 4, 0], "dense/b": [1, 5, 3]}
+
+    class Cal:
+        R, T = R_L2C, T_L2C
+
+    planes = track_planes(records, lambda time: Cal)
+    assert [p.points for p in planes] == [0, 2, 2, 0, 1, 1]
+    assert planes[2] == track_plane(a[0], a[1:], R_L2C, T_L2C) and planes[2].tilt_cm_per_m < -0.3
+    assert planes[5] == track_plane(b[1], b[2:], R_L2C, T_L2C) and planes[5].tilt_cm_per_m > 0.1
+
+
+# ------------------------------------------------------------------ bevgs eval --track-plane
+
+
+def test_eval_samples_carry_the_track_tilt(synth_root):
+    from bevgs.config import get_preset
+    from bevgs.data.samples import open_samples
+    from bevgs.eval.track import TrackPlaneSamples
+
+    cfg = get_preset("cpu")
+    plain = open_samples(synth_root, cfg, "train", "geometry")
+    samples = TrackPlaneSamples(plain, synth_root, "train", cfg)
+    assert len(samples) == len(plain)
+    used = 0
+    for i in range(len(plain)):
+        got, tp = samples[i], samples.planes[i]
+        if tp.usable:
+            used += 1
+            torch.testing.assert_close(got["R_l2c"], tp.mount(plain[i]["R_l2c"].double()).float())
+        else:
+            torch.testing.assert_close(got["R_l2c"], plain[i]["R_l2c"])
+        torch.testing.assert_close(got["image"], plain[i]["image"])
+    last = {idx[-1] for idx in drive_order(samples.records).values()}
+    assert used == len(plain) - len(last) > 0
+    assert samples.summary()["used"] == used
+
+
+def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth_root, tmp_path, capsys):
+    from bevgs.cli import main
+
+    out = tmp_path / "ev"
+    assert main(["eval", "--data", str(synth_root), "--split", "train", "--limit", "3", "--out", str(out),
+                 "--track-plane", "--no-examples"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["track_plane"]["frames"] == 3 and len(metrics["track_plane"]["per_frame"]) == 3
+    assert "track plane: a later frame on" in capsys.readouterr().out
+    aae = {}
+    for flag in ([], ["--track-plane"]):
+        d = tmp_path / f"cp{len(flag)}"
+        assert main(["eval", "--data", str(synth_root), "--split", "train", "--baseline", "car-plane",
+                     "--out", str(d), "--no-examples", *flag]) == 0
+        aae[len(flag)] = json.loads((d / "metrics.json").read_text())
+    assert "turned by the drive's later poses" in aae[1]["label"]
+    assert aae[1]["aae_cm"] != aae[0]["aae_cm"]
+    code = main(["eval", "--data", str(synth_root), "--baseline", "flat", "--out", str(tmp_path / "f"),
+                 "--track-plane"])
+    assert code != 0 and "the 'flat' baseline reads none" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one source of tilt at a time
+        main(["eval", "--data", str(synth_root), "--lane-pitch", "--track-plane", "--out", str(tmp_path / "g")])
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_eval_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth_root, tmp_path, capsys):
+    from bevgs.cli import main
+    from bevgs.config import get_preset
+    from bevgs.model import export_model
+    from bevgs.model.bevgs import BEVGS
+
+    cfg = get_preset("cpu")
+    cfg.model.pretrained, cfg.model.geometry_prior = False, "none"
+    path = export_model(BEVGS(cfg.model, cfg.data.input_size), cfg, tmp_path / "none.safetensors", {"name": "t"})
+    code = main(["eval", "--data", str(synth_root), "--ckpt", str(path), "--out", str(tmp_path / "e"),
+                 "--track-plane", "--limit", "1"])
+    assert code != 0 and "--track-plane turns the car plane's mount, and this model reads none" \
+        in capsys.readouterr().err
+
+
+def test_training_with_track_plane_gives_the_frames_the_turned_mount(synth_root, tmp_path, monkeypatch):
+    import bevgs.train.geometry as geo
+    from bevgs.cli import build_parser
+    from bevgs.commands._args import overrides_from_args
+    from bevgs.config import apply_overrides, get_preset, load_config
+    from bevgs.eval.track import TrackPlaneSamples
+
+    args = build_parser().parse_args(["train", "geometry", "--data", "d", "--out", "o", "--track-plane"])
+    cfg = apply_overrides(get_preset("cpu"), overrides_from_args(args, "geometry"))
+    assert cfg.train.track_plane and not get_preset("cpu").train.track_plane
+    cfg.data.image_scale, cfg.model.pretrained, cfg.model.channels, cfg.model.n_anchors = 0.125, False, 8, 3
+    cfg.train.epochs, cfg.train.batch_size = 1, 2
+    seen = []
+    real = geo.tilted_samples
+    monkeypatch.setattr(geo, "tilted_samples", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
+    geo.train_geometry(synth_root, cfg, tmp_path / "r", val_split=None, progress=False, max_steps_per_epoch=1)
+    assert len(seen) == 1 and isinstance(seen[0], TrackPlaneSamples) and seen[0].summary()["used"] > 0
+    assert load_config(tmp_path / "r").train.track_plane
+    # bevgs compare --track-plane: an extra row for the run and for the car plane, none for the flat road
+    from bevgs.cli import main
+
+    cmp_dir = tmp_path / "cmp"
+    assert main(["compare", "--data", str(synth_root), "--split", "train", "--out", str(cmp_dir), "--run",
+                 f"bevgs={tmp_path / 'r'}", "--baselines", "flat,car-plane", "--track-plane", "--no-examples"]) == 0
+    rows = json.loads((cmp_dir / "comparison.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["bevgs", "bevgs+track", "flat", "car-plane", "car-plane+track"]
+    assert rows[1]["label"].endswith("turned by the drive's later poses")
+    assert rows[4]["aae_cm"] != rows[3]["aae_cm"]
+    with pytest.raises(ValueError, match="the roadbev model reads none"):
+        geo.train_geometry(synth_root, cfg, tmp_path / "rb", arch="roadbev", val_split=None, progress=False)
