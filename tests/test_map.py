@@ -193,3 +193,22 @@ def test_own_drive_maps_like_the_dataset(own_drive, drive_map, tmp_path):
     assert a.shape == b.shape and np.array_equal(np.isfinite(a), np.isfinite(b))
     np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], atol=1e-4)
     assert json.loads((out / "summary.json").read_text())["accuracy"] is None  # no GT for a user's drive
+
+
+def test_map_with_track_plane_turns_each_frames_mount_but_the_last(synth_root, drive_map, tmp_path):
+    import csv
+
+    out = tmp_path / "t"
+    assert main(["map", "--data", str(synth_root), "--sequence", _sequence(synth_root), "--out", str(out),
+                 "--track-plane"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    rows = list(csv.DictReader((out / "frames.csv").open()))
+    tilts = [r["track_tilt_cm_per_m"] for r in rows]
+    assert s["track_plane"]["frames"] == 3 and tilts[-1] == "" and all(t != "" for t in tilts[:-1])
+    plain = json.loads((drive_map / "summary.json").read_text())
+    assert plain["track_plane"] is None
+    assert s["accuracy"]["single_frame_aae_cm"] != plain["accuracy"]["single_frame_aae_cm"]
+    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
+    mounts = dm.track_mounts(drive)
+    np.testing.assert_array_equal(mounts[-1][0], drive.R_l2c)
+    assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, _ in mounts)

@@ -180,7 +180,7 @@ def run(args) -> int:
 
 def _reads_the_mount(run_dir) -> bool:
     """Whether the geometry run's model takes the mount (the car-plane prior of the bevgs head)."""
-    from ..eval.tilt import reads_the_mount
+    from ..model.inputs import reads_the_mount
     from ..model import load_model
 
     return reads_the_mount(load_model(run_dir, branch="geometry").model)

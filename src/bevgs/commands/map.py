@@ -41,6 +41,10 @@ def register(sub):
     p.add_argument("--sigma-floor", type=float, help="cm added in quadrature to the predicted uncertainty in the "
                                                      "weights (default 0.2)")
     p.add_argument("--max-cells", type=int, help="largest map accepted (cells; default 60M, ~6 GB)")
+    p.add_argument("--track-plane", action="store_true",
+                   help="give the model each frame's road tilt fitted to the road under the drive's later frames "
+                        "(bevgs.model.track_plane; a model with the car-plane prior): the suspension's pitch, "
+                        "which the INS attitude carries and the road does not")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -84,6 +88,12 @@ def run(args) -> int:
     for note in drive.notes:
         print(f"note: {note}")
     loaded = load_model(args.ckpt)
+    if args.track_plane:
+        from ..model.inputs import reads_the_mount
+
+        if not reads_the_mount(loaded.model):
+            raise dm.DriveError("--track-plane turns the car plane's mount, and this model reads none "
+                                "(its geometry has no car-plane prior)")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -94,7 +104,8 @@ def run(args) -> int:
                   + (f", AAE {aae:.2f} cm" if aae is not None else "") + f", RSS {row['rss_mb']:.0f} MB", flush=True)
 
     kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
-    fused, rows, timings = dm.build_map(drive, loaded.model, loaded.config, grid, out / "frames.csv", progress, **kw)
+    fused, rows, timings = dm.build_map(drive, loaded.model, loaded.config, grid, out / "frames.csv", progress,
+                                        track_plane=args.track_plane, **kw)
     t = time.perf_counter()
     written = write_map_outputs(out, fused, args.crs, f"{drive.name}: ")
     write_poses(out / "poses.json", dm.camera_poses(grid, drive, rows))
@@ -112,6 +123,9 @@ def run(args) -> int:
         "drive": drive.name, "source": {k: v for k, v in drive.source.items() if k != "unposed_images"},
         "frames": len(drive.frames), "timing": timing, "notes": drive.notes,
         "model": loaded.describe(), "preset": loaded.config.preset,
+        "track_plane": ({"frames": sum(r["track_tilt_cm_per_m"] is not None for r in rows),
+                         "given": "each frame's tilt from the drive's later poses (frames.csv: track_tilt_cm_per_m)"}
+                        if args.track_plane else None),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "

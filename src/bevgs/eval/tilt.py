@@ -5,17 +5,13 @@ from __future__ import annotations
 
 from torch.utils.data import Dataset
 
+from ..model.inputs import reads_the_mount
 from .lane import LanePitchSamples
 from .track import TrackPlaneSamples
 
 #: ``tilt`` values of the evaluations: where each frame's tilt comes from, and the key of
 #: ``metrics.json`` that records what was given.
 TILT_SOURCES = {"lanes": "lane_pitch", "track": "track_plane"}
-
-
-def reads_the_mount(model) -> bool:
-    """Whether ``model`` (a bevgs model or baseline) takes the calibration's mount ``R_l2c``."""
-    return "R_l2c" in tuple(getattr(model, "extra_inputs", ()))
 
 
 def tilted_samples(tilt: str, dataset: Dataset, data_root, split: str, cfg, model, name: str,

@@ -23,6 +23,12 @@ def model_inputs(model: nn.Module, batch: dict, missing_ok: bool = False) -> dic
     return {k: batch[k] for k in keys if k in batch}
 
 
+def reads_the_mount(model: nn.Module) -> bool:
+    """Whether ``model`` (a bevgs model or baseline) takes the calibration's mount ``R_l2c``
+    (the car-plane prior), which ``--lane-pitch`` and ``--track-plane`` turn."""
+    return "R_l2c" in tuple(getattr(model, "extra_inputs", ()))
+
+
 def run_model(model: nn.Module, batch: dict, missing_ok: bool = False) -> dict:
     """``model``'s output on a batch (a dict of tensors with the keys it reads)."""
     return model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch, missing_ok))

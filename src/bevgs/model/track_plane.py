@@ -112,12 +112,18 @@ def drive_order(records: list[dict]) -> dict[str, list[int]]:
     return out
 
 
+def along_drive(records: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> list[TrackPlane]:
+    """``track_plane`` of every record of one drive (in drive order), each from those after it."""
+    return [track_plane(rec, records[j + 1:], R_l2c, T_l2c, height) for j, rec in enumerate(records)]
+
+
 def track_planes(records: list[dict], calibration, height: float = REF_PLANE_Y) -> list[TrackPlane]:
-    """``track_plane`` of every record, each from the later records of its own drive;
-    ``calibration(time)`` -> an object with ``R`` and ``T`` (``RSRDDataset.calibration``)."""
+    """``track_plane`` of every record, each from the later records of its own drive (a
+    drive's frames share one calibration); ``calibration(time)`` -> an object with ``R`` and
+    ``T`` (``RSRDDataset.calibration``)."""
     out: list[TrackPlane | None] = [None] * len(records)
     for idx in drive_order(records).values():
-        for j, i in enumerate(idx):
-            cal = calibration(records[i]["time"])
-            out[i] = track_plane(records[i], [records[m] for m in idx[j + 1:]], cal.R, cal.T, height)
+        cal = calibration(records[idx[0]]["time"])
+        for i, tp in zip(idx, along_drive([records[i] for i in idx], cal.R, cal.T, height)):
+            out[i] = tp
     return out
