@@ -66,6 +66,32 @@ def test_with_the_prior_and_zero_heads_the_model_outputs_the_car_plane():
     np.testing.assert_allclose(out["prior"][0].numpy(), expect, atol=1e-4)
 
 
+def test_a_prior_offset_raises_the_prior_the_anchors_and_the_output_by_it():
+    net, cfg = _net()
+    with torch.no_grad():
+        net.ref_head[-2].weight.zero_()
+        net.ref_head[-2].bias.zero_()
+        net.offset_head.weight.zero_()
+        net.offset_head.bias.zero_()
+    R_l2c, R_vert2cam = _graded_frame()
+    batch = _batch(cfg, R_l2c, R_vert2cam)
+    assert net.optional_inputs == ("prior_offset_cm",)
+    with torch.no_grad():
+        plain = run_model(net, batch)
+        raised = run_model(net, {**batch, "prior_offset_cm": torch.tensor([0.7])})
+    torch.testing.assert_close(raised["prior"], plain["prior"] + 0.7)
+    torch.testing.assert_close(raised["elevation"], plain["elevation"] + 0.7, atol=1e-4, rtol=0)
+    assert not torch.equal(raised["anchor_weights"], plain["anchor_weights"])  # the anchors moved with it
+    # the car-plane baseline takes it the same way; the paper's head has no prior to raise
+    from bevgs.model.baselines import CarPlaneRoad
+
+    base = CarPlaneRoad()
+    assert base.optional_inputs == ("prior_offset_cm",)
+    b0, b1 = (run_model(base, dict(batch, **extra))["elevation"] for extra in ({}, {"prior_offset_cm": torch.tensor([0.7])}))
+    torch.testing.assert_close(b1, b0 + 0.7)
+    assert _net("none")[0].optional_inputs == ()
+
+
 def test_the_anchors_bracket_the_prior():
     R_l2c, R_vert2cam = _graded_frame(grade=-0.02, crossfall=0.025)
     prior = plane_prior(torch.tensor(R_vert2cam)[None], torch.tensor(R_l2c)[None])
@@ -240,6 +266,11 @@ def test_predict_gives_the_prior_the_calibration_when_there_is_one():
     np.testing.assert_allclose(got[seen], want[seen], atol=1e-4)
     level = predict(net, batch["image"], cam).elevation
     assert np.nanmax(np.abs(level - got)) > 1.0  # the level-car prior differs on a graded road
+    # a prior offset in real cm: divided by the world's scale for the model, multiplied back
+    with torch.no_grad():
+        want = run_model(net, {**batch, "prior_offset_cm": torch.tensor([0.25])})["elevation"][0].numpy()
+    got = predict(net, batch["image"], cam, scale=2.0, R_l2c=R_l2c, prior_offset_cm=0.5).elevation
+    np.testing.assert_allclose(got[seen], 2.0 * want[seen], atol=2e-4)
 
 
 def test_the_geometry_task_adds_the_shape_term():

@@ -204,6 +204,7 @@ def test_map_with_track_plane_turns_each_frames_mount_but_the_last(synth_root, d
     s = json.loads((out / "summary.json").read_text())
     rows = list(csv.DictReader((out / "frames.csv").open()))
     tilts = [r["track_tilt_cm_per_m"] for r in rows]
+    assert [r["track_offset_cm"] == "" for r in rows] == [t == "" for t in tilts]
     assert s["track_plane"]["frames"] == 3 and tilts[-1] == "" and all(t != "" for t in tilts[:-1])
     plain = json.loads((drive_map / "summary.json").read_text())
     assert plain["track_plane"] is None
@@ -211,4 +212,4 @@ def test_map_with_track_plane_turns_each_frames_mount_but_the_last(synth_root, d
     drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
     mounts = dm.track_mounts(drive)
     np.testing.assert_array_equal(mounts[-1][0], drive.R_l2c)
-    assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, _ in mounts)
+    assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, _, _ in mounts)

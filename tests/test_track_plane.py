@@ -115,6 +115,7 @@ def test_eval_samples_carry_the_track_tilt(synth_root):
             torch.testing.assert_close(got["R_l2c"], tp.mount(plain[i]["R_l2c"].double()).float())
         else:
             torch.testing.assert_close(got["R_l2c"], plain[i]["R_l2c"])
+        assert float(got["prior_offset_cm"]) == pytest.approx(tp.offset_cm)  # every frame has one (0: none)
         torch.testing.assert_close(got["image"], plain[i]["image"])
     last = {idx[-1] for idx in drive_order(samples.records).values()}
     assert used == len(plain) - len(last) > 0

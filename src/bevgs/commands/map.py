@@ -124,7 +124,8 @@ def run(args) -> int:
         "frames": len(drive.frames), "timing": timing, "notes": drive.notes,
         "model": loaded.describe(), "preset": loaded.config.preset,
         "track_plane": ({"frames": sum(r["track_tilt_cm_per_m"] is not None for r in rows),
-                         "given": "each frame's tilt from the drive's later poses (frames.csv: track_tilt_cm_per_m)"}
+                         "given": "each frame's tilt and offset from the drive's later poses (frames.csv: "
+                                  "track_tilt_cm_per_m, track_offset_cm)"}
                         if args.track_plane else None),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "

@@ -6,7 +6,9 @@ the road). ``bevgs eval --lane-pitch`` reads it from the lane markings (``bevgs.
 is given the calibration's mount turned by that tilt where it is usable, so that its
 car-plane prior, and with it the map and the Gaussians, carry it. ``TurnedMountSamples``
 is what the two share; a subclass gives each frame's turned mount (``turned_mount``, None
-where it has no usable tilt) and its time in the split (``time``).
+where it has no usable tilt), its time in the split (``time``) and, where it measures
+one, the car plane's offset at the camera's foot (``prior_offset``, given to the model as
+``prior_offset_cm``).
 """
 
 from __future__ import annotations
@@ -31,6 +33,12 @@ class TurnedMountSamples(Dataset):
     def time(self, i: int) -> str:
         raise NotImplementedError
 
+    def prior_offset(self, i: int) -> float | None:
+        """Frame ``i``'s offset (cm) to raise the prior by, or None: no ``prior_offset_cm`` key.
+        A subclass that gives one gives it for every frame (0 where it measured none), so
+        that its frames batch together."""
+        return None
+
     def __getitem__(self, i):
         s = dict(self.samples[i])
         if s["time"] != self.time(i):
@@ -39,6 +47,9 @@ class TurnedMountSamples(Dataset):
         turned = self.turned_mount(i, s["R_l2c"].double())
         if turned is not None:
             s["R_l2c"] = turned.to(s["R_l2c"].dtype)
+        offset = self.prior_offset(i)
+        if offset is not None:
+            s["prior_offset_cm"] = torch.tensor(offset, dtype=torch.float32)
         return s
 
     def camera(self, i):

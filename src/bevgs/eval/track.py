@@ -1,12 +1,12 @@
 """Evaluation with the road's tilt read from the drive's later poses (``bevgs eval --track-plane``).
 
 ``TrackPlaneSamples`` wraps the split a model is evaluated on: for each frame it fits the
-car plane's tilt to the road under the later frames of the same drive
-(``bevgs.model.track_plane``) and gives the model the calibration's mount turned by it, so
-that its car-plane prior, the map and the Gaussians carry it. The last frame of a drive has
-nothing ahead of it and is evaluated as it is. ``summary()`` goes into ``metrics.json`` as
-``track_plane``. The car-plane baseline takes it too: the car plane turned by the track's
-tilt, with no learning.
+car plane's offset and tilt to the road under the later frames of the same drive
+(``bevgs.model.track_plane``) and gives the model the calibration's mount turned by the
+tilt and the offset as ``prior_offset_cm``, so that its car-plane prior, the map and the
+Gaussians carry both. The last frame of a drive has nothing ahead of it and is evaluated as
+it is. ``summary()`` goes into ``metrics.json`` as ``track_plane``. The car-plane baseline
+takes it too: the car plane moved by the track's fit, with no learning.
 """
 
 from __future__ import annotations
@@ -38,10 +38,13 @@ class TrackPlaneSamples(TurnedMountSamples):
         tp = self.planes[i]
         return tp.mount(R_l2c) if tp.usable else None
 
+    def prior_offset(self, i: int) -> float:
+        return self.planes[i].offset_cm
+
     def summary(self) -> dict:
         n = len(self.samples)
         used = [tp for tp in self.planes[:n] if tp.usable]
         return {"frames": n, "used": len(used), "camera_height_m": self.height,
-                "given": "the tilt (the offset is fitted and reported, not given)",
+                "given": "the tilt (turned mount) and the offset (prior_offset_cm)",
                 "mean_abs_tilt_cm_per_m": float(np.mean([abs(tp.tilt_cm_per_m) for tp in used])) if used else None,
                 "per_frame": {self.records[i]["time"]: self.planes[i].to_dict() for i in range(n)}}

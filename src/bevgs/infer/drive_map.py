@@ -691,9 +691,10 @@ def current_rss_mb() -> float:
 
 
 def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, with_gt: bool = True,
-               R_l2c: np.ndarray | None = None):
+               R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None):
     """Run the model on one frame -> (FrameMaps in real units, seconds the model took);
-    ``R_l2c``: the mount to give the model (default: the drive's)."""
+    ``R_l2c``: the mount to give the model (default: the drive's); ``prior_offset_cm``: real
+    cm to raise its car-plane prior by."""
     from dataclasses import replace
 
     from ..data.rsrd import load_gt
@@ -703,7 +704,7 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     x, camera, _ = prepare_input(load_user_image(frame.image), spec, cfg)
     s = world_scale(spec)
     mount = drive.R_l2c if R_l2c is None else R_l2c
-    rec = predict(model, x, camera, scale=s, R_l2c=mount)  # the car-plane prior reads the mount
+    rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm)  # the prior reads both
     maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height)
     if rec.gaussians is not None:
         g = rec.gaussians
@@ -715,16 +716,17 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     return maps, rec.timings.get("predict_s", 0.0)
 
 
-def track_mounts(drive: Drive) -> list[tuple[np.ndarray, float | None]]:
+def track_mounts(drive: Drive) -> list[tuple[np.ndarray, float | None, float | None]]:
     """Per frame: (the mount turned by the tilt the drive's later poses show, that tilt in
-    cm/m or None for the last frame) (``bevgs.model.track_plane``)."""
+    cm/m, the fitted offset in real cm; both None for the last frame) (``bevgs.model.track_plane``)."""
     import torch
 
     from ..model.track_plane import along_drive
 
     planes = along_drive([f.record for f in drive.frames], drive.R_l2c, drive.T_l2c, drive.camera.camera_height)
     R = torch.as_tensor(np.asarray(drive.R_l2c, dtype=np.float64))
-    return [(tp.mount(R).numpy(), tp.tilt_cm_per_m) if tp.usable else (drive.R_l2c, None) for tp in planes]
+    return [(tp.mount(R).numpy(), tp.tilt_cm_per_m, tp.offset_cm) if tp.usable else (drive.R_l2c, None, None)
+            for tp in planes]
 
 
 def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None = None,
@@ -736,7 +738,7 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
     Returns (FusedMap, per-frame rows [dict], timings). Frames are read, reconstructed,
     fused and dropped one at a time; the rows are a few numbers per frame.
     """
-    mounts = track_mounts(drive) if track_plane else [(drive.R_l2c, None)] * len(drive.frames)
+    mounts = track_mounts(drive) if track_plane else [(drive.R_l2c, None, None)] * len(drive.frames)
     with_gt = any(f.gt is not None for f in drive.frames)
     acc = MapAccumulator(grid, sigma_floor, supersample, with_gt=with_gt)
     rows, t_model, t_fuse = [], 0.0, 0.0
@@ -746,7 +748,7 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
     try:
         for k, frame in enumerate(drive.frames):
             pl = FramePlacement.of(frame.record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
-            maps, dt_model = frame_maps(model, cfg, drive, frame, pl, with_gt, mounts[k][0])
+            maps, dt_model = frame_maps(model, cfg, drive, frame, pl, with_gt, mounts[k][0], mounts[k][2])
             t = _time.perf_counter()
             info = acc.add(maps, pl)
             dt_fuse = _time.perf_counter() - t
@@ -756,7 +758,7 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
             row = {"index": k, "time": frame.time, "x_m": float(cam[0]), "y_m": float(cam[1]), "z_m": float(cam[2]),
                    "pitch_deg": math.degrees(pl.pitch), "roll_deg": math.degrees(pl.roll),
                    "cells": info["cells"], "frame_aae_cm": info.get("frame_aae_cm"),
-                   "track_tilt_cm_per_m": mounts[k][1],
+                   "track_tilt_cm_per_m": mounts[k][1], "track_offset_cm": mounts[k][2],
                    "model_ms": 1000 * dt_model, "fuse_ms": 1000 * dt_fuse, "rss_mb": current_rss_mb()}
             rows.append(row)
             if fh is not None:

@@ -147,11 +147,12 @@ def lane_pitch_mount(image: Image.Image, spec: CameraSpec, cfg: Config):
 
 
 def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0,
-            R_l2c: np.ndarray | None = None) -> Reconstruction:
+            R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None) -> Reconstruction:
     """Run a geometry-only or full model on one prepared image; ``scale`` is
     ``world_scale`` of the camera (the maps come back in real centimetres); ``R_l2c``
     the calibration's rotation where there is one (the car-plane prior reads it; without
-    it the car is taken as level). A torch model runs as its inference copy
+    it the car is taken as level); ``prior_offset_cm`` (real cm) raises the car-plane prior
+    of a torch model (an ONNX graph has no such input). A torch model runs as its inference copy
     (``bevgs.model.inference.inference_model``: the same outputs to float rounding, made once
     per state of the weights)."""
     from ..model.inference import inference_model
@@ -161,6 +162,8 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
              "R_vert2cam": torch.as_tensor(camera.R_vert2cam, dtype=torch.float32)[None]}
     if R_l2c is not None:
         batch["R_l2c"] = torch.as_tensor(R_l2c, dtype=torch.float32)[None]
+    if prior_offset_cm is not None:
+        batch["prior_offset_cm"] = torch.tensor([prior_offset_cm / scale], dtype=torch.float32)
     model.eval()
     with torch.no_grad():
         out = run_model(inference_model(model), batch, missing_ok=True)

@@ -54,9 +54,11 @@ class FlatRoad(nn.Module):
 
 class CarPlaneRoad(nn.Module):
     """The car-plane baseline: the plane ``height`` (m) below the camera along the car's
-    up axis, from the calibration's R (``R_l2c``) and the INS attitude (``R_vert2cam``)."""
+    up axis, from the calibration's R (``R_l2c``) and the INS attitude (``R_vert2cam``),
+    raised by ``prior_offset_cm`` [B] where a batch has it (as ``GeometryNet``'s prior)."""
 
     extra_inputs = ("R_l2c",)
+    optional_inputs = ("prior_offset_cm",)
 
     def __init__(self, cfg: ModelConfig | None = None, image_size: tuple[int, int] | None = None,
                  height: float = REF_PLANE_Y):
@@ -64,10 +66,13 @@ class CarPlaneRoad(nn.Module):
         self.image_size = image_size
         self.height = float(height)
 
-    def forward(self, image, K=None, R_vert2cam=None, R_l2c=None):
+    def forward(self, image, K=None, R_vert2cam=None, R_l2c=None, prior_offset_cm=None):
         if R_l2c is None or R_vert2cam is None:
             raise ValueError("the car-plane baseline needs R_vert2cam and R_l2c (the calibration's R) per sample")
-        elevation = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height).to(image.dtype)
+        elevation = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
+        if prior_offset_cm is not None:
+            elevation = elevation + prior_offset_cm.to(elevation).reshape(-1, 1, 1)
+        elevation = elevation.to(image.dtype)
         B = image.shape[0]
         return {"elevation": elevation, "uncertainty": torch.zeros_like(elevation), "h_ref": image.new_zeros(B)}
 

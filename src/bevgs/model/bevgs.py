@@ -81,6 +81,11 @@ class BEVGS(nn.Module):
         """Batch keys the geometry branch reads beyond image, K and R_vert2cam (``model.inputs``)."""
         return tuple(getattr(self.geometry, "extra_inputs", ()))
 
+    @property
+    def optional_inputs(self) -> tuple[str, ...]:
+        """Batch keys the geometry branch reads where a batch has them (``model.inputs``)."""
+        return tuple(getattr(self.geometry, "optional_inputs", ()))
+
     def forward(self, image, K, R_vert2cam, **geometry_inputs) -> dict:
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_geometry):
             geo = self.geometry(image, K, R_vert2cam, **geometry_inputs)

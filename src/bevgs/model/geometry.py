@@ -137,12 +137,17 @@ def prior_anchor_points(prior_cm: torch.Tensor, offsets: torch.Tensor) -> torch.
     return torch.stack([x[None, ..., None].expand(B, -1, -1, n), y, z[None, ..., None].expand(B, -1, -1, n)], dim=-1)
 
 
-def plane_prior(R_vert2cam: torch.Tensor, R_l2c: torch.Tensor | None) -> torch.Tensor:
-    """[B, 164, 64] cm: the car-plane prior of each frame (a level car without R_l2c)."""
+def plane_prior(R_vert2cam: torch.Tensor, R_l2c: torch.Tensor | None,
+                offset_cm: torch.Tensor | None = None) -> torch.Tensor:
+    """[B, 164, 64] cm: the car-plane prior of each frame (a level car without R_l2c), raised
+    by ``offset_cm`` [B] where given (the road's height above the car plane at the camera's foot)."""
     R = R_vert2cam.double()
     if R_l2c is None:
         R_l2c = R @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=R.dtype, device=R.device)
-    return car_plane_elevation(R_l2c.double(), R, REF_PLANE_Y).float()
+    prior = car_plane_elevation(R_l2c.double(), R, REF_PLANE_Y)
+    if offset_cm is not None:
+        prior = prior + offset_cm.to(prior).reshape(-1, 1, 1)
+    return prior.float()
 
 
 def bin_centres(n_bins: int, lo: float, hi: float) -> torch.Tensor:
@@ -272,7 +277,7 @@ class GeometryNet(nn.Module):
     """BEV-GS geometry branch.
 
     ``forward(image [B, 3, H, W] in [0, 1], K [B, 3, 3] for that image,
-    R_vert2cam [B, 3, 3], R_l2c [B, 3, 3] or None)`` returns a dict:
+    R_vert2cam [B, 3, 3], R_l2c [B, 3, 3] or None, prior_offset_cm [B] or None)`` returns a dict:
 
     * ``elevation``   [B, 164, 64] cm, H = P + H_ref + H_off (row 0 the far edge)
     * ``uncertainty`` [B, 164, 64] cm, std of each cell's offset-bin distribution
@@ -286,7 +291,10 @@ class GeometryNet(nn.Module):
     * ``visible``     [B, 164, 64] bool, cells with at least one anchor in the image
 
     Each frame of a batch may have its own K, R_vert2cam and R_l2c. ``extra_inputs``
-    names what the model reads from a batch beyond the image, K and R_vert2cam.
+    names what the model reads from a batch beyond the image, K and R_vert2cam;
+    ``optional_inputs`` what it reads where a batch has it: ``prior_offset_cm``, the car
+    plane's error at the camera's foot where something measured it (``bevgs.model.track_plane``),
+    which raises the prior (default 0).
     """
 
     def __init__(self, cfg: ModelConfig, image_size: tuple[int, int]):
@@ -298,6 +306,7 @@ class GeometryNet(nn.Module):
             raise ValueError(f"unknown geometry prior {cfg.geometry_prior!r}; expected one of {GEOMETRY_PRIORS}")
         self.prior = cfg.geometry_prior
         self.extra_inputs = ("R_l2c",) if self.prior == "car-plane" else ()
+        self.optional_inputs = ("prior_offset_cm",) if self.prior == "car-plane" else ()
         self.encoder = FeatureEncoder(cfg.geometry_backbone, C, cfg.pretrained)
         self.register_buffer("anchors", anchor_points(cfg.n_anchors), persistent=False)
         self.register_buffer("anchor_offsets", prior_anchor_offsets(cfg.n_anchors), persistent=False)
@@ -348,8 +357,8 @@ class GeometryNet(nn.Module):
         tilts = out[:, 1:] * PLANE_TILT_RANGE  # [B, 2] cm per m along x and z
         return h + torch.einsum("bk,khw->bhw", tilts, self.plane_coords)
 
-    def forward(self, image, K, R_vert2cam, R_l2c=None):
-        prior = plane_prior(R_vert2cam, R_l2c) if self.prior == "car-plane" else None
+    def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None):
+        prior = plane_prior(R_vert2cam, R_l2c, prior_offset_cm) if self.prior == "car-plane" else None
         f_bev, weights, valid = self.lift(image, K, R_vert2cam, prior)
         x, deep = self.decoder(f_bev)
         h_ref = self.reference_plane(deep)

@@ -12,9 +12,8 @@ their differences from the frame's car plane give the plane's error there.
 ``track_plane`` fits that error with an offset and a tilt along z (cm, cm/m; a ridge fit
 with the priors below; the path is one line, so it says nothing of the roll) and returns
 a ``TrackPlane``; ``TrackPlane.mount`` turns the calibration's mount so that a car-plane
-model's prior carries the tilt (as ``LanePitch.mount`` does). The offset is fitted so
-that the tilt is not bent by it, and reported, but not given to a model: its prior is at
-the nominal height.
+model's prior carries the tilt (as ``LanePitch.mount`` does), and the offset raises the
+prior (the model's optional input ``prior_offset_cm``).
 
 It needs the drive's later frames, so it serves a recorded drive (offline
 reconstruction, evaluation, mapping), not a car reading one frame as it comes; the last
@@ -32,6 +31,7 @@ import torch
 
 from ..frames import REF_PLANE_Y, frame_relative_pose, ins_pose
 from .car_plane import CarPlane, tilted_mount
+from .lane_pitch import PITCH_PRIOR_CM_PER_M
 
 #: Later frames used: at most this many, and those whose ground point is at most this far
 #: ahead (m along z in the frame's vertical frame).
@@ -40,9 +40,9 @@ TRACK_FRAMES, TRACK_MAX_Z_M = 9, 25.0
 #: footprint plane's smoothing of the road under the car.
 TRACK_POINT_NOISE_CM = 0.4
 #: Priors of the fit (1 sigma): the car plane is off at the camera's foot by the bounce
-#: alone (cm), and its tilt spread is the suspension's (cm/m; ``PITCH_PRIOR_CM_PER_M``
-#: of ``lane_pitch``, the sd on the synthetic training frames).
-OFFSET_PRIOR_CM, TILT_PRIOR_CM_PER_M = 0.3, 0.39
+#: alone (cm), and its tilt spread is the suspension's (cm/m, the sd on the synthetic
+#: training frames, as for the lane markings).
+OFFSET_PRIOR_CM, TILT_PRIOR_CM_PER_M = 0.3, PITCH_PRIOR_CM_PER_M
 
 
 @dataclass(frozen=True)
