@@ -137,7 +137,7 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
         assert main(["eval", "--data", str(synth_root), "--split", "train", "--baseline", "car-plane",
                      "--out", str(d), "--no-examples", *flag]) == 0
         aae[len(flag)] = json.loads((d / "metrics.json").read_text())
-    assert "turned by the drive's later poses" in aae[1]["label"]
+    assert "moved by the drive's later poses" in aae[1]["label"]
     assert aae[1]["aae_cm"] != aae[0]["aae_cm"]
     code = main(["eval", "--data", str(synth_root), "--baseline", "flat", "--out", str(tmp_path / "f"),
                  "--track-plane"])
@@ -188,7 +188,38 @@ def test_training_with_track_plane_gives_the_frames_the_turned_mount(synth_root,
                  f"bevgs={tmp_path / 'r'}", "--baselines", "flat,car-plane", "--track-plane", "--no-examples"]) == 0
     rows = json.loads((cmp_dir / "comparison.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["bevgs", "bevgs+track", "flat", "car-plane", "car-plane+track"]
-    assert rows[1]["label"].endswith("turned by the drive's later poses")
+    assert rows[1]["label"].endswith("moved by the drive's later poses")
     assert rows[4]["aae_cm"] != rows[3]["aae_cm"]
     with pytest.raises(ValueError, match="the roadbev model reads none"):
         geo.train_geometry(synth_root, cfg, tmp_path / "rb", arch="roadbev", val_split=None, progress=False)
+
+
+def test_reconstruct_with_track_plane_reads_the_later_frames_in_the_index(synth_root, tmp_path, capsys):
+    import pickle
+
+    from bevgs.cli import main
+    from bevgs.data.rsrd import load_calibration
+
+    index = sorted((synth_root / "filenames" / "train").glob("*.pkl"))[0]
+    records = pickle.loads(index.read_bytes())
+    first = min(records, key=lambda r: r["time"])
+    later = sorted((r for r in records if r["path"] == first["path"] and r["time"] > first["time"]),
+                   key=lambda r: r["time"])
+    assert later
+    seq = first["path"].split("/", 1)[1]
+    image = synth_root / "train" / seq / "left_half" / f"{first['time']}.jpg"
+    calib = synth_root / "calib" / f"calib_{first['time'][:8]}_half.pkl"
+    out = tmp_path / "r"
+    assert main(["reconstruct", str(image), "--calib", str(calib), "--index", str(index), "--out", str(out),
+                 "--track-plane", "--video-frames", "2"]) == 0
+    said = json.loads((out / "summary.json").read_text())["track_plane"]
+    cal = load_calibration(calib)
+    want = track_plane(first, later, cal.R, cal.T)
+    assert said["points"] == want.points == len(later) and said["offset_given"]
+    assert said["tilt_cm_per_m"] == pytest.approx(want.tilt_cm_per_m)
+    assert "track plane: " in capsys.readouterr().out
+    ins = tmp_path / "ins.json"
+    ins.write_text(json.dumps({k: first[k] for k in ("yaw", "pitch", "roll")}))
+    code = main(["reconstruct", str(image), "--calib", str(calib), "--ins", str(ins), "--out", str(tmp_path / "n"),
+                 "--track-plane"])
+    assert code != 0 and "--track-plane reads the later frames of the drive" in capsys.readouterr().err

@@ -72,8 +72,8 @@ def _tilt_note(r: dict) -> None:
               "or more), given to the car-plane prior there")
     tp = r.get("track_plane")
     if tp:
-        print(f"  track plane: a later frame on {tp['used']} of {tp['frames']} frames, its tilt given to the "
-              "car-plane prior there")
+        print(f"  track plane: a later frame on {tp['used']} of {tp['frames']} frames, its tilt and offset given "
+              "to the car-plane prior there")
 
 
 def _evaluate(args) -> int:

@@ -29,10 +29,15 @@ def register(sub):
                    help="metres ahead of the next-frame view (default 1.0)")
     p.add_argument("--ckpt", help="model: a .safetensors model file, a training run, or an .onnx predictor "
                                   "(bevgs export --format onnx; run by onnxruntime) (default: the shipped model)")
-    p.add_argument("--lane-pitch", action="store_true",
-                   help="read the road's pitch against the car plane from two or more lane markings in the "
-                        "image and give it to the model's car-plane prior where it is usable (bevgs.model."
-                        "lane_pitch); needs a model with the car-plane prior")
+    tilt = p.add_mutually_exclusive_group()
+    tilt.add_argument("--lane-pitch", action="store_true",
+                      help="read the road's pitch against the car plane from two or more lane markings in the "
+                           "image and give it to the model's car-plane prior where it is usable (bevgs.model."
+                           "lane_pitch); needs a model with the car-plane prior")
+    tilt.add_argument("--track-plane", action="store_true",
+                      help="with --calib and --index: fit the car plane's tilt and offset to the road under the "
+                           "later frames of the same drive in --index and give them to the model's car-plane "
+                           "prior (bevgs.model.track_plane); needs a model with the car-plane prior")
     p.add_argument("--refine", type=arg_int(0, 100000), default=0, metavar="N",
                    help="test-time optimisation iterations (default 0)")
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
@@ -52,16 +57,51 @@ def camera_spec(args):
     if args.ins:
         record = load_ins_record(args.ins)
     elif args.index:
-        from ..data.rsrd import load_index
-
-        time = args.time or Path(args.image).stem
-        records = [r for r in load_index(Path(args.index)) if r["time"] == time]
-        if not records:
-            raise CameraFileError(f"{args.index}: no record with time {time!r}")
-        record = records[0]
+        record, _ = index_records(args)
     else:
         raise CameraFileError("--calib needs the frame's INS record: --ins JSON or --index PKL")
     return camera_from_rsrd(args.calib, record)
+
+
+def index_records(args) -> tuple[dict, list[dict]]:
+    """(the frame's record in ``--index``, the later records of its drive there, in time order)."""
+    from ..data.rsrd import load_index
+    from ..infer.camera_file import CameraFileError
+
+    time = args.time or Path(args.image).stem
+    records = load_index(Path(args.index))
+    found = [r for r in records if r["time"] == time]
+    if not found:
+        raise CameraFileError(f"{args.index}: no record with time {time!r}")
+    record = found[0]
+    later = sorted((r for r in records if r.get("path") == record.get("path") and r["time"] > time),
+                   key=lambda r: r["time"])
+    return record, later
+
+
+def track_plane_of(args, spec):
+    """The ``TrackPlane`` of ``--track-plane``: the frame's record and the later ones of its
+    drive in ``--index``, with the calibration of ``--calib``."""
+    from ..data.rsrd import load_calibration
+    from ..infer.camera_file import CameraFileError
+    from ..model.track_plane import track_plane
+
+    if not (args.calib and args.index):
+        raise CameraFileError("--track-plane reads the later frames of the drive: give --calib and --index")
+    record, later = index_records(args)
+    cal = load_calibration(Path(args.calib))
+    return track_plane(record, later, cal.R, cal.T, spec.camera_height)
+
+
+def track_note(tp, takes_offset: bool) -> str:
+    """One line on what ``--track-plane`` found and did."""
+    if not tp.usable:
+        return "no later frame of this drive in --index: the car plane as it is"
+    said = f"{tp.points} later frame(s): tilt {tp.tilt_cm_per_m:+.2f} cm/m"
+    if not takes_offset:
+        return said + " given to the car plane (this model, an ONNX graph, takes no prior offset: " \
+                      f"its {tp.offset_cm:+.2f} cm is left out)"
+    return said + f", offset {tp.offset_cm:+.2f} cm given to the car plane"
 
 
 def lane_note(lanes) -> str:
@@ -100,14 +140,24 @@ def _reconstruct(args, out: Path) -> int:
     warning = height_note(spec)
     if warning:
         print(f"warning: {warning}")
-    R_l2c, lanes = spec.R_l2c, None
-    if args.lane_pitch:
+    R_l2c, lanes, track, offset = spec.R_l2c, None, None, None
+    if args.lane_pitch or args.track_plane:
         from ..model.car_plane import require_car_plane_prior
 
-        require_car_plane_prior(cfg.model, "--lane-pitch")
+        require_car_plane_prior(cfg.model, "--lane-pitch" if args.lane_pitch else "--track-plane")
+    if args.lane_pitch:
         R_l2c, lanes = lane_pitch_mount(image, spec, cfg)
         print(f"lane pitch: {lane_note(lanes)}")
-    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c)
+    if args.track_plane:
+        import torch
+
+        track = track_plane_of(args, spec)
+        takes_offset = "prior_offset_cm" in getattr(model, "optional_inputs", ())  # not an ONNX graph
+        if track.usable:
+            R_l2c = track.mount(torch.as_tensor(np.asarray(spec.R_l2c, dtype=np.float64))).numpy()
+            offset = track.offset_cm if takes_offset else None
+        print(f"track plane: {track_note(track, takes_offset)}")
+    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset)
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:
@@ -129,6 +179,8 @@ def _reconstruct(args, out: Path) -> int:
             "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else []}
     if lanes is not None:
         meta["lane_pitch"] = lanes.to_dict()
+    if track is not None:
+        meta["track_plane"] = {**track.to_dict(), "offset_given": offset is not None}
     summary = write_summary(out, rec, meta, written)
     e = rec.elevation[np.isfinite(rec.elevation)]
     if e.size:

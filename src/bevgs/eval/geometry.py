@@ -22,7 +22,7 @@ from .full import NOVEL_VIEWS, WarpScorer
 from .tilt import TILT_SOURCES, tilted_samples
 
 #: What a baseline's label says of the tilt it was given.
-TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", turned by the drive's later poses"}
+TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", moved by the drive's later poses"}
 from .loop import evaluate
 from .report import write_geometry_report
 
