@@ -17,7 +17,10 @@ ranks its |error| by four spreads:
 * ``frame_plane``: |the frame's own plane error| at the cell, an oracle that sees the plane.
 
     OMP_WAIT_POLICY=passive python bench/spread_ceiling.py DATA_ROOT [--ckpt RUN] \\
-        [--split test] [--limit N] [--threads 2] [--out ceiling.json]
+        [--split test] [--limit N] [--threads 2] [--track-plane] [--out ceiling.json]
+
+``--track-plane`` gives the model each frame's track tilt and offset first (``bevgs eval
+--track-plane``), so that most of the frame's plane error is gone.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from torch.utils.data import DataLoader
 
 from bevgs.data.samples import open_samples
 from bevgs.eval.loop import evaluate
+from bevgs.eval.tilt import tilted_samples
 from bevgs.metrics.geometry import relief, spearman_rho
 from bevgs.model.loading import load_model
 
@@ -77,17 +81,21 @@ def main():
     ap.add_argument("--split", default="test")
     ap.add_argument("--limit", type=int, help="the split's first N frames")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--track-plane", action="store_true", help="give the model the track's tilt and offset")
     ap.add_argument("--out", help="write the result as JSON here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     loaded = load_model(args.ckpt, device="cpu")
     dataset = open_samples(args.root, loaded.config, args.split, "geometry", limit=args.limit)
+    if args.track_plane:
+        dataset = tilted_samples("track", dataset, args.root, args.split, loaded.config, loaded.model, "the model")
     pred = evaluate(loaded.model, DataLoader(dataset, batch_size=4), "cpu")
     samples = [dataset[i] for i in range(len(dataset))]
     gt = np.stack([s["ele_gt"].numpy() for s in samples]).astype(np.float64)
     valid = np.stack([s["valid"].numpy() for s in samples]).astype(bool)
     rho = ceilings(pred.elevation.astype(np.float64), pred.uncertainty.astype(np.float64), gt, valid)
     res = {"root": args.root, "ckpt": loaded.path, "split": args.split, "n_frames": len(dataset),
+           "track_plane": args.track_plane,
            "spearman_rho": rho}
     print(f"{len(dataset)} frames, Spearman rho of |error| against: " +
           ", ".join(f"{k} {v:.3f}" for k, v in rho.items() if v is not None))
