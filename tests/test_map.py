@@ -195,7 +195,7 @@ def test_own_drive_maps_like_the_dataset(own_drive, drive_map, tmp_path):
     assert json.loads((out / "summary.json").read_text())["accuracy"] is None  # no GT for a user's drive
 
 
-def test_map_with_track_plane_turns_each_frames_mount_but_the_last(synth_root, drive_map, tmp_path):
+def test_map_with_track_plane_moves_each_frames_prior(synth_root, drive_map, tmp_path):
     import csv
 
     out = tmp_path / "t"
@@ -205,11 +205,12 @@ def test_map_with_track_plane_turns_each_frames_mount_but_the_last(synth_root, d
     rows = list(csv.DictReader((out / "frames.csv").open()))
     tilts = [r["track_tilt_cm_per_m"] for r in rows]
     assert [r["track_offset_cm"] == "" for r in rows] == [t == "" for t in tilts]
-    assert s["track_plane"]["frames"] == 3 and tilts[-1] == "" and all(t != "" for t in tilts[:-1])
+    assert s["track_plane"]["frames"] == 4 and s["track_plane"]["mode"] == "drive" and all(t != "" for t in tilts)
     plain = json.loads((drive_map / "summary.json").read_text())
     assert plain["track_plane"] is None
     assert s["accuracy"]["single_frame_aae_cm"] != plain["accuracy"]["single_frame_aae_cm"]
     drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
-    mounts = dm.track_mounts(drive)
-    np.testing.assert_array_equal(mounts[-1][0], drive.R_l2c)
+    mounts = dm.track_mounts(drive, causal=True)  # the earlier frames alone: nothing before the first
+    np.testing.assert_array_equal(mounts[0][0], drive.R_l2c)
+    assert mounts[0][1] is None and all(m[1] is not None for m in mounts[1:])
     assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, _, _ in mounts)

@@ -1,5 +1,5 @@
-"""The road's tilt against the car plane from the drive's later poses (bevgs.model.track_plane),
-on INS records written here for a car on a graded planar road, and through ``bevgs eval``."""
+"""The road's tilt against the car plane from the drive's other poses (bevgs.model.track_plane),
+on INS records written here for a car on a graded planar road, and through the commands."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import torch
 from bevgs.frames import (LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, enu_to_lla, ins_angles, ins_pose, rot_x, rot_z,
                           vert2cam)
 from bevgs.model.car_plane import CarPlane
-from bevgs.model.track_plane import TRACK_FRAMES, drive_order, track_plane, track_planes
+from bevgs.model.track_plane import TRACK_AHEAD_M, TRACK_BEHIND_M, drive_order, track_plane, track_planes
 
 LLA_REF = (116.3, 39.9, 50.0)
 #: The calibration: a camera pitched 18 deg down on a level car, LiDAR at the camera.
@@ -50,7 +50,7 @@ def test_the_later_poses_give_the_tilt_the_suspension_put_on_the_car_plane(delta
     delta = math.radians(delta_deg)
     records = drive(grade, heading, [delta] + [0.0] * 6)
     tp = track_plane(records[0], records[1:], R_L2C, T_L2C)
-    assert tp.usable and tp.points == 6
+    assert tp.usable and tp.points == tp.ahead == 6
     # to the fit's priors (they shrink a tilt by about 2 % with six points)
     assert tp.tilt_cm_per_m == pytest.approx(-100 * math.tan(delta), abs=0.015)
     assert tp.offset_cm == pytest.approx(0.0, abs=0.05)
@@ -64,19 +64,25 @@ def test_the_later_poses_give_the_tilt_the_suspension_put_on_the_car_plane(delta
         assert np.abs(plain - truth).max() > 2.0  # what it corrected
 
 
-def test_the_last_frame_keeps_its_car_plane():
-    records = drive(0.02, 0.0, [0.001, 0.0, 0.0])
-    tp = track_plane(records[-1], [], R_L2C, T_L2C)
-    assert not tp.usable and tp.tilt_cm_per_m == 0.0 and tp.offset_cm == 0.0
+def test_a_frame_with_no_other_in_reach_keeps_its_car_plane():
+    records = drive(0.02, 0.0, [0.001, 0.0, 0.0], step=6.0)
+    for others in ([], records[:2]):  # none; two frames 6 and 12 m behind, beyond reach
+        tp = track_plane(records[-1], others, R_L2C, T_L2C)
+        assert not tp.usable and tp.tilt_cm_per_m == 0.0 and tp.offset_cm == 0.0
     R = torch.as_tensor(R_L2C)
     torch.testing.assert_close(tp.mount(R), R)
 
 
-def test_only_frames_ahead_and_the_first_few_are_read():
-    records = drive(0.0, 0.0, [0.0] * (TRACK_FRAMES + 4))
-    assert track_plane(records[0], records[1:], R_L2C, T_L2C).points == TRACK_FRAMES
-    behind = track_plane(records[5], records[:5], R_L2C, T_L2C)  # given earlier frames: none is ahead
-    assert not behind.usable
+def test_frames_are_read_within_reach_ahead_and_behind():
+    records = drive(0.0, 0.0, [0.0] * 25)  # a frame every 1.2 m
+    ahead = track_plane(records[0], records[1:], R_L2C, T_L2C)
+    assert ahead.points == ahead.ahead == int(TRACK_AHEAD_M // 1.2)
+    behind = track_plane(records[10], records[:10], R_L2C, T_L2C)
+    assert behind.points == int(TRACK_BEHIND_M // 1.2) and behind.ahead == 0
+    # the road behind a frame pitched by its suspension shows the pitch too
+    records = drive(0.03, 0.4, [0.0] * 4 + [math.radians(0.3)])
+    tp = track_plane(records[-1], records[:-1], R_L2C, T_L2C)
+    assert tp.points == 4 and tp.tilt_cm_per_m == pytest.approx(-100 * math.tan(math.radians(0.3)), abs=0.03)
 
 
 def test_each_frame_reads_the_later_frames_of_its_own_drive():
@@ -90,9 +96,12 @@ def test_each_frame_reads_the_later_frames_of_its_own_drive():
         R, T = R_L2C, T_L2C
 
     planes = track_planes(records, lambda time: Cal)
-    assert [p.points for p in planes] == [0, 2, 2, 0, 1, 1]
+    assert [p.points for p in planes] == [2] * 6 and [p.ahead for p in planes] == [0, 2, 2, 0, 1, 1]
     assert planes[2] == track_plane(a[0], a[1:], R_L2C, T_L2C) and planes[2].tilt_cm_per_m < -0.3
-    assert planes[5] == track_plane(b[1], b[2:], R_L2C, T_L2C) and planes[5].tilt_cm_per_m > 0.1
+    assert planes[5] == track_plane(b[1], [b[0], b[2]], R_L2C, T_L2C) and planes[5].tilt_cm_per_m > 0.1
+    past = track_planes(records, lambda time: Cal, causal=True)  # the earlier frames alone
+    assert [p.points for p in past] == [2, 0, 0, 2, 1, 1] and all(p.ahead == 0 for p in past)
+    assert past[5] == track_plane(b[1], [b[0]], R_L2C, T_L2C)
 
 
 # ------------------------------------------------------------------ bevgs eval --track-plane
@@ -117,9 +126,12 @@ def test_eval_samples_carry_the_track_tilt(synth_root):
             torch.testing.assert_close(got["R_l2c"], plain[i]["R_l2c"])
         assert float(got["prior_offset_cm"]) == pytest.approx(tp.offset_cm)  # every frame has one (0: none)
         torch.testing.assert_close(got["image"], plain[i]["image"])
-    last = {idx[-1] for idx in drive_order(samples.records).values()}
-    assert used == len(plain) - len(last) > 0
-    assert samples.summary()["used"] == used
+    assert used == len(plain)  # every frame of the fixture's drives has another in reach
+    assert samples.summary()["used"] == used and samples.summary()["mode"] == "drive"
+    causal = TrackPlaneSamples(plain, synth_root, "train", cfg, causal=True)
+    first = {idx[0] for idx in drive_order(causal.records).values()}
+    assert {i for i, tp in enumerate(causal.planes) if not tp.usable} == first
+    assert all(tp.ahead == 0 for tp in causal.planes) and causal.summary()["mode"] == "past"
 
 
 def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth_root, tmp_path, capsys):
@@ -130,14 +142,14 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
                  "--track-plane", "--no-examples"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["track_plane"]["frames"] == 3 and len(metrics["track_plane"]["per_frame"]) == 3
-    assert "track plane: a later frame on" in capsys.readouterr().out
+    assert "track plane (drive): other frames in reach on" in capsys.readouterr().out
     aae = {}
     for flag in ([], ["--track-plane"]):
         d = tmp_path / f"cp{len(flag)}"
         assert main(["eval", "--data", str(synth_root), "--split", "train", "--baseline", "car-plane",
                      "--out", str(d), "--no-examples", *flag]) == 0
         aae[len(flag)] = json.loads((d / "metrics.json").read_text())
-    assert "moved by the drive's later poses" in aae[1]["label"]
+    assert "moved by the drive's other poses" in aae[1]["label"]
     assert aae[1]["aae_cm"] != aae[0]["aae_cm"]
     code = main(["eval", "--data", str(synth_root), "--baseline", "flat", "--out", str(tmp_path / "f"),
                  "--track-plane"])
@@ -188,7 +200,7 @@ def test_training_with_track_plane_gives_the_frames_the_turned_mount(synth_root,
                  f"bevgs={tmp_path / 'r'}", "--baselines", "flat,car-plane", "--track-plane", "--no-examples"]) == 0
     rows = json.loads((cmp_dir / "comparison.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["bevgs", "bevgs+track", "flat", "car-plane", "car-plane+track"]
-    assert rows[1]["label"].endswith("moved by the drive's later poses")
+    assert rows[1]["label"].endswith("moved by the drive's other poses")
     assert rows[4]["aae_cm"] != rows[3]["aae_cm"]
     with pytest.raises(ValueError, match="the roadbev model reads none"):
         geo.train_geometry(synth_root, cfg, tmp_path / "rb", arch="roadbev", val_split=None, progress=False)
@@ -205,7 +217,6 @@ def test_reconstruct_with_track_plane_reads_the_later_frames_in_the_index(synth_
     first = min(records, key=lambda r: r["time"])
     later = sorted((r for r in records if r["path"] == first["path"] and r["time"] > first["time"]),
                    key=lambda r: r["time"])
-    assert later
     seq = first["path"].split("/", 1)[1]
     image = synth_root / "train" / seq / "left_half" / f"{first['time']}.jpg"
     calib = synth_root / "calib" / f"calib_{first['time'][:8]}_half.pkl"
@@ -215,11 +226,15 @@ def test_reconstruct_with_track_plane_reads_the_later_frames_in_the_index(synth_
     said = json.loads((out / "summary.json").read_text())["track_plane"]
     cal = load_calibration(calib)
     want = track_plane(first, later, cal.R, cal.T)
-    assert said["points"] == want.points == len(later) and said["offset_given"]
+    assert said["points"] == want.points == want.ahead > 0 and said["offset_given"]
     assert said["tilt_cm_per_m"] == pytest.approx(want.tilt_cm_per_m)
     assert "track plane: " in capsys.readouterr().out
     ins = tmp_path / "ins.json"
     ins.write_text(json.dumps({k: first[k] for k in ("yaw", "pitch", "roll")}))
     code = main(["reconstruct", str(image), "--calib", str(calib), "--ins", str(ins), "--out", str(tmp_path / "n"),
                  "--track-plane"])
-    assert code != 0 and "--track-plane reads the later frames of the drive" in capsys.readouterr().err
+    assert code != 0 and "--track-plane reads the other frames of the drive" in capsys.readouterr().err
+    code = main(["reconstruct", str(image), "--calib", str(calib), "--index", str(index), "--out",
+                 str(tmp_path / "p"), "--track-plane", "past", "--video-frames", "2"])
+    assert code == 0  # the drive's first frame: nothing before it
+    assert json.loads((tmp_path / "p" / "summary.json").read_text())["track_plane"]["points"] == 0

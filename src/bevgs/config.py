@@ -121,7 +121,7 @@ class TrainConfig:
     # relief weighting of the shape term (losses.shape_loss: cells weigh 1 + w |GT relief| / cm);
     # 0 is the unweighted term and what configs written before it mean
     relief_weight: float = 0.0
-    # geometry training: each frame's mount is turned by the tilt the drive's later poses show
+    # geometry training: each frame's mount is turned by the tilt the drive's other poses show
     # (bevgs.model.track_plane), the prior the model is then evaluated with (``--track-plane``);
     # False is the car plane of the frame's own INS record and what configs written before it mean
     track_plane: bool = False

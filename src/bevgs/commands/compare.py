@@ -47,7 +47,7 @@ def register(sub):
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     p.add_argument("--track-plane", action="store_true",
                    help="also evaluate every run and baseline that reads the car plane's mount with each frame's "
-                        "tilt from the drive's later poses ('bevgs eval --track-plane'), as extra rows")
+                        "tilt and offset from the drive's other poses ('bevgs eval --track-plane'), as extra rows")
     p.add_argument("--eval-batch-size", type=int, default=4)
     p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")
     add_budget_arguments(p)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..validate import arg_float, arg_int, arg_limit
-from ._args import set_threads
+from ._args import add_track_plane_argument, set_threads
 
 
 def register(sub):
@@ -40,11 +40,8 @@ def register(sub):
                       help="give the model each frame's road tilt read from two or more lane markings, where it is "
                            "usable (bevgs.model.lane_pitch; models with the car-plane prior); metrics.json says "
                            "on how many frames (lane_pitch)")
-    tilt.add_argument("--track-plane", dest="tilt", action="store_const", const="track",
-                      help="give the model (or the car-plane/warp baseline) each frame's road tilt fitted to the "
-                           "road under the later frames of its drive (bevgs.model.track_plane: a recorded drive, "
-                           "not one frame as it comes; the last frame of a drive keeps its car plane); "
-                           "metrics.json says what was given (track_plane)")
+    add_track_plane_argument(tilt, "the model (or the car-plane/warp baseline); metrics.json says what was given "
+                                   "(track_plane)")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
@@ -65,6 +62,13 @@ def _empty_note(r: dict) -> None:
               "(their rows in per_sample.csv are empty); check their point clouds")
 
 
+def tilt_of(args) -> str | None:
+    """The evaluation's ``tilt`` (``bevgs.eval.tilt.TILT_SOURCES``) from ``--lane-pitch`` or ``--track-plane``."""
+    if args.track_plane:
+        return "track" if args.track_plane == "drive" else "track-past"
+    return args.tilt
+
+
 def _tilt_note(r: dict) -> None:
     lp = r.get("lane_pitch")
     if lp:
@@ -72,7 +76,8 @@ def _tilt_note(r: dict) -> None:
               "or more), given to the car-plane prior there")
     tp = r.get("track_plane")
     if tp:
-        print(f"  track plane: a later frame on {tp['used']} of {tp['frames']} frames, its tilt and offset given "
+        print(f"  track plane ({tp['mode']}): other frames in reach on {tp['used']} of {tp['frames']} frames, "
+              "their tilt and offset given "
               "to the car-plane prior there")
 
 
@@ -88,7 +93,7 @@ def _evaluate(args) -> int:
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
-                              lpips_weights=args.lpips_weights, tilt=args.tilt)
+                              lpips_weights=args.lpips_weights, tilt=tilt_of(args))
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
             _empty_note(r)
             _tilt_note(r)
@@ -109,7 +114,7 @@ def _evaluate(args) -> int:
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
-                          tilt=args.tilt)
+                          tilt=tilt_of(args))
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     _empty_note(r)

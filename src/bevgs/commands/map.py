@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ._args import add_track_plane_argument
+
 
 def register(sub):
     p = sub.add_parser(
@@ -41,10 +43,7 @@ def register(sub):
     p.add_argument("--sigma-floor", type=float, help="cm added in quadrature to the predicted uncertainty in the "
                                                      "weights (default 0.2)")
     p.add_argument("--max-cells", type=int, help="largest map accepted (cells; default 60M, ~6 GB)")
-    p.add_argument("--track-plane", action="store_true",
-                   help="give the model each frame's road tilt fitted to the road under the drive's later frames "
-                        "(bevgs.model.track_plane; a model with the car-plane prior): the suspension's pitch, "
-                        "which the INS attitude carries and the road does not")
+    add_track_plane_argument(p, "the model")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -105,7 +104,7 @@ def run(args) -> int:
 
     kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
     fused, rows, timings = dm.build_map(drive, loaded.model, loaded.config, grid, out / "frames.csv", progress,
-                                        track_plane=args.track_plane, **kw)
+                                        track_plane=args.track_plane, **kw)  # None, "drive" or "past"
     t = time.perf_counter()
     written = write_map_outputs(out, fused, args.crs, f"{drive.name}: ")
     write_poses(out / "poses.json", dm.camera_poses(grid, drive, rows))
@@ -123,8 +122,9 @@ def run(args) -> int:
         "drive": drive.name, "source": {k: v for k, v in drive.source.items() if k != "unposed_images"},
         "frames": len(drive.frames), "timing": timing, "notes": drive.notes,
         "model": loaded.describe(), "preset": loaded.config.preset,
-        "track_plane": ({"frames": sum(r["track_tilt_cm_per_m"] is not None for r in rows),
-                         "given": "each frame's tilt and offset from the drive's later poses (frames.csv: "
+        "track_plane": ({"mode": args.track_plane,
+                         "frames": sum(r["track_tilt_cm_per_m"] is not None for r in rows),
+                         "given": "each frame's tilt and offset from the drive's other poses (frames.csv: "
                                   "track_tilt_cm_per_m, track_offset_cm)"}
                         if args.track_plane else None),
         "grid": grid.to_dict(), **written,

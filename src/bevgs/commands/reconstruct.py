@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..validate import arg_float, arg_int
+from ._args import add_track_plane_argument
 
 
 def register(sub):
@@ -34,10 +35,8 @@ def register(sub):
                       help="read the road's pitch against the car plane from two or more lane markings in the "
                            "image and give it to the model's car-plane prior where it is usable (bevgs.model."
                            "lane_pitch); needs a model with the car-plane prior")
-    tilt.add_argument("--track-plane", action="store_true",
-                      help="with --calib and --index: fit the car plane's tilt and offset to the road under the "
-                           "later frames of the same drive in --index and give them to the model's car-plane "
-                           "prior (bevgs.model.track_plane); needs a model with the car-plane prior")
+    add_track_plane_argument(tilt, "the model's car-plane prior (with --calib and --index, which holds the drive's "
+                                   "other frames)")
     p.add_argument("--refine", type=arg_int(0, 100000), default=0, metavar="N",
                    help="test-time optimisation iterations (default 0)")
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
@@ -64,7 +63,7 @@ def camera_spec(args):
 
 
 def index_records(args) -> tuple[dict, list[dict]]:
-    """(the frame's record in ``--index``, the later records of its drive there, in time order)."""
+    """(the frame's record in ``--index``, the other records of its drive there, in time order)."""
     from ..data.rsrd import load_index
     from ..infer.camera_file import CameraFileError
 
@@ -74,30 +73,32 @@ def index_records(args) -> tuple[dict, list[dict]]:
     if not found:
         raise CameraFileError(f"{args.index}: no record with time {time!r}")
     record = found[0]
-    later = sorted((r for r in records if r.get("path") == record.get("path") and r["time"] > time),
-                   key=lambda r: r["time"])
-    return record, later
+    others = sorted((r for r in records if r.get("path") == record.get("path") and r["time"] != time),
+                    key=lambda r: r["time"])
+    return record, others
 
 
 def track_plane_of(args, spec):
-    """The ``TrackPlane`` of ``--track-plane``: the frame's record and the later ones of its
-    drive in ``--index``, with the calibration of ``--calib``."""
+    """The ``TrackPlane`` of ``--track-plane``: the frame's record and the other ones of its
+    drive in ``--index`` (``past``: the earlier ones), with the calibration of ``--calib``."""
     from ..data.rsrd import load_calibration
     from ..infer.camera_file import CameraFileError
     from ..model.track_plane import track_plane
 
     if not (args.calib and args.index):
-        raise CameraFileError("--track-plane reads the later frames of the drive: give --calib and --index")
-    record, later = index_records(args)
+        raise CameraFileError("--track-plane reads the other frames of the drive: give --calib and --index")
+    record, others = index_records(args)
+    if args.track_plane == "past":
+        others = [r for r in others if r["time"] < record["time"]]
     cal = load_calibration(Path(args.calib))
-    return track_plane(record, later, cal.R, cal.T, spec.camera_height)
+    return track_plane(record, others, cal.R, cal.T, spec.camera_height)
 
 
 def track_note(tp, takes_offset: bool) -> str:
     """One line on what ``--track-plane`` found and did."""
     if not tp.usable:
-        return "no later frame of this drive in --index: the car plane as it is"
-    said = f"{tp.points} later frame(s): tilt {tp.tilt_cm_per_m:+.2f} cm/m"
+        return "no other frame of this drive in reach in --index: the car plane as it is"
+    said = f"{tp.points} frame(s) in reach, {tp.ahead} ahead: tilt {tp.tilt_cm_per_m:+.2f} cm/m"
     if not takes_offset:
         return said + " given to the car plane (this model, an ONNX graph, takes no prior offset: " \
                       f"its {tp.offset_cm:+.2f} cm is left out)"

@@ -52,7 +52,7 @@ def register(sub):
                         "plane, counted up to 5 cm), so that potholes and humps count by their depth "
                         "(default 0: unweighted)")
     g.add_argument("--track-plane", action="store_true",
-                   help="give each training frame the mount turned by the road tilt the drive's later poses show "
+                   help="give each training frame the mount turned by the road tilt the drive's other poses show "
                         "(bevgs.model.track_plane; the car-plane prior), as 'bevgs eval --track-plane' gives it")
     g.add_argument("--channels", type=int,
                    help="C, the feature channels of both encoders (default: the preset's; cpu 32, paper 128)")

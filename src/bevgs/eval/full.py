@@ -222,7 +222,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
     """Evaluate a full model (``ckpt``: a texture run, a model file, or None for the
     shipped model): geometry metrics + novel-view PSNR/SSIM/LPIPS; write the report to ``out``.
     ``tilt``: give the model each frame's tilt from the lane markings (``lanes``) or the
-    drive's later poses (``track``; ``bevgs.eval.mounts``)."""
+    drive's other poses (``track``, ``track-past``; ``bevgs.eval.tilt``)."""
     out = Path(out)
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
     model, cfg, meta = loaded.model, loaded.config, loaded.meta

@@ -11,7 +11,7 @@ from .track import TrackPlaneSamples
 
 #: ``tilt`` values of the evaluations: where each frame's tilt comes from, and the key of
 #: ``metrics.json`` that records what was given.
-TILT_SOURCES = {"lanes": "lane_pitch", "track": "track_plane"}
+TILT_SOURCES = {"lanes": "lane_pitch", "track": "track_plane", "track-past": "track_plane"}
 
 
 def tilted_samples(tilt: str, dataset: Dataset, data_root, split: str, cfg, model, name: str,
@@ -27,4 +27,4 @@ def tilted_samples(tilt: str, dataset: Dataset, data_root, split: str, cfg, mode
                          "the car-plane prior, or to the car-plane or warp baseline)")
     if tilt == "lanes":
         return LanePitchSamples(dataset, data_root, split, cfg)
-    return TrackPlaneSamples(dataset, data_root, split, cfg, height)
+    return TrackPlaneSamples(dataset, data_root, split, cfg, height, causal=tilt == "track-past")

@@ -1,12 +1,13 @@
-"""Evaluation with the road's tilt read from the drive's later poses (``bevgs eval --track-plane``).
+"""Evaluation with the road's tilt read from the drive's other poses (``bevgs eval --track-plane``).
 
 ``TrackPlaneSamples`` wraps the split a model is evaluated on: for each frame it fits the
-car plane's offset and tilt to the road under the later frames of the same drive
-(``bevgs.model.track_plane``) and gives the model the calibration's mount turned by the
-tilt and the offset as ``prior_offset_cm``, so that its car-plane prior, the map and the
-Gaussians carry both. The last frame of a drive has nothing ahead of it and is evaluated as
-it is. ``summary()`` goes into ``metrics.json`` as ``track_plane``. The car-plane baseline
-takes it too: the car plane moved by the track's fit, with no learning.
+car plane's offset and tilt to the road under the other frames of the same drive, before
+and after it or (``causal``) before it alone (``bevgs.model.track_plane``), and gives the
+model the calibration's mount turned by the tilt and the offset as ``prior_offset_cm``, so
+that its car-plane prior, the map and the Gaussians carry both. A frame with no other
+frame in reach is evaluated as it is. ``summary()`` goes into ``metrics.json`` as
+``track_plane``. The car-plane baseline takes it too: the car plane moved by the track's
+fit, with no learning.
 """
 
 from __future__ import annotations
@@ -21,15 +22,17 @@ from ..model.track_plane import TrackPlane, track_planes
 from .mounts import TurnedMountSamples
 
 class TrackPlaneSamples(TurnedMountSamples):
-    """``samples`` with each frame's ``R_l2c`` turned by the tilt the drive's later poses
+    """``samples`` with each frame's ``R_l2c`` turned by the tilt the drive's other poses
     show, where there is a later frame (the module docstring)."""
 
-    def __init__(self, samples: Dataset, data_root, split: str, cfg: Config, height: float | None = None):
+    def __init__(self, samples: Dataset, data_root, split: str, cfg: Config, height: float | None = None,
+                 causal: bool = False):
         super().__init__(samples)
         index = RSRDDataset(data_root, split, cfg.data)
         self.records = [f.record for f in index.frames]
         self.height = nominal_camera_height(data_root) if height is None else float(height)
-        self.planes: list[TrackPlane] = track_planes(self.records, index.calibration, self.height)
+        self.causal = causal
+        self.planes: list[TrackPlane] = track_planes(self.records, index.calibration, self.height, causal)
 
     def time(self, i: int) -> str:
         return self.records[i]["time"]
@@ -45,6 +48,7 @@ class TrackPlaneSamples(TurnedMountSamples):
         n = len(self.samples)
         used = [tp for tp in self.planes[:n] if tp.usable]
         return {"frames": n, "used": len(used), "camera_height_m": self.height,
+                "mode": "past" if self.causal else "drive",
                 "given": "the tilt (turned mount) and the offset (prior_offset_cm)",
                 "mean_abs_tilt_cm_per_m": float(np.mean([abs(tp.tilt_cm_per_m) for tp in used])) if used else None,
                 "per_frame": {self.records[i]["time"]: self.planes[i].to_dict() for i in range(n)}}

@@ -716,14 +716,16 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     return maps, rec.timings.get("predict_s", 0.0)
 
 
-def track_mounts(drive: Drive) -> list[tuple[np.ndarray, float | None, float | None]]:
-    """Per frame: (the mount turned by the tilt the drive's later poses show, that tilt in
-    cm/m, the fitted offset in real cm; both None for the last frame) (``bevgs.model.track_plane``)."""
+def track_mounts(drive: Drive, causal: bool = False) -> list[tuple[np.ndarray, float | None, float | None]]:
+    """Per frame: (the mount turned by the tilt the drive's other poses show, that tilt in
+    cm/m, the fitted offset in real cm; both None for a frame with no other in reach)
+    (``bevgs.model.track_plane``; ``causal``: the earlier frames alone)."""
     import torch
 
     from ..model.track_plane import along_drive
 
-    planes = along_drive([f.record for f in drive.frames], drive.R_l2c, drive.T_l2c, drive.camera.camera_height)
+    planes = along_drive([f.record for f in drive.frames], drive.R_l2c, drive.T_l2c, drive.camera.camera_height,
+                         causal)
     R = torch.as_tensor(np.asarray(drive.R_l2c, dtype=np.float64))
     return [(tp.mount(R).numpy(), tp.tilt_cm_per_m, tp.offset_cm) if tp.usable else (drive.R_l2c, None, None)
             for tp in planes]
@@ -731,14 +733,16 @@ def track_mounts(drive: Drive) -> list[tuple[np.ndarray, float | None, float | N
 
 def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None = None,
               progress=None, sigma_floor: float = SIGMA_FLOOR_CM, supersample: int = SUPERSAMPLE,
-              track_plane: bool = False):
+              track_plane: str | None = None):
     """Stream every frame of ``drive`` through the model into the map; with ``track_plane``
-    each frame's mount is turned by the tilt the drive's later poses show (``track_mounts``).
+    ("drive": all other frames, "past": the earlier ones) each frame's car-plane prior is
+    moved by the tilt and offset the drive's other poses show (``track_mounts``).
 
     Returns (FusedMap, per-frame rows [dict], timings). Frames are read, reconstructed,
     fused and dropped one at a time; the rows are a few numbers per frame.
     """
-    mounts = track_mounts(drive) if track_plane else [(drive.R_l2c, None, None)] * len(drive.frames)
+    mounts = (track_mounts(drive, track_plane == "past") if track_plane
+              else [(drive.R_l2c, None, None)] * len(drive.frames))
     with_gt = any(f.gt is not None for f in drive.frames)
     acc = MapAccumulator(grid, sigma_floor, supersample, with_gt=with_gt)
     rows, t_model, t_fuse = [], 0.0, 0.0

@@ -1,13 +1,15 @@
-"""The road's tilt against the car plane, read from the drive's own later poses.
+"""The road's tilt against the car plane, read from the drive's own poses around a frame.
 
 A car-plane model trusts the body's attitude, and the suspension pitches the body against
-the road (``bench/geometry_floor.py``): most of its error is each frame's plane. On a
-recorded drive the later frames say where the road ahead really is. The car rests on the
-road, so the road under every later frame's camera lies the nominal camera height below
-it, along that frame's up axis (give or take its suspension's bounce, a few mm). Moved
-into the vertical frame of the frame at hand with the INS records (``frames.frame_relative_pose``),
-those points are the road's elevation at positions ahead of it, on the car's path;
-their differences from the frame's car plane give the plane's error there.
+the road (``bench/geometry_floor.py``): most of its error is each frame's plane. The other
+frames of a drive say where the road really is. The car rests on the road, so the road
+under every other frame's camera lies the nominal camera height below it, along that
+frame's up axis (give or take its suspension's bounce, a few mm). Moved into the vertical
+frame of the frame at hand with the INS records (``frames.frame_relative_pose``), those
+points are the road's elevation on the car's path, ahead of it (later frames, up to
+``TRACK_AHEAD_M``) and behind it (earlier frames, up to ``TRACK_BEHIND_M``: farther back the
+road's grade has changed); their differences from the frame's car plane give the plane's
+error there.
 
 ``track_plane`` fits that error with an offset and a tilt along z (cm, cm/m; a ridge fit
 with the priors below; the path is one line, so it says nothing of the roll) and returns
@@ -15,10 +17,11 @@ a ``TrackPlane``; ``TrackPlane.mount`` turns the calibration's mount so that a c
 model's prior carries the tilt (as ``LanePitch.mount`` does), and the offset raises the
 prior (the model's optional input ``prior_offset_cm``).
 
-It needs the drive's later frames, so it serves a recorded drive (offline
-reconstruction, evaluation, mapping), not a car reading one frame as it comes; the last
-frame of a drive has nothing ahead of it and keeps its car plane. ``bench/track_plane.py``
-measures it against the GT.
+With the later frames it serves a recorded drive (offline reconstruction, evaluation,
+mapping). ``causal=True`` reads the earlier frames alone, which a car has as it drives:
+less accurate (the road behind says less of the road ahead), but it needs no frame that
+is yet to come. A frame with no other frame in reach keeps its car plane.
+``bench/track_plane.py`` measures both against the GT.
 """
 
 from __future__ import annotations
@@ -33,9 +36,10 @@ from ..frames import REF_PLANE_Y, frame_relative_pose, ins_pose
 from .car_plane import CarPlane, tilted_mount
 from .lane_pitch import PITCH_PRIOR_CM_PER_M
 
-#: Later frames used: at most this many, and those whose ground point is at most this far
-#: ahead (m along z in the frame's vertical frame).
-TRACK_FRAMES, TRACK_MAX_Z_M = 9, 25.0
+#: Other frames' ground points used: at most this far ahead and behind (m along z in the
+#: frame's vertical frame; behind: 3, 5 and 8 m tried on the training frames, 5 was best),
+#: looked for among this many frames on either side.
+TRACK_AHEAD_M, TRACK_BEHIND_M, TRACK_WINDOW = 25.0, 5.0, 60
 #: Error (cm) of one track point's elevation: the suspension bounce (0.3 cm) and the
 #: footprint plane's smoothing of the road under the car.
 TRACK_POINT_NOISE_CM = 0.4
@@ -47,14 +51,15 @@ OFFSET_PRIOR_CM, TILT_PRIOR_CM_PER_M = 0.3, PITCH_PRIOR_CM_PER_M
 
 @dataclass(frozen=True)
 class TrackPlane:
-    """What the drive's later poses say of one frame's car plane: the road's elevation above
-    it is ``offset_cm`` + ``tilt_cm_per_m`` z (z ahead, m), from ``points`` track points
-    (0: nothing ahead; then both are 0)."""
+    """What the drive's other poses say of one frame's car plane: the road's elevation above
+    it is ``offset_cm`` + ``tilt_cm_per_m`` z (z ahead, m), from ``points`` track points,
+    ``ahead`` of them ahead of the camera (0 points: nothing in reach; then both are 0)."""
 
     offset_cm: float
     tilt_cm_per_m: float
     se_cm_per_m: float
     points: int
+    ahead: int = 0
 
     @property
     def usable(self) -> bool:
@@ -62,33 +67,35 @@ class TrackPlane:
 
     def to_dict(self) -> dict:
         return {"offset_cm": self.offset_cm, "tilt_cm_per_m": self.tilt_cm_per_m,
-                "se_cm_per_m": self.se_cm_per_m, "points": self.points}
+                "se_cm_per_m": self.se_cm_per_m, "points": self.points, "ahead": self.ahead}
 
     def mount(self, R_l2c: torch.Tensor) -> torch.Tensor:
         """``R_l2c`` [3, 3] turned so that the car plane it gives rises by the tilt."""
         return tilted_mount(R_l2c, self.tilt_cm_per_m)
 
 
-def track_points(record: dict, later: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> np.ndarray:
-    """[M, 3] (x, z m; elevation cm) of the road under each later frame's camera, in the
-    vertical frame of ``record``'s frame. ``later``: INS records of the same drive;
+def track_points(record: dict, others: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> np.ndarray:
+    """[M, 3] (x, z m; elevation cm) of the road under each other frame's camera, in the
+    vertical frame of ``record``'s frame. ``others``: INS records of the same drive;
     ``R_l2c``, ``T_l2c``: the calibration; ``height``: the nominal camera height (m)."""
     R_l2c = np.asarray(R_l2c, dtype=np.float64)
     _, _, R_vert2cam, _ = ins_pose(record, R_l2c)
     out = []
-    for rec in later:
-        R, T = frame_relative_pose(rec, record, R_l2c, T_l2c)  # later camera -> this camera
+    for rec in others:
+        R, T = frame_relative_pose(rec, record, R_l2c, T_l2c)  # the other camera -> this camera
         ground = R_vert2cam.T @ (T - height * (R @ R_l2c[:, 2]))
         out.append((ground[0], ground[2], 100.0 * (height - ground[1])))
     return np.asarray(out, dtype=np.float64).reshape(-1, 3)
 
 
-def track_plane(record: dict, later: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> TrackPlane:
-    """The car plane's error (offset and tilt) that the drive's later poses show; ``later``
-    in drive order, the frames after ``record``'s (the first ``TRACK_FRAMES`` within
-    ``TRACK_MAX_Z_M`` ahead are used)."""
-    pts = track_points(record, later[:TRACK_FRAMES], R_l2c, T_l2c, height)
-    pts = pts[(pts[:, 1] > 0) & (pts[:, 1] <= TRACK_MAX_Z_M)]
+def track_plane(record: dict, others: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> TrackPlane:
+    """The car plane's error (offset and tilt) that the poses of ``others`` (other frames of
+    the same drive) show: those whose ground point is within ``TRACK_AHEAD_M`` ahead or
+    ``TRACK_BEHIND_M`` behind."""
+    pts = track_points(record, others, R_l2c, T_l2c, height)
+    z = pts[:, 1]
+    ahead = (z > 0) & (z <= TRACK_AHEAD_M)
+    pts = pts[ahead | ((z < 0) & (z >= -TRACK_BEHIND_M))]
     if not len(pts):
         return TrackPlane(0.0, 0.0, TILT_PRIOR_CM_PER_M, 0)
     _, _, R_vert2cam, _ = ins_pose(record, np.asarray(R_l2c, dtype=np.float64))
@@ -99,7 +106,7 @@ def track_plane(record: dict, later: list[dict], R_l2c, T_l2c, height: float = R
     precision = A.T @ A + np.diag([OFFSET_PRIOR_CM ** -2, TILT_PRIOR_CM_PER_M ** -2])
     cov = np.linalg.inv(precision)
     a, t = cov @ (A.T @ (d / TRACK_POINT_NOISE_CM))
-    return TrackPlane(float(a), float(t), float(math.sqrt(cov[1, 1])), len(pts))
+    return TrackPlane(float(a), float(t), float(math.sqrt(cov[1, 1])), len(pts), int(ahead.sum()))
 
 
 def drive_order(records: list[dict]) -> dict[str, list[int]]:
@@ -112,18 +119,25 @@ def drive_order(records: list[dict]) -> dict[str, list[int]]:
     return out
 
 
-def along_drive(records: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y) -> list[TrackPlane]:
-    """``track_plane`` of every record of one drive (in drive order), each from those after it."""
-    return [track_plane(rec, records[j + 1:], R_l2c, T_l2c, height) for j, rec in enumerate(records)]
+def along_drive(records: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y,
+                causal: bool = False) -> list[TrackPlane]:
+    """``track_plane`` of every record of one drive (in drive order), each from the
+    ``TRACK_WINDOW`` records on either side of it (``causal``: the earlier ones alone)."""
+    W = TRACK_WINDOW
+    out = []
+    for j, rec in enumerate(records):
+        others = records[max(0, j - W):j] + ([] if causal else records[j + 1:j + 1 + W])
+        out.append(track_plane(rec, others, R_l2c, T_l2c, height))
+    return out
 
 
-def track_planes(records: list[dict], calibration, height: float = REF_PLANE_Y) -> list[TrackPlane]:
-    """``track_plane`` of every record, each from the later records of its own drive (a
-    drive's frames share one calibration); ``calibration(time)`` -> an object with ``R`` and
-    ``T`` (``RSRDDataset.calibration``)."""
+def track_planes(records: list[dict], calibration, height: float = REF_PLANE_Y,
+                 causal: bool = False) -> list[TrackPlane]:
+    """``along_drive`` of every record's own drive (a drive's frames share one calibration);
+    ``calibration(time)`` -> an object with ``R`` and ``T`` (``RSRDDataset.calibration``)."""
     out: list[TrackPlane | None] = [None] * len(records)
     for idx in drive_order(records).values():
         cal = calibration(records[idx[0]]["time"])
-        for i, tp in zip(idx, along_drive([records[i] for i in idx], cal.R, cal.T, height)):
+        for i, tp in zip(idx, along_drive([records[i] for i in idx], cal.R, cal.T, height, causal)):
             out[i] = tp
     return out
