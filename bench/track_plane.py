@@ -1,15 +1,16 @@
-"""Not a speed benchmark: how well the drive's own later poses correct the car plane.
+"""Not a speed benchmark: how well the drive's own poses correct the car plane.
 
 For every frame of a split, ``bevgs.model.track_plane`` fits the car plane's offset and
-tilt to the road under the later frames' cameras. This script scores, against the GT,
+tilt to the road under the other frames' cameras (``--past``: the earlier ones alone, as
+a car has them). This script scores, against the GT,
 the car plane, the car plane turned by the fitted tilt (what ``bevgs eval --track-plane``
 gives a model), the car plane with the offset too, and the plane-fit oracle; and, with
 ``--ckpt``, a geometry model given the turned mount. It also reports how the fitted tilt
 follows the GT's own tilt against the car plane (correlation, and the least-squares gain
-of the GT's tilt on it) and the share of frames with a later frame to read.
+of the GT's tilt on it) and the share of frames with another frame in reach.
 
-    python bench/track_plane.py data/g_train --split train --every 4
-    python bench/track_plane.py data/f_test [--ckpt runs/geo_shape2]
+    python bench/track_plane.py data/g_train --split train --every 4 [--past]
+    python bench/track_plane.py data/f_test [--ckpt runs/geo_shape2] [--past]
 """
 
 import argparse
@@ -38,12 +39,13 @@ def main():
     ap.add_argument("--split", default="test")
     ap.add_argument("--every", type=int, default=1, help="score every N-th frame (all are read)")
     ap.add_argument("--ckpt", help="also score this geometry model (car-plane prior) given the turned mount")
+    ap.add_argument("--past", action="store_true", help="read the earlier frames alone")
     ap.add_argument("--out", help="write the numbers as JSON here")
     args = ap.parse_args()
     ds = RSRDDataset(args.root, args.split)
     height = nominal_camera_height(args.root)
     records = [f.record for f in ds.frames]
-    planes = track_planes(records, ds.calibration, height)
+    planes = track_planes(records, ds.calibration, height, causal=args.past)
     model = None
     if args.ckpt:
         from bevgs.data.samples import open_samples
@@ -69,17 +71,19 @@ def main():
         if model is not None:
             batch = {k: s[k][None] for k in ("image", "K", "R_vert2cam", "R_l2c")}
             with torch.no_grad():
-                for name, R in (("model", batch["R_l2c"]), ("model, track tilt", tp.mount(batch["R_l2c"][0].double()).float()[None])):
-                    pred = model(batch["image"], batch["K"], batch["R_vert2cam"], R.reshape(1, 3, 3))["elevation"][0].numpy()
-                    errs[name].append(np.abs(pred - gt)[v])
+                turned = tp.mount(batch["R_l2c"][0].double()).float()[None]
+                for name, R, off in (("model", batch["R_l2c"], None), ("model, track tilt", turned, None),
+                                     ("model, track offset and tilt", turned, torch.tensor([tp.offset_cm]))):
+                    pred = model(batch["image"], batch["K"], batch["R_vert2cam"], R, prior_offset_cm=off)
+                    errs[name].append(np.abs(pred["elevation"][0].numpy() - gt)[v])
         if tp.usable:
             tilts.append((tp.tilt_cm_per_m, gt_tilt(gt - base, v, gx, gz)))
     t = np.array(tilts)
-    result = {"frames": len(errs["car plane"]), "with_track": len(t),
+    result = {"frames": len(errs["car plane"]), "with_track": len(t), "past_only": args.past,
               "corr": float(np.corrcoef(t[:, 0], t[:, 1])[0, 1]),
               "gain": float(t[:, 0] @ t[:, 1] / (t[:, 0] @ t[:, 0])),
               "aae_cm": {k: float(np.concatenate(e).mean()) for k, e in errs.items()}}
-    print(f"{result['frames']} frames scored, {result['with_track']} with a later frame; track tilt against the "
+    print(f"{result['frames']} frames scored, {result['with_track']} with another frame in reach; track tilt against the "
           f"GT's: corr {result['corr']:.3f}, gain {result['gain']:.3f}")
     for name, a in result["aae_cm"].items():
         print(f"  {name:>34}: AAE {a:.3f} cm")
