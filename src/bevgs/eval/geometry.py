@@ -19,13 +19,13 @@ from ..data.synth import nominal_camera_height
 from ..model import load_model
 from ..model.baselines import BASELINES, CarPlaneRoad
 from .full import NOVEL_VIEWS, WarpScorer
+from .loop import evaluate
+from .report import write_geometry_report
 from .tilt import TILT_SOURCES, tilted_samples
 
 #: What a baseline's label says of the tilt it was given.
 TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", moved by the drive's other poses",
                "track-past": ", moved by the drive's earlier poses"}
-from .loop import evaluate
-from .report import write_geometry_report
 
 
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
@@ -36,9 +36,10 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
     ``camera_height``: the nominal height of the car-plane baselines (default: the
-    dataset's, ``nominal_camera_height``). ``tilt``: give the model (or the car-plane
-    baseline, for ``track``) each frame's tilt from the lane markings (``lanes``,
-    ``bevgs.eval.lane``) or the drive's other poses (``track``, ``track-past``: the earlier ones alone; ``bevgs.eval.track``)."""
+    dataset's, ``nominal_camera_height``). ``tilt``: give the model (or a baseline that
+    reads the mount) each frame's tilt from the lane markings (``lanes``, ``bevgs.eval.lane``)
+    or the drive's other poses (``track``; ``track-past``: the earlier ones alone;
+    ``bevgs.eval.track``)."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
     scorer = None

@@ -21,9 +21,11 @@ from ..data.synth import nominal_camera_height
 from ..model.track_plane import TrackPlane, track_planes
 from .mounts import TurnedMountSamples
 
+
 class TrackPlaneSamples(TurnedMountSamples):
-    """``samples`` with each frame's ``R_l2c`` turned by the tilt the drive's other poses
-    show, where there is a later frame (the module docstring)."""
+    """``samples`` with each frame's ``R_l2c`` turned by the tilt the other frames of its drive
+    in the same split show, and its prior raised by their offset, where one is in reach (the
+    module docstring)."""
 
     def __init__(self, samples: Dataset, data_root, split: str, cfg: Config, height: float | None = None,
                  causal: bool = False):
