@@ -31,6 +31,14 @@ def _net(prior="car-plane"):
     return GeometryNet(cfg.model, cfg.data.input_size).eval(), cfg
 
 
+def _zero_heads(net):
+    """H_ref = 0 and equal offset logits (the symmetric bins' mean is 0): the model outputs its prior."""
+    with torch.no_grad():
+        for layer in (net.ref_head[-2], net.offset_head):
+            layer.weight.zero_()
+            layer.bias.zero_()
+
+
 def _batch(cfg, R_l2c, R_vert2cam):
     H, W = cfg.data.input_size
     K = F.scale_intrinsics(np.array([[1000.0, 0, 498], [0, 1000.0, 260], [0, 0, 1]]), cfg.data.image_scale)
@@ -51,11 +59,7 @@ def test_the_prior_is_the_car_plane_of_a_frame_with_a_known_attitude():
 
 def test_with_the_prior_and_zero_heads_the_model_outputs_the_car_plane():
     net, cfg = _net()
-    with torch.no_grad():
-        net.ref_head[-2].weight.zero_()
-        net.ref_head[-2].bias.zero_()
-        net.offset_head.weight.zero_()
-        net.offset_head.bias.zero_()  # equal logits: the symmetric bins' mean is 0
+    _zero_heads(net)
     R_l2c, R_vert2cam = _graded_frame()
     batch = _batch(cfg, R_l2c, R_vert2cam)
     assert net.extra_inputs == ("R_l2c",)
@@ -68,11 +72,7 @@ def test_with_the_prior_and_zero_heads_the_model_outputs_the_car_plane():
 
 def test_a_prior_offset_raises_the_prior_the_anchors_and_the_output_by_it():
     net, cfg = _net()
-    with torch.no_grad():
-        net.ref_head[-2].weight.zero_()
-        net.ref_head[-2].bias.zero_()
-        net.offset_head.weight.zero_()
-        net.offset_head.bias.zero_()
+    _zero_heads(net)
     R_l2c, R_vert2cam = _graded_frame()
     batch = _batch(cfg, R_l2c, R_vert2cam)
     assert net.optional_inputs == ("prior_offset_cm",)
