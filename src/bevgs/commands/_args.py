@@ -73,7 +73,7 @@ def add_track_plane_argument(p, what: str) -> None:
                    help=f"give {what} each frame's road tilt and offset fitted to the road under the other frames "
                         "of its drive (bevgs.model.track_plane): 'drive' (the default) reads "
                         f"{TRACK_PLANE_MODES['drive']}, 'past' {TRACK_PLANE_MODES['past']}; needs a model with "
-                        "the car-plane prior")
+                        "the car-plane prior; the output records what was given (track_plane)")
 
 
 def overrides_from_args(args, branch: str) -> dict:

@@ -40,8 +40,7 @@ def register(sub):
                       help="give the model each frame's road tilt read from two or more lane markings, where it is "
                            "usable (bevgs.model.lane_pitch; models with the car-plane prior); metrics.json says "
                            "on how many frames (lane_pitch)")
-    add_track_plane_argument(tilt, "the model (or the car-plane/warp baseline); metrics.json says what was given "
-                                   "(track_plane)")
+    add_track_plane_argument(tilt, "the model (or the car-plane/warp baseline)")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
