@@ -22,7 +22,9 @@ import torch
 
 from bevgs.data import RSRDDataset
 from bevgs.data.synth import nominal_camera_height
+from bevgs.data.rsrd import load_gt
 from bevgs.frames import GEOMETRY_GRID, ins_pose, valid_elevation_mask
+from bevgs.metrics.geometry import relief
 from bevgs.model.car_plane import CarPlane
 from bevgs.model.track_plane import track_planes
 
@@ -60,15 +62,16 @@ def main():
         cal = ds.calibration(rec["time"])
         _, _, R_v2c, _ = ins_pose(rec, cal.R)
         base = CarPlane.from_calibration(cal.R, R_v2c, height).elevation_map()
-        s = ds[i] if model is None else samples[i]
-        gt, v = s["ele_gt"].numpy(), s["valid"].numpy()
+        gt, mask = load_gt(ds.layout.gt_path(args.split, rec["time"]))
+        v = valid_elevation_mask(gt, mask)
         turned = CarPlane.from_calibration(tp.mount(torch.as_tensor(cal.R)).numpy(), R_v2c, height).elevation_map()
         errs["car plane"].append(np.abs(base - gt)[v])
         errs["car plane, track tilt"].append(np.abs(turned - gt)[v])
         errs["car plane, track offset and tilt"].append(np.abs(turned + tp.offset_cm - gt)[v])
-        A = np.stack([np.ones(v.sum()), gx[v], gz[v]], 1)
-        errs["plane-fit oracle"].append(np.abs(A @ np.linalg.lstsq(A, gt[v], rcond=None)[0] - gt[v]))
+        errs["plane-fit oracle"].append(np.abs(relief(gt, v)[v]))
         if model is not None:
+            s = samples[i]
+            assert s["time"] == rec["time"]
             batch = {k: s[k][None] for k in ("image", "K", "R_vert2cam", "R_l2c")}
             with torch.no_grad():
                 turned = tp.mount(batch["R_l2c"][0].double()).float()[None]

@@ -163,7 +163,7 @@ def test_lane_pitch_is_refused_for_a_model_without_the_car_plane_prior(marked_ro
     code = main(["reconstruct", str(image), "--camera", str(cam), "--ckpt", str(path), "--out", str(tmp_path / "r"),
                  "--lane-pitch"])
     assert code != 0
-    assert "--lane-pitch corrects the car-plane prior" in capsys.readouterr().err
+    assert "--lane-pitch turns the car plane's mount, and this model reads none" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------ bevgs eval --lane-pitch

@@ -214,3 +214,17 @@ def test_map_with_track_plane_moves_each_frames_prior(synth_root, drive_map, tmp
     np.testing.assert_array_equal(mounts[0][0], drive.R_l2c)
     assert mounts[0][1] is None and all(m[1] is not None for m in mounts[1:])
     assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, _, _ in mounts)
+
+
+def test_map_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth_root, tmp_path, capsys):
+    from bevgs.config import get_preset
+    from bevgs.model import export_model
+    from bevgs.model.bevgs import BEVGS
+
+    cfg = get_preset("cpu")
+    cfg.model.pretrained, cfg.model.geometry_prior = False, "none"
+    path = export_model(BEVGS(cfg.model, cfg.data.input_size), cfg, tmp_path / "none.safetensors", {"name": "t"})
+    code = main(["map", "--data", str(synth_root), "--sequence", _sequence(synth_root), "--out", str(tmp_path / "m"),
+                 "--ckpt", str(path), "--track-plane"])
+    assert code != 0 and "--track-plane turns the car plane's mount, and this model reads none" \
+        in capsys.readouterr().err

@@ -38,7 +38,8 @@ def register(sub):
     tilt = p.add_mutually_exclusive_group()
     tilt.add_argument("--lane-pitch", dest="tilt", action="store_const", const="lanes",
                       help="give the model each frame's road tilt read from two or more lane markings, where it is "
-                           "usable (bevgs.model.lane_pitch; models with the car-plane prior); metrics.json says "
+                           "usable (bevgs.model.lane_pitch; a model with the car-plane prior, or the car-plane/warp "
+                           "baseline); metrics.json says "
                            "on how many frames (lane_pitch)")
     add_track_plane_argument(tilt, "the model (or the car-plane/warp baseline)")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
@@ -76,8 +77,7 @@ def _tilt_note(r: dict) -> None:
     tp = r.get("track_plane")
     if tp:
         print(f"  track plane ({tp['mode']}): other frames in reach on {tp['used']} of {tp['frames']} frames, "
-              "their tilt and offset given "
-              "to the car-plane prior there")
+              "their tilt and offset given to the car-plane prior there")
 
 
 def _evaluate(args) -> int:

@@ -88,11 +88,9 @@ def run(args) -> int:
         print(f"note: {note}")
     loaded = load_model(args.ckpt)
     if args.track_plane:
-        from ..model.inputs import reads_the_mount
+        from ..model.inputs import require_mount
 
-        if not reads_the_mount(loaded.model):
-            raise dm.DriveError("--track-plane turns the car plane's mount, and this model reads none "
-                                "(its geometry has no car-plane prior)")
+        require_mount(loaded.model, "--track-plane")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 

@@ -143,9 +143,9 @@ def _reconstruct(args, out: Path) -> int:
         print(f"warning: {warning}")
     R_l2c, lanes, track, offset = spec.R_l2c, None, None, None
     if args.lane_pitch or args.track_plane:
-        from ..model.car_plane import require_car_plane_prior
+        from ..model.inputs import require_mount
 
-        require_car_plane_prior(cfg.model, "--lane-pitch" if args.lane_pitch else "--track-plane")
+        require_mount(model, "--lane-pitch" if args.lane_pitch else "--track-plane")
     if args.lane_pitch:
         R_l2c, lanes = lane_pitch_mount(image, spec, cfg)
         print(f"lane pitch: {lane_note(lanes)}")

@@ -1,7 +1,9 @@
 """Evaluation with the paper's protocol: one loop over a split (``loop``), the geometry
 report (``geometry``), the full model's novel views on top of it (``full``), the files
 both write (``report``), the fixed reference set every model file records
-(``reference``), and the split with each frame's lane tilt given to the model (``lane``)."""
+(``reference``), and the split with each frame's road tilt given to the model's mount
+(``tilt`` chooses: from the lane markings, ``lane``, or the drive's other poses, ``track``;
+``mounts`` is what the two share)."""
 
 from .full import run_full_eval
 from .geometry import run_geometry_eval

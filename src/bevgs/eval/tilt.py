@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from torch.utils.data import Dataset
 
-from ..model.inputs import reads_the_mount
+from ..model.inputs import require_mount
 from .lane import LanePitchSamples
 from .track import TrackPlaneSamples
 
@@ -21,10 +21,7 @@ def tilted_samples(tilt: str, dataset: Dataset, data_root, split: str, cfg, mode
     camera height of the track's fit. Refused for a model that takes no mount."""
     if tilt not in TILT_SOURCES:
         raise ValueError(f"unknown tilt source {tilt!r}; expected one of {sorted(TILT_SOURCES)}")
-    if not reads_the_mount(model):
-        flag = "--lane-pitch" if tilt == "lanes" else "--track-plane"
-        raise ValueError(f"{flag} turns the car plane's mount, and {name} reads none (give it to a model with "
-                         "the car-plane prior, or to the car-plane or warp baseline)")
+    require_mount(model, "--lane-pitch" if tilt == "lanes" else "--track-plane", name)
     if tilt == "lanes":
         return LanePitchSamples(dataset, data_root, split, cfg)
     return TrackPlaneSamples(dataset, data_root, split, cfg, height, causal=tilt == "track-past")

@@ -45,7 +45,7 @@ UNIT_TOLERANCE = 1e-6
 ROTATION_TOLERANCE = 1e-3
 
 __all__ = ["CarPlane", "car_plane_normal", "car_plane_elevation", "plane_elevation", "tilted_mount",
-           "require_car_plane_prior", "warp_through_plane", "warp_views"]
+           "warp_through_plane", "warp_views"]
 
 
 # ------------------------------------------------------------------ validation
@@ -186,14 +186,6 @@ def tilted_mount(R_l2c: torch.Tensor, tilt_cm_per_m: float) -> torch.Tensor:
     to give a car-plane model, whose prior, anchors and Gaussians then follow."""
     turn = rot_x(math.atan(tilt_cm_per_m / 100.0))
     return torch.as_tensor(turn, dtype=R_l2c.dtype, device=R_l2c.device) @ R_l2c
-
-
-def require_car_plane_prior(model_cfg, option: str) -> None:
-    """Raise ValueError unless the model (its ``ModelConfig``) has the car-plane prior, which
-    is what ``option`` (a command-line flag that turns the mount) corrects."""
-    if model_cfg.geometry_prior != "car-plane":
-        raise ValueError(f"{option} corrects the car-plane prior, and this model has none "
-                         f"(geometry prior {model_cfg.geometry_prior!r})")
 
 
 # ------------------------------------------------------------------ the warp

@@ -28,9 +28,17 @@ def model_inputs(model: nn.Module, batch: dict, missing_ok: bool = False) -> dic
 
 
 def reads_the_mount(model: nn.Module) -> bool:
-    """Whether ``model`` (a bevgs model or baseline) takes the calibration's mount ``R_l2c``
-    (the car-plane prior), which ``--lane-pitch`` and ``--track-plane`` turn."""
+    """Whether ``model`` (a bevgs model, an ONNX graph or a baseline) takes the calibration's
+    mount ``R_l2c`` (the car-plane prior), which ``--lane-pitch`` and ``--track-plane`` turn."""
     return "R_l2c" in tuple(getattr(model, "extra_inputs", ()))
+
+
+def require_mount(model: nn.Module, flag: str, name: str = "this model") -> None:
+    """Raise ValueError unless ``model`` (called ``name`` in the message) takes the mount that
+    ``flag`` turns."""
+    if not reads_the_mount(model):
+        raise ValueError(f"{flag} turns the car plane's mount, and {name} reads none (give it to a model with "
+                         "the car-plane prior, or to the car-plane or warp baseline)")
 
 
 def run_model(model: nn.Module, batch: dict, missing_ok: bool = False) -> dict:
