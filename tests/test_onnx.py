@@ -1,6 +1,7 @@
 """ONNX deployment: the shipped model exported, run by onnxruntime beside PyTorch, and
 ``bevgs reconstruct --ckpt M.onnx`` without bevgs's networks."""
 
+import json
 import pickle
 
 import numpy as np
@@ -47,7 +48,8 @@ def _batch(root, shipped):
 
 def test_shipped_model_on_onnxruntime_matches_pytorch(shipped, shipped_onnx, synth_root):
     path, meta = shipped_onnx
-    assert meta["inputs"] == ["image", "K", "R_vert2cam", "R_l2c"] and meta["outputs"] == ["elevation", "uncertainty", "sh"]
+    assert meta["inputs"] == ["image", "K", "R_vert2cam", "R_l2c", "prior_offset_cm"]
+    assert meta["outputs"] == ["elevation", "uncertainty", "sh"]
     assert meta["parity"]["elevation"] < 1e-3 and meta["parity"]["sh"] < 1e-4  # measured at export
     m = OnnxModel(path)
     assert m.config.to_dict() == shipped.config.to_dict() and m.branch == "texture"
@@ -64,6 +66,40 @@ def test_shipped_model_on_onnxruntime_matches_pytorch(shipped, shipped_onnx, syn
     with torch.no_grad():
         ref_level = shipped.model(batch["image"], batch["K"], batch["R_vert2cam"])
     assert np.abs(level["elevation"] - ref_level["elevation"].numpy()).max() < 1e-3
+    # the prior offset (the track plane's) is an input of the graph, per image
+    offset = torch.tensor([0.7, -1.3])
+    with torch.no_grad():
+        ref_raised = shipped.model(batch["image"], batch["K"], batch["R_vert2cam"], R_l2c=batch["R_l2c"],
+                                   prior_offset_cm=offset)
+    raised = m.run(*(batch[k].numpy() for k in ("image", "K", "R_vert2cam", "R_l2c")), prior_offset_cm=offset.numpy())
+    assert np.abs(raised["elevation"] - ref_raised["elevation"].numpy()).max() < 1e-3
+    assert np.abs(raised["sh"] - ref_raised["sh"].numpy()).max() < 1e-4
+    moved = (raised["elevation"] - got["elevation"]).mean(axis=(1, 2))
+    np.testing.assert_allclose(moved, offset.numpy(), atol=0.3)  # the map follows its raised prior
+    with pytest.raises(ValueError, match=r"prior_offset_cm must be \[2\]"):
+        m.run(*(batch[k].numpy() for k in ("image", "K", "R_vert2cam", "R_l2c")), prior_offset_cm=np.zeros(3))
+
+
+def test_a_graph_exported_without_the_prior_offset_runs_and_refuses_one(tmp_path, monkeypatch):
+    """Graphs written before the prior offset became an input still load; given an offset,
+    they say to export again rather than drop it silently."""
+    from bevgs.config import get_preset
+    from bevgs.deploy import onnx_export
+    from bevgs.model.geometry import GeometryNet
+
+    cfg = get_preset("cpu")
+    cfg.model.pretrained = False
+    torch.manual_seed(0)
+    model = GeometryNet(cfg.model, cfg.data.input_size).eval()
+    monkeypatch.setattr(onnx_export, "OPTIONAL_INPUTS", ())
+    meta = export_onnx(model, cfg, tmp_path / "old.onnx")
+    assert meta["inputs"] == ["image", "K", "R_vert2cam", "R_l2c"]
+    m = OnnxModel(tmp_path / "old.onnx")
+    assert m.extra_inputs == ("R_l2c",) and m.optional_inputs == ()
+    x = {k: v.numpy() for k, v in check_inputs(cfg.data.input_size).items()}
+    assert m.run(x["image"], x["K"], x["R_vert2cam"], x["R_l2c"])["elevation"].shape == (1, 164, 64)
+    with pytest.raises(ValueError, match="takes no prior_offset_cm .*export the model again"):
+        m.run(x["image"], x["K"], x["R_vert2cam"], x["R_l2c"], prior_offset_cm=x["prior_offset_cm"])
 
 
 def test_reconstruct_runs_the_onnx_model_without_bevgs_networks(shipped_onnx, synth_root, tmp_path, monkeypatch):
@@ -72,7 +108,7 @@ def test_reconstruct_runs_the_onnx_model_without_bevgs_networks(shipped_onnx, sy
     from bevgs.model.texture import TextureNet
 
     image, calib, idx = _frame(synth_root)
-    args = [str(image), "--calib", str(calib), "--index", str(idx), "--video-frames", "2"]
+    args = [str(image), "--calib", str(calib), "--index", str(idx), "--video-frames", "2", "--track-plane"]
     assert main(["reconstruct", *args, "--out", str(tmp_path / "torch")]) == 0
 
     def refuse(*a, **k):
@@ -82,6 +118,9 @@ def test_reconstruct_runs_the_onnx_model_without_bevgs_networks(shipped_onnx, sy
         monkeypatch.setattr(cls, "__init__", refuse)
     assert main(["reconstruct", *args, "--ckpt", str(shipped_onnx[0]), "--out", str(tmp_path / "onnx")]) == 0
     a, b = (np.load(tmp_path / d / "elevation.npy") for d in ("onnx", "torch"))
+    for d in ("onnx", "torch"):  # the graph takes the track plane's offset, as the torch model does
+        said = json.loads((tmp_path / d / "summary.json").read_text())["track_plane"]
+        assert said["points"] > 0 and said["offset_given"]
     assert np.isfinite(a).sum() > 1000
     np.testing.assert_allclose(a, b, atol=1e-3, equal_nan=True)
     assert (tmp_path / "onnx" / "gaussians.ply").stat().st_size == (tmp_path / "torch" / "gaussians.ply").stat().st_size
@@ -147,6 +186,7 @@ def test_the_graph_of_a_geometry_model_has_no_sh(tmp_path):
     cfg = get_preset("cpu")
     cfg.model.pretrained = False
     graph = PredictorGraph(GeometryNet(cfg.model, cfg.data.input_size))
-    assert graph.output_names == ("elevation", "uncertainty") and graph.input_names[-1] == "R_l2c"
+    assert graph.output_names == ("elevation", "uncertainty")
+    assert graph.input_names[-2:] == ("R_l2c", "prior_offset_cm")
     inputs = check_inputs(cfg.data.input_size, batch=2)
     assert inputs["image"].shape == (2, 3, *cfg.data.input_size) and float(inputs["image"].std()) > 0.05

@@ -100,8 +100,8 @@ def track_note(tp, takes_offset: bool) -> str:
         return "no other frame of this drive in reach in --index: the car plane as it is"
     said = f"{tp.points} frame(s) in reach, {tp.ahead} ahead: tilt {tp.tilt_cm_per_m:+.2f} cm/m"
     if not takes_offset:
-        return said + " given to the car plane (this model, an ONNX graph, takes no prior offset: " \
-                      f"its {tp.offset_cm:+.2f} cm is left out)"
+        return said + " given to the car plane (this ONNX graph, exported before graphs took a prior offset, " \
+                      f"takes none: its {tp.offset_cm:+.2f} cm is left out; export the model again)"
     return said + f", offset {tp.offset_cm:+.2f} cm given to the car plane"
 
 
@@ -153,7 +153,7 @@ def _reconstruct(args, out: Path) -> int:
         import torch
 
         track = track_plane_of(args, spec)
-        takes_offset = "prior_offset_cm" in getattr(model, "optional_inputs", ())  # not an ONNX graph
+        takes_offset = "prior_offset_cm" in getattr(model, "optional_inputs", ())  # not an older ONNX graph
         if track.usable:
             R_l2c = track.mount(torch.as_tensor(np.asarray(spec.R_l2c, dtype=np.float64))).numpy()
             offset = track.offset_cm if takes_offset else None

@@ -22,11 +22,13 @@ from torch import nn
 
 from ..fileio import atomic_write_bytes
 from ..frames import LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, rot_x
-from .onnx_model import BASE_INPUTS, METADATA_KEY, ONNX_FORMAT, OnnxModel
+from .onnx_model import BASE_INPUTS, METADATA_KEY, ONNX_FORMAT, OPTIONAL_INPUTS, OnnxModel
 
 #: The opset written by default; grid_sample (the view transform) needs 16 or later.
 DEFAULT_OPSET = 17
 MIN_OPSET = 16
+#: Check input of the prior offset (cm): not zero, so that the parity covers that input.
+CHECK_PRIOR_OFFSET_CM = 0.8
 #: Parity of the exported graph against PyTorch on the check input (what the export refuses beyond).
 PARITY_TOLERANCE = {"elevation": 1e-3, "uncertainty": 1e-3, "sh": 1e-4}
 
@@ -46,22 +48,25 @@ class PredictorGraph(nn.Module):
         if unknown:
             raise OnnxExportError(f"the model reads {sorted(unknown)}, which an ONNX predictor cannot take "
                                   "(a baseline that reads the GT is not a predictor)")
+        # the optional inputs a graph can take (``OPTIONAL_INPUTS``); a feed without them gives zeros
+        self.optional_inputs = tuple(k for k in getattr(model, "optional_inputs", ()) if k in OPTIONAL_INPUTS)
         self.full = hasattr(model, "texture")
         self.output_names = ("elevation", "uncertainty") + (("sh",) if self.full else ())
 
     @property
     def input_names(self) -> tuple[str, ...]:
-        return BASE_INPUTS + self.extra_inputs
+        return BASE_INPUTS + self.extra_inputs + self.optional_inputs
 
-    def forward(self, image, K, R_vert2cam, *extra):
-        out = self.model(image, K, R_vert2cam, **dict(zip(self.extra_inputs, extra)))
+    def forward(self, image, K, R_vert2cam, *more):
+        out = self.model(image, K, R_vert2cam, **dict(zip(self.extra_inputs + self.optional_inputs, more)))
         return tuple(out[k].float() for k in self.output_names)
 
 
 def check_inputs(image_size: tuple[int, int], batch: int = 1, seed: int = 0) -> dict[str, torch.Tensor]:
     """A fixed input for the parity check: a seeded smooth random image, the RSRD-like camera
     of the render tests (``render.testing.rsrd_camera``) at the network's size, and a car
-    tilted 0.3 deg against the INS (so the prior is not the reference plane)."""
+    tilted 0.3 deg against the INS and a prior offset of ``CHECK_PRIOR_OFFSET_CM`` (so the
+    prior is not the reference plane)."""
     from ..render.testing import rsrd_camera
 
     H, W = image_size
@@ -72,7 +77,8 @@ def check_inputs(image_size: tuple[int, int], batch: int = 1, seed: int = 0) -> 
     cam = rsrd_camera(W / 960)
     R_l2c = cam.R_vert2cam @ rot_x(math.radians(0.3)) @ LEVEL_CAR_FROM_VERTICAL
     as_batch = lambda m: torch.tensor(m, dtype=torch.float32).expand(batch, 3, 3).contiguous()  # noqa: E731
-    return {"image": image, "K": as_batch(cam.K), "R_vert2cam": as_batch(cam.R_vert2cam), "R_l2c": as_batch(R_l2c)}
+    return {"image": image, "K": as_batch(cam.K), "R_vert2cam": as_batch(cam.R_vert2cam), "R_l2c": as_batch(R_l2c),
+            "prior_offset_cm": torch.full((batch,), CHECK_PRIOR_OFFSET_CM)}
 
 
 def _trace(graph: PredictorGraph, inputs: dict, opset: int) -> bytes:
@@ -140,6 +146,7 @@ def export_onnx(model: nn.Module, config, path: str | Path, opset: int = DEFAULT
             "camera_height_m": REF_PLANE_Y, "source": source or {},
             "units": {"image": "[B, 3, H, W] float32 RGB in [0, 1]", "K": "[B, 3, 3] of that image",
                       "R_vert2cam": "[B, 3, 3]", "R_l2c": "[B, 3, 3] (the calibration's)",
+                      "prior_offset_cm": "[B] cm, raises the car-plane prior (the track plane's offset; 0 if unknown)",
                       "elevation": "[B, 164, 64] cm", "uncertainty": "[B, 164, 64] cm",
                       "sh": "[B, N, (L+1)^2, 3] on the Gaussian grid"}}
     data = _with_metadata(_trace(graph, inputs, opset), meta)

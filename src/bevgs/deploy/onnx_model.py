@@ -25,6 +25,9 @@ METADATA_KEY = "bevgs"
 ONNX_FORMAT = "bevgs-onnx-1"
 #: Graph inputs: always these three; ``R_l2c`` too for a model with the car-plane prior.
 BASE_INPUTS = ("image", "K", "R_vert2cam")
+#: Graph inputs a feed may leave out (zeros then): a car-plane model's prior offset (cm), which
+#: ``bevgs.model.track_plane`` measures. Graphs exported before it was added lack it.
+OPTIONAL_INPUTS = ("prior_offset_cm",)
 
 
 class OnnxModelError(InputError):
@@ -85,7 +88,9 @@ class OnnxModel:
         self.output_names = tuple(o.name for o in self.session.get_outputs())
         if self.input_names[:3] != BASE_INPUTS:
             raise OnnxModelError(f"{self.path}: graph inputs {list(self.input_names)}, expected {list(BASE_INPUTS)} first")
-        self.extra_inputs = self.input_names[3:]  # what ``bevgs.model.inputs`` reads from a batch
+        # what ``bevgs.model.inputs`` reads from a batch: always, and where the batch has it
+        self.extra_inputs = tuple(n for n in self.input_names[3:] if n not in OPTIONAL_INPUTS)
+        self.optional_inputs = tuple(n for n in self.input_names[3:] if n in OPTIONAL_INPUTS)
         self.branch = "texture" if "sh" in self.output_names else "geometry"
         self.image_size = tuple(self.config.data.input_size)
 
@@ -94,9 +99,10 @@ class OnnxModel:
         return self
 
     def run(self, image: np.ndarray, K: np.ndarray, R_vert2cam: np.ndarray,
-            R_l2c: np.ndarray | None = None) -> dict[str, np.ndarray]:
+            R_l2c: np.ndarray | None = None, prior_offset_cm: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """image [B, 3, H, W] float32 in [0, 1] at the model's input size, K [B, 3, 3] of that
-        image, R_vert2cam [B, 3, 3], R_l2c [B, 3, 3] (optional: a level car without it) ->
+        image, R_vert2cam [B, 3, 3], R_l2c [B, 3, 3] (optional: a level car without it),
+        prior_offset_cm [B] cm (optional: 0; a graph without that input refuses one) ->
         {"elevation" [B, 164, 64] cm, "uncertainty" [B, 164, 64] cm, "sh" [B, N, K, 3]}."""
         image = np.ascontiguousarray(image, dtype=np.float32)
         if image.ndim != 4 or image.shape[1] != 3 or tuple(image.shape[-2:]) != self.image_size:
@@ -107,16 +113,23 @@ class OnnxModel:
         if "R_l2c" in self.extra_inputs:
             feeds["R_l2c"] = (_matrices(R_l2c, B, "R_l2c") if R_l2c is not None
                               else (feeds["R_vert2cam"].astype(np.float64) @ LEVEL_CAR_FROM_VERTICAL).astype(np.float32))
+        if "prior_offset_cm" in self.optional_inputs:
+            feeds["prior_offset_cm"] = (np.zeros(B, np.float32) if prior_offset_cm is None
+                                        else _per_image(prior_offset_cm, B, "prior_offset_cm"))
+        elif prior_offset_cm is not None:
+            raise ValueError(f"{self.path.name} takes no prior_offset_cm (exported before the graph had that input; "
+                             "export the model again)")
         return dict(zip(self.output_names, self.session.run(None, feeds)))
 
-    def __call__(self, image, K, R_vert2cam, R_l2c=None) -> dict:
+    def __call__(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None) -> dict:
         """The bevgs pipeline's call: torch tensors in, torch tensors (and GridGaussians) out."""
         import torch
 
         from ..render import GridGaussians
 
         arr = lambda t: None if t is None else t.detach().cpu().numpy()  # noqa: E731
-        out = {k: torch.from_numpy(v) for k, v in self.run(arr(image), arr(K), arr(R_vert2cam), arr(R_l2c)).items()}
+        out = {k: torch.from_numpy(v) for k, v in self.run(arr(image), arr(K), arr(R_vert2cam), arr(R_l2c),
+                                                                     arr(prior_offset_cm)).items()}
         if "sh" in out:
             mc = self.config.model
             out["gaussians"] = GridGaussians.from_elevation(out["elevation"], out["sh"], grid=mc.gaussian_grid,
@@ -130,3 +143,10 @@ def _matrices(m, batch: int, name: str) -> np.ndarray:
     if m.shape != (batch, 3, 3):
         raise ValueError(f"{name} must be [{batch}, 3, 3] (one per image), got {list(m.shape)}")
     return np.ascontiguousarray(m)
+
+
+def _per_image(v, batch: int, name: str) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float32)
+    if v.shape != (batch,):
+        raise ValueError(f"{name} must be [{batch}] (one per image), got {list(v.shape)}")
+    return np.ascontiguousarray(v)
