@@ -13,8 +13,8 @@ def register(sub):
                                    "texture run as NAME.safetensors (float16) with NAME.json (config, architecture, "
                                    "metrics, commands) beside it: the format of the shipped model, loaded by every "
                                    "--ckpt. --format onnx: write the whole predictor of a run, a model file or "
-                                   "'shipped' as one ONNX graph (image, K, R_vert2cam[, R_l2c, prior_offset_cm] -> elevation, "
-                                   "uncertainty[, sh]) with its config inside, checked against PyTorch on "
+                                   "'shipped' as one ONNX graph (image, K, R_vert2cam[, R_l2c, prior_offset_cm] "
+                                   "-> elevation, uncertainty[, sh]) with its config inside, checked against PyTorch on "
                                    "onnxruntime; 'bevgs reconstruct --ckpt M.onnx' runs it.")
     p.add_argument("run", help="texture run directory or checkpoint file (--format onnx: also a geometry run, "
                                "a .safetensors model file, or 'shipped')")

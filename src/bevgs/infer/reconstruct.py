@@ -152,9 +152,9 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
     ``world_scale`` of the camera (the maps come back in real centimetres); ``R_l2c``
     the calibration's rotation where there is one (the car-plane prior reads it; without
     it the car is taken as level); ``prior_offset_cm`` (real cm) raises the car-plane prior
-    (of an ONNX graph too, unless it was exported before graphs took it). A torch model runs as its inference copy
-    (``bevgs.model.inference.inference_model``: the same outputs to float rounding, made once
-    per state of the weights)."""
+    (of an ONNX graph too, unless it was exported before graphs took it). A torch model runs
+    as its inference copy (``bevgs.model.inference.inference_model``: the same outputs to
+    float rounding, made once per state of the weights)."""
     from ..model.inference import inference_model
 
     t = time.perf_counter()
