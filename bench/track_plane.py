@@ -7,7 +7,12 @@ the car plane, the car plane turned by the fitted tilt (what ``bevgs eval --trac
 gives a model), the car plane with the offset too, and the plane-fit oracle; and, with
 ``--ckpt``, a geometry model given the turned mount. It also reports how the fitted tilt
 follows the GT's own tilt against the car plane (correlation, and the least-squares gain
-of the GT's tilt on it) and the share of frames with another frame in reach.
+of the GT's tilt on it) and the share of frames with another frame in reach, and how the
+fit's own uncertainty holds against the plane error of the car plane it moved: of that
+error's least-squares plane, the rms of its offset and slope along the path over the rms
+of ``TrackPlane.sd_map`` at scale 1 without the roll, and the sd of its slope across the
+road (what ``TRACK_SD_SCALE`` and ``ROLL_PRIOR_CM_PER_M`` are set to, from the training
+frames), and Spearman's rho of ``sd_map`` against the cells' |error|.
 
     python bench/track_plane.py data/g_train --split train --every 4 [--past]
     python bench/track_plane.py data/f_test [--ckpt runs/geo_shape2] [--past]
@@ -24,15 +29,22 @@ from bevgs.data import RSRDDataset
 from bevgs.data.rsrd import load_gt
 from bevgs.data.synth import nominal_camera_height
 from bevgs.frames import GEOMETRY_GRID, ins_pose, valid_elevation_mask
-from bevgs.metrics.geometry import relief
+from bevgs.metrics.geometry import relief, spearman_rho
 from bevgs.model.car_plane import CarPlane
 from bevgs.model.track_plane import track_planes
 
 
+def error_plane(err: np.ndarray, v: np.ndarray, gx, gz) -> tuple[float, float, float]:
+    """(offset cm at x = z = 0, slope across cm/m, slope along cm/m) of the least-squares
+    plane of ``err`` over the valid cells."""
+    A = np.stack([np.ones(v.sum()), gx[v], gz[v]], 1)
+    a, across, along = np.linalg.lstsq(A, err[v], rcond=None)[0]
+    return float(a), float(across), float(along)
+
+
 def gt_tilt(err: np.ndarray, v: np.ndarray, gx, gz) -> float:
     """The z-tilt (cm/m) of the least-squares plane of ``err`` over the valid cells."""
-    A = np.stack([np.ones(v.sum()), gx[v], gz[v]], 1)
-    return float(np.linalg.lstsq(A, err[v], rcond=None)[0][2])
+    return error_plane(err, v, gx, gz)[2]
 
 
 def main():
@@ -57,6 +69,7 @@ def main():
         model, samples = loaded.model.eval(), open_samples(args.root, loaded.config, args.split, "geometry")
     gx, gz = GEOMETRY_GRID.centres()
     errs, tilts = defaultdict(list), []
+    sds, plane_errs, rolls, usable_errs, full_sds = [], [], [], [], []
     for i in range(0, len(records), args.every):
         rec, tp = records[i], planes[i]
         cal = ds.calibration(rec["time"])
@@ -67,7 +80,15 @@ def main():
         turned = CarPlane.from_calibration(tp.mount(torch.as_tensor(cal.R)).numpy(), R_v2c, height).elevation_map()
         errs["car plane"].append(np.abs(base - gt)[v])
         errs["car plane, track tilt"].append(np.abs(turned - gt)[v])
-        errs["car plane, track offset and tilt"].append(np.abs(turned + tp.offset_cm - gt)[v])
+        moved = turned + tp.offset_cm - gt
+        errs["car plane, track offset and tilt"].append(np.abs(moved)[v])
+        if tp.usable:
+            a, across, along = error_plane(moved, v, gx, gz)
+            sds.append(tp.sd_map(scale=1.0, roll=0.0)[v])
+            plane_errs.append(a + along * gz[v])
+            rolls.append(across)
+            usable_errs.append(np.abs(moved)[v])
+            full_sds.append(tp.sd_map()[v])
         errs["plane-fit oracle"].append(np.abs(relief(gt, v)[v]))
         if model is not None:
             s = samples[i]
@@ -86,10 +107,19 @@ def main():
               "corr": float(np.corrcoef(t[:, 0], t[:, 1])[0, 1]),
               "gain": float(t[:, 0] @ t[:, 1] / (t[:, 0] @ t[:, 0])),
               "aae_cm": {k: float(np.concatenate(e).mean()) for k, e in errs.items()}}
+    sd, pe = np.concatenate(sds), np.concatenate(plane_errs)
+    result["sd"] = {"rms_along_error_cm": float(np.sqrt(np.mean(pe ** 2))), "rms_sd_cm": float(np.sqrt(np.mean(sd ** 2))),
+                    "scale": float(np.sqrt(np.mean(pe ** 2) / np.mean(sd ** 2))),
+                    "roll_sd_cm_per_m": float(np.std(rolls)),
+                    "rho_abs_error": spearman_rho(np.concatenate(full_sds), np.concatenate(usable_errs))}
     print(f"{result['frames']} frames scored, {result['with_track']} with another frame in reach; track tilt against the "
           f"GT's: corr {result['corr']:.3f}, gain {result['gain']:.3f}")
     for name, a in result["aae_cm"].items():
         print(f"  {name:>34}: AAE {a:.3f} cm")
+    r = result["sd"]
+    print(f"the fit's sd without the roll: rms {r['rms_sd_cm']:.3f} cm against the moved plane's error along the "
+          f"path, rms {r['rms_along_error_cm']:.3f} cm (scale {r['scale']:.2f}); its slope across the road: sd "
+          f"{r['roll_sd_cm_per_m']:.3f} cm/m; rho of sd_map against |error| {r['rho_abs_error']:.3f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)

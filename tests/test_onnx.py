@@ -190,3 +190,25 @@ def test_the_graph_of_a_geometry_model_has_no_sh(tmp_path):
     assert graph.input_names[-2:] == ("R_l2c", "prior_offset_cm")
     inputs = check_inputs(cfg.data.input_size, batch=2)
     assert inputs["image"].shape == (2, 3, *cfg.data.input_size) and float(inputs["image"].std()) > 0.05
+
+
+def test_a_calibrated_spread_goes_into_the_graph(tmp_path):
+    """``spread_scale`` (``bevgs calibrate``) is part of the model's maths, so the graph puts
+    out the calibrated uncertainty as PyTorch does."""
+    from bevgs.config import get_preset
+    from bevgs.model.geometry import GeometryNet
+
+    cfg = get_preset("cpu")
+    cfg.model.pretrained, cfg.model.spread_scale = False, 0.45
+    torch.manual_seed(0)
+    model = GeometryNet(cfg.model, cfg.data.input_size).eval()
+    meta = export_onnx(model, cfg, tmp_path / "cal.onnx")
+    assert meta["config"]["model"]["spread_scale"] == 0.45
+    x = check_inputs(cfg.data.input_size)
+    got = OnnxModel(tmp_path / "cal.onnx").run(*(x[k].numpy() for k in ("image", "K", "R_vert2cam", "R_l2c")))
+    with torch.no_grad():
+        want = model(x["image"], x["K"], x["R_vert2cam"], x["R_l2c"])["uncertainty"].numpy()
+        model.cfg.spread_scale = 1.0
+        plain = model(x["image"], x["K"], x["R_vert2cam"], x["R_l2c"])["uncertainty"].numpy()
+    np.testing.assert_allclose(got["uncertainty"], want, atol=1e-3)
+    np.testing.assert_allclose(want, 0.45 * plain, rtol=1e-5)

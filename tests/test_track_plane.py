@@ -5,15 +5,18 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from bevgs.frames import (LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, enu_to_lla, ins_angles, ins_pose, rot_x, rot_z,
+from bevgs.frames import (GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, enu_to_lla, ins_angles, ins_pose, rot_x, rot_z,
                           vert2cam)
 from bevgs.model.car_plane import CarPlane
-from bevgs.model.track_plane import TRACK_AHEAD_M, TRACK_BEHIND_M, drive_order, track_plane, track_planes
+from bevgs.model.track_plane import (OFFSET_PRIOR_CM, ROLL_PRIOR_CM_PER_M, TILT_PRIOR_CM_PER_M, TRACK_AHEAD_M,
+                                     TRACK_BEHIND_M, TRACK_POINT_NOISE_CM, TRACK_SD_SCALE, TrackPlane, drive_order,
+                                     elevation_sd, track_plane, track_planes)
 
 LLA_REF = (116.3, 39.9, 50.0)
 #: The calibration: a camera pitched 18 deg down on a level car, LiDAR at the camera.
@@ -101,7 +104,46 @@ def test_each_frame_reads_the_later_frames_of_its_own_drive():
     assert planes[5] == track_plane(b[1], [b[0], b[2]], R_L2C, T_L2C) and planes[5].tilt_cm_per_m > 0.1
     past = track_planes(records, lambda time: Cal, causal=True)  # the earlier frames alone
     assert [p.points for p in past] == [2, 0, 0, 2, 1, 1] and all(p.ahead == 0 for p in past)
-    assert past[5] == track_plane(b[1], [b[0]], R_L2C, T_L2C)
+    assert past[5] == replace(track_plane(b[1], [b[0]], R_L2C, T_L2C), causal=True)
+
+
+# ------------------------------------------------------------------ the fit's own uncertainty
+
+
+def test_the_fits_sd_follows_its_covariance_over_the_grid():
+    tp = TrackPlane(0.0, 0.0, 0.1, 20, 20, cov=(0.04, -0.005, 0.01), noise_cm=0.4)
+    x, z = GEOMETRY_GRID.centres()
+    want = np.sqrt(TRACK_SD_SCALE ** 2 * (0.04 - 0.01 * z + 0.01 * z * z) + (ROLL_PRIOR_CM_PER_M * x) ** 2)
+    np.testing.assert_allclose(tp.sd_map(), want, rtol=1e-6)
+    np.testing.assert_allclose(tp.sd_map(scale=1.0), np.sqrt(0.04 - 0.01 * z + 0.01 * z * z
+                                                             + (ROLL_PRIOR_CM_PER_M * x) ** 2), rtol=1e-6)
+    assert replace(tp, causal=True).sd_map()[80, 32] < tp.sd_map()[80, 32]  # the past's scale is the smaller
+    # with nothing in reach, the priors' spread itself
+    none = track_plane(drive(0.0, 0.0, [0.0])[0], [], R_L2C, T_L2C)
+    np.testing.assert_allclose(none.sd_map(), np.sqrt(OFFSET_PRIOR_CM ** 2 + (TILT_PRIOR_CM_PER_M * z) ** 2
+                                                      + (ROLL_PRIOR_CM_PER_M * x) ** 2), rtol=1e-6)
+
+
+def test_a_road_that_bends_along_the_path_makes_the_fit_less_sure():
+    straight = drive(0.02, 0.3, [0.0] * 21)
+    tp = track_plane(straight[0], straight[1:], R_L2C, T_L2C)
+    # the same drive over a crest: each frame's camera lowered by the road's bend (cm)
+    bent = [dict(r) for r in straight]
+    for k, r in enumerate(bent):
+        r["alt"] -= 1000.0 * 0.5 * 2e-4 * (k * 1.2) ** 2  # alt in mm; curvature 2e-4 / m
+    bend = track_plane(bent[0], bent[1:], R_L2C, T_L2C)
+    assert tp.noise_cm < TRACK_POINT_NOISE_CM < bend.noise_cm
+    sd, sd_bend = tp.sd_map(), bend.sd_map()
+    assert (sd_bend > sd).all()
+    # the road behind alone: the farther ahead of the points, the less sure (row 0 is the far edge)
+    behind = track_plane(straight[-1], straight[-5:-1], R_L2C, T_L2C).sd_map()
+    assert (np.diff(behind[:, 32]) < 0).all() and behind.mean() > sd.mean()
+    assert tp.to_dict()["sd_cm"] == pytest.approx(float(np.sqrt(np.mean(sd ** 2))))
+
+
+def test_the_elevation_sd_adds_the_plane_to_the_spread():
+    assert elevation_sd(np.array([0.3]), np.array([0.4]))[0] == pytest.approx(0.5)
+    torch.testing.assert_close(elevation_sd(torch.tensor([0.0, 1.0]), torch.tensor([2.0, 0.0])), torch.tensor([2.0, 1.0]))
 
 
 # ------------------------------------------------------------------ bevgs eval --track-plane
@@ -125,6 +167,7 @@ def test_eval_samples_carry_the_track_tilt(synth_root):
         else:
             torch.testing.assert_close(got["R_l2c"], plain[i]["R_l2c"])
         assert float(got["prior_offset_cm"]) == pytest.approx(tp.offset_cm)  # every frame has one (0: none)
+        np.testing.assert_allclose(got["plane_sd_cm"].numpy(), tp.sd_map())
         torch.testing.assert_close(got["image"], plain[i]["image"])
     assert used == len(plain)  # every frame of the fixture's drives has another in reach
     assert samples.summary()["used"] == used and samples.summary()["mode"] == "drive"
@@ -143,6 +186,9 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["track_plane"]["frames"] == 3 and len(metrics["track_plane"]["per_frame"]) == 3
     assert "track plane (drive): other frames in reach on" in capsys.readouterr().out
+    # the uncertainty it calibrates is the spread and the plane's sd; the spread alone beside it
+    assert "track plane's sd" in metrics["uncertainty_calibration"]["uncertainty"]
+    assert metrics["offset_bin_calibration"]["n_cells"] == metrics["uncertainty_calibration"]["n_cells"]
     aae = {}
     for flag in ([], ["--track-plane"]):
         d = tmp_path / f"cp{len(flag)}"
@@ -150,6 +196,9 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
                      "--out", str(d), "--no-examples", *flag]) == 0
         aae[len(flag)] = json.loads((d / "metrics.json").read_text())
     assert "moved by the drive's other poses" in aae[1]["label"]
+    # the moved car plane has no spread of its own, and now the track's sd
+    assert aae[0]["uncertainty_calibration"]["spearman_rho"] is None
+    assert aae[1]["uncertainty_calibration"]["spearman_rho"] is not None
     assert aae[1]["aae_cm"] != aae[0]["aae_cm"]
     code = main(["eval", "--data", str(synth_root), "--baseline", "flat", "--out", str(tmp_path / "f"),
                  "--track-plane"])
@@ -157,6 +206,29 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
     with pytest.raises(SystemExit):  # one source of tilt at a time
         main(["eval", "--data", str(synth_root), "--lane-pitch", "--track-plane", "--out", str(tmp_path / "g")])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_the_evaluation_adds_the_plane_sd_to_the_spread_and_keeps_the_spread_alone():
+    from bevgs.eval.loop import evaluate
+
+    rng = np.random.default_rng(0)
+    spread = torch.rand(2, 164, 64) + 0.1
+    plane_sd = torch.rand(2, 164, 64)
+
+    class Model(torch.nn.Module):
+        def forward(self, image, K, R_vert2cam):
+            return {"elevation": torch.zeros(len(image), 164, 64), "uncertainty": spread[:len(image)]}
+
+    gt = torch.as_tensor(rng.normal(size=(2, 164, 64)), dtype=torch.float32)
+    batch = {"image": torch.zeros(2, 3, 8, 8), "K": torch.eye(3).expand(2, 3, 3), "R_vert2cam": torch.eye(3).expand(2, 3, 3),
+             "ele_gt": gt, "valid": torch.ones(2, 164, 64, dtype=torch.bool)}
+    plain = evaluate(Model(), [batch])
+    assert plain.bin_calibration is None
+    np.testing.assert_allclose(plain.uncertainty, spread.numpy())
+    pred = evaluate(Model(), [{**batch, "plane_sd_cm": plane_sd}])
+    np.testing.assert_allclose(pred.uncertainty, np.sqrt(spread.numpy() ** 2 + plane_sd.numpy() ** 2), rtol=1e-6)
+    assert pred.bin_calibration.summary()["spearman_rho"] == pytest.approx(plain.calibration.summary()["spearman_rho"])
+    assert pred.calibration.summary()["spearman_rho"] != pytest.approx(plain.calibration.summary()["spearman_rho"])
 
 
 def test_eval_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth_root, tmp_path, capsys):
@@ -229,6 +301,12 @@ def test_reconstruct_with_track_plane_reads_the_later_frames_in_the_index(synth_
     assert said["points"] == want.points == want.ahead > 0 and said["offset_given"]
     assert said["tilt_cm_per_m"] == pytest.approx(want.tilt_cm_per_m)
     assert "track plane: " in capsys.readouterr().out
+    # its uncertainty is the elevation's sd: at least the plane's own everywhere seen
+    summary = json.loads((out / "summary.json").read_text())
+    unc, seen = np.load(out / "uncertainty.npy"), np.isfinite(np.load(out / "elevation.npy"))
+    sd = want.sd_map(GEOMETRY_GRID.scaled(summary["grid"]["scale"]))
+    assert summary["uncertainty"] == "bin spread + track plane sd" and seen.any()
+    assert (unc[seen] >= sd[seen] * (1 - 1e-5)).all() and (unc[seen] > sd[seen] + 1e-3).mean() > 0.5
     ins = tmp_path / "ins.json"
     ins.write_text(json.dumps({k: first[k] for k in ("yaw", "pitch", "roll")}))
     code = main(["reconstruct", str(image), "--calib", str(calib), "--ins", str(ins), "--out", str(tmp_path / "n"),

@@ -287,6 +287,8 @@ def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
     assert "oracle" in (cmp_dir / "comparison.md").read_text()
     assert table["rows"][0]["aae_cm"] == pytest.approx(m["aae_cm"])
     assert "| BEV-GS geometry |" in (cmp_dir / "comparison.md").read_text()
+    assert by_name["bevgs"]["spearman_rho"] == pytest.approx(m["uncertainty_calibration"]["spearman_rho"])
+    assert by_name["flat"]["spearman_rho"] is None  # no uncertainty: no rho
 
 
 def test_train_geometry_records_pretrained_and_refuses_flat(tmp_path):

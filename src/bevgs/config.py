@@ -73,6 +73,9 @@ class ModelConfig:
     pretrained: bool = True  # load ImageNet weights where they are available offline
     offset_bins: int = 40  # N_b: classes of the offset head H_off
     offset_range_cm: float = 10.0  # H_off and H_ref span [-r, r] cm
+    # the ``uncertainty`` output is the offset bins' std times this: 1 is the bins' own spread;
+    # ``bevgs calibrate`` fits it on training frames so that it is the errors' rms
+    spread_scale: float = 1.0
     # P of H = P + H_ref + H_off: "none" (the paper; what configs written before the prior mean)
     # or "car-plane" (the presets)
     geometry_prior: str = "none"

@@ -77,6 +77,10 @@ class Grid:
     def refined(self, factor: int) -> "Grid":
         return Grid(self.x_min, self.z_min, self.cell / factor, self.nx * factor, self.nz * factor)
 
+    def scaled(self, factor: float) -> "Grid":
+        """The same cells in a world ``factor`` times larger about the camera."""
+        return Grid(self.x_min * factor, self.z_min * factor, self.cell * factor, self.nx, self.nz)
+
     def x_centres(self) -> np.ndarray:
         """[nx] cell-centre x (m), column 0 leftmost."""
         return self.x_min + (np.arange(self.nx) + 0.5) * self.cell

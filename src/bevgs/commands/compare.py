@@ -64,8 +64,8 @@ def _views(r) -> str:
 
 def _table(rows) -> str:
     head = "| model | AAE (cm) | RMSE (cm) | >5mm (%) | AAE / flat | mean abs bias (cm) | plane-free AAE (cm) " \
-           "| right PSNR / SSIM | next PSNR / SSIM | params | epochs | train time |\n" \
-           "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+           "| rho (uncertainty, error) | right PSNR / SSIM | next PSNR / SSIM | params | epochs | train time |\n" \
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     flat = next((r["aae_cm"] for r in rows if r["arch"] == "flat"), None)
     lines = []
     for r in rows:
@@ -75,6 +75,7 @@ def _table(rows) -> str:
         params = f"{r['parameters'] / 1e6:.2f}M" if r.get("parameters") else "0"
         diag = " | ".join(f"{r[k]:.3f}" if r.get(k) is not None else "-"
                           for k in ("mean_abs_bias_cm", "plane_free_aae_cm"))
+        diag += f" | {r['spearman_rho']:.2f}" if r.get("spearman_rho") is not None else " | -"
         lines.append(f"| {r['label']} | {r['aae_cm']:.3f} | {r['rmse_cm']:.3f} | {r['over_5mm_pct']:.1f} | {rel} "
                      f"| {diag} | {_views(r)} | {params} | {r.get('epochs') or '-'} | {tt} |")
     return head + "\n".join(lines) + "\n"
@@ -187,5 +188,8 @@ def _reads_the_mount(run_dir) -> bool:
 
 
 def _pick(rep: dict) -> dict:
-    return {k: rep.get(k) for k in ("aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm",
-                                     "mean_abs_bias_cm", "plane_free_aae_cm")}
+    """The row's metrics from an evaluation report; ``spearman_rho`` that of its uncertainty
+    (with the track plane's sd, in a track row) against |error|, None for none."""
+    return {**{k: rep.get(k) for k in ("aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm",
+                                        "mean_abs_bias_cm", "plane_free_aae_cm")},
+            "spearman_rho": (rep.get("uncertainty_calibration") or {}).get("spearman_rho")}

@@ -159,6 +159,12 @@ def _reconstruct(args, out: Path) -> int:
             offset = track.offset_cm if takes_offset else None
         print(f"track plane: {track_note(track, takes_offset)}")
     rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset)
+    if track is not None:
+        from ..frames import GEOMETRY_GRID
+        from ..model.track_plane import elevation_sd
+
+        rec.uncertainty = elevation_sd(rec.uncertainty, track.sd_map(GEOMETRY_GRID.scaled(rec.scale))).astype(np.float32)
+        rec.uncertainty_kind = "bin spread + track plane sd"
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:
@@ -177,7 +183,8 @@ def _reconstruct(args, out: Path) -> int:
     written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
     rec.timings["total_s"] = time.perf_counter() - t0
     meta = {"image": str(args.image), "input": note, "model": loaded.describe(), "preset": cfg.preset,
-            "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else []}
+            "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else [],
+            "uncertainty": rec.uncertainty_kind}
     if lanes is not None:
         meta["lane_pitch"] = lanes.to_dict()
     if track is not None:

@@ -8,7 +8,8 @@ car-plane prior, and with it the map and the Gaussians, carry it. ``TurnedMountS
 is what the two share; a subclass gives each frame's turned mount (``turned_mount``, None
 where it has no usable tilt), its time in the split (``time``) and, where it measures
 one, the car plane's offset at the camera's foot (``prior_offset``, given to the model as
-``prior_offset_cm``).
+``prior_offset_cm``) and the sd of the plane's error at each cell (``plane_sd``, the
+sample's ``plane_sd_cm``, which the evaluation adds to the model's spread).
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ class TurnedMountSamples(Dataset):
         that its frames batch together."""
         return None
 
+    def plane_sd(self, i: int):
+        """Frame ``i``'s [164, 64] sd (cm) of the plane's error, or None (as ``prior_offset``:
+        a subclass that gives one gives it for every frame)."""
+        return None
+
     def __getitem__(self, i):
         s = dict(self.samples[i])
         if s["time"] != self.time(i):
@@ -50,6 +56,9 @@ class TurnedMountSamples(Dataset):
         offset = self.prior_offset(i)
         if offset is not None:
             s["prior_offset_cm"] = torch.tensor(offset, dtype=torch.float32)
+        sd = self.plane_sd(i)
+        if sd is not None:
+            s["plane_sd_cm"] = torch.as_tensor(sd, dtype=torch.float32)
         return s
 
     def camera(self, i):

@@ -10,7 +10,9 @@
 * ``uncertainty_calibration.png`` mean |error| against the predicted spread per decile of
   the spread, and ``uncertainty_calibration`` in ``metrics.json`` (Spearman's rho of
   spread and |error| over the valid cells; within each frame, averaged; against the
-  error less each frame's plane; the deciles); for models with an uncertainty
+  error less each frame's plane; the deciles); for models with an uncertainty. With
+  ``--track-plane`` the uncertainty is the model's spread and the track plane's sd
+  together (``bevgs.eval.loop``), and ``offset_bin_calibration`` is the spread alone
 * ``examples/{best,median,worst}_<time>.png`` input image, GT, prediction,
   error and uncertainty maps of the frames with the lowest, median and highest AAE
 * ``examples/relief_<time>.png`` the frame with the deepest feature (the largest
@@ -192,6 +194,9 @@ def write_geometry_report(out, pred: Predictions, dataset, meta: dict, label: st
     report = {**summary, "segment_distance_m": segment_distances(), **meta, "bevgs_version": __version__}
     if calibration is not None:
         report["uncertainty_calibration"] = calibration
+        if pred.bin_calibration is not None:
+            calibration["uncertainty"] = "the offset bins' spread and the track plane's sd, root sum of squares"
+            report["offset_bin_calibration"] = pred.bin_calibration.summary()
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
     write_per_sample_csv(out / "per_sample.csv", acc.rows)
     plt = _plt()

@@ -7,7 +7,8 @@ model the calibration's mount turned by the tilt and the offset as ``prior_offse
 that its car-plane prior, the map and the Gaussians carry both. A frame with no other
 frame in reach is evaluated as it is. ``summary()`` goes into ``metrics.json`` as
 ``track_plane``. The car-plane baseline takes it too: the car plane moved by the track's
-fit, with no learning.
+fit, with no learning. Each sample's ``plane_sd_cm`` is the fit's sd over the grid
+(``TrackPlane.sd_map``): the evaluation adds it to the model's spread.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ class TrackPlaneSamples(TurnedMountSamples):
 
     def prior_offset(self, i: int) -> float:
         return self.planes[i].offset_cm
+
+    def plane_sd(self, i: int) -> np.ndarray:
+        return self.planes[i].sd_map()
 
     def summary(self) -> dict:
         n = len(self.samples)

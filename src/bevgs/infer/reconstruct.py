@@ -5,7 +5,8 @@ Writes into DIR:
 * ``elevation.npy`` [164, 64] float32 cm (NaN where the cell is not seen), ``elevation.png``
   (colour map with scale bar), ``surface.png`` (3D surface plot);
 * ``uncertainty.npy`` / ``uncertainty.png``: each cell's spread of the offset-bin
-  distribution (cm);
+  distribution (cm); with ``--track-plane``, the elevation's sd: that spread and the
+  track plane's sd together (``bevgs.model.track_plane.elevation_sd``);
 * ``gaussians.ply``: the grid Gaussians in the standard 3DGS layout (full models);
 * ``render_left.png`` (the input view), ``render_right.png`` (the right camera),
   ``render_bev.png`` (bird's-eye view), ``render_next.png`` (the next frame, 0.2 s ahead),
@@ -62,13 +63,13 @@ class Reconstruction:
     scale: float = 1.0  # real metres per model-world metre (camera height / 1.1 m)
     timings: dict = field(default_factory=dict)
     scores: dict = field(default_factory=dict)  # novel view -> PSNR/SSIM against the real image given
+    uncertainty_kind: str = "bin spread"  # what ``uncertainty`` is
 
     def grid(self) -> dict:
         """The elevation map's real extent (m) and cell size (cm)."""
-        g = GEOMETRY_GRID
-        return {"cell_cm": round(100 * g.cell * self.scale, 4), "scale": self.scale,
-                "x_range_m": [g.x_min * self.scale, g.x_max * self.scale],
-                "z_range_m": [g.z_min * self.scale, g.z_max * self.scale],
+        g = GEOMETRY_GRID.scaled(self.scale)
+        return {"cell_cm": round(100 * g.cell, 4), "scale": self.scale,
+                "x_range_m": [g.x_min, g.x_max], "z_range_m": [g.z_min, g.z_max],
                 "rows": "row 0 is the far edge", "elevation_zero": "the plane camera_height below the camera"}
 
     def real_gaussians(self):
@@ -193,7 +194,7 @@ def write_outputs(rec: Reconstruction, out: Path, real: dict | None = None, next
     figures.map_figure(out / "elevation.png", rec.elevation, "elevation (cm)", "elevation (cm)", "RdBu_r", -lim, lim,
                  scale=rec.scale)
     figures.map_figure(out / "uncertainty.png", np.where(mask, rec.uncertainty, np.nan), "uncertainty (cm)",
-                 "bin spread (cm)", "magma", 0.0, None if not mask.any() else float(np.nanpercentile(rec.uncertainty, 99)),
+                 f"{rec.uncertainty_kind} (cm)", "magma", 0.0, None if not mask.any() else float(np.nanpercentile(rec.uncertainty, 99)),
                  scale=rec.scale)
     figures.surface_figure(out / "surface.png", rec.elevation, scale=rec.scale)
     written += [out / n for n in ("elevation.npy", "uncertainty.npy", "elevation.png", "uncertainty.png", "surface.png")]

@@ -147,5 +147,5 @@ class RoadBEVNet(nn.Module):
         f = f_vox.permute(0, 1, 4, 2, 3).reshape(B, -1, *GEOMETRY_GRID.shape)
         x, _ = self.decoder(self.reduce(f))
         elevation, spread = soft_argmax(self.head(x), self.bins)
-        return {"elevation": elevation, "uncertainty": spread, "h_ref": elevation.new_zeros(B),
+        return {"elevation": elevation, "uncertainty": spread * self.cfg.spread_scale, "h_ref": elevation.new_zeros(B),
                 "visible": valid.any(-1)}

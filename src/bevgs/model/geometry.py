@@ -280,7 +280,8 @@ class GeometryNet(nn.Module):
     R_vert2cam [B, 3, 3], R_l2c [B, 3, 3] or None, prior_offset_cm [B] or None)`` returns a dict:
 
     * ``elevation``   [B, 164, 64] cm, H = P + H_ref + H_off (row 0 the far edge)
-    * ``uncertainty`` [B, 164, 64] cm, std of each cell's offset-bin distribution
+    * ``uncertainty`` [B, 164, 64] cm, std of each cell's offset-bin distribution, times
+      ``cfg.spread_scale`` (``bevgs calibrate``)
     * ``prior``       [B, 164, 64] cm, the plane prior P (zeros for ``none``)
     * ``h_ref``       [B] cm, the reference plane's offset, in [-r, r]
     * ``h_ref_map``   [B, 164, 64] cm, H_ref over the grid (``car-plane``: a + b x + c z,
@@ -367,7 +368,7 @@ class GeometryNet(nn.Module):
         base = h_ref if prior is None else prior + h_ref
         return {
             "elevation": base + h_off,
-            "uncertainty": spread,
+            "uncertainty": spread * self.cfg.spread_scale,
             "prior": torch.zeros_like(h_off) if prior is None else prior,
             "h_ref": h_ref.mean(dim=(1, 2)),
             "h_ref_map": h_ref,

@@ -22,17 +22,25 @@ mapping). ``causal=True`` reads the earlier frames alone, which a car has as it 
 less accurate (the road behind says less of the road ahead), but it needs no frame that
 is yet to come. A frame with no other frame in reach keeps its car plane.
 ``bench/track_plane.py`` measures both against the GT.
+
+``TrackPlane.sd_map`` is the fit's own uncertainty over the grid: the standard deviation
+(cm) of its plane's error at each cell, from the fit's covariance with the points' noise
+read from the fit's residuals (a road that bends along the path leaves larger residuals,
+and the plane fits it less well), scaled by ``TRACK_SD_SCALE``, and the roll, which the
+path cannot see. A model on that plane adds it to its offset bins' spread
+(``elevation_sd``): the plane's error is most of a car-plane model's error, and the bins
+know nothing of it.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
-from ..frames import REF_PLANE_Y, frame_relative_pose, ins_pose
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid, frame_relative_pose, ins_pose
 from .car_plane import CarPlane, tilted_mount
 from .lane_pitch import PITCH_PRIOR_CM_PER_M
 
@@ -47,6 +55,19 @@ TRACK_POINT_NOISE_CM = 0.4
 #: alone (cm), and its tilt spread is the suspension's (cm/m, the sd on the synthetic
 #: training frames, as for the lane markings).
 OFFSET_PRIOR_CM, TILT_PRIOR_CM_PER_M = 0.3, PITCH_PRIOR_CM_PER_M
+#: The points' noise in the fit's uncertainty is the rms of its residuals, shrunk towards
+#: ``TRACK_POINT_NOISE_CM`` with this many pseudo-points (a fit on few points says little
+#: of its own noise).
+NOISE_PSEUDO_POINTS = 10
+#: Spread of the moved car plane's error along the path beyond the fit's own standard
+#: deviation (the points' errors are correlated along the path; the fit takes them as
+#: independent), before and after the frame and (``causal``) before it alone; and the sd
+#: (cm/m) of its error's slope across the road, which one line of points cannot see. Over
+#: every 4th training frame of data/g_train, the error's least-squares plane: the rms of
+#: its offset and slope along the path over the rms of ``sd_map`` at scale 1 without the
+#: roll, and the sd of its slope across (``python bench/track_plane.py data/g_train --split
+#: train --every 4 [--past]``).
+TRACK_SD_SCALE, TRACK_SD_SCALE_PAST, ROLL_PRIOR_CM_PER_M = 1.74, 1.35, 0.37
 
 
 @dataclass(frozen=True)
@@ -60,6 +81,11 @@ class TrackPlane:
     se_cm_per_m: float
     points: int
     ahead: int = 0
+    #: the fit's covariance of (offset cm, tilt cm/m), with the points' noise ``noise_cm``
+    #: read from its residuals; with no point in reach, the priors'
+    cov: tuple[float, float, float] = (OFFSET_PRIOR_CM ** 2, 0.0, TILT_PRIOR_CM_PER_M ** 2)
+    noise_cm: float = TRACK_POINT_NOISE_CM
+    causal: bool = False  # read from the earlier frames alone
 
     @property
     def usable(self) -> bool:
@@ -67,7 +93,21 @@ class TrackPlane:
 
     def to_dict(self) -> dict:
         return {"offset_cm": self.offset_cm, "tilt_cm_per_m": self.tilt_cm_per_m,
-                "se_cm_per_m": self.se_cm_per_m, "points": self.points, "ahead": self.ahead}
+                "se_cm_per_m": self.se_cm_per_m, "points": self.points, "ahead": self.ahead,
+                "noise_cm": self.noise_cm, "sd_cm": float(np.sqrt(np.mean(self.sd_map() ** 2)))}
+
+    def sd_map(self, grid: Grid = GEOMETRY_GRID, scale: float | None = None,
+               roll: float = ROLL_PRIOR_CM_PER_M) -> np.ndarray:
+        """[nz, nx] float32 sd (cm) of this plane's error at ``grid``'s cell centres: the
+        offset and tilt's covariance along z (m ahead of the camera) times ``scale``
+        (default ``TRACK_SD_SCALE`` or, ``causal``, ``TRACK_SD_SCALE_PAST``; 1 for the
+        priors of a frame with nothing in reach), and the roll's sd ``roll`` (cm/m) along x."""
+        if scale is None:
+            scale = 1.0 if not self.usable else TRACK_SD_SCALE_PAST if self.causal else TRACK_SD_SCALE
+        x, z = grid.centres()
+        c_aa, c_at, c_tt = self.cov
+        var = scale ** 2 * (c_aa + 2.0 * z * c_at + z * z * c_tt) + (roll * x) ** 2
+        return np.sqrt(var).astype(np.float32)
 
     def mount(self, R_l2c: torch.Tensor) -> torch.Tensor:
         """``R_l2c`` [3, 3] turned so that the car plane it gives rises by the tilt."""
@@ -102,11 +142,22 @@ def track_plane(record: dict, others: list[dict], R_l2c, T_l2c, height: float = 
     plane = CarPlane.from_calibration(R_l2c, R_vert2cam, height)
     x, z, e = pts.T
     d = e - 100.0 * (height - plane.y_at(x, z))
-    A = np.stack([np.ones_like(z), z], axis=1) / TRACK_POINT_NOISE_CM
-    precision = A.T @ A + np.diag([OFFSET_PRIOR_CM ** -2, TILT_PRIOR_CM_PER_M ** -2])
-    cov = np.linalg.inv(precision)
-    a, t = cov @ (A.T @ (d / TRACK_POINT_NOISE_CM))
-    return TrackPlane(float(a), float(t), float(math.sqrt(cov[1, 1])), len(pts), int(ahead.sum()))
+    A = np.stack([np.ones_like(z), z], axis=1)
+    prior = np.diag([OFFSET_PRIOR_CM ** -2, TILT_PRIOR_CM_PER_M ** -2])
+    cov = np.linalg.inv(A.T @ A / TRACK_POINT_NOISE_CM ** 2 + prior)
+    a, t = cov @ (A.T @ d) / TRACK_POINT_NOISE_CM ** 2
+    rss = float(np.sum((d - a - t * z) ** 2))
+    noise = math.sqrt((rss + NOISE_PSEUDO_POINTS * TRACK_POINT_NOISE_CM ** 2) / (len(d) + NOISE_PSEUDO_POINTS))
+    c = np.linalg.inv(A.T @ A / noise ** 2 + prior)
+    return TrackPlane(float(a), float(t), float(math.sqrt(cov[1, 1])), len(pts), int(ahead.sum()),
+                      (float(c[0, 0]), float(c[0, 1]), float(c[1, 1])), noise)
+
+
+def elevation_sd(spread, plane_sd):
+    """The sd (cm) of an elevation that rests on a plane with error sd ``plane_sd``, with an
+    offset of spread ``spread`` (the offset bins'), the two independent: their root sum
+    of squares (arrays or tensors of one shape)."""
+    return (spread ** 2 + plane_sd ** 2) ** 0.5
 
 
 def drive_order(records: list[dict]) -> dict[str, list[int]]:
@@ -127,7 +178,7 @@ def along_drive(records: list[dict], R_l2c, T_l2c, height: float = REF_PLANE_Y,
     out = []
     for j, rec in enumerate(records):
         others = records[max(0, j - W):j] + ([] if causal else records[j + 1:j + 1 + W])
-        out.append(track_plane(rec, others, R_l2c, T_l2c, height))
+        out.append(replace(track_plane(rec, others, R_l2c, T_l2c, height), causal=causal))
     return out
 
 
