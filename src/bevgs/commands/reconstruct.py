@@ -81,6 +81,8 @@ def index_records(args) -> tuple[dict, list[dict]]:
 def track_plane_of(args, spec):
     """The ``TrackPlane`` of ``--track-plane``: the frame's record and the other ones of its
     drive in ``--index`` (``past``: the earlier ones), with the calibration of ``--calib``."""
+    from dataclasses import replace
+
     from ..data.rsrd import load_calibration
     from ..infer.camera_file import CameraFileError
     from ..model.track_plane import track_plane
@@ -91,7 +93,7 @@ def track_plane_of(args, spec):
     if args.track_plane == "past":
         others = [r for r in others if r["time"] < record["time"]]
     cal = load_calibration(Path(args.calib))
-    return track_plane(record, others, cal.R, cal.T, spec.camera_height)
+    return replace(track_plane(record, others, cal.R, cal.T, spec.camera_height), causal=args.track_plane == "past")
 
 
 def track_note(tp, takes_offset: bool) -> str:

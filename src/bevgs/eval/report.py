@@ -36,6 +36,9 @@ from ..metrics import N_SEGMENTS, SEGMENT_ROWS
 from ..metrics.geometry import relief
 from .loop import Predictions
 
+#: E|e| / sd of a zero-mean Gaussian error: sqrt(2 / pi).
+GAUSSIAN_MEAN_ABS = math.sqrt(2.0 / math.pi)
+
 #: Columns of ``per_sample.csv``.
 PER_SAMPLE_COLUMNS = (["index", "time", "sequence", "n_valid", "aae_cm", "rmse_cm", "over_5mm_pct", "bias_cm",
                        "plane_free_aae_cm", "gt_relief_cm"] + [f"seg{k + 1:02d}_aae_cm" for k in range(N_SEGMENTS)])
@@ -160,16 +163,24 @@ def novel_view_figure(real, rendered, mask, title: str):
     return fig
 
 
-def calibration_figure(calibration: dict, label: str):
-    """Mean |error| against the mean predicted spread, per decile of the spread."""
+def calibration_figure(calibration: dict, label: str, bins: dict | None = None):
+    """Mean |error| against the mean predicted spread, per decile of the spread; with
+    ``bins`` (the spread alone, where the plane's sd was added to it) that curve beside."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.6, 4), dpi=120)
-    d = calibration["deciles"]
-    s, e = [r["spread_cm"] for r in d], [r["abs_error_cm"] for r in d]
-    ax.plot(s, e, marker="o", label=label)
-    top = max(max(s), max(e)) * 1.05
-    ax.plot([0, top], [0, top], color="0.6", lw=0.8, ls="--", label="|error| = spread")
-    ax.set_xlabel("predicted spread (cm), decile mean")
+    curves = [(calibration, label if bins is None else f"{label}: spread + plane sd")]
+    if bins is not None and bins.get("deciles"):
+        curves.append((bins, f"{label}: spread alone (rho {bins['spearman_rho']:.2f})"))
+    top = 0.0
+    for cal, name in curves:
+        s, e = [r["spread_cm"] for r in cal["deciles"]], [r["abs_error_cm"] for r in cal["deciles"]]
+        ax.plot(s, e, marker="o", label=name)
+        top = max(top, max(s), max(e))
+    top *= 1.05
+    ax.plot([0, top], [0, top], color="0.6", lw=0.8, ls="--", label="|error| = sd")
+    ax.plot([0, top], [0, GAUSSIAN_MEAN_ABS * top], color="0.6", lw=0.8, ls=":",
+            label=f"|error| = {GAUSSIAN_MEAN_ABS:.2f} sd (a Gaussian's)")
+    ax.set_xlabel("predicted sd (cm), decile mean")
     ax.set_ylabel("|error| (cm), decile mean")
     title = f"Uncertainty calibration: Spearman rho {calibration['spearman_rho']:.2f}"
     extra = [f"{name} {calibration[key]:.2f}" for key, name in
@@ -177,7 +188,7 @@ def calibration_figure(calibration: dict, label: str):
              if calibration.get(key) is not None]
     ax.set_title(title + (f"\n({', '.join(extra)})" if extra else ""), fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 
@@ -204,7 +215,7 @@ def write_geometry_report(out, pred: Predictions, dataset, meta: dict, label: st
     atomic_save_figure(out / "segment_aae.png", fig)
     plt.close(fig)
     if calibration is not None and calibration["deciles"]:
-        fig = calibration_figure(calibration, label)
+        fig = calibration_figure(calibration, label, report.get("offset_bin_calibration"))
         atomic_save_figure(out / "uncertainty_calibration.png", fig)
         plt.close(fig)
     for kind, i in (pick_examples(acc.rows) if examples else {}).items():

@@ -57,8 +57,10 @@ TRACK_POINT_NOISE_CM = 0.4
 OFFSET_PRIOR_CM, TILT_PRIOR_CM_PER_M = 0.3, PITCH_PRIOR_CM_PER_M
 #: The points' noise in the fit's uncertainty is the rms of its residuals, shrunk towards
 #: ``TRACK_POINT_NOISE_CM`` with this many pseudo-points (a fit on few points says little
-#: of its own noise).
-NOISE_PSEUDO_POINTS = 10
+#: of its own noise). Chosen on the training frames below: with 1, 3, 10 and 100 the rho of
+#: ``sd_map`` against the moved car plane's |error| is 0.281, 0.275, 0.259 and 0.230 before
+#: and after the frame, 0.182, 0.191, 0.194 and (30) 0.193 before it alone.
+NOISE_PSEUDO_POINTS = 3
 #: Spread of the moved car plane's error along the path beyond the fit's own standard
 #: deviation (the points' errors are correlated along the path; the fit takes them as
 #: independent), before and after the frame and (``causal``) before it alone; and the sd
@@ -67,7 +69,7 @@ NOISE_PSEUDO_POINTS = 10
 #: its offset and slope along the path over the rms of ``sd_map`` at scale 1 without the
 #: roll, and the sd of its slope across (``python bench/track_plane.py data/g_train --split
 #: train --every 4 [--past]``).
-TRACK_SD_SCALE, TRACK_SD_SCALE_PAST, ROLL_PRIOR_CM_PER_M = 1.74, 1.35, 0.37
+TRACK_SD_SCALE, TRACK_SD_SCALE_PAST, ROLL_PRIOR_CM_PER_M = 1.84, 1.38, 0.37
 
 
 @dataclass(frozen=True)
