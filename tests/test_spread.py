@@ -136,3 +136,22 @@ def test_calibrate_writes_a_model_file_and_refuses_what_it_cannot_write(synth_ro
     onnx.write_bytes(b"not a graph")
     assert main(["calibrate", str(onnx), "--data", str(synth_root), "--out", str(tmp_path / "y.pt")]) == 2
     assert "calibrate the run or model file, then export it again" in capsys.readouterr().err
+
+
+def test_frames_read_to_calibrate_or_evaluate_are_never_augmented(synth_root, tmp_path, monkeypatch):
+    """A run trained with ``--augment`` keeps it in its config; what reads its training
+    split to score or fit it must see the frames as they are."""
+    from bevgs.cli import main
+    from bevgs.data import samples
+
+    cfg = tiny_cfg()
+    cfg.data.augment = True
+    ckpt = geometry_checkpoint(tmp_path / "aug.pt", cfg)
+    calls = []
+    real = samples.photometric_augment
+    monkeypatch.setattr(samples, "photometric_augment", lambda s, *a, **k: calls.append(s["time"]) or real(s, *a, **k))
+    assert main(["calibrate", str(ckpt), "--data", str(synth_root), "--frames", "2", "--out", str(tmp_path / "c.pt")]) == 0
+    assert main(["eval", "--data", str(synth_root), "--split", "train", "--ckpt", str(ckpt), "--limit", "2",
+                 "--out", str(tmp_path / "e"), "--no-examples"]) == 0
+    assert calls == []
+    assert len(samples.open_samples(synth_root, cfg, "train", augment=True)[0]) and len(calls) == 1  # a trainer's

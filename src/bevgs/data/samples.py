@@ -63,12 +63,12 @@ class Samples(Dataset):
 
 
 def open_samples(data_root, cfg: Config, split: str, branch: str = "geometry", with_next: bool = False,
-                 cache: bool = False, limit: int | None = None) -> Samples:
+                 cache: bool = False, limit: int | None = None, augment: bool = False) -> Samples:
     """The ``split`` of the dataset at ``data_root`` as ``branch`` reads it, loaded with
-    ``cfg.data``; augmented when ``cfg.data.augment`` is set and this is the train split."""
+    ``cfg.data``; augmented when ``augment`` (a trainer's training frames with
+    ``cfg.data.augment`` set; never what is evaluated or calibrated)."""
     if branch not in BRANCH_KEYS:
         raise ValueError(f"unknown branch {branch!r}; expected one of {sorted(BRANCH_KEYS)}")
     dc = dataclasses.replace(cfg.data, with_next=with_next)
     keys = BRANCH_KEYS[branch] + (NEXT_KEYS if with_next else ())
-    return Samples(RSRDDataset(data_root, split=split, config=dc), keys, cache=cache, limit=limit,
-                   augment=cfg.data.augment and split == "train")
+    return Samples(RSRDDataset(data_root, split=split, config=dc), keys, cache=cache, limit=limit, augment=augment)

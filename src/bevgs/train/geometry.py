@@ -94,7 +94,8 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     if not resume and (run / "checkpoints" / "last.pt").exists():
         raise ValueError(f"{run} already holds a trained run; pass --resume to continue it or choose another --out")
     if train_set is None:
-        train_set = open_samples(data_root, cfg, "train", "geometry", cache=cache, limit=limit)
+        train_set = open_samples(data_root, cfg, "train", "geometry", cache=cache, limit=limit,
+                                 augment=cfg.data.augment)
     if val_set is None and val_split:
         val_set = open_samples(data_root, cfg, val_split, "geometry", cache=cache)
     model = build_model(arch, cfg)

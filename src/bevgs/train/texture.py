@@ -211,7 +211,7 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
             ck = init_from_checkpoint(model, init, "texture", cfg.preset, prefix="texture.",
                                       meta_must_match={"texture_arch": texture_arch})
             meta["init_from"] = ck["path"]
-    train_set = open_samples(data_root, cfg, "train", "texture", cache=cache, limit=limit)
+    train_set = open_samples(data_root, cfg, "train", "texture", cache=cache, limit=limit, augment=cfg.data.augment)
     val_set = open_samples(data_root, cfg, val_split, "texture", with_next=True, cache=cache, limit=val_limit) \
         if val_split else None
     meta.update({"n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0})
