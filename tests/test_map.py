@@ -213,7 +213,10 @@ def test_map_with_track_plane_moves_each_frames_prior(synth_root, drive_map, tmp
     mounts = dm.track_mounts(drive, causal=True)  # the earlier frames alone: nothing before the first
     np.testing.assert_array_equal(mounts[0][0], drive.R_l2c)
     assert mounts[0][1] is None and all(m[1] is not None for m in mounts[1:])
-    assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, _, _ in mounts)
+    assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, *_ in mounts)
+    # each frame's plane sd (rms over the grid) is in frames.csv, that of the fit the map used
+    want = [m.plane.to_dict()["sd_cm"] for m in dm.track_mounts(drive)]
+    assert [float(r["track_sd_cm"]) for r in rows] == pytest.approx(want, abs=1e-4) and min(want) > 0
 
 
 def test_map_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth_root, tmp_path, capsys):

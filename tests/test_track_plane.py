@@ -122,6 +122,11 @@ def test_the_fits_sd_follows_its_covariance_over_the_grid():
     none = track_plane(drive(0.0, 0.0, [0.0])[0], [], R_L2C, T_L2C)
     np.testing.assert_allclose(none.sd_map(), np.sqrt(OFFSET_PRIOR_CM ** 2 + (TILT_PRIOR_CM_PER_M * z) ** 2
                                                       + (ROLL_PRIOR_CM_PER_M * x) ** 2), rtol=1e-6)
+    # a fit on one point behind, scaled up, would be less sure than no fit: it is held at the priors'
+    few = drive(0.0, 0.0, [0.0, 0.0])
+    one = replace(track_plane(few[1], few[:1], R_L2C, T_L2C), causal=True)
+    assert one.usable and (one.sd_map() <= none.sd_map() + 1e-6).all()
+    assert (one.sd_map(scale=1.0) < none.sd_map()).all()
 
 
 def test_a_road_that_bends_along_the_path_makes_the_fit_less_sure():

@@ -130,7 +130,8 @@ def run(args) -> int:
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
                                "height.npy (m) = fused ENU up from the origin",
         "fusion": {"weights": f"1 / (sigma^2 + {kw.get('sigma_floor', dm.SIGMA_FLOOR_CM)}^2 cm^2), sigma the "
-                              "predicted uncertainty; each frame averages its own samples in a cell first",
+                              "predicted uncertainty (the offset bins' spread); each frame averages its own samples "
+                              "in a cell first",
                    "samples_per_cell_axis": dm.SUPERSAMPLE,
                    "uncertainty": "uncertainty.npy = 1 / sqrt(sum of weights) (cm; independent frames); spread.npy = "
                                   "the frames' weighted standard deviation (cm)",

@@ -20,7 +20,9 @@ x right (across), y forward (along), z up; rows run along y with **row 0 the far
 (largest y), as in the frame maps, and columns along x.
 
 Fusion is a per-cell weighted mean of absolute heights (ENU up) with weights
-1 / (sigma^2 + sigma_0^2) from the predicted uncertainty sigma (cm). Each frame first
+1 / (sigma^2 + sigma_0^2) from the predicted uncertainty sigma (cm), the offset bins' spread
+(with ``--track-plane`` too: weighing a frame by its plane's sd as well was measured and
+not kept, see the README's geometry section). Each frame first
 averages its own samples in a map cell, so a cell's ``count`` is the number of frames that
 saw it. Memory is the accumulators, about 100 bytes per map cell, whatever the drive's length.
 """
@@ -35,6 +37,7 @@ import time as _time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -716,10 +719,19 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     return maps, rec.timings.get("predict_s", 0.0)
 
 
-def track_mounts(drive: Drive, causal: bool = False) -> list[tuple[np.ndarray, float | None, float | None]]:
-    """Per frame: (the mount turned by the tilt the drive's other poses show, that tilt in
-    cm/m, the fitted offset in real cm; both None for a frame with no other in reach)
-    (``bevgs.model.track_plane``; ``causal``: the earlier frames alone)."""
+class TrackMount(NamedTuple):
+    """What ``--track-plane`` gives one frame of a drive map."""
+
+    R_l2c: np.ndarray  # the mount turned by the tilt (the drive's, with nothing in reach)
+    tilt_cm_per_m: float | None  # None: no other frame in reach
+    offset_cm: float | None
+    plane: object  # the TrackPlane (its sd: the fit's, or the priors' with nothing in reach)
+
+
+def track_mounts(drive: Drive, causal: bool = False) -> list[TrackMount]:
+    """Per frame: the mount turned by the tilt the drive's other poses show, that tilt in
+    cm/m, the fitted offset in real cm (both None for a frame with no other in reach) and the
+    fit itself (``bevgs.model.track_plane``; ``causal``: the earlier frames alone)."""
     import torch
 
     from ..model.track_plane import along_drive
@@ -727,8 +739,8 @@ def track_mounts(drive: Drive, causal: bool = False) -> list[tuple[np.ndarray, f
     planes = along_drive([f.record for f in drive.frames], drive.R_l2c, drive.T_l2c, drive.camera.camera_height,
                          causal)
     R = torch.as_tensor(np.asarray(drive.R_l2c, dtype=np.float64))
-    return [(tp.mount(R).numpy(), tp.tilt_cm_per_m, tp.offset_cm) if tp.usable else (drive.R_l2c, None, None)
-            for tp in planes]
+    return [TrackMount(tp.mount(R).numpy(), tp.tilt_cm_per_m, tp.offset_cm, tp) if tp.usable
+            else TrackMount(drive.R_l2c, None, None, tp) for tp in planes]
 
 
 def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None = None,
@@ -742,7 +754,7 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
     fused and dropped one at a time; the rows are a few numbers per frame.
     """
     mounts = (track_mounts(drive, track_plane == "past") if track_plane
-              else [(drive.R_l2c, None, None)] * len(drive.frames))
+              else [TrackMount(drive.R_l2c, None, None, None)] * len(drive.frames))
     with_gt = any(f.gt is not None for f in drive.frames)
     acc = MapAccumulator(grid, sigma_floor, supersample, with_gt=with_gt)
     rows, t_model, t_fuse = [], 0.0, 0.0
@@ -752,7 +764,8 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
     try:
         for k, frame in enumerate(drive.frames):
             pl = FramePlacement.of(frame.record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
-            maps, dt_model = frame_maps(model, cfg, drive, frame, pl, with_gt, mounts[k][0], mounts[k][2])
+            m = mounts[k]
+            maps, dt_model = frame_maps(model, cfg, drive, frame, pl, with_gt, m.R_l2c, m.offset_cm)
             t = _time.perf_counter()
             info = acc.add(maps, pl)
             dt_fuse = _time.perf_counter() - t
@@ -762,7 +775,8 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
             row = {"index": k, "time": frame.time, "x_m": float(cam[0]), "y_m": float(cam[1]), "z_m": float(cam[2]),
                    "pitch_deg": math.degrees(pl.pitch), "roll_deg": math.degrees(pl.roll),
                    "cells": info["cells"], "frame_aae_cm": info.get("frame_aae_cm"),
-                   "track_tilt_cm_per_m": mounts[k][1], "track_offset_cm": mounts[k][2],
+                   "track_tilt_cm_per_m": m.tilt_cm_per_m, "track_offset_cm": m.offset_cm,
+                   "track_sd_cm": None if m.plane is None else m.plane.to_dict()["sd_cm"],
                    "model_ms": 1000 * dt_model, "fuse_ms": 1000 * dt_fuse, "rss_mb": current_rss_mb()}
             rows.append(row)
             if fh is not None:

@@ -103,13 +103,15 @@ class TrackPlane:
         """[nz, nx] float32 sd (cm) of this plane's error at ``grid``'s cell centres: the
         offset and tilt's covariance along z (m ahead of the camera) times ``scale``
         (default ``TRACK_SD_SCALE`` or, ``causal``, ``TRACK_SD_SCALE_PAST``; 1 for the
-        priors of a frame with nothing in reach), and the roll's sd ``roll`` (cm/m) along x."""
+        priors of a frame with nothing in reach), at most the priors' own (a fit on a point or
+        two is no less sure than none), and the roll's sd ``roll`` (cm/m) along x."""
         if scale is None:
             scale = 1.0 if not self.usable else TRACK_SD_SCALE_PAST if self.causal else TRACK_SD_SCALE
         x, z = grid.centres()
         c_aa, c_at, c_tt = self.cov
-        var = scale ** 2 * (c_aa + 2.0 * z * c_at + z * z * c_tt) + (roll * x) ** 2
-        return np.sqrt(var).astype(np.float32)
+        fit = scale ** 2 * (c_aa + 2.0 * z * c_at + z * z * c_tt)
+        prior = OFFSET_PRIOR_CM ** 2 + (z * TILT_PRIOR_CM_PER_M) ** 2
+        return np.sqrt(np.minimum(fit, prior) + (roll * x) ** 2).astype(np.float32)
 
     def mount(self, R_l2c: torch.Tensor) -> torch.Tensor:
         """``R_l2c`` [3, 3] turned so that the car plane it gives rises by the tilt."""
