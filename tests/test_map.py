@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from bevgs.cli import main
+from bevgs.frames import GEOMETRY_GRID, REF_PLANE_Y
 from bevgs.infer import drive_map as dm
 
 
@@ -214,8 +215,9 @@ def test_map_with_track_plane_moves_each_frames_prior(synth_root, drive_map, tmp
     np.testing.assert_array_equal(mounts[0][0], drive.R_l2c)
     assert mounts[0][1] is None and all(m[1] is not None for m in mounts[1:])
     assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, *_ in mounts)
-    # each frame's plane sd (rms over the grid) is in frames.csv, that of the fit the map used
-    want = [m.plane.to_dict()["sd_cm"] for m in dm.track_mounts(drive)]
+    # each frame's plane sd (rms over its cells) is in frames.csv, that of the fit the map used
+    grid = GEOMETRY_GRID.scaled(drive.camera.camera_height / REF_PLANE_Y)
+    want = [float(np.sqrt(np.mean(m.plane.sd_map(grid).astype(np.float64) ** 2))) for m in dm.track_mounts(drive)]
     assert [float(r["track_sd_cm"]) for r in rows] == pytest.approx(want, abs=1e-4) and min(want) > 0
 
 
