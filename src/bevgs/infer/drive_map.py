@@ -743,11 +743,6 @@ def track_mounts(drive: Drive, causal: bool = False) -> list[TrackMount]:
             else TrackMount(drive.R_l2c, None, None, tp) for tp in planes]
 
 
-def _rms_sd(plane, scale: float) -> float:
-    """The rms (cm) of ``plane``'s sd over the frame's cells, ``scale`` real m per model m."""
-    return float(np.sqrt(np.mean(np.square(plane.sd_map(GEOMETRY_GRID.scaled(scale)), dtype=np.float64))))
-
-
 def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None = None,
               progress=None, sigma_floor: float = SIGMA_FLOOR_CM, supersample: int = SUPERSAMPLE,
               track_plane: str | None = None):
@@ -781,7 +776,7 @@ def build_map(drive: Drive, model, cfg, grid: MapGrid, frames_csv: Path | None =
                    "pitch_deg": math.degrees(pl.pitch), "roll_deg": math.degrees(pl.roll),
                    "cells": info["cells"], "frame_aae_cm": info.get("frame_aae_cm"),
                    "track_tilt_cm_per_m": m.tilt_cm_per_m, "track_offset_cm": m.offset_cm,
-                   "track_sd_cm": None if m.plane is None else _rms_sd(m.plane, maps.scale),
+                   "track_sd_cm": None if m.plane is None else m.plane.rms_sd(GEOMETRY_GRID.scaled(maps.scale)),
                    "model_ms": 1000 * dt_model, "fuse_ms": 1000 * dt_fuse, "rss_mb": current_rss_mb()}
             rows.append(row)
             if fh is not None:

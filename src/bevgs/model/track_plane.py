@@ -26,8 +26,8 @@ is yet to come. A frame with no other frame in reach keeps its car plane.
 ``TrackPlane.sd_map`` is the fit's own uncertainty over the grid: the standard deviation
 (cm) of its plane's error at each cell, from the fit's covariance with the points' noise
 read from the fit's residuals (a road that bends along the path leaves larger residuals,
-and the plane fits it less well), scaled by ``TRACK_SD_SCALE``, and the roll, which the
-path cannot see. A model on that plane adds it to its offset bins' spread
+and the plane fits it less well), scaled by ``TRACK_SD_SCALE`` and held at most at the
+priors' own, and the roll, which the path cannot see. A model on that plane adds it to its offset bins' spread
 (``elevation_sd``): the plane's error is most of a car-plane model's error, and the bins
 know nothing of it.
 """
@@ -96,7 +96,11 @@ class TrackPlane:
     def to_dict(self) -> dict:
         return {"offset_cm": self.offset_cm, "tilt_cm_per_m": self.tilt_cm_per_m,
                 "se_cm_per_m": self.se_cm_per_m, "points": self.points, "ahead": self.ahead,
-                "noise_cm": self.noise_cm, "sd_cm": float(np.sqrt(np.mean(self.sd_map() ** 2)))}
+                "noise_cm": self.noise_cm, "sd_cm": self.rms_sd()}
+
+    def rms_sd(self, grid: Grid = GEOMETRY_GRID) -> float:
+        """The rms (cm) of ``sd_map`` over ``grid``'s cells."""
+        return float(np.sqrt(np.mean(np.square(self.sd_map(grid), dtype=np.float64))))
 
     def sd_map(self, grid: Grid = GEOMETRY_GRID, scale: float | None = None,
                roll: float = ROLL_PRIOR_CM_PER_M) -> np.ndarray:
