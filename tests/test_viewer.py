@@ -105,3 +105,45 @@ def test_the_viewer_page_loads_in_a_headless_browser(reconstruction, tmp_path):
     canvas = img[img.shape[0] // 2:, 80:]  # below the notice and the side panel, right of the axes gizmo
     drawn = (np.abs(canvas - 255).sum(-1) > 60).mean()
     assert drawn > 0.02, f"only {drawn:.3%} of the canvas differs from the background"
+
+
+def test_stopping_the_browser_ends_its_whole_process_group():
+    """chromium's helpers outlive a SIGTERM to the main process; they wrote into the profile
+    while it was being removed. `_stop` must leave no process of the group behind."""
+    import os
+    import subprocess
+
+    from bevgs.infer.browser_check import _stop
+
+    proc = subprocess.Popen(["sh", "-c", "sleep 60 & sleep 60 & wait"], start_new_session=True)
+    _stop(proc, timeout_s=5.0)
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)
+
+
+def test_the_profile_is_removed_while_a_late_writer_still_adds_files(tmp_path):
+    import threading
+    import time
+
+    from bevgs.infer.browser_check import _remove_profile
+
+    profile = tmp_path / "profile"
+    (profile / "Default").mkdir(parents=True)
+    t_end = time.monotonic() + 1.0
+
+    def late_writer():
+        i = 0
+        while time.monotonic() < t_end:
+            try:
+                (profile / "Default").mkdir(parents=True, exist_ok=True)
+                (profile / "Default" / f"f{i}").write_bytes(b"x")
+            except OSError:
+                pass
+            i += 1
+
+    writer = threading.Thread(target=late_writer)
+    writer.start()
+    _remove_profile(str(profile), tries=40)
+    writer.join()
+    _remove_profile(str(profile))
+    assert not profile.exists()

@@ -99,6 +99,44 @@ def _difference(a: bytes, b: bytes) -> float:
     return float(np.abs(x - y).mean()) if x.shape == y.shape else 255.0
 
 
+def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """End chromium and every process of its group (SIGTERM, then SIGKILL), and wait for it."""
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            continue
+        # the main process is gone; give its helpers the same time to leave the group
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                return
+            time.sleep(0.1)
+
+
+def _remove_profile(profile: str, tries: int = 20) -> None:
+    """Remove chromium's profile folder. A helper that is still ending can write a last file
+    into it while it is being removed, so try again for a while; a folder left in the temp
+    directory is harmless, so the last try ignores errors rather than failing the screenshot."""
+    for _ in range(tries - 1):
+        try:
+            shutil.rmtree(profile)
+            return
+        except FileNotFoundError:
+            return
+        except OSError:
+            time.sleep(0.25)
+    shutil.rmtree(profile, ignore_errors=True)
+
+
 def screenshot(url: str, path: str | Path | None = None, width: int = 1280, height: int = 800, wait_s: float = 6.0,
                ready_js: str | None = None, timeout_s: float = 60.0) -> tuple[bytes, object]:
     """Open ``url`` in headless chromium, wait until ``ready_js`` (a JavaScript expression)
@@ -107,9 +145,12 @@ def screenshot(url: str, path: str | Path | None = None, width: int = 1280, heig
     exe = find_chromium()
     if exe is None:
         raise BrowserError("no chromium found (apt-get install -y chromium, or set BEVGS_CHROMIUM)")
-    with tempfile.TemporaryDirectory(prefix="bevgs-chromium-") as profile:
+    profile = tempfile.mkdtemp(prefix="bevgs-chromium-")
+    try:
+        # its own process group, so that its helpers (renderer, GPU, crash handler) end with it
         proc = subprocess.Popen([exe, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={width},{height}",
-                                 "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                 "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
         try:
             ws_url, t0, seen = None, time.monotonic(), []
             while ws_url is None:
@@ -128,11 +169,9 @@ def screenshot(url: str, path: str | Path | None = None, width: int = 1280, heig
             threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True).start()
             png, ready = asyncio.run(_cdp_session(ws_url, url, width, height, wait_s, ready_js, timeout_s))
         finally:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            _stop(proc)
+    finally:
+        _remove_profile(profile)
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_bytes(png)
