@@ -15,7 +15,7 @@ from bevgs.frames import HALF_PI, rot_x, scale_intrinsics, vert2cam
 from bevgs.model.checkpoint import CheckpointError, load_checkpoint
 from bevgs.train import Trainer, lr_factor
 from bevgs.losses import elevation_loss
-from bevgs.train.geometry import GeometryTask, train_geometry
+from bevgs.train.geometry import GeometryTask, build_model, train_geometry
 
 torch.set_num_threads(2)
 
@@ -337,3 +337,35 @@ def test_cli_sets_the_geometry_runs_channels_and_input_size(capsys):
     assert "must be in (0, 1]" in capsys.readouterr().err
     assert main(["train", "geometry", "--data", "d", "--out", "o", "--channels", "0"]) == 2
     assert "--channels must be positive" in capsys.readouterr().err
+
+
+def test_a_run_can_start_from_the_shipped_models_geometry_and_texture():
+    """``--init shipped`` (or a model file): the new run's branch holds the model file's
+    weights; a file whose branch means something else is refused, saying what differs."""
+    from bevgs.model import load_model
+    from bevgs.model.loading import build_full_model, init_branch
+    from bevgs.model.model_file import ModelFileError
+
+    shipped = load_model()
+    cfg = get_preset("cpu")
+    cfg.model.pretrained = False
+    geo = build_model("bevgs", cfg)
+    assert init_branch(geo, "shipped", "geometry", cfg, "bevgs").endswith(".safetensors")
+    for k, v in shipped.model.geometry.state_dict().items():
+        torch.testing.assert_close(geo.state_dict()[k], v, rtol=0, atol=0, msg=k)
+
+    full = build_full_model(shipped.config, shipped.arch)
+    before = {k: v.clone() for k, v in full.geometry.state_dict().items()}
+    init_branch(full, "shipped", "texture", shipped.config, shipped.arch)
+    for k, v in shipped.model.texture.state_dict().items():
+        torch.testing.assert_close(full.texture.state_dict()[k], v, rtol=0, atol=0, msg=k)
+    for k, v in full.geometry.state_dict().items():  # the texture run's geometry is its own
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0, msg=k)
+
+    with pytest.raises(ModelFileError, match="geometry branch is 'bevgs'"):
+        init_branch(geo, "shipped", "geometry", cfg, "roadbev")
+    cfg.model.geometry_prior = "none"
+    with pytest.raises(ModelFileError, match="geometry_prior is 'car-plane'"):
+        init_branch(build_model("bevgs", cfg), "shipped", "geometry", cfg, "bevgs")
+    with pytest.raises(ModelFileError, match="preset"):
+        init_branch(geo, "shipped", "geometry", get_preset("paper"), "bevgs")

@@ -38,8 +38,9 @@ def add_texture_arguments(p, arch: bool = True) -> None:
                             "anchors: no elevation guidance (ablation)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     if arch:
-        p.add_argument("--init", help="start the texture branch from this texture run's weights (same preset "
-                                      "and --arch; fine-tuning: optimiser and LR schedule start fresh)")
+        p.add_argument("--init", help="start the texture branch from the weights of this texture run, or of a "
+                                      "model file's texture branch ('shipped': the shipped model's); same preset "
+                                      "and --arch; fine-tuning: optimiser and LR schedule start fresh")
     p.add_argument("--val-split", default="test", help="split whose novel views are scored after every epoch "
                                                        "('none' to skip); it never selects the checkpoint")
     p.add_argument("--val-limit", type=int, help="score only the first N frames of the validation split")

@@ -32,8 +32,9 @@ def register(sub):
     g.add_argument("--arch", default="bevgs", choices=["bevgs", "roadbev"],
                    help="bevgs: the paper's geometry branch; roadbev: the RoadBEV-style baseline head")
     g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    g.add_argument("--init", help="start from the weights of this run or checkpoint (same preset and --arch; "
-                                  "fine-tuning: optimiser and LR schedule start fresh)")
+    g.add_argument("--init", help="start from the weights of this run or checkpoint, or of a model file's geometry "
+                                  "branch ('shipped': the shipped model's); same preset and --arch; fine-tuning: "
+                                  "optimiser and LR schedule start fresh")
     g.add_argument("--val-split", default="test", help="split watched after every epoch ('none' to skip); "
                                                        "it never selects the checkpoint")
     g.add_argument("--prior", choices=["car-plane", "none"],

@@ -96,18 +96,25 @@ def init_from_checkpoint(model, run_or_file: str | Path, branch: str, expected_p
     for k, v in (meta_must_match or {}).items():
         if ckpt.get("meta", {}).get(k) != v:
             raise CheckpointError(f"{ckpt['path']}: {k} is {ckpt.get('meta', {}).get(k)!r}, but this run asks for {v!r}")
-    state = {k: v for k, v in ckpt["model"].items() if k.startswith(prefix)}
+    copy_weights(model, ckpt["model"], ckpt["path"], prefix)
+    return ckpt
+
+
+def copy_weights(model, state: dict, source: str, prefix: str = "") -> None:
+    """Copy the tensors of ``state`` under ``prefix`` (all of them with ``""``) into
+    ``model``, which must have each one in the same shape, and (``prefix`` empty) must
+    get all of its own. ``source`` names where they came from in the errors."""
+    state = {k: v for k, v in state.items() if k.startswith(prefix)}
     if not state:
-        raise CheckpointError(f"{ckpt['path']}: no weights under {prefix!r}")
+        raise CheckpointError(f"{source}: no weights under {prefix!r}")
     own = model.state_dict()
     bad = [k for k, v in state.items() if k not in own or own[k].shape != v.shape]
     if bad:
-        raise CheckpointError(f"{ckpt['path']}: {len(bad)} tensors do not fit this model (first: {bad[0]!r}); "
+        raise CheckpointError(f"{source}: {len(bad)} tensors do not fit this model (first: {bad[0]!r}); "
                               "it was trained with another architecture or grid")
     if not prefix:
         missing = [k for k in own if k not in state]
         if missing:
-            raise CheckpointError(f"{ckpt['path']}: lacks {len(missing)} of this model's tensors "
+            raise CheckpointError(f"{source}: lacks {len(missing)} of this model's tensors "
                                   f"(first: {missing[0]!r})")
     model.load_state_dict(state, strict=not prefix)
-    return ckpt

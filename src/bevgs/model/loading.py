@@ -29,7 +29,7 @@ from torch import nn
 
 from ..config import Config, ModelConfig
 from .bevgs import BEVGS
-from .checkpoint import CheckpointError, load_checkpoint
+from .checkpoint import CheckpointError, copy_weights, init_from_checkpoint, load_checkpoint
 from .model_file import ModelFileError, read_model_file, shipped_model_path
 from .registry import build_geometry_model
 
@@ -153,3 +153,37 @@ def _load_onnx(path: Path, expected_preset: str | None, branch: str | None, onnx
     arch = m.meta.get("texture_arch") or m.meta.get("source", {}).get("arch") or "bevgs"
     return LoadedModel(m, m.config, "onnx model", str(path), str(path), m.branch, arch, m.meta.get("source", {}),
                        info={"name": path.stem, **m.meta})
+
+
+#: What a model file's config and a new run's must agree on for the run to start from its
+#: weights: what gives a tensor its meaning though not its shape.
+INIT_MUST_MATCH = {"geometry": ("geometry_prior", "geometry_backbone", "n_anchors", "offset_bins",
+                                "offset_range_cm"),
+                   "texture": ("texture_backbone", "texture_skip", "texture_patch", "sh_degree")}
+
+
+def init_branch(model: nn.Module, init: str | Path, branch: str, cfg: Config, arch: str) -> str:
+    """Fine-tuning: copy into ``model`` the weights of ``init`` for ``branch`` ("geometry":
+    ``model`` is a geometry model; "texture": ``model`` is a full model, whose texture branch
+    alone is copied), and return the file read. ``init`` is a run or checkpoint of that
+    branch, of ``cfg``'s preset and of architecture ``arch``, or a full model: a model file,
+    or ``shipped`` for the shipped one, whose branch is taken (geometry: its bevgs geometry
+    branch). Raises CheckpointError / ModelFileError saying what does not fit."""
+    prefix = "texture." if branch == "texture" else ""
+    key = "texture_arch" if branch == "texture" else "arch"
+    if str(init) != "shipped" and model_source(init) == "checkpoint":
+        return init_from_checkpoint(model, init, branch, cfg.preset, prefix=prefix,
+                                    meta_must_match={key: arch})["path"]
+    full = load_model(None if str(init) == "shipped" else init, expected_preset=cfg.preset, branch="texture")
+    given = "the shipped model" if str(init) == "shipped" else full.path
+    own_arch = full.arch if branch == "texture" else "bevgs"
+    if own_arch != arch:
+        raise ModelFileError(f"{given}: its {branch} branch is {own_arch!r}; this run trains {arch!r}")
+    for name in INIT_MUST_MATCH[branch]:
+        theirs, ours = getattr(full.config.model, name), getattr(cfg.model, name)
+        if theirs != ours:
+            raise ModelFileError(f"{given}: model.{name} is {theirs!r}, this run's is {ours!r}; "
+                                 "its weights would mean something else here")
+    state = full.model.state_dict() if branch == "texture" else full.model.geometry.state_dict()
+    copy_weights(model, state, full.path, prefix)
+    return full.path

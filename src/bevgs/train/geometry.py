@@ -22,7 +22,7 @@ from ..eval.loop import evaluate
 from ..eval.tilt import tilted_samples
 from ..losses import elevation_loss, offset_bin_loss, shape_loss
 from ..model import build_geometry_model, count_parameters
-from ..model.checkpoint import init_from_checkpoint
+from ..model.loading import init_branch
 from ..model.inputs import run_model
 from .trainer import Trainer, TrainResult, write_run_info
 
@@ -85,7 +85,8 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
 
     The validation split is only watched (curves), never used to pick a
     checkpoint: evaluation reads the last epoch. ``init`` (a run or checkpoint of
-    the same preset and architecture) starts a new run from its weights.
+    the same preset and architecture, or a model file or ``shipped``, whose geometry
+    branch is taken; ``bevgs.model.loading.init_branch``) starts a new run from its weights.
     """
     if arch == "flat":
         raise ValueError("the flat-road baseline has no parameters to train; evaluate it with "
@@ -111,8 +112,7 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
     if resume and (run / "checkpoints" / "last.pt").exists():
         trainer.resume()
     elif init is not None:
-        ck = init_from_checkpoint(model, init, "geometry", cfg.preset, meta_must_match={"arch": arch})
-        trainer.meta["init_from"] = ck["path"]
+        trainer.meta["init_from"] = init_branch(model, init, "geometry", cfg, arch)
     t0 = time.time()
     result = trainer.fit()
     write_run_info(trainer, result, {

@@ -46,10 +46,10 @@ from ..metrics import masked_psnr
 from ..model import count_parameters, load_model
 from ..model.backbones import BackboneError
 from ..model.bevgs import BEVGS, render_views, target_views
-from ..model.checkpoint import init_from_checkpoint, load_checkpoint
+from ..model.checkpoint import load_checkpoint
 from ..model.inputs import run_model
 from ..model.exposure import exposure_corrected
-from ..model.loading import build_full_model, model_source
+from ..model.loading import build_full_model, init_branch, model_source
 from .distributed import main_only
 from .trainer import Trainer, TrainResult, write_run_info
 
@@ -180,7 +180,8 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
     With ``resume`` the run's own config and checkpoint are used (``geometry_run``
     may then be None: the checkpoint holds the geometry weights); only the ``data``
     and ``train`` sections of ``overrides`` apply then. ``init`` (a texture run of the
-    same preset and architecture) starts a new run from its texture-branch weights;
+    same preset and architecture, or a model file or ``shipped``) starts a new run from its
+    texture-branch weights;
     the geometry still comes from ``geometry_run``.
     """
     run = Path(run)
@@ -208,9 +209,7 @@ def train_texture(data_root, geometry_run, run, texture_arch: str = "bevgs", ove
                                            and texture_arch != "shared"),
                 "data_root": str(data_root), "val_split": val_split}
         if init is not None:
-            ck = init_from_checkpoint(model, init, "texture", cfg.preset, prefix="texture.",
-                                      meta_must_match={"texture_arch": texture_arch})
-            meta["init_from"] = ck["path"]
+            meta["init_from"] = init_branch(model, init, "texture", cfg, texture_arch)
     train_set = open_samples(data_root, cfg, "train", "texture", cache=cache, limit=limit, augment=cfg.data.augment)
     val_set = open_samples(data_root, cfg, val_split, "texture", with_next=True, cache=cache, limit=val_limit) \
         if val_split else None
