@@ -14,6 +14,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -101,8 +102,6 @@ def _difference(a: bytes, b: bytes) -> float:
 
 def _stop(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
     """End chromium and every process of its group (SIGTERM, then SIGKILL), and wait for it."""
-    import signal
-
     for sig in (signal.SIGTERM, signal.SIGKILL):
         try:
             os.killpg(proc.pid, sig)
