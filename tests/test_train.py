@@ -210,6 +210,52 @@ def test_checkpoint_with_other_preset_or_missing_file_is_a_clear_error(tmp_path)
         load_checkpoint(tmp_path / "run", branch="texture")
 
 
+def test_averaged_checkpoints_are_the_mean_of_their_weights_and_refuse_what_does_not_fit(tmp_path):
+    from bevgs.cli import main
+    from bevgs.model.checkpoint import average_checkpoints, save_checkpoint
+
+    cfg = small_cfg(epochs=3, batch=2)
+    torch.manual_seed(0)
+    Trainer(TinyGeo(), GeometryTask(), cfg, tmp_path / "run", FakeRoads(4), progress=False).fit()
+    ck = tmp_path / "run" / "checkpoints"
+    assert main(["average", str(tmp_path / "run"), "--last", "2", "--out", str(tmp_path / "avg.pt")]) == 0
+    avg = load_checkpoint(tmp_path / "avg.pt", expected_preset="cpu", branch="geometry")
+    two = [load_checkpoint(ck / f"epoch_00{i}.pt")["model"] for i in (2, 3)]
+    for k, v in avg["model"].items():
+        torch.testing.assert_close(v, (two[0][k] + two[1][k]) / 2, msg=k)
+        assert not torch.equal(v, two[1][k])  # the weights moved between the epochs
+    assert avg["step"] == 6 and [s["step"] for s in avg["meta"]["averaged_from"]] == [4, 6]
+    # It is read like any checkpoint, and refused where only a real run's state will do.
+    model = TinyGeo()
+    model.load_state_dict(avg["model"])
+    with pytest.raises(CheckpointError, match="no optimiser state.*--init"):
+        Trainer(TinyGeo(), GeometryTask(), cfg, tmp_path / "again", FakeRoads(4), progress=False).resume(
+            tmp_path / "avg.pt")
+    with pytest.raises(CheckpointError, match="same weights"):
+        average_checkpoints([ck / "epoch_003.pt", ck / "last.pt"])
+    with pytest.raises(CheckpointError, match="at least two"):
+        average_checkpoints([ck / "epoch_003.pt"])
+    other = load_checkpoint(ck / "epoch_001.pt")
+    other["config"].model.offset_bins = 20
+    other["config"] = other["config"].to_dict()
+    save_checkpoint(tmp_path / "other.pt", other)
+    with pytest.raises(CheckpointError, match="model differs"):
+        average_checkpoints([tmp_path / "other.pt", ck / "epoch_003.pt"])
+    # Texture checkpoints: only over one frozen geometry.
+    for name, src, g in (("t1.pt", "epoch_002.pt", 0.0), ("t2.pt", "epoch_003.pt", 1.0)):
+        t = load_checkpoint(ck / src)
+        t.update(branch="texture", config=t["config"].to_dict(),
+                 model={**t["model"], "geometry.w": torch.full((2,), g)})
+        save_checkpoint(tmp_path / name, t)
+    with pytest.raises(CheckpointError, match="frozen geometry differs"):
+        average_checkpoints([tmp_path / "t1.pt", tmp_path / "t2.pt"])
+    assert main(["average", str(ck / "epoch_003.pt"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert main(["average", str(ck / "epoch_002.pt"), str(ck / "epoch_003.pt"), "--out",
+                 str(tmp_path / "x.safetensors")]) == 2
+    assert main(["average", str(tmp_path / "run"), "--last", "4", "--out", str(tmp_path / "x.pt")]) == 2
+    assert not (tmp_path / "x.pt").exists()
+
+
 # -------------------------------------------------- geometry run end to end
 
 
@@ -258,6 +304,11 @@ def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
     assert m["aae_cm"] == pytest.approx(np.mean([float(r["aae_cm"]) for r in rows]), rel=1e-5)
     examples = sorted(p.name.split("_")[0] for p in (ev / "examples").glob("*.png"))
     assert examples == ["best", "median", "relief", "worst"] and (ev / "segment_aae.png").stat().st_size > 0
+    # The mean of the run's two epochs is evaluated like the run itself.
+    assert main(["average", str(run), "--last", "2", "--out", str(tmp_path / "avg.pt")]) == 0
+    assert main(["eval", "--data", "fake", "--ckpt", str(tmp_path / "avg.pt"), "--out", str(tmp_path / "ev2"),
+                 "--no-examples"]) == 0
+    assert json.loads((tmp_path / "ev2" / "metrics.json").read_text())["n_samples"] == 2
 
     assert main(["eval", "--data", "fake", "--ckpt", str(run), "--preset", "paper", "--out", str(ev)]) == 2
     assert "--overwrite" in capsys.readouterr().err  # an earlier result is never mixed with a new one

@@ -17,7 +17,7 @@ from . import __version__
 
 #: Sub-command modules under ``bevgs.commands``, in the order ``--help`` lists them.
 COMMANDS = ("demo", "reconstruct", "map", "view", "export", "synth", "inspect", "preprocess", "train", "eval",
-            "calibrate", "compare", "refine", "ablate")
+            "calibrate", "average", "compare", "refine", "ablate")
 
 
 class CLIError(Exception):

@@ -16,6 +16,7 @@ Layout inside a run directory ``RUN``::
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -118,3 +119,74 @@ def copy_weights(model, state: dict, source: str, prefix: str = "") -> None:
             raise CheckpointError(f"{source}: lacks {len(missing)} of this model's tensors "
                                   f"(first: {missing[0]!r})")
     model.load_state_dict(state, strict=not prefix)
+
+
+def epoch_checkpoints(run: str | Path) -> list[Path]:
+    """A run's per-epoch checkpoints, oldest first (``last.pt`` is a copy of the newest)."""
+    d = checkpoint_dir(run)
+    found = sorted(d.glob("epoch_*.pt"))
+    if not found:
+        raise FileNotFoundError(f"{run}: no epoch checkpoints in {d} (train it first with 'bevgs train ... --out DIR')")
+    return found
+
+
+def _weights_meaning(ckpt: dict) -> dict:
+    """What a checkpoint's weights mean: checkpoints averaged together must agree on all of it."""
+    cfg = ckpt["config"]
+    return {"branch": ckpt.get("branch"), "arch": ckpt.get("meta", {}).get("arch"), "preset": cfg.preset,
+            "model": dataclasses.asdict(cfg.model), "crop_rows": cfg.data.crop_rows,
+            "image_scale": cfg.data.image_scale}
+
+
+def average_checkpoints(paths: list[str | Path]) -> dict:
+    """The mean of the weights of several checkpoints of one model (e.g. a run's last
+    epochs), as a checkpoint that evaluation, export, calibration and ``--init`` read.
+
+    Floating-point tensors (weights and normalisation statistics) are averaged in float64;
+    integer ones (step counters) and everything else come from the checkpoint with the
+    most steps. The result holds no optimiser state, so it cannot be resumed. Refused: fewer
+    than two checkpoints, the same weights twice, checkpoints whose branch, architecture,
+    preset, model settings or input size differ, and texture checkpoints whose frozen
+    geometry differs (their average would mix two geometries).
+    """
+    ckpts = [load_checkpoint(p) for p in paths]
+    if len(ckpts) < 2:
+        raise CheckpointError("averaging needs at least two checkpoints")
+    base = max(ckpts, key=lambda c: int(c["step"]))
+    want = _weights_meaning(base)
+    for c in ckpts:
+        got = _weights_meaning(c)
+        diff = [k for k in want if got[k] != want[k]]
+        if diff:
+            raise CheckpointError(f"{c['path']}: its {diff[0]} differs from {base['path']}'s "
+                                  f"({got[diff[0]]!r} against {want[diff[0]]!r}); only checkpoints of one model "
+                                  "can be averaged")
+        if set(c["model"]) != set(base["model"]) or any(c["model"][k].shape != v.shape
+                                                         for k, v in base["model"].items()):
+            raise CheckpointError(f"{c['path']}: its tensors differ in name or shape from {base['path']}'s")
+    for i, a in enumerate(ckpts):
+        for b in ckpts[:i]:
+            if all(torch.equal(a["model"][k], b["model"][k]) for k in base["model"]):
+                raise CheckpointError(f"{a['path']} holds the same weights as {b['path']} (given twice? "
+                                      "last.pt is a copy of the newest epoch)")
+    if base.get("branch") == "texture":
+        _same_geometry(ckpts, base)
+    avg = {}
+    for k, v in base["model"].items():
+        if v.is_floating_point():
+            avg[k] = torch.stack([c["model"][k].double() for c in ckpts]).mean(0).to(v.dtype)
+        else:
+            avg[k] = v.clone()
+    sources = [{"path": c["path"], "epoch": int(c["epoch"]), "step": int(c["step"])} for c in ckpts]
+    return {"branch": base.get("branch"), "config": base["config"].to_dict(), "model": avg,
+            "epoch": int(base["epoch"]), "step": int(base["step"]), "history": base.get("history", {}),
+            "train_time_s": float(base.get("train_time_s", 0.0)),
+            "meta": {**base.get("meta", {}), "averaged_from": sources}}
+
+
+def _same_geometry(ckpts: list[dict], base: dict) -> None:
+    keys = [k for k in base["model"] if k.startswith("geometry.")]
+    for c in ckpts:
+        if not all(torch.equal(c["model"][k], base["model"][k]) for k in keys):
+            raise CheckpointError(f"{c['path']}: its frozen geometry differs from {base['path']}'s; texture "
+                                  "checkpoints are averaged only over one geometry")

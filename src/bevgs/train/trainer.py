@@ -180,6 +180,9 @@ class Trainer:
             if ckpt.get("meta", {}).get(k) != self.meta.get(k):
                 raise CheckpointError(f"{ckpt['path']}: {k} is {ckpt.get('meta', {}).get(k)!r}, "
                                       f"but this run asks for {self.meta.get(k)!r}")
+        if "optimizer" not in ckpt:
+            raise CheckpointError(f"{ckpt['path']} holds no optimiser state (an average of checkpoints, from "
+                                  "'bevgs average'?); it cannot be resumed: start a new run from it with --init")
         overrides = resume_overrides(ckpt, self.cfg, ckpt["path"])
         if overrides:
             self.meta["overrides"] = overrides
