@@ -29,8 +29,10 @@ def run(args) -> int:
         raise ValueError(f"--out {out}: the average is a checkpoint, written as a .pt file")
     paths = [Path(p) for p in args.checkpoints]
     if args.last is not None:
-        if len(paths) != 1 or not paths[0].is_dir():
-            raise ValueError("--last K takes one run directory")
+        if len(paths) != 1:
+            raise ValueError(f"--last K takes one run directory, got {len(paths)} paths")
+        if not paths[0].is_dir():
+            raise ValueError(f"--last K: {paths[0]} is not a run directory")
         found = epoch_checkpoints(paths[0])
         if len(found) < args.last:
             raise ValueError(f"{paths[0]} has {len(found)} epoch checkpoints, fewer than --last {args.last}")

@@ -17,6 +17,7 @@ Layout inside a run directory ``RUN``::
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from pathlib import Path
 
 import torch
@@ -70,7 +71,10 @@ def load_checkpoint(run_or_file: str | Path, expected_preset: str | None = None,
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+        why = "not a PyTorch file" if isinstance(e, pickle.UnpicklingError) else \
+            (str(e).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {why}); expected a .pt "
+                              "file written by 'bevgs train'") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a bevgs checkpoint (expected format {FORMAT!r})")
     cfg: Config = config_from_dict(ckpt["config"], source=f"{path} (config)")
