@@ -125,10 +125,15 @@ def copy_weights(model, state: dict, source: str, prefix: str = "") -> None:
     model.load_state_dict(state, strict=not prefix)
 
 
+def epoch_checkpoint(run: str | Path, epoch: int) -> Path:
+    """The checkpoint written after ``epoch`` completed epochs: ``RUN/checkpoints/epoch_NNN.pt``."""
+    return checkpoint_dir(run) / f"epoch_{epoch:03d}.pt"
+
+
 def epoch_checkpoints(run: str | Path) -> list[Path]:
     """A run's per-epoch checkpoints, oldest first (``last.pt`` is a copy of the newest)."""
     d = checkpoint_dir(run)
-    found = sorted(d.glob("epoch_*.pt"))
+    found = sorted((p for p in d.glob("epoch_*.pt") if p.stem[6:].isdigit()), key=lambda p: int(p.stem[6:]))
     if not found:
         raise FileNotFoundError(f"{run}: no epoch checkpoints in {d} (train it first with 'bevgs train ... --out DIR')")
     return found

@@ -37,7 +37,8 @@ from .. import __version__
 from ..config import Config
 from ..device import move_to, resolve_device
 from ..fileio import atomic_write_text
-from ..model.checkpoint import LAST, CheckpointError, checkpoint_dir, load_checkpoint, save_checkpoint
+from ..model.checkpoint import (LAST, CheckpointError, checkpoint_dir, epoch_checkpoint, load_checkpoint,
+                                save_checkpoint)
 from . import distributed
 from .resume import resume_overrides
 
@@ -160,7 +161,7 @@ class Trainer:
 
     def save(self) -> Path:
         d = checkpoint_dir(self.run)
-        path = d / f"epoch_{self.epoch:03d}.pt"
+        path = epoch_checkpoint(self.run, self.epoch)
         payload = self.state()
         save_checkpoint(path, payload)
         save_checkpoint(d / LAST, payload)
