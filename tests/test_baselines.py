@@ -71,6 +71,42 @@ def test_warp_baseline_scores_both_novel_views(baseline_reports):
     assert 0.05 < w["right"]["splat_fraction"] < 1
 
 
+def test_the_warp_scores_its_views_at_the_asked_size_and_other_rows_refuse_it(synth_root, baseline_reports, tmp_path,
+                                                                              capsys):
+    from bevgs.cli import main
+
+    out = tmp_path / "warp_x05"
+    assert main(["eval", "--data", str(synth_root), "--baseline", "warp", "--split", "train", "--view-scale", "0.25",
+                 "--out", str(out), "--no-examples"]) == 0
+    assert "novel views scored at 132 x 240" in capsys.readouterr().out
+    m, default = json.loads((out / "metrics.json").read_text()), baseline_reports["warp"]
+    assert default["novel_view_size"] == [264, 480] and m["novel_view_size"] == [132, 240]  # the cpu preset's size
+    assert m["aae_cm"] == pytest.approx(default["aae_cm"])  # the same plane
+    assert m["right"]["n_samples"] == default["right"]["n_samples"] and m["right"]["psnr"] != default["right"]["psnr"]
+    assert main(["eval", "--data", str(synth_root), "--baseline", "flat", "--view-scale", "0.25",
+                 "--out", str(tmp_path / "flat"), "--no-examples"]) == 2
+    assert "not to 'flat'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--data", str(synth_root), "--baseline", "warp", "--view-scale", "1.5", "--out", str(out)])
+
+
+def test_scored_at_pairs_each_frame_with_its_views_and_refuses_other_frames():
+    from bevgs.eval.full import ScoredAt, view_batch
+
+    frames = [{"time": t, "image": torch.zeros(3, 2, 4), "K": torch.eye(3), "ele_gt": torch.ones(2)} for t in "ab"]
+    views = [{"time": t, "image": torch.ones(3, 4, 8), "K": 2 * torch.eye(3), "right_image": torch.ones(3, 4, 8),
+              "ele_gt": torch.zeros(2)} for t in "ab"]
+    s = ScoredAt(frames, views)[1]
+    assert s["image"].shape == (3, 2, 4) and set(s["views"]) == {"image", "K", "right_image"}
+    vb = view_batch(s)
+    assert vb["image"].shape == (3, 4, 8) and float(vb["K"][0, 0]) == 2 and float(vb["ele_gt"][0]) == 1
+    assert view_batch(frames[0]) is frames[0]
+    with pytest.raises(ValueError, match="frame b, the model's a"):
+        ScoredAt(frames, views[::-1])[0]
+    with pytest.raises(ValueError, match="has 1 frames, the model's 2"):
+        ScoredAt(frames, views[:1])
+
+
 def test_every_baseline_has_a_label():
     for name, (cls, label) in BASELINES.items():
         assert label and issubclass(cls, torch.nn.Module), name

@@ -212,6 +212,19 @@ def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geome
         assert 10 < w["psnr"] < 60
     assert list(out.glob("examples/novel_right_best_*.png")) and list(out.glob("examples/novel_next_worst_*.png"))
     assert (out / "novel_view.csv").read_text().startswith("view,index,time,psnr")
+    # The same model with its novel views scored at twice its input size: the model sees the
+    # same input (same elevation), the views, the warp and the examples are at the new size.
+    out2 = tmp_path / "eval_x2"
+    run_full_eval(synth_root, out2, run, limit=1, batch_size=1, progress=False, lpips_weights=tmp_path / "none.pth",
+                  view_scale=0.25)
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m["novel_view_size"] == [66, 120] and m2["novel_view_size"] == [132, 240]
+    assert m2["aae_cm"] == pytest.approx(m["aae_cm"], abs=1e-6)
+    for view in ("right", "next"):
+        assert m2[view]["n_samples"] == m[view]["n_samples"] == m2["warp"][view]["n_samples"]
+        assert 5 < m2[view]["psnr"] < 60 and m2[view]["psnr"] != m[view]["psnr"]
+        assert 0.5 < m2["warp"][view]["coverage"] <= 1.0
+    assert list(out2.glob("examples/novel_next_best_*.png"))
 
     # Resume continues the same run for more epochs.
     res2 = train_texture(synth_root, None, run, overrides={"train": {"epochs": 6}}, resume=True, val_split=None,

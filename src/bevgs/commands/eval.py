@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ..validate import arg_float, arg_int, arg_limit
 from ._args import add_track_plane_argument, set_threads
+from .train import image_scale
 
 
 def register(sub):
@@ -42,6 +43,10 @@ def register(sub):
                            "baseline); metrics.json says "
                            "on how many frames (lane_pitch)")
     add_track_plane_argument(tilt, "the model (or the car-plane/warp baseline)")
+    p.add_argument("--view-scale", type=image_scale,
+                   help="full model or the warp baseline: render and score the novel views at this scale of the "
+                        "528 x 960 cropped frame (0.5: 264 x 480, 0.75: 396 x 720, 1: 528 x 960) instead of the "
+                        "input size; PSNR and SSIM compare between models only at one size")
     p.add_argument("--no-examples", action="store_true", help="skip the best/median/worst figures")
     p.add_argument("--lpips-weights", help="full model: local copy of torchvision's AlexNet ImageNet weights for "
                                            "LPIPS (default: the torch hub cache; never downloaded)")
@@ -92,10 +97,11 @@ def _evaluate(args) -> int:
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
-                              lpips_weights=args.lpips_weights, tilt=tilt_of(args))
+                              lpips_weights=args.lpips_weights, tilt=tilt_of(args), view_scale=args.view_scale)
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
             _empty_note(r)
             _tilt_note(r)
+            print("  novel views scored at {} x {}".format(*r["novel_view_size"]))
             for view in ("right", "next"):
                 v = r[view]
                 lp = f"{v['lpips']:.3f}" if v["lpips"] is not None else "n/a (" + v["lpips_unavailable"] + ")"
@@ -113,11 +119,13 @@ def _evaluate(args) -> int:
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
-                          tilt=tilt_of(args))
+                          tilt=tilt_of(args), view_scale=args.view_scale)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     _empty_note(r)
     _tilt_note(r)
+    if "novel_view_size" in r:
+        print("  novel views scored at {} x {}".format(*r["novel_view_size"]))
     for view in ("right", "next"):
         if view in r:
             v = r[view]

@@ -31,6 +31,13 @@ fit (``bevgs.model.exposure``: per-channel gain and offset of the render onto th
 over the same pixels): ``psnr_exposure_corrected`` and ``ssim_exposure_corrected`` beside
 the uncorrected ``psnr`` and ``ssim`` (the paper's), for the model and the warp alike.
 
+The novel views are rendered and scored at the model's input size unless ``view_scale``
+asks for another (``bevgs eval --view-scale``): then each frame's images and intrinsics are
+also read at that size (``ScoredAt``), the model still sees its own input, and the views, the
+warp and the examples are rendered and scored at the asked size. PSNR and SSIM depend on the
+size they are scored at (a finer image has more detail to miss), so only scores at one size
+compare models of different input sizes; ``metrics.json`` says which (``novel_view_size``).
+
 The texture trainer's validation scores its split with the same ``NovelViewScorer``.
 """
 
@@ -38,9 +45,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import dataclasses
+
 import torch
 from torch import nn
-from torch.utils.data import DataLoader, default_collate
+from torch.utils.data import DataLoader, Dataset, default_collate
 
 from ..data.samples import open_samples
 from ..data.synth import nominal_camera_height
@@ -76,13 +85,55 @@ def with_scores(summary: dict, other: NovelViewMetrics, keys: dict = CORRECTED_K
 
 #: Where each view is in ``("left",) + NOVEL_VIEWS`` renders.
 VIEW_SLOT = {"left": 0, "right": 1, "next": 2}
+#: What the views are rendered and scored with, where they are scored at another size than
+#: the model's input (``ScoredAt``): the images and the intrinsics.
+VIEW_KEYS = ("image", "right_image", "next_image", "K")
+
+
+class ScoredAt(Dataset):
+    """``samples`` (at the model's input size) with ``views``: the same frames' images and
+    intrinsics at the size the novel views are scored at (``views``, a dataset of the same
+    split at another ``image_scale``), under the sample key ``views``."""
+
+    def __init__(self, samples: Dataset, views: Dataset):
+        if len(samples) != len(views):
+            raise ValueError(f"the views' dataset has {len(views)} frames, the model's {len(samples)}")
+        self.samples, self.views = samples, views
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        s, v = dict(self.samples[i]), self.views[i]
+        if str(v.get("time")) != str(s.get("time")):
+            raise ValueError(f"frame {i}: the views' dataset has frame {v.get('time')}, the model's {s.get('time')}")
+        s["views"] = {k: v[k] for k in VIEW_KEYS if k in v}
+        return s
+
+
+def view_batch(batch: dict) -> dict:
+    """The batch whose images and intrinsics the novel views are rendered and scored with:
+    ``batch`` itself, or ``batch`` with those of ``batch['views']`` (``ScoredAt``)."""
+    return {**batch, **batch["views"]} if "views" in batch else batch
+
+
+def scored_at(dataset: Dataset, data_root, cfg, split: str, view_scale: float | None, limit: int | None = None):
+    """(``dataset``, or ``ScoredAt`` it with the views read at ``view_scale`` when that is
+    not the model's ``cfg.data.image_scale``; the (height, width) the views are scored at)."""
+    if view_scale is None or view_scale == cfg.data.image_scale:
+        return dataset, cfg.data.input_size
+    data = dataclasses.replace(cfg.data, image_scale=view_scale)
+    views = open_samples(data_root, dataclasses.replace(cfg, data=data), split, "texture", with_next=True,
+                         limit=limit)
+    return ScoredAt(dataset, views), data.input_size
 
 
 @torch.no_grad()
 def predict_views(model: nn.Module, batch: dict, views=("left",) + NOVEL_VIEWS, backend: str = "auto"):
-    """Model output and renders of ``views`` of one batch -> (out, rgb [B, V, 3, H, W] in [0, 1], alpha [B, V, H, W])."""
+    """Model output and renders of ``views`` of one batch (at ``view_batch``'s size) ->
+    (out, rgb [B, V, 3, H, W] in [0, 1], alpha [B, V, H, W])."""
     out = run_model(model, batch)
-    rgb, alpha = render_views(out["gaussians"], batch, views, backend=backend)
+    rgb, alpha = render_views(out["gaussians"], view_batch(batch), views, backend=backend)
     return out, rgb.clamp(0, 1), alpha
 
 
@@ -150,7 +201,7 @@ class WarpScorer:
 
     def __call__(self, batch: dict, out: dict, start: int) -> None:
         views, keep = novel_views_of(batch)
-        self.warp.score(batch, views, keep)
+        self.warp.score(view_batch(batch), views, keep)
 
 
 class NovelViewScorer:
@@ -181,6 +232,7 @@ class NovelViewScorer:
 
     def __call__(self, batch: dict, out: dict, start: int) -> None:
         views = ("left",) + NOVEL_VIEWS if "next_R" in batch else ("left", "right")
+        batch = view_batch(batch)
         rgb, alpha = render_views(out["gaussians"], batch, views, backend=self.backend)
         target = target_views(batch, views).to(rgb)
         masks = splat_mask(alpha)
@@ -218,20 +270,24 @@ class NovelViewScorer:
 
 def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = "test", device="cpu",
                   batch_size: int = 4, progress: bool = True, limit: int | None = None,
-                  lpips_weights: str | None = None, backend: str = "auto", tilt: str | None = None) -> dict:
+                  lpips_weights: str | None = None, backend: str = "auto", tilt: str | None = None,
+                  view_scale: float | None = None) -> dict:
     """Evaluate a full model (``ckpt``: a texture run, a model file, or None for the
     shipped model): geometry metrics + novel-view PSNR/SSIM/LPIPS; write the report to ``out``.
     ``tilt``: give the model each frame's tilt from the lane markings (``lanes``) or the
-    drive's other poses (``track``, ``track-past``; ``bevgs.eval.tilt``)."""
+    drive's other poses (``track``, ``track-past``; ``bevgs.eval.tilt``). ``view_scale``:
+    render and score the novel views at that image scale of the cropped frame (e.g. 0.5:
+    264 x 480) instead of the model's input size."""
     out = Path(out)
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
     model, cfg, meta = loaded.model, loaded.config, loaded.meta
     dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
     if tilt:
         dataset = tilted_samples(tilt, dataset, data_root, split, cfg, model, "this model")
+    scored, view_size = scored_at(dataset, data_root, cfg, split, view_scale, limit)
     lpips = LPIPSMetric(device=device, weights=lpips_weights)
     scorer = NovelViewScorer(lpips, backend, warp=WarpScores(nominal_camera_height(data_root), lpips))
-    pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
+    pred = evaluate(model, DataLoader(scored, batch_size=batch_size, shuffle=False), device, progress, scorer)
     summary = scorer.summary()
     rows = scorer.rows()
     report_meta = {
@@ -241,7 +297,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
         "texture_grid": list(model.texture.texture_grid.shape), "gaussian_grid": list(model.gaussian_grid.shape),
         "texture_pretrained": meta.get("texture_pretrained"), "texture_skip": cfg.model.texture_skip,
         "texture_backbone": cfg.model.texture_backbone,
-        "novel_view_region": "splatted pixels (rendered alpha >= 0.5)",
+        "novel_view_region": "splatted pixels (rendered alpha >= 0.5)", "novel_view_size": list(view_size),
         **{v: summary[v] for v in NOVEL_VIEWS},
         "warp": scorer.warp.summary(),
         **({TILT_SOURCES[tilt]: dataset.summary()} if tilt else {}),
@@ -251,7 +307,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
     atomic_write_csv(out / "novel_view.csv", ["view", "index", "time", "psnr", "ssim", "lpips", "splat_fraction"],
                      ([view, r["index"], r["name"], r["psnr"], r["ssim"], r["lpips"], r["splat_fraction"]]
                       for view, rs in rows.items() for r in rs))
-    write_novel_examples(out, model, dataset, rows, device, backend)
+    write_novel_examples(out, model, scored, rows, device, backend)
     return report
 
 
@@ -265,7 +321,7 @@ def write_novel_examples(out: Path, model, dataset, rows: dict, device, backend:
             batch = move_to(default_collate([dataset[r["index"]]]), device)
             _, rgb, alpha = predict_views(model, batch, ("left",) + NOVEL_VIEWS, backend=backend)
             slot = VIEW_SLOT[view]
-            real = target_views(batch, ("left",) + NOVEL_VIEWS)[0, slot].cpu().numpy()
+            real = target_views(view_batch(batch), ("left",) + NOVEL_VIEWS)[0, slot].cpu().numpy()
             mask = splat_mask(alpha)[0, slot].cpu().numpy()
             lp = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
             fig = novel_view_figure(real, rgb[0, slot].cpu().numpy(), mask,

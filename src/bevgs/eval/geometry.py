@@ -31,7 +31,7 @@ TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", moved by th
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
                       limit: int | None = None, examples: bool = True, camera_height: float | None = None,
-                      tilt: str | None = None) -> dict:
+                      tilt: str | None = None, view_scale: float | None = None) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
@@ -39,9 +39,14 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     dataset's, ``nominal_camera_height``). ``tilt``: give the model (or a baseline that
     reads the mount) each frame's tilt from the lane markings (``lanes``, ``bevgs.eval.lane``)
     or the drive's other poses (``track``; ``track-past``: the earlier ones alone;
-    ``bevgs.eval.track``)."""
+    ``bevgs.eval.track``). ``view_scale``: the warp's novel views at that image scale of the
+    cropped frame instead of the preset's input size (the warp baseline alone: the other
+    rows have no views)."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
+    if view_scale is not None and baseline != "warp":
+        raise ValueError(f"--view-scale sets the size the novel views are scored at: it applies to a full model or "
+                         f"the warp baseline, not to {'a geometry checkpoint' if ckpt else repr(baseline)}")
     scorer = None
     if ckpt is not None:
         loaded = load_model(ckpt, expected_preset=preset, device=device, branch="geometry")
@@ -51,6 +56,8 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     else:
         model, meta, scorer = _baseline(baseline, data_root, camera_height)
         cfg = get_preset(preset or "cpu")
+        if view_scale is not None:
+            cfg.data.image_scale = view_scale
         model = model.to(device).eval()
     dataset = open_samples(data_root, cfg, split, "texture" if scorer else "geometry", with_next=scorer is not None,
                            limit=limit)
@@ -66,7 +73,8 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
             meta["label"] += TILT_LABELS[tilt]
     if scorer is not None:
         meta.update({k: v for k, v in scorer.warp.summary().items() if k in NOVEL_VIEWS},
-                    novel_view_region="the road patch (ROI) the warp reaches in each view")
+                    novel_view_region="the road patch (ROI) the warp reaches in each view",
+                    novel_view_size=list(cfg.data.input_size))
     return write_geometry_report(out, pred, dataset, meta, label=meta.get("label", meta["arch"]),
                                  examples=examples)
 
