@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from bevgs.metrics.image import LPIPSMetric, NovelViewMetrics, masked_psnr
-from bevgs.losses import colour_loss, masked_l1, masked_ssim, masked_ssim_map, splat_mask
+from bevgs.losses import colour_loss, mask_box, masked_l1, masked_ssim, masked_ssim_map, splat_mask
 
 torch.set_num_threads(2)
 
@@ -43,6 +43,33 @@ def test_ssim_with_full_mask_is_textbook_ssim_away_from_the_border():
     assert defined.all()
     one = masked_ssim(x, x)
     torch.testing.assert_close(one, torch.ones(2))
+
+
+def _full_frame_ssim(x, y, mask):
+    """masked_ssim without the box: the per-pixel map over the whole frame, averaged."""
+    s, d = masked_ssim_map(x, y, mask)
+    d = d.to(s.dtype)
+    return (s * d).sum(dim=(1, 2, 3)) / (d.sum(dim=(1, 2, 3)) * s.shape[1])
+
+
+@pytest.mark.parametrize("where", ["middle", "edges", "two islands"])
+def test_ssim_over_the_masks_box_equals_it_over_the_whole_frame(where):
+    x, y = _images(4, B=3, H=48, W=64)
+    x, y = x.double().requires_grad_(), y.double()
+    mask = torch.zeros(3, 48, 64, dtype=torch.bool)
+    if where == "middle":  # a different patch in each image: the box is the batch's union
+        mask[0, 10:20, 12:30], mask[1, 25:40, 30:50], mask[2, 15:33, 20:41] = True, True, True
+    elif where == "edges":  # the box touches the frame's border on two sides
+        mask[:, 30:, :20] = torch.rand(3, 18, 20, generator=torch.Generator().manual_seed(0)) > 0.4
+    else:
+        mask[:, 2:6, 3:9], mask[1:, 40:45, 50:60] = True, True
+    assert mask_box(mask) is not None
+    box, full = masked_ssim(x, y, mask), _full_frame_ssim(x, y, mask)
+    torch.testing.assert_close(box, full, rtol=1e-12, atol=1e-12)
+    (g_box,) = torch.autograd.grad(box.sum(), x)
+    (g_full,) = torch.autograd.grad(_full_frame_ssim(x, y, mask).sum(), x)
+    torch.testing.assert_close(g_box, g_full, rtol=1e-10, atol=1e-12)
+    assert mask_box(torch.zeros(2, 5, 5, dtype=torch.bool)) is None
 
 
 def test_masked_loss_ignores_unsplatted_pixels():

@@ -171,8 +171,28 @@ def masked_ssim_map(x: Tensor, y: Tensor, mask: Tensor | None = None, window: in
     return ssim, (m > 0) & (w >= MIN_WINDOW_WEIGHT)
 
 
+def mask_box(mask: Tensor) -> tuple[slice, slice] | None:
+    """(rows, columns) of the smallest box that holds every masked pixel of ``mask`` [B, H, W]
+    (or [B, 1, H, W]) over the whole batch; None when nothing is masked."""
+    m = mask.reshape(mask.shape[0], *mask.shape[-2:]).bool().any(dim=0)
+    rows, cols = m.any(dim=1).nonzero(), m.any(dim=0).nonzero()
+    if rows.numel() == 0:
+        return None
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+
+
 def masked_ssim(x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
-    """Mean SSIM per image [B] over the masked pixels (NaN for an image with none)."""
+    """Mean SSIM per image [B] over the masked pixels (NaN for an image with none).
+
+    With a mask it is computed over the box that holds the masked pixels (``mask_box``): every
+    sum of ``masked_ssim_map`` weighs a pixel by its mask, so the pixels outside add nothing,
+    and the box gives the same values at a fraction of the work (the road patch is a third to
+    a half of a view)."""
+    if mask is not None:
+        box = mask_box(mask)
+        if box is not None and (box[0].stop - box[0].start, box[1].stop - box[1].start) != tuple(x.shape[-2:]):
+            mask = mask.reshape(mask.shape[0], 1, *mask.shape[-2:])
+            x, y, mask = x[..., box[0], box[1]], y[..., box[0], box[1]], mask[..., box[0], box[1]]
     s, d = masked_ssim_map(x, y, mask)
     d = d.to(s.dtype)
     n = d.sum(dim=(1, 2, 3)) * s.shape[1]
