@@ -43,9 +43,8 @@ The texture trainer's validation scores its split with the same ``NovelViewScore
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import dataclasses
+from pathlib import Path
 
 import torch
 from torch import nn
