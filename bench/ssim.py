@@ -28,16 +28,7 @@ from bevgs.data.samples import open_samples
 from bevgs.model.car_plane import warp_views
 
 
-def whole_frame_ssim(x, y, mask=None):
-    """``masked_ssim`` without the box (the plain reference)."""
-    s, d = losses.masked_ssim_map(x, y, mask)
-    d = d.to(s.dtype)
-    n = d.sum(dim=(1, 2, 3)) * s.shape[1]
-    total = (s * d).sum(dim=(1, 2, 3))
-    return torch.where(n > 0, total / n.clamp_min(1), torch.full_like(total, float("nan")))
-
-
-VARIANTS = {"box": losses.masked_ssim, "whole frame": whole_frame_ssim}
+VARIANTS = {"box": losses.masked_ssim, "whole frame": losses.masked_ssim_full_frame}
 
 
 def views_and_masks(data: str, scale: float) -> dict:

@@ -10,7 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from bevgs.metrics.image import LPIPSMetric, NovelViewMetrics, masked_psnr
-from bevgs.losses import colour_loss, mask_box, masked_l1, masked_ssim, masked_ssim_map, splat_mask
+from bevgs.losses import (colour_loss, mask_box, masked_l1, masked_ssim, masked_ssim_full_frame,
+                          masked_ssim_map, splat_mask)
 
 torch.set_num_threads(2)
 
@@ -45,13 +46,6 @@ def test_ssim_with_full_mask_is_textbook_ssim_away_from_the_border():
     torch.testing.assert_close(one, torch.ones(2))
 
 
-def _full_frame_ssim(x, y, mask):
-    """masked_ssim without the box: the per-pixel map over the whole frame, averaged."""
-    s, d = masked_ssim_map(x, y, mask)
-    d = d.to(s.dtype)
-    return (s * d).sum(dim=(1, 2, 3)) / (d.sum(dim=(1, 2, 3)) * s.shape[1])
-
-
 @pytest.mark.parametrize("where", ["middle", "edges", "two islands"])
 def test_ssim_over_the_masks_box_equals_it_over_the_whole_frame(where):
     x, y = _images(4, B=3, H=48, W=64)
@@ -64,10 +58,10 @@ def test_ssim_over_the_masks_box_equals_it_over_the_whole_frame(where):
     else:
         mask[:, 2:6, 3:9], mask[1:, 40:45, 50:60] = True, True
     assert mask_box(mask) is not None
-    box, full = masked_ssim(x, y, mask), _full_frame_ssim(x, y, mask)
+    box, full = masked_ssim(x, y, mask), masked_ssim_full_frame(x, y, mask)
     torch.testing.assert_close(box, full, rtol=1e-12, atol=1e-12)
     (g_box,) = torch.autograd.grad(box.sum(), x)
-    (g_full,) = torch.autograd.grad(_full_frame_ssim(x, y, mask).sum(), x)
+    (g_full,) = torch.autograd.grad(masked_ssim_full_frame(x, y, mask).sum(), x)
     torch.testing.assert_close(g_box, g_full, rtol=1e-10, atol=1e-12)
     assert mask_box(torch.zeros(2, 5, 5, dtype=torch.bool)) is None
 

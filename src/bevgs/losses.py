@@ -184,15 +184,21 @@ def mask_box(mask: Tensor) -> tuple[slice, slice] | None:
 def masked_ssim(x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
     """Mean SSIM per image [B] over the masked pixels (NaN for an image with none).
 
-    With a mask it is computed over the box that holds the masked pixels (``mask_box``): every
-    sum of ``masked_ssim_map`` weighs a pixel by its mask, so the pixels outside add nothing,
-    and the box gives the same values at a fraction of the work (the road patch is a third to
-    a half of a view)."""
-    if mask is not None:
-        box = mask_box(mask)
-        if box is not None and (box[0].stop - box[0].start, box[1].stop - box[1].start) != tuple(x.shape[-2:]):
-            mask = mask.reshape(mask.shape[0], 1, *mask.shape[-2:])
-            x, y, mask = x[..., box[0], box[1]], y[..., box[0], box[1]], mask[..., box[0], box[1]]
+    With a mask it is computed over the box that holds the batch's masked pixels
+    (``mask_box``): every sum of ``masked_ssim_map`` weighs a pixel by its mask, so the pixels
+    outside add nothing, and the box gives the values of ``masked_ssim_full_frame`` (the plain
+    reference) with less work (on the evaluation's views the box is 51-78 % of the frame;
+    ``bench/ssim.py``)."""
+    box = None if mask is None else mask_box(mask)
+    if box is not None:
+        rows, cols = box
+        mask = mask.reshape(mask.shape[0], 1, *mask.shape[-2:])[..., rows, cols]
+        x, y = x[..., rows, cols], y[..., rows, cols]
+    return masked_ssim_full_frame(x, y, mask)
+
+
+def masked_ssim_full_frame(x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
+    """``masked_ssim`` computed over the whole frame (the reference of the box)."""
     s, d = masked_ssim_map(x, y, mask)
     d = d.to(s.dtype)
     n = d.sum(dim=(1, 2, 3)) * s.shape[1]

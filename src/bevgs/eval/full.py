@@ -200,7 +200,7 @@ class WarpScorer:
 
     def __call__(self, batch: dict, out: dict, start: int) -> None:
         views, keep = novel_views_of(batch)
-        self.warp.score(view_batch(batch), views, keep)
+        self.warp.score(batch, views, keep)
 
 
 class NovelViewScorer:
