@@ -39,6 +39,7 @@ class DataConfig:
     crop_rows: int = RSRD_CROP_ROWS  # rows kept from the top of the 960x540 image
     image_scale: float = 1.0  # resize factor after the crop; K is scaled to match
     with_next: bool = False  # also return the next frame of the chunk and its pose
+    with_prev: bool = False  # also return the previous frame of the chunk and its pose
     skip_bad: bool = False  # skip unreadable samples (counted and reported) instead of failing
     augment: bool = False  # photometric augmentation of training samples (by the trainers; never in evaluation)
 
