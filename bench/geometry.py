@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from _record import record
 from bevgs import __version__
 from bevgs.config import get_preset
 from bevgs.frames import scale_intrinsics, vert2cam
@@ -106,6 +107,7 @@ def main(argv=None) -> int:
                       f"{r['fps']:8.2f} FPS  {r['parameters'] / 1e6:.2f}M params", flush=True)
     atomic_write_text(Path(args.out), json.dumps({"conditions": conditions, "results": rows}, indent=2) + "\n")
     print(f"written {args.out}")
+    record("geometry", {"conditions": conditions, "results": rows})
     return 0
 
 

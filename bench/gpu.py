@@ -31,6 +31,8 @@ from pathlib import Path
 
 import torch
 
+from _record import record
+
 PAPER_FPS = {"predict": 26.0, "render": 2061.0}
 
 
@@ -129,6 +131,7 @@ def main(argv=None) -> int:
     if args.out:
         args.out.write_text(text + "\n")
     print(text)
+    record("gpu", report)
     return 0
 
 

@@ -78,6 +78,7 @@ from pathlib import Path
 
 import torch
 
+from _record import record
 from bevgs.config import get_preset
 from bevgs.deploy.onnx_export import check_inputs, export_onnx
 from bevgs.model import load_model
@@ -277,6 +278,7 @@ def main(argv=None) -> int:
     print(f"load average {report['conditions']['load_average']} -> {report['conditions']['load_average_after']}")
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    record("model", report)
     return 0
 
 

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import torch
 
+from _record import record
 from bevgs.render import available_backends, opencv_to_pixel_centre_K, rasterize
 from bevgs.render.testing import road_scene
 
@@ -180,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_text(args.out, text + "\n")
     else:
         print(text)
+    record("render", result)
     return 0
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from _record import record
 from bevgs.data.synth import SynthConfig, write_dataset
 
 
@@ -72,6 +73,7 @@ def main():
     print(json.dumps(result, indent=2))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    record("synth", result)
 
 
 if __name__ == "__main__":

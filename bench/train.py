@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from _record import record
 from bevgs.config import apply_overrides, get_preset
 from bevgs.data.samples import open_samples
 from bevgs.train.geometry import GeometryTask, build_model
@@ -102,6 +103,7 @@ def main():
     print(json.dumps(result, indent=2))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    record("train", result)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""Speed of the masked SSIM over its mask's box against over the whole frame.
+"""Study: produced the masked-SSIM timing table of docs/results.md (why losses.masked_ssim works on its mask's box).
+
+Speed of the masked SSIM over its mask's box against over the whole frame.
 
 ``bevgs.losses.masked_ssim`` computes SSIM over the box that holds the masked pixels, which
 gives the same values (the tests hold the two together) with less work. This times it
@@ -9,7 +11,7 @@ car-plane warp reaches in the right and next views of ``--data``'s first frames,
 load of the machine affects both alike. Reports the medians, their ratio, the box's share of
 the frame and the largest difference of the two results.
 
-    OMP_WAIT_POLICY=passive python bench/ssim.py --data data/f_test [--image-scale 0.5 0.75 1]
+    OMP_WAIT_POLICY=passive python studies/ssim.py --data data/f_test [--image-scale 0.5 0.75 1]
                                                  [--threads 2] [--repeats 5] [--out ssim.json]
 """
 
@@ -17,7 +19,9 @@ import argparse
 import json
 import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
@@ -26,6 +30,9 @@ from bevgs import losses
 from bevgs.config import get_preset
 from bevgs.data.samples import open_samples
 from bevgs.model.car_plane import warp_views
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 
 VARIANTS = {"box": losses.masked_ssim, "whole frame": losses.masked_ssim_full_frame}
@@ -86,6 +93,7 @@ def main():
         with open(args.out, "w") as f:
             json.dump({"threads": args.threads, "repeats": args.repeats, "machine": platform.processor(),
                        "torch": torch.__version__, "rows": rows}, f, indent=2)
+    record("ssim", {"threads": args.threads, "repeats": args.repeats, "rows": rows})
 
 
 if __name__ == "__main__":

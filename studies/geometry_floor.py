@@ -1,4 +1,6 @@
-"""What one image cannot tell: the camera-height floor of a synthetic dataset.
+"""Study: produced the camera-height floor (0.242 cm) and the suspension floor (0.919 cm) of docs/results.md.
+
+What one image cannot tell: the camera-height floor of a synthetic dataset.
 
 Not a speed benchmark but an accuracy bound. The GT elevation is relative to the
 plane the nominal camera height below the camera, and no single image shows how
@@ -27,12 +29,13 @@ on the car plane keeps, in each cell (x right, z ahead, m),
 to first order in the angles; ``suspension_floor_aae_cm`` is its AAE over the
 valid cells.
 
-    python bench/geometry_floor.py ROOT [--split test]   # ROOT/synth.json gives the settings
-    python bench/geometry_floor.py ROOT --seed 1 --frames 10   # datasets written before synth.json (free)
+    python studies/geometry_floor.py ROOT [--split test]   # ROOT/synth.json gives the settings
+    python studies/geometry_floor.py ROOT --seed 1 --frames 10   # datasets written before synth.json (free)
 """
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +43,9 @@ import numpy as np
 from bevgs.data import RSRDDataset
 from bevgs.data.synth import MANIFEST, SynthConfig, config_from_manifest, suspension_motion
 from bevgs.frames import GEOMETRY_GRID
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 
 def synth_config(root: Path, args) -> SynthConfig:
@@ -87,6 +93,7 @@ def main():
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    record("geometry_floor", res)
 
 
 def _count_sequences(root: Path) -> int:

@@ -1,6 +1,8 @@
-"""What the texture grid and the colour skip cost: one run, the variants side by side.
+"""Study: produced the texture grid cost table of docs/results.md (what the 2x grid and the colour skip cost a step).
 
-    OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 python bench/texture_grid.py DATA_ROOT \
+What the texture grid and the colour skip cost: one run, the variants side by side.
+
+    OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 python studies/texture_grid.py DATA_ROOT \
         [--split test] [--batch 2] [--repeats 3] [--threads 1] [--out cost.json]
 
 For each variant (cpu preset; the shipped geometry, frozen) it times, on the same
@@ -20,10 +22,15 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torch.utils.data import default_collate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 VARIANTS = {
     "1x, paper branch": {"texture_factor": 1, "gaussian_scale": 0.008, "texture_skip": "none"},
@@ -43,7 +50,7 @@ def _time(fn, repeats):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1])
     ap.add_argument("data")
     ap.add_argument("--split", default="test")
     ap.add_argument("--batch", type=int, default=2)
@@ -118,6 +125,7 @@ def main(argv=None):
         with open(args.out, "w") as f:
             json.dump({"batch": args.batch, "threads": args.threads, "repeats": args.repeats, "rows": rows}, f,
                       indent=2)
+    record("texture_grid", {"batch": args.batch, "threads": args.threads, "repeats": args.repeats, "rows": rows})
 
 
 if __name__ == "__main__":

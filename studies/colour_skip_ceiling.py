@@ -1,4 +1,6 @@
-"""How well the Gaussians can carry the input image's own colours: the colour skip alone.
+"""Study: produced the colour-skip ceiling of docs/results.md (25.6 / 27.2 dB classic / antialiased, warp 37.1 dB).
+
+How well the Gaussians can carry the input image's own colours: the colour skip alone.
 
 Not a speed benchmark but an accuracy bound of the representation. For each variant it
 builds the texture branch around the shipped geometry with its residual, kernel and
@@ -7,7 +9,7 @@ projection (``TextureNet``'s untrained start), and scores the right view and the
 frame over the splatted pixels, beside the shipped model and the warp through the car
 plane (over the shipped model's pixels). Nothing is trained.
 
-    OMP_WAIT_POLICY=passive python bench/colour_skip_ceiling.py DATA_ROOT [--split test] \
+    OMP_WAIT_POLICY=passive python studies/colour_skip_ceiling.py DATA_ROOT [--split test] \
         [--limit 12] [--threads 2] [--out ceiling.json]
 
 The variants: the cpu preset's Gaussians (7.5 mm apart, 4 mm), classic and antialiased
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -30,6 +33,9 @@ from bevgs.eval.full import NovelViewScorer, WarpScores
 from bevgs.eval.loop import evaluate
 from bevgs.model.bevgs import BEVGS
 from bevgs.model.loading import load_model
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 #: (Gaussians per texture cell per axis, scale m, antialiased)
 VARIANTS = {
@@ -89,6 +95,7 @@ def main():
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    record("colour_skip_ceiling", res)
 
 
 if __name__ == "__main__":

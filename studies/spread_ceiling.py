@@ -1,4 +1,6 @@
-"""How well can any uncertainty rank a geometry model's errors without seeing each frame's plane?
+"""Study: produced the uncertainty ceilings of docs/results.md (a spread blind to the frame's plane: rho about 0.3).
+
+How well can any uncertainty rank a geometry model's errors without seeing each frame's plane?
 
 Not a speed benchmark but a bound for the uncertainty's Spearman rho (``bevgs eval``'s
 ``spearman_rho``: spread against |error| over all valid cells of a split). A model's error
@@ -16,7 +18,7 @@ ranks its |error| by four spreads:
   much better than this;
 * ``frame_plane``: |the frame's own plane error| at the cell, an oracle that sees the plane.
 
-    OMP_WAIT_POLICY=passive python bench/spread_ceiling.py DATA_ROOT [--ckpt RUN] \\
+    OMP_WAIT_POLICY=passive python studies/spread_ceiling.py DATA_ROOT [--ckpt RUN] \\
         [--split test] [--limit N] [--threads 2] [--track-plane] [--out ceiling.json]
 
 ``--track-plane`` gives the model each frame's track tilt and offset first (``bevgs eval
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import warnings
 from pathlib import Path
 
@@ -39,6 +42,9 @@ from bevgs.eval.loop import evaluate
 from bevgs.eval.tilt import tilted_samples
 from bevgs.metrics.geometry import relief, spearman_rho
 from bevgs.model.loading import load_model
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 
 def split_errors(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -75,7 +81,7 @@ def ceilings(pred: np.ndarray, spread: np.ndarray, gt: np.ndarray, valid: np.nda
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1].split("\n")[0])
     ap.add_argument("root")
     ap.add_argument("--ckpt", help="a geometry or texture run, or a model file (default: the shipped model)")
     ap.add_argument("--split", default="test")
@@ -102,6 +108,7 @@ def main():
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    record("spread_ceiling", res)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""The geometry branch's input size and channels against accuracy per hour of training.
+"""Study: produced the input size and channels table of docs/results.md (the cpu preset kept 264 x 480, C = 32).
+
+The geometry branch's input size and channels against accuracy per hour of training.
 
 For every point (image scale, C) of the study it measures the training step's time on
 this machine (``bench/train.py``'s ``train_fps``, side by side in one run), gives each
@@ -8,7 +10,7 @@ schedule over those steps), evaluates it on a test set (``bevgs eval``) and writ
 table. Steps are fixed from the timing run, so a run slowed by other jobs on the machine
 still gets its fair share of training; ``train_min`` in the table is what it took.
 
-    OMP_WAIT_POLICY=passive python bench/geometry_trade.py --data data/g_train --test data/f_test \
+    OMP_WAIT_POLICY=passive python studies/geometry_trade.py --data data/g_train --test data/f_test \
         --minutes 18 --points 0.5:32 0.5:64 0.75:32 1.0:32 --out out/trade [--threads 2]
 
 Finished points (their eval's ``metrics.json`` exists) are not run again, so the study can
@@ -32,8 +34,9 @@ from bevgs.data.samples import open_samples
 from bevgs.fileio import atomic_write_text
 from bevgs.train.geometry import build_model
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from train import train_fps  # noqa: E402  (bench/train.py)
+from _record import record  # noqa: E402  (bench/_record.py)
 
 
 def point_config(scale: float, channels: int):
@@ -54,7 +57,7 @@ def run(cmd: list[str], log: Path) -> None:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1])
     ap.add_argument("--data", required=True, help="training dataset root")
     ap.add_argument("--test", required=True, help="test dataset root (seeds the training never saw)")
     ap.add_argument("--test-split", default="test")
@@ -105,6 +108,7 @@ def main():
     atomic_write_text(out / "trade.json", json.dumps(report, indent=2) + "\n")
     atomic_write_text(out / "trade.md", table(rows))
     print(table(rows))
+    record("geometry_trade", report)
 
 
 def row(scale: float, C: int, s_step: float, run_dir: Path, eval_dir: Path) -> dict:

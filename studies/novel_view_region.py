@@ -1,4 +1,6 @@
-"""Where a model's novel-view error lies: the rim of the splatted region against its interior.
+"""Study: produced the novel-view region table of docs/results.md (the rim: 4 % of the right view, 56 % of its error).
+
+Where a model's novel-view error lies: the rim of the splatted region against its interior.
 
 Not a speed benchmark but an account of the novel-view scores. The splatted region
 (rendered alpha >= 0.5, what ``bevgs eval`` scores) has a rim along the ROI's edges
@@ -13,7 +15,7 @@ and then averaged over frames:
 
 and what share of the splatted pixels, and of the model's squared error, the rim holds.
 
-    OMP_WAIT_POLICY=passive python bench/novel_view_region.py DATA_ROOT [--ckpt RUN] \\
+    OMP_WAIT_POLICY=passive python studies/novel_view_region.py DATA_ROOT [--ckpt RUN] \\
         [--split test] [--limit N] [--threads 2] [--out region.json]
 """
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +38,9 @@ from bevgs.metrics.image import masked_psnr
 from bevgs.model.bevgs import target_views
 from bevgs.model.car_plane import warp_views
 from bevgs.model.loading import load_model
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 VIEWS = ("right", "next")
 
@@ -98,6 +104,7 @@ def main():
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    record("novel_view_region", res)
 
 
 if __name__ == "__main__":

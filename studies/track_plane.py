@@ -1,4 +1,6 @@
-"""Not a speed benchmark: how well the drive's own poses correct the car plane.
+"""Study: produced track_plane's TRACK_SD_SCALE and ROLL_PRIOR_CM_PER_M and the track-plane tables of docs/results.md.
+
+Not a speed benchmark: how well the drive's own poses correct the car plane.
 
 For every frame of a split, ``bevgs.model.track_plane`` fits the car plane's offset and
 tilt to the road under the other frames' cameras (``--past``: the earlier ones alone, as
@@ -14,13 +16,15 @@ of ``TrackPlane.sd_map`` at scale 1 without the roll, and the sd of its slope ac
 road (what ``TRACK_SD_SCALE`` and ``ROLL_PRIOR_CM_PER_M`` are set to, from the training
 frames), and Spearman's rho of ``sd_map`` against the cells' |error|.
 
-    python bench/track_plane.py data/g_train --split train --every 4 [--past]
-    python bench/track_plane.py data/f_test [--ckpt runs/geo_shape2] [--past]
+    python studies/track_plane.py data/g_train --split train --every 4 [--past]
+    python studies/track_plane.py data/f_test [--ckpt runs/geo_shape2] [--past]
 """
 
 import argparse
 import json
+import sys
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,6 +36,9 @@ from bevgs.frames import GEOMETRY_GRID, ins_pose, valid_elevation_mask
 from bevgs.metrics.geometry import relief, spearman_rho
 from bevgs.model.car_plane import CarPlane
 from bevgs.model.track_plane import track_planes
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 
 def error_plane(err: np.ndarray, v: np.ndarray, gx, gz) -> tuple[float, float, float]:
@@ -123,6 +130,7 @@ def main():
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)
+    record("track_plane", result)
 
 
 if __name__ == "__main__":

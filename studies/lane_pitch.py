@@ -1,4 +1,6 @@
-"""Can lane markings show the body's pitch against the road? How well, and what it is worth.
+"""Study: produced the lane-pitch table of docs/results.md and lane_pitch's PITCH_PRIOR_CM_PER_M and SE_FLOOR_CM_PER_M.
+
+Can lane markings show the body's pitch against the road? How well, and what it is worth.
 
 Not a speed benchmark. ``bevgs.model.lane_pitch`` reads the road's tilt against the car
 plane (cm of elevation per m of distance) from two or more straight lane markings in one
@@ -15,14 +17,15 @@ the ``--prior`` spread, times z), or with ``--gain k``: k x tilt x z (k fitted o
 frames); and, without ``--gain``, run again with the mount turned by the shrunk tilt
 (``LanePitch.mount``: the model's car-plane prior then carries it).
 
-    OMP_WAIT_POLICY=passive python bench/lane_pitch.py data/g_train --split train --every 8
-    OMP_WAIT_POLICY=passive python bench/lane_pitch.py data/f_test --ckpt runs/geo_shape2
+    OMP_WAIT_POLICY=passive python studies/lane_pitch.py data/g_train --split train --every 8
+    OMP_WAIT_POLICY=passive python studies/lane_pitch.py data/f_test --ckpt runs/geo_shape2
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +41,9 @@ from bevgs.model.car_plane import car_plane_elevation
 from bevgs.model.lane_pitch import PITCH_PRIOR_CM_PER_M, USABLE_ABS_CM_PER_M, USABLE_SE_CM_PER_M, lane_pitch
 from bevgs.model.inputs import run_model
 from bevgs.model.loading import load_model
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from _record import record  # noqa: E402  (bench/_record.py)
 
 
 def gt_tilt(sample: dict) -> float:
@@ -93,7 +99,7 @@ def model_aae(ckpt: str, root: str, split: str, rows: list[dict], found: dict, p
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[1].split("\n")[0])
     ap.add_argument("root")
     ap.add_argument("--split", default="test")
     ap.add_argument("--every", type=int, default=1, help="every Nth frame of the split")
@@ -124,6 +130,7 @@ def main():
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({**res, "frames": rows}, indent=2) + "\n")
+    record("lane_pitch", res)
 
 
 if __name__ == "__main__":
