@@ -39,12 +39,32 @@ def register(sub):
                         "noise and blur (for models meant for other cameras); broad: material families (asphalt "
                         "of several gradings, concrete, sealed, patched, worn, fresh), coloured skies, specular "
                         "sun, tone curves, vignetting and a stereo mismatch (for models meant for other renderers)")
+    p.add_argument("--ins-noise", type=_ins_noise, default=1.0, metavar="LEVEL",
+                   help="errors of the INS records written to the index (lon, lat, alt, yaw, pitch, roll): "
+                        "rtk (default): an RTK-grade unit, 1 sigma roll and pitch 0.03 deg, heading 0.1 deg, "
+                        "position 1 cm horizontal (east and north) and 2 cm vertical, each drifting slowly "
+                        "(first-order Gauss-Markov, time constant 10 s), so consecutive frames differ by a "
+                        "fraction of that; off: exact records (the data written before this option); a number: "
+                        "the rtk errors times it. Images, GT and point clouds are the truth at any level, and "
+                        "the level is in the dataset's synth.json")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
     p.add_argument("--workers", type=int, default=1,
                    help="sequences rendered at once in separate processes (default 1); the data are the "
                         "same bytes for any number")
     p.set_defaults(func=run)
+
+
+def _ins_noise(text: str) -> float:
+    """argparse type of ``--ins-noise``: rtk, off or a scale factor."""
+    import argparse
+
+    from ..data.synth import parse_ins_noise
+
+    try:
+        return parse_ins_noise(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def run(args) -> int:
@@ -58,7 +78,8 @@ def run(args) -> int:
                       test_fraction=args.test_fraction, seed=args.seed, supersample=args.supersample,
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
                       pitch_range=tuple(args.pitch_range), appearance=args.appearance, pose=args.pose,
-                      camera_height=args.camera_height, suspension=not args.no_suspension)
+                      camera_height=args.camera_height, suspension=not args.no_suspension,
+                      ins_noise=args.ins_noise)
     if not 0 <= cfg.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
     if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:

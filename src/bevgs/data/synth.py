@@ -20,7 +20,13 @@ Each sequence is a straight stretch of road driven at 2-11 m/s and recorded at
   the datasets made with it reproduce byte for byte.
 
 INS records are written so that the RSRD pose formula (``frames.ins_pose``)
-recovers each frame's exact camera pitch and roll. GT is the mean of the true
+recovers each frame's exact camera pitch and roll, then (``SynthConfig.ins_noise``,
+on by default) the errors of an RTK-grade INS are added to the records' lon, lat,
+alt, yaw, pitch and roll (``INS_NOISE_SIGMAS``): each channel drifts as a
+first-order Gauss-Markov process with time constant ``INS_NOISE_TAU_S``, so the
+error between consecutive frames is a fraction of the absolute one. The errors
+come from their own random stream: the images, GT and point clouds are the truth
+and do not change with the noise setting. GT is the mean of the true
 surface over each 3 cm cell of the frame's vertical frame, sampled 4 x 4 per
 cell; the point cloud holds exactly those samples of the valid cells (plus
 clutter outside the ROI), so ``preprocess`` rebuilds the GT. Everything is
@@ -39,8 +45,8 @@ import torch
 
 from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from ..fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
-from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, cam2vert, decompose_xyz, enu_to_lla, ins_angles,
-                      ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
+from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, RSRD_DEG2RAD, cam2vert, decompose_xyz, enu_to_lla,
+                      ins_angles, ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
 from ..validate import number
 from .pcd import write_pcd
 from .raycast import render
@@ -69,6 +75,20 @@ SUSPENSION_SIGMAS = {"pitch_deg": 0.15, "roll_deg": 0.10, "bounce_m": 0.003}
 #: and cross-fall in percent, vertical curvature as the change of grade in percent
 #: per metre (0.1 %/m is a crest or sag of 1 km radius).
 ROAD_MACRO_GEOMETRY = {"grade_pct": (-2.0, 2.0), "crossfall_pct": (0.5, 2.5), "grade_change_pct_per_m": (-0.06, 0.06)}
+#: The errors of an RTK-grade INS/GNSS solution (1 sigma), per channel of the written
+#: records: position in ENU metres (converted to lon, lat, alt), attitude in the record's
+#: degrees. ``SynthConfig.ins_noise`` scales them all (1: this grade; 0: exact records).
+INS_NOISE_SIGMAS = {"east_m": 0.01, "north_m": 0.01, "up_m": 0.02, "yaw_deg": 0.1, "pitch_deg": 0.03, "roll_deg": 0.03}
+INS_NOISE_CHANNELS = tuple(INS_NOISE_SIGMAS)
+#: s, the correlation time of the errors: each channel is a first-order Gauss-Markov process,
+#: e_k = phi e_(k-1) + sqrt(1 - phi^2) sigma w_k, phi = exp(-dt / tau), e_0 ~ N(0, sigma^2)
+INS_NOISE_TAU_S = 10.0
+#: The errors of sequence s are drawn from ``numpy.random.default_rng([seed, s, INS_NOISE_STREAM])``,
+#: a stream no other draw uses (1 is the GT's and point clouds')
+INS_NOISE_STREAM = 2
+#: Named levels of ``--ins-noise`` (scale factors of ``INS_NOISE_SIGMAS``)
+INS_NOISE_LEVELS = {"rtk": 1.0, "off": 0.0}
+INS_NOISE_MAX = 100.0
 
 
 @dataclass
@@ -96,6 +116,10 @@ class SynthConfig:
     #: shifts the GT of a flat road by 100 (1.1 - camera_height) cm.
     camera_height: float = REF_PLANE_Y
     suspension: bool = True  # ``rest``: suspension pitch, roll and bounce (off: the body rests exactly)
+    #: scale of the INS errors drawn into the written records (``INS_NOISE_SIGMAS``): 1 an
+    #: RTK-grade unit, 0 exact records (as the generator wrote them before the option existed);
+    #: a name of ``INS_NOISE_LEVELS`` is accepted too
+    ins_noise: float = 1.0
 
     def __post_init__(self):
         if self.pose not in POSE_MODELS:
@@ -106,6 +130,7 @@ class SynthConfig:
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"SynthConfig.{name} must be finite, got {getattr(self, name)}")
         self.pitch_range = tuple(float(v) for v in self.pitch_range)
+        self.ins_noise = parse_ins_noise(self.ins_noise)
 
     @property
     def dates(self) -> tuple[str, ...]:
@@ -113,7 +138,28 @@ class SynthConfig:
 
 
 #: Settings a manifest written before they existed stands for (the generator then).
-LEGACY_SETTINGS = {"pose": "free", "camera_height": REF_PLANE_Y, "suspension": True}
+LEGACY_SETTINGS = {"pose": "free", "camera_height": REF_PLANE_Y, "suspension": True, "ins_noise": 0.0,
+                   "ins_noise_model": None}
+
+
+def parse_ins_noise(level) -> float:
+    """The INS noise scale of ``level``: a name of ``INS_NOISE_LEVELS`` ("rtk", "off") or a
+    factor in [0, ``INS_NOISE_MAX``] of the RTK-grade sigmas."""
+    if isinstance(level, str):
+        name = level.strip().lower()
+        if name in INS_NOISE_LEVELS:
+            return INS_NOISE_LEVELS[name]
+        try:
+            level = float(name)
+        except ValueError:
+            raise ValueError(f"unknown INS noise level {level!r}: expected one of {sorted(INS_NOISE_LEVELS)} "
+                             "or a scale factor of the RTK-grade errors") from None
+    if isinstance(level, bool) or not isinstance(level, (int, float, np.floating, np.integer)):
+        raise ValueError(f"INS noise level must be a name or a number, got {level!r}")
+    level = float(level)
+    if not (np.isfinite(level) and 0.0 <= level <= INS_NOISE_MAX):
+        raise ValueError(f"INS noise scale must be within [0, {INS_NOISE_MAX:g}], got {level}")
+    return level
 
 
 # ------------------------------------------------------------------ calibration
@@ -597,8 +643,13 @@ def clutter_points(rng, n: int = 4000) -> np.ndarray:
 # ----------------------------------------------------------------------- writing
 
 
-def ins_record(seq: Sequence, pose: FramePose, calib: dict) -> dict:
-    """The RSRD index record of one frame (INS attitude in the LiDAR frame, LLA of the INS)."""
+def ins_record(seq: Sequence, pose: FramePose, calib: dict, error=None) -> dict:
+    """The RSRD index record of one frame (INS attitude in the LiDAR frame, LLA of the INS).
+
+    ``error``: None, the exact record; else the INS errors of the frame, a mapping of
+    ``INS_NOISE_CHANNELS`` (a row of ``ins_errors``): the position error (ENU metres) moves
+    the point whose lon, lat and alt are written, the attitude errors (deg) add to the
+    record's yaw, pitch and roll."""
     R_l2c = calib["R"]
     if pose.body_from_road is not None:  # rest: the INS measures the body's attitude
         yaw, pitch, roll = ins_angles(rot_z(seq.heading) @ pose.body_from_road.T)  # R_cur2enu
@@ -606,11 +657,66 @@ def ins_record(seq: Sequence, pose: FramePose, calib: dict) -> dict:
         yaw, pitch, roll = ins_angles_for_camera(pose.pitch, pose.roll, pose.yaw - seq.heading, R_l2c)
     enu_from_road = rot_z(seq.heading)
     lidar_road = pose.centre + pose.cam_from_road().T @ np.asarray(calib["T"])
-    lon, lat, alt = enu_to_lla(enu_from_road @ lidar_road, *seq.lla_ref)
+    enu = enu_from_road @ lidar_road
+    if error is not None:
+        enu = enu + np.array([error["east_m"], error["north_m"], error["up_m"]], dtype=np.float64)
+        yaw = float((yaw + error["yaw_deg"]) % (2 * np.pi / RSRD_DEG2RAD))  # the range ``ins_angles`` writes
+        pitch, roll = float(pitch + error["pitch_deg"]), float(roll + error["roll_deg"])
+    lon, lat, alt = enu_to_lla(enu, *seq.lla_ref)
     vel = enu_from_road @ np.array([0.0, seq.speed, 0.0])
     return {"time": pose.time, "lon": lon, "lat": lat, "alt": alt * 1000.0, "vel_e": float(vel[0] * 1000),
             "vel_n": float(vel[1] * 1000), "yaw": yaw, "roll": roll, "pitch": pitch,
             "path": f"dense/{seq.name}"}
+
+
+def gauss_markov(rng, n: int, sigma, tau: float, dt: float) -> np.ndarray:
+    """[n, len(sigma)] first-order Gauss-Markov series, one column per channel:
+    e_0 ~ N(0, sigma^2), e_k = phi e_(k-1) + sqrt(1 - phi^2) sigma w_k, phi = exp(-dt / tau),
+    so every e_k has standard deviation sigma and the lag-1 correlation is phi. The first
+    m rows do not depend on n (a longer series extends a shorter one)."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    w = rng.standard_normal((n, sigma.size))
+    phi = np.exp(-dt / tau)
+    drive = np.sqrt(1.0 - phi * phi)
+    e = np.empty((n, sigma.size))
+    for k in range(n):
+        e[k] = w[k] if k == 0 else phi * e[k - 1] + drive * w[k]
+    return e * sigma
+
+
+def ins_errors(cfg: SynthConfig, index: int, n: int | None = None) -> np.ndarray | None:
+    """[n, 6] INS errors of the frames of sequence ``index`` (columns ``INS_NOISE_CHANNELS``:
+    ENU metres, then yaw, pitch, roll in degrees; n: ``cfg.frames``), or None when
+    ``cfg.ins_noise`` is 0. Drawn from the sequence's own stream (``INS_NOISE_STREAM``), so
+    they change nothing else the generator draws; a scale factor scales the same draws."""
+    if cfg.ins_noise == 0:
+        return None
+    rng = np.random.default_rng([cfg.seed, index, INS_NOISE_STREAM])
+    sigma = [cfg.ins_noise * INS_NOISE_SIGMAS[c] for c in INS_NOISE_CHANNELS]
+    return gauss_markov(rng, n or cfg.frames, sigma, INS_NOISE_TAU_S, FRAME_DT)
+
+
+def ins_noise_model(cfg: SynthConfig) -> dict | None:
+    """The INS error model of ``cfg`` as the manifest records it (None: exact records)."""
+    if cfg.ins_noise == 0:
+        return None
+    return {"grade": "rtk" if cfg.ins_noise == 1 else f"rtk x {cfg.ins_noise:g}",
+            "fields": ["lon", "lat", "alt", "yaw", "pitch", "roll"],
+            "sigma": {c: cfg.ins_noise * v for c, v in INS_NOISE_SIGMAS.items()},
+            "process": "first-order Gauss-Markov per channel: e_k = phi e_(k-1) + sqrt(1 - phi^2) sigma w_k, "
+                       "phi = exp(-dt / tau), e_0 ~ N(0, sigma^2)",
+            "tau_s": INS_NOISE_TAU_S, "dt_s": FRAME_DT,
+            "stream": f"numpy.random.default_rng([seed, sequence, {INS_NOISE_STREAM}])"}
+
+
+def sequence_records(seq: Sequence, index: int, cfg: SynthConfig, calib: dict | None = None,
+                     noise: bool = True) -> list[dict]:
+    """The index records of every frame of sequence ``index`` (``seq = make_sequence(index, cfg)``):
+    as ``write_dataset`` writes them (``noise``), or exact (the generator's truth)."""
+    calib = calib if calib is not None else calibration_for(seq.date_index, cfg.seed, cfg)
+    errors = ins_errors(cfg, index, len(seq.poses)) if noise else None
+    return [ins_record(seq, pose, calib, None if errors is None else dict(zip(INS_NOISE_CHANNELS, errors[k])))
+            for k, pose in enumerate(seq.poses)]
 
 
 def render_frame(seq: Sequence, pose: FramePose, calib: dict, cfg: SynthConfig, gen: torch.Generator):
@@ -646,6 +752,7 @@ def manifest_settings(cfg: SynthConfig) -> dict:
     """The settings that decide a dataset's content, as ``synth.json`` records them."""
     settings = {k: v for k, v in asdict(cfg).items() if k != "sequences"}
     settings["pitch_range"] = list(settings["pitch_range"])
+    settings["ins_noise_model"] = ins_noise_model(cfg)
     return settings
 
 
@@ -668,6 +775,7 @@ def config_from_manifest(d: dict, sequences: int) -> SynthConfig:
     """The SynthConfig of a ``synth.json`` (settings it predates take their legacy values)."""
     d = {**LEGACY_SETTINGS, **d}
     d["pitch_range"] = tuple(d["pitch_range"])
+    d.pop("ins_noise_model")  # follows from ins_noise (``_check_manifest`` holds them together)
     return SynthConfig(sequences=sequences, **d)
 
 
@@ -767,6 +875,7 @@ def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
     rng = np.random.default_rng([cfg.seed, s, 1])
     gen = torch.Generator().manual_seed(cfg.seed * 100003 + s)
     layout = RSRDLayout(out)
+    errors = ins_errors(cfg, s, len(seq.poses))  # None: exact records
     records = []
     for k, pose in enumerate(seq.poses):
         split = seq_splits[k // cfg.chunk]
@@ -780,7 +889,8 @@ def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
             pts = np.concatenate([samples, clutter_points(rng)])
             write_pcd(layout.pcd_path("train", seq.name, pose.time), vertical_to_lidar(pts, pose, calib),
                       cfg.pcd_binary)
-        records.append(ins_record(seq, pose, calib))
+        error = None if errors is None else dict(zip(INS_NOISE_CHANNELS, errors[k]))
+        records.append(ins_record(seq, pose, calib, error))
         yield k
     # index chunks last: their presence marks the sequence as complete
     for c, path in enumerate(index_paths):
