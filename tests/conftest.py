@@ -15,7 +15,8 @@ torch.set_num_threads(2)
 def synth_cfg():
     from bevgs.data.synth import SynthConfig
 
-    return SynthConfig(sequences=2, frames=4, chunk=2, test_fraction=0.25, seed=3)
+    # exact INS records: the tests that use it check geometry the records carry exactly
+    return SynthConfig(sequences=2, frames=4, chunk=2, test_fraction=0.25, seed=3, ins_noise="off")
 
 
 @pytest.fixture(scope="session")
