@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .frames import GEOMETRY_GRID
+from .validate import InputError, Range, describe, known_keys, load_json_text, number, suggestion
 
 #: RSRD half-resolution frames (px); named apart so that no tuple order can be mistaken.
 RSRD_IMAGE_WIDTH = 960
@@ -174,8 +175,9 @@ PRESETS = {"paper": paper_preset, "cpu": cpu_preset}
 def get_preset(name: str) -> Config:
     try:
         return PRESETS[name]()
-    except KeyError:
-        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None
+    except (KeyError, TypeError):
+        raise InputError(f"unknown preset {describe(name)}{suggestion(name, PRESETS)}; expected one of "
+                         f"{sorted(PRESETS)}") from None
 
 
 #: Fields that must be at least 1 when they are overridden.
@@ -184,48 +186,135 @@ POSITIVE_FIELDS = {("train", "epochs"), ("train", "batch_size"), ("model", "chan
 SECTIONS = ("data", "model", "train")
 
 
+def _r(lo, hi, what="", unit="", open_lo=False):
+    return Range(lo, hi, unit, what, open_lo=open_lo)
+
+
+#: The accepted values of every numeric field, declared once: a config read from a file (a
+#: run's config.json, a model file's or an ONNX graph's metadata) and every override are
+#: checked against them (``check_field``), so that ``channels: 1e9`` or ``offset_bins: -5``
+#: is a message naming the file and the field, not a failed allocation.
+FIELD_LIMITS = {
+    ("data", "crop_rows"): _r(32, RSRD_IMAGE_HEIGHT, "rows kept from the top of the 960 x 540 image"),
+    ("data", "image_scale"): _r(0.03, 1.0, "resize factor of the crop"),
+    ("model", "channels"): _r(1, 1024, "feature channels C"),
+    ("model", "n_anchors"): _r(1, 200, "height anchors per cell"),
+    ("model", "texture_patch"): _r(1, 15, "side of the colour skip's RGB patch (px, odd)"),
+    ("model", "offset_bins"): _r(2, 1000, "classes of the offset head"),
+    ("model", "offset_range_cm"): _r(0.0, 100.0, "half-span of the offset bins", "cm", open_lo=True),
+    ("model", "spread_scale"): _r(0.0, 100.0, "uncertainty scale", open_lo=True),
+    ("model", "texture_factor"): _r(1, 8, "texture cells per geometry cell and axis"),
+    ("model", "gaussian_upsample"): _r(1, 4, "Gaussian cells per texture cell and axis"),
+    ("model", "sh_degree"): _r(0, 3, "spherical-harmonics degree"),
+    ("model", "gaussian_scale"): _r(0.0, 0.1, "isotropic Gaussian scale", "m", open_lo=True),
+    ("model", "gaussian_opacity"): _r(0.0, 1.0, "opacity", open_lo=True),
+    ("train", "epochs"): _r(1, 100_000),
+    ("train", "batch_size"): _r(1, 4096),
+    ("train", "lr"): _r(0.0, 10.0, "learning rate", open_lo=True),
+    ("train", "lr_final_ratio"): _r(0.0, 1.0),
+    ("train", "weight_decay"): _r(0.0, 10.0),
+    ("train", "grad_clip"): _r(0.0, 1e6, "0 disables"),
+    ("train", "seed"): _r(0, 2 ** 63 - 1),
+    ("train", "num_workers"): _r(0, 256),
+    ("train", "l1_weight"): _r(0.0, 1.0),
+    ("train", "bin_weight"): _r(0.0, 100.0),
+    ("train", "shape_weight"): _r(0.0, 100.0),
+    ("train", "relief_weight"): _r(0.0, 100.0),
+}
+#: The accepted values of the fields that name a choice.
+FIELD_CHOICES = {
+    ("model", "texture_skip"): ("colour", "none"),
+    ("model", "geometry_prior"): GEOMETRY_PRIORS,
+}
+#: Longest string field (a timm model name).
+MAX_NAME = 200
+
+
+class ConfigError(InputError):
+    """A config (a file's or an override) with an unknown key or a value outside its range."""
+
+
+def _field_types(cls) -> dict[str, str]:
+    return {f.name: str(f.type) for f in dataclasses.fields(cls)}
+
+
+def check_field(section: str, name: str, value, source, typ: str | None = None):
+    """``value`` of ``section.name`` checked against its type and ``FIELD_LIMITS`` /
+    ``FIELD_CHOICES``; returns it (an integral float of an int field as an int)."""
+    cls = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig}[section]
+    typ = typ or _field_types(cls)[name]
+    where = f"{source}: '{section}.{name}'"
+    if typ == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} = {describe(value)}: expected true or false")
+        return value
+    if typ == "str":
+        choices = FIELD_CHOICES.get((section, name))
+        if not isinstance(value, str) or len(value) > MAX_NAME or (choices and value not in choices):
+            raise ConfigError(f"{where} = {describe(value)}: expected "
+                              + (f"one of {list(choices)}" if choices else f"a name of at most {MAX_NAME} characters"))
+        return value
+    rng = FIELD_LIMITS.get((section, name))
+    v = number(value, f"{section}.{name}", source, rng, integer=typ == "int", error=ConfigError)
+    if (section, name) == ("model", "texture_patch") and v % 2 == 0:
+        raise ConfigError(f"{where} = {v}: expected an odd number (the patch is centred on its pixel)")
+    return v
+
+
 def apply_overrides(cfg: Config, overrides: dict | None) -> Config:
     """Set the given fields of ``cfg`` in place and return it: the one way a preset or a
     run's config is changed (by the command line, by ``bevgs ablate``, on resume).
 
     ``overrides`` is ``{"data" | "model" | "train": {field: value}}``; a value of None
     means "not given" and leaves the field as it is. Unknown sections and fields are
-    refused, and so are counts below 1.
+    refused, and so are counts below 1 and values outside ``FIELD_LIMITS``.
     """
     for section, values in (overrides or {}).items():
         if section not in SECTIONS:
-            raise ValueError(f"unknown config section {section!r}; expected one of {SECTIONS}")
+            raise ConfigError(f"unknown config section {section!r}{suggestion(section, SECTIONS)}; "
+                              f"expected one of {SECTIONS}")
         sub = getattr(cfg, section)
         names = {f.name for f in dataclasses.fields(sub)}
         for name, value in values.items():
             if name not in names:
-                raise ValueError(f"unknown {section} field {name!r}; expected one of {sorted(names)}")
+                raise ConfigError(f"unknown {section} field {name!r}{suggestion(name, names)}; "
+                                  f"expected one of {sorted(names)}")
             if value is None:
                 continue
-            if (section, name) in POSITIVE_FIELDS and value < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be positive")
-            setattr(sub, name, value)
+            if (section, name) in POSITIVE_FIELDS and isinstance(value, (int, float)) and value < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be positive")
+            setattr(sub, name, check_field(section, name, value, f"--{name.replace('_', '-')}"))
     return cfg
 
 
 def config_from_dict(d: dict, source: str = "config") -> Config:
-    """Rebuild a Config, refusing unknown keys (a typo must not be silently ignored)."""
+    """Rebuild a Config, refusing unknown keys (a typo must not be silently ignored: the
+    nearest known key is suggested), an unknown preset and values outside ``FIELD_LIMITS``.
+    Keys left out take their defaults (configs written before a field existed)."""
 
-    def build(cls, values, where):
+    def build(cls, values, where, section=None):
         if not isinstance(values, dict):
-            raise ValueError(f"{source}: {where} must be a mapping, got {type(values).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - names
-        if unknown:
-            raise ValueError(f"{source}: unknown key(s) {sorted(unknown)} in {where}; expected {sorted(names)}")
-        return cls(**values)
+            raise ConfigError(f"{source}: {where} must be a mapping, got {describe(values)}")
+        names = _field_types(cls)
+        known_keys(values, names, f"{source}: {where}", error=ConfigError)
+        if section is None:
+            return cls(**values)
+        return cls(**{k: check_field(section, k, v, source, names[k]) for k, v in values.items()})
 
+    if not isinstance(d, dict):
+        raise ConfigError(f"{source}: the config is {describe(d)}, expected a mapping")
     d = dict(d)
-    sub = {k: d.pop(k, {}) for k in ("data", "model", "train")}
+    sub = {k: d.pop(k, {}) for k in SECTIONS}
+    known_keys(d, [f.name for f in dataclasses.fields(Config)] + list(SECTIONS), f"{source}: the top level",
+               error=ConfigError)
+    preset = d.get("preset", "paper")
+    if not isinstance(preset, str) or preset not in PRESETS:
+        raise ConfigError(f"{source}: 'preset' = {describe(preset)}{suggestion(preset, PRESETS)}: expected one of "
+                          f"the presets {sorted(PRESETS)}")
     cfg = build(Config, d, "the top level")
-    cfg.data = build(DataConfig, sub["data"], "'data'")
-    cfg.model = build(ModelConfig, sub["model"], "'model'")
-    cfg.train = build(TrainConfig, sub["train"], "'train'")
+    cfg.data = build(DataConfig, sub["data"], "'data'", "data")
+    cfg.model = build(ModelConfig, sub["model"], "'model'", "model")
+    cfg.train = build(TrainConfig, sub["train"], "'train'", "train")
     return cfg
 
 
@@ -237,7 +326,7 @@ def load_config(path: str | Path) -> Config:
     if not path.is_file():
         raise FileNotFoundError(f"no config found at {path}")
     try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
-    return config_from_dict(d, source=str(path))
+        text = path.read_text(encoding="utf-8")
+    except (UnicodeDecodeError, OSError) as e:
+        raise ConfigError(f"{path}: not a readable config ({type(e).__name__}); expected JSON") from None
+    return config_from_dict(load_json_text(text, path, error=ConfigError), source=str(path))

@@ -89,6 +89,12 @@ MAX_RECORD_STRING = 512
 EIGHT_BIT_MODES = {"RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr", "LAB", "HSV"}
 #: Largest camera file / INS record file read (bytes).
 MAX_SMALL_FILE = 1 << 20
+#: Largest skew K[0][1] accepted, relative to fx (and then taken as 0): under 1e-3 px across any image.
+MAX_SKEW = 1e-6
+#: Largest image read (pixels, from its header, before it is decoded): an 8K frame has 33M.
+MAX_IMAGE_PIXELS = 40_000_000
+#: Largest memory an image's decoding may take (bytes: the decoded image and its RGB copy).
+MAX_IMAGE_BYTES = 320 << 20
 
 
 # ------------------------------------------------------------------ describing values
@@ -206,13 +212,25 @@ def numbers_of(value, n: int) -> list | None:
 
 def intrinsics(K: np.ndarray, source, field: str = "K", size: tuple[int, int] | None = None,
                error=InputError) -> np.ndarray:
-    """Check a pinhole K [3, 3]: focal lengths in ``LIMITS['focal_px']``, last row (0, 0, 1),
-    the principal point inside the image of ``size`` = (width, height) when given."""
-    if abs(K[2, 2] - 1.0) > 1e-9 or np.any(K[2, :2] != 0) or K[1, 0] != 0:
-        raise error(f"{source}: '{field}' is not a pinhole intrinsic matrix (expected [[fx, 0, cx], "
-                    f"[0, fy, cy], [0, 0, 1]]), got {np.round(K, 4).tolist()}")
+    """Check a pinhole K [3, 3]: focal lengths in ``LIMITS['focal_px']``, K[1][0] = 0, last row
+    (0, 0, 1), no skew (K[0][1] = 0: the projection code assumes none; one below ``MAX_SKEW``
+    fx is set to 0), the principal point inside the image of ``size`` = (width, height) when
+    given. Returns K (a copy where a negligible skew was set to 0). The error names the entry."""
+    expected = "a pinhole intrinsic matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]"
+    for (r, c), want in (((1, 0), 0.0), ((2, 0), 0.0), ((2, 1), 0.0), ((2, 2), 1.0)):
+        if abs(K[r, c] - want) > 1e-9:
+            raise error(f"{source}: '{field}[{r}][{c}]' = {describe(float(K[r, c]))}: expected {want:g} "
+                        f"({expected}), got {np.round(K, 4).tolist()}")
     number(K[0, 0], f"{field} fx", source, "focal_px", error=error)
     number(K[1, 1], f"{field} fy", source, "focal_px", error=error)
+    skew = float(K[0, 1])
+    if abs(skew) > MAX_SKEW * abs(K[0, 0]):
+        raise error(f"{source}: '{field}[0][1]' (the skew) = {describe(skew)}: expected 0 ({expected}); bevgs "
+                    "projects with zero skew (the images of RSRD and of rectified cameras have none), so a "
+                    "skewed camera is refused rather than misread; rectify the images or give a K without skew")
+    if skew != 0.0:  # below MAX_SKEW * fx: under a thousandth of a pixel anywhere in the image
+        K = K.copy()
+        K[0, 1] = 0.0
     if size is not None:
         w, h = size
         number(K[0, 2], f"{field} cx", source, Range(0.0, float(w), "px", "inside the image width"), error=error)
@@ -232,6 +250,113 @@ def rotation(R: np.ndarray, source, field: str = "R", error=InputError) -> np.nd
         raise error(f"{source}: '{field}' is a reflection (det {det:.4f}), expected a proper rotation (det +1); "
                     "an axis of the calibration is flipped")
     return R
+
+
+# ------------------------------------------------------------------ small files a user writes
+
+
+def suggestion(key, known) -> str:
+    """" (did you mean 'x'?)" for the known name nearest ``key``, or ""."""
+    import difflib
+
+    near = difflib.get_close_matches(str(key), [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean '{near[0]}'?)" if near else ""
+
+
+def known_keys(d: dict, known, source, what: str = "key", error=InputError) -> dict:
+    """Refuse keys of ``d`` that are not in ``known`` (a typo must not be dropped silently),
+    suggesting the nearest known one; every key must be a string."""
+    for k in d:
+        if not isinstance(k, str):
+            raise error(f"{source}: {what} {describe(k)} is not a name; expected one of {sorted(known)}")
+    unknown = [k for k in d if k not in known]
+    if unknown:
+        k = unknown[0]
+        more = f" (and {len(unknown) - 1} more: {[describe(u) for u in unknown[1:4]]})" if len(unknown) > 1 else ""
+        raise error(f"{source}: unknown {what} {describe(k)}{suggestion(k, known)}{more}; expected keys "
+                    f"{sorted(known)}")
+    return d
+
+
+def _json_pairs(source, error):
+    def hook(pairs):
+        out = {}
+        for k, v in pairs:
+            if k in out:
+                raise error(f"{source}: duplicate key {describe(k)} in a JSON object; each key may appear once "
+                            "(the file would otherwise mean its last value silently)")
+            out[k] = v
+        return out
+    return hook
+
+
+def load_json_text(text: str, source, error=InputError):
+    """JSON ``text`` of the file ``source``, refusing duplicate keys; a syntax error is one
+    line, ``file:line:col: problem``."""
+    import json
+
+    try:
+        return json.loads(text, object_pairs_hook=_json_pairs(source, error))
+    except json.JSONDecodeError as e:
+        raise error(f"{source}:{e.lineno}:{e.colno}: not valid JSON: {e.msg}") from None
+    except RecursionError:
+        raise error(f"{source}: not valid JSON: nested too deeply") from None
+    except ValueError as e:  # a number too long to convert, an unpaired surrogate
+        if isinstance(e, InputError):
+            raise
+        raise error(f"{source}: not valid JSON: {str(e)[:200]}") from None
+
+
+def _strict_yaml_loader():
+    import yaml
+
+    class StrictLoader(yaml.SafeLoader):
+        """The safe loader, refusing a key that appears twice in one mapping."""
+
+        def construct_mapping(self, node, deep=False):
+            if isinstance(node, yaml.MappingNode):
+                seen = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == "tag:yaml.org,2002:merge":
+                        continue
+                    key = self.construct_object(key_node, deep=True)
+                    try:
+                        hash(key)
+                    except TypeError:
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"a {type(key).__name__} as a key (expected a name)",
+                            key_node.start_mark) from None
+                    if key in seen:
+                        first = seen[key]
+                        raise yaml.constructor.ConstructorError(
+                            None, None, f"duplicate key {describe(key)} (first at line {first.line + 1}); each key "
+                            "may appear once (the file would otherwise mean its last value silently)",
+                            key_node.start_mark)
+                    seen[key] = key_node.start_mark
+            return super().construct_mapping(node, deep=deep)
+
+    return StrictLoader
+
+
+def load_yaml_text(text: str, source, error=InputError):
+    """YAML ``text`` of the file ``source`` (the safe loader: plain data only), refusing
+    duplicate keys; an error is one line, ``file:line:col: problem``."""
+    import yaml
+
+    try:
+        return yaml.load(text, Loader=_strict_yaml_loader())  # noqa: S506 (a SafeLoader subclass)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(source)
+        problem = " ".join(str(e.problem or e.context or "invalid YAML").split())
+        context = f" ({' '.join(str(e.context).split())})" if e.context and e.problem else ""
+        raise error(f"{where}: not valid YAML: {problem}{context}"[:400]) from None
+    except yaml.YAMLError as e:  # a reader error: a character YAML does not allow
+        raise error(f"{source}: not valid YAML: {' '.join(str(e).split())[:300]}") from None
+    except RecursionError:
+        raise error(f"{source}: not valid YAML: nested too deeply") from None
+    except (ValueError, TypeError, OverflowError) as e:  # a constructor's own error (a date out of range)
+        raise error(f"{source}: not valid YAML: {' '.join(str(e).split())[:200]}") from None
 
 
 # ------------------------------------------------------------------ records
@@ -366,6 +491,75 @@ def point_cloud(points: np.ndarray, path) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ images
+
+#: Bytes per pixel of the decoded image, by mode (what ``im.load()`` allocates).
+MODE_BYTES = {"1": 1, "L": 1, "P": 1, "LA": 2, "PA": 2, "La": 2, "RGB": 3, "YCbCr": 3, "LAB": 3, "HSV": 3,
+              "RGBA": 4, "RGBa": 4, "RGBX": 4, "CMYK": 4, "I": 4, "F": 4, "I;16": 2, "I;16B": 2, "I;16L": 2,
+              "I;16N": 2}
+#: EXIF orientation -> what ``PIL.ImageOps.exif_transpose`` does to show the image upright.
+EXIF_ORIENTATIONS = {1: "none (upright)", 2: "mirrored left-right", 3: "rotated 180", 4: "mirrored top-bottom",
+                     5: "transposed (mirrored and rotated 90)", 6: "rotated 270", 7: "transversed (mirrored and "
+                     "rotated 270)", 8: "rotated 90"}
+EXIF_ORIENTATION_TAG = 0x0112
+
+
+def exif_orientation(im) -> int:
+    """The EXIF orientation tag of ``im`` (1, upright, when there is none or it is not 1-8)."""
+    try:
+        v = im.getexif().get(EXIF_ORIENTATION_TAG, 1)
+    except Exception:  # a corrupt EXIF block: taken as none (the pixels are what they are)
+        return 1
+    return v if isinstance(v, int) and v in EXIF_ORIENTATIONS else 1
+
+
+def check_image_header(im, path, error=InputError, max_pixels: int = MAX_IMAGE_PIXELS,
+                       max_bytes: int = MAX_IMAGE_BYTES) -> tuple[int, int]:
+    """Check an opened, not yet decoded image (``Image.open`` reads the header only) before
+    anything decodes it: its size and what decoding and an RGB copy would allocate are
+    within the limits, and its mode is 8-bit colour (``image_mode``). Returns (width,
+    height) as the image is shown: after its EXIF orientation (swapped for 5-8).
+
+    Call it on every image read from outside before ``im.load()``, ``convert`` or
+    ``exif_transpose``: a 20 KB palette PNG can announce 16000 x 16000 pixels."""
+    w, h = im.size
+    side = LIMITS["image_side_px"]
+    if not (side.lo <= w <= side.hi and side.lo <= h <= side.hi):
+        raise error(f"{path}: the image header says {w}x{h} pixels; expected each side in [{side.lo:g}, "
+                    f"{side.hi:g}] px")
+    need = w * h * (MODE_BYTES.get(im.mode, 4) + 3)  # the decoded image and its RGB copy
+    if w * h > max_pixels or need > max_bytes:
+        raise error(f"{path}: the image header says {w}x{h} pixels ({w * h / 1e6:.1f} MP, mode {im.mode}); "
+                    f"decoding it would take {need / 2 ** 20:.0f} MiB, more than bevgs reads "
+                    f"({max_pixels / 1e6:.0f} MP, {max_bytes >> 20} MiB); scale the image down first")
+    image_mode(im, path, error=error)
+    return (h, w) if exif_orientation(im) in (5, 6, 7, 8) else (w, h)
+
+
+def read_rgb_image(path, error=InputError):
+    """(the image at ``path`` as 8-bit RGB, shown upright, {"exif_orientation": n, "applied": what
+    was done}): the header checked before decoding (``check_image_header``), the EXIF
+    orientation applied as image viewers do (a phone photo stored sideways is read upright).
+    Any decoding failure is an ``error`` naming the file."""
+    from pathlib import Path
+
+    from PIL import Image, ImageOps
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: image not found")
+    try:
+        with Image.open(path) as im:
+            check_image_header(im, path, error=error)
+            orientation = exif_orientation(im)
+            im.load()
+            shown = ImageOps.exif_transpose(im) if orientation != 1 else im
+            rgb = shown.convert("RGB")
+    except InputError:
+        raise
+    except Exception as e:  # PIL's UnidentifiedImageError, a truncated file, a decoder's error
+        raise error(f"{path}: unreadable image ({type(e).__name__}: {str(e)[:200]})") from None
+    return rgb, {"exif_orientation": orientation, "applied": "none" if orientation == 1 else
+                 EXIF_ORIENTATIONS[orientation]}
 
 
 def image_mode(im, path, error=InputError) -> None:

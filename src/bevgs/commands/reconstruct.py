@@ -120,7 +120,7 @@ def lane_note(lanes) -> str:
 def run(args) -> int:
     from ..outdir import result_folder
 
-    with result_folder(args.out, "reconstruct", args.overwrite) as out:
+    with result_folder(args.out, "reconstruct", args.overwrite, swap=True) as out:
         return _reconstruct(args, out)
 
 
@@ -129,8 +129,9 @@ def _reconstruct(args, out: Path) -> int:
 
     import numpy as np
 
-    from ..infer.reconstruct import (height_note, lane_pitch_mount, load_user_image, predict, prepare_input,
-                                     world_scale, write_outputs, write_summary)
+    from ..infer.outputs import validity_note
+    from ..infer.reconstruct import (height_note, image_reading, lane_pitch_mount, load_user_image, predict,
+                                     prepare_input, world_scale, write_outputs, write_summary)
     from ..model import load_model
 
     t0 = time.perf_counter()
@@ -138,11 +139,15 @@ def _reconstruct(args, out: Path) -> int:
     loaded = load_model(args.ckpt, onnx_ok=True)
     model, cfg = loaded.model, loaded.config
     image = load_user_image(Path(args.image))
+    reading = image_reading(image)
+    if reading["exif_orientation"] != 1:
+        print(f"input: EXIF orientation {reading['exif_orientation']} applied ({reading['applied']}): the image "
+              f"is read upright, {image.size[0]}x{image.size[1]}")
     x, camera, note = prepare_input(image, spec, cfg)
     print(f"input: {note}; network input {cfg.data.input_size[1]}x{cfg.data.input_size[0]} ({cfg.preset} preset)")
-    warning = height_note(spec)
-    if warning:
-        print(f"warning: {warning}")
+    warnings = [w for w in (height_note(spec),) if w]
+    for w in warnings:
+        print(f"warning: {w}")
     R_l2c, lanes, track, offset = spec.R_l2c, None, None, None
     if args.lane_pitch or args.track_plane:
         from ..model.inputs import require_mount
@@ -160,7 +165,11 @@ def _reconstruct(args, out: Path) -> int:
             R_l2c = track.mount(torch.as_tensor(np.asarray(spec.R_l2c, dtype=np.float64))).numpy()
             offset = track.offset_cm if takes_offset else None
         print(f"track plane: {track_note(track, takes_offset)}")
-    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset)
+    rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset, source=args.image)
+    partial = validity_note(rec.validity)
+    if partial:
+        warnings.append(partial)
+        print(f"warning: {partial}")
     if track is not None:
         from ..frames import GEOMETRY_GRID
         from ..model.track_plane import elevation_sd
@@ -185,7 +194,7 @@ def _reconstruct(args, out: Path) -> int:
     written = write_outputs(rec, out, real, args.next_distance, args.video_frames, args.backend)
     rec.timings["total_s"] = time.perf_counter() - t0
     meta = {"image": str(args.image), "input": note, "model": loaded.describe(), "preset": cfg.preset,
-            "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": [warning] if warning else [],
+            "image_reading": reading, "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": warnings,
             "uncertainty": rec.uncertainty_kind}
     if lanes is not None:
         meta["lane_pitch"] = lanes.to_dict()
@@ -194,7 +203,8 @@ def _reconstruct(args, out: Path) -> int:
     summary = write_summary(out, rec, meta, written)
     e = rec.elevation[np.isfinite(rec.elevation)]
     if e.size:
-        print(f"elevation {e.min():.2f} .. {e.max():.2f} cm over {e.size} cells")
+        print(f"elevation {e.min():.2f} .. {e.max():.2f} cm over {e.size} cells "
+              f"({100 * rec.validity.get('share', 1.0):.1f} % of the map valid)")
     for view, sc in rec.scores.items():
         print(f"{view} view: PSNR {sc['psnr']:.2f} dB, SSIM {sc['ssim']:.3f} against the real image (splatted pixels)")
     for p in written + [summary]:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..config import Config, config_from_dict
 from ..frames import LEVEL_CAR_FROM_VERTICAL
-from ..validate import InputError
+from ..validate import InputError, load_json_text
 
 #: The ``metadata_props`` key and format tag of the metadata bevgs embeds in its ONNX files.
 METADATA_KEY = "bevgs"
@@ -56,10 +56,7 @@ def read_metadata(session, path: Path) -> dict:
     if METADATA_KEY not in props:
         raise OnnxModelError(f"{path}: an ONNX model without bevgs metadata; export it with "
                              "'bevgs export RUN --format onnx'")
-    try:
-        meta = json.loads(props[METADATA_KEY])
-    except ValueError as e:
-        raise OnnxModelError(f"{path}: its bevgs metadata is not valid JSON ({str(e)[:200]})") from None
+    meta = load_json_text(props[METADATA_KEY], f"{path} (its bevgs metadata)", error=OnnxModelError)
     if not isinstance(meta, dict) or meta.get("format") != ONNX_FORMAT:
         raise OnnxModelError(f"{path}: bevgs metadata of format {meta.get('format') if isinstance(meta, dict) else None!r}, "
                              f"expected {ONNX_FORMAT!r}")
@@ -83,7 +80,7 @@ class OnnxModel:
         try:
             self.config: Config = config_from_dict(self.meta["config"], source=f"{self.path} metadata")
         except (KeyError, TypeError, ValueError) as e:
-            raise OnnxModelError(f"{self.path}: unusable config in its metadata ({str(e)[:300]})") from None
+            raise OnnxModelError(f"{self.path}: unusable config in its metadata ({str(e)[:400]})") from None
         self.input_names = tuple(i.name for i in self.session.get_inputs())
         self.output_names = tuple(o.name for o in self.session.get_outputs())
         if self.input_names[:3] != BASE_INPUTS:

@@ -17,8 +17,7 @@ names the file, the key, the value and the range.
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +46,8 @@ class CameraSpec:
     #: [3, 3] the calibration's LiDAR/body -> camera rotation (RSRD): the car's up axis for
     #: the geometry's car-plane prior; None (a camera file): the car is level
     R_l2c: np.ndarray | None = None
+    #: the file(s) this camera was read from, for messages
+    source: str | None = field(default=None, compare=False)
 
     def to_dict(self) -> dict:
         return {"K": self.K.tolist(), "width": self.width, "height": self.height,
@@ -67,60 +68,80 @@ def _number(d: dict, key: str, path, default=None, limit: str | V.Range | None =
     return V.number(v, key, path, limit, integer=integer, error=CameraFileError)
 
 
-def load_camera_file(path: str | Path) -> CameraSpec:
-    """Read a YAML/JSON camera file (see the module docstring)."""
+#: The keys a camera file may hold (any other is refused, with the nearest of these suggested).
+CAMERA_KEYS = ("width", "height", "K", "fx", "fy", "cx", "cy", "camera_height", "pitch_deg", "roll_deg", "baseline")
+#: The keys of a ``--ins`` record file: the attitude, and the rest of an RSRD index record.
+INS_FILE_KEYS = tuple(V.RECORD_FIELDS)
+
+
+def read_small_file(path: str | Path, what: str, error=CameraFileError, fmt: str | None = None):
+    """The parsed content of a small YAML/JSON file a user writes (``fmt`` "json" or "yaml";
+    by default from the suffix: .json is JSON, anything else YAML): refused when missing, too
+    large, not text, not valid or holding a key twice; every message names the file."""
     path = Path(path)
     if not path.is_file():
-        raise CameraFileError(f"{path}: camera file not found")
-    if path.stat().st_size > V.MAX_SMALL_FILE:
-        raise CameraFileError(f"{path}: {path.stat().st_size} bytes, too large for a camera file")
+        raise error(f"{path}: {what} not found")
+    size = path.stat().st_size
+    if size > V.MAX_SMALL_FILE:
+        raise error(f"{path}: {size} bytes, too large for {what} (at most {V.MAX_SMALL_FILE} bytes)")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except (UnicodeDecodeError, OSError) as e:
-        raise CameraFileError(f"{path}: not a readable text file ({type(e).__name__})") from None
-    try:
-        if path.suffix.lower() == ".json":
-            d = json.loads(text)
-        else:
-            import yaml
+        raise error(f"{path}: not a readable text file ({type(e).__name__}); expected {what} as UTF-8 "
+                    "YAML or JSON") from None
+    fmt = fmt or ("json" if path.suffix.lower() == ".json" else "yaml")
+    if fmt == "json":
+        return V.load_json_text(text, path, error=error)
+    return V.load_yaml_text(text, path, error=error)
 
-            d = yaml.safe_load(text)
-    except Exception as e:  # RecursionError included: a deeply nested document
-        msg = str(e)[:300]
-        raise CameraFileError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} ({msg})") from None
+
+def load_camera_file(path: str | Path) -> CameraSpec:
+    """Read a YAML/JSON camera file (see the module docstring). Unknown and duplicate keys
+    are refused (a misspelt ``camera_heigth`` would otherwise leave 1.1 m in use), as are K
+    together with fx/fy/cx/cy, and a K with skew (``validate.intrinsics``)."""
+    path = Path(path)
+    d = read_small_file(path, "camera file")
     if not isinstance(d, dict):
         raise CameraFileError(f"{path}: expected a mapping of camera parameters, got {V.describe(d)}")
+    V.known_keys(d, CAMERA_KEYS, path, error=CameraFileError)
     width = _number(d, "width", path, limit="image_side_px", integer=True)
     height = _number(d, "height", path, limit="image_side_px", integer=True)
     if "K" in d:
         if V.numbers_of(d["K"], 9) is None:
             raise CameraFileError(f"{path}: 'K' must be a 3x3 matrix of numbers, got {V.describe(d['K'])}")
         K = V.matrix(d["K"], (3, 3), "K", path, error=CameraFileError)
+        # fx, fy, cx, cy beside K must say the same (one of them would otherwise be ignored)
+        for key, (r, c) in (("fx", (0, 0)), ("fy", (1, 1)), ("cx", (0, 2)), ("cy", (1, 2))):
+            if key in d:
+                v = _number(d, key, path)
+                if abs(v - K[r, c]) > 1e-6 * max(1.0, abs(K[r, c])):
+                    raise CameraFileError(f"{path}: '{key}' = {V.describe(v)} but K[{r}][{c}] = "
+                                          f"{V.describe(float(K[r, c]))}; give the intrinsics once (K, or fx, fy, "
+                                          "cx, cy), or the same values in both")
     else:
         fx = _number(d, "fx", path, limit="focal_px")
         K = np.array([[fx, 0.0, _number(d, "cx", path)], [0.0, _number(d, "fy", path, default=fx), _number(d, "cy", path)],
                       [0.0, 0.0, 1.0]])
-    V.intrinsics(K, path, size=(width, height), error=CameraFileError)
+    K = V.intrinsics(K, path, size=(width, height), error=CameraFileError)
     pitch = np.deg2rad(_number(d, "pitch_deg", path, limit="camera_pitch_deg"))
     roll = np.deg2rad(_number(d, "roll_deg", path, default=0.0, limit="camera_roll_deg"))
     cam_h = _number(d, "camera_height", path, default=REF_PLANE_Y, limit="camera_height_m")
     baseline = _number(d, "baseline", path, limit="baseline_m") if d.get("baseline") is not None else None
-    return CameraSpec(K, width, height, float(pitch), float(roll), cam_h, baseline)
+    return CameraSpec(K, width, height, float(pitch), float(roll), cam_h, baseline, source=str(path))
 
 
 def load_ins_record(path: str | Path) -> dict:
     """A frame's INS record from a JSON file (``--ins``): yaw, pitch and roll in degrees,
-    finite and within ``validate.LIMITS``."""
+    finite and within ``validate.LIMITS``; the other keys of an RSRD record may be there too
+    (checked the same way), any other key or a key given twice is refused."""
     path = Path(path)
-    if not path.is_file():
-        raise CameraFileError(f"{path}: INS record file not found")
-    if path.stat().st_size > V.MAX_SMALL_FILE:
-        raise CameraFileError(f"{path}: {path.stat().st_size} bytes, too large for an INS record")
-    try:
-        record = json.loads(path.read_text())
-    except (ValueError, RecursionError, OSError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise CameraFileError(f"{path}: not valid JSON ({str(e)[:200]})") from None
-    return V.ins_record(record, f"{path}: INS record", keys=V.ATTITUDE_KEYS, error=CameraFileError)
+    record = read_small_file(path, "INS record", fmt="json")
+    if not isinstance(record, dict):
+        raise CameraFileError(f"{path}: INS record is {V.describe(record)}, expected a JSON object with keys "
+                              f"{list(V.ATTITUDE_KEYS)}")
+    V.known_keys(record, INS_FILE_KEYS, f"{path}: INS record", error=CameraFileError)
+    keys = V.ATTITUDE_KEYS + tuple(k for k in INS_FILE_KEYS if k in record and k not in V.ATTITUDE_KEYS)
+    return V.ins_record(record, f"{path}: INS record", keys=keys, error=CameraFileError)
 
 
 def camera_from_rsrd(calib_path: str | Path, record: dict) -> CameraSpec:
@@ -129,7 +150,8 @@ def camera_from_rsrd(calib_path: str | Path, record: dict) -> CameraSpec:
     record = V.ins_record(record, "INS record", keys=V.ATTITUDE_KEYS, error=CameraFileError)
     pitch, roll, _, _ = ins_pose(record, cal.R)
     V.camera_attitude(pitch, roll, f"{calib_path} with the INS record", error=CameraFileError)
-    return CameraSpec(cal.K, cal.width, cal.height, pitch, roll, REF_PLANE_Y, cal.baseline_m, R_l2c=cal.R)
+    return CameraSpec(cal.K, cal.width, cal.height, pitch, roll, REF_PLANE_Y, cal.baseline_m, R_l2c=cal.R,
+                      source=str(calib_path))
 
 
 @dataclass
@@ -152,7 +174,8 @@ def plan_view(spec: CameraSpec, image_size: tuple[int, int], rows: int = RSRD_CR
     """
     w, h = image_size
     if (w, h) != (spec.width, spec.height):
-        raise CameraFileError(f"the camera is for {spec.width}x{spec.height} images but the image is {w}x{h}; "
+        of = f" (camera {spec.source})" if spec.source else ""
+        raise CameraFileError(f"the camera is for {spec.width}x{spec.height} images but the image is {w}x{h}{of}; "
                               "give the camera of this image (or scale K to it)")
     s = NETWORK_WIDTH / w
     hs = int(round(h * s))

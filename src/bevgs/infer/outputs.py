@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from ..fileio import atomic_open, atomic_save_image, atomic_save_npy, write_error
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, rigid
+from ..frames import ELEVATION_RANGE_CM, GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, rigid, vert2cam
+from ..validate import LIMITS, InputError, Range
 
 BEV_PIXELS_PER_M = 200.0  # bird's-eye render resolution
 BEV_DISTANCE = 20.0  # m above the road (near-orthographic)
@@ -22,6 +23,114 @@ def visible_cells(camera: StereoCamera, elevation_cm: np.ndarray) -> np.ndarray:
     uv, d = camera.project_vertical(np.stack([x, y, z], -1))
     return (d > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= camera.width - 0.5) & \
         (uv[..., 1] >= -0.5) & (uv[..., 1] <= camera.height - 0.5)
+
+
+class ResultError(InputError):
+    """A prediction with no valid cell (or a model whose output is not an elevation): the
+    message says why, so that no run ends with an all-NaN map and status 0."""
+
+
+#: A model's elevation output (cm, model world) outside this is not a road's: the model is broken.
+#: bevgs models predict within about ``frames.ELEVATION_RANGE_CM`` of their plane prior.
+MODEL_ELEVATION = Range(-100.0, 100.0, "cm", "a road within 1 m of the plane below the camera")
+#: Largest uncertainty (cm) a model may output.
+MODEL_UNCERTAINTY = Range(0.0, 1000.0, "cm", "a spread of the offset bins")
+#: Camera pitches scanned for the range that sees the road region (deg, ``LIMITS['camera_pitch_deg']``).
+PITCH_SCAN_STEP_DEG = 0.25
+
+
+def camera_attitude_deg(camera: StereoCamera) -> tuple[float, float]:
+    """(pitch, roll) in degrees of ``camera.R_vert2cam`` = Rz(roll) Rx(pitch) (``frames.vert2cam``)."""
+    R = np.asarray(camera.R_vert2cam, dtype=np.float64)
+    return float(np.degrees(np.arctan2(R[2, 1], R[2, 2]))), float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+
+
+def visible_pitch_range(camera: StereoCamera) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+    """((lo, hi) deg: the pitches at which part of the flat road region is in the image,
+    (lo, hi): those at which all of it is), for this camera's K, size and roll; None for none."""
+    _, roll = camera_attitude_deg(camera)
+    rng = LIMITS["camera_pitch_deg"]
+    some, every = [], []
+    flat = np.zeros(GEOMETRY_GRID.shape)
+    for p in np.arange(rng.lo + PITCH_SCAN_STEP_DEG, rng.hi + 1e-9, PITCH_SCAN_STEP_DEG):
+        cam = StereoCamera(camera.K, vert2cam(np.radians(p), np.radians(roll)), 0.0, camera.width, camera.height)
+        seen = visible_cells(cam, flat)
+        if seen.any():
+            some.append(float(p))
+        if seen.all():
+            every.append(float(p))
+    span = lambda v: (min(v), max(v)) if v else None  # noqa: E731
+    return span(some), span(every)
+
+
+def check_prediction(elevation_cm: np.ndarray, uncertainty_cm: np.ndarray, camera: StereoCamera, source=None,
+                     gaussians=None) -> tuple[np.ndarray, dict]:
+    """Check one prediction (model world: cm, the camera at the network input size) ->
+    (valid [164, 64] bool: finite and seen by the camera, {how much is valid}).
+
+    Raises ``ResultError`` naming ``source`` (the image) when the model's output is not an
+    elevation (NaN, inf, or far outside ``MODEL_ELEVATION``: a broken model file or ONNX
+    graph; the Gaussians' colours too, for a full model), or when no cell is valid: the road
+    region is not in the image at this camera's pitch (the message gives the pitches that
+    see it). ``reconstruct`` and ``map`` (every frame) both check here."""
+    src = f"{source}: " if source else ""
+    e = np.asarray(elevation_cm, dtype=np.float64)
+    u = np.asarray(uncertainty_cm, dtype=np.float64)
+    n = e.size
+    with np.errstate(invalid="ignore"):
+        bad_e = ~np.isfinite(e)
+        far = ~bad_e & ~((e >= MODEL_ELEVATION.lo) & (e <= MODEL_ELEVATION.hi))
+        bad_u = ~(np.isfinite(u) & (u >= MODEL_UNCERTAINTY.lo) & (u <= MODEL_UNCERTAINTY.hi))
+    lo, hi = ELEVATION_RANGE_CM
+    broken = "the model file (or ONNX graph) is broken or not a bevgs predictor; export it again"
+    if bad_e.any() or far.any():
+        worst = e[far][np.argmax(np.abs(e[far]))] if far.any() else None
+        what = (f"not finite (NaN or inf) in {int(bad_e.sum())} of {n} cells" if bad_e.any() else
+                f"outside {MODEL_ELEVATION.text()} in {int(far.sum())} of {n} cells (up to {worst:.3g} cm)")
+        raise ResultError(f"{src}the model's elevation output is {what}; a bevgs model predicts elevations "
+                          f"within about [{lo:g}, {hi:g}] cm of its plane prior, so this is no road: {broken}")
+    if bad_u.any():
+        raise ResultError(f"{src}the model's uncertainty output is not {MODEL_UNCERTAINTY.text()} in "
+                          f"{int(bad_u.sum())} of {n} cells: {broken}")
+    if gaussians is not None:
+        for name in ("sh", "means"):
+            t = getattr(gaussians, name, None)
+            if t is not None and not bool(torch.isfinite(t).all()):
+                raise ResultError(f"{src}the model's Gaussian {'colours (SH)' if name == 'sh' else 'centres'} "
+                                  f"hold NaN or inf values: {broken}")
+    seen = visible_cells(camera, e)
+    valid = seen
+    if not valid.any():
+        pitch, roll = camera_attitude_deg(camera)
+        some, every = visible_pitch_range(camera)
+        works = ("no pitch in the accepted range sees it with this K: check K, width and height" if some is None else
+                 f"with this camera's K and roll the road region is in the image at pitches from {some[0]:.2f} to "
+                 f"{some[1]:.2f} deg" + (f" (all of it from {every[0]:.2f} to {every[1]:.2f} deg)" if every else ""))
+        raise ResultError(f"{src}no cell of the road region (z {GEOMETRY_GRID.z_min:.2f}-{GEOMETRY_GRID.z_max:.2f} m "
+                          f"ahead, x {GEOMETRY_GRID.x_min:.2f}..{GEOMETRY_GRID.x_max:.2f} m, scaled with the camera "
+                          f"height) is in the image at camera pitch {pitch:.2f} deg (roll {roll:.2f} deg, positive "
+                          f"pitch = looking down): the map would be empty; {works}")
+    k = int(valid.sum())
+    outside = int((valid & ((e <= lo) | (e >= hi))).sum())
+    validity = {"cells": n, "valid": k, "share": round(k / n, 4), "outside_image": int((~seen).sum()),
+                "outside_trained_range": outside,
+                "meaning": "valid: finite and its centre in the image; outside_trained_range: valid cells "
+                           f"outside [{lo:g}, {hi:g}] cm, the elevations the model was trained on"}
+    return valid, validity
+
+
+def validity_note(validity: dict) -> str | None:
+    """One line on a partly valid map (None when every cell is valid and within the trained range)."""
+    if not validity:
+        return None
+    parts = []
+    if validity["valid"] < validity["cells"]:
+        parts.append(f"{validity['valid']} of {validity['cells']} cells valid ({100 * validity['share']:.1f} %): "
+                     f"{validity['outside_image']} lie outside the image (NaN in the map)")
+    if validity["outside_trained_range"]:
+        lo, hi = ELEVATION_RANGE_CM
+        parts.append(f"{validity['outside_trained_range']} valid cell(s) outside the trained range [{lo:g}, {hi:g}] cm")
+    return "; ".join(parts) or None
 
 
 def save_map(path: Path, values: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

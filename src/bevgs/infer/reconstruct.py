@@ -39,6 +39,7 @@ import torch
 from PIL import Image
 
 from .. import figures
+from .. import validate as V
 from ..config import Config
 from ..fileio import atomic_write_text
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, scale_intrinsics, vert2cam
@@ -47,7 +48,7 @@ from ..metrics import masked_psnr, masked_ssim_metric
 from ..model.inputs import run_model
 from ..render import save_ply
 from . import outputs as O
-from .camera_file import CameraSpec, plan_view
+from .camera_file import CameraFileError, CameraSpec, plan_view
 
 DEFAULT_BASELINE = 0.1188  # m, RSRD's, for the right-camera render when the camera has none
 DEFAULT_NEXT_DISTANCE = 1.0  # m ahead for the next-frame render (5 m/s at 5 Hz)
@@ -64,6 +65,7 @@ class Reconstruction:
     timings: dict = field(default_factory=dict)
     scores: dict = field(default_factory=dict)  # novel view -> PSNR/SSIM against the real image given
     uncertainty_kind: str = "bin spread"  # what ``uncertainty`` is
+    validity: dict = field(default_factory=dict)  # how much of the map is valid (``outputs.check_prediction``)
 
     def grid(self) -> dict:
         """The elevation map's real extent (m) and cell size (cm)."""
@@ -96,25 +98,41 @@ def height_note(spec: CameraSpec) -> str | None:
             f"looks {1 / s:.2f}x the size it had in training, so accuracy is not measured there")
 
 
-def load_user_image(path: Path) -> Image.Image:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: image not found")
-    from ..validate import InputError, image_mode
+class ImageError(V.InputError):
+    """A user's image that cannot be read; the message names the file."""
 
-    try:
-        with Image.open(path) as im:
-            image_mode(im, path)  # a 16-bit or float image would be clipped, not read
-            return im.convert("RGB")
-    except InputError:
-        raise
-    except Exception as e:
-        raise ValueError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+
+#: Where ``load_user_image`` records what it did to the image (``image_reading``).
+READING_KEY = "bevgs_reading"
+#: Where ``load_user_image`` records the file it read (messages about the image name it).
+PATH_KEY = "bevgs_path"
+
+
+def load_user_image(path: Path) -> Image.Image:
+    """A user's image as 8-bit RGB, upright: its header checked before it is decoded
+    (``validate.check_image_header``: size, memory, mode) and its EXIF orientation applied
+    (a photo stored rotated is read as a viewer shows it), before any size check. What was
+    done is in ``image_reading(image)``."""
+    rgb, reading = V.read_rgb_image(Path(path), error=ImageError)
+    rgb.info[READING_KEY] = reading
+    rgb.info[PATH_KEY] = str(path)
+    return rgb
+
+
+def image_reading(image: Image.Image) -> dict:
+    """What ``load_user_image`` did to ``image``: {"exif_orientation": n, "applied": what}."""
+    return dict(image.info.get(READING_KEY, {"exif_orientation": 1, "applied": "none"}))
 
 
 def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
     """(tensor [1, 3, H, W] in [0, 1], StereoCamera at the network input size in the
     model world (baseline divided by ``world_scale(spec)``), note)."""
-    view = plan_view(spec, image.size, cfg.data.crop_rows)
+    try:
+        view = plan_view(spec, image.size, cfg.data.crop_rows)
+    except CameraFileError as e:
+        if PATH_KEY not in image.info:
+            raise
+        raise CameraFileError(f"{image.info[PATH_KEY]}: {e}") from None
     im = image
     if view.scale != 1.0:
         im = im.resize((round(im.size[0] * view.scale), round(im.size[1] * view.scale)), Image.BILINEAR)
@@ -148,14 +166,20 @@ def lane_pitch_mount(image: Image.Image, spec: CameraSpec, cfg: Config):
 
 
 def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0,
-            R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None) -> Reconstruction:
+            R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None,
+            source=None) -> Reconstruction:
     """Run a geometry-only or full model on one prepared image; ``scale`` is
     ``world_scale`` of the camera (the maps come back in real centimetres); ``R_l2c``
     the calibration's rotation where there is one (the car-plane prior reads it; without
     it the car is taken as level); ``prior_offset_cm`` (real cm) raises the car-plane prior
     (of an ONNX graph too, unless it was exported before graphs took it). A torch model runs
     as its inference copy (``bevgs.model.inference.inference_model``: the same outputs to
-    float rounding, made once per state of the weights)."""
+    float rounding, made once per state of the weights).
+
+    The model's output is checked (``outputs.check_prediction``): a result with no valid
+    cell (none of the road region in the image, or a model whose output is not finite or
+    not an elevation) raises a ``ResultError`` that says why, naming ``source`` (the image);
+    ``rec.validity`` says how much of the map is valid."""
     from ..model.inference import inference_model
 
     t = time.perf_counter()
@@ -169,10 +193,11 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
     with torch.no_grad():
         out = run_model(inference_model(model), batch, missing_ok=True)
     elevation = out["elevation"][0].float().cpu().numpy()
-    seen = O.visible_cells(camera, elevation)
-    rec = Reconstruction((scale * np.where(seen, elevation, np.nan)).astype(np.float32),
-                         (scale * out["uncertainty"][0].float().cpu().numpy()).astype(np.float32), camera,
-                         scale=float(scale))
+    uncertainty = out["uncertainty"][0].float().cpu().numpy()
+    valid, validity = O.check_prediction(elevation, uncertainty, camera, source, out.get("gaussians"))
+    rec = Reconstruction((scale * np.where(valid, elevation, np.nan)).astype(np.float32),
+                         (scale * uncertainty).astype(np.float32), camera, scale=float(scale))
+    rec.validity = validity
     if "gaussians" in out:
         g = out["gaussians"]
         rec.gaussians = g.scene(0)
@@ -246,6 +271,7 @@ def write_summary(out: Path, rec: Reconstruction, meta: dict, written: list[Path
     e = rec.elevation[np.isfinite(rec.elevation)]
     summary["elevation_cm"] = {"min": float(e.min()), "max": float(e.max()), "mean": float(e.mean()),
                                "seen_cells": int(e.size)} if e.size else None
+    summary["valid_cells"] = rec.validity
     summary["outputs"] = sorted(p.name for p in written) + ["summary.json"]
     path = out / "summary.json"
     atomic_write_text(path, json.dumps(summary, indent=2) + "\n")
