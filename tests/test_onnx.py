@@ -146,6 +146,11 @@ def test_an_operator_the_exporter_lacks_is_named(shipped, tmp_path, monkeypatch)
         export_onnx(shipped.model, shipped.config, tmp_path / "m.onnx", opset=15)
 
 
+#: The opset and IR version of the hand-built graphs below (onnxruntime >= 1.17 loads both).
+PLAIN_GRAPH_OPSET = 17
+PLAIN_GRAPH_IR = 8
+
+
 def test_onnx_files_that_are_not_bevgs_predictors_are_refused(tmp_path, shipped_onnx):
     import onnx
     from onnx import helper, TensorProto
@@ -158,7 +163,9 @@ def test_onnx_files_that_are_not_bevgs_predictors_are_refused(tmp_path, shipped_
     x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
     g = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "g", [x],
                           [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
-    onnx.save(helper.make_model(g), tmp_path / "plain.onnx")
+    # opset and IR version named: onnx's defaults run ahead of what a given onnxruntime loads
+    plain = helper.make_model(g, opset_imports=[helper.make_opsetid("", PLAIN_GRAPH_OPSET)], ir_version=PLAIN_GRAPH_IR)
+    onnx.save(plain, tmp_path / "plain.onnx")
     with pytest.raises(OnnxModelError, match="without bevgs metadata"):
         OnnxModel(tmp_path / "plain.onnx")
     m = OnnxModel(shipped_onnx[0])
