@@ -210,13 +210,14 @@ def image_to_tensor(im: Image.Image, crop_rows: int, scale: float) -> torch.Tens
 
 @dataclass
 class Frame:
-    """One indexed frame: its record, where it came from, and its successor in the chunk."""
+    """One indexed frame: its record, where it came from, and its neighbours in the chunk."""
 
     record: dict
     split: str
     chunk: str
     sequence: str
     next_record: dict | None = None
+    prev_record: dict | None = None
 
 
 @dataclass
@@ -236,7 +237,8 @@ class RSRDDataset(torch.utils.data.Dataset):
     and ``valid`` bool [164, 64]; ``time``, ``sequence`` str. With
     ``config.with_next``: ``has_next``, ``next_image`` (zeros when there is no next
     frame in the chunk) and ``next_R``, ``next_T`` mapping a point in this left
-    camera frame to the next frame's left camera frame.
+    camera frame to the next frame's left camera frame. With ``config.with_prev`` the
+    same of the previous frame of the chunk: ``has_prev``, ``prev_image``, ``prev_R``, ``prev_T``.
 
     Construction checks the index, calibration and ground-truth files; with
     ``config.skip_bad`` broken frames are dropped and listed in ``self.skipped``.
@@ -266,7 +268,8 @@ class RSRDDataset(torch.utils.data.Dataset):
                 seq = rec["path"].split("/", 1)[1]
                 if nxt is not None and nxt["path"] != rec["path"]:
                     nxt = None
-                frame = Frame(rec, self.split, path.stem, seq, nxt)
+                prv = records[i - 1] if i > 0 and records[i - 1]["path"] == rec["path"] else None
+                frame = Frame(rec, self.split, path.stem, seq, nxt, prv)
                 try:
                     self._check_frame(frame)
                 except DatasetError as e:
@@ -342,6 +345,8 @@ class RSRDDataset(torch.utils.data.Dataset):
         }
         if self.config.with_next:
             sample.update(self._next(frame, cal, sample["image"]))
+        if self.config.with_prev:
+            sample.update(self._prev(frame, cal, sample["image"]))
         return sample
 
     def _next(self, frame: Frame, cal: Calibration, like: torch.Tensor) -> dict:
@@ -353,3 +358,13 @@ class RSRDDataset(torch.utils.data.Dataset):
         R, T = frame_relative_pose(frame.record, nxt, cal.R, cal.T)
         return {"has_next": torch.tensor(True), "next_image": self._image(frame, nxt["time"], "left"),
                 "next_R": torch.tensor(R, dtype=torch.float32), "next_T": torch.tensor(T, dtype=torch.float32)}
+
+    def _prev(self, frame: Frame, cal: Calibration, like: torch.Tensor) -> dict:
+        prv = frame.prev_record
+        if prv is None:
+            return {"has_prev": torch.tensor(False), "prev_image": torch.zeros_like(like),
+                    "prev_R": torch.eye(3), "prev_T": torch.zeros(3)}
+        # p_prev = R p_cur + T: the previous frame is the reference of the relative pose.
+        R, T = frame_relative_pose(frame.record, prv, cal.R, cal.T)
+        return {"has_prev": torch.tensor(True), "prev_image": self._image(frame, prv["time"], "left"),
+                "prev_R": torch.tensor(R, dtype=torch.float32), "prev_T": torch.tensor(T, dtype=torch.float32)}
