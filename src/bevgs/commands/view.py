@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from ..validate import arg_int
+
+#: Most splats ``--max-gaussians`` may ask for.
+MAX_GAUSSIANS_ARG = 100_000_000
+
 
 def register(sub):
     p = sub.add_parser(
@@ -14,8 +19,10 @@ def register(sub):
     p.add_argument("path", help="map folder, reconstruction folder or .ply")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine only; "
                                                        "0.0.0.0 for every interface)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--max-gaussians", type=int, default=1_500_000, help="most splats sent to the browser")
+    p.add_argument("--port", type=arg_int(1, 65535), default=8080,
+                   help="port, 1-65535 (default 8080); one in use is refused")
+    p.add_argument("--max-gaussians", type=arg_int(1, MAX_GAUSSIANS_ARG), default=1_500_000,
+                   help="most splats sent to the browser (every k-th is kept beyond it; default 1500000)")
     p.add_argument("--screenshot", metavar="PNG", help="open the page in headless chromium, save a screenshot and exit")
     p.set_defaults(func=run)
 
@@ -26,6 +33,8 @@ def run(args) -> int:
     from ..infer.viewer import load_scene, scene_ready_js, serve
 
     scene = load_scene(args.path, args.max_gaussians)
+    for note in scene.warnings:
+        print(f"warning: {note}", flush=True)
     server = serve(scene, args.host, args.port)
     host = "localhost" if args.host in ("127.0.0.1", "localhost") else args.host
     url = f"http://{host}:{server.get_port()}"

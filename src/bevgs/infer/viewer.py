@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..validate import MAX_SMALL_FILE, InputError, load_json_text
+
 #: Most splats sent to the browser (every k-th is kept beyond this).
 MAX_GAUSSIANS = 1_500_000
 #: Most surface vertices (the map is strided beyond this).
@@ -33,8 +35,74 @@ MAX_SURFACE_VERTICES = 400_000
 VERT_TO_DISPLAY = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
-class ViewerError(ValueError):
-    """A path the viewer cannot show; the message says what it expected."""
+class ViewerError(InputError):
+    """A path the viewer cannot show, or an address it cannot serve on; the message says what
+    it expected."""
+
+
+def _json(path: Path):
+    """A JSON file of a result folder, refused (naming it) when it is not valid JSON."""
+    if path.stat().st_size > 64 * MAX_SMALL_FILE:
+        raise ViewerError(f"{path}: {path.stat().st_size} bytes, too large for a bevgs {path.name}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (UnicodeDecodeError, OSError) as e:
+        raise ViewerError(f"{path}: not a readable text file ({type(e).__name__})") from None
+    return load_json_text(text, path, error=ViewerError)
+
+
+def _npy(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A 2-D numeric map of a result folder (``shape`` when given), refused naming the file."""
+    try:
+        a = np.load(path, allow_pickle=False, mmap_mode="r")
+    except Exception as e:  # not an .npy file, truncated, an object array
+        raise ViewerError(f"{path}: not a readable .npy map ({type(e).__name__}: {str(e)[:200]})") from None
+    if a.ndim != 2 or a.dtype.kind not in "biuf" or (shape is not None and a.shape != tuple(shape)):
+        want = f"[{shape[0]}, {shape[1]}]" if shape is not None else "a 2-D"
+        raise ViewerError(f"{path}: array {a.dtype} {tuple(a.shape)}, expected {want} numeric map")
+    return np.array(a)
+
+
+def clean_gaussians(g, source):
+    """(the Gaussians that can be shown, a note on what was dropped or None): refuses a PLY
+    with no vertices, or none with a finite position and a rotation; drops (and counts)
+    Gaussians with a NaN/inf position, a zero-norm quaternion (no rotation) or another
+    non-finite value (scale, opacity, colour), as a 3DGS trainer that diverged leaves them."""
+    import torch
+
+    n = int(g.means.shape[0])
+    if n == 0:
+        raise ViewerError(f"{source}: the PLY has no vertices (0 Gaussians): nothing to show")
+    finite_pos = torch.isfinite(g.means).all(-1)
+    qn = torch.linalg.vector_norm(g.quats.double(), dim=-1)
+    good_rot = torch.isfinite(qn) & (qn > 1e-12)
+    rest_ok = (torch.isfinite(g.scales).all(-1) & (g.scales > 0).all(-1) & torch.isfinite(g.opacities)
+               & torch.isfinite(g.sh).flatten(1).all(-1))
+    keep = finite_pos & good_rot & rest_ok
+    counts = {"non-finite positions (NaN/inf)": int((~finite_pos).sum()),
+              "zero-norm or non-finite quaternions": int((finite_pos & ~good_rot).sum()),
+              "non-finite scale, opacity or colour": int((finite_pos & good_rot & ~rest_ok).sum())}
+    why = ", ".join(f"{v} with {k}" for k, v in counts.items() if v)
+    kept = int(keep.sum())
+    if kept == 0:
+        raise ViewerError(f"{source}: none of its {n} Gaussians can be shown ({why}); refused")
+    if kept == n:
+        return g, None
+    from dataclasses import replace
+
+    g = replace(g, means=g.means[keep], quats=g.quats[keep], scales=g.scales[keep], opacities=g.opacities[keep],
+                sh=g.sh[keep])
+    return g, f"{source}: {n - kept} of {n} Gaussians dropped ({why}); {kept} shown"
+
+
+def _ply_gaussians(path: Path, scene: "Scene"):
+    """The Gaussians of ``path``, cleaned (``clean_gaussians``); the note goes to ``scene.warnings``."""
+    from ..render import load_ply
+
+    g, note = clean_gaussians(load_ply(path), path)
+    if note:
+        scene.warnings.append(note)
+    return g
 
 
 @dataclass
@@ -115,6 +183,7 @@ class Scene:
     camera_fov: float = math.radians(60.0)
     camera_aspect: float = 960 / 528
     info: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)  # what was dropped from the input, for the user
 
     def centre(self) -> np.ndarray:
         if self.surface is not None and np.isfinite(self.surface.z).any():
@@ -155,75 +224,104 @@ def gaussians_for_display(g, R: np.ndarray | None = None, t: np.ndarray | None =
 
 
 def _load_map(d: Path, summary: dict, max_gaussians: int) -> Scene:
-    from ..render import load_ply
     from .drive_map import MapGrid
     from .map_outputs import map_to_lonlat
 
-    gd = summary["grid"]
-    o = gd["origin"]
-    grid = MapGrid((o["lon_deg"], o["lat_deg"], o["alt_m"]), math.radians(gd["heading_deg_from_east"]),
-                   gd["x_range_m"][0], gd["y_range_m"][1], gd["cell_m"], *gd["shape"])
-    height = np.load(d / "height.npy").astype(np.float64)
-    layers = {"elevation": (np.load(d / "map.npy"), "cm"), "uncertainty": (np.load(d / "uncertainty.npy"), "cm"),
-              "count": (np.load(d / "count.npy").astype(np.float32), "frames")}
+    try:
+        gd = summary["grid"]
+        o = gd["origin"]
+        grid = MapGrid((float(o["lon_deg"]), float(o["lat_deg"]), float(o["alt_m"])),
+                       math.radians(float(gd["heading_deg_from_east"])), float(gd["x_range_m"][0]),
+                       float(gd["y_range_m"][1]), float(gd["cell_m"]), *(int(v) for v in gd["shape"]))
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise ViewerError(f"{d / 'summary.json'}: its 'grid' is not a bevgs map grid ({type(e).__name__}: "
+                          f"{str(e)[:100]})") from None
+    if not (np.isfinite([grid.x_min, grid.y_max, grid.cell]).all() and grid.cell > 0):
+        raise ViewerError(f"{d / 'summary.json'}: its 'grid' has a non-finite origin or cell size")
+    shape = grid.shape
+    height = _npy(d / "height.npy", shape).astype(np.float64)
+    layers = {"elevation": (_npy(d / "map.npy", shape), "cm"), "uncertainty": (_npy(d / "uncertainty.npy", shape), "cm"),
+              "count": (_npy(d / "count.npy", shape).astype(np.float32), "frames")}
     if (d / "gt_map.npy").is_file():
-        layers["gt_elevation"] = (np.load(d / "gt_map.npy"), "cm")
+        layers["gt_elevation"] = (_npy(d / "gt_map.npy", shape), "cm")
     surf = Surface(height, grid.x_min + grid.cell / 2, grid.y_max - grid.cell / 2, grid.cell, layers,
                    lambda x, y: tuple(float(v[0]) for v in map_to_lonlat(grid, np.array([x]), np.array([y]))))
     scene = Scene(f"drive map {summary.get('drive', d.name)}", "map", surface=surf, info=summary)
     if (d / "map.ply").is_file():
-        scene.means, scene.covariances, scene.rgb, scene.opacity = gaussians_for_display(load_ply(d / "map.ply"),
-                                                                                         max_n=max_gaussians)
+        scene.means, scene.covariances, scene.rgb, scene.opacity = gaussians_for_display(
+            _ply_gaussians(d / "map.ply", scene), max_n=max_gaussians)
     if (d / "poses.json").is_file():
-        for p in json.loads((d / "poses.json").read_text()):
-            scene.cameras.append((np.array(p["position"]), np.array(p["R_cam2map"])))
+        poses = _json(d / "poses.json")
+        try:
+            for p in poses:
+                pos, R = np.array(p["position"], dtype=np.float64), np.array(p["R_cam2map"], dtype=np.float64)
+                if pos.shape != (3,) or R.shape != (3, 3) or not (np.isfinite(pos).all() and np.isfinite(R).all()):
+                    raise ValueError("a position [3] and R_cam2map [3, 3] of finite numbers")
+                scene.cameras.append((pos, R))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ViewerError(f"{d / 'poses.json'}: not a list of camera poses ({type(e).__name__}: "
+                              f"{str(e)[:100]})") from None
     return scene
 
 
 def _load_reconstruction(d: Path, max_gaussians: int) -> Scene:
     from ..frames import GEOMETRY_GRID, REF_PLANE_Y
-    from ..render import load_ply
 
-    summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else {}
-    grid = summary.get("grid", {})
-    s = float(grid.get("scale", 1.0))
+    summary = _json(d / "summary.json") if (d / "summary.json").is_file() else {}
+    if not isinstance(summary, dict):
+        raise ViewerError(f"{d / 'summary.json'}: {type(summary).__name__}, expected a bevgs summary (an object)")
+    grid = summary.get("grid", {}) or {}
+    try:
+        s = float(grid.get("scale", 1.0))
+    except (TypeError, ValueError, AttributeError):
+        s = float("nan")
+    if not (math.isfinite(s) and 0.1 <= s <= 10.0):
+        raise ViewerError(f"{d / 'summary.json'}: grid 'scale' is not a number in [0.1, 10] (camera height / 1.1 m)")
     h = REF_PLANE_Y * s
-    elev = np.load(d / "elevation.npy").astype(np.float64)
+    g = GEOMETRY_GRID
+    elev = _npy(d / "elevation.npy", g.shape).astype(np.float64)
     layers = {"elevation": (elev.astype(np.float32), "cm")}
     if (d / "uncertainty.npy").is_file():
-        layers["uncertainty"] = (np.load(d / "uncertainty.npy"), "cm")
-    g = GEOMETRY_GRID
+        layers["uncertainty"] = (_npy(d / "uncertainty.npy", g.shape), "cm")
     cell = g.cell * s
     surf = Surface(elev / 100.0, (g.x_min + g.cell / 2) * s, (g.z_max - g.cell / 2) * s, cell, layers)
     scene = Scene(f"reconstruction {d.name}", "reconstruction", surface=surf, info=summary)
     if (d / "gaussians.ply").is_file():
         scene.means, scene.covariances, scene.rgb, scene.opacity = gaussians_for_display(
-            load_ply(d / "gaussians.ply"), VERT_TO_DISPLAY, np.array([0.0, 0.0, h]), max_gaussians)
-    cam = summary.get("camera_input", {})
-    R_vert2cam = np.array(cam.get("R_vert2cam", np.eye(3)))
-    scene.cameras.append((np.array([0.0, 0.0, h]), VERT_TO_DISPLAY @ R_vert2cam.T))
-    if "K" in cam:
-        K = np.array(cam["K"])
-        scene.camera_fov = 2 * math.atan(cam["height"] / (2 * K[1, 1]))
-        scene.camera_aspect = cam["width"] / cam["height"]
+            _ply_gaussians(d / "gaussians.ply", scene), VERT_TO_DISPLAY, np.array([0.0, 0.0, h]), max_gaussians)
+    cam = summary.get("camera_input", {}) or {}
+    try:
+        R_vert2cam = np.array(cam.get("R_vert2cam", np.eye(3)), dtype=np.float64).reshape(3, 3)
+        scene.cameras.append((np.array([0.0, 0.0, h]), VERT_TO_DISPLAY @ R_vert2cam.T))
+        if "K" in cam:
+            K = np.array(cam["K"], dtype=np.float64).reshape(3, 3)
+            scene.camera_fov = 2 * math.atan(float(cam["height"]) / (2 * K[1, 1]))
+            scene.camera_aspect = float(cam["width"]) / float(cam["height"])
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, AttributeError) as e:
+        raise ViewerError(f"{d / 'summary.json'}: its 'camera_input' is not a camera ({type(e).__name__})") from None
     return scene
 
 
 def load_scene(path, max_gaussians: int = MAX_GAUSSIANS) -> Scene:
-    """A drive map folder (``bevgs map``), a reconstruction folder (``bevgs reconstruct``) or a 3DGS PLY."""
-    from ..render import load_ply
-
+    """A drive map folder (``bevgs map``), a reconstruction folder (``bevgs reconstruct``) or a 3DGS PLY.
+    Gaussians that cannot be shown are dropped and counted in ``scene.warnings``
+    (``clean_gaussians``); a PLY with none to show, or a file that is not what its name
+    says, is a ``ViewerError`` naming the file."""
     path = Path(path)
     if not path.exists():
         raise ViewerError(f"{path}: not found")
+    if max_gaussians < 1:
+        raise ViewerError(f"max_gaussians = {max_gaussians}: expected at least 1")
     if path.is_file():
         if path.suffix.lower() != ".ply":
             raise ViewerError(f"{path}: expected a 3DGS .ply, a map folder or a reconstruction folder")
         scene = Scene(f"3DGS {path.name}", "ply")
-        scene.means, scene.covariances, scene.rgb, scene.opacity = gaussians_for_display(load_ply(path),
+        scene.means, scene.covariances, scene.rgb, scene.opacity = gaussians_for_display(_ply_gaussians(path, scene),
                                                                                          max_n=max_gaussians)
         return scene
-    summary = json.loads((path / "summary.json").read_text()) if (path / "summary.json").is_file() else {}
+    summary = _json(path / "summary.json") if (path / "summary.json").is_file() else {}
+    if not isinstance(summary, dict):
+        raise ViewerError(f"{path / 'summary.json'}: {type(summary).__name__}, expected a bevgs summary (an object)")
     if summary.get("kind") == "bevgs map" and (path / "height.npy").is_file():
         return _load_map(path, summary, max_gaussians)
     if (path / "elevation.npy").is_file():
@@ -289,12 +387,43 @@ def _wxyz(R: np.ndarray) -> np.ndarray:
     return out * (1 if out[0] >= 0 else -1)
 
 
+def check_address(host: str, port: int) -> None:
+    """Refuse, before the server starts, a port outside 1-65535, a host that does not resolve
+    and an address another program holds (the server would otherwise fail in its thread and
+    leave the command waiting, or move to another port unasked)."""
+    import errno
+    import socket
+
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise ViewerError(f"port {port!r}: expected a whole number in [1, 65535]")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise ViewerError(f"host {host!r}: cannot serve on it ({e}); give an address of this machine "
+                          "(127.0.0.1, 0.0.0.0)") from None
+    family, _, _, _, address = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds it
+        try:
+            sock.bind(address)
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise ViewerError(f"port {port} on {host} is in use by another program; give another --port") from None
+            raise ViewerError(f"cannot serve on {host}:{port} ({e.strerror or e}); give another --host or "
+                              "--port") from None
+
+
 def serve(scene: Scene, host: str = "127.0.0.1", port: int = 8080, max_cameras: int = 400):
     """Start the viser server showing ``scene``; returns it (``server.stop()`` ends it)."""
     import trimesh
     import viser
 
+    check_address(host, port)
     server = viser.ViserServer(host=host, port=port, verbose=False)
+    if server.get_port() != port:  # taken between the check and the start: viser moved on to another
+        server.stop()
+        raise ViewerError(f"port {port} on {host} is in use (another program took it as the viewer started); "
+                          "give another --port")
     server.scene.set_up_direction("+z")
     centre = scene.centre()
     server.initial_camera.look_at = tuple(centre)
@@ -319,6 +448,8 @@ def serve(scene: Scene, host: str = "127.0.0.1", port: int = 8080, max_cameras: 
                                         scale=0.25, color=(220, 60, 30), wxyz=_wxyz(R), position=tuple(pos))
     gui = server.gui
     gui.add_markdown(f"**{scene.title}**  \n" + _describe(scene))
+    for note in scene.warnings:
+        gui.add_markdown(f"warning: {note}")
     if scene.surface is not None:
         layers = ["height"] + list(scene.surface.layers)
         colour_by = gui.add_dropdown("surface colour", tuple(layers), initial_value="height")
