@@ -261,6 +261,18 @@ def check_field(section: str, name: str, value, source, typ: str | None = None):
     return v
 
 
+def arg_field(section: str, name: str):
+    """An argparse ``type`` for the option that overrides ``section.name``: its ``FIELD_LIMITS``
+    range, so that a bad value is an argument error before any work."""
+    from .validate import arg_float, arg_int
+
+    rng = FIELD_LIMITS[(section, name)]
+    cls = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig}[section]
+    if _field_types(cls)[name] == "int":
+        return arg_int(int(rng.lo), int(rng.hi))
+    return arg_float(rng.lo, rng.hi, rng.open_lo)
+
+
 def apply_overrides(cfg: Config, overrides: dict | None) -> Config:
     """Set the given fields of ``cfg`` in place and return it: the one way a preset or a
     run's config is changed (by the command line, by ``bevgs ablate``, on resume).

@@ -5,22 +5,28 @@ from __future__ import annotations
 
 import argparse
 
+from ..config import arg_field
+from ..validate import arg_int
+
+#: Most torch CPU threads ``--threads`` may ask for.
+MAX_THREADS = 1024
+
 
 def add_budget_arguments(p) -> None:
     """Options that override the preset's training budget (train geometry/texture, compare, ablate)."""
-    p.add_argument("--epochs", type=int, help="epochs (default: the preset's)")
-    p.add_argument("--batch-size", type=int, help="batch size (default: the preset's)")
-    p.add_argument("--lr", type=float, help="maximum learning rate; decays linearly to lr/20")
-    p.add_argument("--seed", type=int, help="random seed (model init and shuffling)")
-    p.add_argument("--grad-clip", type=float, help="max gradient norm, 0 disables")
+    p.add_argument("--epochs", type=arg_field("train", "epochs"), help="epochs (default: the preset's)")
+    p.add_argument("--batch-size", type=arg_field("train", "batch_size"), help="batch size (default: the preset's)")
+    p.add_argument("--lr", type=arg_field("train", "lr"), help="maximum learning rate; decays linearly to lr/20")
+    p.add_argument("--seed", type=arg_field("train", "seed"), help="random seed (model init and shuffling)")
+    p.add_argument("--grad-clip", type=arg_field("train", "grad_clip"), help="max gradient norm, 0 disables")
     p.add_argument("--amp", action="store_true", help="mixed precision (CUDA only)")
-    p.add_argument("--workers", type=int, help="data-loader worker processes")
+    p.add_argument("--workers", type=arg_field("train", "num_workers"), help="data-loader worker processes")
     p.add_argument("--backbone", help="timm name of the encoder E_g (default tf_efficientnet_lite0)")
     p.add_argument("--no-pretrained", action="store_true", help="random encoder weights instead of ImageNet")
     p.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--threads", type=arg_int(1, MAX_THREADS), help="torch CPU threads (default: torch's choice)")
     p.add_argument("--no-cache", action="store_true", help="do not keep decoded samples in memory")
-    p.add_argument("--limit", type=int, help="use only the first N training frames (quick runs)")
+    p.add_argument("--limit", type=arg_int(1), help="use only the first N training frames (quick runs)")
     p.add_argument("--augment", action="store_true",
                    help="photometric augmentation of training frames (exposure, contrast, colour, gamma, "
                         "blur, noise; the same on every image of a sample)")
@@ -43,11 +49,11 @@ def add_texture_arguments(p, arch: bool = True) -> None:
                                       "and --arch; fine-tuning: optimiser and LR schedule start fresh")
     p.add_argument("--val-split", default="test", help="split whose novel views are scored after every epoch "
                                                        "('none' to skip); it never selects the checkpoint")
-    p.add_argument("--val-limit", type=int, help="score only the first N frames of the validation split")
-    p.add_argument("--texture-factor", type=int, help="texture grid cells per geometry cell, per axis "
+    p.add_argument("--val-limit", type=arg_int(1), help="score only the first N frames of the validation split")
+    p.add_argument("--texture-factor", type=arg_field("model", "texture_factor"), help="texture grid cells per geometry cell, per axis "
                                                       "(default: the preset's; 4 in the paper, 2 in cpu)")
-    p.add_argument("--gaussian-upsample", type=int, help="Gaussian grid cells per texture cell, per axis (2)")
-    p.add_argument("--gaussian-scale", type=float, help="isotropic Gaussian scale (m); default the preset's")
+    p.add_argument("--gaussian-upsample", type=arg_field("model", "gaussian_upsample"), help="Gaussian grid cells per texture cell, per axis (2)")
+    p.add_argument("--gaussian-scale", type=arg_field("model", "gaussian_scale"), help="isotropic Gaussian scale (m); default the preset's")
     p.add_argument("--antialiased", action=argparse.BooleanOptionalAction, default=None,
                    help="render with the antialiasing opacity compensation of sub-pixel Gaussians "
                         "(default: the preset's; --no-antialiased is the paper's classic rendering)")
@@ -57,10 +63,10 @@ def add_texture_arguments(p, arch: bool = True) -> None:
     p.add_argument("--texture-skip", choices=["colour", "none"],
                    help="colour: every Gaussian starts from the image's RGB where it projects, D_t predicts a "
                         "residual (the presets); none: the paper's exact texture branch (ablation)")
-    p.add_argument("--texture-patch", type=int,
+    p.add_argument("--texture-patch", type=arg_field("model", "texture_patch"),
                    help="side (px, odd) of the RGB patch the colour skip reads around every texture cell and "
                         "Gaussian, and of its learned resampling kernel (default: the preset's 3)")
-    p.add_argument("--max-steps-per-epoch", type=int, help="cap optimiser steps per epoch (quick runs)")
+    p.add_argument("--max-steps-per-epoch", type=arg_int(1), help="cap optimiser steps per epoch (quick runs)")
     add_budget_arguments(p)
 
 
