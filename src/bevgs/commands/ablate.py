@@ -19,6 +19,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..validate import arg_int
 from ._args import add_texture_arguments, overrides_from_args, set_threads, val_split
 
 VARIANTS = {
@@ -43,7 +44,7 @@ def register(sub):
                                                           "into OUT/eval, writes OUT/summary.json.")
         add_texture_arguments(q, arch=False)
         q.add_argument("--eval-split", default="test", help="split of the final evaluation")
-        q.add_argument("--eval-limit", type=int, help="evaluate only the first N frames")
+        q.add_argument("--eval-limit", type=arg_int(1), help="evaluate only the first N frames")
         q.set_defaults(func=run)
     t = kinds.add_parser("table", help="Markdown table of ablation rows (their eval directories)")
     t.add_argument("evals", nargs="+", help="eval directories (or OUT of 'bevgs ablate'), in row order")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..validate import arg_limit
+from ..validate import arg_int, arg_limit
 from ._args import add_budget_arguments, overrides_from_args, set_threads
 
 LEARNED = ("bevgs", "roadbev")
@@ -48,7 +48,7 @@ def register(sub):
     p.add_argument("--track-plane", action="store_true",
                    help="also evaluate every run and baseline that reads the car plane's mount with each frame's "
                         "tilt and offset from the drive's other poses ('bevgs eval --track-plane'), as extra rows")
-    p.add_argument("--eval-batch-size", type=int, default=4)
+    p.add_argument("--eval-batch-size", type=arg_int(1, 4096), default=4)
     p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")
     add_budget_arguments(p)
     p.set_defaults(func=run)

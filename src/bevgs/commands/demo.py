@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fileio import atomic_write_text
+from ..validate import arg_int
 
 
 def register(sub):
@@ -27,11 +28,11 @@ def register(sub):
                                    "on them with every metric, reconstruct one frame, and write a report with "
                                    "every figure (demo_out/report.md).")
     p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
-    p.add_argument("--sequences", type=int, default=3, help="synthetic sequences (default 3)")
-    p.add_argument("--frames", type=int, default=6, help="frames per sequence (default 6)")
-    p.add_argument("--seed", type=int, default=7, help="seed of the synthetic roads (default 7: not a training seed)")
+    p.add_argument("--sequences", type=arg_int(1, 1000), default=3, help="synthetic sequences (default 3)")
+    p.add_argument("--frames", type=arg_int(2, 10000), default=6, help="frames per sequence (default 6)")
+    p.add_argument("--seed", type=arg_int(0, 2 ** 32 - 1), default=7, help="seed of the synthetic roads (default 7: not a training seed)")
     p.add_argument("--ckpt", help="model to run instead of the shipped one (.safetensors or a texture run)")
-    p.add_argument("--video-frames", type=int, default=24)
+    p.add_argument("--video-frames", type=arg_int(1, 10000), default=24)
     p.set_defaults(func=run)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..validate import arg_float, arg_int
 from ._args import set_threads
 
 
@@ -23,17 +24,17 @@ def register(sub):
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--split", default="test")
     sel = p.add_mutually_exclusive_group()
-    sel.add_argument("--index", type=int, default=None, help="first frame of the split to refine (default 0)")
+    sel.add_argument("--index", type=arg_int(0), default=None, help="first frame of the split to refine (default 0)")
     sel.add_argument("--time", help="the frame with this time stamp")
-    p.add_argument("--frames", type=int, default=1, help="refine this many frames from --index on (each on its own)")
-    p.add_argument("--iterations", type=int, default=60, help="optimisation steps (default 60)")
+    p.add_argument("--frames", type=arg_int(1), default=1, help="refine this many frames from --index on (each on its own)")
+    p.add_argument("--iterations", type=arg_int(0, 100000), default=60, help="optimisation steps (default 60)")
     p.add_argument("--report-at", default="30,60,90", help="iterations whose PSNR is printed (comma separated)")
-    p.add_argument("--lr-sh0", type=float, default=0.05)
-    p.add_argument("--lr-sh-rest", type=float, default=0.001)
-    p.add_argument("--lr-rotation", type=float, default=0.001)
-    p.add_argument("--lr-opacity", type=float, default=0.001)
+    p.add_argument("--lr-sh0", type=arg_float(0.0, 10.0), default=0.05)
+    p.add_argument("--lr-sh-rest", type=arg_float(0.0, 10.0), default=0.001)
+    p.add_argument("--lr-rotation", type=arg_float(0.0, 10.0), default=0.001)
+    p.add_argument("--lr-opacity", type=arg_float(0.0, 10.0), default=0.001)
     p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.add_argument("--no-ply", action="store_true", help="do not write the PLY files")
     p.set_defaults(func=run)
 

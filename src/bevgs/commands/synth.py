@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from ..frames import REF_PLANE_Y
-from ..validate import arg_limit
+from ..validate import arg_float, arg_int, arg_limit
 
 
 def register(sub):
@@ -14,22 +14,22 @@ def register(sub):
                                    "point clouds, GT) in the exact RSRD on-disk layout. Re-running "
                                    "with the same arguments resumes: finished sequences are kept.")
     p.add_argument("out", help="output dataset root")
-    p.add_argument("--sequences", type=int, default=8, help="number of sequences (default 8)")
-    p.add_argument("--frames", type=int, default=10, help="frames per sequence, 5 Hz (default 10)")
-    p.add_argument("--chunk", type=int, default=5, help="frames per index chunk (default 5)")
-    p.add_argument("--test-fraction", type=float, default=0.25, help="share of chunks in the test split")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--supersample", type=int, default=1, help="rays per pixel and axis (anti-aliasing)")
+    p.add_argument("--sequences", type=arg_int(1, 100000), default=8, help="number of sequences (default 8)")
+    p.add_argument("--frames", type=arg_int(1, 100000), default=10, help="frames per sequence, 5 Hz (default 10)")
+    p.add_argument("--chunk", type=arg_int(1, 100000), default=5, help="frames per index chunk (default 5)")
+    p.add_argument("--test-fraction", type=arg_float(0.0, 1.0), default=0.25, help="share of chunks in the test split")
+    p.add_argument("--seed", type=arg_int(0, 2 ** 32 - 1), default=0)
+    p.add_argument("--supersample", type=arg_int(1, 8), default=1, help="rays per pixel and axis (anti-aliasing)")
     p.add_argument("--pose", choices=["rest", "free"], default="rest",
                    help="rest (default): the rig is bolted to a car resting on the road (body on the footprint's "
                         "plane, suspension motion, INS = body attitude); free: the earlier model, camera height and "
                         "pitch drawn independently of the road")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"), default=REF_PLANE_Y,
                    help="the rig's nominal camera height above the road in m (default 1.1, as RSRD)")
-    p.add_argument("--height-jitter", type=float, default=None,
+    p.add_argument("--height-jitter", type=arg_float(0.0, 0.1), default=None,
                    help="the rig's height is --camera-height +- this many metres per sequence "
                         "(default: 0.02 for --pose free, as RSRD's spread; 0 for --pose rest)")
-    p.add_argument("--pitch-range", type=float, nargs=2, default=(16.0, 22.0), metavar=("LO", "HI"),
+    p.add_argument("--pitch-range", type=arg_float(0.0, 45.0), nargs=2, default=(16.0, 22.0), metavar=("LO", "HI"),
                    help="degrees down (default 16 22, as RSRD): the camera pitch for --pose free, the range the "
                         "calibration dates' camera mounts are spread over for --pose rest")
     p.add_argument("--no-suspension", action="store_true",
@@ -49,7 +49,7 @@ def register(sub):
                         "the level is in the dataset's synth.json")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=arg_int(1, 256), default=1,
                    help="sequences rendered at once in separate processes (default 1); the data are the "
                         "same bytes for any number")
     p.set_defaults(func=run)

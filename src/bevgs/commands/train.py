@@ -12,6 +12,8 @@ import os
 import sys
 from pathlib import Path
 
+from ..config import arg_field
+from ..validate import arg_int
 from ._args import add_budget_arguments, add_texture_arguments, overrides_from_args, set_threads, val_split
 
 
@@ -40,15 +42,15 @@ def register(sub):
     g.add_argument("--prior", choices=["car-plane", "none"],
                    help="plane prior of the bevgs head (default car-plane: H = car plane + plane correction + "
                         "offsets, anchors around the car plane; none: the paper's exact head, scalar H_ref)")
-    g.add_argument("--max-steps-per-epoch", type=int, help="cap optimiser steps per epoch (quick runs)")
-    g.add_argument("--bin-weight", type=float,
+    g.add_argument("--max-steps-per-epoch", type=arg_int(1), help="cap optimiser steps per epoch (quick runs)")
+    g.add_argument("--bin-weight", type=arg_field("train", "bin_weight"),
                    help="weight of the offset bins' cross-entropy on the GT, which calibrates the uncertainty "
                         "(default: the preset's 0.1; 0: the paper's loss)")
-    g.add_argument("--shape-weight", type=float,
+    g.add_argument("--shape-weight", type=arg_field("train", "shape_weight"),
                    help="weight of the shape term, the smooth-L1 of the elevation error less its own plane, "
                         "which teaches the offsets the road's shape whatever the plane's error "
                         "(default: the preset's 1.0; 0: the paper's loss)")
-    g.add_argument("--relief-weight", type=float,
+    g.add_argument("--relief-weight", type=arg_field("train", "relief_weight"),
                    help="weigh each cell of the shape term by 1 + W x its GT relief (cm, the GT less its own "
                         "plane, counted up to 5 cm), so that potholes and humps count by their depth "
                         "(default 0: unweighted)")
@@ -89,7 +91,7 @@ def image_scale(text: str) -> float:
 
 
 def add_nproc_argument(p) -> None:
-    p.add_argument("--nproc", type=int,
+    p.add_argument("--nproc", type=arg_int(1, 1024),
                    help="train in N processes on this machine (DistributedDataParallel, started through torchrun: "
                         "one per GPU on CUDA, gloo on the CPU); --batch-size is the global batch, split evenly "
                         "over them. For several machines run torchrun yourself (README)")
