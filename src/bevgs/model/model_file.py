@@ -17,7 +17,7 @@ import torch
 
 from ..config import Config, config_from_dict
 from ..fileio import atomic_open, atomic_write_text
-from ..validate import MAX_SMALL_FILE, InputError, describe
+from ..validate import MAX_SMALL_FILE, InputError, describe, load_json_text
 
 ASSETS = Path(__file__).parent.parent / "assets"
 SHIPPED_NAME = "bevgs_cpu"
@@ -54,9 +54,10 @@ def read_model_meta(path: str | Path) -> dict:
     if path.stat().st_size > 16 * MAX_SMALL_FILE:
         raise ModelFileError(f"{path}: {path.stat().st_size} bytes, too large for model metadata")
     try:
-        meta = json.loads(path.read_text())
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
+        text = path.read_text(encoding="utf-8")
+    except (ValueError, OSError) as e:  # UnicodeDecodeError
         raise ModelFileError(f"{path}: model metadata is not valid JSON ({str(e)[:200]})") from None
+    meta = load_json_text(text, path, error=ModelFileError)  # a key given twice is refused
     if not isinstance(meta, dict):
         raise ModelFileError(f"{path}: model metadata is {describe(meta)}, expected a JSON object")
     if meta.get("format") != FORMAT:
