@@ -188,7 +188,7 @@ def masked_ssim(x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
     (``mask_box``): every sum of ``masked_ssim_map`` weighs a pixel by its mask, so the pixels
     outside add nothing, and the box gives the values of ``masked_ssim_full_frame`` (the plain
     reference) with less work (on the evaluation's views the box is 51-78 % of the frame;
-    ``bench/ssim.py``)."""
+    ``studies/ssim.py``)."""
     box = None if mask is None else mask_box(mask)
     if box is not None:
         rows, cols = box

@@ -545,7 +545,7 @@ def camera_height_offsets(cfg: SynthConfig) -> dict[str, float]:
 
     One image does not show this offset (the road's texture scale is random), yet
     it enters every cell of the frame's GT elevation (as minus itself): it bounds
-    how well any single-image method can do on the data (``bench/geometry_floor.py``).
+    how well any single-image method can do on the data (``studies/geometry_floor.py``).
     ``free``: the camera's height above the road's base plane minus the nominal;
     ``rest``: the rig spread plus the suspension bounce."""
     return {t: h for t, (h, _, _) in suspension_motion(cfg).items()}

@@ -206,7 +206,7 @@ class UncertaintyCalibration:
       sample's least-squares plane, the shape error the offset bins can know about.
 
     They differ from the headline when most of the error is each frame's plane
-    (``bench/geometry_floor.py``): shared by all cells of a frame, it is ranked only by
+    (``studies/geometry_floor.py``): shared by all cells of a frame, it is ranked only by
     a spread that knows which frames are off."""
 
     def __init__(self):

@@ -2,7 +2,7 @@
 
 Most of a car-plane model's error is each frame's plane: the suspension pitches the body
 (and the camera) against the road by a tenth of a degree or two, which the INS records in
-the body's attitude although the road did not move (see ``bench/geometry_floor.py``). Where
+the body's attitude although the road did not move (see ``studies/geometry_floor.py``). Where
 two or more straight lane markings are in view, the image shows that pitch. Warped to a
 bird's-eye view through the car plane, a road whose elevation above the plane grows by
 ``tilt`` cm per m of distance scales each point's lateral position by 1 + tilt z / (100 h),
@@ -32,7 +32,7 @@ The search, step by step (the constants below):
    residual and lies 40 cm or more from the lines found before it.
 
 It needs the image at about the full crop's resolution (528 x 960 in RSRD's layout): at
-half of it the estimates are much noisier. ``bench/lane_pitch.py`` measures it against the
+half of it the estimates are much noisier. ``studies/lane_pitch.py`` measures it against the
 GT's tilt and what it does to a model's AAE.
 """
 

@@ -1,7 +1,7 @@
 """The road's tilt against the car plane, read from the drive's own poses around a frame.
 
 A car-plane model trusts the body's attitude, and the suspension pitches the body against
-the road (``bench/geometry_floor.py``): most of its error is each frame's plane. The other
+the road (``studies/geometry_floor.py``): most of its error is each frame's plane. The other
 frames of a drive say where the road really is. The car rests on the road, so the road
 under every other frame's camera lies the nominal camera height below it, along that
 frame's up axis (give or take its suspension's bounce, a few mm). Moved into the vertical
@@ -21,7 +21,7 @@ With the later frames it serves a recorded drive (offline reconstruction, evalua
 mapping). ``causal=True`` reads the earlier frames alone, which a car has as it drives:
 less accurate (the road behind says less of the road ahead), but it needs no frame that
 is yet to come. A frame with no other frame in reach keeps its car plane.
-``bench/track_plane.py`` measures both against the GT.
+``studies/track_plane.py`` measures both against the GT.
 
 ``TrackPlane.sd_map`` is the fit's own uncertainty over the grid: the standard deviation
 (cm) of its plane's error at each cell, from the fit's covariance with the points' noise
@@ -67,7 +67,7 @@ NOISE_PSEUDO_POINTS = 3
 #: (cm/m) of its error's slope across the road, which one line of points cannot see. Over
 #: every 4th training frame of data/g_train, the error's least-squares plane: the rms of
 #: its offset and slope along the path over the rms of ``sd_map`` at scale 1 without the
-#: roll, and the sd of its slope across (``python bench/track_plane.py data/g_train --split
+#: roll, and the sd of its slope across (``python studies/track_plane.py data/g_train --split
 #: train --every 4 [--past]``).
 TRACK_SD_SCALE, TRACK_SD_SCALE_PAST, ROLL_PRIOR_CM_PER_M = 1.84, 1.38, 0.37
 
