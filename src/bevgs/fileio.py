@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import errno
 import io
+import json
 import math
 import os
 import pickle
@@ -135,6 +136,34 @@ def atomic_save_figure(path: str | Path, fig) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=fig.dpi, bbox_inches="tight")
     atomic_write_bytes(path, buf.getvalue())
+
+
+def finite_json(obj):
+    """``obj`` with every float that is not finite (NaN, inf) replaced by None (JSON's
+    ``null``: a value that is missing) and NumPy scalars and arrays made plain, for
+    ``json_text``."""
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return finite_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def json_text(obj, indent: int | None = 2) -> str:
+    """Strict JSON (``allow_nan=False``: no ``NaN`` or ``Infinity``, which strict parsers
+    refuse), missing values as ``null`` (``finite_json``), with a final newline."""
+    return json.dumps(finite_json(obj), indent=indent, allow_nan=False) + "\n"
+
+
+def atomic_write_json(path: str | Path, obj, indent: int | None = 2) -> None:
+    """Write ``json_text(obj)`` atomically to ``path``."""
+    atomic_write_text(path, json_text(obj, indent))
 
 
 def csv_text(header: list[str], rows, float_format: str = ".6f", formats: dict | None = None) -> str:

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..validate import arg_float, arg_int
 from ._args import add_track_plane_argument
 
 
@@ -28,7 +29,11 @@ def register(sub):
     src.add_argument("--camera", help="camera file of --images (YAML/JSON, see examples/camera.yaml); its pitch_deg "
                                       "and roll_deg are the mount on the vehicle, the INS is taken at the camera")
     src.add_argument("--calib", help="or an RSRD calibration pickle of --images (K, B, R, T)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder (written as a new folder beside it and moved into "
+                                                "place when the map is complete)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier map in --out (only the files bevgs wrote there, listed in its manifest, "
+                        "are removed, once the new map is complete)")
     p.add_argument("--ckpt", help="model (.safetensors or a run; default: the shipped model)")
     p.add_argument("--align", choices=["drive", "north"], default="drive",
                    help="map axes: drive (default): y along the drive's mean heading, a tight map of a long drive; "
@@ -36,13 +41,18 @@ def register(sub):
     p.add_argument("--crs", choices=["utm", "local"], default="utm",
                    help="GeoTIFF CRS: utm (the origin's WGS 84 UTM zone, default) or local (transverse Mercator "
                         "centred on the origin)")
-    p.add_argument("--max-gap", type=float, help="longest accepted interval between frames (s; default 2.5x the median)")
+    p.add_argument("--max-gap", type=arg_float(0.0, 1e6, open_lo=True),
+                   help="longest accepted interval between frames (s; default 2.5x the median, at most 1 s)")
+    p.add_argument("--max-speed", type=arg_float(0.0, 1e9, open_lo=True),
+                   help="fastest accepted speed between consecutive frames (m/s; default 60)")
     p.add_argument("--skip-unposed", action="store_true", help="drop images without INS records instead of refusing")
     p.add_argument("--start", type=int, default=0, help="first frame (index in time order)")
     p.add_argument("--end", type=int, help="stop before this frame")
     p.add_argument("--sigma-floor", type=float, help="cm added in quadrature to the predicted uncertainty in the "
                                                      "weights (default 0.2)")
-    p.add_argument("--max-cells", type=int, help="largest map accepted (cells; default 60M, ~6 GB)")
+    p.add_argument("--max-cells", type=arg_int(1), help="largest map accepted (cells; default 60M, about 18 GiB; "
+                                                         "without it a map mostly empty between far-apart frames "
+                                                         "is refused too)")
     add_track_plane_argument(p, "the model")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.set_defaults(func=run)
@@ -65,12 +75,21 @@ def drive_of(args):
 
 
 def run(args) -> int:
+    from ..outdir import result_folder
+
+    # The map is written into a new folder beside --out and moved into place only when it is
+    # complete: a failed run leaves an earlier map as it was (``outdir.result_folder``).
+    with result_folder(args.out, "map", getattr(args, "overwrite", False), swap=True) as out:
+        return _map(args, out, Path(args.out))
+
+
+def _map(args, out: Path, final: Path) -> int:
     import time
 
     from ..infer import drive_map as dm
     from ..infer.map_outputs import write_map_outputs, write_poses
     from ..model import load_model
-    from ..fileio import atomic_write_text
+    from ..fileio import atomic_write_json
 
     if args.threads:
         import torch
@@ -78,8 +97,9 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     drive = drive_of(args)
-    timing = dm.check_drive(drive, args.max_gap, args.skip_unposed, args.start, args.end)
-    grid = dm.plan_grid(drive, args.align, args.max_cells or dm.MAX_CELLS)
+    timing = dm.check_drive(drive, args.max_gap, args.skip_unposed, args.start, args.end,
+                            getattr(args, "max_speed", None) or dm.MAX_SPEED_M_S)
+    grid = dm.plan_grid(drive, args.align, args.max_cells)
     lon, lat, alt = grid.origin_lla
     print(f"drive {drive.name}: {len(drive.frames)} frames, {timing['median_dt_s'] or 0:.2f} s apart; map "
           f"{grid.rows} x {grid.cols} cells of {100 * grid.cell:.0f} cm ({grid.rows * grid.cell:.1f} m x "
@@ -91,8 +111,6 @@ def run(args) -> int:
         from ..model.inputs import require_mount
 
         require_mount(loaded.model, "--track-plane")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
 
     def progress(k, n, row):
         if k == 1 or k == n or k % 25 == 0:
@@ -141,9 +159,9 @@ def run(args) -> int:
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
         "memory": {"peak_rss_mb": round(dm.peak_rss_mb(), 1), "accumulator_mb": round(timings["accumulator_mb"], 1),
                    "rss_first_frame_mb": round(rows[0]["rss_mb"], 1), "rss_last_frame_mb": round(rows[-1]["rss_mb"], 1)},
-        "view": f"bevgs view {out}",
+        "view": f"bevgs view {final}",
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(out / "summary.json", summary)  # strict JSON: a missing value is null, never NaN
     print(f"{len(drive.frames)} frames in {timings['wall_s']:.1f} s ({1000 * timings['per_frame_s']:.0f} ms per "
           f"frame: {1000 * timings['model_per_frame_s']:.0f} model, {1000 * timings['fuse_per_frame_s']:.0f} fusion); "
           f"peak RSS {summary['memory']['peak_rss_mb']:.0f} MB, map sums {timings['accumulator_mb']:.0f} MB")
@@ -151,20 +169,23 @@ def run(args) -> int:
         print(f"accuracy on {accuracy['cells']} cells: fused AAE {accuracy['fused_aae_cm']:.3f} cm vs mean "
               f"single-frame AAE {accuracy['single_frame_aae_cm']:.3f} cm (equal-weight fusion "
               f"{accuracy['fused_equal_weights_aae_cm']:.3f} cm)")
-    print(f"wrote {out} ({', '.join(sorted(written['files'].values()))}, poses.json, frames.csv, summary.json)")
-    print(f"view it: bevgs view {out}")
+    print(f"wrote {final} ({', '.join(sorted(written['files'].values()))}, poses.json, frames.csv, summary.json)")
+    print(f"view it: bevgs view {final}")
     return 0
 
 
 def demo_map(data_root: Path, out: Path, ckpt=None) -> dict:
     """``bevgs map`` on the demo's test sequence (the sequence of its first test frame, all its
     frames from both splits); returns the map's summary."""
-    import pickle
+    from ..data.rsrd import DatasetError, RSRDLayout, load_index
+    from ..data.safe_paths import rsrd_sequence
 
-    test = sorted((Path(data_root) / "filenames" / "test").glob("*.pkl"))
-    sequence = pickle.loads(test[0].read_bytes())[0]["path"].split("/", 1)[1] if test else None
-    argv = ["map", "--data", str(data_root), "--out", str(out)] + (["--sequence", sequence] if sequence else []) \
-        + (["--ckpt", str(ckpt)] if ckpt else [])
+    layout = RSRDLayout(root=data_root)
+    test = layout.index_files("test") if (layout.filenames / "test").is_dir() else []
+    records = load_index(test[0]) if test else []
+    sequence = rsrd_sequence(records[0]["path"], f"{test[0]}: record 0", error=DatasetError) if records else None
+    argv = ["map", "--data", str(data_root), "--out", str(out), "--overwrite"] \
+        + (["--sequence", sequence] if sequence else []) + (["--ckpt", str(ckpt)] if ckpt else [])
     from ..cli import build_parser
 
     args = build_parser().parse_args(argv)

@@ -10,6 +10,7 @@ from ..config import DataConfig
 from ..frames import ins_pose, valid_elevation_mask
 from ..fileio import atomic_save_figure, atomic_write_text
 from ..figures import elevation_figure, roi_overlay_figure
+from .safe_paths import rsrd_time
 from .rsrd import SPLITS, DatasetError, RSRDDataset, RSRDLayout, load_gt
 
 
@@ -76,6 +77,7 @@ def write_figures(root, out: Path, split: str = "train", count: int = 3,
     written = []
     for i in np.linspace(0, len(ds) - 1, min(count, len(ds))).round().astype(int):
         s = ds[int(i)]
+        rsrd_time(s["time"], "index record", error=DatasetError)  # it names the figures written into out
         cam = ds.camera(int(i))
         gt = np.where(s["valid"].numpy(), s["ele_gt"].numpy(), np.nan)
         for side, key in (("left", "image"), ("right", "right_image")):

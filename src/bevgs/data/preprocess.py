@@ -18,6 +18,7 @@ from ..frames import GEOMETRY_GRID, cam2vert, ins_pose, y_to_elevation
 from ..fileio import atomic_save_pickle
 from ..validate import InputError, camera_attitude
 from .pcd import read_pcd
+from . import safe_paths as SP
 from .rsrd import SPLITS, DatasetError, RSRDLayout, load_calibration, load_index
 
 POINT_Y_RANGE = (0.5, 1.5)  # m, vertical-frame y of points kept as road
@@ -54,12 +55,14 @@ def preprocess_dataset(root, splits=SPLITS, overwrite: bool = True, progress=Non
         if not d.is_dir():
             continue
         for idx in layout.index_files(split):
-            todo += [(split, rec) for rec in load_index(idx)]
+            todo += [(split, rec, idx) for rec in load_index(idx)]
     if not todo:
         raise DatasetError(f"{layout.filenames}: no indexed frames found to preprocess")
     calibs = {}
-    for i, (split, rec) in enumerate(todo):
-        seq = rec["path"].split("/", 1)[1]
+    for i, (split, rec, idx) in enumerate(todo):
+        # the record's time and sequence name the files read and written: ``load_index`` and the
+        # layout check them as paths (``safe_paths``), so both stay inside the dataset root
+        seq = SP.rsrd_sequence(rec["path"], f"{idx}: frame {rec['time']}", error=DatasetError)
         pcd = layout.pcd_path(split, seq, rec["time"])
         if not pcd.is_file():
             stats["missing_pcd"] += 1

@@ -25,6 +25,7 @@ from PIL import Image
 from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH, DataConfig
 from ..fileio import safe_pickle_load
 from .. import validate as V
+from . import safe_paths as SP
 from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
                       valid_elevation_mask)
 
@@ -48,20 +49,38 @@ class RSRDLayout:
     preprocessed: Path | None = None  # holds {train,test}/<time>.pkl (default: root/preprocessed)
 
     def __post_init__(self):
-        def pick(given, sub):
+        self._bases = {}
+
+        def pick(given, sub, name):
             if given is not None:
+                self._bases[name] = Path(given)  # a part given on its own is its own root
                 return Path(given)
             if self.root is None:
                 raise DatasetError(f"no dataset root given and no '{sub or 'images'}' directory")
+            self._bases[name] = Path(self.root)
             return Path(self.root) / sub if sub else Path(self.root)
 
-        self.images = pick(self.images, "")
-        self.calib = pick(self.calib, "calib")
-        self.filenames = pick(self.filenames, "filenames")
-        self.preprocessed = pick(self.preprocessed, "preprocessed")
+        self.images = pick(self.images, "", "images")
+        self.calib = pick(self.calib, "calib", "calib")
+        self.filenames = pick(self.filenames, "filenames", "filenames")
+        self.preprocessed = pick(self.preprocessed, "preprocessed", "preprocessed")
+
+    # Every path below is built from index data (a record's time, its sequence): each part
+    # goes through ``safe_paths`` and the result must stay inside the dataset root (or the
+    # part's own folder when it was given on its own), symbolic links included.
+    def _inside(self, part: str, path: Path, what: str) -> Path:
+        return SP.inside(self._bases[part], path, what, error=DatasetError)
+
+    @staticmethod
+    def _split(split: str) -> str:
+        if split not in SPLITS:
+            raise DatasetError(f"unknown split {V.describe(split)}; expected one of {SPLITS}")
+        return split
 
     def calib_path(self, date: str) -> Path:
-        return self.calib / f"calib_{date}_half.pkl"
+        if not isinstance(date, str) or not (len(date) == 8 and date.isascii() and date.isdigit()):
+            raise DatasetError(f"{self.calib}: calibration date {V.describe(date)} is not YYYYMMDD (8 digits)")
+        return self._inside("calib", self.calib / f"calib_{date}_half.pkl", "calibration file")
 
     def find_calibration(self, date: str, needed_by: str = "") -> Path:
         """The one calibration file of ``date``; refuses a date with none, or with several
@@ -79,23 +98,31 @@ class RSRDLayout:
         return path
 
     def sequence_dir(self, split: str, sequence: str) -> Path:
-        own = self.images / split / sequence
-        return own if own.is_dir() else self.images / "train" / sequence
+        SP.safe_name(sequence, "sequence", self.images, error=DatasetError)
+        own = self.images / self._split(split) / sequence
+        path = own if own.is_dir() else self.images / "train" / sequence
+        return self._inside("images", path, "sequence folder")
 
     def image_path(self, split: str, sequence: str, time: str, side: str = "left") -> Path:
-        return self.sequence_dir(split, sequence) / f"{side}_half" / f"{time}.jpg"
+        if side not in ("left", "right"):
+            raise DatasetError(f"unknown image side {V.describe(side)}; expected 'left' or 'right'")
+        SP.rsrd_time(time, self.images, error=DatasetError)
+        return self._inside("images", self.sequence_dir(split, sequence) / f"{side}_half" / f"{time}.jpg", "image")
 
     def pcd_path(self, split: str, sequence: str, time: str) -> Path:
-        return self.sequence_dir(split, sequence) / "pcd" / f"{time}.pcd"
+        SP.rsrd_time(time, self.images, error=DatasetError)
+        return self._inside("images", self.sequence_dir(split, sequence) / "pcd" / f"{time}.pcd", "point cloud")
 
     def gt_path(self, split: str, time: str) -> Path:
-        return self.preprocessed / split / f"{time}.pkl"
+        SP.rsrd_time(time, self.preprocessed, error=DatasetError)
+        return self._inside("preprocessed", self.preprocessed / self._split(split) / f"{time}.pkl",
+                            "ground-truth file")
 
     def index_files(self, split: str) -> list[Path]:
-        d = self.filenames / split
+        d = self.filenames / self._split(split)
         if not d.is_dir():
             raise DatasetError(f"{d}: index directory for split '{split}' not found")
-        return sorted(d.glob("*.pkl"))
+        return [self._inside("filenames", p, "index file") for p in sorted(d.glob("*.pkl"))]
 
 
 # ------------------------------------------------------------------ file readers
@@ -144,12 +171,9 @@ def load_index(path: Path) -> list[dict]:
         if not isinstance(rec, dict):
             raise DatasetError(f"{path}: record {i} is a {V.describe(rec)}, expected a dict")
         rec = V.ins_record(rec, f"{path}: record {i}", error=DatasetError)
-        if len(rec["time"]) < 8 or not rec["time"][:8].isdigit():
-            raise DatasetError(f"{path}: record {i} time {V.describe(rec['time'])} does not start with a "
-                               "YYYYMMDD date")
-        if "/" not in rec["path"]:
-            raise DatasetError(f"{path}: record {i} path {V.describe(rec['path'])} is not of the form "
-                               "'dense/<sequence>'")
+        # time and path name files and folders: checked as paths (``safe_paths``)
+        SP.rsrd_time(rec["time"], f"{path}: record {i}", error=DatasetError)
+        SP.rsrd_sequence(rec["path"], f"{path}: record {i}", error=DatasetError)
         out.append(rec)
     return out
 
@@ -265,7 +289,7 @@ class RSRDDataset(torch.utils.data.Dataset):
             records = load_index(path)
             for i, rec in enumerate(records):
                 nxt = records[i + 1] if i + 1 < len(records) else None
-                seq = rec["path"].split("/", 1)[1]
+                seq = SP.rsrd_sequence(rec["path"], f"{path}: record {i}", error=DatasetError)
                 if nxt is not None and nxt["path"] != rec["path"]:
                     nxt = None
                 prv = records[i - 1] if i > 0 and records[i - 1]["path"] == rec["path"] else None

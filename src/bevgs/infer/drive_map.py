@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .. import validate as V
 from ..frames import (CELL, GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, ins_pose, lla_to_enu, rot_x, rot_y,
                       valid_elevation_mask)
 
@@ -57,9 +58,24 @@ MAX_CELLS = 60_000_000
 SH_C1 = 0.4886025119029199
 #: Frames are expected at a steady rate; a gap of more than this many median intervals is refused.
 GAP_FACTOR = 2.5
+#: And a gap longer than this (s) is refused whatever the median (a short drive has no
+#: reliable median; RSRD's frames are 0.2 s apart): ``--max-gap`` replaces both bounds.
+MAX_GAP_S = 1.0
+#: Fastest plausible speed between two consecutive frames (m/s, 216 km/h): faster is a GNSS
+#: jump or frames of two drives, never a car.
+MAX_SPEED_M_S = 60.0
+#: A map of more cells than this that is also over ``SPARSE_FACTOR`` times larger than its
+#: frames' ROIs together is refused unless --max-cells is given (a GNSS jump far away).
+SPARSE_MIN_CELLS = 2_000_000
+SPARSE_FACTOR = 50
+#: Bytes the map's sums take per cell (``MapAccumulator``: 68 without GT, 164 with it) and
+#: about as much again while the result is made.
+BYTES_PER_CELL = 330
+#: The INS keys of a user's drive (``read_ins_file``).
+INS_KEYS = ("time", "lon", "lat", "alt", "yaw", "pitch", "roll")
 
 
-class DriveError(ValueError):
+class DriveError(V.InputError):
     """Input for a drive map that cannot be used; the message names the problem and the fix."""
 
 
@@ -95,21 +111,28 @@ class Drive:
     notes: list[str] = field(default_factory=list)
 
 
-def time_seconds(time: str) -> float:
-    """Seconds of an RSRD time string ``YYYYMMDDhhmmss.fff`` (or a plain number of seconds)."""
+def time_seconds(time: str, source: str = "") -> float:
+    """Seconds of an RSRD time string ``YYYYMMDDhhmmss.fff`` (or a plain number of seconds);
+    refuses anything else, and a time that is not finite (``nan``, ``inf``)."""
+    where = f"{source}: " if source else ""
     try:
-        return float(time) if len(time.split(".")[0]) != 14 else \
+        t = float(time) if len(time.split(".")[0]) != 14 else \
             datetime.strptime(time[:14], "%Y%m%d%H%M%S").timestamp() + float("0." + (time.split(".") + ["0"])[1])
-    except ValueError:
-        raise DriveError(f"frame time {time!r} is neither YYYYMMDDhhmmss.fff (RSRD) nor a number of seconds") from None
+    except (ValueError, OverflowError):
+        raise DriveError(f"{where}frame time {time!r} is neither YYYYMMDDhhmmss.fff (RSRD) nor a number of "
+                         "seconds") from None
+    if not math.isfinite(t):
+        raise DriveError(f"{where}frame time {time!r} is not a finite number of seconds: expected "
+                         "YYYYMMDDhhmmss.fff (RSRD) or a number of seconds")
+    return t
 
 
 def check_timing(frames: list[DriveFrame], max_gap: float | None = None) -> dict:
     """Refuse repeated times and gaps; returns the timing statistics.
 
     A gap is an interval longer than ``max_gap`` s (default: ``GAP_FACTOR`` times the median
-    interval): frames missing from a drive leave holes in its map and usually mean two
-    drives were put together.
+    interval, and at most ``MAX_GAP_S``): frames missing from a drive leave holes in its map
+    and usually mean two drives were put together.
     """
     if len(frames) < 2:
         return {"frames": len(frames), "median_dt_s": None, "max_dt_s": None}
@@ -120,13 +143,14 @@ def check_timing(frames: list[DriveFrame], max_gap: float | None = None) -> dict
         raise DriveError(f"frames {frames[k].time} and {frames[k + 1].time} have the same time or are out of "
                          "order: each frame of a drive needs its own time")
     med = float(np.median(dt))
-    limit = max_gap if max_gap is not None else GAP_FACTOR * med
+    limit = max_gap if max_gap is not None else min(GAP_FACTOR * med, MAX_GAP_S)
     gaps = np.flatnonzero(dt > limit)
     if gaps.size:
         k = int(gaps[0])
+        rule = "--max-gap" if max_gap is not None else f"{GAP_FACTOR:g} x the median, at most {MAX_GAP_S:g} s"
         raise DriveError(f"the sequence has {gaps.size} gap(s) in time: {dt[k]:.2f} s between frames "
-                         f"{frames[k].time} and {frames[k + 1].time} (frames are {med:.2f} s apart elsewhere, "
-                         f"limit {limit:.2f} s). Map the parts separately (--start/--end), or accept the gap "
+                         f"{frames[k].time} and {frames[k + 1].time} (median interval {med:.2f} s, limit "
+                         f"{limit:.2f} s: {rule}). Map the parts separately (--start/--end), or accept the gap "
                          f"with --max-gap {math.ceil(float(dt.max()) * 10) / 10:.1f}")
     return {"frames": len(frames), "median_dt_s": med, "max_dt_s": float(dt.max()), "max_gap_s": limit}
 
@@ -134,15 +158,18 @@ def check_timing(frames: list[DriveFrame], max_gap: float | None = None) -> dict
 def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
     """The frames of ``sequence`` from an RSRD-layout dataset, gathered from both splits'
     index chunks (chunks split a sequence between train and test), in time order."""
-    from ..data.rsrd import SPLITS, RSRDLayout, load_calibration, load_index
+    from ..data.rsrd import SPLITS, DatasetError, RSRDLayout, load_calibration, load_index
+    from ..data.safe_paths import rsrd_sequence
 
     layout = layout or RSRDLayout(root=root)
     by_seq: dict[str, list[tuple[str, dict]]] = {}
     for split in SPLITS:
-        d = layout.filenames / split
-        for path in sorted(d.glob("*.pkl")) if d.is_dir() else []:
-            for rec in load_index(path):
-                by_seq.setdefault(rec["path"].split("/", 1)[1], []).append((split, rec))
+        # the index files, and every path built from their records (the layout's), are checked
+        # to stay inside the dataset root (``bevgs.data.safe_paths``)
+        for path in layout.index_files(split) if (layout.filenames / split).is_dir() else []:
+            for i, rec in enumerate(load_index(path)):
+                seq = rsrd_sequence(rec["path"], f"{path}: record {i}", error=DatasetError)
+                by_seq.setdefault(seq, []).append((split, rec))
     if not by_seq:
         raise DriveError(f"{layout.filenames}: no index chunks (train/*.pkl, test/*.pkl) found")
     if sequence is None:
@@ -178,10 +205,27 @@ def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
     return drive
 
 
+def _ins_number(value, key: str, source: str) -> float:
+    """A CSV cell or JSON value of an INS record as a float (``validate.ins_record`` then
+    checks it is finite and plausible)."""
+    if isinstance(value, str):
+        try:
+            return float(value.strip())
+        except ValueError:
+            raise DriveError(str(V.fail(source, key, value, "a number"))) from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise DriveError(str(V.fail(source, key, value, "a number")))
+    return float(value)
+
+
 def read_ins_file(path: Path) -> list[dict]:
     """INS records of a user's drive: JSON (a list of records), CSV (a header row) or an RSRD
     index pickle. Keys: time (the image's file name without extension), lon, lat (deg),
-    alt (mm, as RSRD; or alt_m in metres), yaw, pitch, roll (deg, RSRD convention)."""
+    alt (mm, as RSRD; or alt_m in metres), yaw, pitch, roll (deg, RSRD convention).
+
+    Every record goes through ``validate.ins_record``, the check of the INS pickles (finite
+    values within ``validate.LIMITS``); a refusal names the file, the row and the field. A
+    time given twice is refused."""
     path = Path(path)
     if not path.is_file():
         raise DriveError(f"{path}: INS file not found")
@@ -190,35 +234,50 @@ def read_ins_file(path: Path) -> list[dict]:
         if suffix == ".pkl":
             from ..data.rsrd import load_index
 
-            return load_index(path)
+            return _unique_times(load_index(path), path)
         if suffix == ".json":
             records = json.loads(path.read_text())
+            where = "record {i}"
         elif suffix == ".csv":
             with path.open(newline="") as f:
                 records = list(csv.DictReader(f))
+            where = "row {i} (line {line})"
         else:
             raise DriveError(f"{path}: INS file must be .json, .csv or an RSRD index .pkl")
-    except (json.JSONDecodeError, csv.Error, UnicodeDecodeError) as e:
-        raise DriveError(f"{path}: unreadable INS file ({e})") from None
+    except (ValueError, RecursionError, csv.Error, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
+        raise DriveError(f"{path}: unreadable INS file ({str(e)[:200]})") from None
+    except OSError as e:
+        raise DriveError(f"{path}: cannot read the INS file ({e.strerror or e})") from None
     if not isinstance(records, list):
-        raise DriveError(f"{path}: expected a list of INS records")
+        raise DriveError(f"{path}: expected a list of INS records, got {V.describe(records)}")
     out = []
     for i, r in enumerate(records):
+        source = f"{path}: " + where.format(i=i + 1 if suffix == ".csv" else i, line=i + 2)
         if not isinstance(r, dict):
-            raise DriveError(f"{path}: record {i} is not a mapping")
-        if "alt" not in r and "alt_m" in r:
-            r = dict(r, alt=float(r["alt_m"]) * 1000.0)
-        missing = [k for k in ("time", "lon", "lat", "alt", "yaw", "pitch", "roll") if k not in r]
+            raise DriveError(f"{source} is {V.describe(r)}, expected a mapping of {', '.join(INS_KEYS)}")
+        r = {k: v for k, v in r.items() if isinstance(k, str)}  # a CSV row's extra cells have the key None
+        if "alt" not in r and r.get("alt_m") not in (None, ""):
+            r["alt"] = _ins_number(r["alt_m"], "alt_m", source) * 1000.0
+        missing = [k for k in INS_KEYS if r.get(k) in (None, "")]
         if missing:
-            raise DriveError(f"{path}: record {i} is missing {missing} (keys: time, lon, lat, alt in mm or "
-                             "alt_m, yaw, pitch, roll in degrees)")
-        try:
-            rec = {k: float(r[k]) for k in ("lon", "lat", "alt", "yaw", "pitch", "roll")}
-        except (TypeError, ValueError):
-            raise DriveError(f"{path}: record {i} has a non-numeric position or attitude") from None
-        rec["time"] = str(r["time"])
-        out.append(rec)
-    return out
+            raise DriveError(f"{source} is missing {missing} (keys: time, lon, lat, alt in mm or alt_m, yaw, pitch, "
+                             "roll in degrees)")
+        rec = {k: _ins_number(r[k], k, source) for k in INS_KEYS if k != "time"}
+        t = r["time"]
+        rec["time"] = t.strip() if isinstance(t, str) else (repr(t) if isinstance(t, (int, float)) and
+                                                             not isinstance(t, bool) else t)
+        out.append(V.ins_record(rec, source, keys=INS_KEYS, error=DriveError))
+    return _unique_times(out, path)
+
+
+def _unique_times(records: list[dict], path: Path) -> list[dict]:
+    seen = {}
+    for i, r in enumerate(records):
+        if r["time"] in seen:
+            raise DriveError(f"{path}: records {seen[r['time']]} and {i} have the same time {r['time']!r}; "
+                             "each frame needs one record")
+        seen[r["time"]] = i
+    return records
 
 
 def camera_mount(pitch: float, roll: float) -> np.ndarray:
@@ -261,17 +320,43 @@ def drive_from_images(images, ins, camera=None, calib=None, name: str | None = N
         if rec is None:
             unposed.append(str(p))
             continue
-        frames.append(DriveFrame(p.stem, time_seconds(p.stem), p, rec))
+        frames.append(DriveFrame(p.stem, time_seconds(p.stem, f"{p} (INS file {ins})"), p, rec))
     frames.sort(key=lambda f: f.seconds)
     drive = Drive(name or images.name, frames, R_l2c, np.asarray(T_l2c, float).reshape(3), spec,
                   dict(src, kind="images", images=str(images), ins=str(ins), unposed_images=unposed))
     return drive
 
 
+def frame_source(drive: Drive, frame: DriveFrame) -> str:
+    """Where a frame comes from, for messages: its image and (a user's drive) the INS file."""
+    ins = drive.source.get("ins")
+    return f"frame {frame.time} ({frame.image}{f', INS file {ins}' if ins else ''})"
+
+
+def check_speed(drive: Drive, max_speed: float = MAX_SPEED_M_S) -> float | None:
+    """Refuse a drive whose position moves faster than ``max_speed`` (m/s) between two
+    consecutive frames (a GNSS jump, or two drives put together); returns the fastest speed."""
+    fastest = None
+    for a, b in zip(drive.frames, drive.frames[1:]):
+        dt = b.seconds - a.seconds
+        d = float(np.linalg.norm(lla_to_enu(b.record["lon"], b.record["lat"], b.record["alt"] / 1000.0,
+                                            *record_origin(a.record))))
+        v = d / dt if dt > 0 else math.inf
+        if not math.isfinite(v) or v > max_speed:
+            raise DriveError(f"the position moves {d:.1f} m in {dt:.2f} s ({v:.0f} m/s) between "
+                             f"{frame_source(drive, a)} and {frame_source(drive, b)}: faster than the "
+                             f"{max_speed:g} m/s a car drives, so a GNSS jump or two drives put together. Fix or drop "
+                             "the records (map the parts separately with --start/--end), or accept it with "
+                             f"--max-speed {math.ceil(v):.0f}")
+        fastest = v if fastest is None else max(fastest, v)
+    return fastest
+
+
 def check_drive(drive: Drive, max_gap: float | None = None, skip_unposed: bool = False,
-                start: int = 0, end: int | None = None) -> dict:
+                start: int = 0, end: int | None = None, max_speed: float = MAX_SPEED_M_S) -> dict:
     """Validate a drive before any frame is run: INS records for every image, no gaps in
-    time, images of the camera's size. Trims to frames [start, end). Returns the timing."""
+    time, a plausible speed between frames, a camera attitude within ``validate.LIMITS`` in
+    every frame, images of the camera's size. Trims to frames [start, end). Returns the timing."""
     from PIL import Image
 
     unposed = drive.source.get("unposed_images", [])
@@ -285,12 +370,21 @@ def check_drive(drive: Drive, max_gap: float | None = None, skip_unposed: bool =
     if not drive.frames:
         raise DriveError(f"no frames of {drive.name!r} have both an image and an INS record")
     timing = check_timing(drive.frames, max_gap)
+    fastest = check_speed(drive, max_speed)
+    timing["max_speed_m_s"] = fastest
     spec = drive.camera
+    for f in drive.frames:
+        V.ins_record(f.record, frame_source(drive, f), keys=INS_KEYS[1:], error=DriveError)
+        pitch, roll, _, _ = ins_pose(f.record, drive.R_l2c)
+        V.camera_attitude(pitch, roll, f"{frame_source(drive, f)} with the camera mount", error=DriveError)
     for f in drive.frames:
         if not f.image.is_file():
             raise DriveError(f"{f.image}: image not found (frame {f.time} of the index)")
-        with Image.open(f.image) as im:
-            size = im.size
+        try:
+            with Image.open(f.image) as im:
+                size = im.size
+        except Exception as e:  # not an image PIL can read
+            raise DriveError(f"{f.image}: unreadable image ({type(e).__name__}: {str(e)[:120]})") from None
         if size != (spec.width, spec.height):
             raise DriveError(f"{f.image}: the image is {size[0]}x{size[1]} but the camera is for "
                              f"{spec.width}x{spec.height} images; give the camera of these images (or scale K)")
@@ -389,8 +483,14 @@ def _roi_corners(camera_height: float) -> np.ndarray:
     return np.array([[x * s, camera_height, z * s] for x in (g.x_min, g.x_max) for z in (g.z_min, g.z_max)])
 
 
-def plan_grid(drive: Drive, align: str = "drive", max_cells: int = MAX_CELLS) -> MapGrid:
-    """The map covering every frame's ROI, from the INS records alone (no image is read)."""
+def plan_grid(drive: Drive, align: str = "drive", max_cells: int | None = None) -> MapGrid:
+    """The map covering every frame's ROI, from the INS records alone (no image is read).
+
+    Refused before anything map-sized is allocated: a map of more than ``max_cells`` cells
+    (default ``MAX_CELLS``) and, unless ``max_cells`` is given, a map of more than
+    ``SPARSE_MIN_CELLS`` cells that is over ``SPARSE_FACTOR`` times larger than all its frames'
+    ROIs together (frames far apart: a GNSS jump). The message names the two frames of the
+    longest step."""
     if align not in ("drive", "north"):
         raise DriveError(f"unknown --align {align!r}; expected 'drive' or 'north'")
     origin = record_origin(drive.frames[0].record)
@@ -421,10 +521,23 @@ def plan_grid(drive: Drive, align: str = "drive", max_cells: int = MAX_CELLS) ->
     y_max = math.ceil((q[:, 1].max() + MARGIN_M) / CELL) * CELL
     cols = int(math.ceil((q[:, 0].max() + MARGIN_M - x_min) / CELL))
     rows = int(math.ceil((y_max - q[:, 1].min() + MARGIN_M) / CELL))
-    if rows * cols > max_cells:
-        raise DriveError(f"the drive's map would be {rows} x {cols} cells ({rows * cols / 1e6:.0f}M, about "
-                         f"{rows * cols * 100 / 2 ** 30:.1f} GiB): map it in parts (--start/--end), use --align drive "
-                         "for a straight drive, or raise --max-cells")
+    cells = rows * cols
+    roi_cells = float(np.ptp(corners[:, 0]) * np.ptp(corners[:, 2])) / CELL ** 2
+    sparse = max_cells is None and cells > SPARSE_MIN_CELLS and cells > SPARSE_FACTOR * len(drive.frames) * roi_cells
+    limit = MAX_CELLS if max_cells is None else max_cells
+    if cells > limit or sparse:  # refused before anything map-sized is allocated
+        step = ""
+        if len(centres) > 1:
+            c = np.array(centres)
+            k = int(np.argmax(np.linalg.norm(np.diff(c, axis=0), axis=1)))
+            step = (f"; the longest step is {float(np.linalg.norm(c[k + 1] - c[k])):.1f} m, between "
+                    f"{frame_source(drive, drive.frames[k])} and {frame_source(drive, drive.frames[k + 1])}")
+        why = (f"more than --max-cells {limit}" if cells > limit else
+               f"over {SPARSE_FACTOR} times the {len(drive.frames) * roi_cells / 1e6:.2f}M cells its "
+               f"{len(drive.frames)} frames can cover (frames far apart)")
+        raise DriveError(f"the drive's map would be {rows} x {cols} cells ({cells / 1e6:.1f}M, about "
+                         f"{cells * BYTES_PER_CELL / 2 ** 30:.1f} GiB), {why}{step}: map it in parts (--start/--end), "
+                         "use --align drive for a straight drive, or give --max-cells to accept it")
     return MapGrid(origin, heading, x_min, y_max, CELL, rows, cols)
 
 

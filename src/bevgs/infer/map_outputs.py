@@ -11,14 +11,13 @@ drive-aligned map has a rotated transform (GDAL, QGIS and rasterio place it corr
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..fileio import atomic_open, atomic_save_figure, atomic_save_npy, atomic_write_text
+from ..fileio import atomic_open, atomic_save_figure, atomic_save_npy, atomic_write_json
 from ..frames import enu_to_lla
 from .drive_map import FusedMap, MapGrid
 
@@ -227,4 +226,4 @@ def write_map_outputs(out: Path, fused: FusedMap, crs_kind: str = "utm", title: 
 
 
 def write_poses(path: Path, poses: list[dict]) -> None:
-    atomic_write_text(path, json.dumps(poses) + "\n")
+    atomic_write_json(path, poses, indent=None)
