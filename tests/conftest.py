@@ -12,6 +12,29 @@ torch.set_num_threads(2)
 
 
 @pytest.fixture(scope="session")
+def shipped():
+    """The shipped model, loaded once per test run (``bevgs.model.load_model()``). Shared:
+    a test must not change its weights, and the run fails at the end if one did."""
+    from bevgs.model import load_model
+
+    loaded = load_model()
+    before = {k: v.clone() for k, v in loaded.model.state_dict().items()}
+    yield loaded
+    changed = [k for k, v in loaded.model.state_dict().items() if not torch.equal(v, before[k])]
+    assert not changed, f"a test changed the shared shipped model's weights: {changed[:5]}"
+
+
+@pytest.fixture(scope="session")
+def shipped_onnx(shipped, tmp_path_factory):
+    """(path, metadata) of the shipped model exported to ONNX once per test run."""
+    from bevgs.deploy.onnx_export import export_onnx
+
+    path = tmp_path_factory.mktemp("onnx") / "shipped.onnx"
+    meta = export_onnx(shipped.model, shipped.config, path, source=shipped.describe())
+    return path, meta
+
+
+@pytest.fixture(scope="session")
 def synth_cfg():
     from bevgs.data.synth import SynthConfig
 

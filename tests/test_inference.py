@@ -11,7 +11,7 @@ from torch import nn
 
 from bevgs.config import get_preset
 from bevgs.deploy.onnx_export import check_inputs
-from bevgs.model import BEVGS, FeatureEncoder, TextureNet, load_model
+from bevgs.model import BEVGS, FeatureEncoder, TextureNet
 from bevgs.model.geometry import HeightFusion
 from bevgs.model.inference import (InferenceTexture, LeanHeightFusion, SplitConv2d, channels_last, channels_last_cat,
                                    channels_last_shift, fold_batchnorm, fuse_for_inference, inference_model)
@@ -143,11 +143,6 @@ def test_inference_texture_matches_the_texture_branch():
 
 
 # ------------------------------------------------------------------ whole models
-
-
-@pytest.fixture(scope="module")
-def shipped():
-    return load_model(None)
 
 
 def test_the_shipped_model_fused_gives_its_outputs(shipped):

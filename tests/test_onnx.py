@@ -17,18 +17,6 @@ from bevgs.deploy.onnx_export import OnnxExportError, PredictorGraph, check_inpu
 from bevgs.model import load_model  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def shipped():
-    return load_model(None)
-
-
-@pytest.fixture(scope="module")
-def shipped_onnx(shipped, tmp_path_factory):
-    path = tmp_path_factory.mktemp("onnx") / "shipped.onnx"
-    meta = export_onnx(shipped.model, shipped.config, path, source=shipped.describe())
-    return path, meta
-
-
 def _frame(root):
     """A synthetic frame: (image path, calibration path, index path)."""
     idx = sorted((root / "filenames" / "train").glob("*.pkl"))[0]

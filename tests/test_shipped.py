@@ -3,7 +3,7 @@
 import pytest
 
 from bevgs.eval.reference import reference_metrics
-from bevgs.model import load_model, shipped_model_path
+from bevgs.model import shipped_model_path
 from bevgs.model.model_file import read_model_meta
 
 
@@ -17,8 +17,8 @@ def test_shipped_model_file_is_small_and_complete():
     assert meta.get("commands"), "the commands that trained the model are recorded"
 
 
-def test_shipped_model_reproduces_its_recorded_metrics(tmp_path):
-    loaded = load_model()
+def test_shipped_model_reproduces_its_recorded_metrics(tmp_path, shipped):
+    loaded = shipped
     assert loaded.config.preset == "cpu" and loaded.source == "shipped"
     got = reference_metrics(loaded.model, loaded.config, tmp_path / "reference")
     want = loaded.info["reference"]

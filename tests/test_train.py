@@ -390,14 +390,12 @@ def test_cli_sets_the_geometry_runs_channels_and_input_size(capsys):
     assert "--channels must be positive" in capsys.readouterr().err
 
 
-def test_a_run_can_start_from_the_shipped_models_geometry_and_texture():
+def test_a_run_can_start_from_the_shipped_models_geometry_and_texture(shipped):
     """``--init shipped`` (or a model file): the new run's branch holds the model file's
     weights; a file whose branch means something else is refused, saying what differs."""
-    from bevgs.model import load_model
     from bevgs.model.loading import build_full_model, init_branch
     from bevgs.model.model_file import ModelFileError
 
-    shipped = load_model()
     cfg = get_preset("cpu")
     cfg.model.pretrained = False
     geo = build_model("bevgs", cfg)
