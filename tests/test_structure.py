@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "bevgs"
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
 def _modules() -> dict[str, Path]:
@@ -180,35 +181,60 @@ def test_no_private_names_used_across_modules():
 # ------------------------------------------------------------------ README
 
 
-def _readme_blocks() -> list[str]:
-    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+def python_blocks(text: str) -> list[str]:
+    """The ```python blocks of a Markdown text."""
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
 
 
-def test_readme_python_examples_run(synth_root, tmp_path, monkeypatch):
-    """Every ```python block of the README runs, with its placeholder dataset paths pointed
-    at a synthetic dataset and ``elevation_cm``, ``sh``, ``cfg``, ``camera`` given."""
+def run_python_blocks(text: str, name: str, synth_root: Path, onnx_path: Path | None = None) -> int:
+    """Run every ```python block of ``text`` (the page ``name``) in the current folder, each in
+    a namespace of its own, with the placeholders a reader replaces pointed at files this test
+    run has: the dataset roots at the session's synthetic dataset, ``road.jpg`` at one of its
+    left images, ``examples/camera.yaml`` at the repository's camera file, ``model.onnx`` at
+    the shipped model's ONNX export; long runs are cut short (60 refine iterations -> 2, the
+    fly-forward video of ``rec.save`` -> 2 frames). ``elevation_cm``, ``sh``, ``cfg`` and
+    ``camera`` are given (the rendering example's inputs). Returns the number of blocks run."""
     import torch
 
     from bevgs.config import get_preset
     from bevgs.frames import GEOMETRY_GRID
     from bevgs.render.testing import rsrd_camera
 
-    blocks = _readme_blocks()
-    assert len(blocks) >= 3, "the README's Python examples were not found"
     root = str(synth_root)
+    image = sorted(Path(root).glob("train/*/left_half/*.jpg"))[0]
     paths = {'"/data/RSRD-dense"': repr(root), '"/imgs"': repr(root), '"/calib"': repr(f"{root}/calib"),
              '"/index"': repr(f"{root}/filenames"), '"/gt"': repr(f"{root}/preprocessed"),
-             "iterations=60": "iterations=2"}
+             '"road.jpg"': repr(str(image)), '"examples/camera.yaml"': repr(str(ROOT / "examples" / "camera.yaml")),
+             "iterations=60": "iterations=2", 'rec.save("rec/")': 'rec.save("rec/", video_frames=2)'}
+    if onnx_path is not None:
+        paths['"model.onnx"'] = repr(str(onnx_path))
     cfg = get_preset("cpu")
     n = cfg.model.gaussian_grid_shape[0] * cfg.model.gaussian_grid_shape[1]
-    monkeypatch.chdir(tmp_path)
+    blocks = python_blocks(text)
     for code in blocks:
+        if '"model.onnx"' in code and onnx_path is None:
+            raise AssertionError(f"{name}: an example reads model.onnx, and no ONNX file was given")
         for a, b in paths.items():
             code = code.replace(a, b)
         namespace = {"cfg": cfg, "elevation_cm": torch.zeros(GEOMETRY_GRID.shape), "sh": torch.zeros(n, 4, 3),
                      "camera": rsrd_camera(0.5)}
-        exec(compile(code, "README.md", "exec"), namespace)
-    assert (tmp_path / "road.ply").is_file()
+        exec(compile(code, name, "exec"), namespace)
+    return len(blocks)
+
+
+@pytest.mark.slow
+def test_readme_python_examples_run(synth_root, shipped_onnx, tmp_path, monkeypatch):
+    """Every ```python block of the README runs as written, the ONNX one included (see
+    ``run_python_blocks`` for the placeholders it points at this run's files)."""
+    text = README.read_text()
+    assert len(python_blocks(text)) >= 4, "the README's Python examples were not found"
+    commented = [line for code in python_blocks(text) for line in code.splitlines()
+                 if re.match(r"\s*#\s*[A-Za-z_][\w.\[\]\"']*\s*(=|\()", line)]
+    assert commented == [], f"commented-out code in the README's Python examples: {commented}"
+    monkeypatch.chdir(tmp_path)
+    run_python_blocks(text, "README.md", synth_root, onnx_path=shipped_onnx[0])
+    assert (tmp_path / "rec" / "summary.json").is_file()
+    assert (tmp_path / "data" / "synth" / "synth.json").is_file()
 
 
 @pytest.mark.parametrize("path", ["bevgs.config.DataConfig", "bevgs.data.RSRDDataset", "bevgs.data.RSRDLayout",
