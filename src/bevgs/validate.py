@@ -498,8 +498,10 @@ MODE_BYTES = {"1": 1, "L": 1, "P": 1, "LA": 2, "PA": 2, "La": 2, "RGB": 3, "YCbC
               "I;16N": 2}
 #: EXIF orientation -> what ``PIL.ImageOps.exif_transpose`` does to show the image upright.
 EXIF_ORIENTATIONS = {1: "none (upright)", 2: "mirrored left-right", 3: "rotated 180", 4: "mirrored top-bottom",
-                     5: "transposed (mirrored and rotated 90)", 6: "rotated 270", 7: "transversed (mirrored and "
-                     "rotated 270)", 8: "rotated 90"}
+                     5: "transposed (mirrored left-right, then rotated 90 counter-clockwise)",
+                     6: "rotated 270 (90 clockwise)",
+                     7: "transversed (mirrored left-right, then rotated 90 clockwise)",
+                     8: "rotated 90 (90 counter-clockwise)"}
 EXIF_ORIENTATION_TAG = 0x0112
 
 
@@ -548,7 +550,15 @@ def read_rgb_image(path, error=InputError):
     if not path.is_file():
         raise error(f"{path}: image not found")
     try:
-        with Image.open(path) as im:
+        try:
+            opened = Image.open(path)
+        except Image.DecompressionBombError as e:  # PIL's own refusal, from the header too (over 179 MP)
+            import re
+
+            n = re.search(r"\((\d+) pixels\)", str(e))
+            raise error(f"{path}: the image header announces {n.group(1) if n else 'too many'} pixels, more than "
+                        f"bevgs reads ({MAX_IMAGE_PIXELS / 1e6:.0f} MP); scale the image down first") from None
+        with opened as im:
             check_image_header(im, path, error=error)
             orientation = exif_orientation(im)
             im.load()
