@@ -113,5 +113,5 @@ def record(name: str, figures: dict, command: str | None = None) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"
     atomic_write_text(path, text)
-    print(f"recorded {path.relative_to(ROOT)}")
+    print(f"recorded {path}")
     return path

@@ -142,3 +142,23 @@ def test_the_files_the_code_names_exist():
                  *(ROOT / "studies").glob("*.py"), *DOCS.glob("*.py")]:
         named.update(re.findall(r"\b((?:docs|bench|studies)/[\w./-]+\.(?:md|py|png))", path.read_text()))
     assert sorted(p for p in named if not (ROOT / p).is_file()) == []
+
+
+def test_record_writes_the_figures_with_their_conditions(tmp_path, monkeypatch):
+    """``bench/_record.py``: results/<name>.json holds the figures, the command and what they
+    were measured with, and the results page's builder reads it."""
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("_record", ROOT / "bench" / "_record.py")
+    rec = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rec)
+    monkeypatch.setattr(rec, "RESULTS", tmp_path)
+    path = rec.record("render", {"fps": np.float32(2.5), "sizes": np.arange(3)}, "python bench/render.py")
+    doc = json.loads(path.read_text())
+    assert path == tmp_path / "render.json" and not list(tmp_path.glob(".*"))
+    assert doc["figures"] == {"fps": 2.5, "sizes": [0, 1, 2]} and doc["command"] == "python bench/render.py"
+    assert len(doc["commit"]) == 40 and set(doc["versions"]) == {"python", "torch", "numpy", "bevgs"}
+    assert doc["cores"] >= 1 and len(doc["load_average"]) == 3 and doc["cpu"]
+    with pytest.raises(ValueError, match="letters"):
+        rec.record("../x", {}, "c")
+    assert "| `fps` | 2.5 |" in _script("make_results").build(tmp_path)
