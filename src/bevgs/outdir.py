@@ -132,26 +132,30 @@ def read_manifest(folder: Path) -> dict | None:
     return manifest
 
 
-def _refuse_foreign(folder: Path, command: str, files: list[str]) -> OutputError:
+def _refuse_foreign(folder: Path, command: str, files: list[str], shown: Path) -> OutputError:
     known = sorted({p.relative_to(folder).as_posix() for pattern in KNOWN_OUTPUTS.get(command, ())
                     for p in folder.glob(pattern) if p.is_file() or p.is_symlink()})
     looks = (f"; they look like an earlier {command} result ({', '.join(known[:3])}"
              f"{', ...' if len(known) > 3 else ''}), but") if known else "; "
-    return OutputError(f"{folder}: holds {len(files)} file(s) ({', '.join(files[:3])}{', ...' if len(files) > 3 else ''}) "
+    listed = f"{', '.join(files[:3])}{', ...' if len(files) > 3 else ''}"
+    return OutputError(f"{shown}: holds {len(files)} file(s) ({listed}) "
                        f"and no bevgs output manifest ({MANIFEST}){looks} bevgs cannot tell which of them it wrote, "
                        "so it neither deletes nor mixes with them: choose an empty or new folder for --out")
 
 
-def _earlier_result(folder: Path, command: str) -> dict | None:
+def _earlier_result(folder: Path, command: str, shown: Path | None = None) -> dict | None:
     """The folder's manifest (an earlier result of bevgs), None for an empty folder; refuses a
-    folder that holds files without a manifest."""
+    folder that holds files without a manifest (``shown``: the folder as the user named it)."""
     if not folder.is_dir():
         return None
-    manifest = read_manifest(folder)
+    try:
+        manifest = read_manifest(folder)
+    except OutputError as e:
+        raise OutputError(str(e).replace(str(folder), str(shown or folder), 1)) from None
     if manifest is None:
         files = sorted(_files(folder))
         if files:
-            raise _refuse_foreign(folder, command, files)
+            raise _refuse_foreign(folder, command, files, shown or folder)
     return manifest
 
 
@@ -375,7 +379,7 @@ def result_folder(out, command: str, overwrite: bool = False, log=print, swap: b
 
 
 def _check_earlier(folder: Path, final: Path, command: str, overwrite: bool) -> tuple[dict | None, str]:
-    manifest = _earlier_result(final, command)
+    manifest = _earlier_result(final, command, folder)
     what = ""
     if manifest is not None:
         what = f"an earlier '{manifest.get('command', '?')}' result"
@@ -429,6 +433,9 @@ def _swapped(folder: Path, final: Path, command: str, overwrite: bool, log):
     try:
         yield tmp
         written = sorted(rel for rel in _files(tmp) if rel != MANIFEST)
+        if not written:  # nothing to put in place: the folder stays as it was
+            shutil.rmtree(tmp)
+            return
         _write_manifest(tmp, command, written)
         _swap_into_place(tmp, final, manifest, log)
     except BaseException:

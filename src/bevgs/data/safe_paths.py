@@ -27,7 +27,7 @@ from pathlib import Path
 from ..validate import InputError, describe
 
 #: An RSRD frame time: 14 digits (YYYYMMDDhhmmss), a point, 1 to 3 digits.
-TIME_PATTERN = re.compile(r"\d{14}\.\d{1,3}")
+TIME_PATTERN = re.compile(r"[0-9]{14}\.[0-9]{1,3}")  # ASCII digits only: \d would match any script's digits
 #: The prefix of an RSRD record's ``path``.
 SEQUENCE_PREFIX = "dense"
 #: Longest path component (bytes, as most file systems allow).

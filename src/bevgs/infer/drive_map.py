@@ -127,7 +127,7 @@ def time_seconds(time: str, source: str = "") -> float:
     return t
 
 
-def check_timing(frames: list[DriveFrame], max_gap: float | None = None) -> dict:
+def check_timing(frames: list[DriveFrame], max_gap: float | None = None, source: str = "") -> dict:
     """Refuse repeated times and gaps; returns the timing statistics.
 
     A gap is an interval longer than ``max_gap`` s (default: ``GAP_FACTOR`` times the median
@@ -140,15 +140,16 @@ def check_timing(frames: list[DriveFrame], max_gap: float | None = None) -> dict
     dt = np.diff(t)
     if np.any(dt <= 0):
         k = int(np.argmax(dt <= 0))
-        raise DriveError(f"frames {frames[k].time} and {frames[k + 1].time} have the same time or are out of "
-                         "order: each frame of a drive needs its own time")
+        raise DriveError(f"{source + ': ' if source else ''}frames {frames[k].time} and {frames[k + 1].time} have "
+                         "the same time or are out of order: each frame of a drive needs its own time")
     med = float(np.median(dt))
     limit = max_gap if max_gap is not None else min(GAP_FACTOR * med, MAX_GAP_S)
     gaps = np.flatnonzero(dt > limit)
     if gaps.size:
         k = int(gaps[0])
         rule = "--max-gap" if max_gap is not None else f"{GAP_FACTOR:g} x the median, at most {MAX_GAP_S:g} s"
-        raise DriveError(f"the sequence has {gaps.size} gap(s) in time: {dt[k]:.2f} s between frames "
+        raise DriveError(f"{source + ': ' if source else ''}the sequence has {gaps.size} gap(s) in time: "
+                         f"{dt[k]:.2f} s between frames "
                          f"{frames[k].time} and {frames[k + 1].time} (median interval {med:.2f} s, limit "
                          f"{limit:.2f} s: {rule}). Map the parts separately (--start/--end), or accept the gap "
                          f"with --max-gap {math.ceil(float(dt.max()) * 10) / 10:.1f}")
@@ -174,16 +175,18 @@ def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
         raise DriveError(f"{layout.filenames}: no index chunks (train/*.pkl, test/*.pkl) found")
     if sequence is None:
         if len(by_seq) != 1:
-            raise DriveError(f"the dataset holds {len(by_seq)} sequences; name one with --sequence: "
+            raise DriveError(f"{layout.filenames}: the dataset holds {len(by_seq)} sequences; name one with "
+                             "--sequence: "
                              + ", ".join(sorted(by_seq)[:20]) + (" ..." if len(by_seq) > 20 else ""))
         sequence = next(iter(by_seq))
     if sequence not in by_seq:
-        raise DriveError(f"sequence {sequence!r} is not in the index; the dataset has: "
+        raise DriveError(f"{layout.filenames}: sequence {sequence!r} is not in the index; the dataset has: "
                          + ", ".join(sorted(by_seq)[:20]) + (" ..." if len(by_seq) > 20 else ""))
     entries = sorted(by_seq[sequence], key=lambda e: time_seconds(e[1]["time"]))
     dates = sorted({rec["time"][:8] for _, rec in entries})
     if len(dates) != 1:
-        raise DriveError(f"sequence {sequence!r} spans calibration dates {dates}; one drive has one rig calibration")
+        raise DriveError(f"{layout.filenames}: sequence {sequence!r} spans calibration dates {dates}; one drive has "
+                         "one rig calibration")
     cal = load_calibration(layout.calib_path(dates[0]))
     frames = []
     for split, rec in entries:
@@ -194,7 +197,8 @@ def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
 
     spec = CameraSpec(cal.K, cal.width, cal.height, 0.0, 0.0, REF_PLANE_Y, cal.baseline_m)
     drive = Drive(sequence, frames, cal.R, cal.T, spec,
-                  {"kind": "dataset", "root": str(layout.images), "sequence": sequence,
+                  {"kind": "dataset", "root": str(layout.images), "index": str(layout.filenames),
+                   "sequence": sequence,
                    "calibration": str(layout.calib_path(dates[0])),
                    "splits": sorted({s for s, _ in entries})})
     # Images in the sequence's folders that no index record places.
@@ -369,7 +373,7 @@ def check_drive(drive: Drive, max_gap: float | None = None, skip_unposed: bool =
     drive.frames = drive.frames[start:end]
     if not drive.frames:
         raise DriveError(f"no frames of {drive.name!r} have both an image and an INS record")
-    timing = check_timing(drive.frames, max_gap)
+    timing = check_timing(drive.frames, max_gap, drive.source.get("ins") or drive.source.get("index", ""))
     fastest = check_speed(drive, max_speed)
     timing["max_speed_m_s"] = fastest
     spec = drive.camera
@@ -523,7 +527,8 @@ def plan_grid(drive: Drive, align: str = "drive", max_cells: int | None = None) 
     rows = int(math.ceil((y_max - q[:, 1].min() + MARGIN_M) / CELL))
     cells = rows * cols
     roi_cells = float(np.ptp(corners[:, 0]) * np.ptp(corners[:, 2])) / CELL ** 2
-    sparse = max_cells is None and cells > SPARSE_MIN_CELLS and cells > SPARSE_FACTOR * len(drive.frames) * roi_cells
+    sparse = (max_cells is None and cells > SPARSE_MIN_CELLS
+              and cells > SPARSE_FACTOR * len(drive.frames) * roi_cells)
     limit = MAX_CELLS if max_cells is None else max_cells
     if cells > limit or sparse:  # refused before anything map-sized is allocated
         step = ""
