@@ -135,11 +135,12 @@ def test_the_docs_python_examples_run(synth_root, shipped_onnx, tmp_path, monkey
 
 
 def test_the_files_the_code_names_exist():
-    """Docstrings, messages and tests that name a page or script (``docs/...``, ``bench/...``,
-    ``studies/...``) name one that exists: moving a file means fixing what points to it."""
+    """Docstrings, messages, tests and pages that name a page or script (``docs/...``,
+    ``bench/...``, ``studies/...``) name one that exists: moving a file means fixing what
+    points to it."""
     named = set()
     for path in [*(ROOT / "src").rglob("*.py"), *(ROOT / "tests").glob("*.py"), *(ROOT / "bench").glob("*.py"),
-                 *(ROOT / "studies").glob("*.py"), *DOCS.glob("*.py")]:
+                 *(ROOT / "studies").glob("*.py"), *DOCS.glob("*.py"), *PAGES]:
         named.update(re.findall(r"\b((?:docs|bench|studies)/[\w./-]+\.(?:md|py|png))", path.read_text()))
     assert sorted(p for p in named if not (ROOT / p).is_file()) == []
 
