@@ -119,8 +119,13 @@ def test_every_command_and_option_is_in_the_cli_page():
             assert make.options(parsers[name]) == make.options(parsers[m["same"]]), \
                 f"bevgs {name} no longer takes the options of bevgs {m['same']}"
             continue
-        missing = sorted(o for o in make.options(parsers[name]) if not re.search(rf"{re.escape(o)}\b", m["body"]))
-        assert missing == [], f"bevgs {name}: options missing from docs/cli.md (run python docs/make_cli.py)"
+        usage = m["body"].split("\n\n")[0]  # the usage lines name exactly the command's options
+        listed = set(re.findall(r"(?<![\w-])(--?[a-z][\w-]*)", usage.split(f"bevgs {name}".strip(), 1)[-1]))
+        actions = [a.option_strings for a in parsers[name]._actions if a.option_strings]
+        stale = sorted(listed - make.options(parsers[name]))
+        missing = sorted(strings[-1] for strings in actions if not listed & set(strings))
+        assert (stale, missing) == ([], []), \
+            f"bevgs {name}: docs/cli.md is out of date (run python docs/make_cli.py): no longer {stale}, missing {missing}"
 
 
 @pytest.mark.slow
