@@ -559,6 +559,43 @@ def test_class14_a_reconstruction_folder_with_bad_gaussians_says_so_too(tmp_path
         viewer.load_scene(d)
 
 
+def _map_folder(d, rows=20, cols=10):
+    from bevgs.infer.drive_map import MapGrid
+
+    d.mkdir()
+    grid = MapGrid((121.19, 31.07, 7.3), 0.3, -1.5, 4.0, 0.03, rows, cols)
+    (d / "summary.json").write_text(json.dumps({"kind": "bevgs map", "drive": "d1", "grid": grid.to_dict()}))
+    for name in ("height", "map", "uncertainty", "count"):
+        np.save(d / f"{name}.npy", np.ones((rows, cols), np.float32))
+    (d / "poses.json").write_text(json.dumps([{"position": [0, 0, 1.1], "R_cam2map": np.eye(3).tolist()}]))
+    g = _gaussians(30)
+    g.means[0] = float("nan")
+    save_ply(d / "map.ply", g)
+    return d
+
+
+def test_class14_a_map_folder_drops_bad_gaussians_and_refuses_bad_files_naming_them(tmp_path):
+    d = _map_folder(tmp_path / "map")
+    scene = viewer.load_scene(d)
+    assert scene.kind == "map" and len(scene.means) == 29 and "1 of 30 Gaussians dropped" in scene.warnings[0]
+    assert len(scene.cameras) == 1
+    np.save(d / "count.npy", np.ones((3, 3), np.float32))
+    with pytest.raises(viewer.ViewerError, match=r"count\.npy: array float32 \(3, 3\), expected \[20, 10\]"):
+        viewer.load_scene(d)
+    np.save(d / "count.npy", np.ones((20, 10), np.float32))
+    (d / "poses.json").write_text('[{"position": [0, 0]}]')
+    with pytest.raises(viewer.ViewerError, match="poses.json: not a list of camera poses"):
+        viewer.load_scene(d)
+    (d / "poses.json").write_text("[")
+    with pytest.raises(viewer.ViewerError, match=r"poses.json:1:2: not valid JSON"):
+        viewer.load_scene(d)
+    summary = json.loads((d / "summary.json").read_text())
+    del summary["grid"]["cell_m"]
+    (d / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(viewer.ViewerError, match="summary.json: its 'grid' is not a bevgs map grid"):
+        viewer.load_scene(d)
+
+
 @pytest.mark.parametrize("case", ["empty", "all nan", "all zero quaternions"])
 def test_class14_a_ply_with_nothing_to_show_is_refused_saying_why(tmp_path, capsys, case):
     g = _gaussians(0 if case == "empty" else 10)

@@ -50,10 +50,12 @@ def add_texture_arguments(p, arch: bool = True) -> None:
     p.add_argument("--val-split", default="test", help="split whose novel views are scored after every epoch "
                                                        "('none' to skip); it never selects the checkpoint")
     p.add_argument("--val-limit", type=arg_int(1), help="score only the first N frames of the validation split")
-    p.add_argument("--texture-factor", type=arg_field("model", "texture_factor"), help="texture grid cells per geometry cell, per axis "
-                                                      "(default: the preset's; 4 in the paper, 2 in cpu)")
-    p.add_argument("--gaussian-upsample", type=arg_field("model", "gaussian_upsample"), help="Gaussian grid cells per texture cell, per axis (2)")
-    p.add_argument("--gaussian-scale", type=arg_field("model", "gaussian_scale"), help="isotropic Gaussian scale (m); default the preset's")
+    p.add_argument("--texture-factor", type=arg_field("model", "texture_factor"),
+                   help="texture grid cells per geometry cell, per axis (default: the preset's; 4 in the paper, 2 in cpu)")
+    p.add_argument("--gaussian-upsample", type=arg_field("model", "gaussian_upsample"),
+                   help="Gaussian grid cells per texture cell, per axis (2)")
+    p.add_argument("--gaussian-scale", type=arg_field("model", "gaussian_scale"),
+                   help="isotropic Gaussian scale (m); default the preset's")
     p.add_argument("--antialiased", action=argparse.BooleanOptionalAction, default=None,
                    help="render with the antialiasing opacity compensation of sub-pixel Gaussians "
                         "(default: the preset's; --no-antialiased is the paper's classic rendering)")

@@ -240,7 +240,8 @@ def _load_map(d: Path, summary: dict, max_gaussians: int) -> Scene:
         raise ViewerError(f"{d / 'summary.json'}: its 'grid' has a non-finite origin or cell size")
     shape = grid.shape
     height = _npy(d / "height.npy", shape).astype(np.float64)
-    layers = {"elevation": (_npy(d / "map.npy", shape), "cm"), "uncertainty": (_npy(d / "uncertainty.npy", shape), "cm"),
+    layers = {"elevation": (_npy(d / "map.npy", shape), "cm"),
+              "uncertainty": (_npy(d / "uncertainty.npy", shape), "cm"),
               "count": (_npy(d / "count.npy", shape).astype(np.float32), "frames")}
     if (d / "gt_map.npy").is_file():
         layers["gt_elevation"] = (_npy(d / "gt_map.npy", shape), "cm")
