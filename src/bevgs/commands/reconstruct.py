@@ -207,6 +207,6 @@ def _reconstruct(args, out: Path) -> int:
               f"({100 * rec.validity.get('share', 1.0):.1f} % of the map valid)")
     for view, sc in rec.scores.items():
         print(f"{view} view: PSNR {sc['psnr']:.2f} dB, SSIM {sc['ssim']:.3f} against the real image (splatted pixels)")
-    for p in written + [summary]:
-        print(f"wrote {p}")
+    for p in written + [summary]:  # where they are once the result folder is in place (``outdir.result_folder``)
+        print(f"wrote {Path(args.out) / p.relative_to(out)}")
     return 0
