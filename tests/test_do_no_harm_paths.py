@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from bevgs.cli import main
@@ -537,22 +537,26 @@ def test_class11_the_camera_attitude_of_every_frame_is_checked_before_any_runs(r
 # ------------------------------------------------------------------ property: paths stay inside
 
 
-TIME_PARTS = st.sampled_from(["20230317065855.634", "20230317065855.834", "", "..", "/", "x", "\x00",
-                              "\u0663", "20230408000000.000"])
-TAILS = st.sampled_from(["", "/../../victim", "/..", "\x00", "/x", "\\..\\x", ".pkl", "/../../../../tmp/x",
-                         "/" + "a" * 300, "\u00e9"])
-TIMES = st.one_of(st.builds(lambda a, b: a + b, TIME_PARTS, TAILS), st.text(max_size=30),
-                  st.sampled_from(["/etc/passwd", "20230317065855.9", "20230317065855.635"]),
-                  st.sampled_from(["20230317065855.634", "20230317065855.834", "20230317065856.034"]))
-PATHS = st.one_of(st.builds(lambda a, b: a + b, st.sampled_from(["dense/", "", "/", "dense/../", "other/"]),
-                            st.one_of(st.sampled_from([SEQ, "..", ".", "", "/etc", "a/b", SEQ + "/..", "x"]),
-                                      st.text(max_size=20))),
-                  st.just("dense/" + SEQ))
+VALID_TIMES = ["20230317065855.634", "20230317065855.834", "20230317065856.034"]
+TRAVERSALS = ["/../../../../victim", "/../../../victim", "/../../..", "/..", "\\..\\..\\..", "/x", "/../../" + SEQ]
+TIMES = st.one_of(
+    st.builds(lambda a, b: a + b, st.sampled_from(VALID_TIMES + ["", "..", "/", "20230408000000.000"]),
+              st.sampled_from(TRAVERSALS + ["", "\x00", "\u00e9", ".pkl", "/" + "a" * 300, "\n"])),
+    st.text(max_size=30),
+    st.sampled_from(["/etc/passwd", "/tmp/bevgs-victim", "..", "20230317065855.9", "20230317065855.635",
+                     "\u0662" * 14 + ".634"]),
+    st.sampled_from(VALID_TIMES))
+PATHS = st.one_of(
+    st.builds(lambda a, b: a + b, st.sampled_from(["dense/", "dense/../", "", "/", "other/", "dense//"]),
+              st.one_of(st.sampled_from([SEQ, "..", ".", "", "/etc", "a/b", "../../../..", "../../../../tmp",
+                                         SEQ + "/../../../..", "../../" + SEQ, ".hidden", "x"]),
+                        st.text(max_size=20))),
+    st.just("dense/" + SEQ))
 
 
 def _watch_opens(monkeypatch, opened: list):
-    real_open, real_io_open, real_os_open = builtins.open, io.open, os.open
-
+    """Record every path opened (``open``, ``io.open`` under ``Path.open``, ``os.open``), looked
+    at (``os.stat``, under ``Path.exists``/``is_file``) or listed (``os.scandir``, under ``glob``)."""
     def track(f):
         def wrapper(file, *a, **k):
             if isinstance(file, (str, bytes, os.PathLike)):
@@ -560,13 +564,17 @@ def _watch_opens(monkeypatch, opened: list):
             return f(file, *a, **k)
         return wrapper
 
-    monkeypatch.setattr(builtins, "open", track(real_open))
-    monkeypatch.setattr(io, "open", track(real_io_open))
-    monkeypatch.setattr(os, "open", track(real_os_open))
+    for module, name in ((builtins, "open"), (io, "open"), (os, "open"), (os, "stat"), (os, "scandir"),
+                         (os, "listdir")):
+        monkeypatch.setattr(module, name, track(getattr(module, name)))
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(time=TIMES, path=PATHS, k=st.integers(0, 2))
+@example(time=VALID_TIMES[0] + "/../../../../victim", path="dense/" + SEQ, k=0)
+@example(time=VALID_TIMES[1], path="dense/../../../../tmp", k=1)
+@example(time="/tmp/bevgs-victim", path="dense/" + SEQ, k=2)
+@example(time=VALID_TIMES[0], path="dense/" + SEQ + "/../../../..", k=0)
 def test_property_every_opened_path_stays_inside_the_root_and_every_run_ends_named(root, tmp_path, monkeypatch,
                                                                                    time, path, k):
     from bevgs.data.preprocess import preprocess_dataset
@@ -587,7 +595,46 @@ def test_property_every_opened_path_stays_inside_the_root_and_every_run_ends_nam
         run(lambda: [RSRDDataset(root, "train")[i] for i in range(3)])
         run(lambda: preprocess_dataset(root, ("train",)))
         run(lambda: dm.check_drive(dm.drive_from_dataset(root)))
-    outside = [p for p in opened
-               if not any(os.path.realpath(p) == a or os.path.realpath(p).startswith(a + os.sep) for a in allowed)]
+    outside = [p for p in opened if not any(os.path.realpath(p) == a or os.path.realpath(p).startswith(a + os.sep)
+                                            for a in allowed)]
     assert outside == [], (time, path, outside)
     _index(root).write_bytes(original)
+
+
+INS_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 12, 10 ** 12),
+                       st.text(max_size=12), st.none(), st.booleans(), st.lists(st.integers(), max_size=2),
+                       st.sampled_from(["nan", "inf", "-inf", "1e999", " 12.5 ", "", "0x10"]))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(fmt=st.sampled_from(["csv", "json"]), field=st.sampled_from(["lon", "lat", "alt", "alt_m", "yaw", "pitch",
+                                                                   "roll", "time"]),
+       value=INS_VALUES, row=st.integers(0, 2))
+def test_property_ins_records_are_valid_or_refused_naming_file_row_and_field(tmp_path, fmt, field, value, row):
+    from bevgs.validate import LIMITS, RECORD_FIELDS
+
+    records = [{"time": f"{10 + 0.2 * k:.1f}", "lon": 121.2, "lat": 31.0, "alt": 31000.0, "yaw": 200.0,
+                "pitch": 0.1, "roll": 0.5} for k in range(3)]
+    if field == "alt_m":
+        del records[row]["alt"]
+    records[row][field] = value
+    path = tmp_path / f"ins-{fmt}-{field}.{fmt}"
+    if fmt == "csv":
+        keys = sorted({k for r in records for k in r})
+        path.write_text(",".join(keys) + "\n" + "".join(
+            ",".join(str(r.get(k, "")).replace(",", ";").replace("\n", " ").replace("\r", " ") for k in keys) + "\n"
+            for r in records))
+    else:
+        path.write_text(json.dumps(records))
+    try:
+        out = dm.read_ins_file(path)
+    except dm.DriveError as e:
+        msg = str(e)
+        assert str(path) in msg, msg
+        assert "unreadable" in msg or "same time" in msg or f"{'row' if fmt == 'csv' else 'record'} " in msg, msg
+        return
+    assert len(out) == 3
+    for r in out:
+        assert isinstance(r["time"], str)
+        for k in ("lon", "lat", "alt", "yaw", "pitch", "roll"):
+            assert math.isfinite(r[k]) and LIMITS[RECORD_FIELDS[k][1]].contains(r[k]), (k, r[k])

@@ -202,7 +202,8 @@ def folder_lock(folder: Path):
             fd = os.open(lock, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0),
                          0o644)
         except OSError as e:
-            raise write_error(lock, e) from None
+            raise OutputError(f"{folder}: cannot take the lock {lock.name} beside it ({write_error(lock, e)}); bevgs "
+                              f"needs to write in {folder.parent}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:

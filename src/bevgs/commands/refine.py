@@ -89,6 +89,8 @@ def run(args) -> int:
     stop = min(len(ds), start + max(1, args.frames))
     rc = RefineConfig(iterations=args.iterations, lr_sh0=args.lr_sh0, lr_sh_rest=args.lr_sh_rest,
                       lr_rotation=args.lr_rotation, lr_opacity=args.lr_opacity, l1_weight=cfg.train.l1_weight)
+    from ..data.safe_paths import rsrd_time
+
     out = Path(args.out)
     per_frame, curves = [], {}
     for i in range(start, stop):
@@ -101,7 +103,7 @@ def run(args) -> int:
                       f"({rec['ms']:.0f} ms)", flush=True)
 
         res = refine_sample(model, s, rc, device=device, callback=progress)
-        d = out / name
+        d = out / rsrd_time(name, "index record")  # a folder named by the frame's time: a plain name
         atomic_write_text(d / "curve.json", json.dumps({"time": name, "ms_per_iteration": res.ms_per_iteration,
                                                          "curve": res.curve}, indent=1) + "\n")
         keys = list(res.curve[0])

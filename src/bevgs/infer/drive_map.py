@@ -182,7 +182,7 @@ def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
     if sequence not in by_seq:
         raise DriveError(f"{layout.filenames}: sequence {sequence!r} is not in the index; the dataset has: "
                          + ", ".join(sorted(by_seq)[:20]) + (" ..." if len(by_seq) > 20 else ""))
-    entries = sorted(by_seq[sequence], key=lambda e: time_seconds(e[1]["time"]))
+    entries = sorted(by_seq[sequence], key=lambda e: time_seconds(e[1]["time"], str(layout.filenames)))
     dates = sorted({rec["time"][:8] for _, rec in entries})
     if len(dates) != 1:
         raise DriveError(f"{layout.filenames}: sequence {sequence!r} spans calibration dates {dates}; one drive has "
@@ -191,8 +191,8 @@ def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
     frames = []
     for split, rec in entries:
         gt = layout.gt_path(split, rec["time"])
-        frames.append(DriveFrame(rec["time"], time_seconds(rec["time"]), layout.image_path(split, sequence, rec["time"]),
-                                 rec, gt if gt.is_file() else None))
+        frames.append(DriveFrame(rec["time"], time_seconds(rec["time"], str(layout.filenames)),
+                                 layout.image_path(split, sequence, rec["time"]), rec, gt if gt.is_file() else None))
     from ..infer.camera_file import CameraSpec
 
     spec = CameraSpec(cal.K, cal.width, cal.height, 0.0, 0.0, REF_PLANE_Y, cal.baseline_m)
