@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..validate import arg_float, arg_int
@@ -66,7 +65,7 @@ def run(args) -> int:
 
     from ..data.samples import open_samples
     from ..device import move_to, resolve_device
-    from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
+    from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_json
     from ..infer.refine import RefineConfig, refine_sample
     from ..model import load_model
     from ..model.inputs import run_model
@@ -104,8 +103,8 @@ def run(args) -> int:
 
         res = refine_sample(model, s, rc, device=device, callback=progress)
         d = out / rsrd_time(name, "index record")  # a folder named by the frame's time: a plain name
-        atomic_write_text(d / "curve.json", json.dumps({"time": name, "ms_per_iteration": res.ms_per_iteration,
-                                                         "curve": res.curve}, indent=1) + "\n")
+        atomic_write_json(d / "curve.json", {"time": name, "ms_per_iteration": res.ms_per_iteration,
+                                              "curve": res.curve}, indent=1)
         keys = list(res.curve[0])
         atomic_write_csv(d / "curve.csv", keys, ([r[k] for k in keys] for r in res.curve), float_format=".6g")
         views = [k[5:] for k in res.curve[0] if k.startswith("psnr_")]
@@ -131,7 +130,7 @@ def run(args) -> int:
                "mean_psnr_curve": mean,
                "psnr_at": {v: {str(k): mean[v][k] for k in report_at} for v in mean},
                "n_frames_per_view": {v: len(c) for v, c in curves.items()}}
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(out / "summary.json", summary)  # strict JSON: a missing value is null, never NaN
     fig = _curve_figure(mean)
     atomic_save_figure(out / "curve.png", fig)
     plt.close(fig)

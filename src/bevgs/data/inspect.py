@@ -8,7 +8,7 @@ import numpy as np
 
 from ..config import DataConfig
 from ..frames import ins_pose, valid_elevation_mask
-from ..fileio import atomic_save_figure, atomic_write_text
+from ..fileio import atomic_save_figure, atomic_write_json
 from ..figures import elevation_figure, roi_overlay_figure
 from .safe_paths import rsrd_time
 from .rsrd import SPLITS, DatasetError, RSRDDataset, RSRDLayout, load_gt
@@ -119,6 +119,4 @@ def format_statistics(stats: dict, max_reasons: int = 20) -> str:
 
 
 def save_statistics(stats: dict, path: Path) -> None:
-    import json
-
-    atomic_write_text(path, json.dumps(stats, indent=2) + "\n")
+    atomic_write_json(path, stats)  # strict JSON: a missing value is null, never NaN
