@@ -277,6 +277,26 @@ def test_class3_a_manifest_entry_that_is_not_a_regular_file_inside_is_left_alone
     assert (rec / "link_out").is_symlink() and (rec / "linkdir").is_symlink()  # links are the user's: kept
 
 
+@pytest.mark.parametrize("manifest", ["link", "folder", "not json", "files not a list"])
+def test_class3_a_manifest_bevgs_cannot_use_is_refused_even_with_overwrite(tmp_path, manifest):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "summary.json").write_text("kept")
+    elsewhere = tmp_path / "m.json"
+    elsewhere.write_text(json.dumps({"command": "reconstruct", "files": ["summary.json"]}))
+    if manifest == "link":
+        (rec / MANIFEST).symlink_to(elsewhere)
+    elif manifest == "folder":
+        (rec / MANIFEST).mkdir()
+    else:
+        (rec / MANIFEST).write_text("{" if manifest == "not json" else json.dumps({"files": "summary.json"}))
+    for swap in (False, True):
+        with pytest.raises(OutputError, match=rf"{rec}.*cannot tell which files it wrote.*empty or new folder"):
+            with result_folder(rec, "reconstruct", overwrite=True, log=lambda m: None, swap=swap):
+                pytest.fail("the run must not start")
+    assert (rec / "summary.json").read_text() == "kept" and elsewhere.is_file()
+
+
 def test_class3_the_map_command_refuses_a_foreign_folder_even_with_overwrite(root, tmp_path, capsys):
     mine = tmp_path / "mine"
     mine.mkdir()
@@ -498,7 +518,7 @@ def test_class10_json_outputs_are_strict_with_missing_values_as_null(tmp_path):
 @pytest.mark.parametrize("field, value, problem", [
     ("lat", "nan", "is not finite"), ("alt", "inf", "is not finite"), ("lat", 999, "outside the plausible range"),
     ("pitch", 89, "outside the plausible range"), ("lon", "east", "expected a number"),
-    ("yaw", "", "is missing"),
+    ("yaw", "", "is missing"), ("roll", 45, "outside the plausible range"), ("lon", 200, "outside the plausible"),
 ])
 def test_class11_ins_csv_and_json_records_go_through_the_ins_validator(root, tmp_path, fmt, field, value, problem,
                                                                        capsys, monkeypatch):
@@ -518,6 +538,21 @@ def test_class11_ins_csv_and_json_records_go_through_the_ins_validator(root, tmp
     err = capsys.readouterr().err
     assert f"{ins}: {where}" in err and field in err and problem in err, err
     with pytest.raises(dm.DriveError, match=re.escape(where)):
+        dm.read_ins_file(ins)
+
+
+def test_class11_a_valid_csv_with_a_byte_order_mark_and_alt_m_is_read(root, tmp_path):
+    images, ins_json, calib = _own_drive(root, tmp_path)
+    records = json.loads(ins_json.read_text())
+    ins = tmp_path / "ins.csv"
+    keys = ["time", "lon", "lat", "alt_m", "yaw", "pitch", "roll"]
+    ins.write_text("\ufeff" + ",".join(keys) + "\n" + "".join(
+        ",".join(repr(r["alt"] / 1000.0) if k == "alt_m" else str(r[k]) for k in keys) + "\n" for r in records))
+    got = dm.read_ins_file(ins)
+    assert [r["time"] for r in got] == [r["time"] for r in records]
+    assert [r["alt"] for r in got] == pytest.approx([r["alt"] for r in records])
+    ins.write_text(ins.read_text() + ins.read_text().splitlines()[1] + "\n")  # the first frame again
+    with pytest.raises(dm.DriveError, match=rf"{ins}: records 0 and 3 have the same time"):
         dm.read_ins_file(ins)
 
 

@@ -41,6 +41,8 @@ from . import __version__
 from .fileio import OutputError, atomic_write_text, write_error
 
 MANIFEST = ".bevgs-outputs.json"
+#: Largest manifest read (a manifest lists a few hundred names at most).
+MAX_MANIFEST_BYTES = 16 << 20
 
 #: Files each command writes (glob patterns relative to the folder). They only describe a
 #: folder without a manifest in the refusal; what ``--overwrite`` removes is the manifest's list.
@@ -123,6 +125,8 @@ def read_manifest(folder: Path) -> dict | None:
         raise OutputError(f"{folder}: its output manifest {MANIFEST} is not a regular file (a link or a folder), "
                           "so bevgs cannot tell which files it wrote there; choose an empty or new folder for --out")
     try:
+        if path.stat().st_size > MAX_MANIFEST_BYTES:
+            raise ValueError(f"{path.stat().st_size} bytes, more than a manifest of bevgs holds")
         manifest = json.loads(path.read_text())
         if not isinstance(manifest, dict) or not isinstance(manifest.get("files", []), list):
             raise ValueError("not an object with a 'files' list")
@@ -446,3 +450,4 @@ def _swapped(folder: Path, final: Path, command: str, overwrite: bool, log):
         raise
     if manifest is not None:
         log(f"--overwrite: replaced {what} in {folder}")
+    log(f"{folder}: complete (written as {tmp.name} beside it, then moved into place)")

@@ -239,11 +239,11 @@ def read_ins_file(path: Path) -> list[dict]:
             from ..data.rsrd import load_index
 
             return _unique_times(load_index(path), path)
-        if suffix == ".json":
-            records = json.loads(path.read_text())
+        if suffix == ".json":  # utf-8-sig: a byte-order mark (as some editors write) is not part of the text
+            records = json.loads(path.read_text(encoding="utf-8-sig"))
             where = "record {i}"
         elif suffix == ".csv":
-            with path.open(newline="") as f:
+            with path.open(newline="", encoding="utf-8-sig") as f:
                 records = list(csv.DictReader(f))
             where = "row {i} (line {line})"
         else:
