@@ -6,7 +6,8 @@ With ``--train`` it first trains every learned model (``bevgs`` and
 the baselines on the same split. Without ``--train`` it evaluates the runs
 given by ``--run NAME=RUN_DIR``. Beside them it evaluates the parameter-free
 baselines of ``--baselines`` (default: flat, car-plane, plane-fit, warp; the
-plane fit is an oracle, the warp adds novel-view PSNR/SSIM). It writes ``OUT/comparison.{md,json,csv}``,
+plane fit is an oracle, the warp adds novel-view PSNR/SSIM; ``sweep`` adds the no-learning
+plane sweep, one row per ``--sweep-sources`` set). It writes ``OUT/comparison.{md,json,csv}``,
 ``OUT/segment_aae.png`` (all models) and each model's full report under
 ``OUT/eval/<name>/``.
 """
@@ -18,10 +19,14 @@ from pathlib import Path
 
 from ..validate import arg_int, arg_limit
 from ._args import add_budget_arguments, overrides_from_args, set_threads
+from .eval import sweep_sources
 
 LEARNED = ("bevgs", "roadbev")
 LABELS = {"bevgs": "BEV-GS geometry", "roadbev": "RoadBEV-style head"}
 BASELINE_NAMES = ("flat", "car-plane", "plane-fit", "warp")
+#: Baselines a comparison may add beyond the default ones: the plane sweep (slower: it matches
+#: the full-resolution views of its sources).
+EXTRA_BASELINES = ("sweep",)
 #: Baselines that read the car plane's mount (and so take ``--track-plane``).
 MOUNTED_BASELINES = ("car-plane", "warp")
 #: Row names and labels of the ``--track-plane`` rows.
@@ -42,7 +47,10 @@ def register(sub):
     p.add_argument("--split", default="test", help="evaluation split (default test)")
     p.add_argument("--baselines", default=",".join(BASELINE_NAMES),
                    help="comma-separated parameter-free baselines to add as rows (default: all of "
-                        f"{','.join(BASELINE_NAMES)}; 'none' for none)")
+                        f"{','.join(BASELINE_NAMES)}; 'none' for none; 'sweep' adds the plane sweep)")
+    p.add_argument("--sweep-sources", action="append", default=[], type=sweep_sources, metavar="SOURCES",
+                   help="with the sweep baseline: the views of one sweep row, comma-separated (right, prev, next); "
+                        "repeat for more rows (default: one row, right)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     p.add_argument("--track-plane", action="store_true",
@@ -64,8 +72,9 @@ def _views(r) -> str:
 
 def _table(rows) -> str:
     head = "| model | AAE (cm) | RMSE (cm) | >5mm (%) | AAE / flat | mean abs bias (cm) | plane-free AAE (cm) " \
-           "| rho (uncertainty, error) | right PSNR / SSIM | next PSNR / SSIM | params | epochs | train time |\n" \
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+           "| relief gain / corr | rho (uncertainty, error) | right PSNR / SSIM | next PSNR / SSIM | params | epochs " \
+           "| train time |\n" \
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     flat = next((r["aae_cm"] for r in rows if r["arch"] == "flat"), None)
     lines = []
     for r in rows:
@@ -75,6 +84,7 @@ def _table(rows) -> str:
         params = f"{r['parameters'] / 1e6:.2f}M" if r.get("parameters") else "0"
         diag = " | ".join(f"{r[k]:.3f}" if r.get(k) is not None else "-"
                           for k in ("mean_abs_bias_cm", "plane_free_aae_cm"))
+        diag += " | " + " / ".join(f"{r[k]:.2f}" if r.get(k) is not None else "-" for k in ("relief_gain", "relief_corr"))
         diag += f" | {r['spearman_rho']:.2f}" if r.get("spearman_rho") is not None else " | -"
         lines.append(f"| {r['label']} | {r['aae_cm']:.3f} | {r['rmse_cm']:.3f} | {r['over_5mm_pct']:.1f} | {rel} "
                      f"| {diag} | {_views(r)} | {params} | {r.get('epochs') or '-'} | {tt} |")
@@ -114,9 +124,12 @@ def run(args) -> int:
                            cache=not args.no_cache, limit=args.limit, argv=["bevgs", *sys.argv[1:]])
             runs.setdefault(arch, run_dir)
     baselines = [] if args.baselines == "none" else [b.strip() for b in args.baselines.split(",") if b.strip()]
-    unknown = sorted(set(baselines) - set(BASELINE_NAMES))
+    unknown = sorted(set(baselines) - set(BASELINE_NAMES) - set(EXTRA_BASELINES))
     if unknown:
-        raise ValueError(f"unknown baselines {unknown}; expected some of {list(BASELINE_NAMES)} or 'none'")
+        raise ValueError(f"unknown baselines {unknown}; expected some of {list(BASELINE_NAMES + EXTRA_BASELINES)} "
+                         "or 'none'")
+    if args.sweep_sources and "sweep" not in baselines:
+        raise ValueError("--sweep-sources sets the rows of the sweep baseline: add 'sweep' to --baselines")
     if not runs and not baselines:
         raise ValueError("nothing to compare: give --run NAME=RUN, --train, or --baselines")
     presets = {load_config(r).preset for r in runs.values() if (Path(r) / "config.json").is_file()}
@@ -143,13 +156,13 @@ def run(args) -> int:
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
     for name, tilt in [(b, t) for b in baselines for t in tilts if t is None or b in MOUNTED_BASELINES]:
-        rep = run_geometry_eval(args.data, out / "eval" / (name + TILT_SUFFIX.get(tilt, "")), baseline=name,
-                                preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
-                                examples=not args.no_examples, camera_height=args.camera_height, tilt=tilt)
-        rows.append({"name": name + TILT_SUFFIX.get(tilt, ""), "arch": name, "label": rep["label"], **_pick(rep),
-                     "parameters": 0,
-                     "epochs": None, "train_time_s": None, "train_command": None, "run": None,
-                     **{v: rep[v] for v in ("right", "next") if v in rep}})
+        for sources in ((args.sweep_sources or [("right",)]) if name == "sweep" else [None]):
+            row = name + (f"-{'+'.join(sources)}" if sources else "") + TILT_SUFFIX.get(tilt, "")
+            rep = run_geometry_eval(args.data, out / "eval" / row, baseline=name,
+                                    preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
+                                    examples=not args.no_examples, camera_height=args.camera_height, tilt=tilt,
+                                    sources=sources)
+            rows.append(_baseline_row(row, name, rep))
 
     n = {r["n_samples"] for r in rows}
     md = (f"Geometry on the '{args.split}' split of {args.data} (preset {preset}, "
@@ -179,6 +192,15 @@ def run(args) -> int:
     return 0
 
 
+def _baseline_row(row: str, name: str, rep: dict) -> dict:
+    """The comparison row of a baseline's evaluation report."""
+    return {"name": row, "arch": name, "label": rep["label"], **_pick(rep), "parameters": 0, "epochs": None,
+            "train_time_s": None, "train_command": None, "run": None,
+            **{v: rep[v] for v in ("right", "next") if v in rep},
+            **({"sweep_seconds_per_frame": rep["sweep"]["seconds_per_frame"],
+                "sweep_frames_fallback": rep["sweep"]["n_frames_fallback"]} if "sweep" in rep else {})}
+
+
 def _reads_the_mount(run_dir) -> bool:
     """Whether the geometry run's model takes the mount (the car-plane prior of the bevgs head)."""
     from ..model.inputs import reads_the_mount
@@ -191,5 +213,5 @@ def _pick(rep: dict) -> dict:
     """The row's metrics from an evaluation report; ``spearman_rho`` that of its uncertainty
     (with the track plane's sd, in a track row) against |error|, None for none."""
     return {**{k: rep.get(k) for k in ("aae_cm", "rmse_cm", "over_5mm_pct", "n_samples", "segment_aae_cm",
-                                        "mean_abs_bias_cm", "plane_free_aae_cm")},
+                                        "mean_abs_bias_cm", "plane_free_aae_cm", "relief_gain", "relief_corr")},
             "spearman_rho": (rep.get("uncertainty_calibration") or {}).get("spearman_rho")}

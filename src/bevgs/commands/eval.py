@@ -17,12 +17,28 @@ def register(sub):
     src = p.add_mutually_exclusive_group()
     src.add_argument("--ckpt", help="run directory (uses checkpoints/last.pt), checkpoint file or .safetensors "
                                     "model file (default: the shipped model)")
-    src.add_argument("--baseline", choices=["flat", "car-plane", "plane-fit", "warp"],
+    src.add_argument("--baseline", choices=["flat", "car-plane", "plane-fit", "warp", "sweep"],
                      help="evaluate a parameter-free baseline instead, from the dataset's own files: flat (H = 0); "
                           "car-plane (the plane the nominal camera height below the camera along the car's up axis, "
                           "from calibration + INS); plane-fit (each frame's least-squares plane of its own GT: an "
                           "oracle); warp (the car plane, plus the right and next views warped from the left image "
-                          "through it)")
+                          "through it); sweep (the road's height measured without learning by a plane sweep around "
+                          "the car plane over the views of --sources, on the full-resolution images)")
+    p.add_argument("--sources", type=sweep_sources,
+                   help="sweep: the views matched against the left image, comma-separated: right (the stereo "
+                        "partner), prev, next (the drive's previous / following frame, through the INS records, "
+                        "the rotation refined from the images); default right. A frame without one falls back to "
+                        "the others or the car plane, and metrics.json says which and why")
+    p.add_argument("--sweep-window", type=sweep_windows,
+                   help="sweep: ZNCC window side in 3 cm cells, odd (default 3); several comma-separated are averaged "
+                        "(multi-scale)")
+    p.add_argument("--sweep-step", type=arg_float(0.01, 5.0), help="sweep: height hypothesis step in cm (default 0.5, "
+                                                                "the geometry head's offset bins)")
+    p.add_argument("--sweep-span", type=arg_float(1.0, 40.0), help="sweep: hypotheses span this many cm around the car "
+                                                               "plane (default 20)")
+    p.add_argument("--no-pose-refinement", action="store_true",
+                   help="sweep: use the INS relative pose of prev/next as recorded (no rotation refined from the "
+                        "images)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")
@@ -53,6 +69,45 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+def sweep_sources(text: str) -> tuple[str, ...]:
+    """``--sources`` -> source names (``bevgs.sweep.parse_sources``), an argparse error otherwise."""
+    import argparse
+
+    from ..sweep import parse_sources
+
+    try:
+        return parse_sources(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def sweep_windows(text: str) -> tuple[int, ...]:
+    """``--sweep-window 3`` or ``3,7`` -> (3,) or (3, 7): odd window sides in cells."""
+    import argparse
+
+    try:
+        out = tuple(int(w) for w in text.split(",") if w.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"window sides are odd whole numbers of cells, got {text!r}") from None
+    if not out or any(w < 1 or w % 2 == 0 for w in out):
+        raise argparse.ArgumentTypeError(f"window sides are odd whole numbers of cells (1, 3, 5, ...), got {text!r}")
+    return out
+
+
+def sweep_options_of(args) -> dict | None:
+    """``SweepRoad`` keyword arguments from the ``--sweep-*`` options (None when none is given)."""
+    opts = {}
+    if args.sweep_window:
+        opts["window"] = args.sweep_window
+    if args.sweep_step is not None:
+        opts["step_cm"] = args.sweep_step
+    if args.sweep_span is not None:
+        opts["span_cm"] = args.sweep_span
+    if args.no_pose_refinement:
+        opts["refine_pose"] = False
+    return opts or None
+
+
 def run(args) -> int:
     from ..outdir import result_folder
 
@@ -72,6 +127,17 @@ def tilt_of(args) -> str | None:
     if args.track_plane:
         return "track" if args.track_plane == "drive" else "track-past"
     return args.tilt
+
+
+def _sweep_note(r: dict) -> None:
+    sw = r.get("sweep")
+    if not sw:
+        return
+    print(f"  sweep over {'+'.join(sw['sources'])}: {sw['cells_measured_pct']:.1f} % of the cells measured, "
+          f"{sw['seconds_per_frame']:.2f} s per frame")
+    if sw["n_frames_fallback"]:
+        by = ", ".join(f"{k} on {v}" for k, v in sw["fallback_by_source"].items())
+        print(f"  {sw['n_frames_fallback']} frame(s) fell back ({by}); metrics.json lists them and why (sweep)")
 
 
 def _tilt_note(r: dict) -> None:
@@ -119,9 +185,11 @@ def _evaluate(args) -> int:
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
-                          tilt=tilt_of(args), view_scale=args.view_scale)
+                          tilt=tilt_of(args), view_scale=args.view_scale, sources=args.sources,
+                          sweep_options=sweep_options_of(args))
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
+    _sweep_note(r)
     _empty_note(r)
     _tilt_note(r)
     if "novel_view_size" in r:

@@ -2,22 +2,29 @@
 
 ``run_geometry_eval`` is what ``bevgs eval`` calls for a geometry run or a
 parameter-free baseline (``bevgs.model.baselines``: flat, car-plane, the
-plane-fit oracle; and ``warp``, the car plane with its warped novel views). It writes into ``DIR`` the report of ``bevgs.eval.report`` (``metrics.json``,
-``per_sample.csv``, ``segment_aae.png``, ``examples/``) and ``config.json``, the
-config the model was trained with (the preset, for a baseline).
+plane-fit oracle; ``warp``, the car plane with its warped novel views; and ``sweep``,
+the plane sweep over other views of the road, ``SweepRoad``). It writes into ``DIR`` the
+report of ``bevgs.eval.report`` (``metrics.json``, ``per_sample.csv``, ``segment_aae.png``,
+``examples/``) and ``config.json``, the config the model was trained with (the preset, for
+a baseline). The sweep reads the cropped frames at full resolution and the views its
+``sources`` name; ``metrics.json`` says under ``sweep`` how it was set, its time per frame,
+and, frame by frame, which sources it used and why a frame fell back.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from time import perf_counter
 
 from torch.utils.data import DataLoader
 
 from ..config import get_preset
-from ..data.samples import open_samples
+from ..data.rsrd import RSRDDataset
+from ..data.samples import TEXTURE_KEYS, Samples, open_samples
 from ..data.synth import nominal_camera_height
 from ..model import load_model
-from ..model.baselines import BASELINES, CarPlaneRoad
+from ..model.baselines import BASELINES, CarPlaneRoad, SweepRoad
 from .full import NOVEL_VIEWS, WarpScorer
 from .loop import evaluate
 from .report import write_geometry_report
@@ -31,7 +38,8 @@ TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", moved by th
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
                       limit: int | None = None, examples: bool = True, camera_height: float | None = None,
-                      tilt: str | None = None, view_scale: float | None = None) -> dict:
+                      tilt: str | None = None, view_scale: float | None = None, sources=None,
+                      sweep_options: dict | None = None) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
@@ -41,9 +49,13 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     or the drive's other poses (``track``; ``track-past``: the earlier ones alone;
     ``bevgs.eval.track``). ``view_scale``: the warp's novel views at that image scale of the
     cropped frame instead of the preset's input size (the warp baseline alone: the other
-    rows have no views)."""
+    rows have no views). ``sources``: the sweep baseline's views (``"right,prev"``;
+    default ``right``); ``sweep_options``: more keyword arguments of ``SweepRoad``."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
+    if (sources is not None or sweep_options) and baseline != "sweep":
+        raise ValueError(f"--sources names the views the sweep baseline matches; it does not apply to "
+                         f"{'a geometry checkpoint' if ckpt else repr(baseline)}")
     if view_scale is not None and baseline != "warp":
         raise ValueError(f"--view-scale sets the size the novel views are scored at: it applies to a full model or "
                          f"the warp baseline, not to {'a geometry checkpoint' if ckpt else repr(baseline)}")
@@ -54,19 +66,29 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
         meta = {"checkpoint": loaded.path, "arch": loaded.arch, "epoch": loaded.epoch, "step": loaded.step,
                 "train_time_s": loaded.train_time_s}
     else:
-        model, meta, scorer = _baseline(baseline, data_root, camera_height)
+        model, meta, scorer = _baseline(baseline, data_root, camera_height, sources, sweep_options)
         cfg = get_preset(preset or "cpu")
         if view_scale is not None:
             cfg.data.image_scale = view_scale
+        if isinstance(model, SweepRoad):
+            cfg.data.image_scale = 1.0  # parallax is a fraction of a pixel per cm: match at full resolution
         model = model.to(device).eval()
-    dataset = open_samples(data_root, cfg, split, "texture" if scorer else "geometry", with_next=scorer is not None,
-                           limit=limit)
+    if isinstance(model, SweepRoad):
+        dataset = sweep_samples(data_root, cfg, split, model, limit)
+    else:
+        dataset = open_samples(data_root, cfg, split, "texture" if scorer else "geometry",
+                               with_next=scorer is not None, limit=limit)
     if tilt:
         dataset = tilted_samples(tilt, dataset, data_root, split, cfg, model,
                                  f"the {baseline!r} baseline" if baseline else "this model", camera_height)
+    start = perf_counter()
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
+    seconds = perf_counter() - start
     cfg.save(Path(out) / "config.json")
-    meta.update({"preset": cfg.preset, "split": split, "data_root": str(data_root)})
+    meta.update({"preset": cfg.preset, "split": split, "data_root": str(data_root),
+                 "eval_seconds_per_frame": seconds / max(len(dataset), 1)})
+    if isinstance(model, SweepRoad):
+        meta["sweep"] = sweep_summary(model, len(dataset))
     if tilt:
         meta[TILT_SOURCES[tilt]] = dataset.summary()
         if baseline is not None:
@@ -79,7 +101,7 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                                  examples=examples)
 
 
-def _baseline(name: str, data_root, camera_height: float | None):
+def _baseline(name: str, data_root, camera_height: float | None, sources=None, sweep_options: dict | None = None):
     """(model, report meta, novel-view scorer or None) of a parameter-free baseline."""
     if name not in BASELINES and name != "warp":
         raise ValueError(f"unknown baseline {name!r}; expected one of {sorted([*BASELINES, 'warp'])} "
@@ -87,10 +109,39 @@ def _baseline(name: str, data_root, camera_height: float | None):
     height = nominal_camera_height(data_root) if camera_height is None else float(camera_height)
     if name in ("car-plane", "warp"):
         model = CarPlaneRoad(height=height)
+    elif name == "sweep":
+        model = SweepRoad(sources=sources or ("right",), height=height, **(sweep_options or {}))
     else:
         model = BASELINES[name][0]()
     label = "car-plane warp (no learning)" if name == "warp" else BASELINES[name][1]
+    if name == "sweep":
+        label = f"plane sweep over {'+'.join(model.sources)} (no learning)"
     meta = {"checkpoint": None, "arch": name, "label": label, "oracle": name == "plane-fit"}
-    if name in ("car-plane", "warp"):
+    if name in ("car-plane", "warp", "sweep"):
         meta["camera_height_m"] = height
     return model, meta, WarpScorer(height) if name == "warp" else None
+
+
+def sweep_samples(data_root, cfg, split: str, model: SweepRoad, limit: int | None = None) -> Samples:
+    """The split as the sweep reads it: the geometry keys, the right image and baseline, and
+    the previous / next frames where its sources name them (``with_prev``, ``with_next``)."""
+    dc = dataclasses.replace(cfg.data, with_prev="prev" in model.sources, with_next="next" in model.sources)
+    keys = tuple(dict.fromkeys(TEXTURE_KEYS + model.extra_inputs))
+    return Samples(RSRDDataset(data_root, split=split, config=dc), keys, limit=limit)
+
+
+def sweep_summary(model: SweepRoad, n_frames: int) -> dict:
+    """``metrics.json``'s ``sweep``: the settings, the time per frame, and per frame the sources
+    used and the reason of each fallback."""
+    frames = model.log[-n_frames:] if n_frames else []
+    fell_back = [f for f in frames if f["fallback"]]
+    by_source = {}
+    for f in fell_back:
+        for src in f["fallback"]:
+            by_source[src] = by_source.get(src, 0) + 1
+    return {**model.settings(), "seconds_per_frame": model.seconds / max(n_frames, 1),
+            "n_frames_fallback": len(fell_back), "fallback_by_source": by_source,
+            "fallback_frames": [{"time": f["time"], "fallback": f["fallback"]} for f in fell_back],
+            "cells_measured_pct": (sum(f["cells_measured_pct"] for f in frames) / len(frames)) if frames else None,
+            "frames": frames}
+

@@ -20,6 +20,13 @@ map's shape itself: the map less its plane; ``gt_relief_cm`` in each sample's ro
 the depth of the GT's deepest feature). From one image
 the plane is the hard part: the camera height above the road and the road's slope
 are only weakly visible, while bumps and potholes are.
+
+Whether the potholes and humps show: over the cells whose GT relief exceeds
+``RELIEF_THRESHOLD_CM`` in magnitude, pooled over the split, ``relief_gain`` is the
+least-squares slope of the predicted relief (the prediction less ITS own plane, fitted over
+the same valid cells) on the GT relief, and ``relief_corr`` their Pearson correlation
+(``relief_regression``; both None when no cell qualifies). A map that keeps the plane and
+drops the shape has gain 0; one that halves every feature, gain 0.5 and correlation 1.
 """
 
 from __future__ import annotations
@@ -37,6 +44,10 @@ OVER_THRESHOLD_CM = 0.5
 #: ``gt_relief_cm`` is this percentile of the GT's |relief|: the depth of its deepest
 #: feature, over at least 0.1 % of the valid cells (~10 cells: one stray cell does not count).
 RELIEF_PERCENTILE = 99.9
+#: Cells whose |GT relief| exceeds this (cm) enter ``relief_gain`` and ``relief_corr``.
+RELIEF_THRESHOLD_CM = 1.0
+#: A relief whose rms over the qualifying cells is below this (cm) counts as none.
+RELIEF_FLAT_CM = 1e-6
 
 
 def segment_slices(n_rows: int = 164, rows: int = SEGMENT_ROWS) -> list[slice]:
@@ -112,6 +123,31 @@ def relief(elevation: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out
 
 
+def relief_sums(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray,
+                threshold_cm: float = RELIEF_THRESHOLD_CM) -> np.ndarray:
+    """[6] sums (n, sum x, sum y, sum xx, sum yy, sum xy) of GT relief x and predicted relief y
+    (each map less its own plane over ``valid``) over the valid cells with |x| > threshold:
+    one sample's share of the pooled ``relief_regression``."""
+    x, y = relief(gt, valid), relief(pred, valid)
+    sel = np.isfinite(x) & np.isfinite(y) & (np.abs(x) > threshold_cm)
+    x, y = x[sel], y[sel]
+    return np.array([x.size, x.sum(), y.sum(), (x * x).sum(), (y * y).sum(), (x * y).sum()], dtype=np.float64)
+
+
+def relief_regression(sums: np.ndarray) -> tuple[float | None, float | None]:
+    """(gain, correlation) from pooled ``relief_sums``: the least-squares slope of predicted
+    on GT relief, and their Pearson correlation; None where no cell (or no spread) gives one."""
+    n, sx, sy, sxx, syy, sxy = (float(v) for v in sums)
+    if n < 2:
+        return None, None
+    vx, vy, cxy = sxx - sx * sx / n, syy - sy * sy / n, sxy - sx * sy / n
+    # a relief under RELIEF_FLAT_CM rms is a plane's rounding, not a shape: it correlates with nothing
+    flat = n * RELIEF_FLAT_CM ** 2
+    gain = cxy / vx if vx > flat else None
+    corr = cxy / math.sqrt(vx * vy) if vx > flat and vy > flat else None
+    return gain, corr
+
+
 def _nanmean(values) -> float:
     a = np.asarray(values, dtype=np.float64)
     a = a[~np.isnan(a)]
@@ -128,6 +164,8 @@ class GeometryMetrics:
     """
 
     rows: list = field(default_factory=list)
+    #: pooled ``relief_sums`` of every sample
+    relief: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
     def update(self, pred, gt, valid, names=None, sequences=None) -> None:
         pred, gt, valid = (_to_numpy(a) for a in (pred, gt, valid))
@@ -135,6 +173,7 @@ class GeometryMetrics:
             pred, gt, valid = pred[None], gt[None], valid[None]
         for i in range(pred.shape[0]):
             r = sample_geometry_errors(pred[i], gt[i], valid[i])
+            self.relief = self.relief + relief_sums(pred[i], gt[i], valid[i])
             r["name"] = str(names[i]) if names is not None else str(len(self.rows))
             if sequences is not None:
                 r["sequence"] = str(sequences[i])
@@ -143,6 +182,7 @@ class GeometryMetrics:
     def summary(self) -> dict:
         used = [r for r in self.rows if r["n_valid"] > 0]
         segs = np.array([r["segment_aae_cm"] for r in used], dtype=np.float64).reshape(-1, N_SEGMENTS)
+        gain, corr = relief_regression(self.relief)
         return {
             "aae_cm": _nanmean([r["aae_cm"] for r in used]),
             "rmse_cm": _nanmean([r["rmse_cm"] for r in used]),
@@ -154,6 +194,10 @@ class GeometryMetrics:
             "segment_rows": SEGMENT_ROWS,
             "mean_abs_bias_cm": _nanmean([abs(r["bias_cm"]) for r in used]),
             "plane_free_aae_cm": _nanmean([r["plane_free_aae_cm"] for r in used]),
+            "relief_gain": gain,
+            "relief_corr": corr,
+            "relief_cells": int(self.relief[0]),
+            "relief_threshold_cm": RELIEF_THRESHOLD_CM,
         }
 
 

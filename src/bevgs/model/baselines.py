@@ -11,6 +11,11 @@ calibration, the INS record and, for the oracle, the GT):
   valid GT cells. An oracle (it reads the GT), so not a method: it measures how
   much of an error is the road's shape rather than its plane.
 
+* ``SweepRoad`` (``sweep``): the road's height measured from other views of it without
+  learning (``bevgs.sweep``): a plane sweep around the car plane over the right camera
+  and/or the drive's previous and next frames, ZNCC on the full-resolution images,
+  winner-take-all with sub-hypothesis refinement, the car plane where no view sees a cell.
+
 ``BASELINES`` names them. A baseline that reads more of the batch than the image,
 K and R_vert2cam lists those keys in ``extra_inputs``; the evaluation loop passes
 them as keyword arguments.
@@ -26,6 +31,8 @@ All return the same dict keys as ``GeometryNet`` where they apply
 
 from __future__ import annotations
 
+from time import perf_counter
+
 import torch
 from torch import nn
 
@@ -34,6 +41,7 @@ from ..frames import ELEVATION_RANGE_CM, GEOMETRY_GRID, REF_PLANE_Y
 from .backbones import FeatureEncoder
 from .car_plane import car_plane_elevation
 from .geometry import BEVDecoder, anchor_points, bin_centres, feature_intrinsics, sample_features, soft_argmax
+from .. import sweep as SW
 
 #: RoadBEV's elevation classes: 80 bins of 0.5 cm over [-20, 20] cm.
 ROADBEV_BINS = 80
@@ -110,11 +118,178 @@ class PlaneFitOracle(nn.Module):
         return {"elevation": elevation, "uncertainty": torch.zeros_like(elevation), "h_ref": image.new_zeros(B)}
 
 
+#: Batch keys each sweep source reads (``bevgs.data.rsrd``: ``with_prev``, ``with_next``).
+SOURCE_KEYS = {"right": ("right_image", "baseline"), "prev": ("has_prev", "prev_image", "prev_R", "prev_T"),
+               "next": ("has_next", "next_image", "next_R", "next_T")}
+#: Uncertainty (cm) of a cell no source sees: the car plane's typical error on the synthetic
+#: drives and RSRD (``bevgs eval --baseline car-plane``: 1-2.5 cm AAE).
+UNSEEN_SD_CM = 2.0
+#: Floor (cm) of a measured cell's uncertainty: the sweep's own sub-hypothesis precision.
+SWEEP_SD_FLOOR_CM = 0.05
+
+
+class SweepRoad(nn.Module):
+    """The no-learning plane sweep (``bevgs.sweep``) as a geometry baseline.
+
+    For each frame: the car plane (``car_plane_elevation``, raised by ``prior_offset_cm``
+    where given) is the prior; the hypotheses are the geometry head's offset bins
+    (``bin_centres``: ``span_cm / step_cm`` bins over [-span/2, span/2] cm, 40 of 0.5 cm by
+    default); each temporal source's rotation is refined from the images first
+    (``sweep.refine_rotation``, unless ``refine_pose`` is off); the score volume of every
+    ``window`` (one, or several averaged: multi-scale) is averaged over the sources that see
+    a cell; winner-take-all with the parabola's vertex gives the offset, and
+
+    * ``elevation`` = prior + offset where a source sees the cell, the prior elsewhere;
+    * ``uncertainty`` (cm) = the score's spread in height (``SweepEstimate.spread_cm``), at
+      least ``SWEEP_SD_FLOOR_CM``; ``UNSEEN_SD_CM`` where no source sees the cell.
+
+    A frame without a source (no previous frame in its chunk, a neighbour more than
+    ``sweep.MAX_SOURCE_DISTANCE_M`` away, a view that sees none of the ROI) falls back to
+    the others, or to the car plane, and says so: ``log`` holds one entry per frame
+    (``time``, the sources used, each fallback's reason, the pose corrections), and the
+    output's ``sweep_frames`` the entries of the batch. The images must be the cropped frame
+    at full resolution or any one scale, the right image of the left's size.
+    """
+
+    def __init__(self, cfg: ModelConfig | None = None, image_size: tuple[int, int] | None = None,
+                 sources=("right",), height: float = REF_PLANE_Y, step_cm: float | None = None,
+                 span_cm: float | None = None, window=SW.DEFAULT_WINDOW, fine: int = SW.DEFAULT_FINE,
+                 refine_pose: bool = True, fit_plane: bool = False, temperature: float = SW.DEFAULT_TEMPERATURE):
+        super().__init__()
+        mc = cfg or ModelConfig()
+        self.image_size = image_size
+        self.sources = SW.parse_sources(sources)
+        self.height = float(height)
+        span = 2 * mc.offset_range_cm if span_cm is None else float(span_cm)
+        step = span / mc.offset_bins if step_cm is None else float(step_cm)
+        n = round(span / step)
+        if n < 3 or abs(n * step - span) > 1e-6 * span:
+            raise ValueError(f"the sweep's span ({span} cm) must be a whole number (3 or more) of steps ({step} cm)")
+        self.register_buffer("offsets", bin_centres(n, -span / 2, span / 2), persistent=False)
+        self.windows = tuple(SW.check_window(w) for w in ((window,) if isinstance(window, int) else window))
+        self.fine = int(fine)
+        self.refine_pose = bool(refine_pose)
+        self.fit_plane = bool(fit_plane)
+        self.temperature = float(temperature)
+        self.extra_inputs = ("R_l2c",) + tuple(k for s in self.sources for k in SOURCE_KEYS[s])
+        self.optional_inputs = ("prior_offset_cm", "time")
+        self.log: list[dict] = []
+        self.seconds = 0.0
+
+    def settings(self) -> dict:
+        """What ``metrics.json`` records of this sweep."""
+        step = float(self.offsets[1] - self.offsets[0])
+        return {"sources": list(self.sources), "hypotheses": int(self.offsets.numel()), "step_cm": step,
+                "span_cm": step * self.offsets.numel(), "windows_cells": list(self.windows), "fine": self.fine,
+                "pose_refinement": self.refine_pose, "plane_fit_in_refinement": self.fit_plane,
+                "temperature": self.temperature, "score": "ZNCC of the RGB samples, all channels together"}
+
+    def _views(self, image, kw, B):
+        """(images, K [B, S, 3, 3], R [B, S, 3, 3], T [B, S, 3], present [B, S], reasons per frame)."""
+        images, Rs, Ts, present = [], [], [], []
+        reasons = [dict() for _ in range(B)]
+        for name in self.sources:
+            if name == "right":
+                right = kw["right_image"]
+                SW.check_same_size("right", right, image)
+                R, T = SW.stereo_pose(kw["baseline"].to(image.device))
+                ok = torch.ones(B, dtype=torch.bool, device=image.device)
+                img = right
+            else:
+                img = kw[f"{name}_image"]
+                SW.check_same_size(name, img, image)
+                R, T = kw[f"{name}_R"].float(), kw[f"{name}_T"].float()
+                ok = kw[f"has_{name}"].to(torch.bool).reshape(B).clone()
+                dist = T.norm(dim=-1)
+                for i in range(B):
+                    if not bool(ok[i]):
+                        reasons[i][name] = f"no {'previous' if name == 'prev' else 'next'} frame of its drive in its " \
+                                           "index chunk"
+                    elif float(dist[i]) >= SW.MAX_SOURCE_DISTANCE_M:
+                        ok[i] = False
+                        reasons[i][name] = (f"the {name} frame is {float(dist[i]):.1f} m away (the sweep takes "
+                                            f"neighbours closer than {SW.MAX_SOURCE_DISTANCE_M:g} m)")
+            images.append(img.float())
+            Rs.append(R.float())
+            Ts.append(T.float())
+            present.append(ok)
+        return images, torch.stack(Rs, 1), torch.stack(Ts, 1), torch.stack(present, 1), reasons
+
+    def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
+        if R_l2c is None or R_vert2cam is None:
+            raise ValueError("the sweep baseline needs R_vert2cam and R_l2c (the calibration's R) per sample")
+        missing = [k for k in self.extra_inputs[1:] if k not in views]
+        if missing:
+            raise ValueError(f"the sweep over {', '.join(self.sources)} needs the batch keys {missing}")
+        start = perf_counter()
+        B = image.shape[0]
+        image = image.float()
+        K, R_vert2cam = K.float(), R_vert2cam.float()
+        prior = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
+        if prior_offset_cm is not None:
+            prior = prior + prior_offset_cm.to(prior).reshape(-1, 1, 1)
+        prior = prior.float()
+        images, R, T, present, reasons = self._views(image, views, B)
+        S = len(self.sources)
+        corrections = [dict() for _ in range(B)]
+        if self.refine_pose:
+            R = R.clone()
+            for s, name in enumerate(self.sources):
+                if name not in SW.TEMPORAL or not bool(present[:, s].any()):
+                    continue
+                ref = SW.refine_rotation(image, images[s], K, R_vert2cam, K, R[:, s], T[:, s], prior,
+                                         fit_plane=self.fit_plane)
+                R[:, s] = torch.where(present[:, s, None, None], ref.R, R[:, s])
+                for i in range(B):
+                    if bool(present[i, s]):
+                        corrections[i][name] = {"rotation_deg": [round(float(v), 5) for v in ref.correction_deg[i]],
+                                                "zncc_before": round(float(ref.score_before[i]), 4),
+                                                "zncc_after": round(float(ref.score_after[i]), 4)}
+        active = [s for s in range(S) if bool(present[:, s].any())]  # sources some frame of the batch has
+        usable = torch.zeros(B, S, *prior.shape[1:], dtype=torch.bool, device=prior.device)
+        if active:
+            Ka = K[:, None].expand(B, len(active), 3, 3)
+            score = valid = None
+            for w in self.windows:
+                vol = SW.cost_volume(image, [images[s] for s in active], K, R_vert2cam, Ka, R[:, active],
+                                     T[:, active], prior, self.offsets, fine=self.fine, window=w,
+                                     source_present=present[:, active])
+                score = vol.score if score is None else score + vol.score
+                valid = vol.valid if valid is None else valid & vol.valid
+            vol = SW.CostVolume(score / len(self.windows), valid, self.offsets)
+            combined, seen, n = SW.combine_sources(vol)
+            est = SW.select_heights(combined, seen, self.offsets, n, temperature=self.temperature)
+            offset, spread, confidence = est.offset_cm, est.spread_cm, est.confidence
+            usable[:, active] = vol.valid.all(2)
+        else:
+            seen = torch.zeros_like(usable[:, 0])
+            offset, spread, confidence = torch.zeros_like(prior), torch.zeros_like(prior), torch.zeros_like(prior)
+        elevation = prior + offset
+        sd = torch.where(seen, spread.clamp_min(SWEEP_SD_FLOOR_CM), torch.full_like(prior, UNSEEN_SD_CM))
+        frames = []
+        for i in range(B):
+            for s, name in enumerate(self.sources):
+                if bool(present[i, s]) and not bool(usable[i, s].any()):
+                    reasons[i][name] = f"the {name} view sees none of the ROI"
+            used = [name for s, name in enumerate(self.sources) if bool(usable[i, s].any())]
+            entry = {"time": str(time[i]) if time is not None else str(len(self.log) + i), "sources_used": used,
+                     "fallback": reasons[i], "cells_measured_pct": round(100.0 * float(seen[i].float().mean()), 2),
+                     "pose_refinement": corrections[i]}
+            if not used:
+                entry["fallback"]["all"] = "no source sees the ROI: the car plane"
+            frames.append(entry)
+        self.log.extend(frames)
+        self.seconds += perf_counter() - start
+        return {"elevation": elevation, "uncertainty": sd, "h_ref": image.new_zeros(B), "visible": seen,
+                "prior": prior, "confidence": confidence, "sweep_frames": frames}
+
+
 #: name -> (class, label) of the parameter-free baselines ``bevgs eval --baseline`` runs.
 BASELINES = {
     "flat": (FlatRoad, "flat road (H = 0)"),
     "car-plane": (CarPlaneRoad, "car plane (calibration + INS, nominal height)"),
     "plane-fit": (PlaneFitOracle, "plane fit to the frame's own GT (oracle)"),
+    "sweep": (SweepRoad, "plane sweep over other views (no learning)"),
 }
 
 

@@ -1,0 +1,43 @@
+"""The BEV plane sweep: the road's height measured from other views of it, without learning.
+
+For every cell of a BEV grid and every one of D height hypotheses around a prior surface
+(the car plane, or a track plane), the 3D point is projected into the reference (left) view
+and into each source view, both are sampled there, and the two are scored by ZNCC over a
+window of cells::
+
+    prior [B, nz, nx] cm + offsets [D] cm --bilinear, x fine--> BEV points [B, D, nz f, nx f, 3]
+        --R_vert2cam, K--> reference samples [B, C, D, nz f, nx f]
+        --(R, T) of each source, its K--> source samples [B, C, D, nz f, nx f]
+        --ZNCC over a window of w x w cells (box sums)--> score [B, S, D, nz, nx], valid
+
+What is here, and what each reads:
+
+* ``volume``: ``cost_volume``, the sweep itself. One function of (reference image or
+  features, source images or features, relative poses, hypotheses) -> score, apart from
+  whatever aggregates it, so the same sweep serves the no-learning baseline and a network.
+  ``_reference`` holds its plain, loop-by-cell version; the tests hold the two together
+  (values and gradients).
+* ``select``: what the no-learning baseline makes of a score volume: sources combined
+  where they see a cell, winner-take-all, a parabola through the best hypothesis and its
+  neighbours, a per-cell confidence and an uncertainty in cm.
+* ``pose``: the temporal sources' relative pose refined from the images (a rotation
+  correction maximising the agreement of the road warped through the prior surface), so
+  that INS attitude noise does not turn into height error.
+* ``sources``: the views a frame has (``right``, ``prev``, ``next``) as poses relative to
+  the reference camera, with the checks that give a clear error on bad input.
+
+The package imports ``bevgs.frames`` (grids, the elevation <-> y convention), torch and
+NumPy, and nothing else of bevgs: the prior surface and the hypotheses are inputs, so that
+``bevgs.model`` (the car plane, the geometry head's offset bins, the ``SweepRoad`` baseline)
+can build on the sweep without an import cycle.
+"""
+
+from .pose import PoseRefinement, refine_rotation
+from .select import DEFAULT_TEMPERATURE, SweepEstimate, combine_sources, select_heights
+from .sources import MAX_SOURCE_DISTANCE_M, SOURCES, TEMPORAL, check_same_size, parse_sources, stereo_pose
+from .volume import DEFAULT_FINE, DEFAULT_WINDOW, CostVolume, check_window, cost_volume, fine_grid, fine_prior
+
+__all__ = ["CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
+           "SweepEstimate", "combine_sources", "select_heights", "DEFAULT_TEMPERATURE", "PoseRefinement",
+           "refine_rotation", "SOURCES", "TEMPORAL", "MAX_SOURCE_DISTANCE_M", "parse_sources", "stereo_pose",
+           "check_same_size"]
