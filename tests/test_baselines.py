@@ -53,6 +53,7 @@ def baseline_reports(synth_root, tmp_path_factory):
     return {n: json.loads((out / n / "metrics.json").read_text()) for n in ("flat", "car-plane", "plane-fit", "warp")}
 
 
+@pytest.mark.slow
 def test_baselines_on_a_synthetic_set_rank_as_they_must(baseline_reports):
     m = baseline_reports
     assert m["plane-fit"]["oracle"] is True and m["car-plane"]["oracle"] is False

@@ -218,6 +218,7 @@ def test_warp_samples_where_numpy_projects():
     np.testing.assert_allclose(got[ref_valid], uv[ref_valid], atol=1e-3)
 
 
+@pytest.mark.slow
 def test_warp_views_batches_the_single_warp(flat_road):
     R, images = flat_road
     R_v2c = vert2cam(PITCH, ROLL)

@@ -139,6 +139,8 @@ def test_geometry_loss_weight_is_the_valid_cells():
 # ------------------------------------------------------------- processes
 
 
+@pytest.mark.ddp
+@pytest.mark.slow
 def test_two_gloo_processes_train_as_one_process(tmp_path):
     """2 processes (gloo) on global batches of 4 give one process's weights, epoch 1 and after a
     resume; rank 0 alone writes and speaks."""
@@ -202,6 +204,7 @@ def test_batchnorm_is_synchronised_on_cuda_and_noted_on_the_cpu(monkeypatch):
 # -------------------------------------------------------------------- CLI
 
 
+@pytest.mark.ddp
 def test_nproc_runs_the_same_command_line_under_torchrun(monkeypatch):
     from bevgs.cli import main
     from bevgs.commands import train

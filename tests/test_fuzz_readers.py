@@ -124,6 +124,7 @@ VALUES = st.recursive(
 # ------------------------------------------------------------------ pickle
 
 
+@pytest.mark.slow
 @given(st.binary(max_size=4000))
 def test_fuzz_pickle_arbitrary_bytes(data):
     holds(safe_pickle_load, write("any.pkl", data))
@@ -145,6 +146,7 @@ def test_fuzz_pickle_mutations_of_valid_files(data):
 
 @given(st.lists(st.tuples(st.sampled_from(sorted(V.RECORD_FIELDS) + ["extra"]), VALUES), max_size=3),
        st.integers(1, 3))
+@pytest.mark.slow
 def test_fuzz_ins_records(edits, n):
     records = [_valid_record(i) for i in range(n)]
     for key, value in edits:
@@ -195,6 +197,7 @@ CAMERA = {"width": 960, "height": 540, "K": [[1004.8, 0.0, 498.2], [0.0, 1004.8,
 
 @given(st.lists(st.tuples(st.sampled_from(sorted(CAMERA) + ["fx", "fy", "cx", "cy"]), VALUES), min_size=1,
                 max_size=3), st.sampled_from(["yaml", "json"]))
+@pytest.mark.slow
 def test_fuzz_camera_file_values(edits, fmt):
     d = dict(CAMERA)
     for key, value in edits:

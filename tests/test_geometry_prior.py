@@ -57,6 +57,7 @@ def test_the_prior_is_the_car_plane_of_a_frame_with_a_known_attitude():
     assert level.abs().max() < 1e-4
 
 
+@pytest.mark.slow
 def test_with_the_prior_and_zero_heads_the_model_outputs_the_car_plane():
     net, cfg = _net()
     _zero_heads(net)
@@ -199,6 +200,7 @@ def test_offset_bin_loss_is_least_at_the_target_split_between_its_bins():
     assert offset_bin_loss(best, far, valid, centres) == 0
 
 
+@pytest.mark.slow
 def test_the_calibration_loss_lowers_the_spread_on_confident_cells_in_a_short_run():
     """Cells whose GT the features predict (confident) beside cells whose GT is noise: with
     the calibration term the head's spread tells them apart; with the L1 loss alone it does not."""

@@ -611,6 +611,7 @@ def test_reconstruct_into_an_earlier_result_is_refused_before_any_work(tmp_path,
 # ------------------------------------------------------------------ 7. quiet defaults
 
 
+@pytest.mark.slow
 def test_inspect_works_on_a_dataset_with_only_a_test_split(root, tmp_path, capsys):
     from bevgs.cli import main
 

@@ -117,6 +117,7 @@ def test_lean_height_fusion_matches_height_fusion(norm):
     close(wa, wb, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_inference_texture_matches_the_texture_branch():
     cfg = small_cfg(channels=8)
     cfg.data.image_scale = 0.25
@@ -145,6 +146,7 @@ def test_inference_texture_matches_the_texture_branch():
 # ------------------------------------------------------------------ whole models
 
 
+@pytest.mark.slow
 def test_the_shipped_model_fused_gives_its_outputs(shipped):
     """The issue allows 0.01 cm of AAE; the copy stays four orders of magnitude inside."""
     model = shipped.model
@@ -170,6 +172,7 @@ def max_diff(a: dict, b: dict, key: str) -> float:
     return float((a[key] - b[key]).abs().max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arch", ["anchors", "shared"])
 def test_the_ablations_fuse_too(arch):
     """An untrained network amplifies rounding (the channels_last layout alone moves its
@@ -186,6 +189,7 @@ def test_the_ablations_fuse_too(arch):
         assert max_diff(a, b, key) <= 10 * max_diff(c, b, key) + 1e-6, key
 
 
+@pytest.mark.slow
 def test_inference_model_is_made_once_per_state_of_the_weights():
     cfg = small_cfg(channels=8, n_anchors=4)
     model = BEVGS(cfg.model, cfg.data.input_size).eval()
@@ -198,6 +202,7 @@ def test_inference_model_is_made_once_per_state_of_the_weights():
     assert inference_model(other) is other  # an OnnxModel runs as it is
 
 
+@pytest.mark.slow
 def test_predict_runs_the_inference_copy_made_once(shipped, monkeypatch):
     import numpy as np
 
@@ -222,6 +227,7 @@ def test_predict_runs_the_inference_copy_made_once(shipped, monkeypatch):
     torch.testing.assert_close(recs[1].gaussians.sh, ref["sh"][0], atol=1e-4, rtol=0)
 
 
+@pytest.mark.slow
 def test_the_copy_exports_to_onnx(shipped, tmp_path):
     pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
     pytest.importorskip("onnx", reason="the onnx extra is not installed")

@@ -149,6 +149,7 @@ def test_reconstruct_with_lane_pitch_records_what_it_gave_the_model(marked_road,
     assert slope == pytest.approx(lp["applied_cm_per_m"], rel=0.3)
 
 
+@pytest.mark.slow
 def test_lane_pitch_is_refused_for_a_model_without_the_car_plane_prior(marked_road, tmp_path, capsys):
     from bevgs.cli import main
     from bevgs.config import get_preset
@@ -202,6 +203,7 @@ def test_eval_samples_carry_a_usable_tilt_and_leave_the_other_frames(synth_root,
     assert summary["mean_abs_applied_cm_per_m"] == pytest.approx(answers[0].shrunk())
 
 
+@pytest.mark.slow
 def test_eval_with_lane_pitch_reports_it_and_refuses_a_model_without_a_mount(synth_root, tmp_path, capsys):
     from bevgs.cli import main
 

@@ -118,6 +118,7 @@ def test_broad_is_a_look_of_the_generator():
         random_appearance(np.random.default_rng(4), "nope")
 
 
+@pytest.mark.slow
 def test_broad_looks_span_brightness_colour_and_contrast():
     stats = []
     for seed in range(10):

@@ -136,6 +136,7 @@ def test_lpips_reports_unavailable_without_weights(tmp_path):
     assert s["psnr"] is not None and s["n_samples"] == 2
 
 
+@pytest.mark.slow
 def test_lpips_with_local_backbone_file_scores_images(tmp_path):
     """With a backbone file on disk (here random AlexNet weights, no network), LPIPS runs:
     zero for identical images, positive for different ones, and a wrong file is refused."""

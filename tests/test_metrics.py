@@ -122,6 +122,7 @@ def test_relief_is_the_shape_without_height_and_tilt():
     assert np.isnan(relief(plane, np.zeros_like(valid))).all()
 
 
+@pytest.mark.slow
 def test_the_report_draws_the_frame_with_the_deepest_feature(tmp_path):
     import torch
 

@@ -29,6 +29,7 @@ def frames_batch(image_scale: float, pitches_deg=(18.0, 21.0), rolls_deg=(0.5, -
 # ------------------------------------------------------------------ shapes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
 def test_geometry_net_shapes_at_both_presets(preset):
     cfg = get_preset(preset)

@@ -34,6 +34,7 @@ def _batch(root, shipped):
     return {k: torch.stack([ds[i][k] for i in (0, 3)]).float() for k in ("image", "K", "R_vert2cam", "R_l2c")}
 
 
+@pytest.mark.slow
 def test_shipped_model_on_onnxruntime_matches_pytorch(shipped, shipped_onnx, synth_root):
     path, meta = shipped_onnx
     assert meta["inputs"] == ["image", "K", "R_vert2cam", "R_l2c", "prior_offset_cm"]
@@ -68,6 +69,7 @@ def test_shipped_model_on_onnxruntime_matches_pytorch(shipped, shipped_onnx, syn
         m.run(*(batch[k].numpy() for k in ("image", "K", "R_vert2cam", "R_l2c")), prior_offset_cm=np.zeros(3))
 
 
+@pytest.mark.slow
 def test_a_graph_exported_without_the_prior_offset_runs_and_refuses_one(tmp_path, monkeypatch):
     """Graphs written before the prior offset became an input still load; given an offset,
     they say to export again rather than drop it silently."""
@@ -122,6 +124,7 @@ def test_an_opset_without_grid_sample_is_refused_with_the_reason(shipped, tmp_pa
     assert not (tmp_path / "m.onnx").exists()
 
 
+@pytest.mark.slow
 def test_an_operator_the_exporter_lacks_is_named(shipped, tmp_path, monkeypatch):
     """The exporter's own error, e.g. an operator of a newer opset, reaches the user by name."""
     import torch.onnx._constants as c
@@ -163,6 +166,7 @@ def test_onnx_files_that_are_not_bevgs_predictors_are_refused(tmp_path, shipped_
         m.run(np.zeros((1, 3, 264, 480), np.float32), np.eye(3), np.eye(3)[None])
 
 
+@pytest.mark.slow
 def test_commands_that_need_the_networks_refuse_an_onnx_model(shipped_onnx):
     from bevgs.model import ModelFileError
 
@@ -187,6 +191,7 @@ def test_the_graph_of_a_geometry_model_has_no_sh(tmp_path):
     assert inputs["image"].shape == (2, 3, *cfg.data.input_size) and float(inputs["image"].std()) > 0.05
 
 
+@pytest.mark.slow
 def test_a_calibrated_spread_goes_into_the_graph(tmp_path):
     """``spread_scale`` (``bevgs calibrate``) is part of the model's maths, so the graph puts
     out the calibrated uncertainty as PyTorch does."""

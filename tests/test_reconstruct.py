@@ -25,6 +25,7 @@ def model_file(tmp_path_factory):
     return path, model
 
 
+@pytest.mark.slow
 def test_model_file_round_trip(model_file):
     from bevgs.model import load_model
 
@@ -45,6 +46,7 @@ def test_model_file_for_another_preset_is_refused(model_file):
         load_model(model_file[0].with_name("none.safetensors"))
 
 
+@pytest.mark.slow
 def test_reconstruct_writes_every_output(synth_root, model_file, tmp_path):
     idx = sorted((synth_root / "filenames" / "train").glob("*.pkl"))[0]
     rec = pickle.loads(idx.read_bytes())[0]

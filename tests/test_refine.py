@@ -38,6 +38,7 @@ def _scene(seed=0):
     return start, cam, left, right
 
 
+@pytest.mark.slow
 def test_refine_lowers_the_loss_on_its_own_frame_and_keeps_parameters_valid():
     start, cam, left, right = _scene()
     before = loss_on(start, cam, left)
@@ -87,6 +88,7 @@ def test_refine_refuses_a_batch_and_writes_a_ply(tmp_path):
     torch.testing.assert_close(back.sh, res.gaussians.sh, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_refine_command_uses_the_shipped_model_without_ckpt(synth_root, tmp_path):
     import json
 

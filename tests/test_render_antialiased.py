@@ -34,6 +34,7 @@ def test_the_compensation_is_one_for_large_gaussians_and_the_area_ratio_for_smal
     assert float(small) == pytest.approx(var / (var + 0.3), rel=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["torch", "cpu"])
 def test_a_sub_pixel_gaussian_covers_its_own_area_not_the_blurs(backend):
     """Summed over the image, a lone Gaussian's alpha is its opacity times its 2D integral:
@@ -53,6 +54,7 @@ def test_a_sub_pixel_gaussian_covers_its_own_area_not_the_blurs(backend):
     np.testing.assert_allclose((a_aa[both] / a_plain[both]).numpy(), var / (var + 0.3), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_backends_agree_with_the_compensation_and_it_is_differentiable():
     torch.manual_seed(0)
     n = 200
@@ -73,6 +75,7 @@ def test_backends_agree_with_the_compensation_and_it_is_differentiable():
     assert float(g.abs().sum()) > 0
 
 
+@pytest.mark.slow
 def test_grid_gaussians_carry_the_setting_through_copies_and_the_model():
     from bevgs.config import get_preset
     from bevgs.model.bevgs import BEVGS

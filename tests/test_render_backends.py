@@ -84,6 +84,7 @@ def test_cpu_matches_torch_with_camera_gradient():
     torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-4 * g_ref.abs().max())
 
 
+@pytest.mark.slow
 def test_cpu_matches_torch_on_road():
     """Grid Gaussians on a bumpy road seen by the RSRD-like camera (dense, opaque, near
     ties in depth order), with slightly rotated, anisotropic Gaussians so that every
@@ -139,6 +140,7 @@ def test_cpu_sh_only_gradient_matches_reference():
     _assert_grads_close(out[2:], ref[2:], ["sh", "background"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", CPU_BACKENDS)
 def test_gradcheck_double(backend):
     """Finite differences against the analytic gradient on a tiny float64 scene."""

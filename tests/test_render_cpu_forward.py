@@ -71,6 +71,7 @@ def test_forward_only_matches_reference_and_differentiable_path(scene):
     _assert_same_render((rgb, alpha), _differentiable(params, viewmat, K, W, H))
 
 
+@pytest.mark.slow
 def test_forward_only_on_the_paper_preset_equals_differentiable_path():
     """The scene of the benchmark (672k grid Gaussians at 960x528)."""
     g, cam = road_scene("paper")
@@ -119,6 +120,7 @@ def _sigma(mx, my, ca, cb, cc, px, py):
     return f(0.5) * (f(ca) * dx * dx + f(cc) * dy * dy) + f(cb) * dx * dy
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["round", "elongated", "needle", "large"])
 def test_ellipse_box_leaves_out_only_pixels_the_cut_rejects(kind):
     """Inside the 3-sigma pixel box, every pixel outside the ellipse box has a float32

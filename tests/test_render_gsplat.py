@@ -10,8 +10,8 @@ import torch
 from bevgs.render import opencv_to_pixel_centre_K, rasterize
 from bevgs.render.testing import random_scene, road_scene
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(),
-                                reason="the gsplat backend needs CUDA; none on this machine")
+pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(),
+                                reason="the gsplat backend needs CUDA; none on this machine")]
 NAMES = ["means", "quats", "scales", "opacities", "sh"]
 
 

@@ -82,6 +82,7 @@ def test_sh_matches_gsplat(degree):
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.slow
 def test_sh_basis_is_orthonormal():
     """Monte-Carlo check that the constants are those of the real orthonormal SH basis."""
     d = torch.randn(400_000, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)

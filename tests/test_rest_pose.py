@@ -161,6 +161,7 @@ def test_road_macro_geometry_and_camera_pitch_of_generated_sequences():
     assert 14.0 < min(pitches) and max(pitches) < 24.0
 
 
+@pytest.mark.slow
 def test_resume_with_another_pose_model_is_refused_and_old_manifests_mean_free(tmp_path):
     small = dict(sequences=1, frames=1, chunk=1, seed=5, pcd=False)
     write_dataset(tmp_path / "a", SynthConfig(pose="free", **small))

@@ -17,6 +17,7 @@ def test_shipped_model_file_is_small_and_complete():
     assert meta.get("commands"), "the commands that trained the model are recorded"
 
 
+@pytest.mark.slow
 def test_shipped_model_reproduces_its_recorded_metrics(tmp_path, shipped):
     loaded = shipped
     assert loaded.config.preset == "cpu" and loaded.source == "shipped"

@@ -70,6 +70,7 @@ def test_the_spread_scale_scales_the_uncertainty_alone():
     torch.testing.assert_close(b["uncertainty"], 0.4 * a["uncertainty"])
 
 
+@pytest.mark.slow
 def test_calibrate_writes_the_run_with_its_spread_fitted_to_its_errors(synth_root, tmp_path, capsys):
     from bevgs.cli import main
     from bevgs.eval.loop import evaluate
@@ -113,6 +114,7 @@ def test_calibrate_writes_the_run_with_its_spread_fitted_to_its_errors(synth_roo
     torch.testing.assert_close(b["uncertainty"], rec["factor"] * a["uncertainty"])
 
 
+@pytest.mark.slow
 def test_calibrate_writes_a_model_file_and_refuses_what_it_cannot_write(synth_root, tmp_path, capsys):
     from bevgs.cli import main
     from bevgs.model import export_model, load_model
@@ -138,6 +140,7 @@ def test_calibrate_writes_a_model_file_and_refuses_what_it_cannot_write(synth_ro
     assert "calibrate the run or model file, then export it again" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_frames_read_to_calibrate_or_evaluate_are_never_augmented(synth_root, tmp_path, monkeypatch):
     """A run trained with ``--augment`` keeps it in its config; what reads its training
     split to score or fit it must see the frames as they are."""

@@ -134,10 +134,12 @@ def test_the_import_graph_walker_sees_imports_inside_functions():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
+@pytest.mark.slow
 def test_no_import_cycles_between_files():
     assert _cycles(_graph()) == []
 
 
+@pytest.mark.slow
 def test_no_import_cycles_between_sub_packages():
     units = {}
     for m, targets in _graph().items():
@@ -160,6 +162,7 @@ def _private_definitions() -> dict[str, set[str]]:
     return out
 
 
+@pytest.mark.slow
 def test_no_private_names_used_across_modules():
     private = _private_definitions()
     problems = []

@@ -35,6 +35,7 @@ def marked_sequence():
     return seq, calib
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cell", [(100, 20), (30, 50), (150, 5)])
 def test_marker_at_a_cell_appears_where_the_camera_model_projects_it(marked_sequence, cell):
     seq, calib = marked_sequence
@@ -78,6 +79,7 @@ def test_next_frame_pose_maps_a_road_point_to_where_the_next_image_shows_it(mark
     assert np.linalg.norm(uv_cur - uv) > 20
 
 
+@pytest.mark.slow
 def test_loader_recovers_generated_pitch_and_roll(synth_root, synth_cfg):
     for split in ("train", "test"):
         ds = RSRDDataset(synth_root, split)
@@ -109,6 +111,7 @@ def test_generated_roads_have_range_texture_and_valid_cells(synth_root):
     assert max(spans) > 2.0  # real relief, not a flat plane
 
 
+@pytest.mark.slow
 def test_preprocess_reproduces_generated_gt(synth_root, tmp_path):
     import shutil
 
@@ -125,6 +128,7 @@ def test_preprocess_reproduces_generated_gt(synth_root, tmp_path):
         np.testing.assert_allclose(gt[mask], gt0[mask], atol=2e-3)
 
 
+@pytest.mark.slow
 def test_synth_is_deterministic_and_resumes(tmp_path):
     from bevgs.data.synth import write_dataset
 
@@ -139,6 +143,7 @@ def test_synth_is_deterministic_and_resumes(tmp_path):
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
 
 
+@pytest.mark.slow
 def test_parallel_workers_write_the_same_bytes(tmp_path):
     from bevgs.data.synth import write_dataset
 
@@ -153,6 +158,7 @@ def test_parallel_workers_write_the_same_bytes(tmp_path):
         assert (tmp_path / "one" / rel).read_bytes() == (tmp_path / "two" / rel).read_bytes(), rel
 
 
+@pytest.mark.slow
 def test_resume_with_other_settings_is_refused(tmp_path):
     from bevgs.data.synth import write_dataset
 

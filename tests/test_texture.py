@@ -87,6 +87,7 @@ def test_surface_points_upsample_elevation_like_the_gaussians():
     assert cfg.model.texture_grid_shape == (328, 128) and cfg.model.gaussian_grid_shape == (656, 256)
 
 
+@pytest.mark.slow
 def test_bevgs_outputs_gaussians_on_the_predicted_surface():
     cfg = tiny_cfg()
     H, W = cfg.data.input_size
@@ -121,6 +122,7 @@ def test_bevgs_outputs_gaussians_on_the_predicted_surface():
     assert plain["sh"].abs().max() < 0.2 and "base_rgb" not in plain
 
 
+@pytest.mark.slow
 def test_frozen_geometry_stays_in_eval_mode_and_gets_no_gradient():
     cfg = tiny_cfg()
     model = BEVGS(cfg.model, cfg.data.input_size).train()
@@ -177,6 +179,7 @@ def geometry_run(tmp_path_factory):
     return make_geometry_run(tmp_path_factory.mktemp("geo"))
 
 
+@pytest.mark.slow
 def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geometry_run, tmp_path):
     from bevgs.eval import run_full_eval
     from bevgs.model import load_model
@@ -232,6 +235,7 @@ def test_texture_training_lowers_the_colour_loss_and_evaluates(synth_root, geome
     assert res2.epochs == 6 and res2.step == 6
 
 
+@pytest.mark.slow
 def test_cli_train_texture_refuses_to_overwrite(synth_root, geometry_run, tmp_path):
     from bevgs.cli import main
 
@@ -256,6 +260,7 @@ def test_cli_train_texture_refuses_to_overwrite(synth_root, geometry_run, tmp_pa
     assert (frame / "refined.ply").is_file() and (frame / "predicted.ply").is_file() and (frame / "curve.csv").is_file()
 
 
+@pytest.mark.slow
 def test_cli_train_texture_augment_takes_effect(synth_root, tmp_path, monkeypatch):
     """``--augment`` is the texture run's own setting: it augments the training frames when
     given, and a run without it is not augmented even on a geometry run trained with it."""
@@ -278,6 +283,7 @@ def test_cli_train_texture_augment_takes_effect(synth_root, tmp_path, monkeypatc
     assert ck["config"]["data"]["augment"] is True
 
 
+@pytest.mark.slow
 def test_loading_a_geometry_run_keeps_its_config(synth_root, tmp_path):
     """The networks are built without ImageNet weights (the checkpoint has them), but the
     loaded config, and the config.json an evaluation writes, stay as the run was trained."""
@@ -294,6 +300,7 @@ def test_loading_a_geometry_run_keeps_its_config(synth_root, tmp_path):
     assert json.loads((tmp_path / "eval" / "config.json").read_text())["model"]["pretrained"] is True
 
 
+@pytest.mark.slow
 def test_texture_run_on_a_model_files_geometry_and_refusing_another_preset(synth_root, geometry_run, tmp_path):
     """``--geometry`` takes a model file (its geometry frozen, the texture trained anew, the
     texture fields from the preset); ``--init`` of a run of another preset is refused."""
@@ -338,6 +345,7 @@ def test_texture_fields_come_from_the_preset_and_the_command_line_not_the_geomet
     assert asked.model.texture_patch == 5 and asked.model.gaussian_antialiased is False
 
 
+@pytest.mark.slow
 def test_the_models_common_score_is_over_exactly_the_pixels_the_warp_is_scored_on(synth_root):
     from torch.utils.data import DataLoader
 

@@ -154,6 +154,7 @@ def test_the_elevation_sd_adds_the_plane_to_the_spread():
 # ------------------------------------------------------------------ bevgs eval --track-plane
 
 
+@pytest.mark.slow
 def test_eval_samples_carry_the_track_tilt(synth_root):
     from bevgs.config import get_preset
     from bevgs.data.samples import open_samples
@@ -182,6 +183,7 @@ def test_eval_samples_carry_the_track_tilt(synth_root):
     assert all(tp.ahead == 0 for tp in causal.planes) and causal.summary()["mode"] == "past"
 
 
+@pytest.mark.slow
 def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth_root, tmp_path, capsys):
     from bevgs.cli import main
 
@@ -251,6 +253,7 @@ def test_eval_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth
         in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_training_with_track_plane_gives_the_frames_the_turned_mount(synth_root, tmp_path, monkeypatch):
     import bevgs.train.geometry as geo
     from bevgs.cli import build_parser

@@ -108,6 +108,7 @@ def test_elevation_loss_uses_valid_cells_only():
 # ------------------------------------------------------------------ training
 
 
+@pytest.mark.slow
 def test_two_training_steps_lower_the_loss(tmp_path):
     from bevgs.model import GeometryNet
 
@@ -210,6 +211,7 @@ def test_checkpoint_with_other_preset_or_missing_file_is_a_clear_error(tmp_path)
         load_checkpoint(tmp_path / "run", branch="texture")
 
 
+@pytest.mark.slow
 def test_averaged_checkpoints_are_the_mean_of_their_weights_and_refuse_what_does_not_fit(tmp_path):
     from bevgs.cli import main
     from bevgs.model.checkpoint import average_checkpoints, save_checkpoint
@@ -269,6 +271,7 @@ def fake_splits(monkeypatch):
     return splits
 
 
+@pytest.mark.slow
 def test_cli_train_eval_compare(tmp_path, fake_splits, monkeypatch, capsys):
     import bevgs.config as bc
     from bevgs.cli import main
@@ -347,6 +350,7 @@ def test_train_geometry_records_pretrained_and_refuses_flat(tmp_path):
         train_geometry("x", small_cfg(), tmp_path / "r", arch="flat", train_set=FakeRoads(2))
 
 
+@pytest.mark.slow
 def test_init_starts_a_new_run_from_another_runs_weights(tmp_path):
     from bevgs.model.checkpoint import init_from_checkpoint
 
@@ -390,6 +394,7 @@ def test_cli_sets_the_geometry_runs_channels_and_input_size(capsys):
     assert "--channels must be positive" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_run_can_start_from_the_shipped_models_geometry_and_texture(shipped):
     """``--init shipped`` (or a model file): the new run's branch holds the model file's
     weights; a file whose branch means something else is refused, saying what differs."""

@@ -80,6 +80,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.browser
 def test_the_viewer_page_loads_in_a_headless_browser(reconstruction, tmp_path):
     """End to end: serve the scene on localhost, open it in chromium (software WebGL), and
     check that the client connected, shows the scene's panel and draws the road."""
@@ -107,6 +108,7 @@ def test_the_viewer_page_loads_in_a_headless_browser(reconstruction, tmp_path):
     assert drawn > 0.02, f"only {drawn:.3%} of the canvas differs from the background"
 
 
+@pytest.mark.browser
 def test_stopping_the_browser_ends_its_whole_process_group():
     """chromium's helpers outlive a SIGTERM to the main process; they wrote into the profile
     while it was being removed. `_stop` must leave no process of the group behind."""
@@ -121,6 +123,7 @@ def test_stopping_the_browser_ends_its_whole_process_group():
         os.killpg(proc.pid, 0)
 
 
+@pytest.mark.browser
 def test_the_profile_is_removed_while_a_late_writer_still_adds_files(tmp_path):
     import threading
     import time
