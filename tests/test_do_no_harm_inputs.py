@@ -481,7 +481,7 @@ def test_class12_no_numeric_option_is_left_without_a_range():
 
     walk(build_parser(), "bevgs")
     allowed = {"bevgs train geometry --channels", "bevgs export --opset"}  # bounded where they are used
-    left = [u for u in unbounded if u not in allowed and not u.startswith("bevgs map ")]
+    left = [u for u in unbounded if u not in allowed]
     assert left == [], left
 
 

@@ -46,15 +46,15 @@ def register(sub):
     p.add_argument("--max-speed", type=arg_float(0.0, 1e9, open_lo=True),
                    help="fastest accepted speed between consecutive frames (m/s; default 60)")
     p.add_argument("--skip-unposed", action="store_true", help="drop images without INS records instead of refusing")
-    p.add_argument("--start", type=int, default=0, help="first frame (index in time order)")
-    p.add_argument("--end", type=int, help="stop before this frame")
-    p.add_argument("--sigma-floor", type=float, help="cm added in quadrature to the predicted uncertainty in the "
+    p.add_argument("--start", type=arg_int(0), default=0, help="first frame (index in time order)")
+    p.add_argument("--end", type=arg_int(1), help="stop before this frame")
+    p.add_argument("--sigma-floor", type=arg_float(0.0, 100.0), help="cm added in quadrature to the predicted uncertainty in the "
                                                      "weights (default 0.2)")
     p.add_argument("--max-cells", type=arg_int(1), help="largest map accepted (cells; default 60M, about 18 GiB; "
                                                          "without it a map mostly empty between far-apart frames "
                                                          "is refused too)")
     add_track_plane_argument(p, "the model")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.set_defaults(func=run)
 
 

@@ -205,16 +205,7 @@ def load_gt(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def load_image(path: Path, size: tuple[int, int]) -> Image.Image:
     """Open an RGB image and check it is ``size`` = (width, height)."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: image not found")
-    try:
-        with Image.open(path) as im:
-            V.image_mode(im, path, error=DatasetError)
-            im = im.convert("RGB")
-    except DatasetError:
-        raise
-    except Exception as e:
-        raise DatasetError(f"{path}: unreadable image ({type(e).__name__}: {e})") from None
+    im, _ = V.read_rgb_image(path, error=DatasetError)  # the header checked before decoding, shown upright
     if im.size != tuple(size):
         raise DatasetError(f"{path}: image is {im.size[0]}x{im.size[1]}, expected {size[0]}x{size[1]} "
                            "(rectified half-resolution RSRD frames)")

@@ -386,7 +386,9 @@ def check_drive(drive: Drive, max_gap: float | None = None, skip_unposed: bool =
             raise DriveError(f"{f.image}: image not found (frame {f.time} of the index)")
         try:
             with Image.open(f.image) as im:
-                size = im.size
+                size = V.check_image_header(im, f.image, error=DriveError)  # as the image is shown: upright
+        except DriveError:
+            raise
         except Exception as e:  # not an image PIL can read
             raise DriveError(f"{f.image}: unreadable image ({type(e).__name__}: {str(e)[:120]})") from None
         if size != (spec.width, spec.height):
@@ -825,7 +827,8 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     x, camera, _ = prepare_input(load_user_image(frame.image), spec, cfg)
     s = world_scale(spec)
     mount = drive.R_l2c if R_l2c is None else R_l2c
-    rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm)  # the prior reads both
+    rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm,  # the prior reads both
+                  source=frame.image)
     maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height)
     if rec.gaussians is not None:
         g = rec.gaussians
