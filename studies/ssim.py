@@ -1,8 +1,8 @@
-"""Study: produced the masked-SSIM timing table of docs/results.md (why losses.masked_ssim works on its mask's box).
+"""Study: produced the masked-SSIM timing table of docs/results.md (why metrics.ssim.masked_ssim works on its mask's box).
 
 Speed of the masked SSIM over its mask's box against over the whole frame.
 
-``bevgs.losses.masked_ssim`` computes SSIM over the box that holds the masked pixels, which
+``bevgs.metrics.ssim.masked_ssim`` computes SSIM over the box that holds the masked pixels, which
 gives the same values (the tests hold the two together) with less work. This times it
 against the whole-frame computation on the masks the evaluation scores: the road patch the
 car-plane warp reaches in the right and next views of ``--data``'s first frames, at each
@@ -26,16 +26,16 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from bevgs import losses
 from bevgs.config import get_preset
 from bevgs.data.samples import open_samples
+from bevgs.metrics import ssim
 from bevgs.model.car_plane import warp_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from _record import record  # noqa: E402  (bench/_record.py)
 
 
-VARIANTS = {"box": losses.masked_ssim, "whole frame": losses.masked_ssim_full_frame}
+VARIANTS = {"box": ssim.masked_ssim, "whole frame": ssim.masked_ssim_full_frame}
 
 
 def views_and_masks(data: str, scale: float) -> dict:
@@ -71,7 +71,7 @@ def main():
     rows = []
     for scale in args.image_scale:
         for view, (pred, target, mask) in views_and_masks(args.data, scale).items():
-            rs, cs = losses.mask_box(mask)
+            rs, cs = ssim.mask_box(mask)
             share = (rs.stop - rs.start) * (cs.stop - cs.start) / mask[0].numel()
             for what, backward, n in (("metric, forward, batch 4", False, 4),
                                       ("loss, forward + backward, batch 2", True, 2)):

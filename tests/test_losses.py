@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from bevgs.metrics.image import LPIPSMetric, NovelViewMetrics, masked_psnr
-from bevgs.losses import (colour_loss, mask_box, masked_l1, masked_ssim, masked_ssim_full_frame,
-                          masked_ssim_map, splat_mask)
+from bevgs.losses import colour_loss, masked_l1, splat_mask
+from bevgs.metrics.ssim import mask_box, masked_ssim, masked_ssim_full_frame, masked_ssim_map
 
 torch.set_num_threads(2)
 

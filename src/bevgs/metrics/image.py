@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..losses import masked_ssim
+from .ssim import masked_ssim
 
 #: LPIPS input grey for pixels outside the splatted region (0.5 maps to 0 in LPIPS' [-1, 1]).
 LPIPS_FILL = 0.5
