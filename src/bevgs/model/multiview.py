@@ -1,0 +1,449 @@
+"""The learned multi-view geometry: the mono prediction corrected by the raw-pixel sweep.
+
+``MultiViewGeometry`` = a frozen mono geometry net (the shipped model's geometry branch
+by default) + the plane sweep of ``bevgs.sweep`` on the raw full-resolution pixels (no
+learned features: no parameters, so its output can be cached) + a small learned
+``SweepFusionHead``::
+
+    image [B, 3, 528, 960] --resize (antialiased)--> mono net --> mono elevation, sd [B, 164, 64] cm
+    car plane (+ prior_offset_cm) = prior [B, 164, 64] cm; hypotheses prior + offsets [D] cm
+    left + each source (right / prev / next) --cost_volume--> score, valid, energy [B, D, 164, 64]
+    per source slot: score [D] (0 where not valid), valid share, log energy  (SLOT_CHANNELS = D + 2)
+    mono: q = softmax over the D bins of the Gaussian log-density of (mono - prior, mono sd)
+    features [B, 3 (D + 2) + D + 1, 164, 64] --SweepFusionHead--> logits [B, D, 164, 64]
+    p = softmax(log q + logits); elevation = mono + E_p[offset] - E_q[offset]; uncertainty = sd_p
+
+With the head's logits at zero, p = q and the elevation is the mono prediction exactly;
+where no source is present the slots are zero and the head learns to leave the mono
+prediction be. Sources are fixed slots (``SLOTS``: right, prev, next); a frame without
+one (no previous frame in its chunk, a neighbour ``MAX_SOURCE_DISTANCE_M`` or farther
+away) has that slot zeroed, as has a source the model is not asked to use
+(``use_sources``). Temporal sources' rotations are refined from the images first
+(``sweep.refine_rotation``), as ``SweepRoad`` does.
+
+The sweep features of one frame and source (``sweep_features``) are what the training
+cache (``bevgs.train.multiview``) stores, and what ``sweep_cache`` (a folder, set by
+``bevgs eval --sweep-cache``) reuses across evaluations of one split.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from time import perf_counter
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .. import sweep as SW
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y
+from .car_plane import car_plane_elevation
+from .geometry import bin_centres
+
+#: The source slots, in the order the head reads them.
+SLOTS = SW.SOURCES
+#: Hypotheses: the geometry head's offset bins, 40 of 0.5 cm over [-10, 10] cm around the prior.
+N_BINS = 40
+OFFSET_RANGE_CM = 10.0
+#: Floor (cm) of the mono sd in its Gaussian over the bins (half a bin: a narrower one is a spike).
+MONO_SD_FLOOR_CM = 0.25
+#: The full-resolution cropped frame the sweep matches (H, W).
+FULL_SIZE = (528, 960)
+#: log energy features: log(mean energy over the valid hypotheses + ENERGY_EPS), then centred and scaled.
+ENERGY_EPS = 1e-6
+ENERGY_CENTRE, ENERGY_SCALE = -6.0, 2.0
+#: The sweep's settings (those of ``SweepRoad``'s defaults); a cache records them.
+SWEEP_SETTINGS = {"fine": SW.DEFAULT_FINE, "window": SW.DEFAULT_WINDOW, "hypotheses": N_BINS,
+                  "span_cm": 2 * OFFSET_RANGE_CM, "pose_refinement": True, "score": "ZNCC of the RGB samples",
+                  "format": "bevgs-mv-sweep-1"}
+def sweep_code_fingerprint() -> str:
+    """sha256 (first 16 hex digits) of the sweep package's sources: a cache records what computed it."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(Path(SW.__file__).parent.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+#: Batch keys each source reads (``bevgs.model.baselines.SOURCE_KEYS``).
+SOURCE_KEYS = {"right": ("right_image", "baseline"), "prev": ("has_prev", "prev_image", "prev_R", "prev_T"),
+               "next": ("has_next", "next_image", "next_R", "next_T")}
+
+
+def slot_channels(n_bins: int = N_BINS) -> int:
+    """Head input channels of one source slot: score [D], valid share, log energy."""
+    return n_bins + 2
+
+
+def head_channels(n_bins: int = N_BINS) -> int:
+    """All head input channels: 3 slots, the mono distribution [D] and the mono sd."""
+    return len(SLOTS) * slot_channels(n_bins) + n_bins + 1
+
+
+def mono_distribution(mono_cm: torch.Tensor, sd_cm: torch.Tensor, prior_cm: torch.Tensor,
+                      offsets_cm: torch.Tensor) -> torch.Tensor:
+    """Log-probabilities [B, D, nz, nx] over the bins of a Gaussian of (mono - prior) [B, nz, nx]
+    cm with sd ``sd_cm`` (at least ``MONO_SD_FLOOR_CM``), normalised over the D bins."""
+    mu = (mono_cm - prior_cm)[:, None]
+    sd = sd_cm.clamp_min(MONO_SD_FLOOR_CM)[:, None]
+    c = offsets_cm.view(1, -1, 1, 1).to(mu)
+    return (-0.5 * ((c - mu) / sd) ** 2).log_softmax(1)
+
+
+def slot_features(score: torch.Tensor, valid: torch.Tensor, energy: torch.Tensor) -> tuple:
+    """One source's cost volume [B, D, nz, nx] (score, valid bool, energy) -> the head's
+    inputs: (score [B, D, nz, nx], 0 where not valid; valid share [B, nz, nx] in [0, 1];
+    log energy [B, nz, nx], centred and scaled, 0 where no hypothesis is valid)."""
+    v = valid.to(score.dtype)
+    share = v.mean(1)
+    e = (energy * v).sum(1) / v.sum(1).clamp_min(1.0)
+    loge = ((torch.log(e + ENERGY_EPS) - ENERGY_CENTRE) / ENERGY_SCALE) * (share > 0).to(score.dtype)
+    return score * v, share, loge
+
+
+def scale_K(K: torch.Tensor, sy: float, sx: float) -> torch.Tensor:
+    """[B, 3, 3] intrinsics for an image resized by (sy, sx) (``frames.scale_intrinsics``:
+    centres at integers, u -> (u + 0.5) s - 0.5)."""
+    out = K.clone()
+    out[:, 0, 0] *= sx
+    out[:, 0, 1] *= sx
+    out[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
+    out[:, 1, 1] *= sy
+    out[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+class SweepFusionHead(nn.Module):
+    """[B, head_channels, nz, nx] features -> [B, D, nz, nx] logits added to the mono log q.
+
+    1x1 to ``width`` channels, then ``blocks`` residual blocks (GroupNorm, ReLU, 3x3 with
+    dilation 1, 2, 4, 1, 2, ..., GroupNorm, ReLU, 1x1), then a 1x1 to D logits, zero-initialised
+    (so an untrained head returns the mono prediction)."""
+
+    def __init__(self, n_bins: int = N_BINS, width: int = 48, blocks: int = 5):
+        super().__init__()
+        self.stem = nn.Conv2d(head_channels(n_bins), width, 1)
+        groups = 8 if width % 8 == 0 else 1
+        dil = [1, 2, 4]
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.GroupNorm(groups, width), nn.ReLU(inplace=False),
+                          nn.Conv2d(width, width, 3, padding=dil[i % 3], dilation=dil[i % 3]),
+                          nn.GroupNorm(groups, width), nn.ReLU(inplace=False), nn.Conv2d(width, width, 1))
+            for i in range(blocks))
+        self.out = nn.Sequential(nn.GroupNorm(groups, width), nn.ReLU(inplace=False), nn.Conv2d(width, n_bins, 1))
+        nn.init.zeros_(self.out[-1].weight)
+        nn.init.zeros_(self.out[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.stem(x)
+        for b in self.blocks:
+            x = x + b(x)
+        return self.out(x)
+
+
+def fuse(head: SweepFusionHead, slots: dict, mono_cm, mono_sd_cm, prior_cm, offsets_cm) -> dict:
+    """The head over the features: ``slots`` maps each of ``SLOTS`` to (score [B, D, nz, nx],
+    share [B, nz, nx], log energy [B, nz, nx]) or None (absent: zeros) ->
+    {elevation, uncertainty (cm), logits, log_p} ([B, nz, nx]; [B, D, nz, nx])."""
+    B, nz, nx = mono_cm.shape
+    D = offsets_cm.numel()
+    log_q = mono_distribution(mono_cm, mono_sd_cm, prior_cm, offsets_cm)
+    feats = []
+    for name in SLOTS:
+        f = slots.get(name)
+        if f is None:
+            feats.append(mono_cm.new_zeros(B, D + 2, nz, nx))
+        else:
+            score, share, loge = f
+            feats += [score.float(), share.float()[:, None], loge.float()[:, None]]
+    feats += [log_q.exp(), mono_sd_cm[:, None].float()]
+    x = torch.cat(feats, 1)
+    logits = head(x)
+    log_p = (log_q + logits).log_softmax(1)
+    c = offsets_cm.view(1, -1, 1, 1).to(log_p)
+    p, q = log_p.exp(), log_q.exp()
+    mean_p, mean_q = (p * c).sum(1), (q * c).sum(1)
+    sd = ((p * (c - mean_p[:, None]) ** 2).sum(1)).clamp_min(1e-12).sqrt()
+    return {"elevation": mono_cm + mean_p - mean_q, "uncertainty": sd, "logits": logits, "log_p": log_p}
+
+
+def _cache_name(sequence: str, time: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]", "_", f"{sequence}__{time}") + ".pt"
+
+
+class MultiViewGeometry(nn.Module):
+    """Mono geometry net (frozen) + raw-pixel plane sweep + ``SweepFusionHead``.
+
+    ``forward(image [B, 3, 528, 960] in [0, 1] (the full-resolution cropped frame), K
+    [B, 3, 3] for it, R_vert2cam [B, 3, 3], R_l2c [B, 3, 3], prior_offset_cm [B] or None,
+    time / sequence (lists of str, for the sweep cache and the log), and each used source's
+    batch keys (``SOURCE_KEYS``))`` returns ``elevation`` and ``uncertainty`` [B, 164, 64] cm,
+    ``mono`` (the mono net's elevation), ``prior``, ``h_ref`` [B] (zeros), ``visible``
+    (cells some source measured), ``sources_present`` [B, 3] bool (slot order ``SLOTS``).
+
+    ``sources``: what the model takes (recorded in its checkpoint); ``use_sources`` picks
+    those a forward uses (default all of them; () for the mono prediction alone).
+    """
+
+    def __init__(self, mono: nn.Module, sources=SLOTS, width: int = 48, blocks: int = 5,
+                 height: float = REF_PLANE_Y):
+        super().__init__()
+        self.mono = mono
+        for p in self.mono.parameters():
+            p.requires_grad_(False)
+        self.sources = SW.parse_sources(sources)
+        self.width, self.n_blocks = int(width), int(blocks)
+        self.height = float(height)
+        self.head = SweepFusionHead(N_BINS, self.width, self.n_blocks)
+        self.register_buffer("offsets", bin_centres(N_BINS, -OFFSET_RANGE_CM, OFFSET_RANGE_CM), persistent=False)
+        self.image_size = tuple(getattr(mono, "image_size", FULL_SIZE))  # the mono net's input (H, W)
+        self.active = self.sources
+        self.sweep_cache: Path | None = None
+        self.log: list[dict] = []
+        self.seconds = 0.0
+
+    # -- what a checkpoint records, and what eval passes
+    def options(self) -> dict:
+        return {"sources": list(self.sources), "width": self.width, "blocks": self.n_blocks, "height": self.height,
+                "sweep": dict(SWEEP_SETTINGS)}
+
+    def use_sources(self, sources) -> None:
+        """Use these of the model's sources (a subset; () for none); a clear error otherwise."""
+        names = tuple(sources) if sources else ()
+        names = SW.parse_sources(names) if names else ()
+        extra = [s for s in names if s not in self.sources]
+        if extra:
+            raise ValueError(f"this model takes the sources {list(self.sources)} (recorded in its checkpoint); "
+                             f"it was not trained with {extra}: give --sources some of {','.join(self.sources)}, "
+                             "or 'none' for its mono prediction")
+        self.active = names
+
+    @property
+    def extra_inputs(self):
+        return ("R_l2c",) + tuple(k for s in self.active for k in SOURCE_KEYS[s])
+
+    optional_inputs = ("prior_offset_cm", "time", "sequence")
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.mono.eval()  # frozen, BatchNorm statistics included
+        return self
+
+    # -- the parts
+    @torch.no_grad()
+    def mono_prediction(self, image, K, R_vert2cam, R_l2c, prior_offset_cm=None):
+        """The mono net on ``image`` resized to its input size (bilinear, antialiased) ->
+        (elevation, uncertainty) [B, 164, 64] cm."""
+        H, W = image.shape[-2:]
+        h, w = self.image_size
+        if (H, W) != (h, w):
+            small = F.interpolate(image.float(), size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+            Ks = scale_K(K.float(), h / H, w / W)
+        else:
+            small, Ks = image.float(), K.float()
+        kw = {}
+        if "R_l2c" in getattr(self.mono, "extra_inputs", ()):
+            kw["R_l2c"] = R_l2c
+        if prior_offset_cm is not None and "prior_offset_cm" in getattr(self.mono, "optional_inputs", ()):
+            kw["prior_offset_cm"] = prior_offset_cm
+        out = self.mono(small, Ks, R_vert2cam.float(), **kw)
+        return out["elevation"].float(), out["uncertainty"].float()
+
+    def prior(self, R_l2c, R_vert2cam, prior_offset_cm=None):
+        """[B, 164, 64] cm: the car plane ``height`` below the camera, raised by ``prior_offset_cm``."""
+        prior = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
+        if prior_offset_cm is not None:
+            prior = prior + prior_offset_cm.to(prior).reshape(-1, 1, 1)
+        return prior.float()
+
+    def _cache_path(self, sequence, time) -> Path | None:
+        if self.sweep_cache is None or sequence is None or time is None:
+            return None
+        return Path(self.sweep_cache) / _cache_name(str(sequence), str(time))
+
+    def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, sequence=None, **views):
+        if R_l2c is None:
+            raise ValueError("the multi-view geometry needs R_l2c (the calibration's R) per sample (the car plane)")
+        missing = [k for k in self.extra_inputs[1:] if k not in views]
+        if missing:
+            raise ValueError(f"the multi-view geometry over {', '.join(self.active)} needs the batch keys {missing}")
+        start = perf_counter()
+        B = image.shape[0]
+        image, K, R_vert2cam = image.float(), K.float(), R_vert2cam.float()
+        mono, mono_sd = self.mono_prediction(image, K, R_vert2cam, R_l2c, prior_offset_cm)
+        prior = self.prior(R_l2c, R_vert2cam, prior_offset_cm)
+        slots_per_frame = []
+        for i in range(B):
+            one = {k: (v[i:i + 1] if torch.is_tensor(v) else v) for k, v in views.items()}
+            seq_i = sequence[i] if sequence is not None else None
+            time_i = time[i] if time is not None else None
+            feats = cached_sweep_features(self._cache_path(seq_i, time_i), image[i:i + 1], K[i:i + 1],
+                                          R_vert2cam[i:i + 1], prior[i:i + 1], one, self.active, self.offsets)
+            slots_per_frame.append(feats)
+            self.log.append({"time": str(time_i), "sources_used": [s for s in self.active if feats[s] is not None],
+                             "fallback": {s: feats["reasons"][s] for s in feats["reasons"]}})
+        slots = stack_slots(slots_per_frame, B, self.offsets.numel(), prior)
+        out = fuse(self.head, slots, mono, mono_sd, prior, self.offsets)
+        present = torch.stack([slots[s][1].flatten(1).amax(1) > 0 if slots.get(s) is not None
+                               else torch.zeros(B, dtype=torch.bool, device=prior.device) for s in SLOTS], 1)
+        visible = torch.zeros_like(prior, dtype=torch.bool)
+        for s in SLOTS:
+            if slots.get(s) is not None:
+                visible |= slots[s][1] > 0
+        self.seconds += perf_counter() - start
+        return {"elevation": out["elevation"], "uncertainty": out["uncertainty"], "mono": mono, "prior": prior,
+                "h_ref": image.new_zeros(B), "visible": visible, "sources_present": present}
+
+
+def stack_slots(per_frame: list[dict], B: int, D: int, like: torch.Tensor) -> dict:
+    """Per-frame slot features (``sweep_features``' dicts) -> {slot: (score [B, D, nz, nx], share
+    [B, nz, nx], log energy [B, nz, nx]) or None where no frame has it}; zeros for the frames
+    that lack it."""
+    out = {}
+    nz, nx = like.shape[-2:]
+    for s in SLOTS:
+        if all(f.get(s) is None for f in per_frame):
+            out[s] = None
+            continue
+        parts = [[], [], []]
+        for f in per_frame:
+            t = f.get(s)
+            if t is None:
+                t = (like.new_zeros(1, D, nz, nx), like.new_zeros(1, nz, nx), like.new_zeros(1, nz, nx))
+            for k in range(3):
+                parts[k].append(t[k].to(like.device).float())
+        out[s] = tuple(torch.cat(p, 0) for p in parts)
+    return out
+
+
+def source_view(name: str, image: torch.Tensor, views: dict):
+    """(source image [1, 3, H, W], R [1, 3, 3], T [1, 3], reason it is absent or None) of one frame."""
+    if name == "right":
+        right = views["right_image"]
+        SW.check_same_size("right", right, image)
+        R, T = SW.stereo_pose(views["baseline"].to(image.device))
+        return right.float(), R.float(), T.float(), None
+    img = views[f"{name}_image"]
+    SW.check_same_size(name, img, image)
+    R, T = views[f"{name}_R"].float().reshape(1, 3, 3), views[f"{name}_T"].float().reshape(1, 3)
+    if not bool(views[f"has_{name}"].reshape(-1)[0]):
+        return img, R, T, f"no {'previous' if name == 'prev' else 'next'} frame of its drive in its index chunk"
+    dist = float(T.norm())
+    if dist >= SW.MAX_SOURCE_DISTANCE_M:
+        return img, R, T, (f"the {name} frame is {dist:.1f} m away (the sweep takes neighbours closer than "
+                           f"{SW.MAX_SOURCE_DISTANCE_M:g} m)")
+    return img.float(), R, T, None
+
+
+@torch.no_grad()
+def sweep_features(image, K, R_vert2cam, prior, views: dict, sources, offsets) -> dict:
+    """The sweep of one frame (batch of 1: image [1, 3, H, W] full resolution, K, R_vert2cam,
+    prior [1, 164, 64] cm) over each of ``sources`` -> {source: (score [1, D, nz, nx], share [1, nz, nx],
+    log energy [1, nz, nx]) or None where absent, "reasons": {source: why absent},
+    "rotation_deg": {source: [3] the refinement's correction}, "seconds": {source: s}}."""
+    out = {"reasons": {}, "rotation_deg": {}, "seconds": {}}
+    for name in SLOTS:
+        out[name] = None
+    for name in sources:
+        t0 = perf_counter()
+        img, R, T, why = source_view(name, image, views)
+        if why is not None:
+            out["reasons"][name] = why
+            continue
+        if name in SW.TEMPORAL:
+            ref = SW.refine_rotation(image, img, K, R_vert2cam, K, R, T, prior)
+            R = ref.R
+            out["rotation_deg"][name] = [round(float(v), 5) for v in ref.correction_deg[0]]
+        vol = SW.cost_volume(image, [img], K, R_vert2cam, K[:, None], R[:, None], T[:, None], prior, offsets)
+        score, share, loge = slot_features(vol.score[:, 0], vol.valid[:, 0], vol.energy[:, 0])
+        if not bool((share > 0).any()):
+            out["reasons"][name] = f"the {name} view sees none of the ROI"
+        else:
+            out[name] = (score, share, loge)
+        out["seconds"][name] = perf_counter() - t0
+    return out
+
+
+def pack_features(feats: dict) -> dict:
+    """``sweep_features``' output -> float16 tensors for a cache file (``unpack_features`` reverses it)."""
+    packed = {"reasons": dict(feats["reasons"]), "rotation_deg": dict(feats["rotation_deg"]),
+              "seconds": dict(feats["seconds"])}
+    for name in SLOTS:
+        f = feats.get(name)
+        if f is not None:
+            packed[name] = {"score": f[0][0].half(), "share": f[1][0].half(), "log_energy": f[2][0].half()}
+    return packed
+
+
+def unpack_features(packed: dict, sources) -> dict:
+    out = {"reasons": dict(packed.get("reasons", {})), "rotation_deg": packed.get("rotation_deg", {}),
+           "seconds": packed.get("seconds", {})}
+    for name in SLOTS:
+        f = packed.get(name) if name in sources else None
+        out[name] = None if f is None else (f["score"][None].float(), f["share"][None].float(),
+                                            f["log_energy"][None].float())
+    out["reasons"] = {k: v for k, v in out["reasons"].items() if k in sources}
+    return out
+
+
+def cached_sweep_features(path: Path | None, image, K, R_vert2cam, prior, views, sources, offsets) -> dict:
+    """``sweep_features`` through the file ``path`` (None: no cache): the sources it holds are
+    read from it, the others computed and added (atomically)."""
+    if path is None:
+        return sweep_features(image, K, R_vert2cam, prior, views, sources, offsets)
+    from ..fileio import atomic_open
+
+    packed = torch.load(path, weights_only=True) if path.is_file() else {"done": []}
+    todo = [s for s in sources if s not in packed.get("done", [])]
+    if todo:
+        new = pack_features(sweep_features(image, K, R_vert2cam, prior, views, todo, offsets))
+        for key in ("reasons", "rotation_deg", "seconds"):
+            packed.setdefault(key, {}).update(new[key])
+        for s in todo:
+            if s in new:
+                packed[s] = new[s]
+        packed["done"] = sorted(set(packed.get("done", [])) | set(todo))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_open(path, "wb") as f:
+            torch.save(packed, f)
+    return unpack_features(packed, sources)
+
+
+def check_cache_settings(folder: Path, settings: dict) -> None:
+    """Write ``settings`` to ``folder/settings.json``, or refuse a folder written with others."""
+    import json
+
+    from ..fileio import atomic_write_json
+
+    folder.mkdir(parents=True, exist_ok=True)
+    f = folder / "settings.json"
+    if f.is_file():
+        old = json.loads(f.read_text())
+        if old != json.loads(json.dumps(settings)):
+            diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+            raise ValueError(f"{folder} holds a sweep cache of other settings ({', '.join(diff)} differ): "
+                             "give another folder, or remove this one")
+    else:
+        atomic_write_json(f, settings)
+
+
+def build_multiview(cfg, image_size, sources=SLOTS, width: int = 48, blocks: int = 5, height: float = REF_PLANE_Y,
+                    mono_arch: str = "bevgs", **_ignored) -> MultiViewGeometry:
+    """An untrained ``MultiViewGeometry`` with a mono net of ``mono_arch`` at ``cfg`` (ModelConfig)
+    and ``image_size`` (its input), to load a checkpoint's weights into."""
+    from .registry import build_geometry_model
+
+    mono = build_geometry_model(mono_arch, cfg, image_size)
+    return MultiViewGeometry(mono, sources=sources, width=width, blocks=blocks, height=height)
+
+
+def parameter_count(model: MultiViewGeometry) -> int:
+    return sum(p.numel() for p in model.head.parameters())
+
+
+__all__ = ["MultiViewGeometry", "SweepFusionHead", "SLOTS", "N_BINS", "fuse", "sweep_features",
+           "cached_sweep_features", "pack_features", "unpack_features", "slot_features", "mono_distribution",
+           "stack_slots", "check_cache_settings", "build_multiview", "SWEEP_SETTINGS"]
