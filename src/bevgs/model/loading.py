@@ -126,7 +126,8 @@ def load_model(ckpt: str | Path | None = None, expected_preset: str | None = Non
         model = build_full_model(cfg, arch, meta.get("geometry_arch", "bevgs"))
     elif kind == "geometry":
         arch = meta.get("arch", "bevgs")
-        model = build_geometry_model(arch, weights_config(cfg), cfg.data.input_size)
+        model = build_geometry_model(arch, weights_config(cfg), cfg.data.input_size,
+                                     **(meta.get("arch_options", {}) if arch == "multiview" else {}))
     else:
         raise CheckpointError(f"{ck['path']}: unknown branch {kind!r}")
     try:

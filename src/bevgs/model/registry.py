@@ -11,12 +11,20 @@ GEOMETRY_MODELS = {
     "bevgs": "BEV-GS geometry branch (softmax height fusion, H_ref + 40-bin H_off)",
     "roadbev": "RoadBEV-style head (anchors concatenated into channels, 80 classes of 0.5 cm)",
     "flat": "flat road, H = 0 (no parameters, needs no training)",
+    "multiview": "mono geometry net (frozen) + raw-pixel plane sweep + a learned fusion head (bevgs.model.multiview)",
 }
 
 
-def build_geometry_model(name: str, cfg: ModelConfig, image_size: tuple[int, int]) -> nn.Module:
+def build_geometry_model(name: str, cfg: ModelConfig, image_size: tuple[int, int], **options) -> nn.Module:
+    """An untrained geometry model ``name``; ``options``: the multiview model's (its
+    checkpoint's ``meta["arch_options"]``: sources, head size, mono net's arch)."""
     from .baselines import FlatRoad, RoadBEVNet
     from .geometry import GeometryNet
+
+    if name == "multiview":
+        from .multiview import build_multiview
+
+        return build_multiview(cfg, image_size, **options)
 
     builders = {"bevgs": GeometryNet, "roadbev": RoadBEVNet, "flat": FlatRoad}
     if name not in builders:
