@@ -1,4 +1,5 @@
-"""``bevgs train geometry|texture``: train a branch of BEV-GS.
+"""``bevgs train geometry|texture|multiview``: train a branch of BEV-GS (multiview: the multi-view
+geometry's head, ``bevgs.train.multiview``).
 
 In several processes: ``torchrun --nproc_per_node N -m bevgs.cli train ...``, or
 ``--nproc N``, which starts torchrun on this machine with the same command line
@@ -68,6 +69,7 @@ def register(sub):
                         "are recorded in run.json")
     add_nproc_argument(g)
     g.set_defaults(func=run_geometry)
+    add_multiview_parser(branches)
     t = branches.add_parser(
         "texture", help="train the texture branch (geometry frozen) with the colour loss",
         description="Train the texture branch on a frozen geometry run: each step renders the predicted grid "
@@ -80,6 +82,50 @@ def register(sub):
                         "are recorded in run.json")
     add_nproc_argument(t)
     t.set_defaults(func=run_texture)
+
+
+def add_multiview_parser(branches) -> None:
+    m = branches.add_parser(
+        "multiview", help="train the multi-view geometry's head (frozen mono net + raw-pixel sweep) on a cache",
+        description="Train the learned multi-view geometry (bevgs.model.multiview): the mono net's outputs, the "
+                    "prior and the plane sweep's features over right / prev / next are computed once per training "
+                    "frame and cached under OUT/cache/ (resumable), then the small fusion head alone is trained on "
+                    "the cache (source dropout, smooth L1 + bin cross-entropy, AdamW); checkpoints every epoch, "
+                    "best.pt by the held-out drives' AAE.")
+    m.add_argument("--data", required=True, help="dataset root in the RSRD layout (its train split)")
+    m.add_argument("--out", required=True, help="run directory")
+    m.add_argument("--geometry", default="shipped",
+                   help="the mono geometry net, frozen: 'shipped' (the shipped model's geometry branch) or a "
+                        "geometry run or checkpoint")
+    m.add_argument("--sources", default="right,prev,next",
+                   help="the views the model takes, comma-separated (right, prev, next; default all three)")
+    m.add_argument("--epochs", type=arg_int(1), default=30, help="epochs over the cache (default 30)")
+    m.add_argument("--limit", type=arg_int(1),
+                   help="cache and train on the first N frames only (taken drive by drive in rounds)")
+    m.add_argument("--batch-size", type=arg_int(1), default=4, help="batch size (default 4)")
+    m.add_argument("--lr", type=float, default=2e-3, help="AdamW learning rate, cosine decay to lr/20 (default 2e-3)")
+    m.add_argument("--drop", type=float, default=0.4,
+                   help="probability each source is left out of a training sample (default 0.4)")
+    m.add_argument("--val-drives", type=arg_int(0), default=2,
+                   help="drives held out of training for validation and best.pt (default 2: the first two)")
+    m.add_argument("--patience", type=arg_int(1), help="stop after this many epochs without a better validation")
+    m.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    m.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
+    m.set_defaults(func=run_multiview)
+
+
+def run_multiview(args) -> int:
+    from ..train.multiview import train_multiview
+
+    set_threads(args)
+    res = train_multiview(args.data, args.out, geometry=args.geometry, sources=args.sources, epochs=args.epochs,
+                          limit=args.limit, resume=args.resume, batch_size=args.batch_size, lr=args.lr,
+                          drop=args.drop, val_drives=args.val_drives, patience=args.patience,
+                          argv=["bevgs", *sys.argv[1:]])
+    best = res["best"] or {}
+    print(f"trained {res['epochs']} epochs ({res['steps']} steps, {res['train_time_s']:.0f} s; cache "
+          f"{res['cache_seconds']:.0f} s); best epoch {best.get('epoch')}: {Path(args.out) / 'checkpoints' / 'best.pt'}")
+    return 0
 
 
 def image_scale(text: str) -> float:
