@@ -28,7 +28,13 @@ def register(sub):
                    help="sweep: the views matched against the left image, comma-separated: right (the stereo "
                         "partner), prev, next (the drive's previous / following frame, through the INS records, "
                         "the rotation refined from the images); default right. A frame without one falls back to "
-                        "the others or the car plane, and metrics.json says which and why")
+                        "the others or the car plane, and metrics.json says which and why. A multi-view model "
+                        "(--ckpt of 'bevgs train multiview'): some of the sources it takes (default all of them), "
+                        "or 'none' for its mono prediction")
+    p.add_argument("--sweep-cache",
+                   help="multi-view model (a 'bevgs train multiview' run): keep the sweep's features of each frame "
+                        "in this folder and reuse them in later evaluations of the same split (they do not depend "
+                        "on the learned head)")
     p.add_argument("--sweep-window", type=sweep_windows,
                    help="sweep: ZNCC window side in 3 cm cells, odd (default 3); several comma-separated are averaged "
                         "(multi-scale)")
@@ -75,6 +81,8 @@ def sweep_sources(text: str) -> tuple[str, ...]:
 
     from ..sweep import parse_sources
 
+    if text.strip().lower() == "none":
+        return ()
     try:
         return parse_sources(text)
     except ValueError as e:
@@ -140,6 +148,13 @@ def _sweep_note(r: dict) -> None:
         print(f"  {sw['n_frames_fallback']} frame(s) fell back ({by}); metrics.json lists them and why (sweep)")
 
 
+def _multiview_note(r: dict) -> None:
+    mv = r.get("multiview")
+    if mv:
+        print(f"  multi-view model (takes {'+'.join(mv['model_sources'])}) with {'+'.join(mv['sources']) or 'no source (mono)'}: "
+              f"{mv['seconds_per_frame']:.2f} s per frame; {mv['n_frames_fallback']} frame(s) lacked a source")
+
+
 def _tilt_note(r: dict) -> None:
     lp = r.get("lane_pitch")
     if lp:
@@ -186,10 +201,11 @@ def _evaluate(args) -> int:
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
                           tilt=tilt_of(args), view_scale=args.view_scale, sources=args.sources,
-                          sweep_options=sweep_options_of(args))
+                          sweep_options=sweep_options_of(args), sweep_cache=args.sweep_cache)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     _sweep_note(r)
+    _multiview_note(r)
     _empty_note(r)
     _tilt_note(r)
     if "novel_view_size" in r:

@@ -39,7 +39,7 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
                       limit: int | None = None, examples: bool = True, camera_height: float | None = None,
                       tilt: str | None = None, view_scale: float | None = None, sources=None,
-                      sweep_options: dict | None = None) -> dict:
+                      sweep_options: dict | None = None, sweep_cache=None) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
@@ -50,9 +50,23 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     ``bevgs.eval.track``). ``view_scale``: the warp's novel views at that image scale of the
     cropped frame instead of the preset's input size (the warp baseline alone: the other
     rows have no views). ``sources``: the sweep baseline's views (``"right,prev"``;
-    default ``right``); ``sweep_options``: more keyword arguments of ``SweepRoad``."""
+    default ``right``); ``sweep_options``: more keyword arguments of ``SweepRoad``.
+    A multi-view run (``bevgs train multiview``) takes ``sources`` too: some of those it was
+    trained with (default all; () its mono prediction alone), and ``sweep_cache``, a folder
+    where the sweep's features of each frame are kept and reused."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
+    if ckpt is not None and _is_multiview(ckpt):
+        if view_scale is not None or sweep_options or tilt:
+            raise ValueError("--view-scale, --sweep-window/step/span, --no-pose-refinement, --lane-pitch and "
+                             "--track-plane do not apply to a multi-view model")
+        return _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples,
+                               sources, sweep_cache)
+    if sweep_cache is not None:
+        raise ValueError("--sweep-cache keeps a multi-view model's sweep features; give --ckpt of a "
+                         "'bevgs train multiview' run")
+    if baseline == "sweep" and sources == ():
+        raise ValueError("the sweep baseline needs at least one source (--sources right, prev, next or some of them)")
     if (sources is not None or sweep_options) and baseline != "sweep":
         raise ValueError(f"--sources names the views the sweep baseline matches; it does not apply to "
                          f"{'a geometry checkpoint' if ckpt else repr(baseline)}")
@@ -145,3 +159,52 @@ def sweep_summary(model: SweepRoad, n_frames: int) -> dict:
             "cells_measured_pct": (sum(f["cells_measured_pct"] for f in frames) / len(frames)) if frames else None,
             "frames": frames}
 
+
+
+def _is_multiview(ckpt) -> bool:
+    from ..model.checkpoint import load_checkpoint
+    from ..model.loading import model_source
+
+    if model_source(ckpt) != "checkpoint":
+        return False
+    ck = load_checkpoint(ckpt, map_location="cpu")
+    return ck.get("branch") == "geometry" and ck.get("meta", {}).get("arch") == "multiview"
+
+
+def _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples, sources,
+                    sweep_cache) -> dict:
+    """``run_geometry_eval`` of a multi-view run (``bevgs.model.multiview``) with ``sources``."""
+    from ..model.multiview import check_cache_settings
+    from ..train.multiview import eval_cache_settings
+
+    loaded = load_model(ckpt, expected_preset=preset, device=device, branch="geometry")
+    model, cfg = loaded.model, loaded.config
+    model.use_sources(model.sources if sources is None else sources)
+    if sweep_cache is not None:
+        model.sweep_cache = Path(sweep_cache)
+        check_cache_settings(model.sweep_cache, eval_cache_settings(data_root, split, model.height))
+    cfg.data.image_scale = 1.0  # the sweep matches the full-resolution frame; the mono net gets it resized
+    dc = dataclasses.replace(cfg.data, with_prev="prev" in model.active, with_next="next" in model.active)
+    keys = tuple(dict.fromkeys(TEXTURE_KEYS + model.extra_inputs))
+    dataset = Samples(RSRDDataset(data_root, split=split, config=dc), keys, limit=limit)
+    model.log.clear()
+    model.seconds = 0.0
+    start = perf_counter()
+    pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress)
+    seconds = perf_counter() - start
+    cfg.save(Path(out) / "config.json")
+    n = max(len(dataset), 1)
+    fell_back = [f for f in model.log if f["fallback"]]
+    by_source = {}
+    for f in fell_back:
+        for src in f["fallback"]:
+            by_source[src] = by_source.get(src, 0) + 1
+    label = f"multi-view geometry over {'+'.join(model.active) or 'no source (its mono prediction)'} (learned)"
+    meta = {"checkpoint": loaded.path, "arch": loaded.arch, "epoch": loaded.epoch, "step": loaded.step,
+            "train_time_s": loaded.train_time_s, "label": label, "preset": cfg.preset, "split": split,
+            "data_root": str(data_root), "eval_seconds_per_frame": seconds / n,
+            "multiview": {"sources": list(model.active), "model_sources": list(model.sources),
+                          "seconds_per_frame": model.seconds / n, "sweep_cache": str(sweep_cache) if sweep_cache else None,
+                          "n_frames_fallback": len(fell_back), "fallback_by_source": by_source,
+                          "frames": model.log[-len(dataset):]}}
+    return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
