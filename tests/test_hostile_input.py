@@ -19,10 +19,10 @@ from PIL import Image
 
 from bevgs.config import DataConfig
 from bevgs.data import DatasetError, RSRDDataset
-from bevgs.data.pcd import read_pcd, write_pcd
+from bevgs.data.pcd import PCDError, read_pcd, write_pcd
 from bevgs.fileio import OutputError, UnsafePickleError, atomic_save_pickle, atomic_write_text, safe_pickle_load
 from bevgs.infer.camera_file import CameraFileError, load_camera_file, load_ins_record
-from bevgs.validate import LIMITS, InputError, PCDError
+from bevgs.validate import LIMITS, InputError
 
 MiB = 1 << 20
 
