@@ -93,7 +93,7 @@ def stereo_sweep(height_cm, window=3, prior_cm=None, right_t=(-BASELINE_M, 0.0, 
     prior = torch.zeros(1, *CROP.shape) if prior_cm is None else prior_cm
     vol = SW.cost_volume(left[None], [right[None]], K, R, K[:, None], torch.eye(3)[None, None],
                          torch.tensor(right_t, dtype=torch.float32).view(1, 1, 3), prior, OFFSETS, CROP, window=window)
-    score, seen, n = SW.combine_sources(vol)
+    score, seen, n, _ = SW.combine_sources(vol)
     return SW.select_heights(score, seen, OFFSETS, n), vol
 
 
@@ -176,6 +176,26 @@ def test_zero_baseline_gives_a_flat_volume_and_no_confidence():
     assert float(est.spread_cm.min()) > 5.0  # spread over the whole range: nothing is known
 
 
+def test_the_volume_s_best_plane_is_found_with_its_sd():
+    x, z = (torch.tensor(v, dtype=torch.float32) for v in F.GEOMETRY_GRID.centres())
+    xc, zc = x - x.mean(), z - z.mean()
+    plane = 1.3 + 0.8 * xc - 0.4 * zc
+    g = torch.Generator().manual_seed(1)
+    score = torch.exp(-(OFFSETS.view(1, -1, 1, 1) - plane) ** 2 / 2) + 0.01 * torch.randn(1, 40, 164, 64, generator=g)
+    weight = torch.rand(1, 164, 64, generator=g)
+    seen = torch.ones(1, 164, 64, dtype=torch.bool)
+    seen[0, :20] = False  # cells nobody sees do not count
+    score[0, :, :20] = 5.0
+    fit = SW.fit_plane(score, weight, seen, OFFSETS, x, z)
+    assert bool(fit.found[0])
+    np.testing.assert_allclose(fit.coef[0].numpy(), [1.3, 0.8, -0.4], atol=0.02)
+    torch.testing.assert_close(fit.plane_cm[0], plane, atol=0.03, rtol=0)
+    sd = fit.sd_cm[0]
+    assert bool(torch.isfinite(sd).all()) and float(sd[0, 0]) > float(sd[82, 32])  # a corner is less sure
+    none = SW.fit_plane(score, weight, torch.zeros_like(seen), OFFSETS, x, z)
+    assert not bool(none.found[0]) and float(none.plane_cm.abs().max()) == 0
+
+
 # ---------------------------------------------------------------- temporal poses
 
 
@@ -238,7 +258,7 @@ def test_a_temporal_sweep_gives_the_plane():
     K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
     vol = SW.cost_volume(left[None], [nxt[None]], K, Rv, K[:, None], R[:, None], T[:, None],
                          torch.zeros(1, *WIDE.shape), OFFSETS, WIDE)
-    score, seen, n = SW.combine_sources(vol)
+    score, seen, n, _ = SW.combine_sources(vol)
     est = SW.select_heights(score, seen, OFFSETS, n)
     err = np.abs(est.offset_cm[0].numpy() - cell_means(plane, WIDE))
     assert seen.all()

@@ -26,8 +26,8 @@ def register(sub):
                           "the car plane over the views of --sources, on the full-resolution images)")
     p.add_argument("--sources", type=sweep_sources,
                    help="sweep: the views matched against the left image, comma-separated: right (the stereo "
-                        "partner), prev, next (the drive's previous / following frame, through the INS records, "
-                        "the rotation refined from the images); default right. A frame without one falls back to "
+                        "partner), prev, next (the drive's previous / following frame, through the INS records); "
+                        "default right. A frame without one falls back to "
                         "the others or the car plane, and metrics.json says which and why. A multi-view model "
                         "(--ckpt of 'bevgs train multiview'): some of the sources it takes (default all of them), "
                         "or 'none' for its mono prediction")
@@ -36,15 +36,18 @@ def register(sub):
                         "in this folder and reuse them in later evaluations of the same split (they do not depend "
                         "on the learned head)")
     p.add_argument("--sweep-window", type=sweep_windows,
-                   help="sweep: ZNCC window side in 3 cm cells, odd (default 3); several comma-separated are averaged "
+                   help="sweep: ZNCC window side in 3 cm cells, odd (default 7); several comma-separated are averaged "
                         "(multi-scale)")
     p.add_argument("--sweep-step", type=arg_float(0.01, 5.0), help="sweep: height hypothesis step in cm (default 0.5, "
                                                                 "the geometry head's offset bins)")
     p.add_argument("--sweep-span", type=arg_float(1.0, 40.0), help="sweep: hypotheses span this many cm around the car "
                                                                "plane (default 20)")
-    p.add_argument("--no-pose-refinement", action="store_true",
-                   help="sweep: use the INS relative pose of prev/next as recorded (no rotation refined from the "
-                        "images)")
+    p.add_argument("--pose-refinement", action="store_true",
+                   help="sweep: refine the rotation of prev/next's INS relative pose from the images before the "
+                        "sweep (off by default: on the synthetic drives the INS's relative attitude is the better)")
+    p.add_argument("--sweep-readout", choices=["plane", "cells"],
+                   help="sweep: plane (default): the volume's best plane; cells: each cell's best hypothesis in a "
+                        "band around that plane")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")
@@ -111,8 +114,10 @@ def sweep_options_of(args) -> dict | None:
         opts["step_cm"] = args.sweep_step
     if args.sweep_span is not None:
         opts["span_cm"] = args.sweep_span
-    if args.no_pose_refinement:
-        opts["refine_pose"] = False
+    if args.pose_refinement:
+        opts["refine_pose"] = True
+    if args.sweep_readout:
+        opts["readout"] = args.sweep_readout
     return opts or None
 
 

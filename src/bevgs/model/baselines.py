@@ -13,8 +13,9 @@ calibration, the INS record and, for the oracle, the GT):
 
 * ``SweepRoad`` (``sweep``): the road's height measured from other views of it without
   learning (``bevgs.sweep``): a plane sweep around the car plane over the right camera
-  and/or the drive's previous and next frames, ZNCC on the full-resolution images,
-  winner-take-all with sub-hypothesis refinement, the car plane where no view sees a cell.
+  and/or the drive's previous and next frames, ZNCC on the full-resolution images, read out
+  as the volume's best plane (or per cell, winner-take-all with sub-hypothesis refinement
+  in a band around it), the car plane where no view sees a cell.
 
 ``BASELINES`` names them. A baseline that reads more of the batch than the image,
 K and R_vert2cam lists those keys in ``extra_inputs``; the evaluation loop passes
@@ -124,8 +125,20 @@ SOURCE_KEYS = {"right": ("right_image", "baseline"), "prev": ("has_prev", "prev_
 #: Uncertainty (cm) of a cell no source sees: the car plane's typical error on the synthetic
 #: drives and RSRD (``bevgs eval --baseline car-plane``: 1-2.5 cm AAE).
 UNSEEN_SD_CM = 2.0
-#: Floor (cm) of a measured cell's uncertainty: the sweep's own sub-hypothesis precision.
+#: The road's shape a plane leaves out (cm): the plane-fit oracle's plane-free AAE on the
+#: synthetic drives is about 0.4 cm. The plane read-out's uncertainty is at least this.
+PLANE_RELIEF_SD_CM = 0.4
+#: Floor (cm) of a measured cell's uncertainty in the per-cell read-out.
 SWEEP_SD_FLOOR_CM = 0.05
+#: The baseline's settings, chosen on a tuning split (seed 9001) apart from the one reported:
+#: BEV samples per cell and axis, ZNCC window (cells), the high-pass sigma (px), and the
+#: half-width (cm) of the band around the fitted plane the per-cell read-out searches.
+SWEEP_FINE = 2
+SWEEP_WINDOW = 7
+SWEEP_BAND_CM = 2.0
+#: Read-outs of the sweep baseline: the plane alone, or each cell's own best hypothesis in a
+#: band around it.
+SWEEP_READOUTS = ("plane", "cells")
 
 
 class SweepRoad(nn.Module):
@@ -134,27 +147,35 @@ class SweepRoad(nn.Module):
     For each frame: the car plane (``car_plane_elevation``, raised by ``prior_offset_cm``
     where given) is the prior; the hypotheses are the geometry head's offset bins
     (``bin_centres``: ``span_cm / step_cm`` bins over [-span/2, span/2] cm, 40 of 0.5 cm by
-    default); each temporal source's rotation is refined from the images first
-    (``sweep.refine_rotation``, unless ``refine_pose`` is off); the score volume of every
-    ``window`` (one, or several averaged: multi-scale) is averaged over the sources that see
-    a cell; winner-take-all with the parabola's vertex gives the offset, and
+    default); the images are high-passed (``sweep.prefilter``); each temporal source's
+    rotation is refined from the images first when ``refine_pose`` (``sweep.refine_rotation``;
+    off by default: on the synthetic drives the INS's relative attitude, a hundredth of a
+    degree, beats what the images give); the score volume of every ``window`` (one, or
+    several averaged: multi-scale) is averaged over the sources that see a cell, weighted by
+    their texture energy; then
 
-    * ``elevation`` = prior + offset where a source sees the cell, the prior elsewhere;
-    * ``uncertainty`` (cm) = the score's spread in height (``SweepEstimate.spread_cm``), at
-      least ``SWEEP_SD_FLOOR_CM``; ``UNSEEN_SD_CM`` where no source sees the cell.
+    * ``readout="plane"``: the energy-weighted best plane of the volume (``sweep.fit_plane``):
+      ``elevation`` = prior + that plane, ``uncertainty`` = the plane's sd from the curvature
+      of its objective, with ``PLANE_RELIEF_SD_CM`` (the shape a plane leaves out);
+    * ``readout="cells"``: each cell's winner-take-all hypothesis within ``band_cm`` of that
+      plane, moved by the parabola's vertex, where a source sees the cell (the plane
+      elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``).
 
-    A frame without a source (no previous frame in its chunk, a neighbour more than
-    ``sweep.MAX_SOURCE_DISTANCE_M`` away, a view that sees none of the ROI) falls back to
-    the others, or to the car plane, and says so: ``log`` holds one entry per frame
-    (``time``, the sources used, each fallback's reason, the pose corrections), and the
-    output's ``sweep_frames`` the entries of the batch. The images must be the cropped frame
-    at full resolution or any one scale, the right image of the left's size.
+    Where no source sees a cell, the prior, with ``UNSEEN_SD_CM``. A frame without a source (no
+    previous frame in its chunk, a neighbour more than ``sweep.MAX_SOURCE_DISTANCE_M`` away, a
+    view that sees none of the ROI) falls back to the others, or to the car plane, and says
+    so: ``log`` holds one entry per frame (``time``, the sources used, each fallback's reason,
+    the pose corrections), and the output's ``sweep_frames`` the entries of the batch. The
+    images must be the cropped frame at one scale (full resolution in ``bevgs eval``), the
+    other views at the left image's size.
     """
 
     def __init__(self, cfg: ModelConfig | None = None, image_size: tuple[int, int] | None = None,
                  sources=("right",), height: float = REF_PLANE_Y, step_cm: float | None = None,
-                 span_cm: float | None = None, window=SW.DEFAULT_WINDOW, fine: int = SW.DEFAULT_FINE,
-                 refine_pose: bool = True, fit_plane: bool = False, temperature: float = SW.DEFAULT_TEMPERATURE):
+                 span_cm: float | None = None, window=SWEEP_WINDOW, fine: int = SWEEP_FINE,
+                 refine_pose: bool = False, fit_plane: bool = False, temperature: float = SW.DEFAULT_TEMPERATURE,
+                 highpass_px: float = SW.DEFAULT_HIGHPASS_SIGMA_PX, readout: str = "plane",
+                 band_cm: float = SWEEP_BAND_CM):
         super().__init__()
         mc = cfg or ModelConfig()
         self.image_size = image_size
@@ -165,12 +186,17 @@ class SweepRoad(nn.Module):
         n = round(span / step)
         if n < 3 or abs(n * step - span) > 1e-6 * span:
             raise ValueError(f"the sweep's span ({span} cm) must be a whole number (3 or more) of steps ({step} cm)")
+        if readout not in SWEEP_READOUTS:
+            raise ValueError(f"unknown sweep read-out {readout!r}; expected one of {SWEEP_READOUTS}")
         self.register_buffer("offsets", bin_centres(n, -span / 2, span / 2), persistent=False)
         self.windows = tuple(SW.check_window(w) for w in ((window,) if isinstance(window, int) else window))
         self.fine = int(fine)
         self.refine_pose = bool(refine_pose)
         self.fit_plane = bool(fit_plane)
         self.temperature = float(temperature)
+        self.highpass_px = float(highpass_px)
+        self.readout = readout
+        self.band_cm = float(band_cm)
         self.extra_inputs = ("R_l2c",) + tuple(k for s in self.sources for k in SOURCE_KEYS[s])
         self.optional_inputs = ("prior_offset_cm", "time")
         self.log: list[dict] = []
@@ -181,20 +207,22 @@ class SweepRoad(nn.Module):
         step = float(self.offsets[1] - self.offsets[0])
         return {"sources": list(self.sources), "hypotheses": int(self.offsets.numel()), "step_cm": step,
                 "span_cm": step * self.offsets.numel(), "windows_cells": list(self.windows), "fine": self.fine,
+                "highpass_sigma_px": self.highpass_px, "readout": self.readout, "band_cm": self.band_cm,
                 "pose_refinement": self.refine_pose, "plane_fit_in_refinement": self.fit_plane,
-                "temperature": self.temperature, "score": "ZNCC of the RGB samples, all channels together"}
+                "temperature": self.temperature,
+                "score": "ZNCC of the high-passed RGB samples, all channels together; sources and the plane's "
+                         "cells weighted by texture energy"}
 
     def _views(self, image, kw, B):
-        """(images, K [B, S, 3, 3], R [B, S, 3, 3], T [B, S, 3], present [B, S], reasons per frame)."""
+        """(images, R [B, S, 3, 3], T [B, S, 3], present [B, S], reasons per frame)."""
         images, Rs, Ts, present = [], [], [], []
         reasons = [dict() for _ in range(B)]
         for name in self.sources:
             if name == "right":
-                right = kw["right_image"]
-                SW.check_same_size("right", right, image)
+                img = kw["right_image"]
+                SW.check_same_size("right", img, image)
                 R, T = SW.stereo_pose(kw["baseline"].to(image.device))
                 ok = torch.ones(B, dtype=torch.bool, device=image.device)
-                img = right
             else:
                 img = kw[f"{name}_image"]
                 SW.check_same_size(name, img, image)
@@ -209,11 +237,47 @@ class SweepRoad(nn.Module):
                         ok[i] = False
                         reasons[i][name] = (f"the {name} frame is {float(dist[i]):.1f} m away (the sweep takes "
                                             f"neighbours closer than {SW.MAX_SOURCE_DISTANCE_M:g} m)")
-            images.append(img.float())
+            images.append(SW.highpass(img.float(), self.highpass_px))
             Rs.append(R.float())
             Ts.append(T.float())
             present.append(ok)
         return images, torch.stack(Rs, 1), torch.stack(Ts, 1), torch.stack(present, 1), reasons
+
+    def _refine(self, image, images, K, R_vert2cam, R, T, present, prior, B):
+        """R with each temporal source's rotation refined (``refine_pose``) and what it did per frame."""
+        corrections = [dict() for _ in range(B)]
+        if not self.refine_pose:
+            return R, corrections
+        R = R.clone()
+        for s, name in enumerate(self.sources):
+            if name not in SW.TEMPORAL or not bool(present[:, s].any()):
+                continue
+            ref = SW.refine_rotation(image, images[s], K, R_vert2cam, K, R[:, s], T[:, s], prior,
+                                     fit_plane=self.fit_plane)
+            R[:, s] = torch.where(present[:, s, None, None], ref.R, R[:, s])
+            for i in range(B):
+                if bool(present[i, s]):
+                    corrections[i][name] = {"rotation_deg": [round(float(v), 5) for v in ref.correction_deg[i]],
+                                            "zncc_before": round(float(ref.score_before[i]), 4),
+                                            "zncc_after": round(float(ref.score_after[i]), 4)}
+        return R, corrections
+
+    def _read_out(self, vol, prior):
+        """(offset cm, sd cm, seen, confidence) [B, nz, nx] of a combined volume."""
+        combined, seen, n, weight = SW.combine_sources(vol)
+        x, z = (torch.as_tensor(v, dtype=prior.dtype, device=prior.device) for v in GEOMETRY_GRID.centres())
+        plane = SW.fit_plane(combined, weight ** 2, seen, self.offsets, x, z)
+        sd_plane = torch.sqrt(plane.sd_cm ** 2 + PLANE_RELIEF_SD_CM ** 2)
+        measured = seen | plane.found[:, None, None]
+        if self.readout == "plane":
+            conf = torch.zeros_like(prior)
+            return plane.plane_cm, sd_plane, measured, conf
+        band = (self.offsets.view(1, -1, 1, 1) - plane.plane_cm[:, None]).abs() <= self.band_cm
+        banded = torch.where(band, combined, torch.full_like(combined, -2.0))
+        est = SW.select_heights(banded, seen, self.offsets, n, temperature=self.temperature)
+        offset = torch.where(seen, est.offset_cm, plane.plane_cm)
+        sd = torch.where(seen, est.spread_cm.clamp_min(SWEEP_SD_FLOOR_CM), sd_plane)
+        return offset, sd, measured, est.confidence
 
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
         if R_l2c is None or R_vert2cam is None:
@@ -223,49 +287,32 @@ class SweepRoad(nn.Module):
             raise ValueError(f"the sweep over {', '.join(self.sources)} needs the batch keys {missing}")
         start = perf_counter()
         B = image.shape[0]
-        image = image.float()
         K, R_vert2cam = K.float(), R_vert2cam.float()
         prior = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
         if prior_offset_cm is not None:
             prior = prior + prior_offset_cm.to(prior).reshape(-1, 1, 1)
         prior = prior.float()
         images, R, T, present, reasons = self._views(image, views, B)
+        reference = SW.highpass(image.float(), self.highpass_px)
+        R, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
         S = len(self.sources)
-        corrections = [dict() for _ in range(B)]
-        if self.refine_pose:
-            R = R.clone()
-            for s, name in enumerate(self.sources):
-                if name not in SW.TEMPORAL or not bool(present[:, s].any()):
-                    continue
-                ref = SW.refine_rotation(image, images[s], K, R_vert2cam, K, R[:, s], T[:, s], prior,
-                                         fit_plane=self.fit_plane)
-                R[:, s] = torch.where(present[:, s, None, None], ref.R, R[:, s])
-                for i in range(B):
-                    if bool(present[i, s]):
-                        corrections[i][name] = {"rotation_deg": [round(float(v), 5) for v in ref.correction_deg[i]],
-                                                "zncc_before": round(float(ref.score_before[i]), 4),
-                                                "zncc_after": round(float(ref.score_after[i]), 4)}
         active = [s for s in range(S) if bool(present[:, s].any())]  # sources some frame of the batch has
         usable = torch.zeros(B, S, *prior.shape[1:], dtype=torch.bool, device=prior.device)
         if active:
             Ka = K[:, None].expand(B, len(active), 3, 3)
-            score = valid = None
-            for w in self.windows:
-                vol = SW.cost_volume(image, [images[s] for s in active], K, R_vert2cam, Ka, R[:, active],
-                                     T[:, active], prior, self.offsets, fine=self.fine, window=w,
-                                     source_present=present[:, active])
-                score = vol.score if score is None else score + vol.score
-                valid = vol.valid if valid is None else valid & vol.valid
-            vol = SW.CostVolume(score / len(self.windows), valid, self.offsets)
-            combined, seen, n = SW.combine_sources(vol)
-            est = SW.select_heights(combined, seen, self.offsets, n, temperature=self.temperature)
-            offset, spread, confidence = est.offset_cm, est.spread_cm, est.confidence
+            vols = [SW.cost_volume(reference, [images[s] for s in active], K, R_vert2cam, Ka, R[:, active],
+                                   T[:, active], prior, self.offsets, fine=self.fine, window=w,
+                                   source_present=present[:, active]) for w in self.windows]
+            valid = torch.stack([v.valid for v in vols]).all(0)
+            vol = SW.CostVolume(torch.stack([v.score for v in vols]).mean(0), valid, self.offsets,
+                                torch.stack([v.energy for v in vols]).mean(0))
+            offset, sd, seen, confidence = self._read_out(vol, prior)
             usable[:, active] = vol.valid.all(2)
         else:
             seen = torch.zeros_like(usable[:, 0])
-            offset, spread, confidence = torch.zeros_like(prior), torch.zeros_like(prior), torch.zeros_like(prior)
-        elevation = prior + offset
-        sd = torch.where(seen, spread.clamp_min(SWEEP_SD_FLOOR_CM), torch.full_like(prior, UNSEEN_SD_CM))
+            offset, sd, confidence = torch.zeros_like(prior), torch.zeros_like(prior), torch.zeros_like(prior)
+        elevation = prior + torch.where(seen, offset, torch.zeros_like(offset))
+        sd = torch.where(seen, sd, torch.full_like(prior, UNSEEN_SD_CM))
         frames = []
         for i in range(B):
             for s, name in enumerate(self.sources):

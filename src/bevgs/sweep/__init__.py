@@ -18,8 +18,11 @@ What is here, and what each reads:
   ``_reference`` holds its plain, loop-by-cell version; the tests hold the two together
   (values and gradients).
 * ``select``: what the no-learning baseline makes of a score volume: sources combined
-  where they see a cell, winner-take-all, a parabola through the best hypothesis and its
-  neighbours, a per-cell confidence and an uncertainty in cm.
+  where they see a cell (weighted by texture energy), the volume's best plane, and per cell
+  winner-take-all, a parabola through the best hypothesis and its neighbours, a confidence
+  and an uncertainty in cm.
+* ``prefilter``: the high-pass the baseline matches on (vignetting and shading are fixed in
+  the image, not on the road).
 * ``pose``: the temporal sources' relative pose refined from the images (a rotation
   correction maximising the agreement of the road warped through the prior surface), so
   that INS attitude noise does not turn into height error.
@@ -33,11 +36,13 @@ can build on the sweep without an import cycle.
 """
 
 from .pose import PoseRefinement, refine_rotation
-from .select import DEFAULT_TEMPERATURE, SweepEstimate, combine_sources, select_heights
+from .prefilter import DEFAULT_HIGHPASS_SIGMA_PX, highpass
+from .select import DEFAULT_TEMPERATURE, PlaneFit, SweepEstimate, combine_sources, fit_plane, select_heights
 from .sources import MAX_SOURCE_DISTANCE_M, SOURCES, TEMPORAL, check_same_size, parse_sources, stereo_pose
 from .volume import DEFAULT_FINE, DEFAULT_WINDOW, CostVolume, check_window, cost_volume, fine_grid, fine_prior
 
 __all__ = ["CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
-           "SweepEstimate", "combine_sources", "select_heights", "DEFAULT_TEMPERATURE", "PoseRefinement",
+           "SweepEstimate", "combine_sources", "select_heights", "DEFAULT_TEMPERATURE", "PlaneFit", "fit_plane",
+           "highpass", "DEFAULT_HIGHPASS_SIGMA_PX", "PoseRefinement",
            "refine_rotation", "SOURCES", "TEMPORAL", "MAX_SOURCE_DISTANCE_M", "parse_sources", "stereo_pose",
            "check_same_size"]

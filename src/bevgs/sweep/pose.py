@@ -5,8 +5,8 @@ pixel between two frames (``fx`` ~ 1000), as much as a centimetre of height does
 alone, it becomes a height error. So before the sweep, the rotation ``R`` of the relative
 pose (p_src = R p_ref + T) is corrected by a small rotation ``dR`` (p_src = dR R p_ref + T)
 that maximises the agreement of the two views over the road, matched through the prior
-surface: the mean windowed ZNCC (``volume.cost_volume`` at the single hypothesis 0) over
-the cells both see. Optionally (``fit_plane``) a plane correction a + b x + c z of the prior
+surface: the windowed ZNCC (``volume.cost_volume`` at the single hypothesis 0) over the
+cells both see, averaged with each cell's texture energy as its weight. Optionally (``fit_plane``) a plane correction a + b x + c z of the prior
 (cm; tilts in cm per m) is fitted with it, so that a prior off the road by a centimetre is
 not explained as a pitch.
 
@@ -64,11 +64,12 @@ def plane_map(plane_cm: torch.Tensor, grid: Grid) -> torch.Tensor:
 
 
 def _road_score(reference, source, K, R_vert2cam, source_K, R, T, prior_cm, grid, fine, window):
-    """[B] mean ZNCC over the cells both views see, matched through ``prior_cm``."""
+    """[B] the cells' ZNCC matched through ``prior_cm``, averaged over the cells both views see
+    with their texture energy as weights (flat patches, whose ZNCC is noise, count little)."""
     vol = cost_volume(reference, [source], K, R_vert2cam, source_K[:, None], R[:, None], T[:, None], prior_cm,
                       prior_cm.new_zeros(1), grid, fine, window)
-    v = vol.valid[:, 0, 0].to(vol.score.dtype)
-    return (vol.score[:, 0, 0] * v).sum((1, 2)) / v.sum((1, 2)).clamp_min(1.0)
+    w = vol.energy[:, 0, 0] * vol.valid[:, 0, 0].to(vol.score.dtype)
+    return (vol.score[:, 0, 0] * w).sum((1, 2)) / w.sum((1, 2)).clamp_min(1e-12)
 
 
 def refine_rotation(
