@@ -108,6 +108,9 @@ def add_multiview_parser(branches) -> None:
                    help="probability each source is left out of a training sample (default 0.4)")
     m.add_argument("--val-drives", type=arg_int(0), default=2,
                    help="drives held out of training for validation and best.pt (default 2: the first two)")
+    m.add_argument("--width", type=arg_int(8), default=48, help="the head's channels (default 48)")
+    m.add_argument("--blocks", type=arg_int(1), default=5,
+                   help="the head's residual blocks (3x3, dilations 1, 2, 4, ...; default 5)")
     m.add_argument("--patience", type=arg_int(1), help="stop after this many epochs without a better validation")
     m.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     m.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
@@ -121,6 +124,7 @@ def run_multiview(args) -> int:
     res = train_multiview(args.data, args.out, geometry=args.geometry, sources=args.sources, epochs=args.epochs,
                           limit=args.limit, resume=args.resume, batch_size=args.batch_size, lr=args.lr,
                           drop=args.drop, val_drives=args.val_drives, patience=args.patience,
+                          width=args.width, blocks=args.blocks,
                           argv=["bevgs", *sys.argv[1:]])
     best = res["best"] or {}
     print(f"trained {res['epochs']} epochs ({res['steps']} steps, {res['train_time_s']:.0f} s; cache "
