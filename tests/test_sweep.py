@@ -357,6 +357,20 @@ def test_eval_records_the_frames_that_fell_back(synth_root, tmp_path):
     assert m["arch"] == "sweep" and "relief_gain" in m and "relief_corr" in m
 
 
+def test_compare_has_a_row_per_sweep_source_set(synth_root, tmp_path):
+    from bevgs.cli import main
+
+    out = tmp_path / "cmp"
+    assert main(["compare", "--data", str(synth_root), "--out", str(out), "--baselines", "car-plane,sweep",
+                 "--sweep-sources", "prev", "--sweep-sources", "right,prev", "--no-examples"]) == 0
+    rows = json.loads((out / "comparison.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["car-plane", "sweep-prev", "sweep-right+prev"]
+    assert rows[1]["sweep_frames_fallback"] == 1 and "relief_gain" in rows[0]
+    assert "| plane sweep over right+prev (no learning) |" in (out / "comparison.md").read_text()
+    assert main(["compare", "--data", str(synth_root), "--out", str(tmp_path / "x"), "--baselines", "flat",
+                 "--sweep-sources", "right"]) != 0  # sources without the sweep row
+
+
 # ------------------------------------------------------------- relief metrics
 
 

@@ -58,7 +58,7 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
     if ckpt is not None and _is_multiview(ckpt):
         if view_scale is not None or sweep_options or tilt:
-            raise ValueError("--view-scale, --sweep-window/step/span, --no-pose-refinement, --lane-pitch and "
+            raise ValueError("--view-scale, --sweep-window/step/span/readout, --pose-refinement, --lane-pitch and "
                              "--track-plane do not apply to a multi-view model")
         return _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples,
                                sources, sweep_cache)

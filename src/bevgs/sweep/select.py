@@ -125,7 +125,9 @@ class PlaneFit:
 
 
 #: Noise (weighted-mean ZNCC) the plane's sd assumes of its objective: the sd is the change of
-#: the plane that lowers the objective by this much. Set on the tuning split (``PlaneFit.sd_cm``).
+#: the plane that lowers the objective by this much. A scale only (the ranking of the sd does
+#: not depend on it); not calibrated: on the tuning split the sd spans 0.5-1.8 cm where the
+#: errors span 0.75-1.0 cm.
 PLANE_NOISE = 2e-4
 
 
