@@ -18,8 +18,9 @@ where no source is present the slots are zero and the head learns to leave the m
 prediction be. Sources are fixed slots (``SLOTS``: right, prev, next); a frame without
 one (no previous frame in its chunk, a neighbour ``MAX_SOURCE_DISTANCE_M`` or farther
 away) has that slot zeroed, as has a source the model is not asked to use
-(``use_sources``). Temporal sources' rotations are refined from the images first
-(``sweep.refine_rotation``), as ``SweepRoad`` does.
+(``use_sources``). As ``SweepRoad`` by default, the images are matched high-passed
+(``sweep.highpass``) and the temporal sources through the INS's relative pose as recorded
+(``REFINE_POSE`` off).
 
 The sweep features of one frame and source (``sweep_features``) are what the training
 cache (``bevgs.train.multiview``) stores, and what ``sweep_cache`` (a folder, set by
@@ -53,10 +54,17 @@ FULL_SIZE = (528, 960)
 #: log energy features: log(mean energy over the valid hypotheses + ENERGY_EPS), then centred and scaled.
 ENERGY_EPS = 1e-6
 ENERGY_CENTRE, ENERGY_SCALE = -6.0, 2.0
+#: The images are matched high-passed (``sweep.highpass``: less a Gaussian blur of this sigma, px
+#: at full resolution), as ``SweepRoad`` matches them.
+HIGHPASS_PX = SW.DEFAULT_HIGHPASS_SIGMA_PX
+#: Temporal sources' rotations refined from the images (``sweep.refine_rotation``) or the INS's
+#: relative pose as recorded: off, as in ``SweepRoad`` (its measurement: the INS's relative
+#: attitude is the better on the synthetic drives), and 4x cheaper.
+REFINE_POSE = False
 #: The sweep's settings (those of ``SweepRoad``'s defaults); a cache records them.
 SWEEP_SETTINGS = {"fine": SW.DEFAULT_FINE, "window": SW.DEFAULT_WINDOW, "hypotheses": N_BINS,
-                  "span_cm": 2 * OFFSET_RANGE_CM, "pose_refinement": True, "score": "ZNCC of the RGB samples",
-                  "format": "bevgs-mv-sweep-1"}
+                  "span_cm": 2 * OFFSET_RANGE_CM, "pose_refinement": REFINE_POSE, "highpass_sigma_px": HIGHPASS_PX,
+                  "score": "ZNCC of the high-passed RGB samples", "format": "bevgs-mv-sweep-2"}
 def sweep_code_fingerprint() -> str:
     """sha256 (first 16 hex digits) of the sweep package's sources: a cache records what computed it."""
     import hashlib
@@ -347,17 +355,21 @@ def sweep_features(image, K, R_vert2cam, prior, views: dict, sources, offsets) -
     out = {"reasons": {}, "rotation_deg": {}, "seconds": {}}
     for name in SLOTS:
         out[name] = None
+    reference = None
     for name in sources:
         t0 = perf_counter()
         img, R, T, why = source_view(name, image, views)
         if why is not None:
             out["reasons"][name] = why
             continue
-        if name in SW.TEMPORAL:
-            ref = SW.refine_rotation(image, img, K, R_vert2cam, K, R, T, prior)
+        if reference is None:
+            reference = SW.highpass(image.float(), HIGHPASS_PX)
+        img = SW.highpass(img.float(), HIGHPASS_PX)
+        if name in SW.TEMPORAL and REFINE_POSE:
+            ref = SW.refine_rotation(reference, img, K, R_vert2cam, K, R, T, prior)
             R = ref.R
             out["rotation_deg"][name] = [round(float(v), 5) for v in ref.correction_deg[0]]
-        vol = SW.cost_volume(image, [img], K, R_vert2cam, K[:, None], R[:, None], T[:, None], prior, offsets)
+        vol = SW.cost_volume(reference, [img], K, R_vert2cam, K[:, None], R[:, None], T[:, None], prior, offsets)
         score, share, loge = slot_features(vol.score[:, 0], vol.valid[:, 0], vol.energy[:, 0])
         if not bool((share > 0).any()):
             out["reasons"][name] = f"the {name} view sees none of the ROI"

@@ -3,7 +3,7 @@
 The mono net is frozen and the sweep has no parameters, so what the head reads of a frame
 never changes: for each training frame, ``build_cache`` computes ONCE the mono outputs
 (elevation, uncertainty), the prior, and the sweep's features for every source the frame
-has (temporal poses refined as ``SweepRoad`` does) and stores them, float16, in one file
+has (matched as ``SweepRoad`` matches: ``bevgs.model.multiview``) and stores them, float16, in one file
 per frame under ``RUN/cache/`` (written atomically; ``cache/settings.json`` records the
 sweep's settings, the mono net and the data, and a cache of other settings is refused;
 frames already cached are skipped, so an interrupted run resumes). ``train_head`` then
