@@ -11,6 +11,16 @@ import torch  # noqa: E402
 torch.set_num_threads(2)
 
 
+@pytest.fixture(autouse=True)
+def _torch_threads_as_they_were():
+    """A command run in-process with ``--threads N`` sets torch's thread count for the whole
+    process; put it back, so that no test's numbers depend on the tests before it."""
+    n = torch.get_num_threads()
+    yield
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def shipped():
     """The shipped model, loaded once per test run (``bevgs.model.load_model()``). Shared:

@@ -218,7 +218,8 @@ def test_predict_runs_the_inference_copy_made_once(shipped, monkeypatch):
     cam = StereoCamera(inp["K"][0].double().numpy(), inp["R_vert2cam"][0].double().numpy(), 0.12, W, H)
     R_l2c = inp["R_l2c"][0].double().numpy()
     recs = [predict(shipped.model, inp["image"], cam, R_l2c=R_l2c) for _ in range(2)]
-    assert made == [shipped.model]
+    # once: by the first call, or already by an earlier test of the run (the shipped model is shared)
+    assert len(made) <= 1 and all(m is shipped.model for m in made)
     with torch.no_grad():
         ref = shipped.model(inp["image"], inp["K"], inp["R_vert2cam"], R_l2c=inp["R_l2c"])
     seen = np.isfinite(recs[1].elevation)
