@@ -22,6 +22,7 @@ def _frame(root: Path):
     return root / "train" / seq / "left_half" / f"{rec['time']}.jpg", calib, idx, rec, records
 
 
+@pytest.mark.slow
 def test_import_bevgs_loads_no_torch_until_a_name_is_used():
     code = ("import sys, bevgs; assert 'torch' not in sys.modules, 'import bevgs pulled in torch'; "
             "bevgs.rasterize; assert 'torch' in sys.modules; print(sorted(bevgs.__all__))")

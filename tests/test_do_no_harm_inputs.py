@@ -145,6 +145,7 @@ def test_class6_an_onnx_graph_that_outputs_nan_or_1e30_is_an_error(tmp_path, cap
     assert not (tmp_path / "out" / "summary.json").exists()
 
 
+@pytest.mark.slow
 def test_class6_a_partly_valid_map_says_how_much_is_valid_and_a_full_one_too(tmp_path, capsys, flat_onnx,
                                                                              road_image):
     code, err = _reconstruct(capsys, road_image, _camera(tmp_path, pitch_deg=40.0), flat_onnx, tmp_path / "part")
@@ -316,6 +317,7 @@ def test_class8_the_exif_orientation_is_applied_as_a_viewer_shows_the_image(tmp_
         assert V.check_image_header(raw, p) == (960, 540)  # the size as shown, from the header alone
 
 
+@pytest.mark.slow
 def test_class8_reconstruct_reads_a_rotated_photo_upright_and_records_it(tmp_path, capsys, flat_onnx):
     p = _image(tmp_path / "phone.jpg", (540, 960), 6)
     code, err = _reconstruct(capsys, p, _camera(tmp_path), flat_onnx, tmp_path / "out")
@@ -793,6 +795,7 @@ PROPERTY = settings(max_examples=120, deadline=None, derandomize=True, database=
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 
+@pytest.mark.slow
 @PROPERTY
 @given(st.one_of(camera_yaml().map(lambda t: ("yaml", t)), camera_json().map(lambda t: ("json", t))))
 def test_property_a_camera_file_gives_a_valid_spec_or_the_camera_file_error_naming_it(tmp_path_factory, fmt_text):
@@ -805,6 +808,7 @@ def test_property_a_camera_file_gives_a_valid_spec_or_the_camera_file_error_nami
         assert set(d) <= set(CAMERA_KEYS)
 
 
+@pytest.mark.slow
 @PROPERTY
 @given(st.dictionaries(st.sampled_from(NEAR_KEYS), JSON_VALUES, max_size=8), st.sampled_from(["yaml", "json"]))
 def test_property_camera_dicts_of_odd_values(tmp_path_factory, edits, fmt):

@@ -99,6 +99,7 @@ HOSTILE_TIMES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("time", HOSTILE_TIMES)
 def test_class1_writes_outside_the_root_are_refused(root, tmp_path, time, capsys):
     from bevgs.data.preprocess import preprocess_dataset
@@ -340,6 +341,7 @@ def _siblings(out: Path) -> list[str]:
     return sorted(p.name for p in out.parent.iterdir() if p.name != out.name and p.name.startswith(out.name))
 
 
+@pytest.mark.slow
 def test_class4_a_failed_or_gt_less_rerun_never_damages_or_mixes_with_the_result(root, tmp_path, monkeypatch):
     out = tmp_path / "m"
     assert main(_map_argv(root, out, "--end", "2")) == 0
@@ -604,6 +606,7 @@ def _watch_opens(monkeypatch, opened: list):
         monkeypatch.setattr(module, name, track(getattr(module, name)))
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(time=TIMES, path=PATHS, k=st.integers(0, 2))
 @example(time=VALID_TIMES[0] + "/../../../../victim", path="dense/" + SEQ, k=0)

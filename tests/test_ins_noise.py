@@ -71,6 +71,7 @@ def test_cli_takes_the_levels_and_documents_the_model(capsys):
     assert "unknown INS noise level" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_drawn_errors_have_the_sigmas_and_drift_slowly():
     cfg = SynthConfig(frames=1000, seed=17)
     e = np.stack([ins_errors(cfg, i) for i in range(100)])  # [seq, frame, channel]
@@ -130,6 +131,7 @@ def test_yaw_stays_in_the_written_range_across_north():
         assert (rec["yaw"] - true["yaw"] + turn / 2) % turn - turn / 2 == pytest.approx(dyaw, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_consecutive_frames_err_by_a_fraction_of_the_absolute_error():
     cfg = SynthConfig(sequences=4, frames=25, seed=31)
     stats = {"abs_rot": [], "abs_pos": [], "rel_rot": [], "rel_pos": []}
@@ -163,6 +165,7 @@ def _files(root):
     return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
 
 
+@pytest.mark.slow
 def test_noise_changes_only_the_index_records(on_and_off):
     root, small = on_and_off
     files = _files(root / "on")
@@ -212,6 +215,7 @@ def test_manifest_records_the_level_and_refuses_a_mixed_resume(on_and_off):
         write_dataset(root / "on", SynthConfig(**small, ins_noise=0.5))
 
 
+@pytest.mark.slow
 def test_a_manifest_from_before_the_option_means_exact_records(tmp_path):
     small = dict(sequences=1, frames=1, chunk=1, seed=5, pcd=False)
     write_dataset(tmp_path / "a", SynthConfig(**small, ins_noise="off"))
