@@ -129,7 +129,8 @@ def _baseline(name: str, data_root, camera_height: float | None, sources=None, s
         model = BASELINES[name][0]()
     label = "car-plane warp (no learning)" if name == "warp" else BASELINES[name][1]
     if name == "sweep":
-        label = f"plane sweep over {'+'.join(model.sources)} (no learning)"
+        label = f"plane sweep over {'+'.join(model.sources)}{', per cell' if model.readout == 'cells' else ''} " \
+                "(no learning)"
     meta = {"checkpoint": None, "arch": name, "label": label, "oracle": name == "plane-fit"}
     if name in ("car-plane", "warp", "sweep"):
         meta["camera_height_m"] = height
