@@ -11,7 +11,7 @@ trains the head alone for many epochs on the cache:
 
 * source dropout: each source a frame has is left out with probability ``drop`` (per
   sample and epoch), so one model serves every combination of sources;
-* loss: smooth L1 of the elevation on the valid GT cells + ``ce_weight`` x the
+* loss: smooth L1 (``SMOOTH_L1_BETA_CM``) of the elevation on the valid GT cells + ``ce_weight`` x the
   cross-entropy of the fused distribution at the GT's bin (a sharp, calibrated spread);
 * AdamW, cosine decay of the LR to a twentieth, a checkpoint per epoch
   (``checkpoints/epoch_NNN.pt``, ``last.pt``: what ``--resume`` reads) and ``best.pt``
@@ -38,6 +38,9 @@ from ..model import multiview as MV
 #: Source sets the validation AAE is averaged over (those of the ablation table).
 VAL_SETS = ((), ("right",), ("prev",), ("right", "prev"), ("right", "prev", "next"))
 CACHE_FORMAT = "bevgs-mv-cache-1"
+#: The smooth L1's quadratic zone (cm): errors of a few mm are what is left to learn, so the
+#: loss is L1 (the AAE) past a millimetre.
+SMOOTH_L1_BETA_CM = 0.1
 
 
 def load_mono(geometry: str | None, device="cpu"):
@@ -167,7 +170,7 @@ def head_loss(out: dict, batch: dict, offsets: torch.Tensor, ce_weight: float) -
     if not bool(v.any()):
         z = out["elevation"].sum() * 0
         return z, {"l1": 0.0, "ce": 0.0}
-    l1 = F.smooth_l1_loss(out["elevation"][v], batch["ele_gt"][v])
+    l1 = F.smooth_l1_loss(out["elevation"][v], batch["ele_gt"][v], beta=SMOOTH_L1_BETA_CM)
     step = float(offsets[1] - offsets[0])
     rel = batch["ele_gt"] - batch["prior"]
     idx = ((rel - float(offsets[0])) / step + 0.5).floor().clamp(0, offsets.numel() - 1).long()
