@@ -60,6 +60,7 @@ def test_reconstruct_with_a_camera_file_and_the_gaussians_in_metres(synth_root, 
     assert rec.grid["cell_cm"] == pytest.approx(3.0)
 
 
+@pytest.mark.slow
 def test_reconstruct_names_what_is_wrong(synth_root, shipped):
     image, calib, _, rec, _ = _frame(synth_root)
     with pytest.raises(ValueError, match="unknown plane 'tracks'.*'track-past'"):

@@ -64,6 +64,7 @@ def test_baselines_on_a_synthetic_set_rank_as_they_must(baseline_reports):
     assert m["warp"]["aae_cm"] == pytest.approx(m["car-plane"]["aae_cm"])  # the warp's surface is the car plane
 
 
+@pytest.mark.slow
 def test_warp_baseline_scores_both_novel_views(baseline_reports):
     w = baseline_reports["warp"]
     assert w["right"]["n_samples"] == baseline_reports["flat"]["n_samples"]

@@ -183,6 +183,7 @@ def test_noise_changes_only_the_index_records(on_and_off):
         assert differ == set(POSE_KEYS)
 
 
+@pytest.mark.slow
 def test_off_writes_the_generators_exact_records(on_and_off):
     root, small = on_and_off
     cfg = SynthConfig(**small)

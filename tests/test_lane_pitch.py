@@ -125,6 +125,7 @@ def test_lane_pitch_mount_carries_the_markings_tilt_into_the_car_plane(marked_ro
     np.testing.assert_allclose(rise, lanes.shrunk() * z, atol=3e-3)
 
 
+@pytest.mark.slow
 def test_reconstruct_with_lane_pitch_records_what_it_gave_the_model(marked_road, tmp_path, capsys):
     from bevgs.cli import main
 

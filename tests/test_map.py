@@ -133,6 +133,7 @@ def drive_map(synth_root, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_bevgs_map_writes_a_georeferenced_map(drive_map):
     import rasterio
     from rasterio.warp import transform as warp
@@ -184,6 +185,7 @@ def test_memory_is_the_maps_not_the_drives(synth_root):
     assert before < 200 * grid.rows * grid.cols
 
 
+@pytest.mark.slow
 def test_own_drive_maps_like_the_dataset(own_drive, drive_map, tmp_path):
     """The same frames as a user's drive (images + INS JSON + calibration) give the same map."""
     d, _, calib = own_drive
@@ -196,6 +198,7 @@ def test_own_drive_maps_like_the_dataset(own_drive, drive_map, tmp_path):
     assert json.loads((out / "summary.json").read_text())["accuracy"] is None  # no GT for a user's drive
 
 
+@pytest.mark.slow
 def test_map_with_track_plane_moves_each_frames_prior(synth_root, drive_map, tmp_path):
     import csv
 

@@ -92,6 +92,7 @@ def test_a_graph_exported_without_the_prior_offset_runs_and_refuses_one(tmp_path
         m.run(x["image"], x["K"], x["R_vert2cam"], x["R_l2c"], prior_offset_cm=x["prior_offset_cm"])
 
 
+@pytest.mark.slow
 def test_reconstruct_runs_the_onnx_model_without_bevgs_networks(shipped_onnx, synth_root, tmp_path, monkeypatch):
     from bevgs.model.bevgs import BEVGS
     from bevgs.model.geometry import GeometryNet

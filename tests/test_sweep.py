@@ -240,6 +240,7 @@ def _temporal_scene(forward=1.0):
     return left, nxt, R_rel, T_rel, plane
 
 
+@pytest.mark.slow
 def test_the_refinement_recovers_an_injected_pitch_error():
     left, nxt, R_rel, T_rel, plane = _temporal_scene()
     err = F.rot_x(np.deg2rad(0.1))
@@ -253,6 +254,7 @@ def test_the_refinement_recovers_an_injected_pitch_error():
     assert float(out.score_after[0]) > float(out.score_before[0])
 
 
+@pytest.mark.slow
 def test_a_temporal_sweep_gives_the_plane():
     left, nxt, R_rel, T_rel, plane = _temporal_scene()
     K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
@@ -357,6 +359,7 @@ def test_eval_records_the_frames_that_fell_back(synth_root, tmp_path):
     assert m["arch"] == "sweep" and "relief_gain" in m and "relief_corr" in m
 
 
+@pytest.mark.slow
 def test_compare_has_a_row_per_sweep_source_set(synth_root, tmp_path):
     from bevgs.cli import main
 

@@ -286,6 +286,7 @@ def test_training_with_track_plane_gives_the_frames_the_turned_mount(synth_root,
         geo.train_geometry(synth_root, cfg, tmp_path / "rb", arch="roadbev", val_split=None, progress=False)
 
 
+@pytest.mark.slow
 def test_reconstruct_with_track_plane_reads_the_later_frames_in_the_index(synth_root, tmp_path, capsys):
     import pickle
 
