@@ -103,8 +103,8 @@ def add_multiview_parser(branches) -> None:
     m.add_argument("--limit", type=arg_int(1),
                    help="cache and train on the first N frames only (taken drive by drive in rounds)")
     m.add_argument("--batch-size", type=arg_int(1), default=4, help="batch size (default 4)")
-    m.add_argument("--lr", type=float, default=2e-3, help="AdamW learning rate, cosine decay to lr/20 (default 2e-3)")
-    m.add_argument("--drop", type=float, default=0.4,
+    m.add_argument("--lr", type=arg_float(0.0, 1.0, open_lo=True), default=2e-3, help="AdamW learning rate, cosine decay to lr/20 (default 2e-3)")
+    m.add_argument("--drop", type=arg_float(0.0, 1.0), default=0.4,
                    help="probability each source is left out of a training sample (default 0.4)")
     m.add_argument("--val-drives", type=arg_int(0), default=2,
                    help="drives held out of training for validation and best.pt (default 2: the first two)")
