@@ -30,11 +30,14 @@ def frame_batch(root, split="train", index=1, sources=("right",)):
     return ds, TMV.batch_of(ds[index])
 
 
-def randomise_head(model, seed=1, scale=0.3):
+def randomise_head(model, seed=1, scale=0.05, plane=True):
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for p in model.head.out[-1].parameters():
             p.copy_(torch.randn(p.shape, generator=g) * scale)
+        if not plane:  # the best plane's gain: a plane fit is a search, moved ~0.05 cm by float16 rounding
+            model.head.out[-1].weight[-1].zero_()
+            model.head.out[-1].bias[-1].zero_()
 
 
 def run(model, b):
@@ -68,7 +71,7 @@ def test_the_mono_branch_gets_the_frame_resized_with_its_intrinsics():
 
 def test_the_cache_round_trips(synth_root, tmp_path):
     model = MV.MultiViewGeometry(tiny_mono(), sources=("right",)).eval()
-    randomise_head(model)
+    randomise_head(model, plane=False)
     ds, b = frame_batch(synth_root)
     live = run(model, b)
     model.sweep_cache = tmp_path / "eval_cache"  # the evaluation's cache: written, then read
@@ -84,6 +87,10 @@ def test_the_cache_round_trips(synth_root, tmp_path):
     batch = TMV.collate(rec, ("right",))
     out = MV.fuse(model.head, batch["slots"], batch["mono"], batch["mono_sd"], batch["prior"], model.offsets)
     assert torch.allclose(out["elevation"], live["elevation"], atol=0.02)
+    live_plane = MV.sweep_plane(MV.stack_slots([MV.sweep_features(
+        b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), batch["prior"], b, ("right",), model.offsets)],
+        1, MV.N_BINS, batch["prior"]), model.offsets)
+    assert bool(live_plane[1][0]) and float((live_plane[0] - batch["plane"][0]).abs().max()) < 0.1
     with pytest.raises(ValueError, match="other settings"):
         MV.check_cache_settings(tmp_path / "train_cache", {"test": 2})
 

@@ -10,8 +10,9 @@ learned features: no parameters, so its output can be cached) + a small learned
     left + each source (right / prev / next) --cost_volume--> score, valid, energy [B, D, 164, 64]
     per source slot: score [D] (0 where not valid), valid share, log energy  (SLOT_CHANNELS = D + 2)
     mono: q = softmax over the D bins of the Gaussian log-density of (mono - prior, mono sd)
-    features [B, 3 (D + 2) + D + 1, 164, 64] --SweepFusionHead--> logits [B, D, 164, 64]
-    p = softmax(log q + logits); elevation = mono + E_p[offset] - E_q[offset]; uncertainty = sd_p
+    the sources' scores, energy-weighted --sweep.fit_plane--> the best plane (SweepRoad's read-out), log N(plane, 1 cm) [D]
+    features [B, 3 (D + 2) + 2 (D + 1), 164, 64] --SweepFusionHead--> logits [B, D], gains [B, 3 + 1] (per cell)
+    p = softmax(log q + logits + sum over slots of gain x score + gain x log N(plane)); elevation = mono + E_p[offset] - E_q[offset]; uncertainty = sd_p
 
 With the head's logits at zero, p = q and the elevation is the mono prediction exactly;
 where no source is present the slots are zero and the head learns to leave the mono
@@ -47,8 +48,10 @@ SLOTS = SW.SOURCES
 #: Hypotheses: the geometry head's offset bins, 40 of 0.5 cm over [-10, 10] cm around the prior.
 N_BINS = 40
 OFFSET_RANGE_CM = 10.0
-#: Floor (cm) of the mono sd in its Gaussian over the bins (half a bin: a narrower one is a spike).
-MONO_SD_FLOOR_CM = 0.25
+#: The mono prediction's Gaussian over the bins has sd sqrt(mono sd^2 + MONO_SD_WIDEN_CM^2): as wide
+#: as the mono net's typical error (the car plane's, ~1.2 cm), so that the sweep's evidence can move
+#: it (a Gaussian of the mono sd alone puts e^-20 on bins 2 cm away); its ranking is the mono sd's.
+MONO_SD_WIDEN_CM = 1.5
 #: The full-resolution cropped frame the sweep matches (H, W).
 FULL_SIZE = (528, 960)
 #: log energy features: log(mean energy over the valid hypotheses + ENERGY_EPS), then centred and scaled.
@@ -81,22 +84,57 @@ SOURCE_KEYS = {"right": ("right_image", "baseline"), "prev": ("has_prev", "prev_
                "next": ("has_next", "next_image", "next_R", "next_T")}
 
 
+def default_offsets() -> torch.Tensor:
+    """[D] cm: the hypotheses (the geometry head's offset bins)."""
+    return bin_centres(N_BINS, -OFFSET_RANGE_CM, OFFSET_RANGE_CM)
+
+
 def slot_channels(n_bins: int = N_BINS) -> int:
     """Head input channels of one source slot: score [D], valid share, log energy."""
     return n_bins + 2
 
 
 def head_channels(n_bins: int = N_BINS) -> int:
-    """All head input channels: 3 slots, the mono distribution [D] and the mono sd."""
-    return len(SLOTS) * slot_channels(n_bins) + n_bins + 1
+    """All head input channels: 3 slots, the mono distribution [D], the mono sd, and the
+    sweep's best plane as a distribution [D] with a flag (found)."""
+    return len(SLOTS) * slot_channels(n_bins) + n_bins + 1 + n_bins + 1
+
+
+#: sd (cm) of the Gaussian over the bins around the sweep's best plane.
+PLANE_SD_CM = 1.0
+
+
+def sweep_plane(slots: dict, offsets_cm: torch.Tensor, grid=GEOMETRY_GRID):
+    """The sweep's best plane over the present sources, as ``SweepRoad``'s plane read-out: the
+    sources' scores averaged with their texture energy as weights, then ``sweep.fit_plane``
+    (cells weighted by the energy squared) -> (plane [B, nz, nx] cm above the prior, found [B] bool),
+    or None where no slot is present."""
+    present = [s for s in SLOTS if slots.get(s) is not None]
+    if not present:
+        return None
+    num = den = None
+    seen = None
+    for s in present:
+        score, share, loge = slots[s]
+        ok = share > 0.999
+        e = (torch.exp(loge.float() * ENERGY_SCALE + ENERGY_CENTRE) - ENERGY_EPS).clamp_min(0) * ok
+        n_ = score.float() * e[:, None]
+        num = n_ if num is None else num + n_
+        den = e if den is None else den + e
+        seen = ok if seen is None else seen | ok
+    combined = num / den.clamp_min(1e-12)[:, None]
+    x, z = (torch.as_tensor(v, dtype=combined.dtype, device=combined.device) for v in grid.centres())
+    with torch.no_grad():
+        fit = SW.fit_plane(combined.detach(), (den ** 2).detach(), seen, offsets_cm.to(combined), x, z)
+    return fit.plane_cm.float(), fit.found
 
 
 def mono_distribution(mono_cm: torch.Tensor, sd_cm: torch.Tensor, prior_cm: torch.Tensor,
                       offsets_cm: torch.Tensor) -> torch.Tensor:
     """Log-probabilities [B, D, nz, nx] over the bins of a Gaussian of (mono - prior) [B, nz, nx]
-    cm with sd ``sd_cm`` (at least ``MONO_SD_FLOOR_CM``), normalised over the D bins."""
+    cm with sd sqrt(sd_cm^2 + ``MONO_SD_WIDEN_CM``^2), normalised over the D bins."""
     mu = (mono_cm - prior_cm)[:, None]
-    sd = sd_cm.clamp_min(MONO_SD_FLOOR_CM)[:, None]
+    sd = torch.sqrt(sd_cm ** 2 + MONO_SD_WIDEN_CM ** 2)[:, None]
     c = offsets_cm.view(1, -1, 1, 1).to(mu)
     return (-0.5 * ((c - mu) / sd) ** 2).log_softmax(1)
 
@@ -125,10 +163,14 @@ def scale_K(K: torch.Tensor, sy: float, sx: float) -> torch.Tensor:
 
 
 class SweepFusionHead(nn.Module):
-    """[B, head_channels, nz, nx] features -> [B, D, nz, nx] logits added to the mono log q.
+    """[B, head_channels, nz, nx] features -> [B, D + 4, nz, nx]: D logits, one gain per
+    source slot and one for the sweep's best plane; ``fuse`` adds to the mono log q the logits,
+    each slot's gain times its score [D] and the plane's gain times its log-density [D] (the
+    per-hypothesis evidence goes straight through; the network decides per cell how far to
+    trust each).
 
     1x1 to ``width`` channels, then ``blocks`` residual blocks (GroupNorm, ReLU, 3x3 with
-    dilation 1, 2, 4, 1, 2, ..., GroupNorm, ReLU, 1x1), then a 1x1 to D logits, zero-initialised
+    dilation 1, 2, 4, 1, 2, ..., GroupNorm, ReLU, 1x1), then a 1x1 to D + 3, zero-initialised
     (so an untrained head returns the mono prediction)."""
 
     def __init__(self, n_bins: int = N_BINS, width: int = 48, blocks: int = 5):
@@ -141,7 +183,8 @@ class SweepFusionHead(nn.Module):
                           nn.Conv2d(width, width, 3, padding=dil[i % 3], dilation=dil[i % 3]),
                           nn.GroupNorm(groups, width), nn.ReLU(inplace=False), nn.Conv2d(width, width, 1))
             for i in range(blocks))
-        self.out = nn.Sequential(nn.GroupNorm(groups, width), nn.ReLU(inplace=False), nn.Conv2d(width, n_bins, 1))
+        self.out = nn.Sequential(nn.GroupNorm(groups, width), nn.ReLU(inplace=False),
+                                 nn.Conv2d(width, n_bins + len(SLOTS) + 1, 1))
         nn.init.zeros_(self.out[-1].weight)
         nn.init.zeros_(self.out[-1].bias)
 
@@ -152,7 +195,7 @@ class SweepFusionHead(nn.Module):
         return self.out(x)
 
 
-def fuse(head: SweepFusionHead, slots: dict, mono_cm, mono_sd_cm, prior_cm, offsets_cm) -> dict:
+def fuse(head: SweepFusionHead, slots: dict, mono_cm, mono_sd_cm, prior_cm, offsets_cm, plane=None) -> dict:
     """The head over the features: ``slots`` maps each of ``SLOTS`` to (score [B, D, nz, nx],
     share [B, nz, nx], log energy [B, nz, nx]) or None (absent: zeros) ->
     {elevation, uncertainty (cm), logits, log_p} ([B, nz, nx]; [B, D, nz, nx])."""
@@ -168,8 +211,22 @@ def fuse(head: SweepFusionHead, slots: dict, mono_cm, mono_sd_cm, prior_cm, offs
             score, share, loge = f
             feats += [score.float(), share.float()[:, None], loge.float()[:, None]]
     feats += [log_q.exp(), mono_sd_cm[:, None].float()]
+    plane = sweep_plane(slots, offsets_cm) if plane is None else plane
+    c = offsets_cm.view(1, -1, 1, 1).to(log_q)
+    if plane is None:
+        log_plane, found = torch.zeros_like(log_q), mono_cm.new_zeros(B, 1, nz, nx)
+    else:
+        pl, ok = plane
+        found = ok.to(log_q).view(B, 1, 1, 1).expand(B, 1, nz, nx)
+        log_plane = (-0.5 * ((c - pl[:, None]) / PLANE_SD_CM) ** 2).log_softmax(1) * found
+    feats += [log_plane.exp() * found, found]
     x = torch.cat(feats, 1)
-    logits = head(x)
+    raw = head(x)
+    logits = raw[:, :D]
+    for k, name in enumerate(SLOTS):
+        if slots.get(name) is not None:
+            logits = logits + raw[:, D + k:D + k + 1] * slots[name][0].float()
+    logits = logits + raw[:, D + len(SLOTS):D + len(SLOTS) + 1] * log_plane
     log_p = (log_q + logits).log_softmax(1)
     c = offsets_cm.view(1, -1, 1, 1).to(log_p)
     p, q = log_p.exp(), log_q.exp()

@@ -152,7 +152,7 @@ def collate(recs: list[dict], sources, drop: float = 0.0, generator=None) -> dic
     out = {"mono": mono, "mono_sd": torch.stack([r["mono_sd"].float() for r in recs]),
            "prior": torch.stack([r["prior"].float() for r in recs]),
            "ele_gt": torch.stack([r["ele_gt"] for r in recs]), "valid": torch.stack([r["valid"] for r in recs])}
-    per_frame = []
+    per_frame, planes, found = [], [], []
     for r in recs:
         f = MV.unpack_features(r["sweep"], sources)
         if drop > 0:
@@ -160,7 +160,18 @@ def collate(recs: list[dict], sources, drop: float = 0.0, generator=None) -> dic
                 if f[s] is not None and float(torch.rand((), generator=generator)) < drop:
                     f[s] = None
         per_frame.append(f)
+        # the sweep's best plane of this frame's sources: computed once per frame and subset
+        key = tuple(s for s in MV.SLOTS if f[s] is not None)
+        memo = r.setdefault("_planes", {})
+        if key not in memo:
+            one = MV.stack_slots([f], 1, MV.N_BINS, out["prior"][:1])
+            pl = MV.sweep_plane(one, MV.default_offsets())
+            memo[key] = (torch.zeros(1, *out["prior"].shape[1:]), torch.zeros(1, dtype=torch.bool)) if pl is None \
+                else pl
+        planes.append(memo[key][0])
+        found.append(memo[key][1])
     out["slots"] = MV.stack_slots(per_frame, B, MV.N_BINS, out["prior"])
+    out["plane"] = (torch.cat(planes), torch.cat(found))
     return out
 
 
@@ -189,7 +200,7 @@ def validate(model: MV.MultiViewGeometry, recs: list[dict], sets=VAL_SETS) -> di
         errs = []
         for r in recs:
             b = collate([r], srcs)
-            out = MV.fuse(model.head, b["slots"], b["mono"], b["mono_sd"], b["prior"], model.offsets)
+            out = MV.fuse(model.head, b["slots"], b["mono"], b["mono_sd"], b["prior"], model.offsets, b["plane"])
             v = b["valid"]
             if bool(v.any()):
                 errs.append(float((out["elevation"][v] - b["ele_gt"][v]).abs().mean()))
@@ -275,7 +286,7 @@ def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MV
         tot = {"loss": 0.0, "l1": 0.0, "ce": 0.0}
         for k in range(0, len(perm), batch_size):
             b = collate([train_recs[j] for j in perm[k:k + batch_size]], sources, drop, gen)
-            o = MV.fuse(model.head, b["slots"], b["mono"], b["mono_sd"], b["prior"], model.offsets)
+            o = MV.fuse(model.head, b["slots"], b["mono"], b["mono_sd"], b["prior"], model.offsets, b["plane"])
             loss, parts = head_loss(o, b, model.offsets, ce_weight)
             opt.zero_grad()
             loss.backward()
