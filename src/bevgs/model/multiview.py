@@ -15,8 +15,7 @@ learned features: no parameters, so its output can be cached) + a small learned
     p = softmax(log q + logits + sum over slots of gain x score + gain x log N(plane)); elevation = mono + E_p[offset] - E_q[offset]; uncertainty = sd_p
 
 With the head's logits at zero, p = q and the elevation is the mono prediction exactly;
-where no source is present the slots are zero and the head learns to leave the mono
-prediction be. Sources are fixed slots (``SLOTS``: right, prev, next); a frame without
+a frame no source measures keeps the mono prediction exactly (its logits are zeroed). Sources are fixed slots (``SLOTS``: right, prev, next); a frame without
 one (no previous frame in its chunk, a neighbour ``MAX_SOURCE_DISTANCE_M`` or farther
 away) has that slot zeroed, as has a source the model is not asked to use
 (``use_sources``). As ``SweepRoad`` by default, the images are matched high-passed
@@ -227,6 +226,12 @@ def fuse(head: SweepFusionHead, slots: dict, mono_cm, mono_sd_cm, prior_cm, offs
         if slots.get(name) is not None:
             logits = logits + raw[:, D + k:D + k + 1] * slots[name][0].float()
     logits = logits + raw[:, D + len(SLOTS):D + len(SLOTS) + 1] * log_plane
+    # a frame no source measures keeps its mono prediction exactly (nothing to fuse)
+    any_source = torch.zeros(B, dtype=torch.bool, device=logits.device)
+    for name in SLOTS:
+        if slots.get(name) is not None:
+            any_source |= slots[name][1].flatten(1).amax(1) > 0
+    logits = logits * any_source.view(B, 1, 1, 1).to(logits)
     log_p = (log_q + logits).log_softmax(1)
     c = offsets_cm.view(1, -1, 1, 1).to(log_p)
     p, q = log_p.exp(), log_q.exp()

@@ -15,7 +15,7 @@ trains the head alone for many epochs on the cache:
   cross-entropy of the fused distribution at the GT's bin (a sharp, calibrated spread);
 * AdamW, cosine decay of the LR to a twentieth, a checkpoint per epoch
   (``checkpoints/epoch_NNN.pt``, ``last.pt``: what ``--resume`` reads) and ``best.pt``
-  (the lowest validation AAE, the mean over the source sets ``VAL_SETS``, on the
+  (the lowest validation AAE, the mean over the source sets of ``VAL_SETS`` with a source, on the
   first ``val_drives`` drives, held out of training);
 * progress printed per epoch, and the curves in the checkpoint (``history``).
 
@@ -299,7 +299,8 @@ def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MV
             tot["ce"] += parts["ce"]
         n = max(1, math.ceil(len(perm) / batch_size))
         val = validate(model, val_recs) if val_recs else {}
-        score = sum(val.values()) / len(val) if val else -epoch
+        fused = [v for k, v in val.items() if k != "mono"]  # mono alone is the mono net's, by construction
+        score = sum(fused) / len(fused) if fused else -epoch
         epoch += 1
         train_s += time.perf_counter() - t_ep
         entry = {"epoch": epoch, **{k: v / n for k, v in tot.items()}, "val_aae_cm": val, "val_mean_aae_cm": score,
