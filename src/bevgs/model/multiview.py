@@ -99,8 +99,10 @@ def head_channels(n_bins: int = N_BINS) -> int:
     return len(SLOTS) * slot_channels(n_bins) + n_bins + 1 + n_bins + 1
 
 
-#: sd (cm) of the Gaussian over the bins around the sweep's best plane.
+#: sd (cm) of the Gaussian over the bins around the sweep's best plane, and its gain at the start
+#: of training (the plane is a direct measurement: the head starts from mono x plane).
 PLANE_SD_CM = 1.0
+PLANE_GAIN_INIT = 1.0
 
 
 def sweep_plane(slots: dict, offsets_cm: torch.Tensor, grid=GEOMETRY_GRID):
@@ -169,8 +171,9 @@ class SweepFusionHead(nn.Module):
     trust each).
 
     1x1 to ``width`` channels, then ``blocks`` residual blocks (GroupNorm, ReLU, 3x3 with
-    dilation 1, 2, 4, 1, 2, ..., GroupNorm, ReLU, 1x1), then a 1x1 to D + 3, zero-initialised
-    (so an untrained head returns the mono prediction)."""
+    dilation 1, 2, 4, 1, 2, ..., GroupNorm, ReLU, 1x1), then a 1x1 to D + 4, zero-initialised
+    but for the plane's gain (``PLANE_GAIN_INIT``): an untrained head returns the mono
+    prediction where no source is present, the mono prediction times the plane elsewhere."""
 
     def __init__(self, n_bins: int = N_BINS, width: int = 48, blocks: int = 5):
         super().__init__()
@@ -186,6 +189,8 @@ class SweepFusionHead(nn.Module):
                                  nn.Conv2d(width, n_bins + len(SLOTS) + 1, 1))
         nn.init.zeros_(self.out[-1].weight)
         nn.init.zeros_(self.out[-1].bias)
+        with torch.no_grad():  # the sweep's best plane starts trusted: p ~ q N(plane, PLANE_SD_CM)
+            self.out[-1].bias[-1] = PLANE_GAIN_INIT
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.stem(x)
