@@ -100,9 +100,10 @@ def head_channels(n_bins: int = N_BINS) -> int:
 
 
 #: sd (cm) of the Gaussian over the bins around the sweep's best plane, and its gain at the start
-#: of training (the plane is a direct measurement: the head starts from mono x plane).
+#: of training. 0: the head starts from the mono prediction (the held-out drives' AAE was the
+#: better so, 0.681 against 0.712 cm starting from mono x plane at 1, ``runs/mv_head2``).
 PLANE_SD_CM = 1.0
-PLANE_GAIN_INIT = 1.0
+PLANE_GAIN_INIT = 0.0
 
 
 def sweep_plane(slots: dict, offsets_cm: torch.Tensor, grid=GEOMETRY_GRID):
@@ -172,8 +173,7 @@ class SweepFusionHead(nn.Module):
 
     1x1 to ``width`` channels, then ``blocks`` residual blocks (GroupNorm, ReLU, 3x3 with
     dilation 1, 2, 4, 1, 2, ..., GroupNorm, ReLU, 1x1), then a 1x1 to D + 4, zero-initialised
-    but for the plane's gain (``PLANE_GAIN_INIT``): an untrained head returns the mono
-    prediction where no source is present, the mono prediction times the plane elsewhere."""
+    (the plane's gain at ``PLANE_GAIN_INIT``): an untrained head returns the mono prediction."""
 
     def __init__(self, n_bins: int = N_BINS, width: int = 48, blocks: int = 5):
         super().__init__()
@@ -245,7 +245,7 @@ def fuse(head: SweepFusionHead, slots: dict, mono_cm, mono_sd_cm, prior_cm, offs
     return {"elevation": mono_cm + mean_p - mean_q, "uncertainty": sd, "logits": logits, "log_p": log_p}
 
 
-def _cache_name(sequence: str, time: str) -> str:
+def cache_name(sequence: str, time: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", f"{sequence}__{time}") + ".pt"
 
 
@@ -337,7 +337,7 @@ class MultiViewGeometry(nn.Module):
     def _cache_path(self, sequence, time) -> Path | None:
         if self.sweep_cache is None or sequence is None or time is None:
             return None
-        return Path(self.sweep_cache) / _cache_name(str(sequence), str(time))
+        return Path(self.sweep_cache) / cache_name(str(sequence), str(time))
 
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, sequence=None, **views):
         if R_l2c is None:
@@ -509,14 +509,19 @@ def check_cache_settings(folder: Path, settings: dict) -> None:
         atomic_write_json(f, settings)
 
 
-def build_multiview(cfg, image_size, sources=SLOTS, width: int = 48, blocks: int = 5, height: float = REF_PLANE_Y,
-                    mono_arch: str = "bevgs", **_ignored) -> MultiViewGeometry:
-    """An untrained ``MultiViewGeometry`` with a mono net of ``mono_arch`` at ``cfg`` (ModelConfig)
-    and ``image_size`` (its input), to load a checkpoint's weights into."""
-    from .registry import build_geometry_model
-
-    mono = build_geometry_model(mono_arch, cfg, image_size)
+def build_multiview(mono: nn.Module, sources=SLOTS, width: int = 48, blocks: int = 5, height: float = REF_PLANE_Y,
+                    **_ignored) -> MultiViewGeometry:
+    """An untrained ``MultiViewGeometry`` around the (untrained) mono net ``mono``, to load a
+    checkpoint's weights into (``registry.build_geometry_model("multiview", ...)`` builds the
+    mono net of the checkpoint's ``mono_arch`` first)."""
     return MultiViewGeometry(mono, sources=sources, width=width, blocks=blocks, height=height)
+
+
+def eval_cache_settings(data_root, split: str, height: float) -> dict:
+    """What an evaluation's sweep cache folder records (``settings.json``)."""
+    return {"format": "bevgs-mv-eval-sweep-1", "sweep": SWEEP_SETTINGS, "sweep_code": sweep_code_fingerprint(),
+            "camera_height_m": height,
+            "data_root": str(Path(data_root).resolve()), "split": split}
 
 
 def parameter_count(model: MultiViewGeometry) -> int:
@@ -525,4 +530,5 @@ def parameter_count(model: MultiViewGeometry) -> int:
 
 __all__ = ["MultiViewGeometry", "SweepFusionHead", "SLOTS", "N_BINS", "fuse", "sweep_features",
            "cached_sweep_features", "pack_features", "unpack_features", "slot_features", "mono_distribution",
-           "stack_slots", "check_cache_settings", "build_multiview", "SWEEP_SETTINGS"]
+           "stack_slots", "check_cache_settings", "build_multiview", "eval_cache_settings", "cache_name",
+           "SWEEP_SETTINGS"]

@@ -24,7 +24,8 @@ def build_geometry_model(name: str, cfg: ModelConfig, image_size: tuple[int, int
     if name == "multiview":
         from .multiview import build_multiview
 
-        return build_multiview(cfg, image_size, **options)
+        mono = build_geometry_model(options.pop("mono_arch", "bevgs"), cfg, image_size)
+        return build_multiview(mono, **options)
 
     builders = {"bevgs": GeometryNet, "roadbev": RoadBEVNet, "flat": FlatRoad}
     if name not in builders:

@@ -110,7 +110,7 @@ def build_cache(model: MV.MultiViewGeometry, dataset, indices, folder: Path, set
     files, t_start, done = [], time.perf_counter(), 0
     for n, i in enumerate(indices):
         fr = dataset.frames[i]
-        path = folder / MV._cache_name(fr.sequence, fr.record["time"])
+        path = folder / MV.cache_name(fr.sequence, fr.record["time"])
         files.append(path)
         if path.is_file():
             continue
@@ -342,25 +342,18 @@ def fill_sweep_cache(data_root, split: str, folder, sources=MV.SLOTS, limit: int
     mono, cfg, _, _ = load_mono(geometry)
     model = MV.MultiViewGeometry(mono, sources=sources, height=nominal_camera_height(data_root))
     folder = Path(folder)
-    MV.check_cache_settings(folder, eval_cache_settings(data_root, split, model.height))
+    MV.check_cache_settings(folder, MV.eval_cache_settings(data_root, split, model.height))
     ds = open_frames(data_root, split, cfg, sources)
     n = len(ds) if limit is None else min(limit, len(ds))
     for i in range(n):
         t0 = time.perf_counter()
         b = batch_of(ds[i])
         prior = model.prior(b["R_l2c"].float(), b["R_vert2cam"].float())
-        path = folder / MV._cache_name(ds.frames[i].sequence, ds.frames[i].record["time"])
+        path = folder / MV.cache_name(ds.frames[i].sequence, ds.frames[i].record["time"])
         MV.cached_sweep_features(path, b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), prior, b,
                                  sources, model.offsets)
         log(f"sweep cache {i + 1}/{n}: {time.perf_counter() - t0:.1f} s", flush=True)
 
 
-def eval_cache_settings(data_root, split: str, height: float) -> dict:
-    """What an evaluation's sweep cache folder records (``settings.json``)."""
-    return {"format": "bevgs-mv-eval-sweep-1", "sweep": MV.SWEEP_SETTINGS, "sweep_code": MV.sweep_code_fingerprint(),
-            "camera_height_m": height,
-            "data_root": str(Path(data_root).resolve()), "split": split}
-
-
 __all__ = ["train_multiview", "build_cache", "collate", "head_loss", "validate", "frame_order", "load_mono",
-           "fill_sweep_cache", "eval_cache_settings", "VAL_SETS"]
+           "fill_sweep_cache", "VAL_SETS"]
