@@ -46,7 +46,7 @@ def run(model, b):
     return run_model(model, b)
 
 
-def test_without_sources_or_with_zero_logits_the_model_gives_the_mono_prediction(synth_root):
+def test_zero_logits_give_the_mono_prediction_with_or_without_sources(synth_root):
     model = MV.MultiViewGeometry(tiny_mono(), sources=("right",)).eval()
     _, b = frame_batch(synth_root)
     mono, sd = model.mono_prediction(b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), b["R_l2c"].float())
@@ -55,13 +55,12 @@ def test_without_sources_or_with_zero_logits_the_model_gives_the_mono_prediction
     assert torch.allclose(out["elevation"], mono, atol=1e-5)
     assert not out["sources_present"].any()
     model.use_sources(("right",))
-    out = run(model, b)  # the untrained head starts from the mono prediction times the sweep's best plane
+    out = run(model, b)  # the sweep is there, but a zero-initialised head adds nothing to the mono prediction
     assert out["sources_present"][0, 0] and out["visible"].any()
-    assert not torch.allclose(out["elevation"], mono, atol=1e-3)
-    with torch.no_grad():
-        model.head.out[-1].bias[-1] = 0  # all logits and gains zero: the mono prediction, sources or not
-    out = run(model, b)
     assert torch.allclose(out["elevation"], mono, atol=1e-5)
+    with torch.no_grad():
+        model.head.out[-1].bias[-1] = 1  # the plane's gain: mono x the sweep's best plane
+    assert not torch.allclose(run(model, b)["elevation"], mono, atol=1e-3)
     assert out["uncertainty"].shape == mono.shape and bool((out["uncertainty"] > 0).all())
 
 
