@@ -180,6 +180,7 @@ def test_a_process_of_several_that_did_not_join_the_group_is_refused(monkeypatch
 # ------------------------------------------------------- CPU limitations
 
 
+@pytest.mark.slow
 def test_amp_on_the_cpu_trains_in_float32_and_says_so():
     cfg = cfg_of(1)
     cfg.train.amp = True

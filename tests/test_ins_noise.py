@@ -196,6 +196,7 @@ def test_off_writes_the_generators_exact_records(on_and_off):
     assert written("on") == sequence_records(seq, 0, cfg)
 
 
+@pytest.mark.slow
 def test_manifest_records_the_level_and_refuses_a_mixed_resume(on_and_off):
     root, small = on_and_off
     on = json.loads((root / "on" / MANIFEST).read_text())

@@ -46,6 +46,7 @@ def run(model, b):
     return run_model(model, b)
 
 
+@pytest.mark.slow
 def test_zero_logits_give_the_mono_prediction_with_or_without_sources(synth_root):
     model = MV.MultiViewGeometry(tiny_mono(), sources=("right",)).eval()
     _, b = frame_batch(synth_root)
@@ -72,6 +73,7 @@ def test_the_mono_branch_gets_the_frame_resized_with_its_intrinsics():
     assert torch.allclose(Ks[0].double(), torch.as_tensor(scale_intrinsics(K[0].numpy(), 0.5)), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_the_cache_round_trips(synth_root, tmp_path):
     model = MV.MultiViewGeometry(tiny_mono(), sources=("right",)).eval()
     randomise_head(model, plane=False)
@@ -107,6 +109,7 @@ def mv_run(synth_root, tmp_path_factory):
     return out, lines
 
 
+@pytest.mark.slow
 def test_the_checkpoint_records_its_sources_and_load_model_rebuilds_it(mv_run):
     from bevgs.model import load_model
     from bevgs.model.checkpoint import load_checkpoint

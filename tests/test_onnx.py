@@ -143,6 +143,7 @@ PLAIN_GRAPH_OPSET = 17
 PLAIN_GRAPH_IR = 8
 
 
+@pytest.mark.slow
 def test_onnx_files_that_are_not_bevgs_predictors_are_refused(tmp_path, shipped_onnx):
     import onnx
     from onnx import helper, TensorProto
