@@ -359,27 +359,18 @@ class RSRDDataset(torch.utils.data.Dataset):
             "sequence": frame.sequence,
         }
         if self.config.with_next:
-            sample.update(self._next(frame, cal, sample["image"]))
+            sample.update(self._neighbour(frame, frame.next_record, "next", cal, sample["image"]))
         if self.config.with_prev:
-            sample.update(self._prev(frame, cal, sample["image"]))
+            sample.update(self._neighbour(frame, frame.prev_record, "prev", cal, sample["image"]))
         return sample
 
-    def _next(self, frame: Frame, cal: Calibration, like: torch.Tensor) -> dict:
-        nxt = frame.next_record
-        if nxt is None:
-            return {"has_next": torch.tensor(False), "next_image": torch.zeros_like(like),
-                    "next_R": torch.eye(3), "next_T": torch.zeros(3)}
-        # p_next = R p_cur + T: the next frame is the reference of the relative pose.
-        R, T = frame_relative_pose(frame.record, nxt, cal.R, cal.T)
-        return {"has_next": torch.tensor(True), "next_image": self._image(frame, nxt["time"], "left"),
-                "next_R": torch.tensor(R, dtype=torch.float32), "next_T": torch.tensor(T, dtype=torch.float32)}
-
-    def _prev(self, frame: Frame, cal: Calibration, like: torch.Tensor) -> dict:
-        prv = frame.prev_record
-        if prv is None:
-            return {"has_prev": torch.tensor(False), "prev_image": torch.zeros_like(like),
-                    "prev_R": torch.eye(3), "prev_T": torch.zeros(3)}
-        # p_prev = R p_cur + T: the previous frame is the reference of the relative pose.
-        R, T = frame_relative_pose(frame.record, prv, cal.R, cal.T)
-        return {"has_prev": torch.tensor(True), "prev_image": self._image(frame, prv["time"], "left"),
-                "prev_R": torch.tensor(R, dtype=torch.float32), "prev_T": torch.tensor(T, dtype=torch.float32)}
+    def _neighbour(self, frame: Frame, record: dict | None, name: str, cal: Calibration, like: torch.Tensor) -> dict:
+        """``has_<name>``, ``<name>_image`` (zeros without one), ``<name>_R``, ``<name>_T`` of the
+        chunk's next or previous frame ``record``."""
+        if record is None:
+            return {f"has_{name}": torch.tensor(False), f"{name}_image": torch.zeros_like(like),
+                    f"{name}_R": torch.eye(3), f"{name}_T": torch.zeros(3)}
+        # p_other = R p_cur + T: the other frame is the reference of the relative pose.
+        R, T = frame_relative_pose(frame.record, record, cal.R, cal.T)
+        return {f"has_{name}": torch.tensor(True), f"{name}_image": self._image(frame, record["time"], "left"),
+                f"{name}_R": torch.tensor(R, dtype=torch.float32), f"{name}_T": torch.tensor(T, dtype=torch.float32)}

@@ -40,7 +40,7 @@ from torch import nn
 from ..config import ModelConfig
 from ..frames import ELEVATION_RANGE_CM, GEOMETRY_GRID, REF_PLANE_Y
 from .backbones import FeatureEncoder
-from .car_plane import car_plane_elevation
+from .car_plane import car_plane_prior
 from .geometry import BEVDecoder, anchor_points, bin_centres, feature_intrinsics, sample_features, soft_argmax
 from .. import sweep as SW
 
@@ -78,10 +78,7 @@ class CarPlaneRoad(nn.Module):
     def forward(self, image, K=None, R_vert2cam=None, R_l2c=None, prior_offset_cm=None):
         if R_l2c is None or R_vert2cam is None:
             raise ValueError("the car-plane baseline needs R_vert2cam and R_l2c (the calibration's R) per sample")
-        elevation = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
-        if prior_offset_cm is not None:
-            elevation = elevation + prior_offset_cm.to(elevation).reshape(-1, 1, 1)
-        elevation = elevation.to(image.dtype)
+        elevation = car_plane_prior(R_l2c, R_vert2cam, self.height, prior_offset_cm).to(image.dtype)
         B = image.shape[0]
         return {"elevation": elevation, "uncertainty": torch.zeros_like(elevation), "h_ref": image.new_zeros(B)}
 
@@ -144,8 +141,8 @@ SWEEP_READOUTS = ("plane", "cells")
 class SweepRoad(nn.Module):
     """The no-learning plane sweep (``bevgs.sweep``) as a geometry baseline.
 
-    For each frame: the car plane (``car_plane_elevation``, raised by ``prior_offset_cm``
-    where given) is the prior; the hypotheses are the geometry head's offset bins
+    For each frame: the car plane (``car_plane_prior``, raised by ``prior_offset_cm`` where
+    given) is the prior; the hypotheses are the geometry head's offset bins
     (``bin_centres``: ``span_cm / step_cm`` bins over [-span/2, span/2] cm, 40 of 0.5 cm by
     default); the images are high-passed (``sweep.prefilter``); each temporal source's
     rotation is refined from the images first when ``refine_pose`` (``sweep.refine_rotation``;
@@ -288,10 +285,7 @@ class SweepRoad(nn.Module):
         start = perf_counter()
         B = image.shape[0]
         K, R_vert2cam = K.float(), R_vert2cam.float()
-        prior = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
-        if prior_offset_cm is not None:
-            prior = prior + prior_offset_cm.to(prior).reshape(-1, 1, 1)
-        prior = prior.float()
+        prior = car_plane_prior(R_l2c, R_vert2cam, self.height, prior_offset_cm).float()
         images, R, T, present, reasons = self._views(image, views, B)
         reference = SW.highpass(image.float(), self.highpass_px)
         R, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)

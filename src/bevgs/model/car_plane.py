@@ -180,6 +180,16 @@ def car_plane_elevation(R_l2c: torch.Tensor, R_vert2cam: torch.Tensor, height=RE
     return plane_elevation(car_plane_normal(R_l2c, R_vert2cam), height, grid)
 
 
+def car_plane_prior(R_l2c: torch.Tensor, R_vert2cam: torch.Tensor, height=REF_PLANE_Y,
+                    prior_offset_cm: torch.Tensor | None = None) -> torch.Tensor:
+    """[B, 164, 64] float64 cm: ``car_plane_elevation`` raised by ``prior_offset_cm`` [B] where
+    given (the track plane's offset): the prior of the car-plane baseline and of the sweeps."""
+    prior = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), height)
+    if prior_offset_cm is not None:
+        prior = prior + prior_offset_cm.to(prior).reshape(-1, 1, 1)
+    return prior
+
+
 def tilted_mount(R_l2c: torch.Tensor, tilt_cm_per_m: float) -> torch.Tensor:
     """``R_l2c`` [3, 3] turned about the camera's x axis so that the car plane it gives rises
     by ``tilt_cm_per_m`` per m of distance (to 2e-3 cm over the grid at 0.5 cm/m): the mount

@@ -39,7 +39,7 @@ from torch import nn
 
 from .. import sweep as SW
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y
-from .car_plane import car_plane_elevation
+from .car_plane import car_plane_prior
 from .geometry import bin_centres
 
 #: The source slots, in the order the head reads them.
@@ -329,10 +329,7 @@ class MultiViewGeometry(nn.Module):
 
     def prior(self, R_l2c, R_vert2cam, prior_offset_cm=None):
         """[B, 164, 64] cm: the car plane ``height`` below the camera, raised by ``prior_offset_cm``."""
-        prior = car_plane_elevation(R_l2c.double(), R_vert2cam.double(), self.height)
-        if prior_offset_cm is not None:
-            prior = prior + prior_offset_cm.to(prior).reshape(-1, 1, 1)
-        return prior.float()
+        return car_plane_prior(R_l2c, R_vert2cam, self.height, prior_offset_cm).float()
 
     def _cache_path(self, sequence, time) -> Path | None:
         if self.sweep_cache is None or sequence is None or time is None:
