@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from bevgs.data.samples import open_samples
-from bevgs.data.synth import nominal_camera_height
+from bevgs.data.manifest import nominal_camera_height
 from bevgs.eval.full import NovelViewScorer, WarpScores
 from bevgs.eval.loop import evaluate
 from bevgs.model.bevgs import BEVGS

@@ -31,7 +31,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from bevgs.data.samples import open_samples
-from bevgs.data.synth import nominal_camera_height
+from bevgs.data.manifest import nominal_camera_height
 from bevgs.eval.full import novel_views_of, predict_views
 from bevgs.losses import splat_mask
 from bevgs.metrics.image import masked_psnr

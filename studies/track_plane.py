@@ -31,7 +31,7 @@ import torch
 
 from bevgs.data import RSRDDataset
 from bevgs.data.rsrd import load_gt
-from bevgs.data.synth import nominal_camera_height
+from bevgs.data.manifest import nominal_camera_height
 from bevgs.frames import GEOMETRY_GRID, ins_pose, valid_elevation_mask
 from bevgs.metrics.geometry import relief, spearman_rho
 from bevgs.model.car_plane import CarPlane

@@ -350,7 +350,7 @@ def test_the_models_common_score_is_over_exactly_the_pixels_the_warp_is_scored_o
     from torch.utils.data import DataLoader
 
     from bevgs.data.samples import open_samples
-    from bevgs.data.synth import nominal_camera_height
+    from bevgs.data.manifest import nominal_camera_height
     from bevgs.eval.full import NovelViewScorer, WarpScores, predict_views
     from bevgs.eval.loop import evaluate
     from bevgs.losses import splat_mask

@@ -47,7 +47,7 @@ from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from ..fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
 from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, RSRD_DEG2RAD, cam2vert, decompose_xyz, enu_to_lla,
                       ins_angles, ins_angles_for_camera, rot_x, rot_y, rot_z, y_to_elevation)
-from ..validate import number
+from .manifest import MANIFEST
 from .pcd import write_pcd
 from .raycast import render
 from .rsrd import RSRDLayout
@@ -745,30 +745,12 @@ def chunk_splits(n_chunks_total: int, cfg: SynthConfig) -> list[str]:
     return ["test" if i in test else "train" for i in range(n_chunks_total)]
 
 
-MANIFEST = "synth.json"
-
-
 def manifest_settings(cfg: SynthConfig) -> dict:
     """The settings that decide a dataset's content, as ``synth.json`` records them."""
     settings = {k: v for k, v in asdict(cfg).items() if k != "sequences"}
     settings["pitch_range"] = list(settings["pitch_range"])
     settings["ins_noise_model"] = ins_noise_model(cfg)
     return settings
-
-
-def nominal_camera_height(root) -> float:
-    """The rig's nominal camera height (m) of the dataset at ``root``: its ``synth.json``'s
-    ``camera_height`` for a synthetic set, else RSRD's 1.1 m (``REF_PLANE_Y``)."""
-    from pathlib import Path
-
-    path = Path(root) / MANIFEST
-    if not path.is_file():
-        return REF_PLANE_Y
-    try:
-        h = json.loads(path.read_text()).get("camera_height", REF_PLANE_Y)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: unreadable settings manifest ({e})") from e
-    return number(h, "camera_height", path, "camera_height_m")
 
 
 def config_from_manifest(d: dict, sequences: int) -> SynthConfig:

@@ -51,7 +51,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from ..data.samples import open_samples
-from ..data.synth import nominal_camera_height
+from ..data.manifest import nominal_camera_height
 from ..device import move_to
 from ..fileio import atomic_save_figure, atomic_write_csv
 from ..losses import colour_loss, splat_mask

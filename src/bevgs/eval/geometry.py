@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from ..config import get_preset
 from ..data.rsrd import RSRDDataset
 from ..data.samples import TEXTURE_KEYS, Samples, open_samples
-from ..data.synth import nominal_camera_height
+from ..data.manifest import nominal_camera_height
 from ..model import load_model
 from ..model.baselines import BASELINES, CarPlaneRoad, SweepRoad
 from .full import NOVEL_VIEWS, WarpScorer

@@ -18,7 +18,7 @@ from torch.utils.data import Dataset
 
 from ..config import Config
 from ..data.rsrd import RSRDDataset
-from ..data.synth import nominal_camera_height
+from ..data.manifest import nominal_camera_height
 from ..model.track_plane import TrackPlane, track_planes
 from .mounts import TurnedMountSamples
 

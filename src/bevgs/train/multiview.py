@@ -214,7 +214,7 @@ def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MV
                     width: int = 48, blocks: int = 5, seed: int = 0, patience: int | None = None,
                     argv=None, log=print) -> dict:
     """Cache, then train the head (see the module docstring). Returns a summary dict."""
-    from ..data.synth import nominal_camera_height
+    from ..data.manifest import nominal_camera_height
     from ..fileio import atomic_write_json
     from ..model.checkpoint import LAST, checkpoint_dir, epoch_checkpoint, load_checkpoint, save_checkpoint
 
@@ -337,7 +337,7 @@ def fill_sweep_cache(data_root, split: str, folder, sources=MV.SLOTS, limit: int
                      geometry: str | None = "shipped", log=print) -> None:
     """Compute the sweep features of ``split``'s first ``limit`` frames into ``folder``, the
     cache ``bevgs eval --sweep-cache`` reads (the same files the model writes there)."""
-    from ..data.synth import nominal_camera_height
+    from ..data.manifest import nominal_camera_height
 
     mono, cfg, _, _ = load_mono(geometry)
     model = MV.MultiViewGeometry(mono, sources=sources, height=nominal_camera_height(data_root))
