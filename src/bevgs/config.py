@@ -261,16 +261,11 @@ def check_field(section: str, name: str, value, source, typ: str | None = None):
     return v
 
 
-def arg_field(section: str, name: str):
-    """An argparse ``type`` for the option that overrides ``section.name``: its ``FIELD_LIMITS``
-    range, so that a bad value is an argument error before any work."""
-    from .validate import arg_float, arg_int
-
-    rng = FIELD_LIMITS[(section, name)]
+def field_type(section: str, name: str) -> str:
+    """The type ``section.name`` is declared with ("int", "float", "bool", "str"); the command
+    line's ``commands._types.arg_field`` parses an option by it."""
     cls = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig}[section]
-    if _field_types(cls)[name] == "int":
-        return arg_int(int(rng.lo), int(rng.hi))
-    return arg_float(rng.lo, rng.hi, rng.open_lo)
+    return _field_types(cls)[name]
 
 
 def apply_overrides(cfg: Config, overrides: dict | None) -> Config:

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import arg_field
-from ..validate import arg_int
+from ._types import arg_field, arg_int
 
 #: Most torch CPU threads ``--threads`` may ask for.
 MAX_THREADS = 1024

@@ -19,8 +19,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..validate import arg_int
 from ._args import add_texture_arguments, overrides_from_args, set_threads, val_split
+from ._types import arg_int
 
 VARIANTS = {
     "full": ("bevgs", "full model: separate E_t, elevation-guided query"),

@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..validate import arg_int
 from ._args import add_track_plane_argument, set_threads
+from ._types import arg_int
 
 #: Frames read by default, spread evenly over the split.
 DEFAULT_FRAMES = 480

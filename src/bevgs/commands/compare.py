@@ -17,8 +17,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..validate import arg_int, arg_limit
 from ._args import add_budget_arguments, overrides_from_args, set_threads
+from ._types import arg_int, arg_limit
 from .eval import sweep_sources
 
 LEARNED = ("bevgs", "roadbev")

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fileio import atomic_write_text
-from ..validate import arg_int
+from ._types import arg_int
 
 
 def register(sub):

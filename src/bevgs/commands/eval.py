@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from ..validate import arg_float, arg_int, arg_limit
 from ._args import add_track_plane_argument, set_threads
+from ._types import arg_float, arg_int, arg_limit
 from .train import image_scale
 
 

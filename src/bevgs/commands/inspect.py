@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..validate import arg_int
+from ._types import arg_int
 
 
 def register(sub):

@@ -6,8 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..validate import arg_float, arg_int
 from ._args import add_track_plane_argument
+from ._types import arg_float, arg_int
 
 
 def register(sub):

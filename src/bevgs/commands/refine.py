@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..validate import arg_float, arg_int
 from ._args import set_threads
+from ._types import arg_float, arg_int
 
 
 def register(sub):

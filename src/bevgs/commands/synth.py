@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from ..frames import REF_PLANE_Y
-from ..validate import arg_float, arg_int, arg_limit
+from ._types import arg_float, arg_int, arg_limit
 
 
 def register(sub):

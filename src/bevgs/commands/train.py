@@ -13,9 +13,8 @@ import os
 import sys
 from pathlib import Path
 
-from ..config import arg_field
-from ..validate import arg_float, arg_int
 from ._args import add_budget_arguments, add_texture_arguments, overrides_from_args, set_threads, val_split
+from ._types import arg_field, arg_float, arg_int
 
 
 def register(sub):

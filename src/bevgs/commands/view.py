@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..validate import arg_int
+from ._types import arg_int
 
 #: Most splats ``--max-gaussians`` may ask for.
 MAX_GAUSSIANS_ARG = 100_000_000
