@@ -14,6 +14,7 @@ import torch
 
 from bevgs.config import get_preset
 from bevgs.model import multiview as MV
+from bevgs.model import multiview_sweep as MVS
 from bevgs.model.registry import build_geometry_model
 from bevgs.train import multiview as TMV
 
@@ -92,12 +93,12 @@ def test_the_cache_round_trips(synth_root, tmp_path):
     batch = TMV.collate(rec, ("right",))
     out = MV.fuse(model.head, batch["slots"], batch["mono"], batch["mono_sd"], batch["prior"], model.offsets)
     assert torch.allclose(out["elevation"], live["elevation"], atol=0.02)
-    live_plane = MV.sweep_plane(MV.stack_slots([MV.sweep_features(
+    live_plane = MV.sweep_plane(MVS.stack_slots([MVS.sweep_features(
         b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), batch["prior"], b, ("right",), model.offsets)],
-        1, MV.N_BINS, batch["prior"]), model.offsets)
+        1, MVS.N_BINS, batch["prior"]), model.offsets)
     assert bool(live_plane[1][0]) and float((live_plane[0] - batch["plane"][0]).abs().max()) < 0.1
     with pytest.raises(ValueError, match="other settings"):
-        MV.check_cache_settings(tmp_path / "train_cache", {"test": 2})
+        MVS.check_cache_settings(tmp_path / "train_cache", {"test": 2})
 
 
 @pytest.fixture(scope="module")

@@ -175,7 +175,7 @@ def _is_multiview(ckpt) -> bool:
 def _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples, sources,
                     sweep_cache) -> dict:
     """``run_geometry_eval`` of a multi-view run (``bevgs.model.multiview``) with ``sources``."""
-    from ..model.multiview import check_cache_settings, eval_cache_settings
+    from ..model.multiview_sweep import check_cache_settings, eval_cache_settings
 
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="geometry")
     model, cfg = loaded.model, loaded.config

@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from ..model import multiview as MV
+from ..model import multiview_sweep as MVS
 
 #: Source sets the validation AAE is averaged over (those of the ablation table).
 VAL_SETS = ((), ("right",), ("prev",), ("right", "prev"), ("right", "prev", "next"))
@@ -106,11 +107,11 @@ def build_cache(model: MV.MultiViewGeometry, dataset, indices, folder: Path, set
     module docstring); returns the frames' files, in order."""
     from ..fileio import atomic_open
 
-    MV.check_cache_settings(folder, settings)
+    MVS.check_cache_settings(folder, settings)
     files, t_start, done = [], time.perf_counter(), 0
     for n, i in enumerate(indices):
         fr = dataset.frames[i]
-        path = folder / MV.cache_name(fr.sequence, fr.record["time"])
+        path = folder / MVS.cache_name(fr.sequence, fr.record["time"])
         files.append(path)
         if path.is_file():
             continue
@@ -119,10 +120,10 @@ def build_cache(model: MV.MultiViewGeometry, dataset, indices, folder: Path, set
         image, K, Rv, Rl = b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), b["R_l2c"].float()
         mono, sd = model.mono_prediction(image, K, Rv, Rl)
         prior = model.prior(Rl, Rv)
-        feats = MV.sweep_features(image, K, Rv, prior, b, model.sources, model.offsets)
+        feats = MVS.sweep_features(image, K, Rv, prior, b, model.sources, model.offsets)
         rec = {"format": CACHE_FORMAT, "sequence": fr.sequence, "time": fr.record["time"],
                "mono": mono[0].half(), "mono_sd": sd[0].half(), "prior": prior[0], "ele_gt": b["ele_gt"][0].float(),
-               "valid": b["valid"][0].bool(), "sweep": MV.pack_features(feats)}
+               "valid": b["valid"][0].bool(), "sweep": MVS.pack_features(feats)}
         with atomic_open(path, "wb") as f:
             torch.save(rec, f)
         done += 1
@@ -154,23 +155,23 @@ def collate(recs: list[dict], sources, drop: float = 0.0, generator=None) -> dic
            "ele_gt": torch.stack([r["ele_gt"] for r in recs]), "valid": torch.stack([r["valid"] for r in recs])}
     per_frame, planes, found = [], [], []
     for r in recs:
-        f = MV.unpack_features(r["sweep"], sources)
+        f = MVS.unpack_features(r["sweep"], sources)
         if drop > 0:
-            for s in MV.SLOTS:
+            for s in MVS.SLOTS:
                 if f[s] is not None and float(torch.rand((), generator=generator)) < drop:
                     f[s] = None
         per_frame.append(f)
         # the sweep's best plane of this frame's sources: computed once per frame and subset
-        key = tuple(s for s in MV.SLOTS if f[s] is not None)
+        key = tuple(s for s in MVS.SLOTS if f[s] is not None)
         memo = r.setdefault("_planes", {})
         if key not in memo:
-            one = MV.stack_slots([f], 1, MV.N_BINS, out["prior"][:1])
-            pl = MV.sweep_plane(one, MV.default_offsets())
+            one = MVS.stack_slots([f], 1, MVS.N_BINS, out["prior"][:1])
+            pl = MV.sweep_plane(one, MVS.default_offsets())
             memo[key] = (torch.zeros(1, *out["prior"].shape[1:]), torch.zeros(1, dtype=torch.bool)) if pl is None \
                 else pl
         planes.append(memo[key][0])
         found.append(memo[key][1])
-    out["slots"] = MV.stack_slots(per_frame, B, MV.N_BINS, out["prior"])
+    out["slots"] = MVS.stack_slots(per_frame, B, MVS.N_BINS, out["prior"])
     out["plane"] = (torch.cat(planes), torch.cat(found))
     return out
 
@@ -208,7 +209,7 @@ def validate(model: MV.MultiViewGeometry, recs: list[dict], sets=VAL_SETS) -> di
     return res
 
 
-def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MV.SLOTS, epochs: int = 30,
+def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MVS.SLOTS, epochs: int = 30,
                     limit: int | None = None, resume: bool = False, batch_size: int = 4, lr: float = 2e-3,
                     weight_decay: float = 1e-4, drop: float = 0.4, ce_weight: float = 0.1, val_drives: int = 2,
                     width: int = 48, blocks: int = 5, seed: int = 0, patience: int | None = None,
@@ -244,7 +245,7 @@ def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MV
         order = order[:limit]
     seqs = sorted({fr.sequence for fr in dataset.frames})
     held = set(seqs[:val_drives])
-    settings = {"format": CACHE_FORMAT, "sweep": MV.SWEEP_SETTINGS, "sweep_code": MV.sweep_code_fingerprint(),
+    settings = {"format": CACHE_FORMAT, "sweep": MVS.SWEEP_SETTINGS, "sweep_code": MVS.sweep_code_fingerprint(),
                 "sources": list(sources),
                 "mono": mono_fingerprint(mono), "camera_height_m": height,
                 "data_root": str(Path(data_root).resolve()), "split": "train"}
@@ -333,7 +334,7 @@ def train_multiview(data_root, out, geometry: str | None = "shipped", sources=MV
     return summary
 
 
-def fill_sweep_cache(data_root, split: str, folder, sources=MV.SLOTS, limit: int | None = None,
+def fill_sweep_cache(data_root, split: str, folder, sources=MVS.SLOTS, limit: int | None = None,
                      geometry: str | None = "shipped", log=print) -> None:
     """Compute the sweep features of ``split``'s first ``limit`` frames into ``folder``, the
     cache ``bevgs eval --sweep-cache`` reads (the same files the model writes there)."""
@@ -342,15 +343,15 @@ def fill_sweep_cache(data_root, split: str, folder, sources=MV.SLOTS, limit: int
     mono, cfg, _, _ = load_mono(geometry)
     model = MV.MultiViewGeometry(mono, sources=sources, height=nominal_camera_height(data_root))
     folder = Path(folder)
-    MV.check_cache_settings(folder, MV.eval_cache_settings(data_root, split, model.height))
+    MVS.check_cache_settings(folder, MVS.eval_cache_settings(data_root, split, model.height))
     ds = open_frames(data_root, split, cfg, sources)
     n = len(ds) if limit is None else min(limit, len(ds))
     for i in range(n):
         t0 = time.perf_counter()
         b = batch_of(ds[i])
         prior = model.prior(b["R_l2c"].float(), b["R_vert2cam"].float())
-        path = folder / MV.cache_name(ds.frames[i].sequence, ds.frames[i].record["time"])
-        MV.cached_sweep_features(path, b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), prior, b,
+        path = folder / MVS.cache_name(ds.frames[i].sequence, ds.frames[i].record["time"])
+        MVS.cached_sweep_features(path, b["image"].float(), b["K"].float(), b["R_vert2cam"].float(), prior, b,
                                  sources, model.offsets)
         log(f"sweep cache {i + 1}/{n}: {time.perf_counter() - t0:.1f} s", flush=True)
 
