@@ -31,7 +31,7 @@ from bevgs import validate as V
 from bevgs.cli import build_parser, main
 from bevgs.config import ConfigError, config_from_dict, get_preset, load_config
 from bevgs.frames import GEOMETRY_GRID, StereoCamera, vert2cam
-from bevgs.infer import viewer
+from bevgs.infer import viewer, viewer_server
 from bevgs.infer.camera_file import CAMERA_KEYS, CameraFileError, load_camera_file, load_ins_record
 from bevgs.infer.outputs import ResultError, check_prediction
 from bevgs.infer.reconstruct import image_reading, load_user_image
@@ -509,7 +509,7 @@ def test_class13_a_port_outside_1_to_65535_is_an_argument_error(small_ply, capsy
         main(["view", str(small_ply), "--port", port])
     assert e.value.code == 2 and "--port" in capsys.readouterr().err
     with pytest.raises(viewer.ViewerError, match="expected a whole number in \\[1, 65535\\]"):
-        viewer.check_address("127.0.0.1", int(port) if port.lstrip("-").isdigit() else port)
+        viewer_server.check_address("127.0.0.1", int(port) if port.lstrip("-").isdigit() else port)
 
 
 def test_class13_a_port_in_use_is_refused_at_once_and_the_command_ends(small_ply, capsys):
@@ -527,7 +527,7 @@ def test_class13_a_port_in_use_is_refused_at_once_and_the_command_ends(small_ply
         err = capsys.readouterr().err
         assert f"port {port} on 127.0.0.1 is in use" in err
         with pytest.raises(viewer.ViewerError, match="in use"):
-            viewer.check_address("localhost", port)
+            viewer_server.check_address("localhost", port)
 
 
 # ------------------------------------------------------------------ 14: Gaussians the viewer cannot show

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from bevgs.frames import GEOMETRY_GRID
-from bevgs.infer import viewer
+from bevgs.infer import viewer, viewer_server
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_a_plain_ply_and_bad_paths(reconstruction, tmp_path):
 
 def test_surface_mesh_faces_point_up(reconstruction):
     scene = viewer.load_scene(reconstruction[0])
-    v, f, colours = viewer.surface_mesh(scene.surface, "uncertainty")
+    v, f, colours = viewer_server.surface_mesh(scene.surface, "uncertainty")
     n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     assert (n[:, 2] > 0).all() and colours.shape == (len(v), 3)
 
@@ -91,13 +91,13 @@ def test_the_viewer_page_loads_in_a_headless_browser(reconstruction, tmp_path):
     if find_chromium() is None:
         pytest.skip("chromium is not installed (apt-get install -y chromium); CI installs it in .ci/run")
     scene = viewer.load_scene(reconstruction[0], max_gaussians=8000)  # software WebGL: keep it light
-    server = viewer.serve(scene, "127.0.0.1", _free_port())
+    server = viewer_server.serve(scene, "127.0.0.1", _free_port())
     connected = []
     server.on_client_connect(lambda client: connected.append(client.client_id))
     try:
         assert server.get_host() == "127.0.0.1"
         png, ready = screenshot(f"http://127.0.0.1:{server.get_port()}", tmp_path / "view.png",
-                                ready_js=viewer.scene_ready_js(scene), wait_s=2.0, width=720, height=480)
+                                ready_js=viewer_server.scene_ready_js(scene), wait_s=2.0, width=720, height=480)
     finally:
         server.stop()
     assert ready, "the page never showed the scene's panel"

@@ -30,7 +30,8 @@ def register(sub):
 def run(args) -> int:
     import time
 
-    from ..infer.viewer import load_scene, scene_ready_js, serve
+    from ..infer.viewer import load_scene
+    from ..infer.viewer_server import scene_ready_js, serve
 
     scene = load_scene(args.path, args.max_gaussians)
     for note in scene.warnings:
