@@ -181,6 +181,119 @@ def test_no_private_names_used_across_modules():
     assert problems == []
 
 
+# ------------------------------------------------------------------ what each package may import
+
+MAY_IMPORT = "May import:"
+#: Longest module, in lines; a module of numba kernels (its docstring says so) may be longer.
+MAX_MODULE_LINES = 500
+
+
+def _packages() -> list[str]:
+    """Every package under ``bevgs`` (``bevgs`` itself aside: its modules are not governed)."""
+    return [m for m in MODULES if m != "bevgs" and _is_package(m)]
+
+
+def parse_may_import(doc: str | None) -> list[str] | None:
+    """The names of a package docstring's ``May import:`` line (``nothing``: none), or None
+    where it has no such line. More than one such line is an error."""
+    lines = [line.strip() for line in (doc or "").splitlines() if line.strip().startswith(MAY_IMPORT)]
+    if not lines:
+        return None
+    assert len(lines) == 1, f"more than one '{MAY_IMPORT}' line: {lines}"
+    names = [n.strip() for n in lines[0][len(MAY_IMPORT):].split(",") if n.strip()]
+    return [] if names == ["nothing"] else names
+
+
+def _may_import_lists() -> dict[str, list[str] | None]:
+    """Package -> its ``May import:`` list (None without the line)."""
+    return {p: parse_may_import(ast.get_docstring(ast.parse(MODULES[p].read_text()))) for p in _packages()}
+
+
+def governing_package(module: str, lists: dict[str, list[str] | None], is_package) -> str | None:
+    """The nearest package holding ``module`` (the package itself, for its ``__init__``) whose
+    docstring has a ``May import:`` line; None for ``bevgs`` and its top-level modules."""
+    parts = module.split(".")
+    k = len(parts) if is_package(module) else len(parts) - 1
+    for n in range(k, 1, -1):
+        if lists.get(".".join(parts[:n])) is not None:
+            return ".".join(parts[:n])
+    return None
+
+
+def import_allowed(target: str, package: str, names: list[str]) -> bool:
+    """Whether a module governed by ``package`` may import ``target``: something of the package
+    itself, or of a name on its list (a package: it and everything in it; ``bevgs``: the
+    top-level package alone, e.g. its ``__version__``)."""
+    for allowed in [package, *names]:
+        if target == allowed or (allowed != "bevgs" and target.startswith(allowed + ".")):
+            return True
+    return False
+
+
+def test_the_may_import_rule():
+    lists = {"bevgs.data": ["bevgs.frames", "bevgs.validate"], "bevgs.data.synth": ["bevgs.data.rsrd"],
+             "bevgs.data.loose": None}
+    packages = {"bevgs", "bevgs.data", "bevgs.data.synth", "bevgs.data.loose"}
+    gov = lambda m: governing_package(m, lists, packages.__contains__)  # noqa: E731
+    assert gov("bevgs.data.pcd") == gov("bevgs.data") == gov("bevgs.data.loose.x") == "bevgs.data"
+    assert gov("bevgs.data.synth.scene") == gov("bevgs.data.synth") == "bevgs.data.synth"
+    assert gov("bevgs.frames") is None and gov("bevgs") is None
+    assert import_allowed("bevgs.data.synth.scene", "bevgs.data", lists["bevgs.data"])  # its own package
+    assert import_allowed("bevgs.validate", "bevgs.data", lists["bevgs.data"])
+    assert not import_allowed("bevgs.model", "bevgs.data", lists["bevgs.data"])
+    assert import_allowed("bevgs.data.rsrd", "bevgs.data.synth", lists["bevgs.data.synth"])
+    assert not import_allowed("bevgs.data.pcd", "bevgs.data.synth", lists["bevgs.data.synth"])  # a submodule alone
+    assert not import_allowed("bevgs.data", "bevgs.data.synth", lists["bevgs.data.synth"])
+    assert import_allowed("bevgs", "bevgs.model", ["bevgs"]) and not import_allowed("bevgs.api", "bevgs.model", ["bevgs"])
+    assert parse_may_import("Networks.\n\nMay import: bevgs.frames, bevgs.data.pcd\n") == ["bevgs.frames",
+                                                                                            "bevgs.data.pcd"]
+    assert parse_may_import("May import: nothing") == [] and parse_may_import("Networks.") is None
+
+
+def test_every_package_says_what_it_may_import():
+    """Every package's docstring says what the package holds and has one ``May import:`` line
+    naming bevgs modules and packages that exist."""
+    problems = []
+    for package, names in _may_import_lists().items():
+        doc = ast.get_docstring(ast.parse(MODULES[package].read_text()))
+        where = MODULES[package].relative_to(ROOT)
+        if names is None:
+            problems.append(f"{package} ({where}): no '{MAY_IMPORT} bevgs.x, bevgs.y' line in its docstring")
+            continue
+        if not [line for line in doc.splitlines() if line.strip() and not line.strip().startswith(MAY_IMPORT)]:
+            problems.append(f"{package} ({where}): its docstring does not say what the package holds")
+        problems += [f"{package} ({where}): '{MAY_IMPORT}' names {n}, not a bevgs module or package"
+                     for n in names if n not in MODULES]
+    assert problems == [], "\n".join(problems)
+
+
+def test_no_module_imports_outside_its_package_list():
+    """A module of a package imports (at any depth, inside functions too) only its package and
+    what the ``May import:`` line of its nearest package with one allows."""
+    lists = _may_import_lists()
+    problems = []
+    for m in MODULES:
+        package = governing_package(m, lists, _is_package)
+        if package is None:
+            continue
+        for target, _, line in _imports(m):
+            t = _existing(target) or target
+            if not import_allowed(t, package, lists[package]):
+                problems.append(f"{m}:{line} imports {t}, not on {package}'s '{MAY_IMPORT}' line")
+    assert problems == [], "\n".join(problems)
+
+
+def _holds_numba_kernels(path: Path) -> bool:
+    return bool(re.search(r"\bnumba kernels?\b", ast.get_docstring(ast.parse(path.read_text())) or "", re.I))
+
+
+def test_no_module_over_500_lines():
+    long = [f"{m} ({path.relative_to(ROOT)}): {n} lines" for m, path in MODULES.items()
+            if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES and not _holds_numba_kernels(path)]
+    assert long == [], f"modules over {MAX_MODULE_LINES} lines (split them, or say in the docstring that it holds " \
+                       f"numba kernels): " + "; ".join(long)
+
+
 # ------------------------------------------------------------------ README
 
 

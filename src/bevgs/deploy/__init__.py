@@ -12,6 +12,8 @@ car-plane prior); its outputs the elevation and its uncertainty (cm) and, for a 
 model, the Gaussians' SH. The Gaussians' means follow from the elevation on the
 Gaussian grid (``GridGaussians.from_elevation``), their scale and opacity are the
 config's constants, recorded in the file's metadata with the rest of the config.
+
+May import: bevgs.config, bevgs.fileio, bevgs.frames, bevgs.render, bevgs.validate
 """
 
 from .onnx_model import ONNX_FORMAT, OnnxModel, OnnxModelError

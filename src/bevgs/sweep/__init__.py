@@ -33,6 +33,8 @@ The package imports ``bevgs.frames`` (grids, the elevation <-> y convention), to
 NumPy, and nothing else of bevgs: the prior surface and the hypotheses are inputs, so that
 ``bevgs.model`` (the car plane, the geometry head's offset bins, the ``SweepRoad`` baseline)
 can build on the sweep without an import cycle.
+
+May import: bevgs.frames
 """
 
 from .pose import PoseRefinement, refine_rotation
