@@ -1,10 +1,10 @@
 """Networks: image encoders, the geometry and texture branches, the full BEV-GS model,
-the geometry baselines, the learned multi-view geometry (``multiview``, with
-what it measures of a frame in ``multiview_sweep``), the car plane and the road's tilt against it from lane markings
-(``lane_pitch``) or the drive's other poses (``track_plane``); and the files they are kept
+the geometry baselines (the car-plane warp of novel views: ``warp``; the car plane itself
+is ``bevgs.plane``'s), the learned multi-view geometry (``multiview``, with what it
+measures of a frame in ``multiview_sweep``); and the files they are kept
 in (checkpoints, model files) with the one way to load them (``load_model``).
 
-May import: bevgs, bevgs.config, bevgs.deploy, bevgs.fileio, bevgs.frames, bevgs.render, bevgs.sweep, bevgs.validate
+May import: bevgs, bevgs.config, bevgs.deploy, bevgs.fileio, bevgs.frames, bevgs.plane, bevgs.render, bevgs.sweep, bevgs.validate
 """
 
 from .backbones import BackboneError, FeatureEncoder, create_timm_backbone, load_lite0_weights

@@ -15,7 +15,7 @@ Backends: ``torch`` (plain PyTorch reference), ``cpu`` (numba, fast and
 differentiable), ``gsplat`` (gsplat's CUDA kernels). ``auto`` = gsplat on CUDA, else cpu.
 numba and gsplat are imported only when their backend is first used.
 
-May import: bevgs.config, bevgs.fileio, bevgs.frames, bevgs.validate
+May import: bevgs.config, bevgs.fileio, bevgs.frames, bevgs.rig, bevgs.validate
 """
 
 from ._project import SH_C0

@@ -4,7 +4,7 @@ resume, curves) and one task per branch: ``geometry`` (the elevation map) and
 in the format of ``bevgs.model.checkpoint``. Under torchrun the same trainer runs in
 several processes (``distributed``: DDP on NCCL or gloo, global batches, rank 0 writes).
 
-May import: bevgs, bevgs.config, bevgs.data, bevgs.device, bevgs.eval, bevgs.fileio, bevgs.losses, bevgs.metrics, bevgs.model, bevgs.validate
+May import: bevgs, bevgs.config, bevgs.data, bevgs.device, bevgs.eval, bevgs.fileio, bevgs.losses, bevgs.metrics, bevgs.model, bevgs.plane, bevgs.validate
 """
 
 from .geometry import GeometryTask, train_geometry
