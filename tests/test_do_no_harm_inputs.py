@@ -562,7 +562,7 @@ def test_class14_a_reconstruction_folder_with_bad_gaussians_says_so_too(tmp_path
 
 
 def _map_folder(d, rows=20, cols=10):
-    from bevgs.infer.drive_map import MapGrid
+    from bevgs.mapping.grid import MapGrid
 
     d.mkdir()
     grid = MapGrid((121.19, 31.07, 7.3), 0.3, -1.5, 4.0, 0.03, rows, cols)

@@ -30,7 +30,12 @@ from bevgs.cli import main
 from bevgs.data import safe_paths as SP
 from bevgs.data.rsrd import DatasetError, RSRDDataset, RSRDLayout
 from bevgs.fileio import OutputError, atomic_write_text, json_text
-from bevgs.infer import drive_map as dm
+from bevgs.data.drive import DriveError, check_drive, check_timing
+from bevgs.data.ins import read_ins_file
+from bevgs.infer import drive as infer_drive
+from bevgs.infer.drive import drive_from_dataset, drive_from_images
+from bevgs.mapping.fusion import MapAccumulator
+from bevgs.mapping.grid import plan_grid
 from bevgs.outdir import MANIFEST, result_folder
 from bevgs.validate import InputError
 
@@ -184,7 +189,7 @@ def _hostile_both_splits(root, path) -> Path:
 def test_class2_reads_outside_the_root_are_refused_by_every_reader(root, tmp_path, path, capsys):
     index = _hostile_both_splits(root, path)
     readers = (lambda: RSRDDataset(root, "train"), lambda: RSRDDataset(root, "test"),
-               lambda: dm.drive_from_dataset(root))
+               lambda: drive_from_dataset(root))
     for reader in readers:
         with pytest.raises(DatasetError, match=rf"{index.name}: record 1: (path|sequence)"):
             reader()
@@ -350,7 +355,7 @@ def test_class4_a_failed_or_gt_less_rerun_never_damages_or_mixes_with_the_result
     s = out / "summary.json"
     json.loads(s.read_text(), parse_constant=lambda c: pytest.fail(f"summary.json holds {c}"))  # strict JSON
 
-    real = dm.frame_maps
+    real = infer_drive.frame_maps
     calls = []
 
     def fails_on_frame_2(*a, **k):
@@ -359,12 +364,12 @@ def test_class4_a_failed_or_gt_less_rerun_never_damages_or_mixes_with_the_result
             raise DatasetError("frame 2: unreadable image (injected)")
         return real(*a, **k)
 
-    monkeypatch.setattr(dm, "frame_maps", fails_on_frame_2)
+    monkeypatch.setattr(infer_drive, "frame_maps", fails_on_frame_2)
     assert main(_map_argv(root, out, "--overwrite", "--end", "2")) == 2
     assert _tree(out) == first and _siblings(out) == []  # not even frames.csv was touched
-    monkeypatch.setattr(dm, "frame_maps", real)
+    monkeypatch.setattr(infer_drive, "frame_maps", real)
 
-    from bevgs.infer import map_outputs
+    from bevgs.mapping import outputs as map_outputs
 
     def disk_full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -467,19 +472,19 @@ def _jump(key, amount):
 @pytest.mark.parametrize("key, amount", [("lat", 0.009), ("lon", 0.0105), ("alt", 1e6)])
 def test_class10_a_gnss_jump_is_refused_naming_both_frames(root, tmp_path, key, amount, capsys, monkeypatch):
     images, ins, calib = _own_drive(root, tmp_path, edit=_jump(key, amount))
-    monkeypatch.setattr(dm.MapAccumulator, "__init__", lambda *a, **k: pytest.fail("a map was allocated"))
+    monkeypatch.setattr(MapAccumulator, "__init__", lambda *a, **k: pytest.fail("a map was allocated"))
     assert main(_map_argv((images, ins, calib), tmp_path / "m")) == 2
     err = capsys.readouterr().err
     t = [r["time"] for r in _records(root)]
     assert f"{t[0]}.jpg" in err and f"{t[1]}.jpg" in err and "m/s" in err and "--max-speed" in err
     assert not (tmp_path / "m").exists()
     if key != "alt":  # a jump sideways also makes a map mostly empty: refused before it is allocated
-        drive = dm.drive_from_images(images, ins, calib=calib)
-        dm.check_drive(drive, max_speed=1e9)
-        with pytest.raises(dm.DriveError, match=rf"frames far apart.*longest step is .* {t[0]}.*{t[1]}"):
-            dm.plan_grid(drive)
-        with pytest.raises(dm.DriveError, match=rf"more than --max-cells 100000.*{t[0]}.*{t[1]}"):
-            dm.plan_grid(drive, max_cells=100_000)
+        drive = drive_from_images(images, ins, calib=calib)
+        check_drive(drive, max_speed=1e9)
+        with pytest.raises(DriveError, match=rf"frames far apart.*longest step is .* {t[0]}.*{t[1]}"):
+            plan_grid(drive)
+        with pytest.raises(DriveError, match=rf"more than --max-cells 100000.*{t[0]}.*{t[1]}"):
+            plan_grid(drive, max_cells=100_000)
 
 
 @pytest.mark.parametrize("times", [
@@ -492,8 +497,8 @@ def test_class10_a_gap_in_a_short_drive_is_refused(root, tmp_path, times, capsys
     assert main(_map_argv((images, ins, calib), tmp_path / "m")) == 2
     err = capsys.readouterr().err
     assert "gap(s) in time" in err and str(ins) in err and "--max-gap" in err
-    drive = dm.drive_from_images(images, ins, calib=calib)
-    assert dm.check_timing(drive.frames, max_gap=20.0)["max_dt_s"] > 1.0  # accepted when asked for
+    drive = drive_from_images(images, ins, calib=calib)
+    assert check_timing(drive.frames, max_gap=20.0)["max_dt_s"] > 1.0  # accepted when asked for
 
 
 @pytest.mark.parametrize("name", ["nan", "inf", "-inf", "1e999"])
@@ -502,8 +507,8 @@ def test_class10_a_frame_time_that_is_not_finite_is_refused_naming_the_file(root
     assert main(_map_argv((images, ins, calib), tmp_path / "m")) == 2
     err = capsys.readouterr().err
     assert f"{name}.jpg" in err and ("not a finite number" in err or "neither" in err), err
-    with pytest.raises(dm.DriveError, match=f"{name}.jpg"):
-        dm.drive_from_images(images, ins, calib=calib)
+    with pytest.raises(DriveError, match=f"{name}.jpg"):
+        drive_from_images(images, ins, calib=calib)
 
 
 def test_class10_json_outputs_are_strict_with_missing_values_as_null(tmp_path):
@@ -535,12 +540,12 @@ def test_class11_ins_csv_and_json_records_go_through_the_ins_validator(root, tmp
     else:
         ins.write_text(json.dumps(records))  # json.dumps writes NaN / Infinity, as many tools do
         where = "record 1"
-    monkeypatch.setattr(dm, "frame_maps", lambda *a, **k: pytest.fail("a frame ran"))
+    monkeypatch.setattr(infer_drive, "frame_maps", lambda *a, **k: pytest.fail("a frame ran"))
     assert main(_map_argv((images, ins, calib), tmp_path / "m")) == 2
     err = capsys.readouterr().err
     assert f"{ins}: {where}" in err and field in err and problem in err, err
-    with pytest.raises(dm.DriveError, match=re.escape(where)):
-        dm.read_ins_file(ins)
+    with pytest.raises(DriveError, match=re.escape(where)):
+        read_ins_file(ins, DriveError)
 
 
 def test_class11_a_valid_csv_with_a_byte_order_mark_and_alt_m_is_read(root, tmp_path):
@@ -550,12 +555,12 @@ def test_class11_a_valid_csv_with_a_byte_order_mark_and_alt_m_is_read(root, tmp_
     keys = ["time", "lon", "lat", "alt_m", "yaw", "pitch", "roll"]
     ins.write_text("\ufeff" + ",".join(keys) + "\n" + "".join(
         ",".join(repr(r["alt"] / 1000.0) if k == "alt_m" else str(r[k]) for k in keys) + "\n" for r in records))
-    got = dm.read_ins_file(ins)
+    got = read_ins_file(ins, DriveError)
     assert [r["time"] for r in got] == [r["time"] for r in records]
     assert [r["alt"] for r in got] == pytest.approx([r["alt"] for r in records])
     ins.write_text(ins.read_text() + ins.read_text().splitlines()[1] + "\n")  # the first frame again
-    with pytest.raises(dm.DriveError, match=rf"{ins}: records 0 and 3 have the same time"):
-        dm.read_ins_file(ins)
+    with pytest.raises(DriveError, match=rf"{ins}: records 0 and 3 have the same time"):
+        read_ins_file(ins, DriveError)
 
 
 def test_class11_the_camera_attitude_of_every_frame_is_checked_before_any_runs(root, tmp_path, monkeypatch, capsys):
@@ -565,7 +570,7 @@ def test_class11_the_camera_attitude_of_every_frame_is_checked_before_any_runs(r
     images, ins, _ = _own_drive(root, tmp_path, edit=tilt_last)
     cam = tmp_path / "cam.yaml"
     cam.write_text("width: 960\nheight: 540\nfx: 1004.8\ncx: 498.2\ncy: 259.5\ncamera_height: 1.1\npitch_deg: 35\n")
-    monkeypatch.setattr(dm, "frame_maps", lambda *a, **k: pytest.fail("a frame ran"))
+    monkeypatch.setattr(infer_drive, "frame_maps", lambda *a, **k: pytest.fail("a frame ran"))
     code = main(["map", "--images", str(images), "--ins", str(ins), "--camera", str(cam), "--out", str(tmp_path / "m")])
     err = capsys.readouterr().err
     assert code == 2 and "camera pitch" in err and str(ins) in err and _records(root)[2]["time"] in err, err
@@ -632,7 +637,7 @@ def test_property_every_opened_path_stays_inside_the_root_and_every_run_ends_nam
         _watch_opens(m, opened)
         run(lambda: [RSRDDataset(root, "train")[i] for i in range(3)])
         run(lambda: preprocess_dataset(root, ("train",)))
-        run(lambda: dm.check_drive(dm.drive_from_dataset(root)))
+        run(lambda: check_drive(drive_from_dataset(root)))
     outside = [p for p in opened if not any(os.path.realpath(p) == a or os.path.realpath(p).startswith(a + os.sep)
                                             for a in allowed)]
     assert outside == [], (time, path, outside)
@@ -665,8 +670,8 @@ def test_property_ins_records_are_valid_or_refused_naming_file_row_and_field(tmp
     else:
         path.write_text(json.dumps(records))
     try:
-        out = dm.read_ins_file(path)
-    except dm.DriveError as e:
+        out = read_ins_file(path, DriveError)
+    except DriveError as e:
         msg = str(e)
         assert str(path) in msg, msg
         assert "unreadable" in msg or "same time" in msg or f"{'row' if fmt == 'csv' else 'record'} " in msg, msg

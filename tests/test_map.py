@@ -9,7 +9,13 @@ import pytest
 
 from bevgs.cli import main
 from bevgs.frames import GEOMETRY_GRID, REF_PLANE_Y
-from bevgs.infer import drive_map as dm
+from bevgs.data.drive import DriveError, DriveFrame, check_timing
+from bevgs.infer.drive import drive_from_dataset
+from bevgs.mapping.build import track_mounts
+from bevgs.mapping.fusion import FrameMaps, MapAccumulator
+from bevgs.mapping.grid import plan_grid
+from bevgs.mapping.placement import FramePlacement
+from bevgs.render.sh import rotate_sh_degree1
 
 
 def _sequence(root) -> str:
@@ -19,7 +25,7 @@ def _sequence(root) -> str:
 
 
 def test_a_sequence_is_gathered_from_both_splits_in_time_order(synth_root):
-    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
     assert len(drive.frames) == 4 and set(drive.source["splits"]) == {"train", "test"}
     assert [f.seconds for f in drive.frames] == sorted(f.seconds for f in drive.frames)
     assert all(f.gt is not None and f.image.is_file() for f in drive.frames)
@@ -31,15 +37,15 @@ def test_placed_gt_maps_of_different_frames_agree(synth_root):
     from bevgs.data.rsrd import load_gt
     from bevgs.frames import valid_elevation_mask
 
-    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
-    grid = dm.plan_grid(drive)
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = plan_grid(drive)
     heights = []
     for f in drive.frames[:2]:
         gt, mask = load_gt(f.gt)
         valid = valid_elevation_mask(gt, mask)
-        acc = dm.MapAccumulator(grid)
-        acc.add(dm.FrameMaps(np.where(valid, gt, np.nan), np.ones_like(gt), 1.0, 1.1),
-                dm.FramePlacement.of(f.record, drive.R_l2c, drive.T_l2c, grid.origin_lla))
+        acc = MapAccumulator(grid)
+        acc.add(FrameMaps(np.where(valid, gt, np.nan), np.ones_like(gt), 1.0, 1.1),
+                FramePlacement.of(f.record, drive.R_l2c, drive.T_l2c, grid.origin_lla))
         heights.append(acc.result().height_m)
     d = 100 * (heights[0] - heights[1])
     d = d[np.isfinite(d)]
@@ -48,13 +54,13 @@ def test_placed_gt_maps_of_different_frames_agree(synth_root):
 
 
 def test_fusion_is_the_inverse_variance_weighted_mean(synth_root):
-    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
-    grid = dm.plan_grid(drive)
-    pl = dm.FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
-    acc = dm.MapAccumulator(grid, sigma_floor=0.0)
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = plan_grid(drive)
+    pl = FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+    acc = MapAccumulator(grid, sigma_floor=0.0)
     shape = (164, 64)
     for h, sigma in ((1.0, 1.0), (4.0, 2.0)):
-        acc.add(dm.FrameMaps(np.full(shape, h, np.float32), np.full(shape, sigma, np.float32), 1.0, 1.1), pl)
+        acc.add(FrameMaps(np.full(shape, h, np.float32), np.full(shape, sigma, np.float32), 1.0, 1.1), pl)
     fused = acc.result()
     both = fused.count == 2
     assert both.sum() > 5000 and fused.count.max() == 2
@@ -78,24 +84,24 @@ def test_degree_one_sh_turns_with_the_gaussians():
     R = rot_z(0.7) @ rot_x(-0.4)
     d = rng.normal(size=(5, 3))
     old = eval_sh(1, torch.from_numpy(d), torch.from_numpy(sh))
-    new = eval_sh(1, torch.from_numpy(d @ R.T), torch.from_numpy(dm.rotate_sh_degree1(sh, R)))
+    new = eval_sh(1, torch.from_numpy(d @ R.T), torch.from_numpy(rotate_sh_degree1(sh, R)))
     torch.testing.assert_close(new, old)
 
 
 def test_gaps_and_repeated_times_are_refused():
-    frames = [dm.DriveFrame(str(t), t, None, {}) for t in (0.0, 0.2, 0.4, 0.6, 1.6, 1.8)]
-    with pytest.raises(dm.DriveError, match=r"1 gap\(s\) in time: 1.00 s between frames 0.6 and 1.6.*--max-gap 1.0"):
-        dm.check_timing(frames)
-    assert dm.check_timing(frames, max_gap=1.0)["max_dt_s"] == pytest.approx(1.0)
-    with pytest.raises(dm.DriveError, match="same time"):
-        dm.check_timing(frames[:2] + [dm.DriveFrame("0.2b", 0.2, None, {})])
+    frames = [DriveFrame(str(t), t, None, {}) for t in (0.0, 0.2, 0.4, 0.6, 1.6, 1.8)]
+    with pytest.raises(DriveError, match=r"1 gap\(s\) in time: 1.00 s between frames 0.6 and 1.6.*--max-gap 1.0"):
+        check_timing(frames)
+    assert check_timing(frames, max_gap=1.0)["max_dt_s"] == pytest.approx(1.0)
+    with pytest.raises(DriveError, match="same time"):
+        check_timing(frames[:2] + [DriveFrame("0.2b", 0.2, None, {})])
 
 
 @pytest.fixture(scope="module")
 def own_drive(synth_root, tmp_path_factory):
     """A user's drive: the fixture sequence's images in one folder, its INS records as JSON."""
     seq = _sequence(synth_root)
-    drive = dm.drive_from_dataset(synth_root, seq)
+    drive = drive_from_dataset(synth_root, seq)
     d = tmp_path_factory.mktemp("own")
     (d / "images").mkdir()
     for f in drive.frames:
@@ -174,13 +180,13 @@ def test_bevgs_map_writes_a_georeferenced_map(drive_map):
 
 def test_memory_is_the_maps_not_the_drives(synth_root):
     """The sums are allocated once, for the map; adding frames does not grow them."""
-    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
-    grid = dm.plan_grid(drive)
-    acc = dm.MapAccumulator(grid, with_gt=True)
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = plan_grid(drive)
+    acc = MapAccumulator(grid, with_gt=True)
     before = acc.nbytes()
-    pl = dm.FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+    pl = FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
     for _ in range(3):
-        acc.add(dm.FrameMaps(np.zeros((164, 64), np.float32), np.ones((164, 64), np.float32), 1.0, 1.1), pl)
+        acc.add(FrameMaps(np.zeros((164, 64), np.float32), np.ones((164, 64), np.float32), 1.0, 1.1), pl)
     assert acc.nbytes() == before and acc.frames == 3
     assert before < 200 * grid.rows * grid.cols
 
@@ -213,14 +219,14 @@ def test_map_with_track_plane_moves_each_frames_prior(synth_root, drive_map, tmp
     plain = json.loads((drive_map / "summary.json").read_text())
     assert plain["track_plane"] is None
     assert s["accuracy"]["single_frame_aae_cm"] != plain["accuracy"]["single_frame_aae_cm"]
-    drive = dm.drive_from_dataset(synth_root, _sequence(synth_root))
-    mounts = dm.track_mounts(drive, causal=True)  # the earlier frames alone: nothing before the first
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    mounts = track_mounts(drive, causal=True)  # the earlier frames alone: nothing before the first
     np.testing.assert_array_equal(mounts[0][0], drive.R_l2c)
     assert mounts[0][1] is None and all(m[1] is not None for m in mounts[1:])
     assert all(abs(np.linalg.det(R) - 1) < 1e-9 for R, *_ in mounts)
     # each frame's plane sd (rms over its cells) is in frames.csv, that of the fit the map used
     grid = GEOMETRY_GRID.scaled(drive.camera.camera_height / REF_PLANE_Y)
-    want = [float(np.sqrt(np.mean(m.plane.sd_map(grid).astype(np.float64) ** 2))) for m in dm.track_mounts(drive)]
+    want = [float(np.sqrt(np.mean(m.plane.sd_map(grid).astype(np.float64) ** 2))) for m in track_mounts(drive)]
     assert [float(r["track_sd_cm"]) for r in rows] == pytest.approx(want, abs=1e-4) and min(want) > 0
 
 

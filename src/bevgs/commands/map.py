@@ -59,7 +59,8 @@ def register(sub):
 
 
 def drive_of(args):
-    from ..infer.drive_map import DriveError, drive_from_dataset, drive_from_images
+    from ..data.drive import DriveError
+    from ..infer.drive import drive_from_dataset, drive_from_images
 
     if args.data and args.images:
         raise DriveError("give either --data (an RSRD-layout dataset) or --images with --ins, not both")
@@ -86,8 +87,13 @@ def run(args) -> int:
 def _map(args, out: Path, final: Path) -> int:
     import time
 
-    from ..infer import drive_map as dm
-    from ..infer.map_outputs import write_map_outputs, write_poses
+    from ..data.drive import MAX_SPEED_M_S, check_drive
+    from ..infer import drive as D
+    from ..mapping.build import build_map, peak_rss_mb
+    from ..mapping.fusion import SIGMA_FLOOR_CM, SUPERSAMPLE
+    from ..mapping.grid import plan_grid
+    from ..mapping.outputs import write_map_outputs, write_poses
+    from ..mapping.placement import camera_poses
     from ..model import load_model
     from ..fileio import atomic_write_json
 
@@ -97,9 +103,9 @@ def _map(args, out: Path, final: Path) -> int:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     drive = drive_of(args)
-    timing = dm.check_drive(drive, args.max_gap, args.skip_unposed, args.start, args.end,
-                            getattr(args, "max_speed", None) or dm.MAX_SPEED_M_S)
-    grid = dm.plan_grid(drive, args.align, args.max_cells)
+    timing = check_drive(drive, args.max_gap, args.skip_unposed, args.start, args.end,
+                         getattr(args, "max_speed", None) or MAX_SPEED_M_S)
+    grid = plan_grid(drive, args.align, args.max_cells)
     lon, lat, alt = grid.origin_lla
     print(f"drive {drive.name}: {len(drive.frames)} frames, {timing['median_dt_s'] or 0:.2f} s apart; map "
           f"{grid.rows} x {grid.cols} cells of {100 * grid.cell:.0f} cm ({grid.rows * grid.cell:.1f} m x "
@@ -119,11 +125,14 @@ def _map(args, out: Path, final: Path) -> int:
                   + (f", AAE {aae:.2f} cm" if aae is not None else "") + f", RSS {row['rss_mb']:.0f} MB", flush=True)
 
     kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
-    fused, rows, timings = dm.build_map(drive, loaded.model, loaded.config, grid, out / "frames.csv", progress,
-                                        track_plane=args.track_plane, **kw)  # None, "drive" or "past"
+    def reconstruct(*frame_args):  # the model on one frame (``D.frame_maps``, looked up as it runs)
+        return D.frame_maps(loaded.model, loaded.config, drive, *frame_args)
+
+    fused, rows, timings = build_map(drive, reconstruct, grid, out / "frames.csv", progress,
+                                     track_plane=args.track_plane, **kw)  # None, "drive" or "past"
     t = time.perf_counter()
     written = write_map_outputs(out, fused, args.crs, f"{drive.name}: ")
-    write_poses(out / "poses.json", dm.camera_poses(grid, drive, rows))
+    write_poses(out / "poses.json", camera_poses(grid, drive, rows))
     timings["outputs_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
     accuracy = fused.accuracy()
@@ -147,17 +156,17 @@ def _map(args, out: Path, final: Path) -> int:
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
                                "height.npy (m) = fused ENU up from the origin",
-        "fusion": {"weights": f"1 / (sigma^2 + {kw.get('sigma_floor', dm.SIGMA_FLOOR_CM)}^2 cm^2), sigma the "
+        "fusion": {"weights": f"1 / (sigma^2 + {kw.get('sigma_floor', SIGMA_FLOOR_CM)}^2 cm^2), sigma the "
                               "predicted uncertainty (the offset bins' spread); each frame averages its own samples "
                               "in a cell first",
-                   "samples_per_cell_axis": dm.SUPERSAMPLE,
+                   "samples_per_cell_axis": SUPERSAMPLE,
                    "uncertainty": "uncertainty.npy = 1 / sqrt(sum of weights) (cm; independent frames); spread.npy = "
                                   "the frames' weighted standard deviation (cm)",
                    "gt": "GT maps placed and binned like the predictions, equal weights"},
         "cells_seen": int(seen.sum()), "mean_frames_per_cell": float(fused.count[seen].mean()) if seen.any() else 0,
         "accuracy": accuracy,
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
-        "memory": {"peak_rss_mb": round(dm.peak_rss_mb(), 1), "accumulator_mb": round(timings["accumulator_mb"], 1),
+        "memory": {"peak_rss_mb": round(peak_rss_mb(), 1), "accumulator_mb": round(timings["accumulator_mb"], 1),
                    "rss_first_frame_mb": round(rows[0]["rss_mb"], 1), "rss_last_frame_mb": round(rows[-1]["rss_mb"], 1)},
         "view": f"bevgs view {final}",
     }

@@ -26,6 +26,7 @@ from ..config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH, DataConfig
 from ..fileio import safe_pickle_load
 from .. import validate as V
 from . import safe_paths as SP
+from .ins import read_ins_file
 from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
                       valid_elevation_mask)
 
@@ -162,20 +163,10 @@ def load_calibration(path: Path) -> Calibration:
 
 
 def load_index(path: Path) -> list[dict]:
-    """Read and check an index pickle: a list of INS records (``validate.ins_record``)."""
-    records = safe_pickle_load(path)
-    if not isinstance(records, (list, tuple)):
-        raise DatasetError(f"{path}: index must be a list of frame records, got {V.describe(records)}")
-    out = []
-    for i, rec in enumerate(records):
-        if not isinstance(rec, dict):
-            raise DatasetError(f"{path}: record {i} is a {V.describe(rec)}, expected a dict")
-        rec = V.ins_record(rec, f"{path}: record {i}", error=DatasetError)
-        # time and path name files and folders: checked as paths (``safe_paths``)
-        SP.rsrd_time(rec["time"], f"{path}: record {i}", error=DatasetError)
-        SP.rsrd_sequence(rec["path"], f"{path}: record {i}", error=DatasetError)
-        out.append(rec)
-    return out
+    """Read and check an index pickle: a list of INS records, each through
+    ``validate.ins_record``, their time and path checked as the names of files and folders
+    (``ins.read_ins_file``, the one INS reader)."""
+    return read_ins_file(path, DatasetError, dataset_index=True)
 
 
 def load_gt(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -224,8 +224,8 @@ def gaussians_for_display(g, R: np.ndarray | None = None, t: np.ndarray | None =
 
 
 def _load_map(d: Path, summary: dict, max_gaussians: int) -> Scene:
-    from .drive_map import MapGrid
-    from .map_outputs import map_to_lonlat
+    from ..mapping.grid import MapGrid
+    from ..mapping.outputs import map_to_lonlat
 
     try:
         gd = summary["grid"]

@@ -19,7 +19,8 @@ import torch
 
 from ..fileio import atomic_open, atomic_save_figure, atomic_save_npy, atomic_write_json
 from ..frames import enu_to_lla
-from .drive_map import FusedMap, MapGrid
+from .fusion import FusedMap
+from .grid import MapGrid
 
 #: Gaussian size of the fused map's PLY relative to its cell (the cpu preset lays 8 mm
 #: Gaussians 15 mm apart: about half the spacing covers the road without holes).

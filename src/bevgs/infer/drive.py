@@ -1,0 +1,93 @@
+"""A drive for the model: its camera, and each of its frames through the model in the units
+a map fuses (``bevgs map``).
+
+The frames and INS records are read by ``bevgs.data.drive``; here the drive gets its camera
+(a ``CameraSpec``: from the dataset's rig calibration, a user's camera file or an RSRD
+calibration pickle), and ``frame_maps`` runs the model on one frame for
+``bevgs.mapping.build.build_map``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..data.drive import Drive, DriveError, DriveFrame, dataset_drive, image_files, image_frames
+from ..data.ins import read_ins_file
+from ..data.rsrd import Calibration, load_calibration, load_gt
+from ..frames import HALF_PI, REF_PLANE_Y, rot_x, rot_y, valid_elevation_mask
+from ..mapping.fusion import FrameMaps
+from ..mapping.placement import FramePlacement
+from .camera_file import CameraSpec, load_camera_file
+from .reconstruct import load_user_image, predict, prepare_input, world_scale
+
+
+def rig_camera(cal: Calibration) -> CameraSpec:
+    """The left camera of an RSRD rig calibration, level (each frame's pitch and roll come
+    from its INS attitude), at the reference plane's height."""
+    return CameraSpec(cal.K, cal.width, cal.height, 0.0, 0.0, REF_PLANE_Y, cal.baseline_m)
+
+
+def camera_mount(pitch: float, roll: float) -> np.ndarray:
+    """R_l2c of a camera pitched ``pitch`` down and rolled ``roll`` (rad) on a vehicle whose
+    INS frame is x right, y forward, z up (RSRD's): the rotation for which
+    ``frames.camera_pitch_roll(R, I)`` is (pitch, roll) on a level vehicle."""
+    return rot_x(pitch + HALF_PI) @ rot_y(roll)
+
+
+def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:
+    """The frames of ``sequence`` from an RSRD-layout dataset (``data.drive.dataset_drive``)
+    with the camera of its rig calibration."""
+    drive, cal = dataset_drive(root, sequence, layout)
+    drive.camera = rig_camera(cal)
+    return drive
+
+
+def _user_camera(camera, calib) -> tuple[CameraSpec, np.ndarray, np.ndarray, dict]:
+    """(camera, R_l2c, T_l2c, source) of a user's drive: a camera file (its pitch and roll the
+    mount on the vehicle, the INS at the camera) or an RSRD calibration pickle (the rig's R, T)."""
+    if (camera is None) == (calib is None):
+        raise DriveError("give the camera as --camera FILE or as --calib PKL (one of them)")
+    if camera is not None:
+        spec = load_camera_file(camera)
+        return (spec, camera_mount(spec.pitch, spec.roll), np.zeros(3),
+                {"camera": str(camera), "mount": "camera file pitch/roll on the INS frame, INS at the camera"})
+    cal = load_calibration(Path(calib))
+    return rig_camera(cal), cal.R, cal.T, {"calibration": str(calib)}
+
+
+def drive_from_images(images, ins, camera=None, calib=None, name: str | None = None) -> Drive:
+    """A user's drive: a folder of images named by their time, an INS file (``data.ins``), and
+    the camera (a camera file, whose pitch and roll are the mount on the vehicle, INS at the
+    camera; or an RSRD calibration pickle with the rig's R, T)."""
+    images = Path(images)
+    paths = image_files(images)
+    records = {r["time"]: r for r in read_ins_file(Path(ins), DriveError)}
+    spec, R_l2c, T_l2c, src = _user_camera(camera, calib)
+    frames, unposed = image_frames(paths, records, ins)
+    return Drive(name or images.name, frames, R_l2c, np.asarray(T_l2c, float).reshape(3), spec,
+                 dict(src, kind="images", images=str(images), ins=str(ins), unposed_images=unposed))
+
+
+def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, with_gt: bool = True,
+               R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None):
+    """Run the model on one frame -> (FrameMaps in real units, seconds the model took);
+    ``R_l2c``: the mount to give the model (default: the drive's); ``prior_offset_cm``: real
+    cm to raise its car-plane prior by."""
+    spec = replace(drive.camera, pitch=pl.pitch, roll=pl.roll)
+    x, camera, _ = prepare_input(load_user_image(frame.image), spec, cfg)
+    s = world_scale(spec)
+    mount = drive.R_l2c if R_l2c is None else R_l2c
+    rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm,  # the prior reads both
+                  source=frame.image)
+    maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height)
+    if rec.gaussians is not None:
+        g = rec.gaussians
+        maps.gaussian_means = g.means.detach().double().cpu().numpy() * s
+        maps.gaussian_sh = g.sh.detach().float().cpu().numpy()
+    if with_gt and frame.gt is not None:
+        gt, mask = load_gt(frame.gt)
+        maps.gt, maps.gt_valid = gt, valid_elevation_mask(gt, mask)
+    return maps, rec.timings.get("predict_s", 0.0)

@@ -1,0 +1,266 @@
+"""Fusion: the frames' elevation maps and Gaussians binned into the map's cells and
+averaged, one frame at a time (``MapAccumulator``), and the fused map (``FusedMap``).
+
+Fusion is a per-cell weighted mean of absolute heights (ENU up) with weights
+1 / (sigma^2 + sigma_0^2) from the predicted uncertainty sigma (cm), the offset bins' spread
+(with ``--track-plane`` too: weighing a frame by its plane's sd as well was measured and
+not kept, see the README's geometry section). Each frame first averages its own samples in
+a map cell, so a cell's ``count`` is the number of frames that saw it. Memory is the
+accumulators, about 100 bytes per map cell, whatever the drive's length.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..frames import GEOMETRY_GRID
+from ..render.sh import rotate_sh_degree1, sh_colour
+from .grid import MapGrid
+from .placement import FramePlacement, apply_rotation
+
+#: Added to the predicted uncertainty in the weights, so that no frame's weight is unbounded (cm).
+SIGMA_FLOOR_CM = 0.2
+#: Samples per geometry cell and axis when a frame is binned into the map (a 3 cm cell
+#: becomes 3 x 3 samples at 1 cm, so each map cell gets the area-weighted mean of the frame).
+SUPERSAMPLE = 3
+
+
+def _frame_means(index: np.ndarray, *values: np.ndarray):
+    """(unique flat cells, count per cell, per-cell mean of each value) of one frame's samples."""
+    cells, inverse, count = np.unique(index, return_inverse=True, return_counts=True)
+    means = [np.bincount(inverse, weights=v, minlength=cells.size) / count for v in values]
+    return cells, count, means
+
+
+@dataclass
+class FrameMaps:
+    """One frame, reconstructed, in real units (vertical frame)."""
+
+    elevation: np.ndarray  # [164, 64] cm, NaN unseen
+    uncertainty: np.ndarray  # [164, 64] cm
+    scale: float  # real metres per model-world metre
+    camera_height: float  # m
+    gaussian_means: np.ndarray | None = None  # [N, 3] real metres, vertical frame
+    gaussian_sh: np.ndarray | None = None  # [N, K, 3]
+    gt: np.ndarray | None = None  # [164, 64] cm
+    gt_valid: np.ndarray | None = None  # [164, 64] bool
+
+
+class MapAccumulator:
+    """Running sums over the map's cells (flat [R * C] arrays); frames are added one at a time."""
+
+    def __init__(self, grid: MapGrid, sigma_floor: float = SIGMA_FLOOR_CM, supersample: int = SUPERSAMPLE,
+                 sh_coeffs: int = 4, with_gt: bool = False):
+        n = grid.rows * grid.cols
+        self.grid, self.sigma_floor, self.f = grid, sigma_floor, supersample
+        self.w = np.zeros(n)  # sum of weights (1 / cm^2)
+        self.wh = np.zeros(n)  # sum of weight * height (m, ENU up from the origin)
+        self.whh = np.zeros(n)
+        self.wref = np.zeros(n)  # sum of weight * the frame's reference plane height (m)
+        self.hsum = np.zeros(n)  # equal-weight sum of heights (the comparison fusion)
+        self.count = np.zeros(n, np.int32)
+        self.cw = np.zeros(n, np.float32)  # colour weights
+        self.csh = np.zeros((n, sh_coeffs, 3), np.float32)
+        self.with_gt = with_gt
+        if with_gt:
+            self.gsum, self.gref = np.zeros(n), np.zeros(n)
+            self.gcount = np.zeros(n, np.int32)
+            # the evaluation: only (frame, cell) pairs with both a prediction and GT, so that the
+            # fused and the single-frame errors are over the same frames of each cell
+            self.esum = np.zeros(n, np.float32)  # sum over frames of |pred - gt| (cm)
+            self.ecount = np.zeros(n, np.int32)
+            self.ew, self.ewp, self.ewg = np.zeros(n), np.zeros(n), np.zeros(n)  # weights, w pred, w gt
+            self.ep, self.eg = np.zeros(n), np.zeros(n)  # equal-weight sums of pred and gt
+        sub = GEOMETRY_GRID.refined(supersample)
+        self._sub_x, self._sub_z = sub.centres()  # [164 f, 64 f] model-world metres
+        rows, cols = np.meshgrid(np.arange(sub.nz) // supersample, np.arange(sub.nx) // supersample, indexing="ij")
+        self._parent = (rows * GEOMETRY_GRID.nx + cols).ravel()
+        self.frames = 0
+
+    def nbytes(self) -> int:
+        """Bytes held by the map-sized sums (the memory that grows with the map)."""
+        return sum(v.nbytes for k, v in vars(self).items() if isinstance(v, np.ndarray) and not k.startswith("_"))
+
+    def _samples(self, maps: FrameMaps, pl: FramePlacement, heights_cm: np.ndarray):
+        """(flat map cell, inside, height up m, reference up m) of every sample of a [164, 64] map."""
+        s = maps.scale
+        h = heights_cm.ravel()[self._parent]
+        x, z = self._sub_x.ravel() * s, self._sub_z.ravel() * s
+        B = self.grid.R_enu2map @ pl.A  # vertical frame -> map frame
+        ref = np.stack([x, np.full_like(x, maps.camera_height), z], -1)
+        qref = apply_rotation(B, ref) + self.grid.to_map(pl.t)
+        q = qref - (np.nan_to_num(h) / 100.0)[:, None] * B[:, 1]  # h cm up: the vertical y is h / 100 m less
+        idx, inside = self.grid.cell_index(q)
+        return idx, inside & np.isfinite(h), q[:, 2], qref[:, 2]
+
+    def add(self, maps: FrameMaps, pl: FramePlacement) -> dict:
+        """Fuse one frame; returns its per-frame numbers (cells touched, single-frame error)."""
+        idx, ok, up, ref = self._samples(maps, pl, maps.elevation)
+        sig = maps.uncertainty.ravel()[self._parent].astype(np.float64)
+        w = 1.0 / (np.nan_to_num(sig, nan=1e3) ** 2 + self.sigma_floor ** 2)
+        cells, _, (h, r, wm) = _frame_means(idx[ok], up[ok], ref[ok], w[ok])
+        self.w[cells] += wm
+        self.wh[cells] += wm * h
+        self.whh[cells] += wm * h * h
+        self.wref[cells] += wm * r
+        self.hsum[cells] += h
+        self.count[cells] += 1
+        out = {"cells": int(cells.size)}
+        if maps.gaussian_means is not None:
+            self._add_colour(maps, pl)
+        if self.with_gt and maps.gt is not None:
+            out["frame_aae_cm"] = self._add_gt(maps, pl, ok, up, w)
+        self.frames += 1
+        return out
+
+    def _add_gt(self, maps: FrameMaps, pl: FramePlacement, ok: np.ndarray, up: np.ndarray, w: np.ndarray):
+        """Fuse one frame's GT like its prediction, and the evaluation's sums over the samples
+        with both (``ok``, ``up``, ``w``: the prediction's samples); returns the frame's AAE
+        on its own grid (cm; None where no cell has both)."""
+        gidx, gok, gup, gref = self._samples(maps, pl, np.where(maps.gt_valid, maps.gt, np.nan))
+        gcells, _, (gh, gr) = _frame_means(gidx[gok], gup[gok], gref[gok])
+        self.gsum[gcells] += gh
+        self.gref[gcells] += gr
+        self.gcount[gcells] += 1
+        both = ok & gok
+        ecells, _, (eh, egh, ew) = _frame_means(gidx[both], up[both], gup[both], w[both])
+        self.esum[ecells] += (100.0 * np.abs(eh - egh)).astype(np.float32)
+        self.ecount[ecells] += 1
+        self.ew[ecells] += ew
+        self.ewp[ecells] += ew * eh
+        self.ewg[ecells] += ew * egh
+        self.ep[ecells] += eh
+        self.eg[ecells] += egh
+        valid = maps.gt_valid & np.isfinite(maps.elevation)
+        return float(np.abs(maps.elevation - maps.gt)[valid].mean()) if valid.any() else None
+
+    def _add_colour(self, maps: FrameMaps, pl: FramePlacement) -> None:
+        n = maps.gaussian_means.shape[0]
+        f = int(round(math.sqrt(n / (GEOMETRY_GRID.nz * GEOMETRY_GRID.nx))))
+        gz, gx = GEOMETRY_GRID.nz * f, GEOMETRY_GRID.nx * f
+        rows, cols = np.meshgrid(np.arange(gz) // f, np.arange(gx) // f, indexing="ij")
+        parent = (rows * GEOMETRY_GRID.nx + cols).ravel()
+        seen = np.isfinite(maps.elevation.ravel()[parent])
+        sig = np.nan_to_num(maps.uncertainty.ravel()[parent].astype(np.float64), nan=1e3)
+        w = 1.0 / (sig ** 2 + self.sigma_floor ** 2)
+        q = self.grid.to_map(pl.to_enu(maps.gaussian_means))
+        idx, inside = self.grid.cell_index(q)
+        keep = inside & seen
+        R = self.grid.R_enu2map @ pl.A
+        sh = rotate_sh_degree1(maps.gaussian_sh[keep].astype(np.float64), R)
+        k = sh.shape[1]
+        cells, inverse, cnt = np.unique(idx[keep], return_inverse=True, return_counts=True)
+        wk = w[keep]
+        wsum = np.bincount(inverse, weights=wk, minlength=cells.size)
+        flat = (sh * wk[:, None, None]).reshape(len(wk), -1)
+        shsum = np.stack([np.bincount(inverse, weights=flat[:, j], minlength=cells.size)
+                          for j in range(flat.shape[1])], -1).reshape(-1, k, 3)
+        # each frame adds its weight-averaged colour once per cell, with the mean weight
+        wmean = wsum / cnt
+        self.cw[cells] += wmean.astype(np.float32)
+        self.csh[cells, :k] += (shsum / cnt[:, None, None]).astype(np.float32)
+
+    def result(self) -> "FusedMap":
+        shape = self.grid.shape
+        seen = self.count > 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            height = np.where(seen, self.wh / self.w, np.nan)
+            ref = np.where(seen, self.wref / self.w, np.nan)
+            var = np.maximum(self.whh / self.w - height ** 2, 0.0)
+            fused = FusedMap(
+                grid=self.grid, frames=self.frames,
+                height_m=height.reshape(shape),
+                elevation_cm=(100.0 * (height - ref)).astype(np.float32).reshape(shape),
+                uncertainty_cm=np.where(seen, 1.0 / np.sqrt(self.w), np.nan).astype(np.float32).reshape(shape),
+                spread_cm=np.where(self.count > 1, 100.0 * np.sqrt(var), np.nan).astype(np.float32).reshape(shape),
+                count=self.count.reshape(shape).copy(),
+                height_equal_m=np.where(seen, self.hsum / np.maximum(self.count, 1), np.nan).reshape(shape),
+                sh=np.where((self.cw > 0)[:, None, None], self.csh / np.maximum(self.cw, 1e-12)[:, None, None],
+                            np.nan).astype(np.float32).reshape(shape + self.csh.shape[1:]),
+            )
+            if self.with_gt and self.gcount.any():
+                self._gt_result(fused, seen, ref)
+        return fused
+
+    def _gt_result(self, fused: "FusedMap", seen: np.ndarray, ref: np.ndarray) -> None:
+        """The fused GT and the errors into ``fused`` (``seen``, ``ref``: the prediction's
+        cells and fused reference heights, flat); called inside ``result``'s errstate."""
+        shape = self.grid.shape
+        gseen = self.gcount > 0
+        gh = np.where(gseen, self.gsum / np.maximum(self.gcount, 1), np.nan)
+        gref = np.where(seen, ref, np.where(gseen, self.gref / np.maximum(self.gcount, 1), np.nan))
+        fused.gt_height_m = gh.reshape(shape)
+        fused.gt_elevation_cm = (100.0 * (gh - gref)).astype(np.float32).reshape(shape)
+        fused.gt_count = self.gcount.reshape(shape).copy()
+        fused.single_frame_error_cm = np.where(self.ecount > 0, self.esum / np.maximum(self.ecount, 1),
+                                               np.nan).astype(np.float32).reshape(shape)
+        fused.single_frame_pairs = self.ecount.reshape(shape).copy()
+        e = self.ecount > 0
+        n_e = np.maximum(self.ecount, 1)
+        fused.eval_error_cm = np.where(e, 100.0 * np.abs(self.ewp - self.ewg) / np.maximum(self.ew, 1e-300),
+                                       np.nan).astype(np.float32).reshape(shape)
+        fused.eval_error_equal_cm = np.where(e, 100.0 * np.abs(self.ep - self.eg) / n_e,
+                                             np.nan).astype(np.float32).reshape(shape)
+
+
+@dataclass
+class FusedMap:
+    """The fused map's arrays, each [R, C] over ``grid`` (NaN where no frame saw a cell)."""
+
+    grid: MapGrid
+    frames: int
+    height_m: np.ndarray  # ENU up from the origin, weighted mean
+    elevation_cm: np.ndarray  # height - the fused reference plane (the plane camera_height below the cameras)
+    uncertainty_cm: np.ndarray  # 1 / sqrt(sum of weights): the weighted mean's sigma for independent frames
+    spread_cm: np.ndarray  # weighted standard deviation of the frames' heights (2+ frames)
+    count: np.ndarray  # frames that saw the cell
+    height_equal_m: np.ndarray  # equal-weight mean (for comparison)
+    sh: np.ndarray  # [R, C, K, 3] fused SH coefficients of the Gaussians (map frame)
+    gt_height_m: np.ndarray | None = None
+    gt_elevation_cm: np.ndarray | None = None
+    gt_count: np.ndarray | None = None
+    single_frame_error_cm: np.ndarray | None = None  # per cell: mean over frames of |pred - gt|
+    single_frame_pairs: np.ndarray | None = None
+    eval_error_cm: np.ndarray | None = None  # |fused pred - fused gt| (cm) over the frames with both
+    eval_error_equal_cm: np.ndarray | None = None  # the same with equal weights
+
+    def colour(self, direction=(0.0, 0.0, -1.0)) -> np.ndarray:
+        """[R, C, 3] colour in [0, 1] seen along ``direction`` (map frame; default straight down)."""
+        return sh_colour(self.sh, direction)
+
+    def accuracy(self) -> dict | None:
+        """The fused map against the fused GT, beside the single frames, on the same cells and
+        frames (None without GT). See ``definition`` in the result."""
+        if self.gt_height_m is None:
+            return None
+        cells = np.isfinite(self.eval_error_cm)
+        if not cells.any():
+            return {"cells": 0}
+        pairs = self.single_frame_pairs[cells]
+        single = self.single_frame_error_cm[cells]
+        multi = self.single_frame_pairs >= 2
+        as_made = cells & np.isfinite(self.height_m) & np.isfinite(self.gt_height_m)
+        return {
+            "cells": int(cells.sum()),
+            "fused_aae_cm": float(self.eval_error_cm[cells].mean()),
+            "fused_equal_weights_aae_cm": float(self.eval_error_equal_cm[cells].mean()),
+            "single_frame_aae_cm": float(single.mean()),
+            "single_frame_aae_pairs_cm": float((single * pairs).sum() / pairs.sum()),
+            "fused_rmse_cm": float(np.sqrt((self.eval_error_cm[cells] ** 2).mean())),
+            "mean_frames_per_cell": float(pairs.mean()),
+            "cells_two_frames_or_more": int(multi.sum()),
+            "fused_aae_cm_two_frames_or_more": float(self.eval_error_cm[multi].mean()) if multi.any() else None,
+            "single_frame_aae_cm_two_frames_or_more": float(self.single_frame_error_cm[multi].mean())
+            if multi.any() else None,
+            "map_aae_cm": float(100.0 * np.abs(self.height_m - self.gt_height_m)[as_made].mean()),
+            "definition": "AAE (cm) of absolute heights (ENU up) per map cell, averaged over the cells where at "
+                          "least one frame has both a prediction and GT, over those (frame, cell) pairs. "
+                          "fused: |uncertainty-weighted mean of the frames' predictions - the GT maps placed and "
+                          "fused the same way (same frames, same weights)|; fused_equal_weights: the same with "
+                          "equal weights; single_frame: the mean over the frames of |that frame's prediction - "
+                          "its GT| (pairs: averaged over (frame, cell) pairs instead of cells). map_aae: the "
+                          "delivered map (every prediction, GT or not) against the fused GT.",
+        }
