@@ -31,8 +31,8 @@ from bevgs.config import get_preset
 from bevgs.frames import scale_intrinsics, vert2cam
 from bevgs.fileio import atomic_write_text
 from bevgs.model import build_geometry_model, count_parameters
+from bevgs.rig import RSRD_RIG
 
-RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
 DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
@@ -42,7 +42,7 @@ def bench_one(arch: str, preset: str, batch: int, device: torch.device, dtype: t
     cfg.model.pretrained = False  # weights do not change the speed
     H, W = cfg.data.input_size
     model = build_geometry_model(arch, cfg.model, (H, W)).to(device).eval()
-    K = torch.tensor(scale_intrinsics(RSRD_K, cfg.data.image_scale), dtype=torch.float32).expand(batch, 3, 3)
+    K = torch.tensor(scale_intrinsics(RSRD_RIG.K, cfg.data.image_scale), dtype=torch.float32).expand(batch, 3, 3)
     R = torch.tensor(vert2cam(np.deg2rad(18.0), 0.0), dtype=torch.float32).expand(batch, 3, 3)
     x = torch.rand(batch, 3, H, W)
     K, R, x = K.to(device).contiguous(), R.to(device).contiguous(), x.to(device)

@@ -41,7 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from bevgs.data import RSRDDataset
-from bevgs.data.synth import MANIFEST, SynthConfig, config_from_manifest, suspension_motion
+from bevgs.data.manifest import MANIFEST
+from bevgs.data.synth import SynthConfig, config_from_manifest, suspension_motion
 from bevgs.frames import GEOMETRY_GRID
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))

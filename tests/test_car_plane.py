@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from bevgs.data.raycast import render
-from bevgs.data.scene import Appearance, RoadScene
+from bevgs.data.synth.raycast import render
+from bevgs.data.synth.scene import Appearance, RoadScene
 from bevgs.frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, RSRD_DEG2RAD, StereoCamera, backproject,
                           decompose_zxy, ins_pose, ins_rotation, project, rot_x, rot_y, rot_z, transform,
                           vert2cam)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from bevgs import frames as F
+from bevgs.data.manifest import MANIFEST
 from bevgs.data.rsrd import load_index
-from bevgs.data.synth import (FRAME_DT, INS_NOISE_CHANNELS, INS_NOISE_SIGMAS, INS_NOISE_STREAM, INS_NOISE_TAU_S,
-                              MANIFEST, SynthConfig, calibration_for, config_from_manifest, ins_errors,
-                              make_sequence, parse_ins_noise, sequence_records, write_dataset)
+from bevgs.data.synth import (FRAME_DT, SynthConfig, calibration_for, config_from_manifest, ins_errors, make_sequence,
+                              parse_ins_noise, sequence_records, write_dataset)
+from bevgs.data.synth.truth import INS_NOISE_CHANNELS, INS_NOISE_SIGMAS, INS_NOISE_STREAM, INS_NOISE_TAU_S
 
 PHI = np.exp(-FRAME_DT / INS_NOISE_TAU_S)
 POSE_KEYS = ("lon", "lat", "alt", "yaw", "pitch", "roll")

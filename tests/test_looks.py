@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from bevgs.data.looks import CAMERA, MATERIAL_FAMILIES, SKIES, random_broad_appearance
-from bevgs.data.raycast import render
-from bevgs.data.scene import Appearance, RoadScene
+from bevgs.data.synth.looks import CAMERA, MATERIAL_FAMILIES, SKIES, random_broad_appearance
+from bevgs.data.synth.raycast import render
+from bevgs.data.synth.scene import Appearance, RoadScene
 from bevgs.frames import HALF_PI, rot_x
 
 W, H = 96, 54
@@ -95,7 +95,7 @@ def _frozen_random_appearance(rng, r):
 
 @pytest.mark.parametrize("look", ["rsrd", "wide"])
 def test_original_looks_make_exactly_their_old_draws(look):
-    from bevgs.data.synth import APPEARANCE_RANGES, random_appearance
+    from bevgs.data.synth.looks import APPEARANCE_RANGES, random_appearance
 
     for seed in range(6):
         rng_new, rng_old = np.random.default_rng([seed, 3]), np.random.default_rng([seed, 3])

@@ -11,10 +11,11 @@ from bevgs.frames import GEOMETRY_GRID, anchor_ys, backproject, project, scale_i
 from bevgs.model import (BackboneError, FlatRoad, GeometryNet, RoadBEVNet, build_geometry_model,
                          create_timm_backbone, feature_intrinsics, sample_features)
 from bevgs.model.geometry import HeightFusion, anchor_points, bin_centres, soft_argmax
+from bevgs.rig import RSRD_RIG
 
 torch.set_num_threads(2)
 
-RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
+RSRD_K = RSRD_RIG.K
 
 
 def frames_batch(image_scale: float, pitches_deg=(18.0, 21.0), rolls_deg=(0.5, -1.5)):

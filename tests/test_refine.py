@@ -11,10 +11,11 @@ import torch
 from bevgs.frames import GEOMETRY_GRID, StereoCamera, scale_intrinsics, vert2cam
 from bevgs.infer.refine import RefineConfig, loss_on, refine
 from bevgs.render import GridGaussians
+from bevgs.rig import RSRD_RIG
 
 torch.set_num_threads(2)
 
-RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
+RSRD_K = RSRD_RIG.K
 
 
 def _scene(seed=0):

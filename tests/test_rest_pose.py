@@ -7,10 +7,12 @@ import pytest
 import torch
 
 from bevgs import frames as F
-from bevgs.data.scene import DETAIL_RES, RoadScene
-from bevgs.data.synth import (FOOTPRINT, SUSPENSION_SIGMAS, DrivePath, SynthConfig, add_speed_hump,
-                              calibration_for, footprint_plane, frame_ground_truth, ins_record, make_sequence,
-                              random_appearance, rest_poses, write_dataset)
+from bevgs.data.synth import (SynthConfig, calibration_for, ins_record, make_sequence, random_appearance,
+                              write_dataset)
+from bevgs.data.synth.features import add_speed_hump
+from bevgs.data.synth.poses import FOOTPRINT, SUSPENSION_SIGMAS, DrivePath, footprint_plane, rest_poses
+from bevgs.data.synth.scene import DETAIL_RES, RoadScene
+from bevgs.data.synth.truth import frame_ground_truth
 from bevgs.model.car_plane import CarPlane
 
 

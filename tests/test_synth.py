@@ -7,10 +7,10 @@ from bevgs import frames as F
 from bevgs.config import RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from bevgs.data import RSRDDataset
 from bevgs.data.preprocess import preprocess_dataset
-from bevgs.data.raycast import render
 from bevgs.data.rsrd import load_gt
-from bevgs.data.synth import (SynthConfig, calibration_for, ins_record, make_sequence,
-                              surface_in_vertical)
+from bevgs.data.synth import SynthConfig, calibration_for, ins_record, make_sequence
+from bevgs.data.synth.raycast import render
+from bevgs.data.synth.truth import surface_in_vertical
 
 MARKER = (1.0, 0.0, 0.0)  # pure red: nothing else in the scene is
 
@@ -168,7 +168,7 @@ def test_resume_with_other_settings_is_refused(tmp_path):
 
 
 def test_wide_appearance_reaches_beyond_the_rsrd_look():
-    from bevgs.data.synth import APPEARANCE_RANGES, random_appearance
+    from bevgs.data.synth.looks import APPEARANCE_RANGES, random_appearance
 
     rsrd, wide = APPEARANCE_RANGES["rsrd"], APPEARANCE_RANGES["wide"]
     gains = {"rsrd": [], "wide": []}

@@ -12,7 +12,7 @@ from bevgs.config import get_preset
 from bevgs.frames import GEOMETRY_GRID, StereoCamera, elevation_to_y, project, scale_intrinsics, vert2cam
 from bevgs.model.bevgs import BEVGS, view_matrices
 from bevgs.model.texture import TextureNet, surface_points, upsample_to
-from bevgs.render.testing import RSRD_K  # the RSRD-like camera of every render test
+from bevgs.rig import RSRD_RIG  # the camera of every render test
 
 torch.set_num_threads(2)
 
@@ -31,7 +31,7 @@ def tiny_cfg(texture_factor=1, upsample=2):
 
 
 def _camera(pitch_deg=19.0, roll_deg=1.0):
-    K = scale_intrinsics(RSRD_K, SCALE)
+    K = scale_intrinsics(RSRD_RIG.K, SCALE)
     return K, vert2cam(np.deg2rad(pitch_deg), np.deg2rad(roll_deg))
 
 

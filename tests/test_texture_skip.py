@@ -12,7 +12,7 @@ from bevgs.losses import splat_mask
 from bevgs.model.exposure import apply_exposure, exposure_corrected, fit_exposure
 from bevgs.model.texture import TextureNet
 from bevgs.render import SH_C0, GridGaussians
-from bevgs.render.testing import RSRD_K  # the RSRD-like camera of every render test
+from bevgs.rig import RSRD_RIG  # the camera of every render test
 
 torch.set_num_threads(2)
 
@@ -51,7 +51,7 @@ def test_colour_skip_alone_gives_every_gaussian_the_image_colour_where_it_projec
     net, cfg, (H, W) = _skip_net()
     g = torch.Generator().manual_seed(0)
     image = torch.rand(1, 3, H, W, generator=g)
-    K = scale_intrinsics(RSRD_K, SCALE)
+    K = scale_intrinsics(RSRD_RIG.K, SCALE)
     R = vert2cam(np.deg2rad(19.0), np.deg2rad(1.0))
     elev = torch.full((1, 164, 64), 3.0)  # flat, so the up-sampled surface is exact
     with torch.no_grad():
@@ -79,7 +79,7 @@ def test_colour_skip_alone_reproduces_a_smooth_image_in_the_left_view():
     net, cfg, (H, W) = _skip_net(factor=2, upsample=2)
     vv, uu = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
     image = torch.stack([0.3 + 0.4 * uu / W, 0.6 - 0.3 * vv / H, 0.4 + 0.1 * torch.sin(uu / 9.0)])[None]
-    K = scale_intrinsics(RSRD_K, SCALE)
+    K = scale_intrinsics(RSRD_RIG.K, SCALE)
     R = vert2cam(np.deg2rad(19.0), 0.0)
     elev = torch.zeros(1, 164, 64)
     with torch.no_grad():

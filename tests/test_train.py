@@ -15,11 +15,12 @@ from bevgs.frames import HALF_PI, rot_x, scale_intrinsics, vert2cam
 from bevgs.model.checkpoint import CheckpointError, load_checkpoint
 from bevgs.train import Trainer, lr_factor
 from bevgs.losses import elevation_loss
+from bevgs.rig import RSRD_RIG
 from bevgs.train.geometry import GeometryTask, build_model, train_geometry
 
 torch.set_num_threads(2)
 
-RSRD_K = np.array([[1004.77867, 0.0, 498.22071], [0.0, 1004.77867, 259.51755], [0.0, 0.0, 1.0]])
+RSRD_K = RSRD_RIG.K
 SCALE = 0.125  # 66 x 120 input: small enough for CPU tests, the full 164 x 64 output
 
 

@@ -47,10 +47,11 @@ from ..losses import SPLAT_ALPHA, splat_mask
 from ..metrics import masked_psnr, masked_ssim_metric
 from ..model.inputs import run_model
 from ..render import save_ply
+from ..rig import RSRD_RIG
 from . import outputs as O
 from .camera_file import CameraFileError, CameraSpec, plan_view
 
-DEFAULT_BASELINE = 0.1188  # m, RSRD's, for the right-camera render when the camera has none
+DEFAULT_BASELINE = RSRD_RIG.baseline  # m, RSRD's, for the right-camera render when the camera has none
 DEFAULT_NEXT_DISTANCE = 1.0  # m ahead for the next-frame render (5 m/s at 5 Hz)
 TRAINED_HEIGHT_RANGE = 0.02  # m: the shipped geometry saw cameras 1.1 m +- this above the road
 

@@ -1,23 +1,23 @@
 """Synthetic scenes for the render tests and the benchmark.
 
-``rsrd_camera`` is an RSRD-like stereo camera; ``road_scene`` lays grid Gaussians on a
-random bumpy road for a preset; ``random_scene`` is a cloud of random Gaussians.
+``rsrd_camera`` is the RSRD rig (``rig.RSRD_RIG``) pitched down at the road; ``road_scene``
+lays grid Gaussians on a random bumpy road for a preset; ``random_scene`` is a cloud of random
+Gaussians.
 """
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from bevgs.frames import StereoCamera, scale_intrinsics, vert2cam
-
-#: RSRD-like camera (OpenCV K at 960x528, pitched down at the road).
-RSRD_K = np.array([[1004.78, 0.0, 498.22], [0.0, 1004.78, 259.52], [0.0, 0.0, 1.0]])
+from bevgs.rig import RSRD_RIG
 
 
 def rsrd_camera(scale: float = 1.0) -> StereoCamera:
-    return StereoCamera(scale_intrinsics(RSRD_K, scale), vert2cam(0.33, 0.01), 0.12,
-                        round(960 * scale), round(528 * scale))
+    """The RSRD rig's cameras at ``scale`` of its frames, cropped to the rows the models keep,
+    pitched 0.33 rad down and rolled 0.01 rad."""
+    return StereoCamera(scale_intrinsics(RSRD_RIG.K, scale), vert2cam(0.33, 0.01), RSRD_RIG.baseline,
+                        round(RSRD_RIG.width * scale), round(RSRD_RIG.crop_rows * scale))
 
 
 def random_scene(n: int = 60, seed: int = 0, sh_degree: int = 1, dtype=torch.float32,

@@ -1,7 +1,13 @@
-"""The ``broad`` appearance look: many road materials, skies and cameras.
+"""The generator's appearance looks, all of them: one sequence's materials, lighting and camera.
 
-A model trained on one renderer's roads learns its textures and its camera. The
-``broad`` look draws, once per sequence, a material family, a sky and a camera
+``random_appearance(rng, look)`` draws one sequence's look. ``rsrd`` is one RSRD-like
+camera on one city's roads; ``wide`` is the same recipe over wider ranges (materials,
+lighting, exposure, white balance, noise, blur and markings, for models meant for other
+cameras); both draw from ``APPEARANCE_RANGES``. ``broad`` (below) is many road materials,
+skies and cameras.
+
+The ``broad`` look. A model trained on one renderer's roads learns its textures and its
+camera. The ``broad`` look draws, once per sequence, a material family, a sky and a camera
 from ranges wide enough that another renderer's (or a real camera's) roads fall
 inside them. ``random_broad_appearance(rng)`` is what ``random_appearance(rng,
 "broad")`` calls. All ranges are uniform (lo, hi) unless noted; "log" ranges
@@ -48,6 +54,64 @@ from __future__ import annotations
 import numpy as np
 
 from .scene import AGGREGATE_PERIOD, Appearance, Material
+
+
+#: Appearance ranges (lo, hi) of the RSRD-like look and of the ``wide`` look (more
+#: materials, lighting, exposure, white balance, noise and blur than a single
+#: camera on one city's roads ever shows). The ``rsrd`` look makes exactly the
+#: draws it always made, so datasets of a given seed keep their bytes.
+APPEARANCE_RANGES = {
+    "rsrd": {"asphalt_grey": (0.08, 0.2), "concrete_grey": (0.35, 0.5), "tint": 0.015, "sun_elevation": (20, 75),
+             "sun": (1.8, 3.0), "ambient": (0.6, 1.0), "shadow": (0.5, 0.85), "gain": (0.75, 1.3),
+             "white_balance": (0.9, 1.1), "noise": (0.002, 0.012), "blur": (0.3, 0.8), "markings": 3},
+    "wide": {"asphalt_grey": (0.04, 0.3), "concrete_grey": (0.3, 0.65), "tint": 0.05, "sun_elevation": (8, 85),
+             "sun": (1.2, 4.0), "ambient": (0.35, 1.3), "shadow": (0.4, 0.95), "gain": (0.45, 1.8),
+             "white_balance": (0.75, 1.25), "noise": (0.002, 0.035), "blur": (0.3, 1.8), "markings": 5},
+}
+
+
+def random_appearance(rng, look: str = "rsrd") -> Appearance:
+    """Draw one sequence's materials, lighting and camera response (``look``: a key of
+    APPEARANCE_RANGES, or "broad": ``random_broad_appearance``)."""
+    if look == "broad":
+        return random_broad_appearance(rng)
+    if look not in APPEARANCE_RANGES:
+        raise ValueError(f"unknown appearance {look!r}; expected one of {sorted([*APPEARANCE_RANGES, 'broad'])}")
+    r = APPEARANCE_RANGES[look]
+
+    def draw(key, size=None):
+        return rng.uniform(*r[key], size)
+
+    concrete = rng.random() < 0.25
+    grey = draw("concrete_grey") if concrete else draw("asphalt_grey")
+    tint = rng.uniform(-r["tint"], r["tint"], 3)
+    sun_el, sun_az = np.deg2rad(draw("sun_elevation")), rng.uniform(0, 2 * np.pi)
+    sun_dir = np.array([np.cos(sun_el) * np.sin(sun_az), np.cos(sun_el) * np.cos(sun_az), np.sin(sun_el)])
+    overcast = rng.random() < 0.3
+    markings = []
+    for _ in range(rng.integers(0, r["markings"])):
+        yellow = rng.random() < 0.3
+        colour = (0.75, 0.6, 0.15) if yellow else (0.8, 0.8, 0.78)
+        dash = rng.choice([0.0, rng.uniform(2.0, 6.0)])
+        markings.append((float(rng.uniform(-1.6, 1.6)), float(rng.uniform(0.1, 0.2)), float(dash),
+                         float(rng.uniform(2.0, 9.0)), colour, float(rng.uniform(0.0, 0.6))))
+    return Appearance(
+        albedo=tuple(float(grey + t) for t in tint),
+        aggregate=float(rng.uniform(0.15, 0.5) if not concrete else rng.uniform(0.05, 0.15)),
+        grain=float(rng.uniform(0.002, 0.006)),
+        tone_var=float(rng.uniform(0.03, 0.15)),
+        sun_dir=sun_dir, sun=float(0.5 if overcast else draw("sun")),
+        ambient=float(draw("ambient")),
+        sky=tuple(float(v) for v in np.array([0.6, 0.7, 0.85]) * rng.uniform(0.8, 1.2)),
+        shadow_amount=float(0.0 if overcast or rng.random() < 0.5 else draw("shadow")),
+        shadow_period=float(rng.uniform(0.5, 2.0)),
+        gain=float(draw("gain")),
+        white_balance=tuple(float(v) for v in draw("white_balance", 3)),
+        noise_std=float(draw("noise")),
+        blur_sigma=float(rng.choice([0.0, draw("blur")])),
+        markings=markings,
+    )
+
 
 #: Material families: draw probability and ranges. grey: linear albedo of the
 #: binder; grain: m, the finest aggregate octave; aggregate: its contrast; macro:
