@@ -24,6 +24,9 @@ INS_NOISE_MAX = 100.0
 
 @dataclass
 class SynthConfig:
+    """The settings of a synthetic dataset; all but ``sequences`` decide its content (and
+    ``synth.json`` records them), so a resume must repeat them."""
+
     sequences: int = 8
     frames: int = 10  # per sequence
     chunk: int = 5  # frames per index chunk; chunks are split between train and test
@@ -65,6 +68,7 @@ class SynthConfig:
 
     @property
     def dates(self) -> tuple[str, ...]:
+        """The calibration dates of the pose model, one calibration each."""
         return DATES[:FREE_POSE_DATES] if self.pose == "free" else DATES
 
 

@@ -88,13 +88,7 @@ def random_appearance(rng, look: str = "rsrd") -> Appearance:
     sun_el, sun_az = np.deg2rad(draw("sun_elevation")), rng.uniform(0, 2 * np.pi)
     sun_dir = np.array([np.cos(sun_el) * np.sin(sun_az), np.cos(sun_el) * np.cos(sun_az), np.sin(sun_el)])
     overcast = rng.random() < 0.3
-    markings = []
-    for _ in range(rng.integers(0, r["markings"])):
-        yellow = rng.random() < 0.3
-        colour = (0.75, 0.6, 0.15) if yellow else (0.8, 0.8, 0.78)
-        dash = rng.choice([0.0, rng.uniform(2.0, 6.0)])
-        markings.append((float(rng.uniform(-1.6, 1.6)), float(rng.uniform(0.1, 0.2)), float(dash),
-                         float(rng.uniform(2.0, 9.0)), colour, float(rng.uniform(0.0, 0.6))))
+    markings = _ranged_markings(rng, r["markings"])
     return Appearance(
         albedo=tuple(float(grey + t) for t in tint),
         aggregate=float(rng.uniform(0.15, 0.5) if not concrete else rng.uniform(0.05, 0.15)),
@@ -111,6 +105,19 @@ def random_appearance(rng, look: str = "rsrd") -> Appearance:
         blur_sigma=float(rng.choice([0.0, draw("blur")])),
         markings=markings,
     )
+
+
+def _ranged_markings(rng, most: int) -> list:
+    """The lane markings of an ``rsrd`` or ``wide`` look: fewer than ``most``, white or yellow
+    paint (one in three), solid or dashed, each with its wear."""
+    markings = []
+    for _ in range(rng.integers(0, most)):
+        yellow = rng.random() < 0.3
+        colour = (0.75, 0.6, 0.15) if yellow else (0.8, 0.8, 0.78)
+        dash = rng.choice([0.0, rng.uniform(2.0, 6.0)])
+        markings.append((float(rng.uniform(-1.6, 1.6)), float(rng.uniform(0.1, 0.2)), float(dash),
+                         float(rng.uniform(2.0, 9.0)), colour, float(rng.uniform(0.0, 0.6))))
+    return markings
 
 
 #: Material families: draw probability and ranges. grey: linear albedo of the

@@ -30,6 +30,9 @@ SUSPENSION_SIGMAS = {"pitch_deg": 0.15, "roll_deg": 0.10, "bounce_m": 0.003}
 
 @dataclass
 class FramePose:
+    """One frame's left camera in the road frame: its centre and attitude (``cam_from_road``),
+    and what the pose model knows beyond the images (height offset, body, suspension)."""
+
     time: str
     centre: np.ndarray  # camera centre, road frame
     pitch: float
@@ -53,6 +56,8 @@ class FramePose:
 
 @dataclass
 class Sequence:
+    """One drive: its road, its frames' poses, and where the road frame lies on the Earth."""
+
     name: str
     date_index: int
     scene: RoadScene
@@ -63,6 +68,7 @@ class Sequence:
 
 
 def _time_string(date: str, seconds: float) -> str:
+    """A frame's RSRD time stamp: the date, then hhmmss.mmm ``seconds`` into that day."""
     ms = int(round(seconds * 1000))
     s, ms = divmod(ms, 1000)
     h, rem = divmod(s, 3600)
