@@ -563,6 +563,31 @@ def test_class11_a_valid_csv_with_a_byte_order_mark_and_alt_m_is_read(root, tmp_
         read_ins_file(ins, DriveError)
 
 
+@pytest.mark.parametrize("field, value, problem", [("yaw", float("nan"), "is not finite"),
+                                                   ("pitch", 45.0, "outside the plausible range")])
+def test_class11_an_index_pickle_as_ins_file_is_refused_as_the_dataset_refuses_it(root, tmp_path, field, value,
+                                                                                 problem, capsys, monkeypatch):
+    """An RSRD index pickle given as ``--ins`` goes through the one INS reader: a bad record
+    is refused naming the file, the record and the field, as ``load_index`` names it (it was
+    wrapped as an 'unreadable INS file' and cut at 200 characters)."""
+    from bevgs.data.rsrd import load_index
+
+    images, _, calib = _own_drive(root, tmp_path)
+    records = _records(root)
+    records[1][field] = value
+    ins = tmp_path / "ins.pkl"
+    ins.write_bytes(pickle.dumps(records))
+    monkeypatch.setattr(infer_drive, "frame_maps", lambda *a, **k: pytest.fail("a frame ran"))
+    assert main(_map_argv((images, ins, calib), tmp_path / "m")) == 2
+    err = capsys.readouterr().err
+    assert f"{ins}: record 1: '{field}'" in err and problem in err and "unreadable" not in err, err
+    with pytest.raises(DatasetError) as dataset:
+        load_index(ins)
+    with pytest.raises(DriveError) as drive:
+        read_ins_file(ins, DriveError)
+    assert str(drive.value) == str(dataset.value)
+
+
 def test_class11_the_camera_attitude_of_every_frame_is_checked_before_any_runs(root, tmp_path, monkeypatch, capsys):
     def tilt_last(records):
         records[2]["pitch"] = -29.0  # a plausible INS pitch, but the camera then looks 64 deg down

@@ -135,12 +135,7 @@ def _map(args, out: Path, final: Path) -> int:
     write_poses(out / "poses.json", camera_poses(grid, drive, rows))
     timings["outputs_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
-    accuracy = fused.accuracy()
-    aae = [r["frame_aae_cm"] for r in rows if r["frame_aae_cm"] is not None]
-    if accuracy is not None and aae:
-        accuracy["frame_grid_aae_cm"] = sum(aae) / len(aae)
-        accuracy["frame_grid_aae_definition"] = ("mean over frames of each frame's AAE on its own [164, 64] grid "
-                                                 "(valid, seen cells), as bevgs eval computes it")
+    accuracy = _accuracy(fused, rows)
     seen = fused.count > 0
     summary = {
         "kind": "bevgs map", "command": "bevgs " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("bevgs") else None,
@@ -181,6 +176,18 @@ def _map(args, out: Path, final: Path) -> int:
     print(f"wrote {final} ({', '.join(sorted(written['files'].values()))}, poses.json, frames.csv, summary.json)")
     print(f"view it: bevgs view {final}")
     return 0
+
+
+def _accuracy(fused, rows: list[dict]) -> dict | None:
+    """The fused map's accuracy (``FusedMap.accuracy``; None without GT) with the frames' own
+    mean AAE beside it."""
+    accuracy = fused.accuracy()
+    aae = [r["frame_aae_cm"] for r in rows if r["frame_aae_cm"] is not None]
+    if accuracy is not None and aae:
+        accuracy["frame_grid_aae_cm"] = sum(aae) / len(aae)
+        accuracy["frame_grid_aae_definition"] = ("mean over frames of each frame's AAE on its own [164, 64] grid "
+                                                 "(valid, seen cells), as bevgs eval computes it")
+    return accuracy
 
 
 def demo_map(data_root: Path, out: Path, ckpt=None) -> dict:

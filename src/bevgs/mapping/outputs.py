@@ -177,6 +177,27 @@ def _bar_length(height_m: float) -> float:
     return max(m * p for m in (1, 2, 5) if m * p <= target)
 
 
+def orthophoto_rgba(fused: FusedMap, rgb: np.ndarray) -> np.ndarray:
+    """[R, C, 4] uint8 orthophoto of the colour ``rgb`` [R, C, 3] (in [0, 1]), transparent
+    where the map has no height or no colour."""
+    seen = np.isfinite(fused.height_m) & np.all(np.isfinite(rgb), -1)
+    rgba = np.zeros(fused.grid.shape + (4,), np.uint8)
+    rgba[..., :3] = (np.nan_to_num(rgb) * 255 + 0.5).astype(np.uint8)
+    rgba[..., 3] = np.where(seen, 255, 0)
+    return rgba
+
+
+def write_map_geotiffs(out: Path, fused: FusedMap, rgba: np.ndarray, transform, crs) -> None:
+    """map.tif (elevation, height above the INS datum, uncertainty, count; NaN where unseen)
+    and orthophoto.tif (``rgba``), both in ``crs`` by ``transform``."""
+    write_geotiff(out / "map.tif", [("elevation_cm", fused.elevation_cm.astype(np.float32)),
+                                    ("height_m", (fused.height_m + fused.grid.origin_lla[2]).astype(np.float32)),
+                                    ("uncertainty_cm", fused.uncertainty_cm.astype(np.float32)),
+                                    ("count", fused.count.astype(np.float32))], transform, crs, nodata=float("nan"))
+    write_geotiff(out / "orthophoto.tif", [(c, rgba[..., k]) for k, c in enumerate(("red", "green", "blue", "alpha"))],
+                  transform, crs)
+
+
 def write_map_outputs(out: Path, fused: FusedMap, crs_kind: str = "utm", title: str = "") -> dict:
     """Write every file of a fused map into ``out``; returns {what: file name} and georeferencing facts."""
     from ..render import save_ply
@@ -198,10 +219,7 @@ def write_map_outputs(out: Path, fused: FusedMap, crs_kind: str = "utm", title: 
         npy("gt_count.npy", fused.gt_count)
         npy("error.npy", (100.0 * np.abs(fused.height_m - fused.gt_height_m)).astype(np.float32))
     rgb = fused.colour()
-    seen = np.isfinite(fused.height_m) & np.all(np.isfinite(rgb), -1)
-    rgba = np.zeros(fused.grid.shape + (4,), np.uint8)
-    rgba[..., :3] = (np.nan_to_num(rgb) * 255 + 0.5).astype(np.uint8)
-    rgba[..., 3] = np.where(seen, 255, 0)
+    rgba = orthophoto_rgba(fused, rgb)
     from PIL import Image
 
     with atomic_open(out / "orthophoto.png", "wb") as f:
@@ -209,12 +227,7 @@ def write_map_outputs(out: Path, fused: FusedMap, crs_kind: str = "utm", title: 
     files["orthophoto"] = "orthophoto.png"
     crs = output_crs(fused.grid, crs_kind)
     transform, residual = geotransform(fused.grid, crs)
-    write_geotiff(out / "map.tif", [("elevation_cm", fused.elevation_cm.astype(np.float32)),
-                                    ("height_m", (fused.height_m + fused.grid.origin_lla[2]).astype(np.float32)),
-                                    ("uncertainty_cm", fused.uncertainty_cm.astype(np.float32)),
-                                    ("count", fused.count.astype(np.float32))], transform, crs, nodata=float("nan"))
-    write_geotiff(out / "orthophoto.tif", [(c, rgba[..., k]) for k, c in enumerate(("red", "green", "blue", "alpha"))],
-                  transform, crs)
+    write_map_geotiffs(out, fused, rgba, transform, crs)
     files["geotiff"], files["orthophoto_geotiff"] = "map.tif", "orthophoto.tif"
     save_ply(out / "map.ply", fused_gaussians(fused))
     files["gaussians"] = "map.ply"
@@ -227,4 +240,5 @@ def write_map_outputs(out: Path, fused: FusedMap, crs_kind: str = "utm", title: 
 
 
 def write_poses(path: Path, poses: list[dict]) -> None:
+    """poses.json: the camera poses (``placement.camera_poses``), one line (written atomically)."""
     atomic_write_json(path, poses, indent=None)
