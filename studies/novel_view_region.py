@@ -36,7 +36,7 @@ from bevgs.eval.full import novel_views_of, predict_views
 from bevgs.losses import splat_mask
 from bevgs.metrics.image import masked_psnr
 from bevgs.model.bevgs import target_views
-from bevgs.model.car_plane import warp_views
+from bevgs.model.warp import warp_views
 from bevgs.model.loading import load_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))

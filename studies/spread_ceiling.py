@@ -39,7 +39,8 @@ from torch.utils.data import DataLoader
 
 from bevgs.data.samples import open_samples
 from bevgs.eval.loop import evaluate
-from bevgs.eval.tilt import tilted_samples
+from bevgs.model.inputs import require_mount
+from bevgs.plane.samples import plane_samples
 from bevgs.metrics.geometry import relief, spearman_rho
 from bevgs.model.loading import load_model
 
@@ -94,7 +95,8 @@ def main():
     loaded = load_model(args.ckpt, device="cpu")
     dataset = open_samples(args.root, loaded.config, args.split, "geometry", limit=args.limit)
     if args.track_plane:
-        dataset = tilted_samples("track", dataset, args.root, args.split, loaded.config, loaded.model, "the model")
+        require_mount(loaded.model, "--plane track", "the model")
+        dataset = plane_samples("track", dataset, args.root, args.split, loaded.config)
     pred = evaluate(loaded.model, DataLoader(dataset, batch_size=4), "cpu")
     samples = [dataset[i] for i in range(len(dataset))]
     gt = np.stack([s["ele_gt"].numpy() for s in samples]).astype(np.float64)

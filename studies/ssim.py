@@ -29,7 +29,7 @@ from torch.utils.data import DataLoader
 from bevgs.config import get_preset
 from bevgs.data.samples import open_samples
 from bevgs.metrics import ssim
-from bevgs.model.car_plane import warp_views
+from bevgs.model.warp import warp_views
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from _record import record  # noqa: E402  (bench/_record.py)

@@ -1,8 +1,8 @@
-"""Study: produced track_plane's TRACK_SD_SCALE and ROLL_PRIOR_CM_PER_M and the track-plane tables of docs/results.md.
+"""Study: produced the default ``PlaneConfig.track_sd_scale`` and ``roll_prior_cm_per_m`` and the track-plane tables of docs/results.md.
 
 Not a speed benchmark: how well the drive's own poses correct the car plane.
 
-For every frame of a split, ``bevgs.model.track_plane`` fits the car plane's offset and
+For every frame of a split, ``bevgs.plane.track`` fits the car plane's offset and
 tilt to the road under the other frames' cameras (``--past``: the earlier ones alone, as
 a car has them). This script scores, against the GT,
 the car plane, the car plane turned by the fitted tilt (what ``bevgs eval --track-plane``
@@ -13,8 +13,8 @@ of the GT's tilt on it) and the share of frames with another frame in reach, and
 fit's own uncertainty holds against the plane error of the car plane it moved: of that
 error's least-squares plane, the rms of its offset and slope along the path over the rms
 of ``TrackPlane.sd_map`` at scale 1 without the roll, and the sd of its slope across the
-road (what ``TRACK_SD_SCALE`` and ``ROLL_PRIOR_CM_PER_M`` are set to, from the training
-frames), and Spearman's rho of ``sd_map`` against the cells' |error|.
+road (what ``PlaneConfig.track_sd_scale`` and ``roll_prior_cm_per_m`` are set to, from the
+training frames; ``bevgs calibrate`` refits them, ``bevgs.plane.fit``), and Spearman's rho of ``sd_map`` against the cells' |error|.
 
     python studies/track_plane.py data/g_train --split train --every 4 [--past]
     python studies/track_plane.py data/f_test [--ckpt runs/geo_shape2] [--past]
@@ -34,8 +34,8 @@ from bevgs.data.rsrd import load_gt
 from bevgs.data.manifest import nominal_camera_height
 from bevgs.frames import GEOMETRY_GRID, ins_pose, valid_elevation_mask
 from bevgs.metrics.geometry import relief, spearman_rho
-from bevgs.model.car_plane import CarPlane
-from bevgs.model.track_plane import track_planes
+from bevgs.plane.car import CarPlane
+from bevgs.plane.track import track_planes
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from _record import record  # noqa: E402  (bench/_record.py)

@@ -9,7 +9,7 @@ import torch
 from bevgs import frames as F
 from bevgs.model.baselines import BASELINES, CarPlaneRoad, PlaneFitOracle, fit_planes
 from bevgs.model.inputs import model_inputs
-from bevgs.model.car_plane import CarPlane
+from bevgs.plane.car import CarPlane
 
 
 def test_plane_fit_recovers_a_plane_from_its_valid_cells_only():

@@ -13,8 +13,8 @@ from bevgs.data.synth.scene import Appearance, RoadScene
 from bevgs.frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, RSRD_DEG2RAD, StereoCamera, backproject,
                           decompose_zxy, ins_pose, ins_rotation, project, rot_x, rot_y, rot_z, transform,
                           vert2cam)
-from bevgs.model.car_plane import (CarPlane, car_plane_elevation, plane_elevation, warp_through_plane,
-                                   warp_views)
+from bevgs.model.warp import warp_through_plane, warp_views
+from bevgs.plane.car import CarPlane, car_plane_elevation, plane_elevation
 
 W, H = 480, 264
 K = np.array([[500.0, 0.0, 249.0], [0.0, 500.0, 130.0], [0.0, 0.0, 1.0]])

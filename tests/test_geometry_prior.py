@@ -6,7 +6,7 @@ import torch
 
 from bevgs import frames as F
 from bevgs.config import get_preset
-from bevgs.model.car_plane import CarPlane
+from bevgs.plane.car import CarPlane
 from bevgs.model.geometry import (PLANE_TILT_RANGE, PRIOR_ANCHOR_SPAN, GeometryNet, plane_prior,
                                   prior_anchor_offsets, prior_anchor_points)
 from bevgs.model.inputs import run_model

@@ -1,4 +1,4 @@
-"""The road's pitch from lane markings (bevgs.model.lane_pitch), on images rendered here of a
+"""The road's pitch from lane markings (bevgs.plane.lanes), on images rendered here of a
 planar road with straight stripes whose tilt against the car plane is known."""
 
 from __future__ import annotations
@@ -11,8 +11,13 @@ import pytest
 import torch
 
 from bevgs.frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, vert2cam
-from bevgs.model.car_plane import car_plane_elevation
-from bevgs.model.lane_pitch import SE_FLOOR_CM_PER_M, LanePitch, lane_pitch
+from bevgs.config import PlaneConfig
+from bevgs.plane.car import car_plane_elevation
+from bevgs.plane.lanes import LanePitch, lane_pitch
+
+SE_FLOOR_CM_PER_M = PlaneConfig().se_floor_cm_per_m
+#: Priors with a pitch spread of 0.3 cm/m.
+PRIOR_03 = PlaneConfig(pitch_prior_cm_per_m=0.3)
 
 H, W = 528, 960
 K = torch.tensor([[1000.0, 0.0, 480.0], [0.0, 1000.0, 200.0], [0.0, 0.0, 1.0]])
@@ -62,14 +67,14 @@ def test_the_correction_is_the_shrunk_tilt_times_distance():
     lp = lane_pitch(render(0.5, stripes=(-0.9, 0.1, 0.9)), K, R_vert2cam, R_l2c)
     assert len(lp.lines) == 3
     z = np.asarray(GEOMETRY_GRID.centres()[1])
-    shrunk = lp.shrunk(0.3)
+    shrunk = lp.shrunk(PRIOR_03)
     assert shrunk == pytest.approx(lp.tilt_cm_per_m * 0.09 / (0.09 + lp.se_cm_per_m ** 2 + SE_FLOOR_CM_PER_M ** 2))
     assert 0 < shrunk < lp.tilt_cm_per_m
-    np.testing.assert_allclose(lp.correction(prior_cm_per_m=0.3), shrunk * z)
+    np.testing.assert_allclose(lp.correction(plane=PRIOR_03), shrunk * z)
     # a tight prior keeps the car plane
-    assert abs(lp.shrunk(1e-4)) < 1e-3
+    assert abs(lp.shrunk(PlaneConfig(pitch_prior_cm_per_m=1e-4))) < 1e-3
     # the turned mount gives a car plane raised by the same map
-    turned = car_plane_elevation(lp.mount(R_l2c, 0.3)[None].double(), R_vert2cam[None].double())[0].numpy()
+    turned = car_plane_elevation(lp.mount(R_l2c, PRIOR_03)[None].double(), R_vert2cam[None].double())[0].numpy()
     plain = car_plane_elevation(R_l2c[None].double(), R_vert2cam[None].double())[0].numpy()
     np.testing.assert_allclose(turned - plain, shrunk * z, atol=3e-3)
 
@@ -88,7 +93,7 @@ def test_nothing_found_is_an_empty_result():
     assert not lp.found and lp.correction().shape == GEOMETRY_GRID.shape
 
 
-# ------------------------------------------------------------------ bevgs reconstruct --lane-pitch
+# ------------------------------------------------------------------ bevgs reconstruct --plane lanes
 
 CAMERA_K = [[1001.46162, 0.0, 499.22937], [0.0, 1001.46162, 260.07991], [0.0, 0.0, 1.0]]
 
@@ -131,7 +136,7 @@ def test_reconstruct_with_lane_pitch_records_what_it_gave_the_model(marked_road,
 
     image, cam = marked_road
     out = {}
-    for name, extra in (("plain", []), ("lanes", ["--lane-pitch"])):
+    for name, extra in (("plain", []), ("lanes", ["--plane", "lanes"])):
         assert main(["reconstruct", str(image), "--camera", str(cam), "--out", str(tmp_path / name),
                      "--video-frames", "2"] + extra) == 0
         out[name] = json.loads((tmp_path / name / "summary.json").read_text())
@@ -163,21 +168,21 @@ def test_lane_pitch_is_refused_for_a_model_without_the_car_plane_prior(marked_ro
     path = export_model(BEVGS(cfg.model, cfg.data.input_size), cfg, tmp_path / "none.safetensors", {"name": "t"})
     image, cam = marked_road
     code = main(["reconstruct", str(image), "--camera", str(cam), "--ckpt", str(path), "--out", str(tmp_path / "r"),
-                 "--lane-pitch"])
+                 "--plane", "lanes"])
     assert code != 0
-    assert "--lane-pitch turns the car plane's mount, and this model reads none" in capsys.readouterr().err
+    assert "--plane lanes turns the car plane's mount, and this model reads none" in capsys.readouterr().err
 
 
-# ------------------------------------------------------------------ bevgs eval --lane-pitch
+# ------------------------------------------------------------------ bevgs eval --plane lanes
 
 
 def test_eval_samples_carry_a_usable_tilt_and_leave_the_other_frames(synth_root, monkeypatch):
     """``LanePitchSamples`` turns the mount of the frames whose markings gave a usable tilt,
     read on the same frame at full resolution, and leaves the others as they were."""
-    import bevgs.eval.lane as lane_mod
+    import bevgs.plane.lane_samples as lane_mod
     from bevgs.config import get_preset
     from bevgs.data.samples import open_samples
-    from bevgs.model.lane_pitch import Line
+    from bevgs.plane.lanes import Line
 
     cfg = get_preset("cpu")
     plain = open_samples(synth_root, cfg, "train", "geometry")
@@ -210,7 +215,7 @@ def test_eval_with_lane_pitch_reports_it_and_refuses_a_model_without_a_mount(syn
 
     out = tmp_path / "ev"
     assert main(["eval", "--data", str(synth_root), "--split", "train", "--limit", "2", "--out", str(out),
-                 "--lane-pitch", "--no-examples"]) == 0
+                 "--plane", "lanes", "--no-examples"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["lane_pitch"]["frames"] == 2 and len(metrics["lane_pitch"]["per_frame"]) == 2
     assert "lane pitch: usable on" in capsys.readouterr().out

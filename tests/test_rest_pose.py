@@ -13,7 +13,7 @@ from bevgs.data.synth.features import add_speed_hump
 from bevgs.data.synth.poses import FOOTPRINT, SUSPENSION_SIGMAS, DrivePath, footprint_plane, rest_poses
 from bevgs.data.synth.scene import DETAIL_RES, RoadScene
 from bevgs.data.synth.truth import frame_ground_truth
-from bevgs.model.car_plane import CarPlane
+from bevgs.plane.car import CarPlane
 
 
 def _road(base=(0.0, 0.0, 0.0), hump_at=None):

@@ -90,7 +90,7 @@ def test_calibrate_writes_the_run_with_its_spread_fitted_to_its_errors(synth_roo
     from torch.utils.data import DataLoader
 
     from bevgs.data.samples import open_samples
-    from bevgs.eval.track import TrackPlaneSamples
+    from bevgs.plane.track_samples import TrackPlaneSamples
 
     ds = TrackPlaneSamples(open_samples(synth_root, after.config, "train", "geometry"), synth_root, "train",
                            after.config)

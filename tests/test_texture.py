@@ -356,7 +356,7 @@ def test_the_models_common_score_is_over_exactly_the_pixels_the_warp_is_scored_o
     from bevgs.losses import splat_mask
     from bevgs.metrics.image import masked_psnr
     from bevgs.model.bevgs import target_views
-    from bevgs.model.car_plane import warp_views
+    from bevgs.model.warp import warp_views
 
     cfg = tiny_cfg()
     torch.manual_seed(0)

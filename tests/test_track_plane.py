@@ -1,4 +1,4 @@
-"""The road's tilt against the car plane from the drive's other poses (bevgs.model.track_plane),
+"""The road's tilt against the car plane from the drive's other poses (bevgs.plane.track),
 on INS records written here for a car on a graded planar road, and through the commands."""
 
 from __future__ import annotations
@@ -13,10 +13,12 @@ import torch
 
 from bevgs.frames import (GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, enu_to_lla, ins_angles, ins_pose, rot_x, rot_z,
                           vert2cam)
-from bevgs.model.car_plane import CarPlane
-from bevgs.model.track_plane import (OFFSET_PRIOR_CM, ROLL_PRIOR_CM_PER_M, TILT_PRIOR_CM_PER_M, TRACK_AHEAD_M,
-                                     TRACK_BEHIND_M, TRACK_POINT_NOISE_CM, TRACK_SD_SCALE, TrackPlane, drive_order,
-                                     elevation_sd, track_plane, track_planes)
+from bevgs.config import PlaneConfig
+from bevgs.plane.car import CarPlane
+from bevgs.plane.track import TRACK_AHEAD_M, TrackPlane, drive_order, elevation_sd, track_plane, track_planes
+
+#: The default priors the fits below are made with.
+P = PlaneConfig()
 
 LLA_REF = (116.3, 39.9, 50.0)
 #: The calibration: a camera pitched 18 deg down on a level car, LiDAR at the camera.
@@ -81,7 +83,7 @@ def test_frames_are_read_within_reach_ahead_and_behind():
     ahead = track_plane(records[0], records[1:], R_L2C, T_L2C)
     assert ahead.points == ahead.ahead == int(TRACK_AHEAD_M // 1.2)
     behind = track_plane(records[10], records[:10], R_L2C, T_L2C)
-    assert behind.points == int(TRACK_BEHIND_M // 1.2) and behind.ahead == 0
+    assert behind.points == int(P.track_behind_m // 1.2) and behind.ahead == 0
     # the road behind a frame pitched by its suspension shows the pitch too
     records = drive(0.03, 0.4, [0.0] * 4 + [math.radians(0.3)])
     tp = track_plane(records[-1], records[:-1], R_L2C, T_L2C)
@@ -113,15 +115,15 @@ def test_each_frame_reads_the_later_frames_of_its_own_drive():
 def test_the_fits_sd_follows_its_covariance_over_the_grid():
     tp = TrackPlane(0.0, 0.0, 0.1, 20, 20, cov=(0.04, -0.005, 0.01), noise_cm=0.4)
     x, z = GEOMETRY_GRID.centres()
-    want = np.sqrt(TRACK_SD_SCALE ** 2 * (0.04 - 0.01 * z + 0.01 * z * z) + (ROLL_PRIOR_CM_PER_M * x) ** 2)
+    want = np.sqrt(P.track_sd_scale ** 2 * (0.04 - 0.01 * z + 0.01 * z * z) + (P.roll_prior_cm_per_m * x) ** 2)
     np.testing.assert_allclose(tp.sd_map(), want, rtol=1e-6)
     np.testing.assert_allclose(tp.sd_map(scale=1.0), np.sqrt(0.04 - 0.01 * z + 0.01 * z * z
-                                                             + (ROLL_PRIOR_CM_PER_M * x) ** 2), rtol=1e-6)
+                                                             + (P.roll_prior_cm_per_m * x) ** 2), rtol=1e-6)
     assert replace(tp, causal=True).sd_map()[80, 32] < tp.sd_map()[80, 32]  # the past's scale is the smaller
     # with nothing in reach, the priors' spread itself
     none = track_plane(drive(0.0, 0.0, [0.0])[0], [], R_L2C, T_L2C)
-    np.testing.assert_allclose(none.sd_map(), np.sqrt(OFFSET_PRIOR_CM ** 2 + (TILT_PRIOR_CM_PER_M * z) ** 2
-                                                      + (ROLL_PRIOR_CM_PER_M * x) ** 2), rtol=1e-6)
+    np.testing.assert_allclose(none.sd_map(), np.sqrt(P.offset_prior_cm ** 2 + (P.pitch_prior_cm_per_m * z) ** 2
+                                                      + (P.roll_prior_cm_per_m * x) ** 2), rtol=1e-6)
     # a fit on one point behind, scaled up, would be less sure than no fit: it is held at the priors'
     few = drive(0.0, 0.0, [0.0, 0.0])
     one = replace(track_plane(few[1], few[:1], R_L2C, T_L2C), causal=True)
@@ -137,7 +139,7 @@ def test_a_road_that_bends_along_the_path_makes_the_fit_less_sure():
     for k, r in enumerate(bent):
         r["alt"] -= 1000.0 * 0.5 * 2e-4 * (k * 1.2) ** 2  # alt in mm; curvature 2e-4 / m
     bend = track_plane(bent[0], bent[1:], R_L2C, T_L2C)
-    assert tp.noise_cm < TRACK_POINT_NOISE_CM < bend.noise_cm
+    assert tp.noise_cm < P.track_point_noise_cm < bend.noise_cm
     sd, sd_bend = tp.sd_map(), bend.sd_map()
     assert (sd_bend > sd).all()
     # the road behind alone: the farther ahead of the points, the less sure (row 0 is the far edge)
@@ -151,14 +153,14 @@ def test_the_elevation_sd_adds_the_plane_to_the_spread():
     torch.testing.assert_close(elevation_sd(torch.tensor([0.0, 1.0]), torch.tensor([2.0, 0.0])), torch.tensor([2.0, 1.0]))
 
 
-# ------------------------------------------------------------------ bevgs eval --track-plane
+# ------------------------------------------------------------------ bevgs eval --plane track
 
 
 @pytest.mark.slow
 def test_eval_samples_carry_the_track_tilt(synth_root):
     from bevgs.config import get_preset
     from bevgs.data.samples import open_samples
-    from bevgs.eval.track import TrackPlaneSamples
+    from bevgs.plane.track_samples import TrackPlaneSamples
 
     cfg = get_preset("cpu")
     plain = open_samples(synth_root, cfg, "train", "geometry")
@@ -189,7 +191,7 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
 
     out = tmp_path / "ev"
     assert main(["eval", "--data", str(synth_root), "--split", "train", "--limit", "3", "--out", str(out),
-                 "--track-plane", "--no-examples"]) == 0
+                 "--plane", "track", "--no-examples"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["track_plane"]["frames"] == 3 and len(metrics["track_plane"]["per_frame"]) == 3
     assert "track plane (drive): other frames in reach on" in capsys.readouterr().out
@@ -197,7 +199,7 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
     assert "track plane's sd" in metrics["uncertainty_calibration"]["uncertainty"]
     assert metrics["offset_bin_calibration"]["n_cells"] == metrics["uncertainty_calibration"]["n_cells"]
     aae = {}
-    for flag in ([], ["--track-plane"]):
+    for flag in ([], ["--plane", "track"]):
         d = tmp_path / f"cp{len(flag)}"
         assert main(["eval", "--data", str(synth_root), "--split", "train", "--baseline", "car-plane",
                      "--out", str(d), "--no-examples", *flag]) == 0
@@ -208,10 +210,10 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
     assert aae[1]["uncertainty_calibration"]["spearman_rho"] is not None
     assert aae[1]["aae_cm"] != aae[0]["aae_cm"]
     code = main(["eval", "--data", str(synth_root), "--baseline", "flat", "--out", str(tmp_path / "f"),
-                 "--track-plane"])
+                 "--plane", "track"])
     assert code != 0 and "the 'flat' baseline reads none" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # one source of tilt at a time
-        main(["eval", "--data", str(synth_root), "--lane-pitch", "--track-plane", "--out", str(tmp_path / "g")])
+    with pytest.raises(SystemExit):  # one plane at a time, whatever the spelling
+        main(["eval", "--data", str(synth_root), "--plane", "lanes", "--track-plane", "--out", str(tmp_path / "g")])
     assert "not allowed with argument" in capsys.readouterr().err
 
 
@@ -248,8 +250,8 @@ def test_eval_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth
     cfg.model.pretrained, cfg.model.geometry_prior = False, "none"
     path = export_model(BEVGS(cfg.model, cfg.data.input_size), cfg, tmp_path / "none.safetensors", {"name": "t"})
     code = main(["eval", "--data", str(synth_root), "--ckpt", str(path), "--out", str(tmp_path / "e"),
-                 "--track-plane", "--limit", "1"])
-    assert code != 0 and "--track-plane turns the car plane's mount, and this model reads none" \
+                 "--plane", "track", "--limit", "1"])
+    assert code != 0 and "--plane track turns the car plane's mount, and this model reads none" \
         in capsys.readouterr().err
 
 
@@ -259,25 +261,25 @@ def test_training_with_track_plane_gives_the_frames_the_turned_mount(synth_root,
     from bevgs.cli import build_parser
     from bevgs.commands._args import overrides_from_args
     from bevgs.config import apply_overrides, get_preset, load_config
-    from bevgs.eval.track import TrackPlaneSamples
+    from bevgs.plane.track_samples import TrackPlaneSamples
 
-    args = build_parser().parse_args(["train", "geometry", "--data", "d", "--out", "o", "--track-plane"])
+    args = build_parser().parse_args(["train", "geometry", "--data", "d", "--out", "o", "--plane", "track"])
     cfg = apply_overrides(get_preset("cpu"), overrides_from_args(args, "geometry"))
     assert cfg.train.track_plane and not get_preset("cpu").train.track_plane
     cfg.data.image_scale, cfg.model.pretrained, cfg.model.channels, cfg.model.n_anchors = 0.125, False, 8, 3
     cfg.train.epochs, cfg.train.batch_size = 1, 2
     seen = []
-    real = geo.tilted_samples
-    monkeypatch.setattr(geo, "tilted_samples", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
+    real = geo.plane_samples
+    monkeypatch.setattr(geo, "plane_samples", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1])
     geo.train_geometry(synth_root, cfg, tmp_path / "r", val_split=None, progress=False, max_steps_per_epoch=1)
     assert len(seen) == 1 and isinstance(seen[0], TrackPlaneSamples) and seen[0].summary()["used"] > 0
     assert load_config(tmp_path / "r").train.track_plane
-    # bevgs compare --track-plane: an extra row for the run and for the car plane, none for the flat road
+    # bevgs compare --plane track: an extra row for the run and for the car plane, none for the flat road
     from bevgs.cli import main
 
     cmp_dir = tmp_path / "cmp"
     assert main(["compare", "--data", str(synth_root), "--split", "train", "--out", str(cmp_dir), "--run",
-                 f"bevgs={tmp_path / 'r'}", "--baselines", "flat,car-plane", "--track-plane", "--no-examples"]) == 0
+                 f"bevgs={tmp_path / 'r'}", "--baselines", "flat,car-plane", "--plane", "track", "--no-examples"]) == 0
     rows = json.loads((cmp_dir / "comparison.json").read_text())["rows"]
     assert [r["name"] for r in rows] == ["bevgs", "bevgs+track", "flat", "car-plane", "car-plane+track"]
     assert rows[1]["label"].endswith("moved by the drive's other poses")
@@ -319,9 +321,9 @@ def test_reconstruct_with_track_plane_reads_the_later_frames_in_the_index(synth_
     ins = tmp_path / "ins.json"
     ins.write_text(json.dumps({k: first[k] for k in ("yaw", "pitch", "roll")}))
     code = main(["reconstruct", str(image), "--calib", str(calib), "--ins", str(ins), "--out", str(tmp_path / "n"),
-                 "--track-plane"])
-    assert code != 0 and "--track-plane reads the other frames of the drive" in capsys.readouterr().err
+                 "--plane", "track"])
+    assert code != 0 and "--plane track reads the other frames of the drive" in capsys.readouterr().err
     code = main(["reconstruct", str(image), "--calib", str(calib), "--index", str(index), "--out",
-                 str(tmp_path / "p"), "--track-plane", "past", "--video-frames", "2"])
+                 str(tmp_path / "p"), "--plane", "track-past", "--video-frames", "2"])
     assert code == 0  # the drive's first frame: nothing before it
     assert json.loads((tmp_path / "p" / "summary.json").read_text())["track_plane"]["points"] == 0

@@ -23,10 +23,7 @@ import numpy as np
 
 from .infer.camera_file import CameraFileError, CameraSpec
 from .model.loading import LoadedModel
-
-#: The planes ``reconstruct(plane=...)`` gives the model's prior (``--lane-pitch`` and
-#: ``--track-plane [past]`` on the command line).
-PLANES = ("car", "lanes", "track", "track-past")
+from .plane import PLANES, check_plane  # PLANES: the planes reconstruct(plane=...) takes, as --plane
 
 
 @dataclass
@@ -101,18 +98,18 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
 
     ``camera``: a camera file or ``CameraSpec``; or ``calib`` (RSRD calibration pickle)
     with ``ins`` (the frame's INS record). ``model``: a ``load_model`` result or what it
-    takes (default: the shipped model). ``plane``: what the model's car-plane prior is
-    built from: ``car`` (the mount as calibrated), ``lanes`` (turned by the image's lane
-    markings), ``track`` / ``track-past`` (moved by the road under ``drive``: the INS
-    records of the drive's other frames, or its earlier ones alone, e.g. an index chunk
-    read with ``bevgs.data.rsrd.load_index``; records of other drives are left out;
-    needs ``calib``)."""
+    takes (default: the shipped model). ``plane`` (one of ``PLANES``, as ``--plane`` on the
+    command line): what the model's car-plane prior is built from: ``car`` (the mount as
+    calibrated), ``lanes`` (turned by the image's lane markings), ``track`` / ``track-past``
+    (moved by the road under ``drive``: the INS records of the drive's other frames, or its
+    earlier ones alone, e.g. an index chunk read with ``bevgs.data.rsrd.load_index``; records
+    of other drives are left out; needs ``calib``), each with the priors of the model's
+    config (``config.plane``, ``bevgs.config.PlaneConfig``)."""
     from PIL import Image
 
     from .infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
 
-    if plane not in PLANES:
-        raise ValueError(f"unknown plane {plane!r}; expected one of {PLANES}")
+    check_plane(plane)
     loaded = model if isinstance(model, LoadedModel) else load_model(model)
     spec = camera_spec(camera, calib, ins)
     pil = image if isinstance(image, Image.Image) else load_user_image(Path(image))
@@ -128,14 +125,14 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
         from .infer.reconstruct import lane_pitch_mount
 
         R_l2c, lanes = lane_pitch_mount(pil, spec, cfg)
-        meta["lane_pitch"] = lanes.to_dict()
+        meta["lane_pitch"] = lanes.to_dict(cfg.plane)
     elif plane in ("track", "track-past"):
         R_l2c, offset, track = _track(loaded, spec, calib, ins, drive, plane)
         meta["track_plane"] = {**track.to_dict(), "offset_given": offset is not None}
     rec = predict(loaded.model, x, cam, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset)
     if track is not None:
         from .frames import GEOMETRY_GRID
-        from .model.track_plane import elevation_sd
+        from .plane.track import elevation_sd
 
         rec.uncertainty = elevation_sd(rec.uncertainty, track.sd_map(GEOMETRY_GRID.scaled(rec.scale))).astype(np.float32)
         rec.uncertainty_kind = "bin spread + track plane sd"
@@ -145,23 +142,19 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
 
 def _track(loaded: LoadedModel, spec: CameraSpec, calib, ins, drive, plane: str):
     """(mount, prior offset in cm or None, TrackPlane) of ``plane="track"`` / ``"track-past"``."""
-    from dataclasses import replace
-
     import torch
 
     from .data.rsrd import load_calibration
     from .infer.camera_file import load_ins_record
-    from .model.track_plane import track_plane
+    from .plane.track import frame_track_plane
 
     if calib is None or ins is None or not drive:
         raise CameraFileError(f"plane={plane!r} reads the other frames of the drive: give calib=, ins= and drive= "
                               "(the INS records of the drive's other frames)")
     record = ins if isinstance(ins, dict) else load_ins_record(ins)
-    others = [r for r in drive if r.get("path") == record.get("path") and r.get("time") != record.get("time")]
-    if plane == "track-past":
-        others = [r for r in others if r["time"] < record["time"]]
     cal = load_calibration(Path(calib))
-    tp = replace(track_plane(record, others, cal.R, cal.T, spec.camera_height), causal=plane == "track-past")
+    tp = frame_track_plane(record, drive, cal.R, cal.T, spec.camera_height, plane == "track-past",
+                           loaded.config.plane)
     if not tp.usable:
         return spec.R_l2c, None, tp
     takes_offset = "prior_offset_cm" in getattr(loaded.model, "optional_inputs", ())

@@ -127,7 +127,7 @@ class TrainConfig:
     # 0 is the unweighted term and what configs written before it mean
     relief_weight: float = 0.0
     # geometry training: each frame's mount is turned by the tilt the drive's other poses show
-    # (bevgs.model.track_plane), the prior the model is then evaluated with (``--track-plane``);
+    # (bevgs.plane.track), the prior the model is then evaluated with (``--plane track``);
     # False is the car plane of the frame's own INS record and what configs written before it mean
     track_plane: bool = False
     # texture training: the right view's render is mapped onto its target by the closed-form
@@ -137,11 +137,56 @@ class TrainConfig:
 
 
 @dataclass
+class PlaneConfig:
+    """The priors of the planes a model's car-plane prior is built from (``bevgs.plane``),
+    fitted to the synthetic generator's training frames (its ``rest`` pose: the suspension's
+    pitch and bounce). Saved with the model (its config's ``plane`` section; a model saved
+    before it existed has these defaults) and refitted on a user's own frames by ``bevgs
+    calibrate`` (``bevgs.plane.fit``: the fields marked *refitted*; the others are kept).
+
+    * ``pitch_prior_cm_per_m`` (*refitted*): spread of the car plane's tilt against the road,
+      the sd of the z-tilt of GT - car plane over the training frames (0.39 cm/m over 642
+      frames). The prior of the lane markings' tilt (``LanePitch.shrunk``) and of the track
+      fit's tilt.
+    * ``se_floor_cm_per_m`` (*refitted*): error of a lane tilt beyond its own standard error,
+      added to it in quadrature where the tilt is shrunk (the estimate's errors are correlated
+      along a line; the markings and the GT's plane do not measure quite the same tilt). Fitted
+      on the 73 usable frames of every 8th training frame so that the least-squares gain of the
+      GT's tilt on the shrunk one is 1.
+    * ``offset_prior_cm``: spread of the car plane's offset at the camera's foot (the bounce).
+    * ``track_point_noise_cm``: error of one track point's elevation (the bounce, 0.3 cm, and
+      the footprint plane's smoothing of the road under the car).
+    * ``track_behind_m``: track points used at most this far behind the camera (3, 5 and 8 m
+      tried on the training frames; 5 was best: farther back the road's grade has changed).
+    * ``noise_pseudo_points``: the track fit's noise is the rms of its residuals shrunk
+      towards ``track_point_noise_cm`` with this many pseudo-points (1, 3, 10 and 100 tried).
+    * ``track_sd_scale``, ``track_sd_scale_past`` (*refitted*): spread of the moved car plane's
+      error along the path over the track fit's own sd (its points' errors are correlated),
+      with the frames before and after a frame and (``track-past``) before it alone: the rms
+      of the error's least-squares offset and slope along the path over the rms of
+      ``TrackPlane.sd_map`` at scale 1 without the roll, over every 4th training frame.
+    * ``roll_prior_cm_per_m`` (*refitted*): sd of that error's slope across the road, which
+      one line of track points cannot see.
+    """
+
+    pitch_prior_cm_per_m: float = 0.39
+    se_floor_cm_per_m: float = 0.34
+    offset_prior_cm: float = 0.3
+    track_point_noise_cm: float = 0.4
+    track_behind_m: float = 5.0
+    noise_pseudo_points: int = 3
+    track_sd_scale: float = 1.84
+    track_sd_scale_past: float = 1.38
+    roll_prior_cm_per_m: float = 0.37
+
+
+@dataclass
 class Config:
     preset: str = "paper"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    plane: PlaneConfig = field(default_factory=PlaneConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -183,7 +228,9 @@ def get_preset(name: str) -> Config:
 #: Fields that must be at least 1 when they are overridden.
 POSITIVE_FIELDS = {("train", "epochs"), ("train", "batch_size"), ("model", "channels"), ("model", "texture_factor"),
                    ("model", "gaussian_upsample")}
-SECTIONS = ("data", "model", "train")
+SECTIONS = ("data", "model", "train", "plane")
+#: The dataclass of each section.
+SECTION_CLASSES = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "plane": PlaneConfig}
 
 
 def _r(lo, hi, what="", unit="", open_lo=False):
@@ -220,6 +267,15 @@ FIELD_LIMITS = {
     ("train", "bin_weight"): _r(0.0, 100.0),
     ("train", "shape_weight"): _r(0.0, 100.0),
     ("train", "relief_weight"): _r(0.0, 100.0),
+    ("plane", "pitch_prior_cm_per_m"): _r(0.0, 100.0, "spread of the car plane's tilt", "cm/m", open_lo=True),
+    ("plane", "se_floor_cm_per_m"): _r(0.0, 100.0, "lane tilt error beyond its standard error", "cm/m"),
+    ("plane", "offset_prior_cm"): _r(0.0, 100.0, "spread of the car plane's offset", "cm", open_lo=True),
+    ("plane", "track_point_noise_cm"): _r(0.0, 100.0, "error of a track point", "cm", open_lo=True),
+    ("plane", "track_behind_m"): _r(0.0, 1000.0, "reach of the track behind the camera", "m"),
+    ("plane", "noise_pseudo_points"): _r(0, 10_000, "pseudo-points of the track fit's noise"),
+    ("plane", "track_sd_scale"): _r(0.0, 100.0, "track plane sd scale", open_lo=True),
+    ("plane", "track_sd_scale_past"): _r(0.0, 100.0, "track plane sd scale, earlier frames alone", open_lo=True),
+    ("plane", "roll_prior_cm_per_m"): _r(0.0, 100.0, "sd of the plane's slope across the road", "cm/m"),
 }
 #: The accepted values of the fields that name a choice.
 FIELD_CHOICES = {
@@ -241,7 +297,7 @@ def _field_types(cls) -> dict[str, str]:
 def check_field(section: str, name: str, value, source, typ: str | None = None):
     """``value`` of ``section.name`` checked against its type and ``FIELD_LIMITS`` /
     ``FIELD_CHOICES``; returns it (an integral float of an int field as an int)."""
-    cls = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig}[section]
+    cls = SECTION_CLASSES[section]
     typ = typ or _field_types(cls)[name]
     where = f"{source}: '{section}.{name}'"
     if typ == "bool":
@@ -264,7 +320,7 @@ def check_field(section: str, name: str, value, source, typ: str | None = None):
 def field_type(section: str, name: str) -> str:
     """The type ``section.name`` is declared with ("int", "float", "bool", "str"); the command
     line's ``commands._types.arg_field`` parses an option by it."""
-    cls = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig}[section]
+    cls = SECTION_CLASSES[section]
     return _field_types(cls)[name]
 
 
@@ -322,6 +378,7 @@ def config_from_dict(d: dict, source: str = "config") -> Config:
     cfg.data = build(DataConfig, sub["data"], "'data'", "data")
     cfg.model = build(ModelConfig, sub["model"], "'model'", "model")
     cfg.train = build(TrainConfig, sub["train"], "'train'", "train")
+    cfg.plane = build(PlaneConfig, sub["plane"], "'plane'", "plane")
     return cfg
 
 

@@ -4,7 +4,9 @@ line into config overrides (``overrides_from_args``; applied by ``config.apply_o
 from __future__ import annotations
 
 import argparse
+import sys
 
+from ..plane import PLANES
 from ._types import arg_field, arg_int
 
 #: Most torch CPU threads ``--threads`` may ask for.
@@ -76,12 +78,59 @@ TRACK_PLANE_MODES = {"drive": "the frames before and after it", "past": "the fra
 
 
 def add_track_plane_argument(p, what: str) -> None:
-    """``--track-plane [drive|past]`` (``bevgs.model.track_plane``): ``what`` says what takes it."""
+    """``--track-plane [drive|past]`` (``bevgs.plane.track``) of ``bevgs map``, until it takes
+    ``--plane`` (``add_plane_argument``): ``what`` says what takes it."""
     p.add_argument("--track-plane", nargs="?", const="drive", choices=sorted(TRACK_PLANE_MODES),
                    help=f"give {what} each frame's road tilt and offset fitted to the road under the other frames "
-                        "of its drive (bevgs.model.track_plane): 'drive' (the default) reads "
+                        "of its drive (bevgs.plane.track): 'drive' (the default) reads "
                         f"{TRACK_PLANE_MODES['drive']}, 'past' {TRACK_PLANE_MODES['past']}; needs a model with "
                         "the car-plane prior; the output records what was given (track_plane)")
+
+
+#: The spellings ``--plane`` replaces, kept for one release: option -> {its value (None: the
+#: option alone) -> the plane}.
+OLD_LANE_PITCH = {"--lane-pitch": {None: "lanes"}}
+OLD_TRACK_PLANE = {"--track-plane": {None: "track", "drive": "track", "past": "track-past"}}
+OLD_TRACK_FLAG = {"--track-plane": {None: "track"}}
+
+
+class _OldPlaneOption(argparse.Action):
+    """An old spelling of ``--plane``: sets ``plane`` and says on stderr what to write instead."""
+
+    def __init__(self, option_strings, dest, planes: dict, **kw):
+        self.planes = planes
+        super().__init__(option_strings, dest, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        value = values if isinstance(values, str) else None
+        plane = self.planes[value]
+        given = option_string + (f" {value}" if value else "")
+        print(f"warning: {given} is deprecated and will be removed in the next release; use --plane {plane}",
+              file=sys.stderr)
+        setattr(namespace, self.dest, plane)
+
+
+def add_plane_argument(p, what: str, planes=tuple(PLANES), old: dict | None = None, extra: str = "") -> None:
+    """``--plane`` (``bevgs.plane.PLANES``, or those of them in ``planes``; default ``car``)
+    into ``args.plane``: the plane ``what`` is built from; ``extra``: more of its help. ``old``:
+    the spellings it replaces that the command took (``OLD_LANE_PITCH``, ``OLD_TRACK_PLANE``,
+    ``OLD_TRACK_FLAG``, merged), kept for one release: they set ``args.plane`` too and print a
+    deprecation message to stderr. All are mutually exclusive."""
+    unknown = [k for k in planes if k not in PLANES]
+    if unknown:
+        raise ValueError(f"unknown planes {unknown}; expected some of {list(PLANES)}")
+    group = p.add_mutually_exclusive_group()
+    told = "; ".join(f"{k}: {PLANES[k]}" for k in planes)
+    group.add_argument("--plane", choices=planes, default="car",
+                       help=f"the plane {what} is built from (default car) - {told}. The planes but car need a "
+                            "model with the car-plane prior; the output records what each gave (lane_pitch, "
+                            f"track_plane){extra}")
+    for option, values in (old or {}).items():
+        named = sorted(v for v in values if v is not None)
+        kw = {"nargs": "?", "const": None, "choices": named, "metavar": "|".join(named)} if named else {"nargs": 0}
+        instead = ", ".join(f"{option}{' ' + v if v else ''}: --plane {p}" for v, p in values.items())
+        group.add_argument(option, dest="plane", action=_OldPlaneOption, planes=values, default=argparse.SUPPRESS,
+                           help=f"deprecated, kept for one release ({instead})", **kw)
 
 
 def overrides_from_args(args, branch: str) -> dict:
@@ -102,7 +151,7 @@ def overrides_from_args(args, branch: str) -> dict:
         train["bin_weight"] = get("bin_weight")
         train["shape_weight"] = get("shape_weight")
         train["relief_weight"] = get("relief_weight")
-        train["track_plane"] = True if get("track_plane") else None
+        train["track_plane"] = True if get("plane") == "track" else None
     elif branch == "texture":
         if get("backbone"):
             raise ValueError("--backbone names E_g, which is frozen here; use --texture-backbone for E_t")

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ._args import add_budget_arguments, overrides_from_args, set_threads
+from ._args import OLD_TRACK_FLAG, add_budget_arguments, add_plane_argument, overrides_from_args, set_threads
 from ._types import arg_int, arg_limit
 from .eval import sweep_sources
 
@@ -27,10 +27,13 @@ BASELINE_NAMES = ("flat", "car-plane", "plane-fit", "warp")
 #: Baselines a comparison may add beyond the default ones: the plane sweep (slower: it matches
 #: the full-resolution views of its sources).
 EXTRA_BASELINES = ("sweep",)
-#: Baselines that read the car plane's mount (and so take ``--track-plane``).
+#: Baselines that read the car plane's mount (and so take ``--plane``).
 MOUNTED_BASELINES = ("car-plane", "warp")
-#: Row names and labels of the ``--track-plane`` rows.
-TILT_SUFFIX = {"track": "+track"}
+
+
+def plane_suffix(plane: str) -> str:
+    """What a row's name adds for its ``--plane`` (nothing for the car plane)."""
+    return "" if plane == "car" else f"+{plane}"
 
 
 def register(sub):
@@ -53,9 +56,10 @@ def register(sub):
                         "repeat for more rows (default: one row, right)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
-    p.add_argument("--track-plane", action="store_true",
-                   help="also evaluate every run and baseline that reads the car plane's mount with each frame's "
-                        "tilt and offset from the drive's other poses ('bevgs eval --track-plane'), as extra rows")
+    add_plane_argument(p, "the extra rows' car-plane prior", old=OLD_TRACK_FLAG,
+                       extra="; but car: every run and baseline that reads the car plane's mount is also evaluated "
+                             "with it ('bevgs eval --plane'), as extra rows, and with track the runs of --train are "
+                             "trained with it ('bevgs train geometry --plane track')")
     p.add_argument("--eval-batch-size", type=arg_int(1, 4096), default=4)
     p.add_argument("--no-examples", action="store_true", help="skip the per-model best/median/worst figures")
     add_budget_arguments(p)
@@ -100,7 +104,7 @@ def run(args) -> int:
     from ..config import apply_overrides, get_preset, load_config
     from ..device import resolve_device
     from ..eval import run_geometry_eval
-    from ..eval.geometry import TILT_LABELS
+    from ..eval.geometry import PLANE_LABELS
     from ..eval.report import segment_figure
     from ..fileio import atomic_save_figure, atomic_write_csv, atomic_write_text
     from ..train import train_geometry
@@ -138,29 +142,29 @@ def run(args) -> int:
     preset = args.preset or (presets.pop() if presets else "cpu")
 
     rows = []
-    tilts = [None, "track"] if args.track_plane else [None]
-    learned = [(name, run_dir, tilt) for name, run_dir in runs.items() for tilt in tilts
-               if tilt is None or _reads_the_mount(run_dir)]
-    for name, run_dir, tilt in learned:
-        rep = run_geometry_eval(args.data, out / "eval" / (name + TILT_SUFFIX.get(tilt, "")), ckpt=run_dir,
+    planes = ["car"] + ([args.plane] if args.plane != "car" else [])
+    learned = [(name, run_dir, plane) for name, run_dir in runs.items() for plane in planes
+               if plane == "car" or _reads_the_mount(run_dir)]
+    for name, run_dir, plane in learned:
+        rep = run_geometry_eval(args.data, out / "eval" / (name + plane_suffix(plane)), ckpt=run_dir,
                                 preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
-                                examples=not args.no_examples, tilt=tilt)
+                                examples=not args.no_examples, plane=plane)
         info = {}
         if (Path(run_dir) / "run.json").is_file():
             info = json.loads((Path(run_dir) / "run.json").read_text())
         ck = torch.load(rep["checkpoint"], map_location="cpu", weights_only=True)
-        rows.append({"name": name + TILT_SUFFIX.get(tilt, ""), "arch": rep["arch"],
-                     "label": LABELS.get(name, name) + TILT_LABELS.get(tilt, ""), **_pick(rep),
+        rows.append({"name": name + plane_suffix(plane), "arch": rep["arch"],
+                     "label": LABELS.get(name, name) + PLANE_LABELS.get(plane, ""), **_pick(rep),
                      "parameters": sum(v.numel() for k, v in ck["model"].items()
                                        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))),
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
-    for name, tilt in [(b, t) for b in baselines for t in tilts if t is None or b in MOUNTED_BASELINES]:
+    for name, plane in [(b, t) for b in baselines for t in planes if t == "car" or b in MOUNTED_BASELINES]:
         for sources in ((args.sweep_sources or [("right",)]) if name == "sweep" else [None]):
-            row = name + (f"-{'+'.join(sources)}" if sources else "") + TILT_SUFFIX.get(tilt, "")
+            row = name + (f"-{'+'.join(sources)}" if sources else "") + plane_suffix(plane)
             rep = run_geometry_eval(args.data, out / "eval" / row, baseline=name,
                                     preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
-                                    examples=not args.no_examples, camera_height=args.camera_height, tilt=tilt,
+                                    examples=not args.no_examples, camera_height=args.camera_height, plane=plane,
                                     sources=sources)
             rows.append(_baseline_row(row, name, rep))
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ._args import add_track_plane_argument, set_threads
+from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument, set_threads
 from ._types import arg_float, arg_int, arg_limit
 from .train import image_scale
 
@@ -61,13 +61,9 @@ def register(sub):
     p.add_argument("--batch-size", type=arg_int(1), default=4)
     p.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
     p.add_argument("--limit", type=arg_int(1), help="evaluate only the first N frames")
-    tilt = p.add_mutually_exclusive_group()
-    tilt.add_argument("--lane-pitch", dest="tilt", action="store_const", const="lanes",
-                      help="give the model each frame's road tilt read from two or more lane markings, where it is "
-                           "usable (bevgs.model.lane_pitch; a model with the car-plane prior, or the car-plane/warp "
-                           "baseline); metrics.json says "
-                           "on how many frames (lane_pitch)")
-    add_track_plane_argument(tilt, "the model (or the car-plane/warp baseline)")
+    add_plane_argument(p, "the model's car-plane prior (or the car-plane/warp baseline)",
+                       old={**OLD_LANE_PITCH, **OLD_TRACK_PLANE},
+                       extra="; with the priors of the model's config (bevgs.plane; the baselines: the defaults)")
     p.add_argument("--view-scale", type=image_scale,
                    help="full model or the warp baseline: render and score the novel views at this scale of the "
                         "528 x 960 cropped frame (0.5: 264 x 480, 0.75: 396 x 720, 1: 528 x 960) instead of the "
@@ -135,13 +131,6 @@ def _empty_note(r: dict) -> None:
               "(their rows in per_sample.csv are empty); check their point clouds")
 
 
-def tilt_of(args) -> str | None:
-    """The evaluation's ``tilt`` (``bevgs.eval.tilt.TILT_SOURCES``) from ``--lane-pitch`` or ``--track-plane``."""
-    if args.track_plane:
-        return "track" if args.track_plane == "drive" else "track-past"
-    return args.tilt
-
-
 def _sweep_note(r: dict) -> None:
     sw = r.get("sweep")
     if not sw:
@@ -183,7 +172,7 @@ def _evaluate(args) -> int:
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
-                              lpips_weights=args.lpips_weights, tilt=tilt_of(args), view_scale=args.view_scale)
+                              lpips_weights=args.lpips_weights, plane=args.plane, view_scale=args.view_scale)
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
             _empty_note(r)
             _tilt_note(r)
@@ -205,7 +194,7 @@ def _evaluate(args) -> int:
     r = run_geometry_eval(args.data, args.out, ckpt=args.ckpt, baseline=args.baseline, preset=args.preset,
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
-                          tilt=tilt_of(args), view_scale=args.view_scale, sources=args.sources,
+                          plane=args.plane, view_scale=args.view_scale, sources=args.sources,
                           sweep_options=sweep_options_of(args), sweep_cache=args.sweep_cache)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._args import add_track_plane_argument
+from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument
 from ._types import arg_float, arg_int
 
 
@@ -30,13 +30,9 @@ def register(sub):
                    help="metres ahead of the next-frame view (default 1.0)")
     p.add_argument("--ckpt", help="model: a .safetensors model file, a training run, or an .onnx predictor "
                                   "(bevgs export --format onnx; run by onnxruntime) (default: the shipped model)")
-    tilt = p.add_mutually_exclusive_group()
-    tilt.add_argument("--lane-pitch", action="store_true",
-                      help="read the road's pitch against the car plane from two or more lane markings in the "
-                           "image and give it to the model's car-plane prior where it is usable (bevgs.model."
-                           "lane_pitch); needs a model with the car-plane prior")
-    add_track_plane_argument(tilt, "the model's car-plane prior (with --calib and --index, which holds the drive's "
-                                   "other frames)")
+    add_plane_argument(p, "the model's car-plane prior", old={**OLD_LANE_PITCH, **OLD_TRACK_PLANE},
+                       extra="; track and track-past read the drive's other frames: give --calib and --index, "
+                             "which holds them")
     p.add_argument("--refine", type=arg_int(0, 100000), default=0, metavar="N",
                    help="test-time optimisation iterations (default 0)")
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
@@ -78,26 +74,23 @@ def index_records(args) -> tuple[dict, list[dict]]:
     return record, others
 
 
-def track_plane_of(args, spec):
-    """The ``TrackPlane`` of ``--track-plane``: the frame's record and the other ones of its
-    drive in ``--index`` (``past``: the earlier ones), with the calibration of ``--calib``."""
-    from dataclasses import replace
-
+def track_plane_of(args, spec, config=None):
+    """The ``TrackPlane`` of ``--plane track`` / ``track-past``: the frame's record and the other
+    ones of its drive in ``--index`` (``track-past``: the earlier ones), with the calibration of
+    ``--calib`` and the priors ``config`` (the model's ``PlaneConfig``)."""
     from ..data.rsrd import load_calibration
     from ..infer.camera_file import CameraFileError
-    from ..model.track_plane import track_plane
+    from ..plane.track import frame_track_plane
 
     if not (args.calib and args.index):
-        raise CameraFileError("--track-plane reads the other frames of the drive: give --calib and --index")
+        raise CameraFileError(f"--plane {args.plane} reads the other frames of the drive: give --calib and --index")
     record, others = index_records(args)
-    if args.track_plane == "past":
-        others = [r for r in others if r["time"] < record["time"]]
     cal = load_calibration(Path(args.calib))
-    return replace(track_plane(record, others, cal.R, cal.T, spec.camera_height), causal=args.track_plane == "past")
+    return frame_track_plane(record, others, cal.R, cal.T, spec.camera_height, args.plane == "track-past", config)
 
 
 def track_note(tp, takes_offset: bool) -> str:
-    """One line on what ``--track-plane`` found and did."""
+    """One line on what ``--plane track`` / ``track-past`` found and did."""
     if not tp.usable:
         return "no other frame of this drive in reach in --index: the car plane as it is"
     said = f"{tp.points} frame(s) in reach, {tp.ahead} ahead: tilt {tp.tilt_cm_per_m:+.2f} cm/m"
@@ -107,14 +100,14 @@ def track_note(tp, takes_offset: bool) -> str:
     return said + f", offset {tp.offset_cm:+.2f} cm given to the car plane"
 
 
-def lane_note(lanes) -> str:
-    """One line on what ``--lane-pitch`` found and did."""
+def lane_note(lanes, plane=None) -> str:
+    """One line on what ``--plane lanes`` found and did."""
     if not lanes.found:
         return f"{len(lanes.lines)} line(s), fewer than two: the car plane as it is"
     said = f"{len(lanes.lines)} lines, tilt {lanes.tilt_cm_per_m:+.2f} +- {lanes.se_cm_per_m:.2f} cm/m"
     if not lanes.usable:
         return said + ": too uncertain, the car plane as it is"
-    return said + f": {lanes.to_dict()['applied_cm_per_m']:+.2f} cm/m given to the car plane"
+    return said + f": {lanes.to_dict(plane)['applied_cm_per_m']:+.2f} cm/m given to the car plane"
 
 
 def run(args) -> int:
@@ -149,17 +142,17 @@ def _reconstruct(args, out: Path) -> int:
     for w in warnings:
         print(f"warning: {w}")
     R_l2c, lanes, track, offset = spec.R_l2c, None, None, None
-    if args.lane_pitch or args.track_plane:
+    if args.plane != "car":
         from ..model.inputs import require_mount
 
-        require_mount(model, "--lane-pitch" if args.lane_pitch else "--track-plane")
-    if args.lane_pitch:
+        require_mount(model, f"--plane {args.plane}")
+    if args.plane == "lanes":
         R_l2c, lanes = lane_pitch_mount(image, spec, cfg)
-        print(f"lane pitch: {lane_note(lanes)}")
-    if args.track_plane:
+        print(f"lane pitch: {lane_note(lanes, cfg.plane)}")
+    if args.plane in ("track", "track-past"):
         import torch
 
-        track = track_plane_of(args, spec)
+        track = track_plane_of(args, spec, cfg.plane)
         takes_offset = "prior_offset_cm" in getattr(model, "optional_inputs", ())  # not an older ONNX graph
         if track.usable:
             R_l2c = track.mount(torch.as_tensor(np.asarray(spec.R_l2c, dtype=np.float64))).numpy()
@@ -172,7 +165,7 @@ def _reconstruct(args, out: Path) -> int:
         print(f"warning: {partial}")
     if track is not None:
         from ..frames import GEOMETRY_GRID
-        from ..model.track_plane import elevation_sd
+        from ..plane.track import elevation_sd
 
         rec.uncertainty = elevation_sd(rec.uncertainty, track.sd_map(GEOMETRY_GRID.scaled(rec.scale))).astype(np.float32)
         rec.uncertainty_kind = "bin spread + track plane sd"
@@ -197,7 +190,7 @@ def _reconstruct(args, out: Path) -> int:
             "image_reading": reading, "camera": spec.to_dict(), "refine_iterations": args.refine, "warnings": warnings,
             "uncertainty": rec.uncertainty_kind}
     if lanes is not None:
-        meta["lane_pitch"] = lanes.to_dict()
+        meta["lane_pitch"] = lanes.to_dict(cfg.plane)
     if track is not None:
         meta["track_plane"] = {**track.to_dict(), "offset_given": offset is not None}
     summary = write_summary(out, rec, meta, written)

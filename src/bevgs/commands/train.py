@@ -13,7 +13,8 @@ import os
 import sys
 from pathlib import Path
 
-from ._args import add_budget_arguments, add_texture_arguments, overrides_from_args, set_threads, val_split
+from ._args import (OLD_TRACK_FLAG, add_budget_arguments, add_plane_argument, add_texture_arguments,
+                    overrides_from_args, set_threads, val_split)
 from ._types import arg_field, arg_float, arg_int
 
 
@@ -54,9 +55,10 @@ def register(sub):
                    help="weigh each cell of the shape term by 1 + W x its GT relief (cm, the GT less its own "
                         "plane, counted up to 5 cm), so that potholes and humps count by their depth "
                         "(default 0: unweighted)")
-    g.add_argument("--track-plane", action="store_true",
-                   help="give each training frame the mount turned by the road tilt the drive's other poses show "
-                        "(bevgs.model.track_plane; the car-plane prior), as 'bevgs eval --track-plane' gives it")
+    add_plane_argument(g, "each training frame's car-plane prior", planes=("car", "track"), old=OLD_TRACK_FLAG,
+                       extra="; track: the mount turned by the road tilt the drive's other poses show "
+                             "(bevgs.plane.track), as 'bevgs eval --plane track' gives it (the config's "
+                             "train.track_plane)")
     g.add_argument("--channels", type=int,
                    help="C, the feature channels of both encoders (default: the preset's; cpu 32, paper 128)")
     g.add_argument("--image-scale", type=image_scale,

@@ -26,7 +26,7 @@ ONNX_FORMAT = "bevgs-onnx-1"
 #: Graph inputs: always these three; ``R_l2c`` too for a model with the car-plane prior.
 BASE_INPUTS = ("image", "K", "R_vert2cam")
 #: Graph inputs a feed may leave out (zeros then): a car-plane model's prior offset (cm), which
-#: ``bevgs.model.track_plane`` measures. Graphs exported before it was added lack it.
+#: ``bevgs.plane.track`` measures. Graphs exported before it was added lack it.
 OPTIONAL_INPUTS = ("prior_offset_cm",)
 
 

@@ -18,7 +18,7 @@ not on disk), ``n_samples``, ``splat_fraction``}; and writes ``novel_view.csv``
 
 Beside the model's scores it puts the ``warp`` baseline's (``metrics.json``:
 ``warp`` {``right``, ``next``}): the left image warped through the car plane into
-each view (``bevgs.model.car_plane``), with no learning, scored over the same
+each view (``bevgs.model.warp``), with no learning, scored over the same
 pixels as the model (those of them the warp reaches; ``coverage`` says what share),
 and the model's own scores over exactly those pixels (``psnr_common``, ``ssim_common`` in
 ``right`` and ``next``): the like-for-like comparison, since the pixels the warp does not
@@ -59,10 +59,11 @@ from ..metrics import LPIPSMetric, NovelViewMetrics
 from ..frames import REF_PLANE_Y
 from ..model import load_model
 from ..model.bevgs import render_views, target_views
-from ..model.car_plane import warp_views
 from ..model.exposure import exposure_corrected
-from ..model.inputs import run_model
-from .tilt import TILT_SOURCES, tilted_samples
+from ..model.inputs import require_mount, run_model
+from ..model.warp import warp_views
+from ..plane import PLANE_RECORDS
+from ..plane.samples import plane_samples
 from .loop import evaluate
 from .report import novel_view_figure, pick_examples, write_geometry_report
 
@@ -269,20 +270,23 @@ class NovelViewScorer:
 
 def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = "test", device="cpu",
                   batch_size: int = 4, progress: bool = True, limit: int | None = None,
-                  lpips_weights: str | None = None, backend: str = "auto", tilt: str | None = None,
+                  lpips_weights: str | None = None, backend: str = "auto", plane: str = "car",
                   view_scale: float | None = None) -> dict:
     """Evaluate a full model (``ckpt``: a texture run, a model file, or None for the
     shipped model): geometry metrics + novel-view PSNR/SSIM/LPIPS; write the report to ``out``.
-    ``tilt``: give the model each frame's tilt from the lane markings (``lanes``) or the
-    drive's other poses (``track``, ``track-past``; ``bevgs.eval.tilt``). ``view_scale``:
+    ``plane``: the plane the model's prior is built from (``bevgs.plane.PLANES``): the car
+    plane, or each frame's tilt from the lane markings (``lanes``) or the drive's other poses
+    (``track``, ``track-past``; ``bevgs.plane.samples``), with the priors of the model's
+    config. ``view_scale``:
     render and score the novel views at that image scale of the cropped frame (e.g. 0.5:
     264 x 480) instead of the model's input size."""
     out = Path(out)
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
     model, cfg, meta = loaded.model, loaded.config, loaded.meta
     dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
-    if tilt:
-        dataset = tilted_samples(tilt, dataset, data_root, split, cfg, model, "this model")
+    if plane != "car":
+        require_mount(model, f"--plane {plane}")
+        dataset = plane_samples(plane, dataset, data_root, split, cfg)
     scored, view_size = scored_at(dataset, data_root, cfg, split, view_scale, limit)
     lpips = LPIPSMetric(device=device, weights=lpips_weights)
     scorer = NovelViewScorer(lpips, backend, warp=WarpScores(nominal_camera_height(data_root), lpips))
@@ -299,7 +303,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
         "novel_view_region": "splatted pixels (rendered alpha >= 0.5)", "novel_view_size": list(view_size),
         **{v: summary[v] for v in NOVEL_VIEWS},
         "warp": scorer.warp.summary(),
-        **({TILT_SOURCES[tilt]: dataset.summary()} if tilt else {}),
+        **({PLANE_RECORDS[plane]: dataset.summary()} if plane != "car" else {}),
     }
     cfg.save(out / "config.json")
     report = write_geometry_report(out, pred, dataset, report_meta, label=f"BEV-GS ({report_meta['texture_arch']})")

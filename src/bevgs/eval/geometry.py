@@ -25,29 +25,31 @@ from ..data.samples import TEXTURE_KEYS, Samples, open_samples
 from ..data.manifest import nominal_camera_height
 from ..model import load_model
 from ..model.baselines import BASELINES, CarPlaneRoad, SweepRoad
+from ..model.inputs import require_mount
+from ..plane import PLANE_RECORDS, check_plane
+from ..plane.samples import plane_samples
 from .full import NOVEL_VIEWS, WarpScorer
 from .loop import evaluate
 from .report import write_geometry_report
-from .tilt import TILT_SOURCES, tilted_samples
-
-#: What a baseline's label says of the tilt it was given.
-TILT_LABELS = {"lanes": ", turned by its lane markings", "track": ", moved by the drive's other poses",
+#: What a baseline's label says of the plane it was given.
+PLANE_LABELS = {"lanes": ", turned by its lane markings", "track": ", moved by the drive's other poses",
                "track-past": ", moved by the drive's earlier poses"}
 
 
 def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, preset: str | None = None,
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
                       limit: int | None = None, examples: bool = True, camera_height: float | None = None,
-                      tilt: str | None = None, view_scale: float | None = None, sources=None,
+                      plane: str = "car", view_scale: float | None = None, sources=None,
                       sweep_options: dict | None = None, sweep_cache=None) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
     ``camera_height``: the nominal height of the car-plane baselines (default: the
-    dataset's, ``nominal_camera_height``). ``tilt``: give the model (or a baseline that
-    reads the mount) each frame's tilt from the lane markings (``lanes``, ``bevgs.eval.lane``)
-    or the drive's other poses (``track``; ``track-past``: the earlier ones alone;
-    ``bevgs.eval.track``). ``view_scale``: the warp's novel views at that image scale of the
+    dataset's, ``nominal_camera_height``). ``plane`` (``bevgs.plane.PLANES``): give the model
+    (or a baseline that reads the mount) the car plane, or each frame's tilt from the lane
+    markings (``lanes``, ``bevgs.plane.lane_samples``) or the drive's other poses (``track``;
+    ``track-past``: the earlier ones alone; ``bevgs.plane.track_samples``), with the priors
+    of the model's config (a baseline: the defaults). ``view_scale``: the warp's novel views at that image scale of the
     cropped frame instead of the preset's input size (the warp baseline alone: the other
     rows have no views). ``sources``: the sweep baseline's views (``"right,prev"``;
     default ``right``); ``sweep_options``: more keyword arguments of ``SweepRoad``.
@@ -56,10 +58,11 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     where the sweep's features of each frame are kept and reused."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
+    check_plane(plane)
     if ckpt is not None and _is_multiview(ckpt):
-        if view_scale is not None or sweep_options or tilt:
-            raise ValueError("--view-scale, --sweep-window/step/span/readout, --pose-refinement, --lane-pitch and "
-                             "--track-plane do not apply to a multi-view model")
+        if view_scale is not None or sweep_options or plane != "car":
+            raise ValueError("--view-scale, --sweep-window/step/span/readout, --pose-refinement and --plane "
+                             "do not apply to a multi-view model")
         return _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples,
                                sources, sweep_cache)
     if sweep_cache is not None:
@@ -92,9 +95,9 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     else:
         dataset = open_samples(data_root, cfg, split, "texture" if scorer else "geometry",
                                with_next=scorer is not None, limit=limit)
-    if tilt:
-        dataset = tilted_samples(tilt, dataset, data_root, split, cfg, model,
-                                 f"the {baseline!r} baseline" if baseline else "this model", camera_height)
+    if plane != "car":
+        require_mount(model, f"--plane {plane}", f"the {baseline!r} baseline" if baseline else "this model")
+        dataset = plane_samples(plane, dataset, data_root, split, cfg, camera_height)
     start = perf_counter()
     pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress, scorer)
     seconds = perf_counter() - start
@@ -103,10 +106,10 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                  "eval_seconds_per_frame": seconds / max(len(dataset), 1)})
     if isinstance(model, SweepRoad):
         meta["sweep"] = sweep_summary(model, len(dataset))
-    if tilt:
-        meta[TILT_SOURCES[tilt]] = dataset.summary()
+    if plane != "car":
+        meta[PLANE_RECORDS[plane]] = dataset.summary()
         if baseline is not None:
-            meta["label"] += TILT_LABELS[tilt]
+            meta["label"] += PLANE_LABELS[plane]
     if scorer is not None:
         meta.update({k: v for k, v in scorer.warp.summary().items() if k in NOVEL_VIEWS},
                     novel_view_region="the road patch (ROI) the warp reaches in each view",

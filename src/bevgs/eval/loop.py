@@ -7,7 +7,7 @@ views, a validation loss) plugs in as ``on_batch``.
 Where a batch says how far off the plane under the model may be (``plane_sd_cm``, from
 ``bevgs eval --track-plane``), the uncertainty the evaluation reports and calibrates is
 the elevation's sd: the model's spread and the plane's sd together
-(``bevgs.model.track_plane.elevation_sd``); ``bin_calibration`` keeps the spread alone.
+(``bevgs.plane.track.elevation_sd``); ``bin_calibration`` keeps the spread alone.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from torch import nn
 from ..device import move_to
 from ..metrics import GeometryMetrics, UncertaintyCalibration
 from ..model.inputs import run_model
-from ..model.track_plane import elevation_sd
+from ..plane.track import elevation_sd
 
 
 @dataclass

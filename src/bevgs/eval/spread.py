@@ -26,7 +26,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from ..metrics.geometry import spearman_rho
-from ..model.track_plane import elevation_sd
+from ..plane.track import elevation_sd
 from .loop import evaluate
 
 

@@ -6,7 +6,7 @@ Writes into DIR:
   (colour map with scale bar), ``surface.png`` (3D surface plot);
 * ``uncertainty.npy`` / ``uncertainty.png``: each cell's spread of the offset-bin
   distribution (cm); with ``--track-plane``, the elevation's sd: that spread and the
-  track plane's sd together (``bevgs.model.track_plane.elevation_sd``);
+  track plane's sd together (``bevgs.plane.track.elevation_sd``);
 * ``gaussians.ply``: the grid Gaussians in the standard 3DGS layout (full models);
 * ``render_left.png`` (the input view), ``render_right.png`` (the right camera),
   ``render_bev.png`` (bird's-eye view), ``render_next.png`` (the next frame, 0.2 s ahead),
@@ -151,10 +151,10 @@ def prepare_input(image: Image.Image, spec: CameraSpec, cfg: Config):
 def lane_pitch_mount(image: Image.Image, spec: CameraSpec, cfg: Config):
     """(R_l2c [3, 3] to give a car-plane model, ``LanePitch``): the road's tilt against the
     car plane read from the lane markings of ``image`` (at the full crop's resolution,
-    ``bevgs.model.lane_pitch``) and, where it is usable, the mount (the calibration's, or a
+    ``bevgs.plane.lanes``, with the priors of ``cfg.plane``) and, where it is usable, the mount (the calibration's, or a
     level car's for a camera file) turned so that the model's car-plane prior carries it."""
     from ..frames import LEVEL_CAR_FROM_VERTICAL
-    from ..model.lane_pitch import lane_pitch
+    from ..plane.lanes import lane_pitch
 
     full = copy.deepcopy(cfg)
     full.data.image_scale = 1.0
@@ -163,7 +163,7 @@ def lane_pitch_mount(image: Image.Image, spec: CameraSpec, cfg: Config):
     R_l2c = (torch.as_tensor(spec.R_l2c, dtype=torch.float64) if spec.R_l2c is not None
              else R_vert2cam @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=torch.float64))
     found = lane_pitch(x[0], torch.as_tensor(camera.K, dtype=torch.float32), R_vert2cam, R_l2c)
-    return (found.mount(R_l2c) if found.usable else R_l2c).numpy(), found
+    return (found.mount(R_l2c, cfg.plane) if found.usable else R_l2c).numpy(), found
 
 
 def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, scale: float = 1.0,

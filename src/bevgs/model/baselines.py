@@ -5,7 +5,7 @@ calibration, the INS record and, for the oracle, the GT):
 
 * ``FlatRoad`` (``flat``): H = 0 everywhere (the reference plane itself).
 * ``CarPlaneRoad`` (``car-plane``): the plane the nominal camera height below the
-  camera along the car's up axis (``bevgs.model.car_plane``): what a model scores
+  camera along the car's up axis (``bevgs.plane.car``): what a model scores
   if it trusts the INS and knows nothing of the road's shape.
 * ``PlaneFitOracle`` (``plane-fit``): each frame's least-squares plane of its own
   valid GT cells. An oracle (it reads the GT), so not a method: it measures how
@@ -39,8 +39,8 @@ from torch import nn
 
 from ..config import ModelConfig
 from ..frames import ELEVATION_RANGE_CM, GEOMETRY_GRID, REF_PLANE_Y
+from ..plane.car import car_plane_prior
 from .backbones import FeatureEncoder
-from .car_plane import car_plane_prior
 from .geometry import BEVDecoder, anchor_points, bin_centres, feature_intrinsics, sample_features, soft_argmax
 from .. import sweep as SW
 

@@ -8,7 +8,7 @@
 
 ``P`` is the plane prior (``ModelConfig.geometry_prior``):
 
-* ``car-plane`` (the presets' default): the car plane of ``bevgs.model.car_plane``,
+* ``car-plane`` (the presets' default): the car plane of ``bevgs.plane.car``,
   the road the calibration (``R_l2c``) and the INS attitude (``R_vert2cam``) place
   under the car. The anchors follow it (they span ``PRIOR_ANCHOR_SPAN`` around P,
   so the 3D convolutions spend them where the road is), and H_ref is a per-frame
@@ -36,8 +36,8 @@ from torch import nn
 from ..config import GEOMETRY_PRIORS, ModelConfig
 from ..frames import (GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y, anchor_ys, elevation_to_y,
                       scale_intrinsics)
+from ..plane.car import car_plane_elevation, project_points
 from .backbones import FeatureEncoder
-from .car_plane import car_plane_elevation
 
 #: Points closer than this to the camera plane (m) are never projected.
 MIN_DEPTH = 0.1
@@ -64,19 +64,6 @@ def feature_intrinsics(K: torch.Tensor, image_size: tuple[int, int], feature_siz
         raise ValueError(f"feature map {h}x{w} is not a uniform resize of the {H}x{W} image")
     S = torch.as_tensor(scale_intrinsics(np.eye(3), s), dtype=K.dtype, device=K.device)
     return S @ K
-
-
-def project_points(points_vert: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor):
-    """Vertical-frame points [B, N, 3] -> (uv [B, N, 2] px, depth [B, N] m).
-
-    p_cam = R_vert2cam p (same origin); u = (fx x + s y) / z + cx, v = fy y / z + cy.
-    """
-    p = torch.einsum("bij,bnj->bni", R_vert2cam, points_vert)
-    z = p[..., 2]
-    zs = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
-    u = (K[:, 0, 0, None] * p[..., 0] + K[:, 0, 1, None] * p[..., 1]) / zs + K[:, 0, 2, None]
-    v = K[:, 1, 1, None] * p[..., 1] / zs + K[:, 1, 2, None]
-    return torch.stack([u, v], dim=-1), z
 
 
 def sample_features(
@@ -294,7 +281,7 @@ class GeometryNet(nn.Module):
     Each frame of a batch may have its own K, R_vert2cam and R_l2c. ``extra_inputs``
     names what the model reads from a batch beyond the image, K and R_vert2cam;
     ``optional_inputs`` what it reads where a batch has it: ``prior_offset_cm``, the car
-    plane's error at the camera's foot where something measured it (``bevgs.model.track_plane``),
+    plane's error at the camera's foot where something measured it (``bevgs.plane.track``),
     which raises the prior (default 0).
     """
 

@@ -41,7 +41,7 @@ from torch import nn
 
 from .. import sweep as SW
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y
-from .car_plane import car_plane_prior
+from ..plane.car import car_plane_prior
 from .geometry import bin_centres
 from .multiview_sweep import (ENERGY_CENTRE, ENERGY_EPS, ENERGY_SCALE, N_BINS, OFFSET_RANGE_CM, SLOTS,
                               SOURCE_KEYS, SWEEP_SETTINGS, cache_name, cached_sweep_features, stack_slots)

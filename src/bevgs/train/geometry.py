@@ -19,11 +19,11 @@ from torch.utils.data import Dataset
 from ..config import Config
 from ..data.samples import open_samples
 from ..eval.loop import evaluate
-from ..eval.tilt import tilted_samples
 from ..losses import elevation_loss, offset_bin_loss, shape_loss
 from ..model import build_geometry_model, count_parameters
 from ..model.loading import init_branch
-from ..model.inputs import run_model
+from ..model.inputs import require_mount, run_model
+from ..plane.samples import plane_samples
 from .trainer import Trainer, TrainResult, write_run_info
 
 
@@ -101,9 +101,10 @@ def train_geometry(data_root, cfg: Config, run, arch: str = "bevgs", resume: boo
         val_set = open_samples(data_root, cfg, val_split, "geometry", cache=cache)
     model = build_model(arch, cfg)
     if cfg.train.track_plane:
-        train_set = tilted_samples("track", train_set, data_root, "train", cfg, model, f"the {arch} model")
+        require_mount(model, "--plane track", f"the {arch} model")
+        train_set = plane_samples("track", train_set, data_root, "train", cfg)
         if val_set is not None and val_split:
-            val_set = tilted_samples("track", val_set, data_root, val_split, cfg, model, f"the {arch} model")
+            val_set = plane_samples("track", val_set, data_root, val_split, cfg)
     meta = {"arch": arch, "pretrained_backbone": bool(cfg.model.pretrained), "data_root": str(data_root),
             "val_split": val_split, "n_train": len(train_set), "n_val": len(val_set) if val_set is not None else 0}
     task = GeometryTask(cfg.train.bin_weight, cfg.train.shape_weight, cfg.train.relief_weight)

@@ -1,8 +1,9 @@
-"""Evaluation with the road's tilt read from the drive's other poses (``bevgs eval --track-plane``).
+"""A split with the road's tilt read from the drive's other poses (``--plane track`` / ``track-past``).
 
 ``TrackPlaneSamples`` wraps the split a model is evaluated on: for each frame it fits the
 car plane's offset and tilt to the road under the other frames of the same drive, before
-and after it or (``causal``) before it alone (``bevgs.model.track_plane``), and gives the
+and after it or (``causal``) before it alone (``bevgs.plane.track``, with the priors of the
+model's config, ``cfg.plane``), and gives the
 model the calibration's mount turned by the tilt and the offset as ``prior_offset_cm``, so
 that its car-plane prior, the map and the Gaussians carry both. A frame with no other
 frame in reach is evaluated as it is. ``summary()`` goes into ``metrics.json`` as
@@ -19,7 +20,7 @@ from torch.utils.data import Dataset
 from ..config import Config
 from ..data.rsrd import RSRDDataset
 from ..data.manifest import nominal_camera_height
-from ..model.track_plane import TrackPlane, track_planes
+from .track import TrackPlane, track_planes
 from .mounts import TurnedMountSamples
 
 
@@ -35,7 +36,7 @@ class TrackPlaneSamples(TurnedMountSamples):
         self.records = [f.record for f in index.frames]
         self.height = nominal_camera_height(data_root) if height is None else float(height)
         self.causal = causal
-        self.planes: list[TrackPlane] = track_planes(self.records, index.calibration, self.height, causal)
+        self.planes: list[TrackPlane] = track_planes(self.records, index.calibration, self.height, causal, cfg.plane)
 
     def time(self, i: int) -> str:
         return self.records[i]["time"]

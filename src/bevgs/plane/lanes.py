@@ -14,9 +14,9 @@ their lateral position x,
 ``lane_pitch`` finds the markings, fits straight lines to them, regresses their slopes on
 their positions (weighted by each slope's standard error) and returns the tilt with its
 standard error. ``LanePitch.shrunk`` is its posterior mean under a zero-mean Gaussian prior
-of spread ``prior_cm_per_m`` (how far the suspension pitches the car plane off the road;
-``PITCH_PRIOR_CM_PER_M`` is that of the synthetic data's ``rest`` pose), with the error the
-standard error does not count (``SE_FLOOR_CM_PER_M``) added to it, and
+of spread ``PlaneConfig.pitch_prior_cm_per_m`` (how far the suspension pitches the car plane
+off the road; by default that of the synthetic data's ``rest`` pose), with the error the
+standard error does not count (``PlaneConfig.se_floor_cm_per_m``) added to it, and
 ``LanePitch.correction`` the elevation map (cm) to add to a car-plane model's prediction;
 ``LanePitch.mount`` turns the calibration's mount instead, so that a car-plane model's prior
 itself carries the tilt.
@@ -33,7 +33,8 @@ The search, step by step (the constants below):
 
 It needs the image at about the full crop's resolution (528 x 960 in RSRD's layout): at
 half of it the estimates are much noisier. ``studies/lane_pitch.py`` measures it against the
-GT's tilt and what it does to a model's AAE.
+GT's tilt and what it does to a model's AAE; ``bevgs calibrate`` refits the two priors on a
+dataset's own frames (``bevgs.plane.fit``).
 """
 
 from __future__ import annotations
@@ -46,9 +47,9 @@ import torch
 import torch.nn.functional as F
 from scipy.ndimage import maximum_filter1d, uniform_filter1d
 
+from ..config import PlaneConfig
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, Grid
-from .car_plane import car_plane_normal, tilted_mount
-from .geometry import project_points
+from .car import car_plane_normal, project_points, tilted_mount
 
 #: The bird's-eye view's sample positions (m): across and along the road.
 BEV_X = np.arange(-2.5, 2.5, 0.01)
@@ -62,15 +63,6 @@ STRIPE_SIGMAS, STRIPE_MIN_RESPONSE = 5.0, 0.06
 INLIER_M, MIN_SPAN_M, MIN_POINTS, MAX_SD_M, MIN_SEPARATION_M, MAX_SLOPE = 0.04, 3.0, 20, 0.02, 0.4, 0.15
 #: Where the lines' lateral positions are read (m along z).
 Z_REF = 5.0
-#: Spread (cm/m) of the car plane's tilt against the road on the synthetic ``rest`` pose
-#: data: the sd of the z-tilt of GT - car plane over 642 training frames is 0.39 cm/m.
-PITCH_PRIOR_CM_PER_M = 0.39
-#: Error (cm/m) of a tilt beyond its own standard error, added to it in quadrature where the
-#: tilt is shrunk: the estimate's errors are correlated along a line (the standard error takes
-#: them as independent) and the markings and the GT's plane do not measure quite the same
-#: tilt. Fitted on the 73 usable frames of every 8th training frame (least squares of the GT's
-#: tilt against the shrunk one); with it the mean weight there is 0.52, without it 0.88.
-SE_FLOOR_CM_PER_M = 0.34
 #: A tilt is used (``LanePitch.usable``) when its standard error is below the first and its
 #: size below the second (cm/m): larger ones are false lines more often than pitch.
 USABLE_SE_CM_PER_M, USABLE_ABS_CM_PER_M = 0.25, 1.2
@@ -110,29 +102,33 @@ class LanePitch:
         return (self.found and self.se_cm_per_m < USABLE_SE_CM_PER_M
                 and abs(self.tilt_cm_per_m) < USABLE_ABS_CM_PER_M)
 
-    def to_dict(self, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> dict:
+    def to_dict(self, plane: PlaneConfig | None = None) -> dict:
+        """What was found and given, with the priors of ``plane`` (default: ``PlaneConfig()``)."""
+        plane = plane or PlaneConfig()
         return {"tilt_cm_per_m": self.tilt_cm_per_m, "se_cm_per_m": self.se_cm_per_m, "lines": len(self.lines),
-                "usable": self.usable, "prior_cm_per_m": prior_cm_per_m,
-                "applied_cm_per_m": self.shrunk(prior_cm_per_m) if self.usable else 0.0}
+                "usable": self.usable, "prior_cm_per_m": plane.pitch_prior_cm_per_m,
+                "applied_cm_per_m": self.shrunk(plane) if self.usable else 0.0}
 
-    def shrunk(self, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> float:
-        """The tilt's posterior mean under a N(0, prior^2) prior, its error being the standard
-        error and ``SE_FLOOR_CM_PER_M`` in quadrature: 0 when nothing was found."""
+    def shrunk(self, plane: PlaneConfig | None = None) -> float:
+        """The tilt's posterior mean under a N(0, prior^2) prior (``plane.pitch_prior_cm_per_m``),
+        its error being the standard error and ``plane.se_floor_cm_per_m`` in quadrature: 0 when
+        nothing was found."""
         if not self.found:
             return 0.0
-        p2 = prior_cm_per_m ** 2
-        return self.tilt_cm_per_m * p2 / (p2 + self.se_cm_per_m ** 2 + SE_FLOOR_CM_PER_M ** 2)
+        plane = plane or PlaneConfig()
+        p2 = plane.pitch_prior_cm_per_m ** 2
+        return self.tilt_cm_per_m * p2 / (p2 + self.se_cm_per_m ** 2 + plane.se_floor_cm_per_m ** 2)
 
-    def correction(self, grid: Grid = GEOMETRY_GRID, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> np.ndarray:
+    def correction(self, grid: Grid = GEOMETRY_GRID, plane: PlaneConfig | None = None) -> np.ndarray:
         """[nz, nx] cm to add to a car-plane model's elevation map: shrunk tilt x z."""
         z = np.asarray(grid.centres()[1], dtype=np.float64)
-        return self.shrunk(prior_cm_per_m) * z
+        return self.shrunk(plane) * z
 
-    def mount(self, R_l2c: torch.Tensor, prior_cm_per_m: float = PITCH_PRIOR_CM_PER_M) -> torch.Tensor:
+    def mount(self, R_l2c: torch.Tensor, plane: PlaneConfig | None = None) -> torch.Tensor:
         """``R_l2c`` [3, 3] turned about the camera's x axis so that the car plane it gives
         rises by the shrunk tilt per m of distance (to 2e-3 cm over the grid at 0.5 cm/m):
         the mount to give a car-plane model, whose prior, anchors and Gaussians then follow."""
-        return tilted_mount(R_l2c, self.shrunk(prior_cm_per_m))
+        return tilted_mount(R_l2c, self.shrunk(plane))
 
 
 def birds_eye_grey(image: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor, R_l2c: torch.Tensor,

@@ -1,8 +1,8 @@
 """A split whose frames' mounts are turned by a per-frame estimate of the road's tilt.
 
 The car plane's error is mostly each frame's tilt (the suspension pitches the body against
-the road). ``bevgs eval --lane-pitch`` reads it from the lane markings (``bevgs.eval.lane``),
-``--track-plane`` from the drive's other poses (``bevgs.eval.track``). Either way the model
+the road). ``--plane lanes`` reads it from the lane markings (``bevgs.plane.lane_samples``),
+``--plane track`` from the drive's other poses (``bevgs.plane.track_samples``). Either way the model
 is given the calibration's mount turned by that tilt where it is usable, so that its
 car-plane prior, and with it the map and the Gaussians, carry it. ``TurnedMountSamples``
 is what the two share; a subclass gives each frame's turned mount (``turned_mount``, None
