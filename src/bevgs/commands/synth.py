@@ -47,6 +47,12 @@ def register(sub):
                         "fraction of that; off: exact records (the data written before this option); a number: "
                         "the rtk errors times it. Images, GT and point clouds are the truth at any level, and "
                         "the level is in the dataset's synth.json")
+    p.add_argument("--texture-filter", choices=["prefilter", "fade"], default="prefilter",
+                   help="how the broad look's road texture meets pixels larger than its grain: prefilter "
+                        "(default): each noise octave averaged over the pixel's footprint on the road, so distant "
+                        "road keeps the fine texture a camera records (and the stereo and temporal sweeps match "
+                        "on); fade: octaves faded out where the footprint reaches their size (the data written "
+                        "before this option: distant road is smooth). The rsrd and wide looks always fade")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
     p.add_argument("--workers", type=arg_int(1, 256), default=1,
@@ -79,7 +85,7 @@ def run(args) -> int:
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
                       pitch_range=tuple(args.pitch_range), appearance=args.appearance, pose=args.pose,
                       camera_height=args.camera_height, suspension=not args.no_suspension,
-                      ins_noise=args.ins_noise)
+                      ins_noise=args.ins_noise, texture_filter=args.texture_filter)
     if not 0 <= cfg.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
     if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:

@@ -17,9 +17,10 @@ from ..model.inputs import run_model
 
 #: A small fixed synthetic set (a seed not used for training), with every generator setting
 #: that decides the data pinned, so the set never drifts with the generator's defaults. Its
-#: INS records are exact (``ins_noise`` 0), as when the shipped models recorded their metrics.
+#: INS records are exact (``ins_noise`` 0) and the textures faded (``texture_filter`` "fade"), as
+#: when the shipped models recorded their metrics.
 REFERENCE_SET = {"sequences": 2, "frames": 4, "chunk": 4, "seed": 4242, "test_fraction": 0.5, "pcd": False,
-                 "pose": "rest", "appearance": "broad", "ins_noise": 0.0}
+                 "pose": "rest", "appearance": "broad", "ins_noise": 0.0, "texture_filter": "fade"}
 
 
 def reference_metrics(model: torch.nn.Module, cfg: Config, root: str | Path) -> dict:

@@ -10,6 +10,7 @@ import numpy as np
 
 from ...frames import HALF_PI, REF_PLANE_Y, rot_x, rot_y, rot_z
 from ...rig import RSRD_RIG
+from .scene import TEXTURE_FILTERS
 
 FRAME_DT = 0.2  # s, 5 Hz
 #: Calibration dates. The ``free`` pose model uses the first two (as it always did);
@@ -54,10 +55,16 @@ class SynthConfig:
     #: RTK-grade unit, 0 exact records (as the generator wrote them before the option existed);
     #: a name of ``INS_NOISE_LEVELS`` is accepted too
     ins_noise: float = 1.0
+    #: the ``broad`` look's texture filter (``scene.TEXTURE_FILTERS``): "prefilter", each noise
+    #: octave averaged over the pixel footprint (what a camera records), or "fade" (the data
+    #: written before the option: octaves faded out where the footprint reaches their period)
+    texture_filter: str = "prefilter"
 
     def __post_init__(self):
         if self.pose not in POSE_MODELS:
             raise ValueError(f"unknown pose model {self.pose!r}; expected one of {POSE_MODELS}")
+        if self.texture_filter not in TEXTURE_FILTERS:
+            raise ValueError(f"unknown texture filter {self.texture_filter!r}; expected one of {TEXTURE_FILTERS}")
         if self.height_jitter is None:
             self.height_jitter = 0.02 if self.pose == "free" else 0.0
         for name in ("height_jitter", "camera_height"):

@@ -111,7 +111,7 @@ def _road(path: DrivePath, length: float, cfg: SynthConfig, rng, gen: torch.Gene
         y_start = -FOOTPRINT[1]  # the road under the car from the first frame on
         rows = int((y0 + length + 8.5 - y_start) / DETAIL_RES)
     scene = RoadScene(x0, y_start, int((2 * path.sway + 5.2) / DETAIL_RES), rows, base,
-                      random_appearance(rng, cfg.appearance), gen)
+                      random_appearance(rng, cfg.appearance), gen, cfg.texture_filter)
     populate(scene, rng, path.x, y_start, y0 + length + 8.5)
     scene.finalise()
     return scene

@@ -6,7 +6,14 @@ curvature); ``detail`` holds the damage and furniture (potholes, cracks, bumps,
 speed humps, ruts, manholes, patches) rasterised at 1 cm over the strip of road
 the cameras look at. Appearance is evaluated where a ray hits: material rasters
 for the features plus procedural, tileable noise for the aggregate, filtered by
-the pixel footprint (frequency clamping) so that distant road does not alias.
+the pixel footprint so that distant road does not alias. Two filters
+(``TEXTURE_FILTERS``): ``prefilter`` (the default) averages each noise octave over
+the footprint, a mip pyramid of the noise texture sampled at the footprint's level,
+so that a pixel keeps the variance a camera records of texture finer than itself
+(the std of a feature-sized noise falls as feature / footprint, and stays surface-
+fixed: two views of a point see the same value); ``fade`` (the generator before
+the option) fades an octave to its mean where the footprint reaches its period,
+which leaves distant road smooth. The ``rsrd`` and ``wide`` looks always fade.
 """
 
 from __future__ import annotations
@@ -21,6 +28,9 @@ DETAIL_RES = 0.01  # m, raster resolution of the detail height and material maps
 DETAIL_LIMITS = (-0.15, 0.12)  # m, detail height is clipped to this (GT stays inside +-20 cm)
 #: Noise textures repeat every this many feature sizes (128 texels, ~2 texels a feature).
 NOISE_TEXELS_PER_FEATURE = 64.0
+#: How the ``broad`` look's noise octaves meet a pixel footprint larger than their features
+#: (see the module docstring); ``fade`` is what datasets written before the option hold.
+TEXTURE_FILTERS = ("prefilter", "fade")
 
 
 def _smoothstep(e0, e1, x):
@@ -40,17 +50,49 @@ class NoiseBank:
         smooth = (smooth - smooth.mean(dim=(1, 2), keepdim=True)) / smooth.std(dim=(1, 2), keepdim=True)
         # one texel of circular padding so bilinear sampling wraps seamlessly
         self.tex = F.pad(smooth[:, None], (1, 1, 1, 1), mode="circular")  # [count, 1, S+2, S+2]
+        self._pyramids: dict[int, list[torch.Tensor]] = {}
 
     def sample(self, k: int, X: torch.Tensor, Y: torch.Tensor, period: float) -> torch.Tensor:
         """Noise ``k`` at world points (any shape), repeating every ``period`` metres."""
-        S = self.size
+        return self._sample_texture(self.tex[k:k + 1], X, Y, period)
+
+    @staticmethod
+    def _sample_texture(tex: torch.Tensor, X, Y, period: float) -> torch.Tensor:
+        """Bilinear samples of a circularly padded [1, 1, S + 2, S + 2] texture tiled every ``period`` m."""
+        S = tex.shape[-1] - 2
         # texel coordinate in [1, S + 1) of the padded texture, mapped to grid_sample's [-1, 1]
         scale = 2.0 * S / (S + 1)
         offset = 2.0 / (S + 1) - 1.0
         grid = torch.stack([torch.remainder(X / period, 1.0) * scale + offset,
                             torch.remainder(Y / period, 1.0) * scale + offset], dim=-1).reshape(1, 1, -1, 2)
-        out = F.grid_sample(self.tex[k:k + 1], grid, mode="bilinear", align_corners=True)
+        out = F.grid_sample(tex, grid, mode="bilinear", align_corners=True)
         return out.reshape(X.shape)
+
+    def pyramid(self, k: int) -> list[torch.Tensor]:
+        """Noise ``k``'s mip levels, circularly padded: level l is the texture averaged over
+        2^l x 2^l texels (S / 2^l texels a side), down to one texel."""
+        if k not in self._pyramids:
+            t = self.tex[k:k + 1, :, 1:-1, 1:-1]
+            levels = [F.pad(t, (1, 1, 1, 1), mode="circular")]
+            while t.shape[-1] > 1:
+                t = F.avg_pool2d(t, 2)
+                levels.append(F.pad(t, (1, 1, 1, 1), mode="circular"))
+            self._pyramids[k] = levels
+        return self._pyramids[k]
+
+    def sample_filtered(self, k: int, X: torch.Tensor, Y: torch.Tensor, period: float,
+                        footprint: torch.Tensor) -> torch.Tensor:
+        """Noise ``k`` averaged over a ``footprint`` (m) at each point: its mip level log2
+        (footprint / texel) (0 where the footprint is under a texel), linear between levels."""
+        levels = self.pyramid(k)
+        texel = period / self.size
+        level = torch.log2((footprint / texel).clamp(min=1.0)).clamp(max=len(levels) - 1)
+        out = torch.zeros_like(X)
+        for lv in range(int(level.min().floor()), int(level.max().ceil()) + 1):
+            w = (1.0 - (level - lv).abs()).clamp(min=0.0)
+            if float(w.max()) > 0.0:
+                out = out + w * self._sample_texture(levels[lv], X, Y, period)
+        return out
 
 
 @dataclass
@@ -134,7 +176,10 @@ class RoadScene:
     """One sequence's road. ``detail`` rasters cover X in [x0, x0 + W res], Y in [y0, y0 + H res]."""
 
     def __init__(self, x0: float, y0: float, width: int, length: int, base: tuple[float, float, float],
-                 appearance: Appearance, gen: torch.Generator):
+                 appearance: Appearance, gen: torch.Generator, texture_filter: str = "fade"):
+        if texture_filter not in TEXTURE_FILTERS:
+            raise ValueError(f"unknown texture filter {texture_filter!r}; expected one of {TEXTURE_FILTERS}")
+        self.texture_filter = texture_filter
         self.x0, self.y0 = x0, y0
         self.W, self.H = width, length
         self.crossfall, self.slope, self.curvature = base
@@ -226,12 +271,19 @@ class RoadScene:
         return rgb, wet
 
     # ------------------------------------------------- materials of the broad look
-    def _octave(self, k: int, X, Y, footprint, period: float, stretch: float = 1.0):
+    def _octave(self, k: int, X, Y, footprint, period: float, stretch: float = 1.0, faded: bool = False):
         """Noise octave ``k`` (unit std) with features of ``period`` metres (``stretch``
-        times longer across the road), faded to zero where the footprint exceeds the
-        period -> (rows, noise x fade, fade or None for 1) on ``rows`` of the points.
-        For an image-shaped [H, W] point set, ``rows`` are those where the octave is
-        not faded out everywhere (the fine octaves cost only where they are seen)."""
+        times longer across the road) as the footprint filters it -> (rows, noise, fade or
+        None for 1) on ``rows`` of the points. ``prefilter`` (unless ``faded``): averaged over
+        the footprint, on every point, fade None. ``fade``: faded to zero where the footprint
+        exceeds the period (noise x fade); for an image-shaped [H, W] point set, ``rows``
+        are those where the octave is not faded out everywhere (the fine octaves cost only
+        where they are seen). The stones and voids threshold the faded octave."""
+        shift = 17.31 * (k // len(self.noise.tex)) + 3.7 * k
+        if self.texture_filter == "prefilter" and not faded:
+            n = self.noise.sample_filtered(k % len(self.noise.tex), X / stretch + shift, Y - shift,
+                                           period * NOISE_TEXELS_PER_FEATURE, footprint)
+            return slice(None), n, None
         ratio = footprint / period
         rows = slice(None)
         if X.dim() == 2:
@@ -240,8 +292,7 @@ class RoadScene:
                 return None, None, None
             rows = slice(int(live[0]), int(live[-1]) + 1)
             ratio = ratio[rows]
-        # decorrelate octaves that share one of the bank's textures
-        shift = 17.31 * (k // len(self.noise.tex)) + 3.7 * k
+        # decorrelate octaves that share one of the bank's textures (``shift``)
         n = self.noise.sample(k % len(self.noise.tex), X[rows] / stretch + shift, Y[rows] - shift,
                               period * NOISE_TEXELS_PER_FEATURE)
         if float(ratio.max()) <= 0.35:
@@ -276,7 +327,8 @@ class RoadScene:
         for k, period, weight in octaves:
             rows, n, fade = self._octave(k, X, Y, footprint, period)
             if k == keep:
-                kept = (rows, n, fade)
+                kept = (rows, n, fade) if self.texture_filter == "fade" else \
+                    self._octave(k, X, Y, footprint, period, faded=True)
             if rows is not None:
                 out[rows] += weight * n
         return out, kept
