@@ -1,8 +1,8 @@
-"""Study: produced the lane-pitch table of docs/results.md and lane_pitch's PITCH_PRIOR_CM_PER_M and SE_FLOOR_CM_PER_M.
+"""Study: produced the lane-pitch table of docs/results.md and the default PlaneConfig.pitch_prior_cm_per_m and se_floor_cm_per_m.
 
 Can lane markings show the body's pitch against the road? How well, and what it is worth.
 
-Not a speed benchmark. ``bevgs.model.lane_pitch`` reads the road's tilt against the car
+Not a speed benchmark. ``bevgs.plane.lanes`` reads the road's tilt against the car
 plane (cm of elevation per m of distance) from two or more straight lane markings in one
 image (the module docstring says how). For each frame of a split this script compares it
 with the GT's tilt against the car plane (``tilt_gt``: the z-coefficient of the
@@ -32,15 +32,15 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from bevgs.config import DataConfig
+from bevgs.config import DataConfig, PlaneConfig
 from bevgs.data.rsrd import RSRDDataset
 from bevgs.data.samples import open_samples
 from bevgs.eval.loop import evaluate
 from bevgs.frames import GEOMETRY_GRID
-from bevgs.model.car_plane import car_plane_elevation
-from bevgs.model.lane_pitch import PITCH_PRIOR_CM_PER_M, USABLE_ABS_CM_PER_M, USABLE_SE_CM_PER_M, lane_pitch
 from bevgs.model.inputs import run_model
 from bevgs.model.loading import load_model
+from bevgs.plane.car import car_plane_elevation
+from bevgs.plane.lanes import USABLE_ABS_CM_PER_M, USABLE_SE_CM_PER_M, lane_pitch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from _record import record  # noqa: E402  (bench/_record.py)
@@ -84,11 +84,12 @@ def model_aae(ckpt: str, root: str, split: str, rows: list[dict], found: dict, p
         v, gt = s["valid"].numpy().astype(bool), s["ele_gt"].numpy()
         before.append(np.abs(p - gt)[v].mean())
         lp = found[r["index"]]
-        fix = lp.correction(prior_cm_per_m=prior) if gain is None else gain * lp.tilt_cm_per_m * z
+        priors = PlaneConfig(pitch_prior_cm_per_m=prior)
+        fix = lp.correction(plane=priors) if gain is None else gain * lp.tilt_cm_per_m * z
         after.append(np.abs(p + fix - gt)[v].mean())
         if gain is None:  # the model run again with the mount turned by the tilt (its prior carries it)
             batch = {k: (t[None] if torch.is_tensor(t) else [t]) for k, t in s.items()}
-            batch["R_l2c"] = lp.mount(s["R_l2c"], prior)[None]
+            batch["R_l2c"] = lp.mount(s["R_l2c"], priors)[None]
             with torch.no_grad():
                 q = run_model(loaded.model, batch)["elevation"][0].numpy()
             via_mount.append(np.abs(q - gt)[v].mean())
@@ -106,7 +107,8 @@ def main():
     ap.add_argument("--image-scale", type=float, default=1.0, help="of the cropped image (1: 528x960)")
     ap.add_argument("--max-se", type=float, default=USABLE_SE_CM_PER_M, help="gate: largest standard error (cm/m)")
     ap.add_argument("--max-abs", type=float, default=USABLE_ABS_CM_PER_M, help="gate: largest |tilt| (cm/m)")
-    ap.add_argument("--prior", type=float, default=PITCH_PRIOR_CM_PER_M, help="the tilt's prior spread (cm/m)")
+    ap.add_argument("--prior", type=float, default=PlaneConfig().pitch_prior_cm_per_m,
+                    help="the tilt's prior spread (cm/m)")
     ap.add_argument("--ckpt", help="a geometry model to correct on the gated frames")
     ap.add_argument("--gain", type=float, help="correct by gain x tilt x z instead of the shrunk tilt (a gain "
                                                "fitted on training frames)")

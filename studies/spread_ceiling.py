@@ -22,7 +22,7 @@ ranks its |error| by four spreads:
         [--split test] [--limit N] [--threads 2] [--track-plane] [--out ceiling.json]
 
 ``--track-plane`` gives the model each frame's track tilt and offset first (``bevgs eval
---track-plane``), so that most of the frame's plane error is gone.
+--plane track``), so that most of the frame's plane error is gone.
 """
 
 from __future__ import annotations
@@ -39,10 +39,10 @@ from torch.utils.data import DataLoader
 
 from bevgs.data.samples import open_samples
 from bevgs.eval.loop import evaluate
-from bevgs.model.inputs import require_mount
-from bevgs.plane.samples import plane_samples
 from bevgs.metrics.geometry import relief, spearman_rho
+from bevgs.model.inputs import require_mount
 from bevgs.model.loading import load_model
+from bevgs.plane.samples import plane_samples
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from _record import record  # noqa: E402  (bench/_record.py)

@@ -1,11 +1,11 @@
-"""Study: produced the default ``PlaneConfig.track_sd_scale`` and ``roll_prior_cm_per_m`` and the track-plane tables of docs/results.md.
+"""Study: produced the default PlaneConfig.track_sd_scale and roll_prior_cm_per_m and the track-plane tables of docs/results.md.
 
 Not a speed benchmark: how well the drive's own poses correct the car plane.
 
 For every frame of a split, ``bevgs.plane.track`` fits the car plane's offset and
 tilt to the road under the other frames' cameras (``--past``: the earlier ones alone, as
 a car has them). This script scores, against the GT,
-the car plane, the car plane turned by the fitted tilt (what ``bevgs eval --track-plane``
+the car plane, the car plane turned by the fitted tilt (what ``bevgs eval --plane track``
 gives a model), the car plane with the offset too, and the plane-fit oracle; and, with
 ``--ckpt``, a geometry model given the turned mount. It also reports how the fitted tilt
 follows the GT's own tilt against the car plane (correlation, and the least-squares gain
@@ -14,7 +14,8 @@ fit's own uncertainty holds against the plane error of the car plane it moved: o
 error's least-squares plane, the rms of its offset and slope along the path over the rms
 of ``TrackPlane.sd_map`` at scale 1 without the roll, and the sd of its slope across the
 road (what ``PlaneConfig.track_sd_scale`` and ``roll_prior_cm_per_m`` are set to, from the
-training frames; ``bevgs calibrate`` refits them, ``bevgs.plane.fit``), and Spearman's rho of ``sd_map`` against the cells' |error|.
+training frames; ``bevgs calibrate`` refits them, ``bevgs.plane.fit``), and Spearman's rho
+of ``sd_map`` against the cells' |error|.
 
     python studies/track_plane.py data/g_train --split train --every 4 [--past]
     python studies/track_plane.py data/f_test [--ckpt runs/geo_shape2] [--past]

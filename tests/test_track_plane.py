@@ -199,11 +199,11 @@ def test_eval_with_track_plane_reports_it_and_turns_the_car_plane_baseline(synth
     assert "track plane's sd" in metrics["uncertainty_calibration"]["uncertainty"]
     assert metrics["offset_bin_calibration"]["n_cells"] == metrics["uncertainty_calibration"]["n_cells"]
     aae = {}
-    for flag in ([], ["--plane", "track"]):
-        d = tmp_path / f"cp{len(flag)}"
+    for k, flag in enumerate(([], ["--plane", "track"])):
+        d = tmp_path / f"cp{k}"
         assert main(["eval", "--data", str(synth_root), "--split", "train", "--baseline", "car-plane",
                      "--out", str(d), "--no-examples", *flag]) == 0
-        aae[len(flag)] = json.loads((d / "metrics.json").read_text())
+        aae[k] = json.loads((d / "metrics.json").read_text())
     assert "moved by the drive's other poses" in aae[1]["label"]
     # the moved car plane has no spread of its own, and now the track's sd
     assert aae[0]["uncertainty_calibration"]["spearman_rho"] is None
