@@ -239,6 +239,10 @@ def test_map_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth_
     cfg.model.pretrained, cfg.model.geometry_prior = False, "none"
     path = export_model(BEVGS(cfg.model, cfg.data.input_size), cfg, tmp_path / "none.safetensors", {"name": "t"})
     code = main(["map", "--data", str(synth_root), "--sequence", _sequence(synth_root), "--out", str(tmp_path / "m"),
-                 "--ckpt", str(path), "--track-plane"])
-    assert code != 0 and "--track-plane turns the car plane's mount, and this model reads none" \
+                 "--ckpt", str(path), "--plane", "track"])
+    assert code != 0 and "--plane track turns the car plane's mount, and this model reads none" \
         in capsys.readouterr().err
+    code = main(["map", "--data", str(synth_root), "--sequence", _sequence(synth_root), "--out", str(tmp_path / "m"),
+                 "--ckpt", str(path), "--track-plane", "past"])  # the old spelling, for one release
+    err = capsys.readouterr().err
+    assert code != 0 and "use --plane track-past" in err and "--plane track-past turns the car plane's mount" in err

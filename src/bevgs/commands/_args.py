@@ -73,20 +73,6 @@ def add_texture_arguments(p, arch: bool = True) -> None:
     add_budget_arguments(p)
 
 
-#: ``--track-plane`` values: which of the drive's other frames the fit reads.
-TRACK_PLANE_MODES = {"drive": "the frames before and after it", "past": "the frames before it alone, as a car has them"}
-
-
-def add_track_plane_argument(p, what: str) -> None:
-    """``--track-plane [drive|past]`` (``bevgs.plane.track``) of ``bevgs map``, until it takes
-    ``--plane`` (``add_plane_argument``): ``what`` says what takes it."""
-    p.add_argument("--track-plane", nargs="?", const="drive", choices=sorted(TRACK_PLANE_MODES),
-                   help=f"give {what} each frame's road tilt and offset fitted to the road under the other frames "
-                        "of its drive (bevgs.plane.track): 'drive' (the default) reads "
-                        f"{TRACK_PLANE_MODES['drive']}, 'past' {TRACK_PLANE_MODES['past']}; needs a model with "
-                        "the car-plane prior; the output records what was given (track_plane)")
-
-
 #: The spellings ``--plane`` replaces, kept for one release: option -> {its value (None: the
 #: option alone) -> the plane}.
 OLD_LANE_PITCH = {"--lane-pitch": {None: "lanes"}}

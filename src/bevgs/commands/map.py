@@ -6,9 +6,13 @@ import json
 import sys
 from pathlib import Path
 
-from ._args import add_track_plane_argument
+from ._args import OLD_TRACK_PLANE, add_plane_argument
 from ._types import arg_float, arg_int
 
+#: The planes ``bevgs map`` builds each frame's prediction from, and the track fit's mode of
+#: each (``mapping.build.build_map``: the frames before and after, or before alone).
+MAP_PLANES = ("car", "track", "track-past")
+TRACK_MODES = {"car": None, "track": "drive", "track-past": "past"}
 
 def register(sub):
     p = sub.add_parser(
@@ -53,7 +57,7 @@ def register(sub):
     p.add_argument("--max-cells", type=arg_int(1), help="largest map accepted (cells; default 60M, about 18 GiB; "
                                                          "without it a map mostly empty between far-apart frames "
                                                          "is refused too)")
-    add_track_plane_argument(p, "the model")
+    add_plane_argument(p, "each frame's prediction", planes=MAP_PLANES, old=OLD_TRACK_PLANE)
     p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -113,10 +117,11 @@ def _map(args, out: Path, final: Path) -> int:
     for note in drive.notes:
         print(f"note: {note}")
     loaded = load_model(args.ckpt)
-    if args.track_plane:
+    track_plane = TRACK_MODES[args.plane]  # None, "drive" or "past": build_map's words for the track planes
+    if track_plane:
         from ..model.inputs import require_mount
 
-        require_mount(loaded.model, "--track-plane")
+        require_mount(loaded.model, f"--plane {args.plane}")
 
     def progress(k, n, row):
         if k == 1 or k == n or k % 25 == 0:
@@ -129,7 +134,7 @@ def _map(args, out: Path, final: Path) -> int:
         return D.frame_maps(loaded.model, loaded.config, drive, *frame_args)
 
     fused, rows, timings = build_map(drive, reconstruct, grid, out / "frames.csv", progress,
-                                     track_plane=args.track_plane, **kw)  # None, "drive" or "past"
+                                     track_plane=track_plane, **kw)
     t = time.perf_counter()
     written = write_map_outputs(out, fused, args.crs, f"{drive.name}: ")
     write_poses(out / "poses.json", camera_poses(grid, drive, rows))
@@ -142,11 +147,11 @@ def _map(args, out: Path, final: Path) -> int:
         "drive": drive.name, "source": {k: v for k, v in drive.source.items() if k != "unposed_images"},
         "frames": len(drive.frames), "timing": timing, "notes": drive.notes,
         "model": loaded.describe(), "preset": loaded.config.preset,
-        "track_plane": ({"mode": args.track_plane,
+        "track_plane": ({"mode": track_plane,
                          "frames": sum(r["track_tilt_cm_per_m"] is not None for r in rows),
                          "given": "each frame's tilt and offset from the drive's other poses (frames.csv: "
                                   "track_tilt_cm_per_m, track_offset_cm)"}
-                        if args.track_plane else None),
+                        if track_plane else None),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
