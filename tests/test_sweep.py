@@ -400,3 +400,78 @@ def test_relief_gain_and_correlation_by_hand():
     empty = GeometryMetrics()
     empty.update(plane, plane, valid)
     assert empty.summary()["relief_gain"] is None and empty.summary()["relief_corr"] is None
+
+
+# ------------------------------------------- a single-image model on the sweep's plane
+
+
+class _StubMono(torch.nn.Module):
+    """A 'network' whose prediction is a tilted plane with a 3 cm hump, whatever the image;
+    it records the input size it was given."""
+
+    extra_inputs = ("R_l2c",)
+
+    def __init__(self):
+        super().__init__()
+        self.sizes = []
+
+    def forward(self, image, K, R_vert2cam, R_l2c=None):
+        self.sizes.append(tuple(image.shape[-2:]))
+        x, z = (torch.as_tensor(v, dtype=torch.float32) for v in F.GEOMETRY_GRID.centres())
+        e = 2.0 + 0.5 * x - 0.8 * z + 3.0 * torch.exp(-((x - 0.3) ** 2 + (z - 4.0) ** 2) / 0.02)
+        B = image.shape[0]
+        return {"elevation": e.expand(B, -1, -1).clone(), "uncertainty": torch.full((B, *e.shape), 0.7),
+                "visible": torch.ones(B, *e.shape, dtype=torch.bool)}
+
+
+def test_grid_plane_gives_a_plane_back_and_a_bump_leaves_it_nearly():
+    from bevgs.model.sweep_plane import grid_plane
+
+    x, z = (torch.as_tensor(v, dtype=torch.float32) for v in F.GEOMETRY_GRID.centres())
+    plane = (1.5 - 0.4 * x + 0.7 * z)[None]
+    torch.testing.assert_close(grid_plane(plane), plane, atol=1e-4, rtol=0)
+    bumped = plane + 3.0 * torch.exp(-((x - 0.3) ** 2 + (z - 4.0) ** 2) / 0.02)[None]
+    assert float((grid_plane(bumped) - plane).abs().max()) < 0.2
+
+
+def test_the_sweep_plane_model_keeps_the_mono_shape_on_the_sweep_s_plane():
+    from bevgs.model.sweep_plane import SweepPlaneGeometry, grid_plane
+
+    mono = _StubMono()
+    model = SweepPlaneGeometry(mono, (24, 32), sources=("right", "prev"), refine_pose=False, span_cm=4.0,
+                               step_cm=1.0)
+    batch = _batch(B=1)
+    out = _run(model, batch)
+    assert mono.sizes == [(24, 32)]  # the frame resized to the mono net's input
+    sweep = _run(SweepRoad(sources=("right", "prev"), refine_pose=False, span_cm=4.0, step_cm=1.0), batch)
+    e = mono(batch["image"], batch["K"], batch["R_vert2cam"])["elevation"]
+    # its shape is the network's; its plane is the sweep's
+    torch.testing.assert_close(out["elevation"] - grid_plane(out["elevation"]), e - grid_plane(e), atol=1e-3, rtol=0)
+    torch.testing.assert_close(grid_plane(out["elevation"]), sweep["elevation"], atol=1e-3, rtol=0)
+    assert bool((out["uncertainty"] >= 0.7 - 1e-6).all())
+    assert out["sweep_frames"][0]["sources_used"] == ["right"] and "prev" in out["sweep_frames"][0]["fallback"]
+    with pytest.raises(ValueError, match="per-cell read-out"):
+        SweepPlaneGeometry(mono, (24, 32), readout="cells")
+
+
+def test_a_frame_no_source_measures_keeps_the_mono_prediction_exactly():
+    from bevgs.model.sweep_plane import SweepPlaneGeometry
+
+    mono = _StubMono()
+    model = SweepPlaneGeometry(mono, (48, 64), sources=("prev",), span_cm=4.0, step_cm=1.0)
+    out = _run(model, _batch(B=1))  # the first frame has no previous frame
+    ref = mono(torch.zeros(1, 3, 48, 64), None, None)
+    assert torch.equal(out["elevation"], ref["elevation"]) and torch.equal(out["uncertainty"], ref["uncertainty"])
+    assert "all" in model.log[-1]["fallback"]
+
+
+@pytest.mark.slow
+def test_eval_with_sources_and_no_model_puts_the_shipped_model_on_the_sweep_s_plane(synth_root, tmp_path):
+    from bevgs.cli import main
+
+    out = tmp_path / "e"
+    assert main(["eval", "--data", str(synth_root), "--sources", "right", "--limit", "1", "--no-examples",
+                 "--threads", "1", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert "plane of the sweep over right" in m["label"] and m["sweep"]["sources"] == ["right"]
+    assert m["sweep"]["frames"][0]["sources_used"] == ["right"] and np.isfinite(m["aae_cm"])

@@ -30,7 +30,9 @@ def register(sub):
                         "default right. A frame without one falls back to "
                         "the others or the car plane, and metrics.json says which and why. A multi-view model "
                         "(--ckpt of 'bevgs train multiview'): some of the sources it takes (default all of them), "
-                        "or 'none' for its mono prediction")
+                        "or 'none' for its mono prediction. Any other model (the shipped one without --ckpt): its "
+                        "prediction less its own plane, on the plane the sweep over these sources measures "
+                        "(bevgs.model.sweep_plane; geometry only)")
     p.add_argument("--sweep-cache",
                    help="multi-view model (a 'bevgs train multiview' run): keep the sweep's features of each frame "
                         "in this folder and reuse them in later evaluations of the same split (they do not depend "
@@ -167,7 +169,11 @@ def _evaluate(args) -> int:
     from ..model.loading import model_source
 
     set_threads(args)
-    if not args.baseline:
+    if not args.baseline and args.sources and args.ckpt is None:
+        from ..model.model_file import shipped_model_path
+
+        args.ckpt = str(shipped_model_path())  # the shipped model on the plane the sweep measures
+    if not args.baseline and not args.sources:
         full = model_source(args.ckpt) != "checkpoint" or load_checkpoint(args.ckpt).get("branch") == "texture"
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,

@@ -70,6 +70,12 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                          "'bevgs train multiview' run")
     if baseline == "sweep" and sources == ():
         raise ValueError("the sweep baseline needs at least one source (--sources right, prev, next or some of them)")
+    if ckpt is not None and sources:  # a single-image model on the plane the sweep measures
+        if view_scale is not None or plane != "car":
+            raise ValueError("--view-scale and --plane do not apply to a model with --sources (the sweep gives the "
+                             "plane)")
+        return _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples,
+                                 sources, sweep_options)
     if (sources is not None or sweep_options) and baseline != "sweep":
         raise ValueError(f"--sources names the views the sweep baseline matches; it does not apply to "
                          f"{'a geometry checkpoint' if ckpt else repr(baseline)}")
@@ -173,6 +179,31 @@ def _is_multiview(ckpt) -> bool:
         return False
     ck = load_checkpoint(ckpt, map_location="cpu")
     return ck.get("branch") == "geometry" and ck.get("meta", {}).get("arch") == "multiview"
+
+
+def _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples, sources,
+                      sweep_options) -> dict:
+    """``run_geometry_eval`` of a single-image model on the sweep's plane (``SweepPlaneGeometry``)."""
+    from ..model.sweep_plane import SweepPlaneGeometry
+
+    loaded = load_model(ckpt, expected_preset=preset, device=device)
+    cfg = loaded.config
+    image_size = tuple(cfg.data.input_size)
+    mono = loaded.model.geometry if loaded.branch == "texture" else loaded.model  # a full model: its geometry
+    model = SweepPlaneGeometry(mono, image_size, sources, nominal_camera_height(data_root),
+                               **(sweep_options or {})).to(device).eval()
+    cfg.data.image_scale = 1.0  # the sweep matches the full-resolution frame; the mono net gets it resized
+    dataset = sweep_samples(data_root, cfg, split, model.sweep, limit)
+    start = perf_counter()
+    pred = evaluate(model, DataLoader(dataset, batch_size=batch_size, shuffle=False), device, progress)
+    seconds = perf_counter() - start
+    cfg.save(Path(out) / "config.json")
+    label = f"{loaded.arch} on the plane of the sweep over {'+'.join(model.sources)} (no learning in the sweep)"
+    meta = {"checkpoint": loaded.path, "arch": loaded.arch, "epoch": loaded.epoch, "step": loaded.step,
+            "train_time_s": loaded.train_time_s, "label": label, "preset": cfg.preset, "split": split,
+            "data_root": str(data_root), "eval_seconds_per_frame": seconds / max(len(dataset), 1),
+            "mono_input_size": list(image_size), "sweep": sweep_summary(model.sweep, len(dataset))}
+    return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
 
 
 def _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples, sources,
