@@ -5,11 +5,14 @@ model that reads more (the car-plane prior reads the calibration's ``R_l2c``; th
 plane-fit oracle the GT) names those batch keys in its ``extra_inputs`` and takes
 them as keyword arguments; keys it reads only where a batch has them (the car-plane
 prior's ``prior_offset_cm``) are its ``optional_inputs``. ``run_model`` is the one way
-to call a model on a batch.
+to call a model on a batch; ``resized_prediction`` calls a single-image model on a frame
+of another size (the multi-view models give theirs the full-resolution frame resized).
 """
 
 from __future__ import annotations
 
+import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -44,3 +47,33 @@ def require_mount(model: nn.Module, flag: str, name: str = "this model") -> None
 def run_model(model: nn.Module, batch: dict, missing_ok: bool = False) -> dict:
     """``model``'s output on a batch (a dict of tensors with the keys it reads)."""
     return model(batch["image"], batch["K"], batch["R_vert2cam"], **model_inputs(model, batch, missing_ok))
+
+
+def scale_K(K: torch.Tensor, sy: float, sx: float) -> torch.Tensor:
+    """[B, 3, 3] intrinsics for an image resized by (sy, sx) (``frames.scale_intrinsics``:
+    centres at integers, u -> (u + 0.5) s - 0.5)."""
+    out = K.clone()
+    out[:, 0, 0] *= sx
+    out[:, 0, 1] *= sx
+    out[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
+    out[:, 1, 1] *= sy
+    out[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def resized_prediction(mono: nn.Module, image_size, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None) -> dict:
+    """``mono`` on ``image`` resized to ``image_size`` (h, w; bilinear, antialiased, K scaled
+    with it), given the mount and the prior's offset where it reads them -> its output dict."""
+    H, W = image.shape[-2:]
+    h, w = image_size
+    if (H, W) != (h, w):
+        small = F.interpolate(image.float(), size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+        Ks = scale_K(K.float(), h / H, w / W)
+    else:
+        small, Ks = image.float(), K.float()
+    kw = {}
+    if "R_l2c" in getattr(mono, "extra_inputs", ()):
+        kw["R_l2c"] = R_l2c
+    if prior_offset_cm is not None and "prior_offset_cm" in getattr(mono, "optional_inputs", ()):
+        kw["prior_offset_cm"] = prior_offset_cm
+    return mono(small, Ks, R_vert2cam.float(), **kw)

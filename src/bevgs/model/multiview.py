@@ -36,13 +36,13 @@ from pathlib import Path
 from time import perf_counter
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .. import sweep as SW
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y
 from ..plane.car import car_plane_prior
 from .geometry import bin_centres
+from .inputs import resized_prediction, scale_K
 from .multiview_sweep import (ENERGY_CENTRE, ENERGY_EPS, ENERGY_SCALE, N_BINS, OFFSET_RANGE_CM, SLOTS,
                               SOURCE_KEYS, SWEEP_SETTINGS, cache_name, cached_sweep_features, stack_slots)
 
@@ -106,18 +106,6 @@ def mono_distribution(mono_cm: torch.Tensor, sd_cm: torch.Tensor, prior_cm: torc
     sd = torch.sqrt(sd_cm ** 2 + MONO_SD_WIDEN_CM ** 2)[:, None]
     c = offsets_cm.view(1, -1, 1, 1).to(mu)
     return (-0.5 * ((c - mu) / sd) ** 2).log_softmax(1)
-
-
-def scale_K(K: torch.Tensor, sy: float, sx: float) -> torch.Tensor:
-    """[B, 3, 3] intrinsics for an image resized by (sy, sx) (``frames.scale_intrinsics``:
-    centres at integers, u -> (u + 0.5) s - 0.5)."""
-    out = K.clone()
-    out[:, 0, 0] *= sx
-    out[:, 0, 1] *= sx
-    out[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
-    out[:, 1, 1] *= sy
-    out[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
-    return out
 
 
 class SweepFusionHead(nn.Module):
@@ -264,19 +252,7 @@ class MultiViewGeometry(nn.Module):
     def mono_prediction(self, image, K, R_vert2cam, R_l2c, prior_offset_cm=None):
         """The mono net on ``image`` resized to its input size (bilinear, antialiased) ->
         (elevation, uncertainty) [B, 164, 64] cm."""
-        H, W = image.shape[-2:]
-        h, w = self.image_size
-        if (H, W) != (h, w):
-            small = F.interpolate(image.float(), size=(h, w), mode="bilinear", align_corners=False, antialias=True)
-            Ks = scale_K(K.float(), h / H, w / W)
-        else:
-            small, Ks = image.float(), K.float()
-        kw = {}
-        if "R_l2c" in getattr(self.mono, "extra_inputs", ()):
-            kw["R_l2c"] = R_l2c
-        if prior_offset_cm is not None and "prior_offset_cm" in getattr(self.mono, "optional_inputs", ()):
-            kw["prior_offset_cm"] = prior_offset_cm
-        out = self.mono(small, Ks, R_vert2cam.float(), **kw)
+        out = resized_prediction(self.mono, self.image_size, image, K, R_vert2cam, R_l2c, prior_offset_cm)
         return out["elevation"].float(), out["uncertainty"].float()
 
     def prior(self, R_l2c, R_vert2cam, prior_offset_cm=None):

@@ -24,6 +24,7 @@ from torch import nn
 
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y
 from .baselines import PLANE_RELIEF_SD_CM, SweepRoad
+from .inputs import resized_prediction
 
 
 def grid_plane(elevation: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
@@ -33,28 +34,6 @@ def grid_plane(elevation: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     e = elevation.double().reshape(elevation.shape[0], -1, 1)  # [B, N, 1]
     coef = torch.linalg.solve(A.T @ A, A.T @ e)  # [B, 3, 1]
     return (A @ coef).reshape(elevation.shape).to(elevation.dtype)
-
-
-def resized_prediction(mono: nn.Module, image_size, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None):
-    """``mono`` on ``image`` resized to ``image_size`` (h, w; bilinear, antialiased, K scaled
-    with it) -> its output dict."""
-    import torch.nn.functional as F
-
-    from .multiview import scale_K
-
-    H, W = image.shape[-2:]
-    h, w = image_size
-    if (H, W) != (h, w):
-        small = F.interpolate(image.float(), size=(h, w), mode="bilinear", align_corners=False, antialias=True)
-        Ks = scale_K(K.float(), h / H, w / W)
-    else:
-        small, Ks = image.float(), K.float()
-    kw = {}
-    if "R_l2c" in getattr(mono, "extra_inputs", ()):
-        kw["R_l2c"] = R_l2c
-    if prior_offset_cm is not None and "prior_offset_cm" in getattr(mono, "optional_inputs", ()):
-        kw["prior_offset_cm"] = prior_offset_cm
-    return mono(small, Ks, R_vert2cam.float(), **kw)
 
 
 class SweepPlaneGeometry(nn.Module):
