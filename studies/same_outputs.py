@@ -6,7 +6,8 @@
 Runs, with ``SRC`` (a checkout's ``src``; default: the installed bevgs) first on the path:
 ``bevgs synth`` (2 sequences), ``bevgs eval`` (the shipped model; with ``--track-plane``; the
 car-plane and sweep baselines), ``bevgs map`` (plain and with ``--track-plane``) and ``bevgs
-reconstruct`` (a camera file; an RSRD frame with ``--track-plane``), and prints the SHA-256
+reconstruct`` (a camera file; an RSRD frame with ``--track-plane``), each on one thread, and
+prints the SHA-256
 of every file ``synth`` wrote, of each ``metrics.json`` (timing keys removed), of ``map.npy``
 and the figures of ``summary.json``, and of each ``elevation.npy``.
 """
@@ -24,7 +25,8 @@ from pathlib import Path
 
 #: Keys of metrics.json / summary.json that are wall-clock measurements, not results.
 TIMING_WORDS = ("time", "seconds", "per_frame_s", "elapsed", "fps", "s_per", "wall", "date", "version",
-                "command", "path", "root", "out", "ckpt", "model", "data")
+                "command", "path", "root", "out", "ckpt", "model", "data", "checkpoint", "memory", "timings",
+                "source", "view", "rss")
 
 
 def sha(path: Path) -> str:
@@ -39,13 +41,13 @@ def _strip(obj):
     return obj
 
 
-def json_hash(path: Path) -> str:
-    data = _strip(json.loads(path.read_text()))
+def json_hash(path: Path, drop=()) -> str:
+    data = {k: v for k, v in _strip(json.loads(path.read_text())).items() if k not in drop}
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
 def bevgs(src: str | None, *args) -> None:
-    env = dict(os.environ)
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # one thread: the same float sums whatever the machine
     if src:
         env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     cmd = [sys.executable, "-c", "import sys; from bevgs.cli import main; sys.exit(main())", *map(str, args)]
@@ -54,14 +56,28 @@ def bevgs(src: str | None, *args) -> None:
         raise SystemExit(f"bevgs {' '.join(map(str, args))} failed ({res.returncode}):\n{res.stderr[-3000:]}")
 
 
+def _has_option(src: str | None, command: str, option: str) -> bool:
+    env = dict(os.environ)
+    if src:
+        env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
+    res = subprocess.run([sys.executable, "-c", "import sys; from bevgs.cli import main; sys.exit(main())",
+                          command, "--help"], env=env, capture_output=True, text=True)
+    return option in res.stdout
+
+
 def run(out: Path, src: str | None) -> dict:
     out.mkdir(parents=True, exist_ok=False)
     syn = out / "syn"
     hashes: dict[str, str] = {}
-    bevgs(src, "synth", syn, "--sequences", 2, "--frames", 6, "--chunk", 3, "--test-fraction", 0.5, "--seed", 31)
+    # the texture filter came after the refactors; "fade" is the data before it
+    extra = ("--texture-filter", "fade") if _has_option(src, "synth", "--texture-filter") else ()
+    bevgs(src, "synth", syn, "--sequences", 2, "--frames", 6, "--chunk", 3, "--test-fraction", 0.5, "--seed", 31,
+          *extra)
     for p in sorted(syn.rglob("*")):
         if p.is_file():
-            hashes[f"synth/{p.relative_to(syn)}"] = sha(p)
+            key = f"synth/{p.relative_to(syn)}"
+            # synth.json: the settings, less the texture filter's own key
+            hashes[key] = json_hash(p, drop=("texture_filter",)) if p.name == "synth.json" else sha(p)
     common = ("--data", syn, "--limit", 3, "--threads", 1, "--no-examples")
     for name, extra in (("shipped", ()), ("shipped_track", ("--track-plane",)),
                         ("car_plane", ("--baseline", "car-plane")),
