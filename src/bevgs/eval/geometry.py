@@ -55,7 +55,9 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     default ``right``); ``sweep_options``: more keyword arguments of ``SweepRoad``.
     A multi-view run (``bevgs train multiview``) takes ``sources`` too: some of those it was
     trained with (default all; () its mono prediction alone), and ``sweep_cache``, a folder
-    where the sweep's features of each frame are kept and reused."""
+    where the sweep's features of each frame are kept and reused. Any other model with
+    ``sources``: its shape on the plane the sweep over them measures
+    (``model.sweep_plane.SweepPlaneGeometry``; ``sweep_options`` apply to that sweep)."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
     check_plane(plane)
