@@ -102,7 +102,8 @@ class Material:
     Albedo = ``albedo`` x (1 + 0.5 aggregate) x (1 + macro) x feature tone, where
     aggregate and macro are sums of noise octaves (``octaves``: (period m, weight);
     periods under ``AGGREGATE_PERIOD`` are aggregate, the rest macro mottling), each
-    faded to its mean where the pixel footprint exceeds its period. On top:
+    filtered over the pixel footprint (``TEXTURE_FILTERS``: averaged over it, or faded to
+    its mean where the footprint exceeds its period). On top:
     exposed bright stones, dark voids, concrete joints, brushing, patches and
     crack sealant; ``specular`` / ``shininess`` set the sun's specular lobe."""
 
