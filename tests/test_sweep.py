@@ -246,12 +246,40 @@ def test_the_refinement_recovers_an_injected_pitch_error():
     err = F.rot_x(np.deg2rad(0.1))
     K, Rv, R_bad, R_true, T = tensors(K_RSRD, R_VERT2CAM, err @ R_rel, R_rel, T_rel)
     prior = torch.tensor(cell_means(plane, WIDE), dtype=torch.float32)[None]
-    out = SW.refine_rotation(left[None], nxt[None], K, Rv, K, R_bad, T, prior, WIDE)
+    out = SW.refine_rotation(left[None], nxt[None], K, Rv, K, R_bad, T, prior, WIDE, vertical=False)
     resid = out.R[0].double().numpy() @ R_true[0].double().numpy().T
     angle = np.degrees(np.arccos(np.clip((np.trace(resid) - 1) / 2, -1, 1)))
     assert angle < 0.01
     assert abs(float(out.correction_deg[0, 0]) + 0.1) < 0.01  # a pitch, about the camera's x axis
     assert float(out.score_after[0]) > float(out.score_before[0])
+
+
+def _temporal_plane_error(left, nxt, K, Rv, R, T, plane):
+    """Mean (cm) of the temporal sweep's per-cell heights less the true surface's."""
+    vol = SW.cost_volume(left[None], [nxt[None]], K, Rv, K[:, None], R[:, None], T[:, None],
+                         torch.zeros(1, *WIDE.shape), OFFSETS, WIDE)
+    score, seen, n, _ = SW.combine_sources(vol)
+    est = SW.select_heights(score, seen, OFFSETS, n)
+    return float(np.mean(est.offset_cm[0].numpy() - cell_means(plane, WIDE)))
+
+
+@pytest.mark.slow
+def test_the_refinement_takes_an_injected_vertical_error_out_of_the_temporal_plane():
+    """5 mm of the next camera's height wrong in its INS record moves the temporal sweep's
+    plane by centimetres; the refinement's vertical translation takes it out."""
+    left, nxt, R_rel, T_rel, plane = _temporal_scene()
+    K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
+    up = R @ Rv @ torch.tensor([0.0, -1.0, 0.0])  # the vertical frame's up axis in the next camera
+    T_bad = T + 0.005 * up  # the next camera 5 mm lower than the record says
+    prior = torch.tensor(cell_means(plane, WIDE), dtype=torch.float32)[None]
+    assert abs(_temporal_plane_error(left, nxt, K, Rv, R, T, plane)) < 0.1
+    assert abs(_temporal_plane_error(left, nxt, K, Rv, R, T_bad, plane)) > 3.0
+    out = SW.refine_rotation(left[None], nxt[None], K, Rv, K, R, T_bad, prior, WIDE)
+    assert float(out.vertical_mm[0]) > 0.5 and float(out.score_after[0]) > float(out.score_before[0])
+    assert abs(_temporal_plane_error(left, nxt, K, Rv, out.R, out.T, plane)) < 0.1
+    # without it, a pitch takes most of the error (the two are nearly one motion on this patch)
+    rot = SW.refine_rotation(left[None], nxt[None], K, Rv, K, R, T_bad, prior, WIDE, vertical=False)
+    assert torch.equal(rot.T, T_bad) and float(rot.vertical_mm[0]) == 0.0
 
 
 @pytest.mark.slow

@@ -241,23 +241,26 @@ class SweepRoad(nn.Module):
         return images, torch.stack(Rs, 1), torch.stack(Ts, 1), torch.stack(present, 1), reasons
 
     def _refine(self, image, images, K, R_vert2cam, R, T, present, prior, B):
-        """R with each temporal source's rotation refined (``refine_pose``) and what it did per frame."""
+        """(R, T) with each temporal source's rotation and vertical translation refined
+        (``refine_pose``, ``sweep.refine_rotation``) and what it did per frame."""
         corrections = [dict() for _ in range(B)]
         if not self.refine_pose:
-            return R, corrections
-        R = R.clone()
+            return R, T, corrections
+        R, T = R.clone(), T.clone()
         for s, name in enumerate(self.sources):
             if name not in SW.TEMPORAL or not bool(present[:, s].any()):
                 continue
             ref = SW.refine_rotation(image, images[s], K, R_vert2cam, K, R[:, s], T[:, s], prior,
                                      fit_plane=self.fit_plane)
             R[:, s] = torch.where(present[:, s, None, None], ref.R, R[:, s])
+            T[:, s] = torch.where(present[:, s, None], ref.T, T[:, s])
             for i in range(B):
                 if bool(present[i, s]):
                     corrections[i][name] = {"rotation_deg": [round(float(v), 5) for v in ref.correction_deg[i]],
+                                            "vertical_mm": round(float(ref.vertical_mm[i]), 3),
                                             "zncc_before": round(float(ref.score_before[i]), 4),
                                             "zncc_after": round(float(ref.score_after[i]), 4)}
-        return R, corrections
+        return R, T, corrections
 
     def _read_out(self, vol, prior):
         """(offset cm, sd cm, seen, confidence) [B, nz, nx] of a combined volume."""
@@ -288,7 +291,7 @@ class SweepRoad(nn.Module):
         prior = car_plane_prior(R_l2c, R_vert2cam, self.height, prior_offset_cm).float()
         images, R, T, present, reasons = self._views(image, views, B)
         reference = SW.highpass(image.float(), self.highpass_px)
-        R, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
+        R, T, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
         S = len(self.sources)
         active = [s for s in range(S) if bool(present[:, s].any())]  # sources some frame of the batch has
         usable = torch.zeros(B, S, *prior.shape[1:], dtype=torch.bool, device=prior.device)

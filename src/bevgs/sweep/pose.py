@@ -10,9 +10,14 @@ cells both see, averaged with each cell's texture energy as its weight. Optional
 (cm; tilts in cm per m) is fitted with it, so that a prior off the road by a centimetre is
 not explained as a pitch.
 
-The translation ``T`` is kept: its length trades exactly with the road's distance below
-the camera (a plane-induced homography holds T / d), so a free T would absorb the heights
-the sweep is there to measure; the INS's position error between two frames is millimetres.
+The length of the translation ``T`` is kept: it trades exactly with the road's distance
+below the camera (a plane-induced homography holds T / d), so a free T would absorb the
+heights the sweep is there to measure. Its vertical part is another matter: an RTK unit's
+height drifts by a few millimetres between two frames 0.2 s apart, and 5 mm of it moves the
+plane a temporal sweep measures by about 2 cm; with the horizontal travel (known to a couple
+of millimetres in 1.7 m) fixing T's length, the vertical part is seen by the homography apart
+from the road's distance. ``vertical`` (on by default) fits it too: the source camera moved
+by ``vertical_mm`` along the vertical frame's up axis, p_src = dR R p_ref + T - dz R up.
 
 Adam on the correction (degrees; the plane in cm), the step decaying over the iterations,
 the images blurred for the first half (a wider basin), sharp for the second.
@@ -32,6 +37,8 @@ from .volume import cost_volume
 #: Iterations of the refinement, and the first step (deg; cm for the plane).
 DEFAULT_ITERATIONS = 40
 DEFAULT_STEP_DEG = 0.02
+#: First step (mm) of the vertical translation's correction.
+DEFAULT_STEP_MM = 0.5
 #: BEV samples per cell and axis, and the ZNCC window (cells), of the refinement's objective.
 POSE_FINE = 2
 POSE_WINDOW = 3
@@ -41,11 +48,13 @@ POSE_WINDOW = 3
 class PoseRefinement:
     """The refined relative pose of one temporal source and what the refinement saw."""
 
-    R: torch.Tensor  # [B, 3, 3] refined rotation (p_src = R p_ref + T, T unchanged)
+    R: torch.Tensor  # [B, 3, 3] refined rotation (p_src = R p_ref + T)
     correction_deg: torch.Tensor  # [B, 3] rotation vector of dR (deg, source camera axes x, y, z)
     plane_cm: torch.Tensor  # [B, 3] plane correction of the prior (a cm, b, c cm/m); zeros unless fitted
     score_before: torch.Tensor  # [B] mean ZNCC over the road at the INS pose
     score_after: torch.Tensor  # [B] ... at the refined pose
+    T: torch.Tensor  # [B, 3] refined translation (m): the INS's, less the vertical correction
+    vertical_mm: torch.Tensor  # [B] the source camera's vertical correction (mm, up); zeros unless fitted
 
 
 def rotation_from_vector(w: torch.Tensor) -> torch.Tensor:
@@ -87,9 +96,12 @@ def refine_rotation(
     fit_plane: bool = False,
     fine: int = POSE_FINE,
     window: int = POSE_WINDOW,
+    vertical: bool = True,
+    step_mm: float = DEFAULT_STEP_MM,
 ) -> PoseRefinement:
-    """Refine the rotation of a temporal source's relative pose (see the module docstring).
-    The images and poses are treated as constants; the result carries no gradient."""
+    """Refine the rotation of a temporal source's relative pose, and with ``vertical`` its
+    translation's vertical part (see the module docstring). The images and poses are treated
+    as constants; the result carries no gradient."""
     reference, source = reference.detach().float(), source.detach().float()
     K, R_vert2cam, source_K = K.detach().float(), R_vert2cam.detach().float(), source_K.detach().float()
     R, T, prior_cm = R.detach().float(), T.detach().float(), prior_cm.detach().float()
@@ -98,31 +110,39 @@ def refine_rotation(
     blur = lambda im: F.avg_pool2d(F.pad(im, (1, 1, 1, 1), mode="replicate"), 3, stride=1)  # noqa: E731
     w = torch.zeros(B, 3, requires_grad=True)
     plane = torch.zeros(B, 3, requires_grad=fit_plane)
-    opt = torch.optim.Adam([w, plane] if fit_plane else [w], lr=step_deg)
+    dz = torch.zeros(B, requires_grad=vertical)
+    # the vertical frame's up axis (-y) in the source camera: T moves by -dz R up
+    up = (R @ R_vert2cam @ torch.tensor([0.0, -1.0, 0.0]))  # [B, 3]
+    steps = [(w, step_deg)] + ([(plane, step_deg)] if fit_plane else []) + ([(dz, step_mm)] if vertical else [])
+    opt = torch.optim.Adam([{"params": [t], "lr": lr, "initial": lr} for t, lr in steps])
     with torch.no_grad():
         before = _road_score(reference, source, *args, R, T, prior_cm, grid, fine, window)
         blurred = blur(reference), blur(source)
     with torch.enable_grad():
         for it in range(iterations):
             for g in opt.param_groups:  # cosine decay to a twentieth
-                g["lr"] = step_deg * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * it / max(iterations - 1, 1))))
+                g["lr"] = g["initial"] * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * it / max(iterations - 1, 1))))
             sharp = it >= iterations // 2
             ref_i, src_i = (reference, source) if sharp else blurred
             Rc = rotation_from_vector(torch.deg2rad(w)) @ R
             prior = prior_cm + plane_map(plane, grid) if fit_plane else prior_cm
-            score = _road_score(ref_i, src_i, *args, Rc, T, prior, grid, fine, window)
+            Tc = T - 1e-3 * dz[:, None] * up
+            score = _road_score(ref_i, src_i, *args, Rc, Tc, prior, grid, fine, window)
             opt.zero_grad()
             (-score.sum()).backward()
             opt.step()
     with torch.no_grad():
-        w_final, plane_final = w.detach().clone(), plane.detach().clone()
+        w_final, plane_final, dz_final = w.detach().clone(), plane.detach().clone(), dz.detach().clone()
         Rc = rotation_from_vector(torch.deg2rad(w_final)) @ R
         prior = prior_cm + plane_map(plane_final, grid) if fit_plane else prior_cm
-        after = _road_score(reference, source, *args, Rc, T, prior, grid, fine, window)
+        Tc = T - 1e-3 * dz_final[:, None] * up
+        after = _road_score(reference, source, *args, Rc, Tc, prior, grid, fine, window)
         # never worse than the INS: keep its pose where the images do not agree better
         worse = after < before
         Rc = torch.where(worse[:, None, None], R, Rc)
+        Tc = torch.where(worse[:, None], T, Tc)
         w_final[worse] = 0
         plane_final[worse] = 0
+        dz_final[worse] = 0
         after = torch.where(worse, before, after)
-    return PoseRefinement(Rc, w_final, plane_final, before, after)
+    return PoseRefinement(Rc, w_final, plane_final, before, after, Tc, dz_final)
