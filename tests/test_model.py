@@ -58,6 +58,7 @@ def test_geometry_net_shapes_at_both_presets(preset):
 
 def test_batch_of_different_cameras_matches_one_by_one():
     """Each frame of a batch is projected with its own K and R_vert2cam."""
+    torch.manual_seed(0)
     cfg = get_preset("cpu")
     cfg.model.pretrained = False
     cfg.model.channels, cfg.model.n_anchors = 8, 4  # small: this is about cameras, not sizes
@@ -70,8 +71,10 @@ def test_batch_of_different_cameras_matches_one_by_one():
         both = net(img, K, R)["elevation"]
         one = torch.cat([net(img[i:i + 1], K[i:i + 1], R[i:i + 1])["elevation"] for i in range(2)])
         swapped = net(img, K.flip(0), R.flip(0))["elevation"]
-    torch.testing.assert_close(both, one, rtol=1e-4, atol=1e-4)
-    assert not torch.allclose(both, swapped, atol=1e-3)
+    # a batch's convolutions sum in another order than one frame's: 2e-5 to 3e-4 cm apart over
+    # random weights; another frame's camera moves the map by centimetres
+    torch.testing.assert_close(both, one, rtol=0, atol=1e-3)
+    assert float((both - swapped).abs().max()) > 1.0
 
 
 def test_wrong_image_size_is_a_clear_error():
