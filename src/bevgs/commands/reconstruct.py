@@ -24,7 +24,13 @@ def register(sub):
     p.add_argument("--ins", help="the frame's INS record as JSON (keys yaw, pitch, roll in degrees)")
     p.add_argument("--index", help="RSRD index pickle holding the frame's record (with --time)")
     p.add_argument("--time", help="the frame's time string in --index (default: the image file name)")
-    p.add_argument("--right", help="the real right image, shown beside the rendered right view")
+    p.add_argument("--right", help="the real right image, shown beside the rendered right view (and, with "
+                                   "--sources right, matched)")
+    p.add_argument("--sources", type=_sources,
+                   help="right: put the model's shape on the road plane a plane sweep over the --right image "
+                        "measures (no learning; bevgs.infer.stereo): the elevation, uncertainty and Gaussians "
+                        "move by one plane, and summary.json says what the sweep saw (stereo_plane). The "
+                        "drive's other frames (prev, next) are for bevgs eval")
     p.add_argument("--next", dest="next_image", help="the real next frame, shown beside the rendered next view")
     p.add_argument("--next-distance", type=arg_float(0.0, 50.0, open_lo=True), default=1.0,
                    help="metres ahead of the next-frame view (default 1.0)")
@@ -38,6 +44,22 @@ def register(sub):
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
     p.add_argument("--backend", default="auto", help="renderer backend: auto, cpu, torch, gsplat")
     p.set_defaults(func=run)
+
+
+def _sources(text: str) -> tuple[str, ...]:
+    """argparse type of ``--sources``: the sweep's sources reconstruct takes (right)."""
+    import argparse
+
+    from ..sweep import parse_sources
+
+    try:
+        names = parse_sources(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if names != ("right",):
+        raise argparse.ArgumentTypeError(f"reconstruct takes --sources right; {', '.join(n for n in names if n != 'right')} "
+                                         "need the drive's other frames and their INS records (bevgs eval --sources)")
+    return names
 
 
 def camera_spec(args):
@@ -158,6 +180,8 @@ def _reconstruct(args, out: Path) -> int:
             R_l2c = track.mount(torch.as_tensor(np.asarray(spec.R_l2c, dtype=np.float64))).numpy()
             offset = track.offset_cm if takes_offset else None
         print(f"track plane: {track_note(track, takes_offset)}")
+    if args.sources and not args.right:
+        raise ValueError("--sources right matches the right image: give it with --right")
     rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset, source=args.image)
     partial = validity_note(rec.validity)
     if partial:
@@ -169,6 +193,15 @@ def _reconstruct(args, out: Path) -> int:
 
         rec.uncertainty = elevation_sd(rec.uncertainty, track.sd_map(GEOMETRY_GRID.scaled(rec.scale))).astype(np.float32)
         rec.uncertainty_kind = "bin spread + track plane sd"
+    stereo = None
+    if args.sources:
+        from ..infer.stereo import apply_stereo_plane, stereo_plane_of
+
+        plane = stereo_plane_of(image, load_user_image(Path(args.right)), spec, cfg, R_l2c, offset,
+                                Path(args.image).name)
+        stereo = apply_stereo_plane(rec, plane)
+        print("stereo plane: " + (f"measured, the plane moved {stereo['plane_shift_cm']['mean']:+.2f} cm on average"
+                                  if plane.found else f"not measured ({plane.frame['fallback']}): the model's own"))
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:
@@ -193,6 +226,8 @@ def _reconstruct(args, out: Path) -> int:
         meta["lane_pitch"] = lanes.to_dict(cfg.plane)
     if track is not None:
         meta["track_plane"] = {**track.to_dict(), "offset_given": offset is not None}
+    if stereo is not None:
+        meta["stereo_plane"] = stereo
     summary = write_summary(out, rec, meta, written)
     e = rec.elevation[np.isfinite(rec.elevation)]
     if e.size:
