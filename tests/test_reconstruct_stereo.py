@@ -94,3 +94,20 @@ def test_reconstruct_with_the_right_image_puts_the_map_on_the_stereo_plane(synth
     Image.open(right).resize((480, 270)).save(small)
     assert main(["reconstruct", *common, "--right", str(small), "--sources", "right", "--out", str(tmp_path / "z")]) != 0
     assert "a stereo pair is two images of one size" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_api_takes_the_right_image_as_the_command_line_does(synth_root, tmp_path):
+    import bevgs
+    from bevgs.cli import main
+
+    left, right, calib, index = _frame(synth_root)
+    record = min(pickle.loads(index.read_bytes()), key=lambda r: r["time"])
+    ins = {k: record[k] for k in ("yaw", "pitch", "roll")}
+    rec = bevgs.reconstruct(left, calib=calib, ins=ins, right=right)
+    assert rec.meta["stereo_plane"]["measured"]
+    ins_file = tmp_path / "ins.json"
+    ins_file.write_text(json.dumps(ins))
+    assert main(["reconstruct", str(left), "--calib", str(calib), "--ins", str(ins_file), "--right", str(right),
+                 "--sources", "right", "--video-frames", "2", "--out", str(tmp_path / "cli")]) == 0
+    np.testing.assert_array_equal(rec.elevation, np.load(tmp_path / "cli" / "elevation.npy"))

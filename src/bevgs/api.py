@@ -93,7 +93,7 @@ def camera_spec(camera=None, calib=None, ins=None) -> CameraSpec:
 
 
 def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel | str | Path | None = None,
-                plane: str = "car", drive: list[dict] | None = None) -> Reconstruction:
+                plane: str = "car", drive: list[dict] | None = None, right=None) -> Reconstruction:
     """Reconstruct the road ahead of ``image`` (a path or a PIL image).
 
     ``camera``: a camera file or ``CameraSpec``; or ``calib`` (RSRD calibration pickle)
@@ -104,7 +104,9 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
     (moved by the road under ``drive``: the INS records of the drive's other frames, or its
     earlier ones alone, e.g. an index chunk read with ``bevgs.data.rsrd.load_index``; records
     of other drives are left out; needs ``calib``), each with the priors of the model's
-    config (``config.plane``, ``bevgs.config.PlaneConfig``)."""
+    config (``config.plane``, ``bevgs.config.PlaneConfig``). ``right`` (a path or a PIL image
+    of the stereo partner, the same size): the map on the plane the stereo sweep measures, as
+    ``--sources right`` (``bevgs.infer.stereo``; ``meta["stereo_plane"]`` says what it saw)."""
     from PIL import Image
 
     from .infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
@@ -136,6 +138,11 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
 
         rec.uncertainty = elevation_sd(rec.uncertainty, track.sd_map(GEOMETRY_GRID.scaled(rec.scale))).astype(np.float32)
         rec.uncertainty_kind = "bin spread + track plane sd"
+    if right is not None:
+        from .infer.stereo import apply_stereo_plane, stereo_plane_of
+
+        pil_right = right if isinstance(right, Image.Image) else load_user_image(Path(right))
+        meta["stereo_plane"] = apply_stereo_plane(rec, stereo_plane_of(pil, pil_right, spec, cfg, R_l2c, offset))
     return Reconstruction(rec.elevation, rec.uncertainty, rec.real_gaussians(), rec.grid(), spec, loaded, plane,
                           notes, meta, rec, x)
 
