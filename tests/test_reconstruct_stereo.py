@@ -87,7 +87,7 @@ def test_reconstruct_with_the_right_image_puts_the_map_on_the_stereo_plane(synth
     assert "give it with --right" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["reconstruct", *common, "--right", str(right), "--sources", "prev", "--out", str(tmp_path / "y")])
-    assert "reconstruct takes --sources right" in capsys.readouterr().err
+    assert "this command takes --sources right; prev need" in capsys.readouterr().err
     from PIL import Image
 
     small = tmp_path / "small.png"
@@ -111,3 +111,22 @@ def test_the_api_takes_the_right_image_as_the_command_line_does(synth_root, tmp_
     assert main(["reconstruct", str(left), "--calib", str(calib), "--ins", str(ins_file), "--right", str(right),
                  "--sources", "right", "--video-frames", "2", "--out", str(tmp_path / "cli")]) == 0
     np.testing.assert_array_equal(rec.elevation, np.load(tmp_path / "cli" / "elevation.npy"))
+
+
+@pytest.mark.slow
+def test_a_map_with_the_right_images_puts_each_frame_on_its_stereo_plane(synth_root, tmp_path):
+    import csv
+
+    from bevgs.cli import main
+
+    seq = sorted(p.name for p in (synth_root / "train").iterdir())[0]
+    common = ["map", "--data", str(synth_root), "--sequence", seq, "--threads", "1"]
+    assert main([*common, "--out", str(tmp_path / "mono")]) == 0
+    assert main([*common, "--sources", "right", "--out", str(tmp_path / "stereo")]) == 0
+    said = json.loads((tmp_path / "stereo" / "summary.json").read_text())["stereo_plane"]
+    assert said["measured"] == said["frames"] > 0
+    rows = list(csv.DictReader((tmp_path / "stereo" / "frames.csv").open()))
+    assert all(r["stereo_measured"] == "True" and r["stereo_shift_cm"] for r in rows)
+    assert "stereo_plane" not in json.loads((tmp_path / "mono" / "summary.json").read_text())
+    mono, stereo = (np.load(tmp_path / d / "map.npy") for d in ("mono", "stereo"))
+    assert mono.shape == stereo.shape and np.nanmax(np.abs(stereo - mono)) > 1e-3

@@ -162,3 +162,19 @@ def set_threads(args) -> None:
         import torch
 
         torch.set_num_threads(args.threads)
+
+
+def stereo_sources(text: str) -> tuple[str, ...]:
+    """argparse type of the ``--sources`` of ``reconstruct`` and ``map``: the sweep's sources
+    (``bevgs.sweep.parse_sources``) they take, the stereo partner (right) alone."""
+    from ..sweep import parse_sources
+
+    try:
+        names = parse_sources(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if names != ("right",):
+        others = ", ".join(n for n in names if n != "right")
+        raise argparse.ArgumentTypeError(f"this command takes --sources right; {others} need each frame's "
+                                         "neighbours in its index chunk and their INS records (bevgs eval --sources)")
+    return names

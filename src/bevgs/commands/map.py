@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from ._args import OLD_TRACK_PLANE, add_plane_argument
+from ._args import OLD_TRACK_PLANE, add_plane_argument, stereo_sources
 from ._types import arg_float, arg_int
 
 #: The planes ``bevgs map`` builds each frame's prediction from, and the track fit's mode of
@@ -58,6 +58,10 @@ def register(sub):
                                                          "without it a map mostly empty between far-apart frames "
                                                          "is refused too)")
     add_plane_argument(p, "each frame's prediction", planes=MAP_PLANES, old=OLD_TRACK_PLANE)
+    p.add_argument("--sources", type=stereo_sources,
+                   help="right: put each frame on the road plane a plane sweep over its right image measures "
+                        "(no learning; bevgs.infer.stereo) before it is fused; --data drives (their right_half "
+                        "images); frames.csv says per frame (stereo_measured, stereo_shift_cm)")
     p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -130,8 +134,12 @@ def _map(args, out: Path, final: Path) -> int:
                   + (f", AAE {aae:.2f} cm" if aae is not None else "") + f", RSS {row['rss_mb']:.0f} MB", flush=True)
 
     kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
+    stereo = bool(getattr(args, "sources", None))
+    if stereo and drive.source.get("kind") != "dataset":
+        raise ValueError("--sources right reads each frame's right image: give the drive as --data ROOT")
+
     def reconstruct(*frame_args):  # the model on one frame (``D.frame_maps``, looked up as it runs)
-        return D.frame_maps(loaded.model, loaded.config, drive, *frame_args)
+        return D.frame_maps(loaded.model, loaded.config, drive, *frame_args, stereo=stereo)
 
     fused, rows, timings = build_map(drive, reconstruct, grid, out / "frames.csv", progress,
                                      track_plane=track_plane, **kw)
@@ -152,6 +160,10 @@ def _map(args, out: Path, final: Path) -> int:
                          "given": "each frame's tilt and offset from the drive's other poses (frames.csv: "
                                   "track_tilt_cm_per_m, track_offset_cm)"}
                         if track_plane else None),
+        **({"stereo_plane": {"sources": ["right"], "frames": len(rows),
+                             "measured": sum(bool(r.get("stereo_measured")) for r in rows),
+                             "given": "each frame on the plane the sweep over its right image measures "
+                                      "(frames.csv: stereo_measured, stereo_shift_cm)"}} if stereo else {}),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument
+from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument, stereo_sources
 from ._types import arg_float, arg_int
 
 
@@ -26,7 +26,7 @@ def register(sub):
     p.add_argument("--time", help="the frame's time string in --index (default: the image file name)")
     p.add_argument("--right", help="the real right image, shown beside the rendered right view (and, with "
                                    "--sources right, matched)")
-    p.add_argument("--sources", type=_sources,
+    p.add_argument("--sources", type=stereo_sources,
                    help="right: put the model's shape on the road plane a plane sweep over the --right image "
                         "measures (no learning; bevgs.infer.stereo): the elevation, uncertainty and Gaussians "
                         "move by one plane, and summary.json says what the sweep saw (stereo_plane). The "
@@ -44,22 +44,6 @@ def register(sub):
     p.add_argument("--video-frames", type=arg_int(1, 10000), default=40, help="frames of the fly-forward video")
     p.add_argument("--backend", default="auto", help="renderer backend: auto, cpu, torch, gsplat")
     p.set_defaults(func=run)
-
-
-def _sources(text: str) -> tuple[str, ...]:
-    """argparse type of ``--sources``: the sweep's sources reconstruct takes (right)."""
-    import argparse
-
-    from ..sweep import parse_sources
-
-    try:
-        names = parse_sources(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    if names != ("right",):
-        raise argparse.ArgumentTypeError(f"reconstruct takes --sources right; {', '.join(n for n in names if n != 'right')} "
-                                         "need the drive's other frames and their INS records (bevgs eval --sources)")
-    return names
 
 
 def camera_spec(args):

@@ -48,6 +48,7 @@ class DriveFrame:
     image: Path
     record: dict  # INS record: lon, lat (deg), alt (mm), yaw, pitch, roll (deg; RSRD convention)
     gt: Path | None = None  # preprocessed [ele_gt, ele_mask] pickle
+    right: Path | None = None  # the stereo partner's image, where the drive has one
 
 
 @dataclass
@@ -167,8 +168,10 @@ def dataset_drive(root, sequence: str | None = None, layout=None) -> tuple[Drive
     frames = []
     for split, rec in entries:
         gt = layout.gt_path(split, rec["time"])
+        right = layout.image_path(split, sequence, rec["time"], "right")
         frames.append(DriveFrame(rec["time"], time_seconds(rec["time"], str(layout.filenames)),
-                                 layout.image_path(split, sequence, rec["time"]), rec, gt if gt.is_file() else None))
+                                 layout.image_path(split, sequence, rec["time"]), rec, gt if gt.is_file() else None,
+                                 right if right.is_file() else None))
     drive = Drive(sequence, frames, cal.R, cal.T, None,
                   {"kind": "dataset", "root": str(layout.images), "index": str(layout.filenames),
                    "sequence": sequence,

@@ -72,17 +72,28 @@ def drive_from_images(images, ins, camera=None, calib=None, name: str | None = N
 
 
 def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, with_gt: bool = True,
-               R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None):
+               R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None, stereo: bool = False):
     """Run the model on one frame -> (FrameMaps in real units, seconds the model took);
     ``R_l2c``: the mount to give the model (default: the drive's); ``prior_offset_cm``: real
-    cm to raise its car-plane prior by."""
+    cm to raise its car-plane prior by; ``stereo``: put the frame on the plane the sweep over
+    its right image measures (``infer.stereo``; ``maps.stereo`` says what it did)."""
     spec = replace(drive.camera, pitch=pl.pitch, roll=pl.roll)
-    x, camera, _ = prepare_input(load_user_image(frame.image), spec, cfg)
+    image = load_user_image(frame.image)
+    x, camera, _ = prepare_input(image, spec, cfg)
     s = world_scale(spec)
     mount = drive.R_l2c if R_l2c is None else R_l2c
     rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm,  # the prior reads both
                   source=frame.image)
-    maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height)
+    said = None
+    if stereo:
+        from .stereo import apply_stereo_plane, stereo_plane_of
+
+        if frame.right is None:
+            raise DriveError(f"{frame.image}: no right image beside it (the stereo sweep of --sources right "
+                             "reads the right_half image of an RSRD-layout drive)")
+        said = apply_stereo_plane(rec, stereo_plane_of(image, load_user_image(frame.right), spec, cfg, mount,
+                                                       prior_offset_cm, frame.time))
+    maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height, stereo=said)
     if rec.gaussians is not None:
         g = rec.gaussians
         maps.gaussian_means = g.means.detach().double().cpu().numpy() * s

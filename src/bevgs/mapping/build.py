@@ -96,7 +96,10 @@ def frame_row(k: int, frame, grid: MapGrid, pl: FramePlacement, mount: TrackMoun
             "cells": info["cells"], "frame_aae_cm": info.get("frame_aae_cm"),
             "track_tilt_cm_per_m": mount.tilt_cm_per_m, "track_offset_cm": mount.offset_cm,
             "track_sd_cm": None if mount.plane is None else mount.plane.rms_sd(GEOMETRY_GRID.scaled(maps.scale)),
-            "model_ms": 1000 * dt_model, "fuse_ms": 1000 * dt_fuse, "rss_mb": current_rss_mb()}
+            "model_ms": 1000 * dt_model, "fuse_ms": 1000 * dt_fuse, "rss_mb": current_rss_mb(),
+            **({} if maps.stereo is None else
+               {"stereo_measured": maps.stereo["measured"],
+                "stereo_shift_cm": (maps.stereo.get("plane_shift_cm") or {}).get("mean")})}
 
 
 def build_map(drive: Drive, reconstruct, grid: MapGrid, frames_csv: Path | None = None,

@@ -47,6 +47,7 @@ class FrameMaps:
     gaussian_sh: np.ndarray | None = None  # [N, K, 3]
     gt: np.ndarray | None = None  # [164, 64] cm
     gt_valid: np.ndarray | None = None  # [164, 64] bool
+    stereo: dict | None = None  # what the stereo sweep did to the frame (``infer.stereo``), when asked
 
 
 class MapAccumulator:
