@@ -12,7 +12,8 @@ import torch
 
 from bevgs.frames import GEOMETRY_GRID
 from bevgs.infer.reconstruct import Reconstruction
-from bevgs.infer.stereo import StereoPlane, apply_stereo_plane, fit_grid_plane
+from bevgs.infer.stereo import StereoPlane, apply_stereo_plane
+from bevgs.model.baselines import plane_coefficients
 from bevgs.render import GridGaussians
 
 
@@ -23,6 +24,12 @@ def _frame(root):
     left = root / "train" / seq / "left_half" / f"{rec['time']}.jpg"
     return left, root / "train" / seq / "right_half" / f"{rec['time']}.jpg", \
         root / "calib" / f"calib_{rec['time'][:8]}_half.pkl", index
+
+
+def fit_grid_plane(elevation, mask):
+    """(a, b, c) of the least-squares plane a + b x + c z of a [164, 64] map over ``mask``."""
+    return plane_coefficients(torch.as_tensor(np.asarray(elevation, dtype=np.float64))[None],
+                              torch.as_tensor(mask)[None])[0].numpy()
 
 
 def _bumpy():

@@ -452,18 +452,27 @@ class _StubMono(torch.nn.Module):
                 "visible": torch.ones(B, *e.shape, dtype=torch.bool)}
 
 
-def test_grid_plane_gives_a_plane_back_and_a_bump_leaves_it_nearly():
-    from bevgs.model.sweep_plane import grid_plane
+def _grid_plane(e):
+    from bevgs.model.baselines import fit_planes
+
+    return fit_planes(e, torch.ones_like(e, dtype=torch.bool))
+
+
+def test_plane_coefficients_give_a_plane_back_and_ignore_what_is_not_valid():
+    from bevgs.model.baselines import fit_planes, plane_coefficients
 
     x, z = (torch.as_tensor(v, dtype=torch.float32) for v in F.GEOMETRY_GRID.centres())
     plane = (1.5 - 0.4 * x + 0.7 * z)[None]
-    torch.testing.assert_close(grid_plane(plane), plane, atol=1e-4, rtol=0)
-    bumped = plane + 3.0 * torch.exp(-((x - 0.3) ** 2 + (z - 4.0) ** 2) / 0.02)[None]
-    assert float((grid_plane(bumped) - plane).abs().max()) < 0.2
+    valid = torch.rand(plane.shape, generator=torch.Generator().manual_seed(0)) > 0.3
+    holed = torch.where(valid, plane, torch.full_like(plane, float("nan")))
+    coef = plane_coefficients(holed, valid)
+    torch.testing.assert_close(coef[0], torch.tensor([1.5, -0.4, 0.7], dtype=torch.float64), atol=1e-5, rtol=0)
+    torch.testing.assert_close(fit_planes(holed, valid), plane, atol=1e-4, rtol=0)
+    assert torch.equal(plane_coefficients(plane, torch.zeros_like(valid)), torch.zeros(1, 3, dtype=torch.float64))
 
 
 def test_the_sweep_plane_model_keeps_the_mono_shape_on_the_sweep_s_plane():
-    from bevgs.model.sweep_plane import SweepPlaneGeometry, grid_plane
+    from bevgs.model.sweep_plane import SweepPlaneGeometry
 
     mono = _StubMono()
     model = SweepPlaneGeometry(mono, (24, 32), sources=("right", "prev"), refine_pose=False, span_cm=4.0,
@@ -474,8 +483,8 @@ def test_the_sweep_plane_model_keeps_the_mono_shape_on_the_sweep_s_plane():
     sweep = _run(SweepRoad(sources=("right", "prev"), refine_pose=False, span_cm=4.0, step_cm=1.0), batch)
     e = mono(batch["image"], batch["K"], batch["R_vert2cam"])["elevation"]
     # its shape is the network's; its plane is the sweep's
-    torch.testing.assert_close(out["elevation"] - grid_plane(out["elevation"]), e - grid_plane(e), atol=1e-3, rtol=0)
-    torch.testing.assert_close(grid_plane(out["elevation"]), sweep["elevation"], atol=1e-3, rtol=0)
+    torch.testing.assert_close(out["elevation"] - _grid_plane(out["elevation"]), e - _grid_plane(e), atol=1e-3, rtol=0)
+    torch.testing.assert_close(_grid_plane(out["elevation"]), sweep["elevation"], atol=1e-3, rtol=0)
     assert bool((out["uncertainty"] >= 0.7 - 1e-6).all())
     assert out["sweep_frames"][0]["sources_used"] == ["right"] and "prev" in out["sweep_frames"][0]["fallback"]
     with pytest.raises(ValueError, match="per-cell read-out"):

@@ -6,7 +6,8 @@ image (``SweepRoad``, plane read-out; no learning) measures that plane from para
 ``model.sweep_plane.SweepPlaneGeometry`` does for evaluation, the reconstruction keeps the
 network's shape and takes the sweep's plane::
 
-    elevation = mono - plane(mono) + sweep plane     (plane(): least squares over the valid cells)
+    elevation = mono - plane(mono) + sweep plane     (plane(): least squares over the valid cells,
+                                                      ``baselines.plane_coefficients``)
 
 Both planes are affine in the grid's (x, z), so the correction is one plane: the Gaussians'
 means move by it too, and the renders, the PLY and the video follow. Everything here is in
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 
 from ..frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y
-from ..model.baselines import PLANE_RELIEF_SD_CM, SweepRoad
+from ..model.baselines import SweepRoad, plane_coefficients
 from ..model.inputs import run_model
 
 
@@ -38,13 +39,6 @@ class StereoPlane:
     @property
     def found(self) -> bool:
         return self.coef is not None
-
-
-def fit_grid_plane(elevation: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """(a, b, c) of the least-squares plane a + b x + c z of ``elevation`` [164, 64] over ``mask``."""
-    x, z = GEOMETRY_GRID.centres()
-    A = np.stack([np.ones(int(mask.sum())), x[mask], z[mask]], 1)
-    return np.linalg.lstsq(A, np.asarray(elevation, dtype=np.float64)[mask], rcond=None)[0]
 
 
 def measure_stereo_plane(left: torch.Tensor, right: torch.Tensor, K: np.ndarray, R_vert2cam: np.ndarray,
@@ -66,9 +60,8 @@ def measure_stereo_plane(left: torch.Tensor, right: torch.Tensor, K: np.ndarray,
     frame = out["sweep_frames"][0]
     if not bool(out["visible"][0].any()):
         return StereoPlane(None, None, frame)
-    plane = out["elevation"][0].double().numpy()
-    sd = np.sqrt(np.clip(out["uncertainty"][0].double().numpy() ** 2 - PLANE_RELIEF_SD_CM ** 2, 0, None))
-    return StereoPlane(fit_grid_plane(plane, np.ones(plane.shape, dtype=bool)), sd.astype(np.float32), frame)
+    coef = plane_coefficients(out["elevation"], torch.ones_like(out["visible"]))[0].numpy()
+    return StereoPlane(coef, out["plane_sd"][0].float().numpy(), frame)
 
 
 def stereo_plane_of(image, right_image, spec, cfg, R_l2c=None, prior_offset_cm=None, name: str = "frame"):
@@ -96,7 +89,8 @@ def apply_stereo_plane(rec, plane: StereoPlane) -> dict:
     s = rec.scale
     mono = rec.elevation / s  # model-world cm, NaN where not valid
     valid = np.isfinite(mono)
-    delta = plane.coef - fit_grid_plane(np.where(valid, mono, 0.0), valid)  # the correction's (a, b, c)
+    own = plane_coefficients(torch.as_tensor(mono)[None], torch.as_tensor(valid)[None])[0].numpy()
+    delta = plane.coef - own  # the correction's (a, b, c)
     x, z = GEOMETRY_GRID.centres()
     shift = delta[0] + delta[1] * x + delta[2] * z
     rec.elevation = (s * (mono + shift)).astype(np.float32)

@@ -83,20 +83,32 @@ class CarPlaneRoad(nn.Module):
         return {"elevation": elevation, "uncertainty": torch.zeros_like(elevation), "h_ref": image.new_zeros(B)}
 
 
-def fit_planes(ele_gt: torch.Tensor, valid: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
-    """[B, nz, nx] least-squares planes h = a + b x + c z of each map's valid cells
-    (zeros for a map with fewer than 3 valid cells)."""
-    x, z = (torch.as_tensor(v, dtype=torch.float64, device=ele_gt.device) for v in grid.centres())
-    A = torch.stack([torch.ones_like(x), x, z], dim=-1).reshape(-1, 3)  # [nz*nx, 3]
+def _plane_design(grid, device) -> torch.Tensor:
+    """[nz * nx, 3] rows (1, x, z) of the grid's cell centres (float64)."""
+    x, z = (torch.as_tensor(v, dtype=torch.float64, device=device) for v in grid.centres())
+    return torch.stack([torch.ones_like(x), x, z], dim=-1).reshape(-1, 3)
+
+
+def plane_coefficients(elevation: torch.Tensor, valid: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
+    """[B, 3] float64 (a, b, c) of the least-squares planes a + b x + c z of each [B, nz, nx]
+    map's valid cells (zeros for a map with fewer than 3 valid cells; NaN outside ``valid``
+    is ignored)."""
+    A = _plane_design(grid, elevation.device)
     w = valid.reshape(valid.shape[0], -1, 1).double()
-    h = ele_gt.reshape(ele_gt.shape[0], -1, 1).double()
+    h = torch.where(valid, elevation, torch.zeros_like(elevation)).reshape(elevation.shape[0], -1, 1).double()
     AtA = A.T @ (w * A)  # [B, 3, 3]
     Atb = A.T @ (w * h)  # [B, 3, 1]
     enough = valid.reshape(valid.shape[0], -1).sum(-1) >= 3
-    eye = torch.eye(3, dtype=torch.float64, device=ele_gt.device)
-    coef = torch.linalg.solve(torch.where(enough[:, None, None], AtA, eye), Atb)
-    planes = (A @ coef).reshape(ele_gt.shape) * enough[:, None, None]
-    return planes.to(ele_gt.dtype)
+    eye = torch.eye(3, dtype=torch.float64, device=elevation.device)
+    coef = torch.linalg.solve(torch.where(enough[:, None, None], AtA, eye), Atb)[..., 0]
+    return coef * enough[:, None]
+
+
+def fit_planes(ele_gt: torch.Tensor, valid: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
+    """[B, nz, nx] least-squares planes h = a + b x + c z of each map's valid cells
+    (zeros for a map with fewer than 3 valid cells): ``plane_coefficients`` on the grid."""
+    coef = plane_coefficients(ele_gt, valid, grid)
+    return (_plane_design(grid, ele_gt.device) @ coef.T).T.reshape(ele_gt.shape).to(ele_gt.dtype)
 
 
 class PlaneFitOracle(nn.Module):
@@ -153,7 +165,8 @@ class SweepRoad(nn.Module):
 
     * ``readout="plane"``: the energy-weighted best plane of the volume (``sweep.fit_plane``):
       ``elevation`` = prior + that plane, ``uncertainty`` = the plane's sd from the curvature
-      of its objective, with ``PLANE_RELIEF_SD_CM`` (the shape a plane leaves out);
+      of its objective, with ``PLANE_RELIEF_SD_CM`` (the shape a plane leaves out); the output's
+      ``plane_sd`` is that sd alone (both read-outs; infinite on a frame with no plane);
     * ``readout="cells"``: each cell's winner-take-all hypothesis within ``band_cm`` of that
       plane, moved by the parabola's vertex, where a source sees the cell (the plane
       elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``).
@@ -263,7 +276,7 @@ class SweepRoad(nn.Module):
         return R, T, corrections
 
     def _read_out(self, vol, prior):
-        """(offset cm, sd cm, seen, confidence) [B, nz, nx] of a combined volume."""
+        """(offset cm, sd cm, seen, confidence, the plane's own sd cm) [B, nz, nx] of a combined volume."""
         combined, seen, n, weight = SW.combine_sources(vol)
         x, z = (torch.as_tensor(v, dtype=prior.dtype, device=prior.device) for v in GEOMETRY_GRID.centres())
         plane = SW.fit_plane(combined, weight ** 2, seen, self.offsets, x, z)
@@ -271,13 +284,13 @@ class SweepRoad(nn.Module):
         measured = seen | plane.found[:, None, None]
         if self.readout == "plane":
             conf = torch.zeros_like(prior)
-            return plane.plane_cm, sd_plane, measured, conf
+            return plane.plane_cm, sd_plane, measured, conf, plane.sd_cm
         band = (self.offsets.view(1, -1, 1, 1) - plane.plane_cm[:, None]).abs() <= self.band_cm
         banded = torch.where(band, combined, torch.full_like(combined, -2.0))
         est = SW.select_heights(banded, seen, self.offsets, n, temperature=self.temperature)
         offset = torch.where(seen, est.offset_cm, plane.plane_cm)
         sd = torch.where(seen, est.spread_cm.clamp_min(SWEEP_SD_FLOOR_CM), sd_plane)
-        return offset, sd, measured, est.confidence
+        return offset, sd, measured, est.confidence, plane.sd_cm
 
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
         if R_l2c is None or R_vert2cam is None:
@@ -303,11 +316,12 @@ class SweepRoad(nn.Module):
             valid = torch.stack([v.valid for v in vols]).all(0)
             vol = SW.CostVolume(torch.stack([v.score for v in vols]).mean(0), valid, self.offsets,
                                 torch.stack([v.energy for v in vols]).mean(0))
-            offset, sd, seen, confidence = self._read_out(vol, prior)
+            offset, sd, seen, confidence, plane_sd = self._read_out(vol, prior)
             usable[:, active] = vol.valid.all(2)
         else:
             seen = torch.zeros_like(usable[:, 0])
             offset, sd, confidence = torch.zeros_like(prior), torch.zeros_like(prior), torch.zeros_like(prior)
+            plane_sd = torch.full_like(prior, UNSEEN_SD_CM)
         elevation = prior + torch.where(seen, offset, torch.zeros_like(offset))
         sd = torch.where(seen, sd, torch.full_like(prior, UNSEEN_SD_CM))
         frames = []
@@ -325,7 +339,7 @@ class SweepRoad(nn.Module):
         self.log.extend(frames)
         self.seconds += perf_counter() - start
         return {"elevation": elevation, "uncertainty": sd, "h_ref": image.new_zeros(B), "visible": seen,
-                "prior": prior, "confidence": confidence, "sweep_frames": frames}
+                "prior": prior, "confidence": confidence, "plane_sd": plane_sd, "sweep_frames": frames}
 
 
 #: name -> (class, label) of the parameter-free baselines ``bevgs eval --baseline`` runs.

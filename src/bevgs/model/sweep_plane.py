@@ -9,10 +9,11 @@ while the network's shape (its prediction less its own plane) is what it has lea
 ``SweepPlaneGeometry`` keeps each part where it is measured::
 
     elevation = mono - plane(mono) + sweep plane
-    uncertainty = sqrt(mono_sd^2 + sweep_plane_sd^2)   (the plane's sd from its fit's curvature)
+    uncertainty = sqrt(mono_sd^2 + sweep_plane_sd^2)
 
-with plane() the least-squares plane over the whole grid. A frame no source measures (no
-previous frame, a view that sees none of the ROI) keeps the mono prediction exactly, and
+with plane() the least-squares plane over the whole grid (``baselines.fit_planes``) and the
+sweep plane's sd from its fit's curvature (``SweepRoad``'s ``plane_sd``). A frame no source
+measures (no previous frame, a view that sees none of the ROI) keeps the mono prediction exactly, and
 the sweep's log says why, frame by frame. The mono net gets the full-resolution frame
 resized to its input size (the sweep matches at full resolution).
 """
@@ -22,18 +23,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y
-from .baselines import PLANE_RELIEF_SD_CM, SweepRoad
+from ..frames import REF_PLANE_Y
+from .baselines import SweepRoad, fit_planes
 from .inputs import resized_prediction
-
-
-def grid_plane(elevation: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
-    """The least-squares plane a + b x + c z of [B, nz, nx] maps over every cell of ``grid``."""
-    x, z = (torch.as_tensor(v, dtype=torch.float64, device=elevation.device) for v in grid.centres())
-    A = torch.stack([torch.ones_like(x), x - x.mean(), z - z.mean()], -1).reshape(-1, 3)  # [N, 3]
-    e = elevation.double().reshape(elevation.shape[0], -1, 1)  # [B, N, 1]
-    coef = torch.linalg.solve(A.T @ A, A.T @ e)  # [B, 3, 1]
-    return (A @ coef).reshape(elevation.shape).to(elevation.dtype)
 
 
 class SweepPlaneGeometry(nn.Module):
@@ -73,10 +65,8 @@ class SweepPlaneGeometry(nn.Module):
         sw = self.sweep(image, K, R_vert2cam, R_l2c=R_l2c, prior_offset_cm=prior_offset_cm, time=time, **views)
         found = sw["visible"].flatten(1).any(1)  # the plane read-out measures every cell of a frame it measures
         e, sd = mono["elevation"].float(), mono["uncertainty"].float()
-        fused = e - grid_plane(e) + sw["elevation"].float()
-        # the plane's own sd: the read-out's uncertainty less the shape a plane leaves out
-        plane_var = (sw["uncertainty"].float() ** 2 - PLANE_RELIEF_SD_CM ** 2).clamp_min(0)
-        fused_sd = torch.sqrt(sd ** 2 + plane_var)
+        fused = e - fit_planes(e, torch.ones_like(e, dtype=torch.bool)) + sw["elevation"].float()
+        fused_sd = torch.sqrt(sd ** 2 + torch.where(found.view(-1, 1, 1), sw["plane_sd"].float(), 0.0) ** 2)
         keep = found.view(-1, 1, 1)
         return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
                 "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
