@@ -476,7 +476,7 @@ def test_the_sweep_plane_model_keeps_the_mono_shape_on_the_sweep_s_plane():
 
     mono = _StubMono()
     model = SweepPlaneGeometry(mono, (24, 32), sources=("right", "prev"), refine_pose=False, span_cm=4.0,
-                               step_cm=1.0)
+                               step_cm=1.0, readout="plane")  # the score volume's plane, outright
     batch = _batch(B=1)
     out = _run(model, batch)
     assert mono.sizes == [(24, 32)]  # the frame resized to the mono net's input

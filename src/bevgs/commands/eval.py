@@ -47,9 +47,10 @@ def register(sub):
     p.add_argument("--pose-refinement", action="store_true",
                    help="sweep: refine the rotation of prev/next's INS relative pose from the images before the "
                         "sweep (off by default: on the synthetic drives the INS's relative attitude is the better)")
-    p.add_argument("--sweep-readout", choices=["plane", "cells"],
-                   help="sweep: plane (default): the volume's best plane; cells: each cell's best hypothesis in a "
-                        "band around that plane")
+    p.add_argument("--sweep-readout", choices=["plane", "cells", "direct"],
+                   help="sweep: plane (the baseline's default): the score volume's best plane; cells: each cell's "
+                        "best hypothesis in a band around that plane; direct (the default of a model with --sources): "
+                        "the plane aligned directly on every pixel that sees the grid, no score volume")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")

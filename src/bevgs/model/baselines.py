@@ -145,9 +145,10 @@ SWEEP_SD_FLOOR_CM = 0.05
 SWEEP_FINE = 2
 SWEEP_WINDOW = 7
 SWEEP_BAND_CM = 2.0
-#: Read-outs of the sweep baseline: the plane alone, or each cell's own best hypothesis in a
-#: band around it.
-SWEEP_READOUTS = ("plane", "cells")
+#: Read-outs of the sweep baseline: the score volume's best plane, each cell's own best
+#: hypothesis in a band around it, or the plane aligned directly on every pixel that sees the
+#: grid (``sweep.direct``; no score volume).
+SWEEP_READOUTS = ("plane", "cells", "direct")
 
 
 class SweepRoad(nn.Module):
@@ -169,7 +170,11 @@ class SweepRoad(nn.Module):
       ``plane_sd`` is that sd alone (both read-outs; infinite on a frame with no plane);
     * ``readout="cells"``: each cell's winner-take-all hypothesis within ``band_cm`` of that
       plane, moved by the parabola's vertex, where a source sees the cell (the plane
-      elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``).
+      elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``);
+    * ``readout="direct"``: no score volume; the plane aligned directly from the prior on
+      every reference pixel that sees the grid (``sweep.align_plane``), its sd from the
+      alignment's covariance (with ``PLANE_RELIEF_SD_CM``); the output also has its
+      ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found).
 
     Where no source sees a cell, the prior, with ``UNSEEN_SD_CM``. A frame without a source (no
     previous frame in its chunk, a neighbour more than ``sweep.MAX_SOURCE_DISTANCE_M`` away, a
@@ -305,6 +310,9 @@ class SweepRoad(nn.Module):
         images, R, T, present, reasons = self._views(image, views, B)
         reference = SW.highpass(image.float(), self.highpass_px)
         R, T, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
+        if self.readout == "direct":
+            return self._direct(reference, images, K, R_vert2cam, R, T, present, prior, reasons, corrections, time,
+                                start)
         S = len(self.sources)
         active = [s for s in range(S) if bool(present[:, s].any())]  # sources some frame of the batch has
         usable = torch.zeros(B, S, *prior.shape[1:], dtype=torch.bool, device=prior.device)
@@ -340,6 +348,32 @@ class SweepRoad(nn.Module):
         self.seconds += perf_counter() - start
         return {"elevation": elevation, "uncertainty": sd, "h_ref": image.new_zeros(B), "visible": seen,
                 "prior": prior, "confidence": confidence, "plane_sd": plane_sd, "sweep_frames": frames}
+
+    def _direct(self, reference, images, K, R_vert2cam, R, T, present, prior, reasons, corrections, time, start):
+        """``forward``'s output with the directly aligned plane (``readout="direct"``)."""
+        B = reference.shape[0]
+        full = torch.ones_like(prior, dtype=torch.bool)
+        fit = SW.align_plane(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full))
+        plane = SW.plane_map(fit.coef)
+        found = fit.found.view(B, 1, 1)
+        plane_sd = fit.sd_cm().to(prior.dtype)
+        elevation = torch.where(found, plane.to(prior.dtype), prior)
+        sd = torch.where(found, torch.sqrt(plane_sd ** 2 + PLANE_RELIEF_SD_CM ** 2), torch.full_like(prior, UNSEEN_SD_CM))
+        frames = []
+        for i in range(B):
+            used = [name for s, name in enumerate(self.sources) if bool(present[i, s])] if bool(fit.found[i]) else []
+            entry = {"time": str(time[i]) if time is not None else str(len(self.log) + i), "sources_used": used,
+                     "fallback": reasons[i], "cells_measured_pct": 100.0 if bool(fit.found[i]) else 0.0,
+                     "pose_refinement": corrections[i], "pixels": int(fit.pixels[i]),
+                     "residual_sd": round(float(fit.residual_sd[i]), 6)}
+            if fit.reasons[i] is not None:
+                entry["fallback"]["all"] = f"{fit.reasons[i]}: the car plane"
+            frames.append(entry)
+        self.log.extend(frames)
+        self.seconds += perf_counter() - start
+        return {"elevation": elevation, "uncertainty": sd, "h_ref": reference.new_zeros(B),
+                "visible": found.expand_as(prior), "prior": prior, "confidence": torch.zeros_like(prior),
+                "plane_sd": plane_sd, "plane_coef": fit.coef, "plane_cov": fit.cov, "sweep_frames": frames}
 
 
 #: name -> (class, label) of the parameter-free baselines ``bevgs eval --baseline`` runs.

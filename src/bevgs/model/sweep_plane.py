@@ -8,11 +8,17 @@ learning. Per cell, on roads of fine texture, its heights are noise (``docs/resu
 while the network's shape (its prediction less its own plane) is what it has learned.
 ``SweepPlaneGeometry`` keeps each part where it is measured::
 
-    elevation = mono - plane(mono) + sweep plane
-    uncertainty = sqrt(mono_sd^2 + sweep_plane_sd^2)
+    elevation = mono - plane(mono) + plane
+    uncertainty = sqrt(mono_sd^2 + plane_sd^2)
 
-with plane() the least-squares plane over the whole grid (``baselines.fit_planes``) and the
-sweep plane's sd from its fit's curvature (``SweepRoad``'s ``plane_sd``). A frame no source
+with plane() the least-squares plane over the whole grid (``baselines.plane_coefficients``).
+By default (``readout="direct"``) the plane is aligned directly on the images
+(``sweep.align_plane``) and comes with a covariance; it is then weighed against the mono
+net's own plane by their inverse covariances (the mono plane's, ``MONO_PLANE_COV``, measured
+on a tuning split), so that a frame the views measure poorly (a faint, fine-grained road)
+keeps most of the mono plane: ``plane`` is that weighted mean and ``plane_sd`` its sd. With
+``readout="plane"`` the score volume's best plane replaces the mono plane outright, with its
+sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). A frame no source
 measures (no previous frame, a view that sees none of the ROI) keeps the mono prediction exactly, and
 the sweep's log says why, frame by frame. The mono net gets the full-resolution frame
 resized to its input size (the sweep matches at full resolution).
@@ -24,21 +30,46 @@ import torch
 from torch import nn
 
 from ..frames import REF_PLANE_Y
-from .baselines import SweepRoad, fit_planes
+from ..sweep import plane_map, plane_sd_map
+from .baselines import SweepRoad, fit_planes, plane_coefficients
 from .inputs import resized_prediction
+
+#: Second moment (cm^2; a + b x + c z, x and z in m) of the shipped model's plane error (its
+#: prediction's least-squares plane less the GT's), over the 30 frames of the tuning split
+#: (``data/tx_tune``: ``bevgs synth --seed 9001``, 3 drives, realistic INS): the mono plane's
+#: covariance in the inverse-covariance weighting of the two planes.
+MONO_PLANE_COV = ((0.49709, 0.07317, -0.09155),
+                  (0.07317, 0.13462, 0.00058),
+                  (-0.09155, 0.00058, 0.2018))
+
+
+def weigh_planes(mono_coef, sweep_coef, sweep_cov, mono_cov=MONO_PLANE_COV):
+    """(coef [B, 3], cov [B, 3, 3]) of the inverse-covariance weighted mean of the mono plane
+    [B, 3] and the views' plane [B, 3] (covariance [B, 3, 3]; inf on the diagonal: unmeasured,
+    the mono plane is kept)."""
+    Cm = torch.as_tensor(mono_cov, dtype=torch.float64, device=mono_coef.device).expand(mono_coef.shape[0], 3, 3)
+    measured = torch.isfinite(sweep_cov).all(-1).all(-1)
+    Cs = torch.where(measured[:, None, None], sweep_cov.double(), torch.eye(3, dtype=torch.float64, device=Cm.device))
+    Pm, Ps = torch.linalg.inv(Cm), torch.linalg.inv(Cs)
+    cov = torch.linalg.inv(Pm + Ps)
+    coef = (cov @ (Pm @ mono_coef.double()[..., None] + Ps @ sweep_coef.double()[..., None]))[..., 0]
+    return (torch.where(measured[:, None], coef, mono_coef.double()),
+            torch.where(measured[:, None, None], cov, Cm))
 
 
 class SweepPlaneGeometry(nn.Module):
     """A mono geometry net (frozen) with the frame's plane from the sweep over ``sources``
     (see the module docstring). ``image_size``: the mono net's input (h, w); ``height``: the
     rig's nominal camera height (m) of the sweep's car-plane prior; ``sweep_options``: more
-    keyword arguments of ``SweepRoad`` (its read-out stays the plane)."""
+    keyword arguments of ``SweepRoad``; its ``readout`` is ``direct`` (default) or ``plane``."""
 
     def __init__(self, mono: nn.Module, image_size, sources=("right",), height: float = REF_PLANE_Y,
                  **sweep_options):
         super().__init__()
-        if sweep_options.get("readout", "plane") != "plane":
-            raise ValueError("the sweep-plane model takes the sweep's plane; its per-cell read-out does not apply")
+        sweep_options.setdefault("readout", "direct")
+        if sweep_options["readout"] not in ("direct", "plane"):
+            raise ValueError("the sweep-plane model takes the views' plane (read-out direct or plane); the per-cell "
+                             "read-out does not apply")
         self.mono = mono
         self.image_size = tuple(int(s) for s in image_size)
         self.sweep = SweepRoad(sources=sources, height=height, **sweep_options)
@@ -63,11 +94,19 @@ class SweepPlaneGeometry(nn.Module):
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
         mono = resized_prediction(self.mono, self.image_size, image, K, R_vert2cam, R_l2c, prior_offset_cm)
         sw = self.sweep(image, K, R_vert2cam, R_l2c=R_l2c, prior_offset_cm=prior_offset_cm, time=time, **views)
-        found = sw["visible"].flatten(1).any(1)  # the plane read-out measures every cell of a frame it measures
+        found = sw["visible"].flatten(1).any(1)  # the plane read-outs measure every cell of a frame they measure
         e, sd = mono["elevation"].float(), mono["uncertainty"].float()
+        keep = found.view(-1, 1, 1)
+        if "plane_cov" in sw:  # the direct plane, weighed against the mono plane
+            own = plane_coefficients(e, torch.ones_like(e, dtype=torch.bool))
+            coef, cov = weigh_planes(own, sw["plane_coef"], sw["plane_cov"])
+            fused = e + (plane_map(coef) - plane_map(own)).float()
+            fused_sd = torch.sqrt(sd ** 2 + plane_sd_map(cov).float() ** 2)
+            return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
+                    "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
+                    "prior": sw["prior"], "sweep_frames": sw["sweep_frames"], "plane_coef": coef}
         fused = e - fit_planes(e, torch.ones_like(e, dtype=torch.bool)) + sw["elevation"].float()
         fused_sd = torch.sqrt(sd ** 2 + torch.where(found.view(-1, 1, 1), sw["plane_sd"].float(), 0.0) ** 2)
-        keep = found.view(-1, 1, 1)
         return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
                 "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
                 "prior": sw["prior"], "sweep_frames": sw["sweep_frames"]}

@@ -21,6 +21,10 @@ What is here, and what each reads:
   where they see a cell (weighted by texture energy), the volume's best plane, and per cell
   winner-take-all, a parabola through the best hypothesis and its neighbours, a confidence
   and an uncertainty in cm.
+* ``direct``: the frame's road plane aligned directly (Gauss-Newton on the photometric
+  error of the plane-induced warp, every reference pixel that sees the grid), with a
+  covariance: far more precise than the score volume's best plane where the texture is
+  fine or faint.
 * ``prefilter``: the high-pass the baseline matches on (vignetting and shading are fixed in
   the image, not on the road).
 * ``pose``: the temporal sources' relative pose refined from the images (a rotation
@@ -37,13 +41,14 @@ can build on the sweep without an import cycle.
 May import: bevgs.frames
 """
 
+from .direct import DirectPlane, align_plane, plane_map, plane_sd_map
 from .pose import PoseRefinement, refine_rotation
 from .prefilter import DEFAULT_HIGHPASS_SIGMA_PX, highpass
 from .select import DEFAULT_TEMPERATURE, PlaneFit, SweepEstimate, combine_sources, fit_plane, select_heights
 from .sources import MAX_SOURCE_DISTANCE_M, SOURCES, TEMPORAL, check_same_size, parse_sources, stereo_pose
 from .volume import DEFAULT_FINE, DEFAULT_WINDOW, CostVolume, check_window, cost_volume, fine_grid, fine_prior
 
-__all__ = ["CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
+__all__ = ["DirectPlane", "align_plane", "plane_map", "plane_sd_map", "CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
            "SweepEstimate", "combine_sources", "select_heights", "DEFAULT_TEMPERATURE", "PlaneFit", "fit_plane",
            "highpass", "DEFAULT_HIGHPASS_SIGMA_PX", "PoseRefinement",
            "refine_rotation", "SOURCES", "TEMPORAL", "MAX_SOURCE_DISTANCE_M", "parse_sources", "stereo_pose",

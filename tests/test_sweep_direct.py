@@ -1,0 +1,145 @@
+"""The road plane aligned directly on the images (``bevgs.sweep.direct``) and the weighing
+of that plane against a mono model's (``bevgs.model.sweep_plane``).
+
+The scenes are those of ``test_sweep``: its own ray caster, a sum-of-sinusoids texture.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from bevgs import frames as F
+from bevgs import sweep as SW
+from bevgs.model.sweep_plane import MONO_PLANE_COV, weigh_planes
+from test_sweep import BASELINE_M, K_RSRD, R_VERT2CAM, _temporal_scene, render, tensors
+
+#: The grid's full width, 3.0-4.2 m ahead, and the image box it projects into (with a margin).
+GRID = F.Grid(F.ROI_X[0], 3.0, F.CELL, 64, 40)
+BOX = (150, 130, 850, 360)
+
+
+def _plane(coef):
+    a, b, c = coef
+    return lambda x, z: a + b * x + c * z
+
+
+def _stereo(coef, right_t=(-BASELINE_M, 0.0, 0.0), same=False):
+    left = render(R_VERT2CAM, np.zeros(3), _plane(coef), box=BOX)
+    right = left.clone() if same else render(R_VERT2CAM, np.array(right_t), _plane(coef), box=BOX)
+    K, Rv = tensors(K_RSRD, R_VERT2CAM)
+    R = torch.eye(3)[None, None]
+    T = torch.tensor(right_t, dtype=torch.float32).view(1, 1, 3)
+    return left[None], [right[None]], K, Rv, R, T
+
+
+def _align(left, sources, K, Rv, R, T, prior=(0.0, 0.0, 0.0), present=None):
+    present = torch.ones(1, len(sources), dtype=torch.bool) if present is None else present
+    return SW.align_plane(left, sources, K, Rv, R, T, present, torch.tensor([prior], dtype=torch.float64),
+                          grid=GRID)
+
+
+def test_a_planar_scene_gives_its_plane_back_from_a_prior_centimetres_off():
+    truth = (1.5, 0.8, -0.6)  # cm, cm per m: 1.5 cm up at the camera's foot, tilted both ways
+    fit = _align(*_stereo(truth), prior=(-1.0, 0.0, 0.0))
+    assert bool(fit.found[0]) and fit.reasons[0] is None
+    err = SW.plane_map(fit.coef, GRID) - SW.plane_map(torch.tensor([truth], dtype=torch.float64), GRID)
+    assert float(err.abs().max()) < 0.03  # cm over the whole crop
+    assert fit.pixels[0] > 20000
+    sd = fit.sd_cm(GRID)
+    assert bool(torch.isfinite(sd).all()) and float(sd.max()) < 0.5
+
+
+def test_the_car_plane_start_matters_not_within_a_few_centimetres():
+    truth = (0.5, -0.4, 0.3)
+    scene = _stereo(truth)
+    planes = [SW.plane_map(_align(*scene, prior=p).coef, GRID) for p in ((0, 0, 0), (3.0, 0.5, -0.5), (-2.5, 0, 0))]
+    assert float((planes[1] - planes[0]).abs().max()) < 0.01 and float((planes[2] - planes[0]).abs().max()) < 0.01
+
+
+def test_zero_baseline_has_nothing_to_align_and_says_so():
+    fit = _align(*_stereo((0.5, 0.0, 0.0), right_t=(0.0, 0.0, 0.0), same=True))
+    assert not bool(fit.found[0])
+    assert "do not constrain the plane" in fit.reasons[0]
+    assert torch.equal(fit.coef, torch.zeros(1, 3, dtype=torch.float64))  # the prior, unchanged
+    assert bool(torch.isinf(fit.sd_cm(GRID)).all())
+
+
+def test_a_frame_without_its_source_keeps_the_prior_and_says_why():
+    left, sources, K, Rv, R, T = _stereo((0.5, 0.0, 0.0))
+    fit = _align(left, sources, K, Rv, R, T, prior=(0.2, 0.0, 0.0), present=torch.zeros(1, 1, dtype=torch.bool))
+    assert not bool(fit.found[0]) and fit.reasons[0] == "no source view"
+    np.testing.assert_allclose(fit.coef[0].numpy(), [0.2, 0.0, 0.0])
+
+
+def test_a_view_that_sees_none_of_the_grid_is_refused_with_a_reason():
+    left, sources, K, Rv, R, T = _stereo((0.5, 0.0, 0.0))
+    T_far = torch.tensor([[[-40.0, 0.0, 0.0]]])  # a "right" camera 40 m to the side
+    fit = _align(left, sources, K, Rv, R, T_far)
+    assert not bool(fit.found[0]) and "pixels" in fit.reasons[0]
+
+
+def test_a_temporal_pair_gives_the_plane_through_its_pose():
+    left, nxt, R_rel, T_rel, plane = _temporal_scene()
+    K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
+    fit = SW.align_plane(left[None], [nxt[None]], K, Rv, R[:, None], T[:, None], torch.ones(1, 1, dtype=torch.bool),
+                         torch.zeros(1, 3, dtype=torch.float64), grid=GRID)
+    x, z = GRID.centres()
+    truth = torch.as_tensor(plane(x, z), dtype=torch.float64)
+    assert bool(fit.found[0])
+    assert float((SW.plane_map(fit.coef, GRID)[0] - truth).abs().max()) < 0.05
+
+
+def test_the_planes_are_weighed_by_their_covariances():
+    mono = torch.tensor([[1.0, 0.2, -0.1], [1.0, 0.2, -0.1], [1.0, 0.2, -0.1]], dtype=torch.float64)
+    views = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    Cm = torch.tensor(MONO_PLANE_COV, dtype=torch.float64)
+    cov = torch.stack([Cm * 1e-6, Cm, torch.diag(torch.full((3,), float("inf"), dtype=torch.float64))])
+    coef, fused = weigh_planes(mono, views, cov)
+    np.testing.assert_allclose(coef[0].numpy(), views[0].numpy(), atol=1e-5)  # a sure view wins
+    np.testing.assert_allclose(coef[1].numpy(), 0.5 * (mono[1] + views[1]).numpy(), atol=1e-9)  # equal: the mean
+    np.testing.assert_allclose(coef[2].numpy(), mono[2].numpy())  # unmeasured: the mono plane
+    np.testing.assert_allclose(fused[1].numpy(), 0.5 * Cm.numpy(), atol=1e-9)
+    np.testing.assert_allclose(fused[2].numpy(), Cm.numpy())
+
+
+def test_plane_map_and_its_sd_agree_with_the_grid():
+    x, z = GRID.centres()
+    m = SW.plane_map(torch.tensor([[1.0, 2.0, -0.5]], dtype=torch.float64), GRID)[0].numpy()
+    np.testing.assert_allclose(m, 1.0 + 2.0 * x - 0.5 * z, atol=1e-12)
+    cov = torch.diag(torch.tensor([0.04, 0.0, 0.0], dtype=torch.float64))[None]  # the offset alone: 0.2 cm
+    np.testing.assert_allclose(SW.plane_sd_map(cov, GRID)[0].numpy(), 0.2, atol=1e-12)
+
+
+def test_the_sweep_plane_model_weighs_the_direct_plane_against_its_own():
+    from bevgs.model.baselines import plane_coefficients
+    from bevgs.model.inputs import run_model
+    from bevgs.model.sweep_plane import SweepPlaneGeometry
+    from test_sweep import _StubMono
+
+    truth = (1.0, 0.6, -0.4)
+    box = (0, 120, 960, 528)  # the whole ROI
+    left = render(R_VERT2CAM, np.zeros(3), _plane(truth), box=box, ss=1)
+    right = render(R_VERT2CAM, np.array([-BASELINE_M, 0.0, 0.0]), _plane(truth), box=box, ss=1)
+    K, Rv = tensors(K_RSRD, R_VERT2CAM)
+    batch = {"image": left[None], "right_image": right[None], "K": K, "R_vert2cam": Rv,
+             "R_l2c": Rv @ torch.tensor(F.LEVEL_CAR_FROM_VERTICAL, dtype=torch.float32),
+             "baseline": torch.tensor([BASELINE_M]), "time": ["20230317031540.046"]}
+    mono = _StubMono()
+    model = SweepPlaneGeometry(mono, (132, 240), sources=("right",)).eval()
+    with torch.no_grad():
+        out = run_model(model, batch)
+        sweep = run_model(model.sweep, batch)
+    assert model.sweep.readout == "direct" and out["sweep_frames"][0]["sources_used"] == ["right"]
+    e = mono(left[None], K, Rv)["elevation"]
+    full = torch.ones_like(e, dtype=torch.bool)
+    own, fused = plane_coefficients(e, full), plane_coefficients(out["elevation"], full)
+    # the shape is the network's: the output less its plane is the mono prediction less its own
+    torch.testing.assert_close(out["elevation"] - SW.plane_map(fused).float(), e - SW.plane_map(own).float(),
+                               atol=2e-3, rtol=0)
+    # the plane is the covariance-weighted mean of the two, and here (a sharp texture) the views'
+    expected, _ = weigh_planes(own, sweep["plane_coef"], sweep["plane_cov"])
+    torch.testing.assert_close(fused, expected, atol=2e-3, rtol=0)
+    true_map = SW.plane_map(torch.tensor([truth], dtype=torch.float64))
+    assert float((SW.plane_map(fused) - true_map).abs().max()) < 0.1 < float((SW.plane_map(own) - true_map).abs().max())
+    assert bool((out["uncertainty"] >= 0.7 - 1e-6).all())
