@@ -105,8 +105,9 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
     earlier ones alone, e.g. an index chunk read with ``bevgs.data.rsrd.load_index``; records
     of other drives are left out; needs ``calib``), each with the priors of the model's
     config (``config.plane``, ``bevgs.config.PlaneConfig``). ``right`` (a path or a PIL image
-    of the stereo partner, the same size): the map on the plane the stereo sweep measures, as
-    ``--sources right`` (``bevgs.infer.stereo``; ``meta["stereo_plane"]`` says what it saw)."""
+    of the stereo partner, the same size): the map on the weighted mean of its own plane and the
+    one the direct alignment over the pair measures, as ``--sources right`` (``bevgs.infer.stereo``;
+    ``meta["stereo_plane"]`` says what it measured and did)."""
     from PIL import Image
 
     from .infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
@@ -142,7 +143,9 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
         from .infer.stereo import apply_stereo_plane, stereo_plane_of
 
         pil_right = right if isinstance(right, Image.Image) else load_user_image(Path(right))
-        meta["stereo_plane"] = apply_stereo_plane(rec, stereo_plane_of(pil, pil_right, spec, cfg, R_l2c, offset))
+        name = "frame" if isinstance(image, Image.Image) else Path(image).name  # the sweep log's time, as the CLI's
+        plane_of_views = stereo_plane_of(pil, spec, cfg, R_l2c, offset, name, right=pil_right)
+        meta["stereo_plane"] = apply_stereo_plane(rec, plane_of_views)
     return Reconstruction(rec.elevation, rec.uncertainty, rec.real_gaussians(), rec.grid(), spec, loaded, plane,
                           notes, meta, rec, x)
 

@@ -59,9 +59,10 @@ def register(sub):
                                                          "is refused too)")
     add_plane_argument(p, "each frame's prediction", planes=MAP_PLANES, old=OLD_TRACK_PLANE)
     p.add_argument("--sources", type=stereo_sources,
-                   help="right: put each frame on the road plane a plane sweep over its right image measures "
-                        "(no learning; bevgs.infer.stereo) before it is fused; --data drives (their right_half "
-                        "images); frames.csv says per frame (stereo_measured, stereo_shift_cm)")
+                   help="right: put each frame on the weighted mean (inverse covariances) of its own road "
+                        "plane and the one aligned directly on it and its right image (no learning; "
+                        "bevgs.infer.stereo) before it is fused; --data drives (their right_half images); "
+                        "frames.csv says per frame (stereo_measured, stereo_shift_cm)")
     p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -162,8 +163,9 @@ def _map(args, out: Path, final: Path) -> int:
                         if track_plane else None),
         **({"stereo_plane": {"sources": ["right"], "frames": len(rows),
                              "measured": sum(bool(r.get("stereo_measured")) for r in rows),
-                             "given": "each frame on the plane the sweep over its right image measures "
-                                      "(frames.csv: stereo_measured, stereo_shift_cm)"}} if stereo else {}),
+                             "given": "each frame on the weighted mean of its own plane and the one aligned on "
+                                      "it and its right image (frames.csv: stereo_measured, stereo_shift_cm, the "
+                                      "shift the weighted plane made)"}} if stereo else {}),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "

@@ -27,10 +27,11 @@ def register(sub):
     p.add_argument("--right", help="the real right image, shown beside the rendered right view (and, with "
                                    "--sources right, matched)")
     p.add_argument("--sources", type=stereo_sources,
-                   help="right: put the model's shape on the road plane a plane sweep over the --right image "
-                        "measures (no learning; bevgs.infer.stereo): the elevation, uncertainty and Gaussians "
-                        "move by one plane, and summary.json says what the sweep saw (stereo_plane). The "
-                        "drive's other frames (prev, next) are for bevgs eval")
+                   help="right: put the model's shape on the weighted mean (inverse covariances) of its own "
+                        "road plane and the one aligned directly on the image and the --right image (no "
+                        "learning; bevgs.infer.stereo): the elevation, uncertainty and Gaussians move by one "
+                        "plane, and summary.json says what was measured (stereo_plane). The drive's other "
+                        "frames (prev, next) are for bevgs eval")
     p.add_argument("--next", dest="next_image", help="the real next frame, shown beside the rendered next view")
     p.add_argument("--next-distance", type=arg_float(0.0, 50.0, open_lo=True), default=1.0,
                    help="metres ahead of the next-frame view (default 1.0)")
@@ -116,6 +117,17 @@ def lane_note(lanes, plane=None) -> str:
     return said + f": {lanes.to_dict(plane)['applied_cm_per_m']:+.2f} cm/m given to the car plane"
 
 
+def stereo_note(said: dict) -> str:
+    """One line on what ``--sources`` measured and did (``infer.stereo.apply_stereo_plane``'s record)."""
+    frame = said["frame"]
+    if not said["measured"]:
+        return f"not measured ({frame['fallback']}): the model's own plane"
+    return (f"measured on {'+'.join(frame['sources_used'])} from {frame['pixels']} px (residual sd "
+            f"{frame['residual_sd']:.4f}), sd {said['views_plane']['sd_cm']:.2f} cm, weighed with the model's own "
+            f"plane {said['weighted_plane']['sd_cm']:.2f} cm: the plane moved {said['plane_shift_cm']['mean']:+.2f} "
+            "cm on average")
+
+
 def run(args) -> int:
     from ..outdir import result_folder
 
@@ -181,11 +193,10 @@ def _reconstruct(args, out: Path) -> int:
     if args.sources:
         from ..infer.stereo import apply_stereo_plane, stereo_plane_of
 
-        plane = stereo_plane_of(image, load_user_image(Path(args.right)), spec, cfg, R_l2c, offset,
-                                Path(args.image).name)
+        plane = stereo_plane_of(image, spec, cfg, R_l2c, offset, Path(args.image).name,
+                                right=load_user_image(Path(args.right)))
         stereo = apply_stereo_plane(rec, plane)
-        print("stereo plane: " + (f"measured, the plane moved {stereo['plane_shift_cm']['mean']:+.2f} cm on average"
-                                  if plane.found else f"not measured ({plane.frame['fallback']}): the model's own"))
+        print(f"stereo plane: {stereo_note(stereo)}")
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:

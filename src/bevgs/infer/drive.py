@@ -75,8 +75,9 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
                R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None, stereo: bool = False):
     """Run the model on one frame -> (FrameMaps in real units, seconds the model took);
     ``R_l2c``: the mount to give the model (default: the drive's); ``prior_offset_cm``: real
-    cm to raise its car-plane prior by; ``stereo``: put the frame on the plane the sweep over
-    its right image measures (``infer.stereo``; ``maps.stereo`` says what it did)."""
+    cm to raise its car-plane prior by; ``stereo``: put the frame on the weighted mean of its own
+    plane and the one the direct alignment over its right image measures (``infer.stereo``;
+    ``maps.stereo`` says what it did)."""
     spec = replace(drive.camera, pitch=pl.pitch, roll=pl.roll)
     image = load_user_image(frame.image)
     x, camera, _ = prepare_input(image, spec, cfg)
@@ -91,8 +92,8 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
         if frame.right is None:
             raise DriveError(f"{frame.image}: no right image beside it (the stereo sweep of --sources right "
                              "reads the right_half image of an RSRD-layout drive)")
-        said = apply_stereo_plane(rec, stereo_plane_of(image, load_user_image(frame.right), spec, cfg, mount,
-                                                       prior_offset_cm, frame.time))
+        said = apply_stereo_plane(rec, stereo_plane_of(image, spec, cfg, mount, prior_offset_cm, frame.time,
+                                                       right=load_user_image(frame.right)))
     maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height, stereo=said)
     if rec.gaussians is not None:
         g = rec.gaussians
