@@ -19,9 +19,10 @@ themselves (cm, planes kept: what the stereo mode changes is the plane) along th
 and the grid column through the deepest cell, with the car plane
 (``bevgs.plane.car.car_plane_prior``) under them. The numbers are printed too.
 
-    OMP_NUM_THREADS=1 python studies/relief_figure.py [--data data/tx_test] [--split test] [--out docs/relief_stereo.png]
+    OMP_NUM_THREADS=1 python studies/relief_figure.py [--data data/tx_test] [--split test]
+        [--out docs/relief_stereo.png]
 
-One thread, a minute or so: the search reads GT files only, and two models run on one frame.
+One thread, well under a minute: the search reads GT files only, and two models run on one frame.
 """
 
 from __future__ import annotations

@@ -5,9 +5,12 @@ Stages (each prints progress and writes under OUT):
   2. ``inspect/``      dataset statistics and ROI/GT check figures (``bevgs inspect``)
   3. ``eval/``         the shipped model on the test split: AAE, RMSE, >5mm, distance-wise
                        AAE, novel-view PSNR/SSIM/LPIPS (``bevgs eval``)
-  4. ``reconstruct/``  one test frame reconstructed (``bevgs reconstruct``)
-  5. ``map/``          the test sequence fused into one road map (``bevgs map``; ``bevgs view`` shows it)
-  6. ``report.md``     a short report with every figure
+  4. ``eval_sources/`` the same model on the road plane the sweep over the right image (``right/``:
+                       stereo) and over the previous frame (``prev/``: temporal) measures, geometry
+                       only (``bevgs eval --sources right``, ``--sources prev``, no example figures)
+  5. ``reconstruct/``  one test frame reconstructed (``bevgs reconstruct``)
+  6. ``map/``          the test sequence fused into one road map (``bevgs map``; ``bevgs view`` shows it)
+  7. ``report.md``     a short report with every figure, and mono, stereo and temporal side by side
 """
 
 from __future__ import annotations
@@ -41,7 +44,9 @@ def run(args) -> int:
     return 0
 
 
-STAGES = 6
+STAGES = 7
+#: Stage 4's evaluations: (report row, ``--sources``), each in ``eval_sources/<source>/``.
+SOURCE_ROWS = (("stereo (right)", "right"), ("temporal (prev)", "prev"))
 
 
 def _stage(k: int, text: str) -> None:
@@ -74,7 +79,7 @@ def run_demo(out: Path, sequences: int = 3, frames: int = 6, seed: int = 7, ckpt
 
     from ..model import shipped_model_path
 
-    metrics = summary = None
+    metrics = summary = by_source = None
     if ckpt is None and not shipped_model_path().is_file():
         print(f"no shipped model in this installation ({shipped_model_path()}): skipping evaluation and "
               "reconstruction; pass --ckpt MODEL to run them")
@@ -87,19 +92,25 @@ def run_demo(out: Path, sequences: int = 3, frames: int = 6, seed: int = 7, ckpt
         timings["eval_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        _stage(4, f"reconstructing one test frame -> {out / 'reconstruct'}")
+        _stage(4, f"the same model on the plane the sweep over the right image / the previous frame measures "
+                  f"-> {out / 'eval_sources'}")
+        by_source = _sources_eval(out / "data", out / "eval_sources", ckpt)
+        timings["eval_sources_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        _stage(5, f"reconstructing one test frame -> {out / 'reconstruct'}")
         summary = _reconstruct_one(out / "data", out / "reconstruct", ckpt, video_frames)
         timings["reconstruct_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        _stage(5, f"fusing the test sequence into one road map -> {out / 'map'}")
+        _stage(6, f"fusing the test sequence into one road map -> {out / 'map'}")
         from .map import demo_map
 
         demo_map(out / "data", out / "map", ckpt)
         timings["map_s"] = time.perf_counter() - t
 
-    _stage(6, f"report -> {out / 'report.md'}")
-    report = _write_report(out, stats, figures, metrics, summary, timings)
+    _stage(7, f"report -> {out / 'report.md'}")
+    report = _write_report(out, stats, figures, metrics, summary, timings, by_source)
     print(f"report: {report}")
     if metrics is not None:
         print(f"evaluation: {out / 'eval' / 'metrics.json'}")
@@ -134,6 +145,52 @@ def _reconstruct_one(data_root: Path, out: Path, ckpt, video_frames: int) -> dic
     return json.loads((out / "summary.json").read_text())
 
 
+def _sources_eval(data_root: Path, out: Path, ckpt) -> dict[str, dict]:
+    """Source -> ``metrics.json`` of ``bevgs eval --sources SOURCE --no-examples`` of the model
+    (default the shipped one) on the test split, in ``out/SOURCE``."""
+    from ..eval import run_geometry_eval
+    from ..model import shipped_model_path
+
+    model = str(shipped_model_path()) if ckpt is None else ckpt
+    return {src: run_geometry_eval(data_root, out / src, model, sources=(src,), examples=False)
+            for _, src in SOURCE_ROWS}
+
+
+def _fell_back(m: dict) -> str:
+    """'k of n': the frames of a ``--sources`` evaluation that kept the mono prediction."""
+    sw = m.get("sweep") or m.get("multiview") or {}
+    k = sw.get("n_frames_fallback")
+    return "n/a" if k is None else f"{k} of {m['n_samples']}"
+
+
+def sources_report_lines(out: Path, metrics: dict, by_source: dict | None) -> list[str]:
+    """The report's table of the model alone (mono) and on the plane of each source's sweep."""
+    if not by_source:
+        return []
+    rel = lambda p: Path(p).relative_to(out).as_posix()  # noqa: E731
+    lines = ["## Mono, stereo and temporal", "",
+             "The model alone (mono, `eval/`), and its prediction less its own plane on the road plane that the "
+             "sweep over the right image (stereo) or the previous frame (temporal) measures (`bevgs eval "
+             "--sources right|prev`, geometry only, `eval_sources/`). The plane-free AAE is the error left once "
+             "each frame's plane is right; the relief gain is the least-squares slope of the predicted relief "
+             "(a map less its own plane) on the GT's over the cells whose GT relief exceeds "
+             f"{metrics.get('relief_threshold_cm', 1.0):g} cm, the relief correlation their Pearson correlation. "
+             "A frame no source measures (the first frame of a chunk has no previous frame) falls back to the "
+             "mono prediction.", "",
+             "| | AAE (cm) | plane-free AAE (cm) | relief gain | relief corr | frames that fell back |",
+             "|---|---|---|---|---|---|",
+             f"| mono | {_fmt(metrics.get('aae_cm'))} | {_fmt(metrics.get('plane_free_aae_cm'))} | "
+             f"{_fmt(metrics.get('relief_gain'))} | {_fmt(metrics.get('relief_corr'))} | n/a |"]
+    for name, src in SOURCE_ROWS:
+        m = by_source.get(src)
+        if m is None:
+            continue
+        lines.append(f"| [{name}]({rel(out / 'eval_sources' / src / 'metrics.json')}) | {_fmt(m.get('aae_cm'))} | "
+                     f"{_fmt(m.get('plane_free_aae_cm'))} | {_fmt(m.get('relief_gain'))} | "
+                     f"{_fmt(m.get('relief_corr'))} | {_fell_back(m)} |")
+    return lines + [""]
+
+
 def _fmt(v, spec=".3f"):
     return "n/a" if v is None else format(v, spec)
 
@@ -144,7 +201,8 @@ def _map_lines(out: Path) -> list[str]:
     return map_report_lines(out)
 
 
-def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
+def _write_report(out: Path, stats, figures, metrics, summary, timings,
+                  by_source: dict | None = None) -> Path:
     from ..data.inspect import format_statistics
 
     rel = lambda p: Path(p).relative_to(out).as_posix()  # noqa: E731
@@ -169,6 +227,7 @@ def _write_report(out: Path, stats, figures, metrics, summary, timings) -> Path:
         if (ev / name).is_file():
             lines.append(f"![distance-wise AAE]({rel(ev / name)})")
     lines += [""] + [f"![{p.stem}]({rel(p)})" for p in sorted((ev / "examples").glob("*.png"))]
+    lines += [""] + sources_report_lines(out, metrics, by_source)
     lines += ["", "## Novel views", "", "| view | PSNR (dB) | SSIM | LPIPS |", "|---|---|---|---|"]
     reasons = set()
     for view in ("right", "next"):
