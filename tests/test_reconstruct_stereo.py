@@ -66,11 +66,16 @@ def test_the_weighted_plane_moves_the_map_and_the_gaussians_by_one_plane():
     np.testing.assert_allclose(shape_of(model, everywhere), shape_of(mono, everywhere), atol=1e-4)
     np.testing.assert_allclose(rec.uncertainty, 2.0 * np.sqrt(0.3 ** 2 + plane_sd(expected_cov) ** 2), rtol=1e-5)
     assert rec.uncertainty_kind.endswith("+ weighted plane sd")
-    # the Gaussians sit on the new map (to 0.1 mm: the map's upsampling to the Gaussian grid holds
-    # the border cells' values where the plane moves on)
-    moved = GridGaussians.from_elevation(torch.as_tensor(model), sh)
-    torch.testing.assert_close(rec.gaussians.means, moved.means, atol=1e-4, rtol=0)
-    assert float((rec.gaussians.means - g.means)[..., 1].abs().max()) > 1e-3
+    # the Gaussians moved along their rays from the camera (the input view sees them where it did),
+    # each onto its point raised by the correction there, their sizes with their distances
+    old, new = g.means.double(), rec.gaussians.means.double()
+    lam = new.norm(dim=-1) / old.norm(dim=-1)
+    torch.testing.assert_close(new, old * lam[..., None], atol=1e-6, rtol=0)
+    torch.testing.assert_close(rec.gaussians.scales.double(), g.scales.double() * lam[..., None], atol=1e-9, rtol=1e-6)
+    delta = expected - own
+    raised = 100 * (old[..., 1] - new[..., 1])  # cm: elevation = 110 - 100 y
+    torch.testing.assert_close(raised, torch.as_tensor(plane_values(delta, new[..., 0], new[..., 2])), atol=1e-3, rtol=0)
+    assert float((lam - 1).abs().max()) > 1e-3
     # recorded in real units: a (cm) scales with the world, b and c (cm per m) do not
     assert said["measured"] and said["plane_shift_cm"]["mean"] != 0
     np.testing.assert_allclose(said["views_plane"]["coef"], [-6.0, 0.5, 0.4])
@@ -173,6 +178,14 @@ def test_the_api_takes_the_right_image_as_the_command_line_does(synth_root, tmp_
     ins = {k: record[k] for k in ("yaw", "pitch", "roll")}
     rec = bevgs.reconstruct(left, calib=calib, ins=ins, right=right)
     assert rec.meta["stereo_plane"]["measured"]
+    # the input view renders as the model's own reconstruction does; the right view does not
+    from bevgs.infer.outputs import render_view
+
+    mono = bevgs.reconstruct(left, calib=calib, ins=ins, model=rec.model)
+    cam = rec._rec.camera
+    (l0, _), (l1, _), (r0, _), (r1, _) = (render_view(r._rec.gaussians, cam, V, "cpu") for V, r in (
+        (cam.viewmat_left(), mono), (cam.viewmat_left(), rec), (cam.viewmat_right(), mono), (cam.viewmat_right(), rec)))
+    assert np.abs(l1 - l0).mean() < 0.1 * np.abs(r1 - r0).mean()
     ins_file = tmp_path / "ins.json"
     ins_file.write_text(json.dumps(ins))
     assert main(["reconstruct", str(left), "--calib", str(calib), "--ins", str(ins_file), "--right", str(right),

@@ -15,8 +15,10 @@ weighted mean of the two planes (``weigh_planes``; the model's own plane has the
     plane, cov = weigh_planes(own, views' plane, views' covariance)
     elevation = mono - own + plane,   uncertainty = sqrt(mono_sd^2 + sd(cov)^2)
 
-Both planes are affine in the grid's (x, z), so the correction is one plane: the Gaussians'
-means move by it too, and the renders, the PLY and the video follow. A frame the views do
+Both planes are affine in the grid's (x, z), so the correction is one plane. The Gaussians
+move onto the surface it raises along their rays from the camera (``along_rays``): their
+colours were read along those rays, so the input view renders as before and the other views,
+the PLY and the video get the new plane's parallax. A frame the views do
 not measure (the alignment's reason is in its log entry) keeps the mono prediction exactly.
 Everything here is in the model world of ``infer.reconstruct`` (the camera 1.1 m above the
 road; ``rec.scale`` turns it into real units), where ``MONO_PLANE_COV`` was measured;
@@ -124,6 +126,22 @@ def _real_plane(coef: np.ndarray, cov: np.ndarray, s: float) -> dict:
             "sd_cm": float(s * plane_sd(cov).mean())}
 
 
+def along_rays(g, delta: np.ndarray):
+    """The Gaussians ``g`` (model world, the camera at the origin of the vertical frame) moved
+    onto the surface the plane ``delta`` (a, b, c; cm) raises, each along its ray from the left
+    camera, and scaled with its distance: their colours were read along those rays, so the
+    input view renders as it did and the other views get the new plane's parallax. Under each
+    Gaussian the road is taken as level (the relief's slope times a few cm along the ray)::
+
+        lambda = (100 y - a) / (100 y + b x + c z),   mean -> lambda mean,  scale -> lambda scale
+    """
+    p = g.means.double()
+    y100 = 100.0 * p[..., 1]
+    lam = (y100 - delta[0]) / (y100 + delta[1] * p[..., 0] + delta[2] * p[..., 2])
+    return replace(g, means=(p * lam[..., None]).to(g.means.dtype),
+                   scales=(g.scales.double() * lam[..., None]).to(g.scales.dtype))
+
+
 def apply_stereo_plane(rec, plane: StereoPlane) -> dict:
     """Put ``rec`` (``infer.reconstruct.Reconstruction``, in place) on the weighted mean of
     its own plane and the views' ``plane``: its elevation, uncertainty and Gaussians; returns
@@ -148,12 +166,7 @@ def apply_stereo_plane(rec, plane: StereoPlane) -> dict:
     rec.uncertainty = (s * np.sqrt((rec.uncertainty / s) ** 2 + plane_sd(cov) ** 2)).astype(np.float32)
     rec.uncertainty_kind += " + weighted plane sd"
     if rec.gaussians is not None:
-        g = rec.gaussians
-        gx, gz = g.means[..., 0].double(), g.means[..., 2].double()
-        dy = -plane_values(delta, gx, gz) / 100.0  # elevation = 110 - 100 y (cm, y down)
-        means = g.means.clone()
-        means[..., 1] = (g.means[..., 1].double() + dy).to(g.means.dtype)
-        rec.gaussians = replace(g, means=means)
+        rec.gaussians = along_rays(rec.gaussians, delta)
     record.update(views_plane=_real_plane(plane.coef, plane.cov, s), weighted_plane=_real_plane(coef, cov, s))
     record["plane_shift_cm"] = {"mean": round(float(s * shift.mean()), 4),
                                 "far_near": [round(float(s * shift[0].mean()), 4), round(float(s * shift[-1].mean()), 4)]}
