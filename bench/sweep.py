@@ -9,13 +9,17 @@ Three timings, each the median of ``--repeats`` runs after one warm-up, in one p
 * ``cost_volume`` (the fast path) against ``sweep._reference.cost_volume_reference`` (the plain
   loop by cell) on the same crop of the grid (``--crop`` cells a side), the same hypotheses and
   images, and their ratio; the two are held together in values by tests/test_sweep.py;
-* a whole frame of the no-learning sweep (``SweepRoad``, plane read-out, ``right``) at full
-  resolution (528 x 960), and the shipped model's mono prediction at its input size;
-* the shipped model on the sweep's plane (``SweepPlaneGeometry``), whose frame time against the
-  mono prediction's is the multi-view mode's cost.
+* a whole frame of the no-learning sweep (``SweepRoad``, ``right``) at full resolution
+  (528 x 960), with the score volume's plane and with the plane aligned directly
+  (``sweep.direct``), and the shipped model's mono prediction at its input size;
+* the shipped model on the views' plane (``SweepPlaneGeometry``, the direct plane by default,
+  and the score volume's), whose frame time against the mono prediction's is the multi-view
+  mode's cost.
 
-The images are random (the timings do not depend on the picture). Printed, and written to
-``results/sweep.json`` (``_record``).
+The cost volume's timings do not depend on the picture: its images are random. The direct
+alignment's iterations do, so the frame is a textured plane seen by RSRD's rig (``plane_pair``,
+a sum of sinusoids on the road, the right view 1 cm lower than the car plane says). Printed,
+and written to ``results/sweep.json`` (``_record``).
 """
 
 from __future__ import annotations
@@ -60,6 +64,28 @@ def frame_batch(seed: int = 0) -> dict:
             "baseline": torch.tensor([RSRD_RIG.baseline]), "time": ["0"]}
 
 
+def plane_pair(batch: dict, seed: int = 0, lower_cm: float = 1.0) -> dict:
+    """``batch`` with its images replaced by a textured road plane lower_cm below the camera's
+    nominal height, seen by the left and right cameras (each pixel's ray cut with the plane)."""
+    rng = np.random.default_rng(seed)
+    H, W = batch["image"].shape[-2:]
+    K = batch["K"][0].double()
+    Rv = batch["R_vert2cam"][0].double()
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    waves = [(2 * np.pi / rng.uniform(0.01, 0.2), rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)) for _ in range(32)]
+    out = dict(batch)
+    for key, shift in (("image", 0.0), ("right_image", float(batch["baseline"][0]))):
+        pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)
+        rays = pix @ torch.linalg.inv(K).T @ Rv  # vertical frame, from the camera
+        centre = Rv.T @ torch.tensor([shift, 0.0, 0.0], dtype=torch.float64)  # the camera's centre
+        t = (1.1 + lower_cm / 100 - centre[1]) / rays[:, 1]
+        x, z = centre[0] + t * rays[:, 0], centre[2] + t * rays[:, 2]
+        acc = sum(np.sin(k * (np.cos(th) * x.numpy() + np.sin(th) * z.numpy()) + ph) for k, th, ph in waves)
+        grey = np.where(t.numpy() > 0, 0.5 + 0.1 * acc / 4, 0.5).reshape(H, W)
+        out[key] = torch.tensor(np.clip(grey, 0, 1), dtype=torch.float32)[None, None].expand(1, 3, H, W).contiguous()
+    return out
+
+
 def bench_paths(batch: dict, crop: int, repeats: int) -> dict:
     """The fast and the plain cost volume on a ``crop`` x ``crop`` cell patch at 3.5 m."""
     grid = Grid(-crop * CELL / 2, 3.5, CELL, crop, crop)
@@ -80,15 +106,22 @@ def bench_frame(batch: dict, repeats: int) -> dict:
     mono = loaded.model.geometry if loaded.branch == "texture" else loaded.model
     size = tuple(loaded.config.data.input_size)
     sweep = SweepRoad(sources=("right",)).eval()
+    direct = SweepRoad(sources=("right",), readout="direct").eval()
     both = SweepPlaneGeometry(mono, size, ("right",)).eval()
+    both_volume = SweepPlaneGeometry(mono, size, ("right",), readout="plane").eval()
+    road = plane_pair(batch)
     with torch.no_grad():
         t_sweep = median_seconds(lambda: run_model(sweep, batch), repeats)
+        t_direct = median_seconds(lambda: run_model(direct, road), repeats)
         t_mono = median_seconds(lambda: resized_prediction(mono, size, batch["image"], batch["K"],
                                                            batch["R_vert2cam"], batch["R_l2c"]), repeats)
-        t_both = median_seconds(lambda: run_model(both, batch), repeats)
+        t_both = median_seconds(lambda: run_model(both, road), repeats)
+        t_both_volume = median_seconds(lambda: run_model(both_volume, batch), repeats)
+        found = bool(run_model(direct, road)["visible"].any())
     return {"grid": list(GEOMETRY_GRID.shape), "hypotheses": int(sweep.offsets.numel()), "sweep_s": t_sweep,
-            "mono_s": t_mono, "mono_input": list(size), "mono_on_sweep_plane_s": t_both,
-            "multiview_over_mono": t_both / t_mono}
+            "direct_plane_s": t_direct, "direct_plane_found": found, "mono_s": t_mono, "mono_input": list(size),
+            "mono_on_direct_plane_s": t_both, "multiview_over_mono": t_both / t_mono,
+            "mono_on_volume_plane_s": t_both_volume, "volume_plane_over_mono": t_both_volume / t_mono}
 
 
 def main() -> None:
@@ -104,9 +137,11 @@ def main() -> None:
           f"{1000 * paths['fast_s']:.1f} ms, reference {1000 * paths['reference_s']:.0f} ms "
           f"({paths['reference_over_fast']:.0f}x)")
     frame = bench_frame(batch, args.repeats)
-    print(f"one frame ({args.threads} threads): sweep over right {frame['sweep_s']:.2f} s, mono model "
-          f"{frame['mono_s']:.3f} s, mono on the sweep's plane {frame['mono_on_sweep_plane_s']:.2f} s "
-          f"({frame['multiview_over_mono']:.1f}x the mono model)")
+    print(f"one frame ({args.threads} threads): mono model {frame['mono_s']:.3f} s; the plane over right: "
+          f"score volume {frame['sweep_s']:.2f} s, direct {frame['direct_plane_s']:.3f} s "
+          f"(found: {frame['direct_plane_found']}); the mono model on the direct plane "
+          f"{frame['mono_on_direct_plane_s']:.3f} s ({frame['multiview_over_mono']:.2f}x the mono model), on the "
+          f"score volume's {frame['mono_on_volume_plane_s']:.2f} s ({frame['volume_plane_over_mono']:.1f}x)")
     record("sweep", {"threads": args.threads, "repeats": args.repeats, "paths": paths, "frame": frame},
            this_command())
 

@@ -32,6 +32,7 @@ All return the same dict keys as ``GeometryNet`` where they apply
 
 from __future__ import annotations
 
+import math
 from time import perf_counter
 
 import torch
@@ -172,7 +173,8 @@ class SweepRoad(nn.Module):
       plane, moved by the parabola's vertex, where a source sees the cell (the plane
       elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``);
     * ``readout="direct"``: no score volume; the plane aligned directly from the prior on
-      every reference pixel that sees the grid (``sweep.align_plane``), its sd from the
+      every reference pixel that sees the grid (``sweep.align_plane``; each temporal source's
+      camera height and heading are aligned with it, ``free_pose``), its sd from the
       alignment's covariance (with ``PLANE_RELIEF_SD_CM``); the output also has its
       ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found).
 
@@ -228,6 +230,11 @@ class SweepRoad(nn.Module):
                 "score": "ZNCC of the high-passed RGB samples, all channels together; sources and the plane's "
                          "cells weighted by texture energy"}
 
+    def _matched(self, image):
+        """What is high-passed and matched of an image: its RGB, or its grey for the direct plane
+        (which aligns grey levels)."""
+        return SW.grey(image).float() if self.readout == "direct" else image.float()
+
     def _views(self, image, kw, B):
         """(images, R [B, S, 3, 3], T [B, S, 3], present [B, S], reasons per frame)."""
         images, Rs, Ts, present = [], [], [], []
@@ -252,7 +259,7 @@ class SweepRoad(nn.Module):
                         ok[i] = False
                         reasons[i][name] = (f"the {name} frame is {float(dist[i]):.1f} m away (the sweep takes "
                                             f"neighbours closer than {SW.MAX_SOURCE_DISTANCE_M:g} m)")
-            images.append(SW.highpass(img.float(), self.highpass_px))
+            images.append(SW.highpass(self._matched(img), self.highpass_px))
             Rs.append(R.float())
             Ts.append(T.float())
             present.append(ok)
@@ -308,7 +315,7 @@ class SweepRoad(nn.Module):
         K, R_vert2cam = K.float(), R_vert2cam.float()
         prior = car_plane_prior(R_l2c, R_vert2cam, self.height, prior_offset_cm).float()
         images, R, T, present, reasons = self._views(image, views, B)
-        reference = SW.highpass(image.float(), self.highpass_px)
+        reference = SW.highpass(self._matched(image), self.highpass_px)
         R, T, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
         if self.readout == "direct":
             return self._direct(reference, images, K, R_vert2cam, R, T, present, prior, reasons, corrections, time,
@@ -353,7 +360,8 @@ class SweepRoad(nn.Module):
         """``forward``'s output with the directly aligned plane (``readout="direct"``)."""
         B = reference.shape[0]
         full = torch.ones_like(prior, dtype=torch.bool)
-        fit = SW.align_plane(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full))
+        fit = SW.align_plane(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full),
+                             free_pose=[name in SW.TEMPORAL for name in self.sources])
         plane = SW.plane_map(fit.coef)
         found = fit.found.view(B, 1, 1)
         plane_sd = fit.sd_cm().to(prior.dtype)
@@ -366,6 +374,10 @@ class SweepRoad(nn.Module):
                      "fallback": reasons[i], "cells_measured_pct": 100.0 if bool(fit.found[i]) else 0.0,
                      "pose_refinement": corrections[i], "pixels": int(fit.pixels[i]),
                      "residual_sd": round(float(fit.residual_sd[i]), 6)}
+            for s, name in enumerate(self.sources):
+                if name in SW.TEMPORAL and bool(torch.isfinite(fit.pose[i, s]).all()):
+                    entry["pose_refinement"][name] = {"vertical_mm": round(10 * float(fit.pose[i, s, 0]), 3),
+                                                      "heading_deg": round(math.degrees(float(fit.pose[i, s, 1]) / 1000), 5)}
             if fit.reasons[i] is not None:
                 entry["fallback"]["all"] = f"{fit.reasons[i]}: the car plane"
             frames.append(entry)

@@ -32,22 +32,29 @@ import torch.nn.functional as F
 
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y
 
-#: Pyramid levels (downsampling factors) of the coarse-to-fine alignment, coarse first.
-LEVELS = (4, 2, 1)
+#: Pyramid levels (downsampling factors) of the coarse-to-fine alignment, coarse first. The
+#: full resolution adds nothing measurable on the tuning split (0.585 against 0.590 cm AAE of
+#: the plane, 30 frames) at four times the pixels.
+LEVELS = (4, 2)
 #: Gauss-Newton iterations per level at most; a level stops when no coefficient moves by
 #: more than ``TOLERANCE`` (cm, cm per m).
 ITERATIONS = 8
 TOLERANCE = 1e-3
 #: Huber threshold in robust sds of the residuals (shadows' edges that move, specular spots).
 HUBER = 2.0
+#: Pose corrections aligned per free (temporal) source: its camera's height and heading.
+POSE_PARAMETERS = 2
 #: Fewer reference pixels than this seen by the sources at full resolution: no plane.
 MIN_PIXELS = 2000
 #: A plane farther than this from its prior (cm, anywhere on the grid) is a failed alignment.
 MAX_SHIFT_CM = 15.0
-#: Factor of the Gauss-Newton sd that makes it an sd of the plane's error. Measured on the
-#: tuning split (``data/tx_tune``, seed 9001, 30 frames, ``right``): the rms of the error's
-#: Mahalanobis norm per coefficient under the plain covariance.
-SD_SCALE = 20.0
+#: Factor of the Gauss-Newton sd that makes it an sd of the plane's error, chosen on the
+#: tuning split (``data/tx_tune``, seed 9001, 30 frames, ``right``, ``LEVELS``): the factor
+#: whose covariance, weighed against the shipped model's plane (``model.sweep_plane``), gives
+#: the smallest plane error (0.295 cm mean over the grid, against 0.322 at 20 and 0.398 for
+#: the direct plane alone). The rms of the error's Mahalanobis norm per coefficient there
+#: would ask for 19.6: the sd is optimistic by that ratio.
+SD_SCALE = 12.0
 
 
 @dataclass
@@ -60,6 +67,7 @@ class DirectPlane:
     pixels: torch.Tensor  # [B] reference pixels used at full resolution
     found: torch.Tensor  # [B] bool
     reasons: list  # [B] None, or why the frame has no plane
+    pose: torch.Tensor  # [B, S, 2] each free source's height (cm) and heading (mrad) corrections; NaN elsewhere
 
     def sd_cm(self, grid=GEOMETRY_GRID) -> torch.Tensor:
         """[B, nz, nx] the plane's sd per cell of ``grid`` (inf where not found)."""
@@ -82,7 +90,7 @@ def plane_sd_map(cov: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
 
 def grey(image: torch.Tensor) -> torch.Tensor:
     """[B, C, H, W] -> [B, 1, H, W] float64, the channels' mean."""
-    return image.double().mean(1, keepdim=True)
+    return image.mean(1, keepdim=True).double()
 
 
 def level_intrinsics(K: torch.Tensor, s: int) -> torch.Tensor:
@@ -115,10 +123,10 @@ def project(points_vert: torch.Tensor, R_vert2cam: torch.Tensor, R: torch.Tensor
 
 
 def sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """[1, 1, H, W] at pixel positions [N, 2] (bilinear, zeros outside) -> [N]."""
+    """[1, C, H, W] at pixel positions [N, 2] (bilinear, zeros outside) -> [C, N]."""
     H, W = image.shape[-2:]
     g = torch.stack([uv[:, 0] / (W - 1) * 2 - 1, uv[:, 1] / (H - 1) * 2 - 1], -1).view(1, 1, -1, 2)
-    return F.grid_sample(image, g.to(image.dtype), align_corners=True, padding_mode="zeros")[0, 0, 0]
+    return F.grid_sample(image, g.to(image.dtype), align_corners=True, padding_mode="zeros")[0, :, 0]
 
 
 def _pixel_rays(H: int, W: int, K: torch.Tensor, R_vert2cam: torch.Tensor) -> torch.Tensor:
@@ -135,41 +143,108 @@ def _in_grid(points: torch.Tensor, grid) -> torch.Tensor:
 
 
 class _Level:
-    """One pyramid level of one frame: the reference pixels that see the grid and the sources."""
+    """One pyramid level of one frame: the reference pixels that see the grid, and per source
+    the image with its gradients and the pixels' rays in that camera."""
 
-    def __init__(self, reference, sources, K, R_vert2cam, poses, coef, s: int, grid):
+    def __init__(self, reference, sources, K, R_vert2cam, poses, coef, s: int, grid, free=None):
         pool = (lambda im: F.avg_pool2d(im, s)) if s > 1 else (lambda im: im)
         ref = pool(reference)
+        self.scale = s
         self.K = level_intrinsics(K, s)
         self.R_vert2cam = R_vert2cam
         rays = _pixel_rays(*ref.shape[-2:], self.K, R_vert2cam)
-        roi = _in_grid(road_points(coef, rays), grid)
-        roi &= torch.isfinite(rays).all(1)
-        self.rays = rays[roi]
+        roi = _in_grid(road_points(coef, rays), grid) & torch.isfinite(rays).all(1)
+        self.rays = rays[roi]  # vertical frame
         self.values = ref.reshape(-1)[roi]
-        self.sources = [pool(im) for im in sources]
-        self.poses = poses
+        self.views = []
+        free = [False] * len(sources) if free is None else list(free)
+        self.n_free = POSE_PARAMETERS * sum(free)
+        up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64, device=K.device)
+        j = 3
+        for image, (R, T), f in zip(sources, poses, free):
+            M = self.K @ R @ R_vert2cam  # vertical frame -> the source's pixels (homogeneous)
+            # a free source's camera may sit v cm higher and be turned by psi about the vertical
+            # (its heading) more than its pose says
+            self.views.append((_with_gradients(pool(image)), M, self.K @ T, M @ up / 100.0, j if f else None,
+                               pool(image).shape[-2:]))
+            j += POSE_PARAMETERS * int(f)
 
-    def residuals(self, coef):
-        """(residuals [M], Jacobian [M, 3]) over the sources, where each sees the point."""
+    def residuals(self, theta):
+        """(residuals [M], Jacobian [M, 3 + 2 per free source]) over the sources, where each sees
+        the point; theta = (a, b, c, then each free source's height (cm) and heading (mrad)
+        corrections): the analytic form of ``project(road_points(coef, rays), ...)``
+        (``jacobian_reference``)."""
+        t, dt = _ray_depth(theta[:3], self.rays)
         res, jac = [], []
-        points = road_points(coef, self.rays)
-        moved = [road_points(coef + d, self.rays) for d in torch.eye(3, dtype=torch.float64, device=coef.device) * 1e-3]
-        half = torch.tensor([[0.5, 0.0], [0.0, 0.5]], dtype=torch.float64, device=coef.device)
-        for image, (R, T) in zip(self.sources, self.poses):
-            H, W = image.shape[-2:]
-            uv = project(points, self.R_vert2cam, R, T, self.K)
-            inside = (torch.isfinite(uv).all(1) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
+        for stack, M, c, e, col, (H, W) in self.views:
+            if col is None:
+                A, dA = self.rays @ M.T, None
+            else:
+                c = c - theta[col] * e
+                Ry, dRy = _heading(theta[col + 1] / 1000.0)
+                A, dA = self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0
+            uvw = t[:, None] * A + c
+            w = uvw[:, 2]
+            uv = uvw[:, :2] / w[:, None]
+            inside = (torch.isfinite(uv).all(1) & (w > 1e-6) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
                       & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
             uv = torch.where(inside[:, None], uv, torch.zeros_like(uv))
-            grad = torch.stack([sample(image, uv + half[k]) - sample(image, uv - half[k]) for k in range(2)], 1)
-            duv = torch.stack([(project(p, self.R_vert2cam, R, T, self.K) - uv) / 1e-3 for p in moved], 2)
-            J = (grad[:, :, None] * duv).sum(1)  # [N, 3]
-            r = sample(image, uv) - self.values
+            w2 = (w ** 2)[:, None]
+            duv_dt = (A[:, :2] * c[2] - c[:2] * A[:, 2:3]) / w2  # [N, 2]
+            val = sample(stack, uv)  # [3, N]: the image and its x, y gradients
+            J = torch.zeros(t.shape[0], 3 + self.n_free, dtype=t.dtype, device=t.device)
+            J[:, :3] = (val[1] * duv_dt[:, 0] + val[2] * duv_dt[:, 1])[:, None] * dt
+            if col is not None:
+                duv_dv = -(e[:2] * w[:, None] - uvw[:, :2] * e[2]) / w2  # c = K T - v e
+                duv_dpsi = t[:, None] * (dA[:, :2] * w[:, None] - uvw[:, :2] * dA[:, 2:3]) / w2
+                J[:, col] = val[1] * duv_dv[:, 0] + val[2] * duv_dv[:, 1]
+                J[:, col + 1] = val[1] * duv_dpsi[:, 0] + val[2] * duv_dpsi[:, 1]
             keep = inside & torch.isfinite(J).all(1)
-            res.append(r[keep])
+            res.append((val[0] - self.values)[keep])
             jac.append(J[keep])
         return torch.cat(res), torch.cat(jac)
+
+
+def _heading(psi: torch.Tensor):
+    """(R, dR/dpsi) of a turn by psi (rad) about the vertical frame's y axis."""
+    c, s = torch.cos(psi), torch.sin(psi)
+    one, zero = torch.ones_like(c), torch.zeros_like(c)
+    R = torch.stack([torch.stack([c, zero, s]), torch.stack([zero, one, zero]), torch.stack([-s, zero, c])])
+    dR = torch.stack([torch.stack([-s, zero, c]), torch.stack([zero, zero, zero]), torch.stack([-c, zero, -s])])
+    return R, dR
+
+
+def _ray_depth(coef: torch.Tensor, rays_vert: torch.Tensor):
+    """(t [N], dt/dcoef [N, 3]) of ``road_points``: the point is t times the ray."""
+    p0 = REF_PLANE_Y - coef[0] / 100.0
+    den = rays_vert[:, 1] + coef[1] / 100.0 * rays_vert[:, 0] + coef[2] / 100.0 * rays_vert[:, 2]
+    t = p0 / den
+    dt = torch.stack([-1.0 / (100.0 * den), -t * rays_vert[:, 0] / (100.0 * den), -t * rays_vert[:, 2] / (100.0 * den)],
+                     1)
+    bad = ~((den > 1e-9) & (t > 0))
+    return torch.where(bad, torch.full_like(t, float("nan")), t), dt
+
+
+def _with_gradients(image: torch.Tensor) -> torch.Tensor:
+    """[1, 1, H, W] -> [1, 3, H, W]: the image and its central differences along x and y."""
+    gx = torch.zeros_like(image)
+    gy = torch.zeros_like(image)
+    gx[..., 1:-1] = 0.5 * (image[..., 2:] - image[..., :-2])
+    gy[..., 1:-1, :] = 0.5 * (image[..., 2:, :] - image[..., :-2, :])
+    return torch.cat([image, gx, gy], 1)
+
+
+def jacobian_reference(coef: torch.Tensor, rays_vert: torch.Tensor, R_vert2cam, R, T, K, eps: float = 1e-4):
+    """d uv / d coef [N, 2, 3] by central differences of ``project(road_points(...))``: the
+    plain form the analytic Jacobian of ``_Level.residuals`` is tested against."""
+    cols = []
+    for k in range(3):
+        d = torch.zeros(3, dtype=coef.dtype, device=coef.device)
+        d[k] = eps
+        hi = project(road_points(coef + d, rays_vert), R_vert2cam, R, T, K)
+        lo = project(road_points(coef - d, rays_vert), R_vert2cam, R, T, K)
+        cols.append((hi - lo) / (2 * eps))
+    return torch.stack(cols, 2)
 
 
 def _step(r: torch.Tensor, J: torch.Tensor, huber: float):
@@ -192,27 +267,33 @@ def _constrained(N: torch.Tensor, sd: torch.Tensor, grid) -> bool:
         return False
     corners = torch.tensor([[1.0, x, z] for x in (grid.x_min, grid.x_max) for z in (grid.z_min, grid.z_max)],
                            dtype=N.dtype, device=N.device)
-    var = (SD_SCALE * float(sd)) ** 2 * torch.einsum("ki,ij,kj->k", corners, inv, corners)
+    var = (SD_SCALE * float(sd)) ** 2 * torch.einsum("ki,ij,kj->k", corners, inv[:3, :3], corners)
     return bool(torch.isfinite(var).all()) and float(var.clamp_min(0).sqrt().max()) < MAX_SHIFT_CM
 
 
 def align_plane(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2cam: torch.Tensor,
                 R: torch.Tensor, T: torch.Tensor, present: torch.Tensor, prior: torch.Tensor,
-                levels=LEVELS, iterations: int = ITERATIONS, huber: float = HUBER, grid=GEOMETRY_GRID) -> DirectPlane:
+                levels=LEVELS, iterations: int = ITERATIONS, huber: float = HUBER, grid=GEOMETRY_GRID,
+                free_pose=None) -> DirectPlane:
     """The plane of each frame (see the module docstring). ``reference`` [B, C, H, W] and
     ``sources`` (S of them, each [B, C, H, W]): the images as matched (high-passed); K,
     R_vert2cam [B, 3, 3] the reference camera's (the sources share K); R [B, S, 3, 3], T
     [B, S, 3] each source's pose (p_src = R p + T); ``present`` [B, S] bool, the sources each
-    frame has; ``prior`` [B, 3] the plane to start from (a, b, c)."""
-    B = reference.shape[0]
-    coefs, covs, sds, pixels, found, reasons = [], [], [], [], [], []
+    frame has; ``prior`` [B, 3] the plane to start from (a, b, c). ``free_pose`` (S bools,
+    default none): the sources whose camera height and heading are aligned too (a temporal
+    source's INS record drifts by millimetres vertically and hundredths of a degree in
+    heading between frames, which would move the plane by centimetres);
+    ``DirectPlane.pose`` holds what was found."""
+    B, S = reference.shape[0], len(sources)
+    free = [False] * S if free_pose is None else [bool(f) for f in free_pose]
+    coefs, covs, sds, pixels, found, reasons, verticals = [], [], [], [], [], [], []
     for i in range(B):
-        use = [s for s in range(len(sources)) if bool(present[i, s])]
+        use = [s for s in range(S) if bool(present[i, s])]
         out = _align_one(grey(reference[i:i + 1]), [grey(sources[s][i:i + 1]) for s in use], K[i].double(),
                          R_vert2cam[i].double(), [(R[i, s].double(), T[i, s].double()) for s in use],
-                         prior[i].double(), levels, iterations, huber, grid) if use else \
-            (None, None, 0.0, 0, "no source view")
-        coef, cov, sd, n, reason = out
+                         prior[i].double(), levels, iterations, huber, grid, [free[s] for s in use]) if use else \
+            (None, None, 0.0, 0, None, "no source view")
+        coef, cov, sd, n, vert, reason = out
         ok = reason is None
         coefs.append(coef if ok else prior[i].double())
         covs.append(cov if ok else torch.diag(torch.full((3,), float("inf"), dtype=torch.float64)))
@@ -220,37 +301,53 @@ def align_plane(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
         pixels.append(int(n))
         found.append(ok)
         reasons.append(reason)
+        v = torch.full((S, POSE_PARAMETERS), float("nan"), dtype=torch.float64)
+        if ok:
+            for k, s in enumerate([s for s in use if free[s]]):
+                v[s] = vert[POSE_PARAMETERS * k:POSE_PARAMETERS * (k + 1)]
+        verticals.append(v)
     dev = reference.device
     return DirectPlane(torch.stack(coefs).to(dev), torch.stack(covs).to(dev),
                        torch.tensor(sds, dtype=torch.float64, device=dev), torch.tensor(pixels, device=dev),
-                       torch.tensor(found, device=dev), reasons)
+                       torch.tensor(found, device=dev), reasons, torch.stack(verticals).to(dev))
 
 
-def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iterations, huber, grid):
-    """(coef, cov, residual sd, pixels, None) of one frame, or (.., reason) where it fails."""
-    coef = prior.clone()
-    N = sd = None
-    n = 0
-    for s in levels:
-        level = _Level(reference, sources, K, R_vert2cam, poses, coef, s, grid)
+def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iterations, huber, grid, free=None):
+    """(coef, cov, residual sd, pixels at full resolution, pose corrections, None) of one
+    frame, or (.., reason) where it fails. A coarse level that cannot constrain the plane is
+    passed over; the last level must."""
+    n_free = POSE_PARAMETERS * sum(free) if free is not None else 0
+    theta = torch.cat([prior.clone(), prior.new_zeros(n_free)])
+    for k, s in enumerate(levels):
+        last = k == len(levels) - 1
+        level = _Level(reference, sources, K, R_vert2cam, poses, theta[:3], s, grid, free)
+        start = theta
         for _ in range(iterations):
-            r, J = level.residuals(coef)
-            n = r.numel()
-            if n < max(MIN_PIXELS // (s * s), 10):
-                return None, None, 0.0, n * s * s, (f"the source views see {n * s * s} pixels of the grid at full "
-                                                    f"resolution (fewer than {MIN_PIXELS})")
+            r, J = level.residuals(theta)
+            n = r.numel() * s * s
+            if n < MIN_PIXELS:
+                if not last:
+                    break
+                return None, None, 0.0, n, None, (f"the source views see {n} pixels of the grid at full resolution "
+                                                  f"(fewer than {MIN_PIXELS})")
             step, N, sd, _ = _step(r, J, huber)
             if not _constrained(N, sd, grid):
-                return None, None, 0.0, n, ("the views do not constrain the plane (no parallax, or no texture to "
-                                            "align)")
-            coef = coef + step
+                if not last:
+                    theta = start
+                    break
+                return None, None, 0.0, n, None, ("the views do not constrain the plane (no parallax, or no texture "
+                                                  "to align)")
+            theta = theta + step
             if float(step.abs().max()) < TOLERANCE:
                 break
-    shift = _max_shift(coef - prior, grid)
+    r, J = level.residuals(theta)  # the covariance at the solution
+    _, N, sd, _ = _step(r, J, huber)
+    shift = _max_shift(theta[:3] - prior, grid)
     if shift > MAX_SHIFT_CM:
-        return None, None, 0.0, n, f"the aligned plane is {shift:.1f} cm from its prior (more than {MAX_SHIFT_CM:g})"
-    cov = (SD_SCALE ** 2) * float(sd) ** 2 * torch.linalg.inv(N)
-    return coef, cov, float(sd), n, None
+        return None, None, 0.0, n, None, (f"the aligned plane is {shift:.1f} cm from its prior (more than "
+                                          f"{MAX_SHIFT_CM:g})")
+    cov = (SD_SCALE ** 2) * float(sd) ** 2 * torch.linalg.inv(N)[:3, :3]  # the plane's, the offsets marginalised
+    return theta[:3], cov, float(sd), n, theta[3:], None
 
 
 def _max_shift(delta: torch.Tensor, grid) -> float:
