@@ -143,3 +143,65 @@ def test_the_sweep_plane_model_weighs_the_direct_plane_against_its_own():
     true_map = SW.plane_map(torch.tensor([truth], dtype=torch.float64))
     assert float((SW.plane_map(fused) - true_map).abs().max()) < 0.1 < float((SW.plane_map(own) - true_map).abs().max())
     assert bool((out["uncertainty"] >= 0.7 - 1e-6).all())
+
+
+def _smooth_pair():
+    """A left image and a 'next' image of a slowly varying texture: central differences of
+    the image are its derivative there, so the analytic Jacobian can be held to numbers."""
+    H, W = 96, 160
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+
+    def img(u):
+        return (0.5 + 0.2 * torch.sin(u / 9.0) * torch.cos(v / 7.0) + 0.1 * torch.sin((u + 2 * v) / 13.0))[None, None]
+
+    return img(u), img(u + 2.0)
+
+
+def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
+    from bevgs.sweep.direct import _Level
+
+    left, other = _smooth_pair()
+    K = torch.tensor(F.scale_intrinsics(K_RSRD, 160 / 960), dtype=torch.float64)
+    Rv = torch.tensor(R_VERT2CAM, dtype=torch.float64)
+    R = torch.tensor(F.rot_x(np.deg2rad(-0.2)), dtype=torch.float64)
+    T = torch.tensor([0.01, 0.02, -1.2], dtype=torch.float64)
+    grid = F.Grid(F.ROI_X[0], 2.5, F.CELL, 64, 60)
+    theta = torch.tensor([0.5, 0.3, -0.2, 0.4, 0.3], dtype=torch.float64)  # plane, height (cm), heading (mrad)
+    level = _Level(left, [other], K, Rv, [(R, T)], theta[:3], 1, grid, free=[True])
+    r, J = level.residuals(theta)
+    assert J.shape == (r.numel(), 5) and r.numel() > 500
+    for k, eps in enumerate([1e-3, 1e-3, 1e-3, 1e-3, 1e-3]):
+        d = torch.zeros(5, dtype=torch.float64)
+        d[k] = eps
+        hi, _ = level.residuals(theta + d)
+        lo, _ = level.residuals(theta - d)
+        n = min(hi.numel(), lo.numel(), r.numel())
+        if hi.numel() != r.numel() or lo.numel() != r.numel():
+            continue  # a pixel crossed the image's edge: the residual sets differ
+        fd = (hi - lo) / (2 * eps)
+        scale = float(fd[:n].abs().mean())
+        assert scale > 0
+        assert float((J[:n, k] - fd[:n]).abs().mean()) < 0.05 * scale, k
+
+
+def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plane():
+    left, nxt, R_rel, T_rel, plane = _temporal_scene()
+    K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
+    up = R[0] @ Rv[0] @ torch.tensor([0.0, -1.0, 0.0])
+    turn = torch.tensor(F.vert2cam(0.0, 0.0), dtype=torch.float32)  # identity: the heading turn comes next
+    psi = np.deg2rad(0.03)
+    heading = torch.tensor(R_VERT2CAM @ F.rot_y(psi) @ R_VERT2CAM.T, dtype=torch.float32)
+    R_bad = (R[0] @ heading @ turn)[None]
+    T_bad = T + 0.004 * up  # the record 4 mm off in height
+    x, z = GRID.centres()
+    truth = torch.as_tensor(plane(x, z), dtype=torch.float64)
+    args = (left[None], [nxt[None]], K, Rv)
+    common = dict(present=torch.ones(1, 1, dtype=torch.bool), prior=torch.zeros(1, 3, dtype=torch.float64), grid=GRID)
+    fixed = SW.align_plane(*args, R_bad[:, None], T_bad[:, None], **common)
+    free = SW.align_plane(*args, R_bad[:, None], T_bad[:, None], free_pose=[True], **common)
+    err_fixed = float((SW.plane_map(fixed.coef, GRID)[0] - truth).abs().mean())
+    err_free = float((SW.plane_map(free.coef, GRID)[0] - truth).abs().mean())
+    assert err_fixed > 0.5  # cm: the pose's errors went into the plane
+    assert err_free < 0.1
+    assert abs(float(free.pose[0, 0, 0]) - 0.4) < 0.1  # cm of height found (sign: the record's camera too low)
+    assert abs(abs(float(free.pose[0, 0, 1])) - 1000 * psi) < 0.15  # mrad of heading

@@ -172,8 +172,8 @@ class _Level:
     def residuals(self, theta):
         """(residuals [M], Jacobian [M, 3 + 2 per free source]) over the sources, where each sees
         the point; theta = (a, b, c, then each free source's height (cm) and heading (mrad)
-        corrections): the analytic form of ``project(road_points(coef, rays), ...)``
-        (``jacobian_reference``)."""
+        corrections): the analytic derivative of the residuals of ``project(road_points(coef,
+        rays), ...)``, held to central differences of the residuals by the tests."""
         t, dt = _ray_depth(theta[:3], self.rays)
         res, jac = [], []
         for stack, M, c, e, col, (H, W) in self.views:
@@ -232,19 +232,6 @@ def _with_gradients(image: torch.Tensor) -> torch.Tensor:
     gx[..., 1:-1] = 0.5 * (image[..., 2:] - image[..., :-2])
     gy[..., 1:-1, :] = 0.5 * (image[..., 2:, :] - image[..., :-2, :])
     return torch.cat([image, gx, gy], 1)
-
-
-def jacobian_reference(coef: torch.Tensor, rays_vert: torch.Tensor, R_vert2cam, R, T, K, eps: float = 1e-4):
-    """d uv / d coef [N, 2, 3] by central differences of ``project(road_points(...))``: the
-    plain form the analytic Jacobian of ``_Level.residuals`` is tested against."""
-    cols = []
-    for k in range(3):
-        d = torch.zeros(3, dtype=coef.dtype, device=coef.device)
-        d[k] = eps
-        hi = project(road_points(coef + d, rays_vert), R_vert2cam, R, T, K)
-        lo = project(road_points(coef - d, rays_vert), R_vert2cam, R, T, K)
-        cols.append((hi - lo) / (2 * eps))
-    return torch.stack(cols, 2)
 
 
 def _step(r: torch.Tensor, J: torch.Tensor, huber: float):
