@@ -116,7 +116,7 @@ def test_reconstruct_with_the_right_image_weighs_the_two_planes(synth_root, tmp_
     assert main(["reconstruct", *common, "--out", str(tmp_path / "mono")]) == 0
     assert main(["reconstruct", *common, "--right", str(right), "--sources", "right",
                  "--out", str(tmp_path / "stereo")]) == 0
-    assert "stereo plane: measured on right from" in capsys.readouterr().out
+    assert "plane of the views (right): measured on right from" in capsys.readouterr().out
     said = json.loads((tmp_path / "stereo" / "summary.json").read_text())
     plane = said["stereo_plane"]
     assert plane["measured"] and plane["frame"]["sources_used"] == ["right"] and plane["frame"]["fallback"] == {}
@@ -142,7 +142,7 @@ def test_reconstruct_with_the_right_image_weighs_the_two_planes(synth_root, tmp_
     assert "give it with --right" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["reconstruct", *common, "--right", str(right), "--sources", "right,next", "--out", str(tmp_path / "y")])
-    assert "this command takes --sources right; next need" in capsys.readouterr().err
+    assert "reconstruct takes --sources right and prev; next needs" in capsys.readouterr().err
     small = tmp_path / "small.png"
     Image.open(right).resize((480, 270)).save(small)
     assert main(["reconstruct", *common, "--right", str(small), "--sources", "right", "--out", str(tmp_path / "z")]) != 0

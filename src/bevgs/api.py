@@ -93,7 +93,8 @@ def camera_spec(camera=None, calib=None, ins=None) -> CameraSpec:
 
 
 def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel | str | Path | None = None,
-                plane: str = "car", drive: list[dict] | None = None, right=None) -> Reconstruction:
+                plane: str = "car", drive: list[dict] | None = None, right=None, prev=None,
+                prev_ins=None) -> Reconstruction:
     """Reconstruct the road ahead of ``image`` (a path or a PIL image).
 
     ``camera``: a camera file or ``CameraSpec``; or ``calib`` (RSRD calibration pickle)
@@ -107,14 +108,20 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
     config (``config.plane``, ``bevgs.config.PlaneConfig``). ``right`` (a path or a PIL image
     of the stereo partner, the same size): the map on the weighted mean of its own plane and the
     one the direct alignment over the pair measures, as ``--sources right`` (``bevgs.infer.stereo``;
-    ``meta["stereo_plane"]`` says what it measured and did)."""
+    ``meta["stereo_plane"]`` says what it measured and did). ``prev`` (a path or a PIL image of
+    the drive's previous frame, the same camera and size) with ``prev_ins`` (its INS record, a
+    dict or a JSON file, as ``ins``; both with lon, lat, alt, yaw, pitch and roll) adds that
+    frame to the views, as ``--sources prev`` with ``--prev-ins``: its pose relative to this
+    frame from the two records, through ``calib``'s mount (with ``camera``, the camera's pitch
+    and roll as the mount, the INS at the camera; ``ins`` then serves the pose alone)."""
     from PIL import Image
 
     from .infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
 
     check_plane(plane)
+    spec = camera_spec(camera, calib, None if camera is not None and prev is not None else ins)
+    prev_pose = _prev_pose(spec, calib, ins, prev, prev_ins)
     loaded = model if isinstance(model, LoadedModel) else load_model(model)
-    spec = camera_spec(camera, calib, ins)
     pil = image if isinstance(image, Image.Image) else load_user_image(Path(image))
     cfg = loaded.config
     x, cam, note = prepare_input(pil, spec, cfg)
@@ -139,15 +146,37 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
 
         rec.uncertainty = elevation_sd(rec.uncertainty, track.sd_map(GEOMETRY_GRID.scaled(rec.scale))).astype(np.float32)
         rec.uncertainty_kind = "bin spread + track plane sd"
-    if right is not None:
+    if right is not None or prev is not None:
         from .infer.stereo import apply_stereo_plane, stereo_plane_of
 
-        pil_right = right if isinstance(right, Image.Image) else load_user_image(Path(right))
+        views = {}
+        for key, view in (("right", right), ("prev", prev)):
+            if view is not None:
+                views[key] = view if isinstance(view, Image.Image) else load_user_image(Path(view))
         name = "frame" if isinstance(image, Image.Image) else Path(image).name  # the sweep log's time, as the CLI's
-        plane_of_views = stereo_plane_of(pil, spec, cfg, R_l2c, offset, name, right=pil_right)
+        plane_of_views = stereo_plane_of(pil, spec, cfg, R_l2c, offset, name, prev_pose=prev_pose, **views)
         meta["stereo_plane"] = apply_stereo_plane(rec, plane_of_views)
     return Reconstruction(rec.elevation, rec.uncertainty, rec.real_gaussians(), rec.grid(), spec, loaded, plane,
                           notes, meta, rec, x)
+
+
+def _prev_pose(spec: CameraSpec, calib, ins, prev, prev_ins) -> dict | None:
+    """The previous frame's pose relative to this one (``infer.stereo.temporal_pose``) of
+    ``prev=`` from ``ins`` and ``prev_ins``; None without ``prev``."""
+    from .infer.camera_file import load_ins_record
+    from .infer.stereo import temporal_mount, temporal_pose
+    from .sweep import MAX_SOURCE_DISTANCE_M
+
+    if prev is None:
+        if prev_ins is not None:
+            raise CameraFileError("prev_ins= is the previous frame's INS record: give its image with prev=")
+        return None
+    if ins is None or prev_ins is None:
+        raise CameraFileError("prev= needs the INS records of this frame and the previous one: give ins= and "
+                              "prev_ins= (dicts or JSON files with lon, lat, alt, yaw, pitch, roll)")
+    cur, before = (r if isinstance(r, dict) else load_ins_record(r) for r in (ins, prev_ins))
+    R_l2c, T_l2c = temporal_mount(spec, calib)
+    return temporal_pose(cur, before, R_l2c, T_l2c, MAX_SOURCE_DISTANCE_M)
 
 
 def _track(loaded: LoadedModel, spec: CameraSpec, calib, ins, drive, plane: str):

@@ -2,10 +2,31 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
-from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument, stereo_sources
+from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument
 from ._types import arg_float, arg_int
+
+#: The views ``--sources`` takes here: the stereo partner and the drive's previous frame.
+RECONSTRUCT_SOURCES = ("right", "prev")
+
+
+def reconstruct_sources(text: str) -> tuple[str, ...]:
+    """argparse type of reconstruct's ``--sources``: the sweep's sources
+    (``bevgs.sweep.parse_sources``) of ``RECONSTRUCT_SOURCES``."""
+    from ..sweep import parse_sources
+
+    try:
+        names = parse_sources(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    others = [n for n in names if n not in RECONSTRUCT_SOURCES]
+    if others:
+        raise argparse.ArgumentTypeError(f"reconstruct takes --sources right and prev; {', '.join(others)} needs "
+                                         "the frame after this one, which a reconstruction does not have "
+                                         "(bevgs eval --sources)")
+    return names
 
 
 def register(sub):
@@ -26,12 +47,20 @@ def register(sub):
     p.add_argument("--time", help="the frame's time string in --index (default: the image file name)")
     p.add_argument("--right", help="the real right image, shown beside the rendered right view (and, with "
                                    "--sources right, matched)")
-    p.add_argument("--sources", type=stereo_sources,
-                   help="right: put the model's shape on the weighted mean (inverse covariances) of its own "
-                        "road plane and the one aligned directly on the image and the --right image (no "
-                        "learning; bevgs.infer.stereo): the elevation, uncertainty and Gaussians move by one "
-                        "plane, and summary.json says what was measured (stereo_plane). The drive's other "
-                        "frames (prev, next) are for bevgs eval")
+    p.add_argument("--sources", type=reconstruct_sources,
+                   help="right, prev or right,prev: put the model's shape on the weighted mean (inverse "
+                        "covariances) of its own road plane and the one aligned directly on the image and these "
+                        "views (no learning; bevgs.infer.stereo): right the --right image, prev the drive's "
+                        "previous frame (--prev); the elevation and uncertainty move by one plane, the Gaussians "
+                        "onto it along their rays, and summary.json says what was measured (stereo_plane)")
+    p.add_argument("--prev", help="the drive's previous frame (its left image, of this camera and size), for "
+                                  "--sources prev; its pose relative to this frame comes from the two frames' INS "
+                                  "records: with --index from the index (--prev-time), with --ins from --prev-ins")
+    p.add_argument("--prev-time", help="the previous frame's time string in --index, the same drive's record "
+                                       "(default: the --prev file name)")
+    p.add_argument("--prev-ins", help="the previous frame's INS record as JSON, beside --ins (both with lon, lat, "
+                                      "alt, yaw, pitch, roll; with --camera, --ins gives this frame's for the pose "
+                                      "alone, the camera file's pitch and roll the mount, the INS at the camera)")
     p.add_argument("--next", dest="next_image", help="the real next frame, shown beside the rendered next view")
     p.add_argument("--next-distance", type=arg_float(0.0, 50.0, open_lo=True), default=1.0,
                    help="metres ahead of the next-frame view (default 1.0)")
@@ -51,8 +80,10 @@ def camera_spec(args):
     from ..infer.camera_file import CameraFileError, camera_from_rsrd, load_camera_file, load_ins_record
 
     if args.camera:
-        if args.calib or args.ins or args.index:
-            raise CameraFileError("give either --camera or --calib with --ins/--index, not both")
+        if args.calib or args.index or (args.ins and "prev" not in (args.sources or ())):
+            raise CameraFileError("give either --camera or --calib with --ins/--index, not both (with --camera, "
+                                  "--ins goes with --sources prev: this frame's INS record, for the previous "
+                                  "frame's pose alone)")
         return load_camera_file(args.camera)
     if not args.calib:
         raise CameraFileError("no camera: give --camera FILE, or --calib PKL with --ins JSON or --index PKL")
@@ -79,6 +110,53 @@ def index_records(args) -> tuple[dict, list[dict]]:
     others = sorted((r for r in records if r.get("path") == record.get("path") and r["time"] != time),
                     key=lambda r: r["time"])
     return record, others
+
+
+def prev_pose_of(args, spec) -> dict | None:
+    """The previous frame's pose relative to this one (``infer.stereo.temporal_pose``) for
+    ``--sources prev``, from the two frames' INS records: this frame's as ``camera_spec``
+    reads it, the previous frame's from ``--prev-ins`` (beside ``--ins``), or else from the
+    same ``--index`` (its time ``--prev-time``, or the ``--prev`` file name); None without
+    ``--sources prev``."""
+    from ..data.rsrd import load_index
+    from ..infer.camera_file import CameraFileError, load_ins_record
+    from ..infer.stereo import temporal_mount, temporal_pose
+    from ..sweep import MAX_SOURCE_DISTANCE_M
+
+    wants = "prev" in (args.sources or ())
+    given = [f"--{k.replace('_', '-')}" for k in ("prev", "prev_time", "prev_ins") if getattr(args, k)]
+    if not wants:
+        if given:
+            raise CameraFileError(f"{', '.join(given)}: the previous frame is a view of --sources prev; add prev "
+                                  "to --sources")
+        return None
+    if not args.prev:
+        raise CameraFileError("--sources prev matches the drive's previous frame: give its image with --prev")
+    if args.prev_ins:
+        if not args.ins:
+            raise CameraFileError("--prev-ins goes with --ins (this frame's record); with --index the previous "
+                                  "frame's record is read from the index (its time: --prev-time, default the "
+                                  "--prev file name)")
+        if args.prev_time:
+            raise CameraFileError("--prev-time looks the previous frame up in --index; --prev-ins gives its record")
+        cur, prev = load_ins_record(args.ins), load_ins_record(args.prev_ins)
+    elif args.index:  # this frame's record as camera_spec reads it (--ins first), the previous one from the index
+        cur = load_ins_record(args.ins) if args.ins else index_records(args)[0]
+        time = args.prev_time or Path(args.prev).stem
+        found = [r for r in load_index(Path(args.index)) if r["time"] == time]
+        if not found:
+            raise CameraFileError(f"{args.index}: no record with time {time!r} (the --prev frame's, "
+                                  f"{'--prev-time' if args.prev_time else 'from its file name'}): the previous "
+                                  "frame must be of this frame's drive, in the same index")
+        prev = found[0]
+    elif args.ins:
+        raise CameraFileError("--sources prev needs the previous frame's INS record: give it with --prev-ins "
+                              "JSON (lon, lat, alt, yaw, pitch, roll), as --ins gives this frame's")
+    else:
+        raise CameraFileError("--sources prev needs the INS records of this frame and the previous one: --index "
+                              "PKL (with --calib), or --ins JSON with --prev-ins JSON")
+    R_l2c, T_l2c = temporal_mount(spec, args.calib)
+    return temporal_pose(cur, prev, R_l2c, T_l2c, MAX_SOURCE_DISTANCE_M)
 
 
 def track_plane_of(args, spec, config=None):
@@ -122,7 +200,8 @@ def stereo_note(said: dict) -> str:
     frame = said["frame"]
     if not said["measured"]:
         return f"not measured ({frame['fallback']}): the model's own plane"
-    return (f"measured on {'+'.join(frame['sources_used'])} from {frame['pixels']} px (residual sd "
+    left_out = f", left out: {frame['fallback']}" if frame["fallback"] else ""
+    return (f"measured on {', '.join(frame['sources_used'])}{left_out} from {frame['pixels']} px (residual sd "
             f"{frame['residual_sd']:.4f}), sd {said['views_plane']['sd_cm']:.2f} cm, weighed with the model's own "
             f"plane {said['weighted_plane']['sd_cm']:.2f} cm: the plane moved {said['plane_shift_cm']['mean']:+.2f} "
             "cm on average")
@@ -147,6 +226,9 @@ def _reconstruct(args, out: Path) -> int:
 
     t0 = time.perf_counter()
     spec = camera_spec(args)
+    prev_pose = prev_pose_of(args, spec)
+    if "right" in (args.sources or ()) and not args.right:
+        raise ValueError("--sources right matches the right image: give it with --right")
     loaded = load_model(args.ckpt, onnx_ok=True)
     model, cfg = loaded.model, loaded.config
     image = load_user_image(Path(args.image))
@@ -176,8 +258,6 @@ def _reconstruct(args, out: Path) -> int:
             R_l2c = track.mount(torch.as_tensor(np.asarray(spec.R_l2c, dtype=np.float64))).numpy()
             offset = track.offset_cm if takes_offset else None
         print(f"track plane: {track_note(track, takes_offset)}")
-    if args.sources and not args.right:
-        raise ValueError("--sources right matches the right image: give it with --right")
     rec = predict(model, x, camera, scale=world_scale(spec), R_l2c=R_l2c, prior_offset_cm=offset, source=args.image)
     partial = validity_note(rec.validity)
     if partial:
@@ -193,10 +273,14 @@ def _reconstruct(args, out: Path) -> int:
     if args.sources:
         from ..infer.stereo import apply_stereo_plane, stereo_plane_of
 
-        plane = stereo_plane_of(image, spec, cfg, R_l2c, offset, Path(args.image).name,
-                                right=load_user_image(Path(args.right)))
+        views = {}
+        if "right" in args.sources:
+            views["right"] = load_user_image(Path(args.right))
+        if prev_pose is not None:
+            views.update(prev=load_user_image(Path(args.prev)), prev_pose=prev_pose)
+        plane = stereo_plane_of(image, spec, cfg, R_l2c, offset, Path(args.image).name, **views)
         stereo = apply_stereo_plane(rec, plane)
-        print(f"stereo plane: {stereo_note(stereo)}")
+        print(f"plane of the views ({', '.join(args.sources)}): {stereo_note(stereo)}")
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):
         if path:

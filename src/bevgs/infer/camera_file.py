@@ -24,7 +24,8 @@ import numpy as np
 
 from ..config import RSRD_CROP_ROWS, RSRD_IMAGE_HEIGHT, RSRD_IMAGE_WIDTH
 from ..data.rsrd import load_calibration
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y, StereoCamera, ins_pose, scale_intrinsics, vert2cam
+from ..frames import (GEOMETRY_GRID, HALF_PI, REF_PLANE_Y, StereoCamera, ins_pose, rot_x, rot_y,
+                      scale_intrinsics, vert2cam)
 from .. import validate as V
 
 NETWORK_WIDTH = RSRD_IMAGE_WIDTH  # images are brought to RSRD's 960 px width
@@ -142,6 +143,13 @@ def load_ins_record(path: str | Path) -> dict:
     V.known_keys(record, INS_FILE_KEYS, f"{path}: INS record", error=CameraFileError)
     keys = V.ATTITUDE_KEYS + tuple(k for k in INS_FILE_KEYS if k in record and k not in V.ATTITUDE_KEYS)
     return V.ins_record(record, f"{path}: INS record", keys=keys, error=CameraFileError)
+
+
+def camera_mount(pitch: float, roll: float) -> np.ndarray:
+    """R_l2c of a camera pitched ``pitch`` down and rolled ``roll`` (rad) on a vehicle whose
+    INS frame is x right, y forward, z up (RSRD's): the rotation for which
+    ``frames.camera_pitch_roll(R, I)`` is (pitch, roll) on a level vehicle."""
+    return rot_x(pitch + HALF_PI) @ rot_y(roll)
 
 
 def camera_from_rsrd(calib_path: str | Path, record: dict) -> CameraSpec:

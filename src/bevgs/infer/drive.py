@@ -17,10 +17,10 @@ import numpy as np
 from ..data.drive import Drive, DriveError, DriveFrame, dataset_drive, image_files, image_frames
 from ..data.ins import read_ins_file
 from ..data.rsrd import Calibration, load_calibration, load_gt
-from ..frames import HALF_PI, REF_PLANE_Y, rot_x, rot_y, valid_elevation_mask
+from ..frames import REF_PLANE_Y, valid_elevation_mask
 from ..mapping.fusion import FrameMaps
 from ..mapping.placement import FramePlacement
-from .camera_file import CameraSpec, load_camera_file
+from .camera_file import CameraSpec, camera_mount, load_camera_file
 from .reconstruct import load_user_image, predict, prepare_input, world_scale
 
 
@@ -28,13 +28,6 @@ def rig_camera(cal: Calibration) -> CameraSpec:
     """The left camera of an RSRD rig calibration, level (each frame's pitch and roll come
     from its INS attitude), at the reference plane's height."""
     return CameraSpec(cal.K, cal.width, cal.height, 0.0, 0.0, REF_PLANE_Y, cal.baseline_m)
-
-
-def camera_mount(pitch: float, roll: float) -> np.ndarray:
-    """R_l2c of a camera pitched ``pitch`` down and rolled ``roll`` (rad) on a vehicle whose
-    INS frame is x right, y forward, z up (RSRD's): the rotation for which
-    ``frames.camera_pitch_roll(R, I)`` is (pitch, roll) on a level vehicle."""
-    return rot_x(pitch + HALF_PI) @ rot_y(roll)
 
 
 def drive_from_dataset(root, sequence: str | None = None, layout=None) -> Drive:

@@ -1,11 +1,15 @@
 """One image's road on the plane its other views measure, weighed against the model's own
-(``bevgs reconstruct --sources right``, ``bevgs map --sources right``).
+(``bevgs reconstruct --sources right,prev``, ``bevgs map --sources right``).
 
 A single image's geometry is weakest in its plane: the suspension's pitch and bounce move
-the camera against the road while the image hardly changes. The stereo partner measures
-that plane from parallax, with no learning: ``SweepRoad(readout="direct")`` aligns the plane
-directly on the full-resolution images (``sweep.align_plane``: every left pixel that sees the
-grid) and gives its covariance. As ``model.sweep_plane.SweepPlaneGeometry`` does for
+the camera against the road while the image hardly changes. The other views measure that
+plane from parallax, with no learning: the stereo partner (``right``, the rig's baseline) and
+the drive's previous frame (``prev``: its pose relative to this one from the two frames' INS
+records, ``temporal_pose``, ``frames.frame_relative_pose`` through the calibration's mount, as
+the dataset gives ``prev_R``, ``prev_T``; a frame of another drive, or one 5 m or more away,
+is refused). ``SweepRoad(readout="direct")`` aligns the plane directly on the
+full-resolution images (``sweep.align_plane``: every left pixel that sees the grid, the views
+together) and gives its covariance. As ``model.sweep_plane.SweepPlaneGeometry`` does for
 evaluation, the reconstruction keeps the network's shape and takes the inverse-covariance
 weighted mean of the two planes (``weigh_planes``; the model's own plane has the covariance
 ``MONO_PLANE_COV``), so that a frame the views measure poorly keeps most of its own plane::
@@ -17,12 +21,12 @@ weighted mean of the two planes (``weigh_planes``; the model's own plane has the
 
 Both planes are affine in the grid's (x, z), so the correction is one plane. The Gaussians
 move onto the surface it raises along their rays from the camera (``along_rays``): their
-colours were read along those rays, so the input view renders as before and the other views,
-the PLY and the video get the new plane's parallax. A frame the views do
-not measure (the alignment's reason is in its log entry) keeps the mono prediction exactly.
-Everything here is in the model world of ``infer.reconstruct`` (the camera 1.1 m above the
-road; ``rec.scale`` turns it into real units), where ``MONO_PLANE_COV`` was measured;
-``summary.json`` gets the planes in real units.
+colours were read along those rays, so the input view renders as before and the other
+views, the PLY and the video get the new plane's parallax. A frame the views do not measure
+(the alignment's reason is in its log entry) keeps the mono prediction exactly. Everything
+here is in the model world of ``infer.reconstruct`` (the camera 1.1 m above the road;
+``rec.scale`` turns it into real units, the previous frame's translation too), where
+``MONO_PLANE_COV`` was measured; ``summary.json`` gets the planes in real units.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from .. import validate as V
 from ..frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y
 from ..model.baselines import SweepRoad, plane_coefficients
 from ..model.inputs import run_model
@@ -48,6 +53,7 @@ class StereoPlane:
     cov: np.ndarray | None  # [3, 3] its covariance (cm^2, cm^2/m, cm^2/m^2)
     frame: dict  # the sweep's log entry: sources used, each fallback's reason, pixels, residual_sd
     sources: tuple = ("right",)  # the views asked for
+    pose: dict | None = None  # the previous frame's relative pose (``temporal_pose``), real units
 
     @property
     def found(self) -> bool:
@@ -68,13 +74,64 @@ def plane_sd(cov: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("hwi,ij,hwj->hw", J, np.asarray(cov, dtype=np.float64), J).clip(min=0.0))
 
 
+def temporal_pose(cur: dict, prev: dict, R_l2c: np.ndarray, T_l2c: np.ndarray, max_distance_m: float) -> dict:
+    """The previous frame's pose relative to this one (p_prev = R p + T, real metres; the
+    dataset's ``prev_R``, ``prev_T``) from the two frames' INS records ``cur``, ``prev``
+    (``frames.frame_relative_pose`` through the mount ``R_l2c``, ``T_l2c``): {"R", "T_m",
+    "distance_m", "time"}. Refused, with the reason, when a record lacks the position or the
+    attitude, when they are of two drives (their ``path``), of one time, or when the camera
+    moved ``max_distance_m`` or more between them (``sweep.MAX_SOURCE_DISTANCE_M``)."""
+    from ..frames import frame_relative_pose
+    from .camera_file import CameraFileError
+
+    keys = ("lon", "lat", "alt") + V.ATTITUDE_KEYS
+    for what, record in (("this frame's", cur), ("the previous frame's", prev)):
+        missing = [k for k in keys if k not in record]
+        if missing:
+            raise CameraFileError(f"{what} INS record lacks {missing}: the previous frame's pose relative to this "
+                                  f"one (--sources prev) needs both records' {', '.join(keys)}")
+        V.ins_record(record, f"{what} INS record", keys=keys, error=CameraFileError)
+    if cur.get("path") is not None and prev.get("path") is not None and cur["path"] != prev["path"]:
+        raise CameraFileError(f"the previous frame ({prev.get('time', '?')}) is of the drive {prev['path']!r} and this "
+                              f"frame of {cur['path']!r}: --sources prev takes the previous frame of the same drive")
+    if cur.get("time") is not None and cur.get("time") == prev.get("time"):
+        raise CameraFileError(f"the previous frame's INS record is this frame's own (time {cur['time']}): give the "
+                              "record of the drive's previous frame")
+    R, T = frame_relative_pose(cur, prev, np.asarray(R_l2c, dtype=np.float64), np.asarray(T_l2c, dtype=np.float64))
+    distance = float(np.linalg.norm(T))
+    if not distance < max_distance_m:
+        raise CameraFileError(f"the previous frame ({prev.get('time', '?')}) is {distance:.1f} m from this one by "
+                              f"their INS records; --sources prev takes a neighbour closer than {max_distance_m:g} m "
+                              "(the drive's previous frame)")
+    return {"R": R.tolist(), "T_m": T.tolist(), "distance_m": round(distance, 6), "time": prev.get("time")}
+
+
+def temporal_mount(spec, calib=None) -> tuple[np.ndarray, np.ndarray]:
+    """(R_l2c, T_l2c) the INS records are turned into camera poses by: an RSRD calibration
+    pickle's (``calib``), or, for a camera file, its pitch and roll as the mount on a vehicle
+    whose INS is at the camera (as ``bevgs map --images --camera`` takes it)."""
+    if calib is not None:
+        from pathlib import Path
+
+        from ..data.rsrd import load_calibration
+
+        cal = load_calibration(Path(calib))
+        return cal.R, np.asarray(cal.T, dtype=np.float64).reshape(3)
+    from .camera_file import camera_mount
+
+    return camera_mount(spec.pitch, spec.roll), np.zeros(3)
+
+
 def measure_stereo_plane(left: torch.Tensor, K: np.ndarray, R_vert2cam: np.ndarray, R_l2c: np.ndarray | None = None,
                          prior_offset_cm: float | None = None, name: str = "frame", *,
-                         right: torch.Tensor | None = None, baseline_m: float | None = None) -> StereoPlane:
-    """The views' plane of one frame (``SweepRoad``, direct read-out): ``left``, ``right``
-    [1, 3, H, W] the cropped frame at full resolution, K its intrinsics, ``baseline_m`` the
-    model world's; ``R_l2c`` the mount (None: a level car), ``prior_offset_cm`` (model-world
-    cm) the car-plane prior's raise."""
+                         right: torch.Tensor | None = None, baseline_m: float | None = None,
+                         prev: torch.Tensor | None = None, prev_R: np.ndarray | None = None,
+                         prev_T: np.ndarray | None = None) -> StereoPlane:
+    """The views' plane of one frame (``SweepRoad``, direct read-out): ``left`` and the views,
+    ``right`` and ``prev`` [1, 3, H, W], the cropped frames at full resolution, K their
+    intrinsics; ``baseline_m`` and the previous frame's pose ``prev_R``, ``prev_T``
+    (p_prev = R p + T) in the model world; ``R_l2c`` the mount (None: a level car),
+    ``prior_offset_cm`` (model-world cm) the car-plane prior's raise."""
     R_v = torch.as_tensor(np.asarray(R_vert2cam), dtype=torch.float32)[None]
     mount = (torch.as_tensor(np.asarray(R_l2c), dtype=torch.float32)[None] if R_l2c is not None
              else R_v @ torch.as_tensor(LEVEL_CAR_FROM_VERTICAL, dtype=torch.float32))
@@ -84,8 +141,13 @@ def measure_stereo_plane(left: torch.Tensor, K: np.ndarray, R_vert2cam: np.ndarr
     if right is not None:
         sources.append("right")
         batch.update(right_image=right, baseline=torch.tensor([float(baseline_m)]))
+    if prev is not None:
+        sources.append("prev")
+        batch.update(prev_image=prev, has_prev=torch.tensor([True]),
+                     prev_R=torch.as_tensor(np.asarray(prev_R), dtype=torch.float32)[None],
+                     prev_T=torch.as_tensor(np.asarray(prev_T), dtype=torch.float32)[None])
     if not sources:
-        raise ValueError("no view to measure the plane from: give the right image")
+        raise ValueError("no view to measure the plane from: give the right image or the previous frame")
     if prior_offset_cm is not None:
         batch["prior_offset_cm"] = torch.tensor([float(prior_offset_cm)])
     sweep = SweepRoad(sources=tuple(sources), height=REF_PLANE_Y, readout="direct").eval()
@@ -99,10 +161,11 @@ def measure_stereo_plane(left: torch.Tensor, K: np.ndarray, R_vert2cam: np.ndarr
 
 
 def stereo_plane_of(image, spec, cfg, R_l2c=None, prior_offset_cm=None, name: str = "frame", *,
-                    right=None) -> StereoPlane:
-    """``measure_stereo_plane`` of a user's frame: ``image`` and its ``right`` partner (PIL
-    images of one size), framed as ``infer.reconstruct.prepare_input`` frames the image, at
-    full resolution; ``prior_offset_cm`` in real cm."""
+                    right=None, prev=None, prev_pose: dict | None = None) -> StereoPlane:
+    """``measure_stereo_plane`` of a user's frame: ``image``, its ``right`` partner and the
+    drive's ``prev`` frame (PIL images of one size; ``prev_pose`` its ``temporal_pose``, real
+    metres), framed as ``infer.reconstruct.prepare_input`` frames the image, at full
+    resolution; ``prior_offset_cm`` in real cm."""
     from .reconstruct import prepare_input, world_scale
 
     full = copy.deepcopy(cfg)
@@ -110,12 +173,25 @@ def stereo_plane_of(image, spec, cfg, R_l2c=None, prior_offset_cm=None, name: st
     if right is not None and image.size != right.size:
         raise ValueError(f"the right image is {right.size[0]}x{right.size[1]} and the left "
                          f"{image.size[0]}x{image.size[1]}: a stereo pair is two images of one size")
+    if prev is not None and image.size != prev.size:
+        raise ValueError(f"the previous frame's image is {prev.size[0]}x{prev.size[1]} and this frame's "
+                         f"{image.size[0]}x{image.size[1]}: the previous frame is an image of the same camera, "
+                         "of one size")
+    if prev is not None and prev_pose is None:
+        raise ValueError("the previous frame needs its pose relative to this one (temporal_pose of the two "
+                         "frames' INS records)")
     left, camera, _ = prepare_input(image, spec, full)
+    s = world_scale(spec)
     views = {}
     if right is not None:
         views.update(right=prepare_input(right, spec, full)[0], baseline_m=camera.baseline)
-    offset = None if prior_offset_cm is None else prior_offset_cm / world_scale(spec)
-    return measure_stereo_plane(left, camera.K, camera.R_vert2cam, R_l2c, offset, name, **views)
+    if prev is not None:  # the model world: translations divided by the world's scale
+        views.update(prev=prepare_input(prev, spec, full)[0], prev_R=np.asarray(prev_pose["R"]),
+                     prev_T=np.asarray(prev_pose["T_m"]) / s)
+    offset = None if prior_offset_cm is None else prior_offset_cm / s
+    plane = measure_stereo_plane(left, camera.K, camera.R_vert2cam, R_l2c, offset, name, **views)
+    plane.pose = prev_pose
+    return plane
 
 
 def _real_plane(coef: np.ndarray, cov: np.ndarray, s: float) -> dict:
@@ -154,6 +230,8 @@ def apply_stereo_plane(rec, plane: StereoPlane) -> dict:
               "units": "real: elevation a + b x + c z (a in cm, b and c in cm per m; x, z in m of the grid); "
                        "cov its covariance; sd_cm the plane's sd, mean over the grid",
               "own_plane": {"coef": [float(v) for v in np.diag([s, 1.0, 1.0]) @ own]}}
+    if plane.pose is not None:
+        record["prev_pose"] = {**plane.pose, "convention": "p_prev = R p + T (the camera frames, T in m)"}
     if not plane.found:  # the mono prediction as it is
         record.update(views_plane=None, weighted_plane=None)
         return record
