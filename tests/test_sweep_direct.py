@@ -205,3 +205,44 @@ def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plan
     assert err_free < 0.1
     assert abs(float(free.pose[0, 0, 0]) - 0.4) < 0.1  # cm of height found (sign: the record's camera too low)
     assert abs(abs(float(free.pose[0, 0, 1])) - 1000 * psi) < 0.15  # mrad of heading
+
+
+def _bump(x, z):  # a 3 cm hump 40 cm across on a tilted plane
+    return 0.6 + 0.5 * x - 0.3 * z + 3.0 * np.exp(-((x - 0.1) ** 2 + (z - 3.6) ** 2) / (2 * 0.1 ** 2))
+
+
+def _relief(height_cm):
+    left = render(R_VERT2CAM, np.zeros(3), height_cm, box=BOX)
+    right = render(R_VERT2CAM, np.array([-BASELINE_M, 0.0, 0.0]), height_cm, box=BOX)
+    K, Rv = tensors(K_RSRD, R_VERT2CAM)
+    R, T = torch.eye(3)[None, None], torch.tensor([[[-BASELINE_M, 0.0, 0.0]]])
+    present = torch.ones(1, 1, dtype=torch.bool)
+    fit = SW.align_plane(left[None], [right[None]], K, Rv, R, T, present, torch.zeros(1, 3, dtype=torch.float64),
+                         grid=GRID)
+    rel = SW.align_relief(left[None], [right[None]], K, Rv, R, T, present, fit.coef, fit.found, grid=GRID, level=1)
+    return fit, rel
+
+
+def test_the_relief_about_the_plane_shows_a_hump_and_stays_flat_on_a_plane():
+    from test_sweep import cell_means
+
+    fit, rel = _relief(_bump)
+    assert bool(rel.found[0]) and bool(torch.isfinite(rel.sd_cm).all())
+    surface = SW.plane_map(fit.coef, GRID)[0] + rel.relief_cm[0]
+    truth = torch.as_tensor(cell_means(_bump, GRID), dtype=torch.float64)
+    x, z = GRID.centres()
+    top = torch.as_tensor(np.hypot(x - 0.1, z - 3.6) < 0.06)
+    assert float(surface[top].mean() - SW.plane_map(fit.coef, GRID)[0][top].mean()) > 1.5  # the hump shows
+    assert float((surface - truth).abs().mean()) < float((SW.plane_map(fit.coef, GRID)[0] - truth).abs().mean())
+    flat, flat_rel = _relief(_plane((0.6, 0.5, -0.3)))
+    a = flat_rel.relief_cm.abs()
+    assert float(a.mean()) < 0.03 and float(a.quantile(0.95)) < 0.1  # no shape where there is none (edges aside)
+
+
+def test_a_frame_without_a_plane_has_no_relief():
+    fit, _ = _relief(_bump)
+    left = torch.zeros(1, 3, 528, 960)
+    K, Rv = tensors(K_RSRD, R_VERT2CAM)
+    rel = SW.align_relief(left, [left], K, Rv, torch.eye(3)[None, None], torch.zeros(1, 1, 3),
+                          torch.ones(1, 1, dtype=torch.bool), fit.coef, torch.tensor([False]), grid=GRID)
+    assert not bool(rel.found[0]) and float(rel.relief_cm.abs().max()) == 0 and bool(torch.isinf(rel.sd_cm).all())

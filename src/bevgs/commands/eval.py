@@ -47,10 +47,12 @@ def register(sub):
     p.add_argument("--pose-refinement", action="store_true",
                    help="sweep: refine the rotation of prev/next's INS relative pose from the images before the "
                         "sweep (off by default: on the synthetic drives the INS's relative attitude is the better)")
-    p.add_argument("--sweep-readout", choices=["plane", "cells", "direct"],
+    p.add_argument("--sweep-readout", choices=["plane", "cells", "direct", "relief"],
                    help="sweep: plane (the baseline's default): the score volume's best plane; cells: each cell's "
                         "best hypothesis in a band around that plane; direct (the default of a model with --sources): "
-                        "the plane aligned directly on every pixel that sees the grid, no score volume")
+                        "the plane aligned directly on every pixel that sees the grid, no score volume; relief: that "
+                        "plane and the shape about it aligned the same way (a model's relief is then the mean of "
+                        "its own and the views'; slower)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")

@@ -147,9 +147,10 @@ SWEEP_FINE = 2
 SWEEP_WINDOW = 7
 SWEEP_BAND_CM = 2.0
 #: Read-outs of the sweep baseline: the score volume's best plane, each cell's own best
-#: hypothesis in a band around it, or the plane aligned directly on every pixel that sees the
-#: grid (``sweep.direct``; no score volume).
-SWEEP_READOUTS = ("plane", "cells", "direct")
+#: hypothesis in a band around it, the plane aligned directly on every pixel that sees the
+#: grid (``sweep.direct``; no score volume), or that plane with the relief aligned about it
+#: (``sweep.relief``).
+SWEEP_READOUTS = ("plane", "cells", "direct", "relief")
 
 
 class SweepRoad(nn.Module):
@@ -176,7 +177,10 @@ class SweepRoad(nn.Module):
       every reference pixel that sees the grid (``sweep.align_plane``; each temporal source's
       camera height and heading are aligned with it, ``free_pose``), its sd from the
       alignment's covariance (with ``PLANE_RELIEF_SD_CM``); the output also has its
-      ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found).
+      ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found);
+    * ``readout="relief"``: that plane with the relief about it aligned on the same views
+      (``sweep.align_relief``: heights on nodes every 12 cm, smooth), its sd from the
+      relief's; the output also has ``relief_cm``, ``relief_sd`` and ``relief_found``.
 
     Where no source sees a cell, the prior, with ``UNSEEN_SD_CM``. A frame without a source (no
     previous frame in its chunk, a neighbour more than ``sweep.MAX_SOURCE_DISTANCE_M`` away, a
@@ -233,7 +237,7 @@ class SweepRoad(nn.Module):
     def _matched(self, image):
         """What is high-passed and matched of an image: its RGB, or its grey for the direct plane
         (which aligns grey levels)."""
-        return SW.grey(image).float() if self.readout == "direct" else image.float()
+        return SW.grey(image).float() if self.readout in ("direct", "relief") else image.float()
 
     def _views(self, image, kw, B):
         """(images, R [B, S, 3, 3], T [B, S, 3], present [B, S], reasons per frame)."""
@@ -317,7 +321,7 @@ class SweepRoad(nn.Module):
         images, R, T, present, reasons = self._views(image, views, B)
         reference = SW.highpass(self._matched(image), self.highpass_px)
         R, T, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
-        if self.readout == "direct":
+        if self.readout in ("direct", "relief"):
             return self._direct(reference, images, K, R_vert2cam, R, T, present, prior, reasons, corrections, time,
                                 start)
         S = len(self.sources)
@@ -365,8 +369,16 @@ class SweepRoad(nn.Module):
         plane = SW.plane_map(fit.coef)
         found = fit.found.view(B, 1, 1)
         plane_sd = fit.sd_cm().to(prior.dtype)
+        shape_sd = torch.full_like(prior, PLANE_RELIEF_SD_CM)
+        extra = {}
+        if self.readout == "relief":  # the shape about the plane, from the same views
+            Rc, Tc = SW.corrected_poses(R, T, R_vert2cam, fit.pose)
+            rel = SW.align_relief(reference, images, K, R_vert2cam, Rc, Tc, present, fit.coef, fit.found)
+            plane = plane + rel.relief_cm
+            shape_sd = torch.where(rel.found.view(B, 1, 1), rel.sd_cm.to(prior.dtype), shape_sd)
+            extra = {"relief_cm": rel.relief_cm, "relief_sd": rel.sd_cm, "relief_found": rel.found}
         elevation = torch.where(found, plane.to(prior.dtype), prior)
-        sd = torch.where(found, torch.sqrt(plane_sd ** 2 + PLANE_RELIEF_SD_CM ** 2), torch.full_like(prior, UNSEEN_SD_CM))
+        sd = torch.where(found, torch.sqrt(plane_sd ** 2 + shape_sd ** 2), torch.full_like(prior, UNSEEN_SD_CM))
         frames = []
         for i in range(B):
             used = [name for s, name in enumerate(self.sources) if bool(present[i, s])] if bool(fit.found[i]) else []
@@ -385,7 +397,7 @@ class SweepRoad(nn.Module):
         self.seconds += perf_counter() - start
         return {"elevation": elevation, "uncertainty": sd, "h_ref": reference.new_zeros(B),
                 "visible": found.expand_as(prior), "prior": prior, "confidence": torch.zeros_like(prior),
-                "plane_sd": plane_sd, "plane_coef": fit.coef, "plane_cov": fit.cov, "sweep_frames": frames}
+                "plane_sd": plane_sd, "plane_coef": fit.coef, "plane_cov": fit.cov, "sweep_frames": frames, **extra}
 
 
 #: name -> (class, label) of the parameter-free baselines ``bevgs eval --baseline`` runs.

@@ -18,7 +18,9 @@ net's own plane by their inverse covariances (the mono plane's, ``MONO_PLANE_COV
 on a tuning split), so that a frame the views measure poorly (a faint, fine-grained road)
 keeps most of the mono plane: ``plane`` is that weighted mean and ``plane_sd`` its sd. With
 ``readout="plane"`` the score volume's best plane replaces the mono plane outright, with its
-sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). A frame no source
+sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). With ``readout="relief"`` the
+views also measure the shape about the plane (``sweep.align_relief``), and the relief is
+the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``). A frame no source
 measures (no previous frame, a view that sees none of the ROI) keeps the mono prediction exactly, and
 the sweep's log says why, frame by frame. The mono net gets the full-resolution frame
 resized to its input size (the sweep matches at full resolution).
@@ -41,6 +43,12 @@ from .inputs import resized_prediction
 MONO_PLANE_COV = ((0.49709, 0.07317, -0.09155),
                   (0.07317, 0.13462, 0.00058),
                   (-0.09155, 0.00058, 0.2018))
+
+
+#: The network's share of the relief where the views measure one too (``readout="relief"``):
+#: on the tuning split (15 frames, ``right``) 0.5 gave the lowest AAE (0.397 cm, against
+#: 0.435 for the views' relief alone, 0.460 for the network's; 0.3 and 0.7: 0.400 and 0.412).
+MONO_RELIEF_WEIGHT = 0.5
 
 
 def weigh_planes(mono_coef, sweep_coef, sweep_cov, mono_cov=MONO_PLANE_COV):
@@ -67,9 +75,9 @@ class SweepPlaneGeometry(nn.Module):
                  **sweep_options):
         super().__init__()
         sweep_options.setdefault("readout", "direct")
-        if sweep_options["readout"] not in ("direct", "plane"):
-            raise ValueError("the sweep-plane model takes the views' plane (read-out direct or plane); the per-cell "
-                             "read-out does not apply")
+        if sweep_options["readout"] not in ("direct", "relief", "plane"):
+            raise ValueError("the sweep-plane model takes the views' plane (read-out direct, relief or plane); the "
+                             "per-cell read-out does not apply")
         self.mono = mono
         self.image_size = tuple(int(s) for s in image_size)
         self.sweep = SweepRoad(sources=sources, height=height, **sweep_options)
@@ -101,6 +109,10 @@ class SweepPlaneGeometry(nn.Module):
             own = plane_coefficients(e, torch.ones_like(e, dtype=torch.bool))
             coef, cov = weigh_planes(own, sw["plane_coef"], sw["plane_cov"])
             fused = e + (plane_map(coef) - plane_map(own)).float()
+            if "relief_cm" in sw:  # the views' relief and the network's, mixed
+                views = (plane_map(coef) + sw["relief_cm"]).float()
+                mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
+                fused = torch.where(sw["relief_found"].view(-1, 1, 1), mixed, fused)
             fused_sd = torch.sqrt(sd ** 2 + plane_sd_map(cov).float() ** 2)
             return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
                     "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],

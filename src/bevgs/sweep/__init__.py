@@ -25,6 +25,8 @@ What is here, and what each reads:
   error of the plane-induced warp, every reference pixel that sees the grid), with a
   covariance: far more precise than the score volume's best plane where the texture is
   fine or faint.
+* ``relief``: the road's shape about that plane, heights on a coarse grid of nodes aligned
+  the same way with a smoothness prior.
 * ``prefilter``: the high-pass the baseline matches on (vignetting and shading are fixed in
   the image, not on the road).
 * ``pose``: the temporal sources' relative pose refined from the images (a rotation
@@ -42,13 +44,14 @@ May import: bevgs.frames
 """
 
 from .direct import DirectPlane, align_plane, grey, plane_map, plane_sd_map
+from .relief import Relief, align_relief, corrected_poses
 from .pose import PoseRefinement, refine_rotation
 from .prefilter import DEFAULT_HIGHPASS_SIGMA_PX, highpass
 from .select import DEFAULT_TEMPERATURE, PlaneFit, SweepEstimate, combine_sources, fit_plane, select_heights
 from .sources import MAX_SOURCE_DISTANCE_M, SOURCES, TEMPORAL, check_same_size, parse_sources, stereo_pose
 from .volume import DEFAULT_FINE, DEFAULT_WINDOW, CostVolume, check_window, cost_volume, fine_grid, fine_prior
 
-__all__ = ["DirectPlane", "align_plane", "grey", "plane_map", "plane_sd_map", "CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
+__all__ = ["Relief", "align_relief", "corrected_poses", "DirectPlane", "align_plane", "grey", "plane_map", "plane_sd_map", "CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
            "SweepEstimate", "combine_sources", "select_heights", "DEFAULT_TEMPERATURE", "PlaneFit", "fit_plane",
            "highpass", "DEFAULT_HIGHPASS_SIGMA_PX", "PoseRefinement",
            "refine_rotation", "SOURCES", "TEMPORAL", "MAX_SOURCE_DISTANCE_M", "parse_sources", "stereo_pose",

@@ -1,0 +1,195 @@
+"""The road's shape about its plane, aligned directly on the images: heights on a coarse grid
+of nodes, smooth, found by regularised Gauss-Newton on the photometric error.
+
+Once the plane is known (``direct.align_plane``), each reference pixel that sees the grid
+has a road point on it. The surface is the plane plus a relief, bilinear between nodes every
+``node`` cells of the BEV grid (4 cells: 12 cm; a pothole or a hump spans a few). A node's
+height moves the road points of the pixels around it vertically, and so their positions in
+each source view (the same derivative as the plane's offset, per pixel). The heights minimise
+
+    sum over pixels of huber(source(warp) - reference)  +  lam * sd^2 * |grad h|^2  +  ridge
+
+with the robust sd of the residuals, so ``lam`` is a ratio (smoothness against the
+residuals' scale), and a small ridge towards the plane (``RIDGE``) that keeps nodes no
+pixel sees at the plane. The normal matrix is dense over the nodes (at most a few hundred),
+assembled from each pixel's four nodes. ``sd_cm`` is the relief's sd per cell from the
+diagonal of its inverse, scaled like the plane's (``direct.SD_SCALE``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..frames import GEOMETRY_GRID
+from . import direct as D
+
+#: Node spacing in cells, smoothness weight and pyramid level (downsampling) of the relief,
+#: chosen on the tuning split (``data/tx_tune``, 15 frames, ``right``): with 4 / 1.0 / 2 the
+#: relief gain is 0.38 and its correlation 0.63, and the AAE of plane + relief 0.437 cm
+#: against 0.591 for the plane alone (2 cells, a smaller weight or the full resolution did
+#: not do better).
+NODE_CELLS = 4
+SMOOTHNESS = 1.0
+LEVEL = 2
+ITERATIONS = 6
+#: Ridge towards the plane, as a share of the smoothness weight.
+RIDGE = 1e-3
+
+
+@dataclass
+class Relief:
+    """The relief of each frame about its plane; all [B, nz, nx] float64 cm."""
+
+    relief_cm: torch.Tensor  # zeros where not found
+    sd_cm: torch.Tensor  # inf where not found
+    found: torch.Tensor  # [B] bool
+
+
+def node_shape(grid=GEOMETRY_GRID, node: int = NODE_CELLS) -> tuple[int, int]:
+    """(rows, columns) of the node grid: a node every ``node`` cells, both edges included."""
+    return (grid.nz + node - 1) // node + 1, (grid.nx + node - 1) // node + 1
+
+
+def node_weights(x: torch.Tensor, z: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS):
+    """(index [N, 4], weight [N, 4]) of the bilinear nodes of points (x, z in m); node (0, 0)
+    at the grid's far left corner (x_min, z_max), as row 0 of the grid is the far edge."""
+    rows, cols = node_shape(grid, node)
+    fx = (x - grid.x_min) / (grid.cell * node)
+    fz = (grid.z_max - z) / (grid.cell * node)
+    ix = fx.floor().clamp(0, cols - 2)
+    iz = fz.floor().clamp(0, rows - 2)
+    tx, tz = (fx - ix).clamp(0, 1), (fz - iz).clamp(0, 1)
+    ix, iz = ix.long(), iz.long()
+    index = torch.stack([iz * cols + ix, iz * cols + ix + 1, (iz + 1) * cols + ix, (iz + 1) * cols + ix + 1], 1)
+    weight = torch.stack([(1 - tz) * (1 - tx), (1 - tz) * tx, tz * (1 - tx), tz * tx], 1)
+    return index, weight
+
+
+def smoothness(rows: int, cols: int, dtype=torch.float64) -> torch.Tensor:
+    """[n, n] DᵀD of the first differences between neighbouring nodes (n = rows * cols)."""
+    ids = torch.arange(rows * cols).view(rows, cols)
+    pairs = [(ids[:, :-1].reshape(-1), ids[:, 1:].reshape(-1)), (ids[:-1].reshape(-1), ids[1:].reshape(-1))]
+    a = torch.cat([p[0] for p in pairs])
+    b = torch.cat([p[1] for p in pairs])
+    Dm = torch.zeros(a.numel(), rows * cols, dtype=dtype)
+    k = torch.arange(a.numel())
+    Dm[k, a] = 1.0
+    Dm[k, b] = -1.0
+    return Dm.T @ Dm
+
+
+def cell_map(h: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS) -> torch.Tensor:
+    """[nz, nx] the node heights h [n] at the grid's cell centres (bilinear)."""
+    x, z = (torch.as_tensor(v, dtype=h.dtype, device=h.device) for v in grid.centres())
+    index, weight = node_weights(x.reshape(-1), z.reshape(-1), grid, node)
+    return (weight * h[index]).sum(1).view(grid.shape)
+
+
+def corrected_poses(R: torch.Tensor, T: torch.Tensor, R_vert2cam: torch.Tensor, pose: torch.Tensor):
+    """(R, T) [B, S, ...] with each source's height (cm) and heading (mrad) corrections of
+    ``align_plane`` (``DirectPlane.pose`` [B, S, 2]; NaN: none) applied, as its residuals apply them."""
+    R, T = R.clone().double(), T.clone().double()
+    up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64, device=R.device)
+    for i in range(R.shape[0]):
+        Rv = R_vert2cam[i].double()
+        for s in range(R.shape[1]):
+            v, psi = (float(p) for p in pose[i, s])
+            if v != v:  # NaN: not a free source
+                continue
+            RRv = R[i, s] @ Rv
+            T[i, s] = T[i, s] - v / 100.0 * (RRv @ up)
+            turn, _ = D._heading(torch.tensor(psi / 1000.0, dtype=torch.float64))
+            R[i, s] = RRv @ turn @ Rv.T
+    return R, T
+
+
+def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2cam: torch.Tensor,
+                 R: torch.Tensor, T: torch.Tensor, present: torch.Tensor, plane: torch.Tensor,
+                 found: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS, lam: float = SMOOTHNESS,
+                 level: int = LEVEL, iterations: int = ITERATIONS, huber: float = D.HUBER) -> Relief:
+    """The relief about each frame's ``plane`` [B, 3] (found: [B] bool) from the views, whose
+    poses R [B, S, 3, 3], T [B, S, 3] are those the plane was aligned with (``corrected_poses``);
+    the other arguments as ``direct.align_plane``'s."""
+    B = reference.shape[0]
+    reliefs, sds, ok = [], [], []
+    for i in range(B):
+        use = [s for s in range(len(sources)) if bool(present[i, s])]
+        out = None
+        if use and bool(found[i]):
+            out = _relief_one(D.grey(reference[i:i + 1]), [D.grey(sources[s][i:i + 1]) for s in use], K[i].double(),
+                              R_vert2cam[i].double(), [(R[i, s].double(), T[i, s].double()) for s in use],
+                              plane[i].double(), grid, node, lam, level, iterations, huber)
+        if out is None:
+            reliefs.append(torch.zeros(grid.shape, dtype=torch.float64))
+            sds.append(torch.full(grid.shape, float("inf"), dtype=torch.float64))
+        else:
+            reliefs.append(out[0])
+            sds.append(out[1])
+        ok.append(out is not None)
+    dev = reference.device
+    return Relief(torch.stack(reliefs).to(dev), torch.stack(sds).to(dev), torch.tensor(ok, device=dev))
+
+
+def _relief_one(reference, sources, K, R_vert2cam, poses, plane, grid, node, lam, level, iterations, huber):
+    """(relief [nz, nx], sd [nz, nx]) of one frame, or None where too few pixels are seen."""
+    lv = D._Level(reference, sources, K, R_vert2cam, poses, plane, level, grid)
+    points = D.road_points(plane, lv.rays)
+    index, weight = node_weights(points[:, 0], points[:, 2], grid, node)
+    rows, cols = node_shape(grid, node)
+    n = rows * cols
+    L = smoothness(rows, cols).to(K.device)
+    h = torch.zeros(n, dtype=torch.float64, device=K.device)
+    N = sd = None
+    for _ in range(iterations):
+        r, J, idx, wts = _node_residuals(lv, plane, h, index, weight)
+        if r.numel() * level * level < D.MIN_PIXELS:
+            return None
+        sd = 1.4826 * r.abs().median().clamp_min(1e-12)
+        w = torch.clamp(huber * sd / r.abs().clamp_min(1e-12), max=1.0)
+        Jn = wts * J[:, None]  # [M, 4]: d r / d h of each pixel's four nodes
+        N = torch.zeros(n, n, dtype=torch.float64, device=K.device)
+        g = torch.zeros(n, dtype=torch.float64, device=K.device)
+        for a in range(4):
+            g.index_put_((idx[:, a],), w * Jn[:, a] * r, accumulate=True)
+            for b in range(4):
+                N.index_put_((idx[:, a], idx[:, b]), w * Jn[:, a] * Jn[:, b], accumulate=True)
+        reg = lam * float(sd) ** 2 * (L + RIDGE * torch.eye(n, dtype=torch.float64, device=K.device))
+        step = -torch.linalg.solve(N + reg, g + reg @ h)
+        h = h + step
+        if float(step.abs().max()) < D.TOLERANCE:
+            break
+    cov = (D.SD_SCALE * float(sd)) ** 2 * torch.linalg.inv(N + reg)
+    x, z = (torch.as_tensor(v, dtype=torch.float64, device=K.device) for v in grid.centres())
+    ci, cw = node_weights(x.reshape(-1), z.reshape(-1), grid, node)
+    var = torch.einsum("pa,pab,pb->p", cw, cov[ci[:, :, None], ci[:, None, :]], cw)
+    return cell_map(h, grid, node), var.clamp_min(0).sqrt().view(grid.shape)
+
+
+def _node_residuals(lv, plane, h, index, weight):
+    """(residuals [M], d r / d elevation [M], node index [M, 4], node weight [M, 4]) over the
+    views of level ``lv``, each pixel's road point raised by its relief (bilinear in h)."""
+    raise_cm = (weight * h[index]).sum(1)
+    p0 = D.REF_PLANE_Y - (plane[0] + raise_cm) / 100.0
+    den = lv.rays[:, 1] + plane[1] / 100.0 * lv.rays[:, 0] + plane[2] / 100.0 * lv.rays[:, 2]
+    t = p0 / den
+    dt = -1.0 / (100.0 * den)  # d t / d elevation (cm) at the pixel
+    res, jac, idx, wts = [], [], [], []
+    for stack, M, c, _, _, (H, W) in lv.views:
+        A = lv.rays @ M.T
+        uvw = t[:, None] * A + c
+        w = uvw[:, 2]
+        uv = uvw[:, :2] / w[:, None]
+        inside = (torch.isfinite(uv).all(1) & (w > 1e-6) & (den > 1e-9) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
+                  & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
+        uv = torch.where(inside[:, None], uv, torch.zeros_like(uv))
+        duv_dt = (A[:, :2] * c[2] - c[:2] * A[:, 2:3]) / (w ** 2)[:, None]
+        val = D.sample(stack, uv)
+        J = (val[1] * duv_dt[:, 0] + val[2] * duv_dt[:, 1]) * dt
+        keep = inside & torch.isfinite(J)
+        res.append((val[0] - lv.values)[keep])
+        jac.append(J[keep])
+        idx.append(index[keep])
+        wts.append(weight[keep])
+    return torch.cat(res), torch.cat(jac), torch.cat(idx), torch.cat(wts)
