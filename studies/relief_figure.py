@@ -1,4 +1,4 @@
-"""Figure: the deepest road feature of a split, as the GT, the shipped model and the stereo mode see it (docs/relief_stereo.png).
+"""Figure: the deepest road feature of a split, as the GT, the shipped model and the stereo modes see it (docs/relief_stereo.png).
 
 Of every frame of the split (default ``data/tx_test``), the GT less its own least-squares
 plane over the valid cells (``bevgs.model.baselines.fit_planes``) is the road's relief;
@@ -8,21 +8,27 @@ search reads the GT files alone; the models then run on that one frame:
 * the shipped model as ``bevgs eval --data ROOT`` runs it (its own input size), and
 * the stereo mode, ``bevgs eval --data ROOT --sources right``: the same model's prediction
   on the road plane the sweep over the right image measures
-  (``bevgs.model.sweep_plane.SweepPlaneGeometry``, default read-out, full-resolution frame).
+  (``bevgs.model.sweep_plane.SweepPlaneGeometry``, default read-out ``direct``,
+  full-resolution frame): the network's shape on the views' plane;
+* the views' relief with no learning, ``bevgs eval --baseline sweep --sources right
+  --sweep-readout relief`` (``bevgs.model.baselines.SweepRoad``, ``readout="relief"``): the
+  plane and the shape about it (``bevgs.sweep.relief.align_relief``), both from the views;
+* the mixed relief, ``SweepPlaneGeometry`` with ``readout="relief"``: on the views' plane,
+  the mean of the network's relief and the views' (``MONO_RELIEF_WEIGHT``).
 
 Top: the relief maps (each map less its own plane over the valid cells) of the GT, the
-shipped model and the stereo mode, the deepest cell marked; their titles give the frame's
-AAE and relief gain (the least-squares slope of predicted on GT relief over the cells with
-|GT relief| > 1 cm, ``bevgs.metrics.geometry.relief_regression``, as ``metrics.json``'s
-``relief_gain`` pools it over a split) and relief correlation. Bottom: the elevations
-themselves (cm, planes kept: what the stereo mode changes is the plane) along the grid row
-and the grid column through the deepest cell, with the car plane
-(``bevgs.plane.car.car_plane_prior``) under them. The numbers are printed too.
+shipped model and the three stereo modes, the deepest cell marked; their titles give the
+frame's AAE, plane-free AAE, relief gain (the least-squares slope of predicted on GT relief
+over the cells with |GT relief| > 1 cm, ``bevgs.metrics.geometry.relief_regression``, as
+``metrics.json``'s ``relief_gain`` pools it over a split) and relief correlation. Middle: the
+elevations themselves (cm, planes kept: what the stereo modes change first is the plane)
+along the grid row and the grid column through the deepest cell, with the car plane
+(``bevgs.plane.car.car_plane_prior``) under them; beside them the numbers, printed as JSON too.
 
     OMP_NUM_THREADS=1 python studies/relief_figure.py [--data data/tx_test] [--split test]
         [--out docs/relief_stereo.png]
 
-One thread, well under a minute: the search reads GT files only, and two models run on one frame.
+One thread, well under a minute: the search reads GT files only, and four models run on one frame.
 """
 
 from __future__ import annotations
@@ -43,7 +49,7 @@ from bevgs.eval.geometry import sweep_samples
 from bevgs.figures import elevation_extent
 from bevgs.frames import GEOMETRY_GRID, valid_elevation_mask
 from bevgs.metrics.geometry import RELIEF_THRESHOLD_CM, relief_regression, relief_sums, sample_geometry_errors
-from bevgs.model.baselines import fit_planes
+from bevgs.model.baselines import SweepRoad, fit_planes
 from bevgs.model.inputs import run_model
 from bevgs.model.loading import load_model
 from bevgs.model.sweep_plane import SweepPlaneGeometry
@@ -83,14 +89,23 @@ def scores(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict:
             "relief_gain": gain, "relief_corr": corr}
 
 
-def predict(model, sample: dict) -> np.ndarray:
+def predict(model, sample: dict, out: dict | None = None) -> np.ndarray:
+    """``model``'s elevation [164, 64] on one sample (its whole output into ``out`` where given)."""
     with torch.no_grad():
-        out = run_model(model, default_collate([sample]))
-    return out["elevation"][0].double().numpy()
+        o = run_model(model, default_collate([sample]))
+    if out is not None:
+        out.update(o)
+    return o["elevation"][0].double().numpy()
 
 
 def _fmt(v, spec=".2f") -> str:
     return "n/a" if v is None else format(v + 0.0 if abs(v) >= 5e-3 else 0.0, spec)  # no "-0.00"
+
+
+#: The figure's title of each model's map and line.
+LABELS = {"mono": "mono (shipped model)", "stereo plane": "stereo, plane (direct)",
+          "stereo views' relief": "stereo, views' relief (no learning)", "stereo mixed relief": "stereo, mixed relief",
+          "car plane": "car plane"}
 
 
 def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbers) -> None:
@@ -102,14 +117,16 @@ def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbe
     g = GEOMETRY_GRID
     x, z = g.centres()
     row, col = cell
-    fig = plt.figure(figsize=(15, 10))
-    gs = fig.add_gridspec(2, 6, height_ratios=[1.6, 1], width_ratios=[1, 1, 1, 0.07, 1.1, 1.1],
-                          hspace=0.32, wspace=0.4)
+    n_maps = 1 + len(maps)
+    fig = plt.figure(figsize=(4 * n_maps + 1, 13))
+    outer = fig.add_gridspec(2, 1, height_ratios=[1.55, 1], hspace=0.3)
+    top = outer[0].subgridspec(1, n_maps + 1, width_ratios=[1] * n_maps + [0.06], wspace=0.35)
+    bottom = outer[1].subgridspec(1, 3, width_ratios=[1.35, 1, 1.05], wspace=0.25)
     reliefs = {"GT": plane_relief(gt, valid), **{k: plane_relief(v, valid) for k, v in maps.items()}}
     lim = float(np.ceil(np.nanmax(np.abs(reliefs["GT"]))))
     im = None
     for k, (name, r) in enumerate(reliefs.items()):
-        ax = fig.add_subplot(gs[0, k])
+        ax = fig.add_subplot(top[0, k])
         im = ax.imshow(r, extent=elevation_extent(), origin="upper", cmap="RdBu_r", vmin=-lim, vmax=lim)
         ax.plot(x[row, col], z[row, col], "o", mfc="none", mec="k", ms=11, mew=1.5)
         ax.axhline(z[row, col], color="k", lw=0.6, ls=":")
@@ -121,46 +138,53 @@ def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbe
                          fontsize=10)
         else:
             n = numbers[name]
-            ax.set_title(f"{name} relief\nAAE {n['aae_cm']:.2f} cm\nrelief gain {_fmt(n['relief_gain'])} "
-                         f"(r {_fmt(n['relief_corr'])})", fontsize=10)
-    fig.colorbar(im, cax=fig.add_subplot(gs[0, 3]), label="relief: elevation less its plane (cm)")
-    lines = {"GT": ("k", "-", 2.0), "car plane": ("0.55", "--", 1.2)}
-    colours = iter(["tab:blue", "tab:red", "tab:green"])
+            ax.set_title(f"{LABELS[name]}\nAAE {n['aae_cm']:.2f} cm, plane-free {n['plane_free_aae_cm']:.2f} cm\n"
+                         f"relief gain {_fmt(n['relief_gain'])} (r {_fmt(n['relief_corr'])})", fontsize=10)
+    fig.colorbar(im, cax=fig.add_subplot(top[0, n_maps]), label="relief: elevation less its plane (cm)")
+    lines = {"GT": ("k", "-", 2.2), "car plane": ("0.55", "--", 1.2)}
+    colours = iter(["tab:blue", "tab:red", "tab:orange", "tab:green", "tab:purple"])
     for name in maps:
         lines[name] = (next(colours), "-", 1.4)
     series = {"GT": np.where(valid, gt, np.nan), **maps, "car plane": prior}
-    ax_text = fig.add_subplot(gs[0, 4:])
-    ax_text.set_axis_off()
-    rows = [f"frame {time}", f"deepest GT relief {depth:.2f} cm", f"  (row {row}, column {col})", ""]
-    for name in (*maps, "car plane"):
-        n = numbers[name]
-        rows += [name, f"  AAE {n['aae_cm']:.2f} cm, bias {n['bias_cm']:+.2f} cm",
-                 f"  plane-free AAE {n['plane_free_aae_cm']:.2f} cm",
-                 f"  relief gain {_fmt(n['relief_gain'])}, corr {_fmt(n['relief_corr'])}"]
-    rows += ["", f"gain, corr: the {numbers['relief_cells']} cells", f"  with |GT relief| > {RELIEF_THRESHOLD_CM:g} cm",
-             "relief: a map less its own plane", "  (least squares, valid cells)",
-             "profiles: elevations, planes kept"]
-    ax_text.text(0.02, 1.0, "\n".join(rows), va="top", family="monospace", fontsize=9.5, transform=ax_text.transAxes)
     for k, (title, coord, values, label) in enumerate((
-            (f"across the road: row {row} (z = {z[row, col]:.2f} m)", x[row], lambda a: a[row], "x (m, right)"),
             (f"along the road: column {col} (x = {x[row, col]:+.2f} m)", z[:, col], lambda a: a[:, col],
-             "z (m, forward)"))):
-        ax = fig.add_subplot(gs[1, :3] if k == 1 else gs[1, 4:])
+             "z (m, forward)"),
+            (f"across the road: row {row} (z = {z[row, col]:.2f} m)", x[row], lambda a: a[row], "x (m, right)"))):
+        ax = fig.add_subplot(bottom[0, k])
         for name, a in series.items():
             c, ls, lw = lines[name]
-            ax.plot(coord, values(a), color=c, ls=ls, lw=lw, label=name)
-        ax.axvline(x[row, col] if k == 0 else z[row, col], color="k", lw=0.6, ls=":")
+            ax.plot(coord, values(a), color=c, ls=ls, lw=lw, label=LABELS.get(name, name))
+        ax.axvline(z[row, col] if k == 0 else x[row, col], color="k", lw=0.6, ls=":")
         ax.set_xlabel(label)
         ax.set_ylabel("elevation (cm)")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")
-    fig.suptitle(f"The deepest road feature of the split (frame {time}): GT, the shipped model alone, and on the "
-                 "plane the stereo sweep measures", fontsize=12)
+    ax_text = fig.add_subplot(bottom[0, 2])
+    ax_text.set_axis_off()
+    width = max(len(n) for n in (*maps, "car plane"))
+    rows = [f"frame {time}", f"deepest GT relief {depth:.2f} cm (row {row}, column {col})", "",
+            f"{'':{width}} {'AAE':>5} {'bias':>6} {'plane-':>6} {'gain':>6} {'corr':>5}",
+            f"{'':{width}} {'(cm)':>5} {'(cm)':>6} {'free':>6}", f"{'':{width}} {'':5} {'':6} {'(cm)':>6}"]
+    for name in (*maps, "car plane"):
+        n = numbers[name]
+        rows.append(f"{name:{width}} {n['aae_cm']:5.2f} {n['bias_cm']:+6.2f} {n['plane_free_aae_cm']:6.2f} "
+                    f"{_fmt(n['relief_gain']):>6} {_fmt(n['relief_corr']):>5}")
+    rows += ["", f"gain, corr: over the {numbers['relief_cells']} cells with |GT relief| > "
+                 f"{RELIEF_THRESHOLD_CM:g} cm",
+             "relief: a map less its own plane (least squares, valid cells)",
+             "profiles: elevations, planes kept",
+             "stereo: the sweep over the right image; plane: the",
+             "  network's shape on the views' plane; views' relief:",
+             "  plane and shape from the views; mixed: the mean of",
+             "  the network's relief and the views' on that plane"]
+    ax_text.text(0.0, 1.0, "\n".join(rows), va="top", family="monospace", fontsize=9, transform=ax_text.transAxes)
+    fig.suptitle(f"The deepest road feature of the split (frame {time}): GT, the shipped model alone, and the stereo "
+                 "sweep's plane, its relief, and the two mixed", fontsize=13, y=0.96)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
-        fig.savefig(tmp, dpi=100, bbox_inches="tight")
+        fig.savefig(tmp, dpi=90, bbox_inches="tight")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -190,13 +214,20 @@ def main() -> int:
     maps = {"mono": predict(mono, sample)}
 
     height = nominal_camera_height(args.data)
-    stereo = SweepPlaneGeometry(mono, tuple(cfg.data.input_size), ("right",), height).eval()
+    input_size = tuple(cfg.data.input_size)  # the mono net's, before the scale below changes it
+    stereo = SweepPlaneGeometry(mono, input_size, ("right",), height).eval()
     cfg.data.image_scale = 1.0  # the sweep matches the full-resolution frame; the mono net gets it resized
     ssample = sweep_samples(args.data, cfg, args.split, stereo.sweep)[index]
     if ssample["time"] != time:
         raise SystemExit(f"the sweep's frame {index} is {ssample['time']}, not {time}")
-    maps["stereo (right)"] = predict(stereo, ssample)
+    maps["stereo plane"] = predict(stereo, ssample)
     log = stereo.log[-1] if stereo.log else {}
+    views = SweepRoad(sources=("right",), readout="relief", height=height).eval()  # plane + the views' relief
+    vout: dict = {}
+    maps["stereo views' relief"] = predict(views, ssample, vout)
+    relief_found = bool(vout["relief_found"][0])  # else both relief read-outs are the plane's
+    mixed = SweepPlaneGeometry(mono, input_size, ("right",), height, readout="relief").eval()
+    maps["stereo mixed relief"] = predict(mixed, ssample)
 
     prior = car_plane_prior(sample["R_l2c"][None], sample["R_vert2cam"][None], height)[0].numpy()
     numbers = {name: scores(m, gt, valid) for name, m in maps.items()}
@@ -205,7 +236,8 @@ def main() -> int:
     draw(Path(args.out), time, gt, valid, maps, prior, cell, depth, numbers)
     report = {"data": args.data, "split": args.split, "frame": index, "time": time,
               "sequence": ds.frames[index].sequence, "deepest_cell": list(cell), "deepest_relief_cm": depth,
-              "camera_height_m": height, "sweep_fallback": log.get("fallback"), "scores": numbers}
+              "camera_height_m": height, "sweep_fallback": log.get("fallback"),
+              "views_relief_found": relief_found, "scores": numbers}
     print(json.dumps(report, indent=2))
     print(f"figure: {args.out}")
     return 0
