@@ -158,7 +158,7 @@ def _smooth_pair():
 
 
 def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
-    from bevgs.sweep.direct import _Level
+    from bevgs.sweep.direct import PixelLevel
 
     left, other = _smooth_pair()
     K = torch.tensor(F.scale_intrinsics(K_RSRD, 160 / 960), dtype=torch.float64)
@@ -167,7 +167,7 @@ def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
     T = torch.tensor([0.01, 0.02, -1.2], dtype=torch.float64)
     grid = F.Grid(F.ROI_X[0], 2.5, F.CELL, 64, 60)
     theta = torch.tensor([0.5, 0.3, -0.2, 0.4, 0.3], dtype=torch.float64)  # plane, height (cm), heading (mrad)
-    level = _Level(left, [other], K, Rv, [(R, T)], theta[:3], 1, grid, free=[True])
+    level = PixelLevel(left, [other], K, Rv, [(R, T)], theta[:3], 1, grid, free=[True])
     r, J = level.residuals(theta)
     assert J.shape == (r.numel(), 5) and r.numel() > 500
     for k, eps in enumerate([1e-3, 1e-3, 1e-3, 1e-3, 1e-3]):

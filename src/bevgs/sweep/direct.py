@@ -142,7 +142,7 @@ def _in_grid(points: torch.Tensor, grid) -> torch.Tensor:
             & (points[:, 2] > grid.z_min) & (points[:, 2] < grid.z_max))
 
 
-class _Level:
+class PixelLevel:
     """One pyramid level of one frame: the reference pixels that see the grid, and per source
     the image with its gradients and the pixels' rays in that camera."""
 
@@ -181,7 +181,7 @@ class _Level:
                 A, dA = self.rays @ M.T, None
             else:
                 c = c - theta[col] * e
-                Ry, dRy = _heading(theta[col + 1] / 1000.0)
+                Ry, dRy = heading_turn(theta[col + 1] / 1000.0)
                 A, dA = self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0
             uvw = t[:, None] * A + c
             w = uvw[:, 2]
@@ -205,7 +205,7 @@ class _Level:
         return torch.cat(res), torch.cat(jac)
 
 
-def _heading(psi: torch.Tensor):
+def heading_turn(psi: torch.Tensor):
     """(R, dR/dpsi) of a turn by psi (rad) about the vertical frame's y axis."""
     c, s = torch.cos(psi), torch.sin(psi)
     one, zero = torch.ones_like(c), torch.zeros_like(c)
@@ -307,7 +307,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
     theta = torch.cat([prior.clone(), prior.new_zeros(n_free)])
     for k, s in enumerate(levels):
         last = k == len(levels) - 1
-        level = _Level(reference, sources, K, R_vert2cam, poses, theta[:3], s, grid, free)
+        level = PixelLevel(reference, sources, K, R_vert2cam, poses, theta[:3], s, grid, free)
         start = theta
         for _ in range(iterations):
             r, J = level.residuals(theta)

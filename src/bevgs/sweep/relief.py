@@ -100,7 +100,7 @@ def corrected_poses(R: torch.Tensor, T: torch.Tensor, R_vert2cam: torch.Tensor, 
                 continue
             RRv = R[i, s] @ Rv
             T[i, s] = T[i, s] - v / 100.0 * (RRv @ up)
-            turn, _ = D._heading(torch.tensor(psi / 1000.0, dtype=torch.float64))
+            turn, _ = D.heading_turn(torch.tensor(psi / 1000.0, dtype=torch.float64))
             R[i, s] = RRv @ turn @ Rv.T
     return R, T
 
@@ -134,7 +134,7 @@ def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert
 
 def _relief_one(reference, sources, K, R_vert2cam, poses, plane, grid, node, lam, level, iterations, huber):
     """(relief [nz, nx], sd [nz, nx]) of one frame, or None where too few pixels are seen."""
-    lv = D._Level(reference, sources, K, R_vert2cam, poses, plane, level, grid)
+    lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid)
     points = D.road_points(plane, lv.rays)
     index, weight = node_weights(points[:, 0], points[:, 2], grid, node)
     rows, cols = node_shape(grid, node)
