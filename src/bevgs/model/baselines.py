@@ -174,8 +174,9 @@ class SweepRoad(nn.Module):
       plane, moved by the parabola's vertex, where a source sees the cell (the plane
       elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``);
     * ``readout="direct"``: no score volume; the plane aligned directly from the prior on
-      every reference pixel that sees the grid (``sweep.align_plane``; each temporal source's
-      camera height and heading are aligned with it, ``free_pose``), its sd from the
+      every reference pixel that sees the grid (``sweep.align_views``: each source alone, a
+      temporal one with its camera height and heading aligned too, the planes combined by
+      their inverse covariances), its sd from the
       alignment's covariance (with ``PLANE_RELIEF_SD_CM``); the output also has its
       ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found);
     * ``readout="relief"``: that plane with the relief about it aligned on the same views
@@ -364,8 +365,8 @@ class SweepRoad(nn.Module):
         """``forward``'s output with the directly aligned plane (``readout="direct"``)."""
         B = reference.shape[0]
         full = torch.ones_like(prior, dtype=torch.bool)
-        fit = SW.align_plane(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full),
-                             free_pose=[name in SW.TEMPORAL for name in self.sources])
+        fit = SW.align_views(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full),
+                             [name in SW.TEMPORAL for name in self.sources])
         plane = SW.plane_map(fit.coef)
         found = fit.found.view(B, 1, 1)
         plane_sd = fit.sd_cm().to(prior.dtype)

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from ..frames import REF_PLANE_Y
-from ..sweep import plane_map, plane_sd_map
+from ..sweep import combine_planes, plane_map, plane_sd_map
 from .baselines import SweepRoad, fit_planes, plane_coefficients
 from .inputs import resized_prediction
 
@@ -56,13 +56,8 @@ def weigh_planes(mono_coef, sweep_coef, sweep_cov, mono_cov=MONO_PLANE_COV):
     [B, 3] and the views' plane [B, 3] (covariance [B, 3, 3]; inf on the diagonal: unmeasured,
     the mono plane is kept)."""
     Cm = torch.as_tensor(mono_cov, dtype=torch.float64, device=mono_coef.device).expand(mono_coef.shape[0], 3, 3)
-    measured = torch.isfinite(sweep_cov).all(-1).all(-1)
-    Cs = torch.where(measured[:, None, None], sweep_cov.double(), torch.eye(3, dtype=torch.float64, device=Cm.device))
-    Pm, Ps = torch.linalg.inv(Cm), torch.linalg.inv(Cs)
-    cov = torch.linalg.inv(Pm + Ps)
-    coef = (cov @ (Pm @ mono_coef.double()[..., None] + Ps @ sweep_coef.double()[..., None]))[..., 0]
-    return (torch.where(measured[:, None], coef, mono_coef.double()),
-            torch.where(measured[:, None, None], cov, Cm))
+    return combine_planes(torch.stack([mono_coef.double(), sweep_coef.double()], 1),
+                          torch.stack([Cm, sweep_cov.double()], 1))
 
 
 class SweepPlaneGeometry(nn.Module):

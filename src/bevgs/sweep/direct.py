@@ -42,6 +42,11 @@ ITERATIONS = 8
 TOLERANCE = 1e-3
 #: Huber threshold in robust sds of the residuals (shadows' edges that move, specular spots).
 HUBER = 2.0
+#: Factor of a temporal source's plane sd beyond ``SD_SCALE``: on the tuning split the rms of
+#: the error's Mahalanobis norm per coefficient is 31 for ``prev`` and ``next`` (their height
+#: aligned) against 19.6 for ``right``: what is left of the INS's errors is not in the
+#: covariance.
+TEMPORAL_SD_FACTOR = 1.6
 #: Pose corrections aligned per free (temporal) source: its camera's height and heading.
 POSE_PARAMETERS = 2
 #: Fewer reference pixels than this seen by the sources at full resolution: no plane.
@@ -73,6 +78,22 @@ class DirectPlane:
         """[B, nz, nx] the plane's sd per cell of ``grid`` (inf where not found)."""
         sd = plane_sd_map(torch.where(self.found[:, None, None], self.cov, 0.0), grid)
         return torch.where(self.found[:, None, None], sd, torch.full_like(sd, float("inf")))
+
+
+def combine_planes(coefs: torch.Tensor, covs: torch.Tensor):
+    """(coef [B, 3], cov [B, 3, 3]) of the inverse-covariance weighted mean of S planes per frame
+    (coefs [B, S, 3], covs [B, S, 3, 3]); a plane with a non-finite covariance does not count,
+    and a frame with none keeps the first plane with an infinite covariance."""
+    usable = torch.isfinite(covs).all(-1).all(-1)  # [B, S]
+    eye = torch.eye(3, dtype=torch.float64, device=coefs.device)
+    P = torch.linalg.inv(torch.where(usable[..., None, None], covs.double(), eye))
+    P = torch.where(usable[..., None, None], P, torch.zeros_like(P))
+    total = P.sum(1)
+    any_ = usable.any(1)
+    cov = torch.linalg.inv(torch.where(any_[:, None, None], total, eye))
+    coef = (cov @ (P @ coefs.double()[..., None]).sum(1))[..., 0]
+    inf = torch.diag(torch.full((3,), float("inf"), dtype=torch.float64, device=coefs.device))
+    return (torch.where(any_[:, None], coef, coefs[:, 0].double()), torch.where(any_[:, None, None], cov, inf))
 
 
 def plane_map(coef: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
@@ -297,6 +318,29 @@ def align_plane(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
     return DirectPlane(torch.stack(coefs).to(dev), torch.stack(covs).to(dev),
                        torch.tensor(sds, dtype=torch.float64, device=dev), torch.tensor(pixels, device=dev),
                        torch.tensor(found, device=dev), reasons, torch.stack(verticals).to(dev))
+
+
+def align_views(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2cam: torch.Tensor,
+                R: torch.Tensor, T: torch.Tensor, present: torch.Tensor, prior: torch.Tensor, temporal,
+                **options) -> DirectPlane:
+    """``align_plane`` over each source alone (each ``temporal`` one with its pose freed and its
+    covariance times ``TEMPORAL_SD_FACTOR`` squared), the planes combined by their inverse
+    covariances (``combine_planes``): a temporal view's leftover pose error then weighs only
+    as much as its covariance says, where aligning the views jointly lets the view with the
+    most parallax decide. One source: ``align_plane`` itself (with the factor)."""
+    fits = [align_plane(reference, [sources[s]], K, R_vert2cam, R[:, s:s + 1], T[:, s:s + 1], present[:, s:s + 1],
+                        prior, free_pose=[bool(temporal[s])], **options) for s in range(len(sources))]
+    covs = torch.stack([f.cov * (TEMPORAL_SD_FACTOR ** 2 if temporal[s] else 1.0) for s, f in enumerate(fits)], 1)
+    coef, cov = combine_planes(torch.stack([f.coef for f in fits], 1), covs)
+    found = torch.stack([f.found for f in fits], 1).any(1)
+    coef = torch.where(found[:, None], coef, prior.double())
+    reasons = []
+    for i in range(reference.shape[0]):
+        failed = [f.reasons[i] for f in fits if f.reasons[i] is not None]
+        reasons.append(None if bool(found[i]) else "; ".join(dict.fromkeys(failed)))
+    return DirectPlane(coef, cov, torch.stack([f.residual_sd for f in fits], 1).max(1).values,
+                       torch.stack([f.pixels for f in fits], 1).sum(1), found, reasons,
+                       torch.cat([f.pose for f in fits], 1))
 
 
 def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iterations, huber, grid, free=None):
