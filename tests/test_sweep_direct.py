@@ -6,7 +6,10 @@ The scenes are those of ``test_sweep``: its own ray caster, a sum-of-sinusoids t
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
+import pytest
 import torch
 
 from bevgs import frames as F
@@ -246,3 +249,24 @@ def test_a_frame_without_a_plane_has_no_relief():
     rel = SW.align_relief(left, [left], K, Rv, torch.eye(3)[None, None], torch.zeros(1, 1, 3),
                           torch.ones(1, 1, dtype=torch.bool), fit.coef, torch.tensor([False]), grid=GRID)
     assert not bool(rel.found[0]) and float(rel.relief_cm.abs().max()) == 0 and bool(torch.isinf(rel.sd_cm).all())
+
+
+@pytest.mark.slow
+def test_compare_puts_each_run_on_the_views_plane_as_a_row(synth_root, tmp_path):
+    from bevgs.cli import main
+    from bevgs.config import get_preset
+    from bevgs.train.geometry import train_geometry
+
+    cfg = get_preset("cpu")
+    cfg.train.epochs, cfg.train.batch_size = 1, 2
+    train_geometry(synth_root, cfg, tmp_path / "r", val_split=None, progress=False, max_steps_per_epoch=1)
+    out = tmp_path / "cmp"
+    assert main(["compare", "--data", str(synth_root), "--split", "train", "--out", str(out), "--run",
+                 f"bevgs={tmp_path / 'r'}", "--baselines", "sweep", "--sweep-readout", "direct", "--sources", "right",
+                 "--no-examples"]) == 0
+    rows = json.loads((out / "comparison.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["bevgs", "bevgs@right", "sweep-right"]
+    assert "on the plane of the sweep over right" in rows[1]["label"] and rows[1]["parameters"] == rows[0]["parameters"]
+    assert rows[1]["aae_cm"] != rows[0]["aae_cm"] and rows[2]["sweep_frames_fallback"] == 0
+    report = json.loads((out / "eval" / "sweep-right" / "metrics.json").read_text())
+    assert report["sweep"]["readout"] == "direct"

@@ -7,7 +7,8 @@ the baselines on the same split. Without ``--train`` it evaluates the runs
 given by ``--run NAME=RUN_DIR``. Beside them it evaluates the parameter-free
 baselines of ``--baselines`` (default: flat, car-plane, plane-fit, warp; the
 plane fit is an oracle, the warp adds novel-view PSNR/SSIM; ``sweep`` adds the no-learning
-plane sweep, one row per ``--sweep-sources`` set). It writes ``OUT/comparison.{md,json,csv}``,
+plane sweep, one row per ``--sweep-sources`` set), and ``--sources`` each learned run again on the
+plane those views measure (``bevgs eval --sources``). It writes ``OUT/comparison.{md,json,csv}``,
 ``OUT/segment_aae.png`` (all models) and each model's full report under
 ``OUT/eval/<name>/``.
 """
@@ -54,6 +55,12 @@ def register(sub):
     p.add_argument("--sweep-sources", action="append", default=[], type=sweep_sources, metavar="SOURCES",
                    help="with the sweep baseline: the views of one sweep row, comma-separated (right, prev, next); "
                         "repeat for more rows (default: one row, right)")
+    p.add_argument("--sources", action="append", default=[], type=sweep_sources, metavar="SOURCES",
+                   help="every learned run also on the plane the views of SOURCES measure ('bevgs eval --ckpt RUN "
+                        "--sources SOURCES'), as an extra row; repeat for more rows")
+    p.add_argument("--sweep-readout", choices=["plane", "cells", "direct", "relief"],
+                   help="the sweep rows' read-out and the --sources rows' (as 'bevgs eval --sweep-readout'; default: "
+                        "plane for the sweep rows, direct for the --sources rows)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     add_plane_argument(p, "the extra rows' car-plane prior", old=OLD_TRACK_FLAG,
@@ -159,13 +166,23 @@ def run(args) -> int:
                                        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))),
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
+    readout = {"readout": args.sweep_readout} if args.sweep_readout else None
+    for name, run_dir in runs.items():
+        for sources in args.sources:
+            row = f"{name}@{'+'.join(sources)}"
+            rep = run_geometry_eval(args.data, out / "eval" / row, ckpt=run_dir, preset=preset, split=args.split,
+                                    device=device, batch_size=args.eval_batch_size, examples=not args.no_examples,
+                                    sources=sources, sweep_options=readout)
+            own = next((r for r in rows if r["name"] == name), {})
+            rows.append({**_baseline_row(row, rep["arch"], rep), "parameters": own.get("parameters"),
+                         "epochs": own.get("epochs"), "train_time_s": own.get("train_time_s"), "run": str(run_dir)})
     for name, plane in [(b, t) for b in baselines for t in planes if t == "car" or b in MOUNTED_BASELINES]:
         for sources in ((args.sweep_sources or [("right",)]) if name == "sweep" else [None]):
             row = name + (f"-{'+'.join(sources)}" if sources else "") + plane_suffix(plane)
             rep = run_geometry_eval(args.data, out / "eval" / row, baseline=name,
                                     preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
                                     examples=not args.no_examples, camera_height=args.camera_height, plane=plane,
-                                    sources=sources)
+                                    sources=sources, sweep_options=readout if name == "sweep" else None)
             rows.append(_baseline_row(row, name, rep))
 
     n = {r["n_samples"] for r in rows}
