@@ -374,7 +374,8 @@ class SweepRoad(nn.Module):
         extra = {}
         if self.readout == "relief":  # the shape about the plane, from the same views
             Rc, Tc = SW.corrected_poses(R, T, R_vert2cam, fit.pose)
-            rel = SW.align_relief(reference, images, K, R_vert2cam, Rc, Tc, present, fit.coef, fit.found)
+            rel = SW.align_relief_views(reference, images, K, R_vert2cam, Rc, Tc, present, fit.coef, fit.found,
+                                        [name in SW.TEMPORAL for name in self.sources])
             plane = plane + rel.relief_cm
             shape_sd = torch.where(rel.found.view(B, 1, 1), rel.sd_cm.to(prior.dtype), shape_sd)
             extra = {"relief_cm": rel.relief_cm, "relief_sd": rel.sd_cm, "relief_found": rel.found}
