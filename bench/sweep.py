@@ -13,8 +13,8 @@ Three timings, each the median of ``--repeats`` runs after one warm-up, in one p
   (528 x 960), with the score volume's plane and with the plane aligned directly
   (``sweep.direct``), and the shipped model's mono prediction at its input size;
 * the shipped model on the views' plane (``SweepPlaneGeometry``, the direct plane by default,
-  and the score volume's), whose frame time against the mono prediction's is the multi-view
-  mode's cost.
+  the score volume's, and the direct plane with the views' relief), whose frame time against
+  the mono prediction's is the multi-view mode's cost.
 
 The cost volume's timings do not depend on the picture: its images are random. The direct
 alignment's iterations do, so the frame is a textured plane seen by RSRD's rig (``plane_pair``,
@@ -109,6 +109,7 @@ def bench_frame(batch: dict, repeats: int) -> dict:
     direct = SweepRoad(sources=("right",), readout="direct").eval()
     both = SweepPlaneGeometry(mono, size, ("right",)).eval()
     both_volume = SweepPlaneGeometry(mono, size, ("right",), readout="plane").eval()
+    both_relief = SweepPlaneGeometry(mono, size, ("right",), readout="relief").eval()
     road = plane_pair(batch)
     with torch.no_grad():
         t_sweep = median_seconds(lambda: run_model(sweep, batch), repeats)
@@ -117,11 +118,13 @@ def bench_frame(batch: dict, repeats: int) -> dict:
                                                            batch["R_vert2cam"], batch["R_l2c"]), repeats)
         t_both = median_seconds(lambda: run_model(both, road), repeats)
         t_both_volume = median_seconds(lambda: run_model(both_volume, batch), repeats)
+        t_both_relief = median_seconds(lambda: run_model(both_relief, road), repeats)
         found = bool(run_model(direct, road)["visible"].any())
     return {"grid": list(GEOMETRY_GRID.shape), "hypotheses": int(sweep.offsets.numel()), "sweep_s": t_sweep,
             "direct_plane_s": t_direct, "direct_plane_found": found, "mono_s": t_mono, "mono_input": list(size),
             "mono_on_direct_plane_s": t_both, "multiview_over_mono": t_both / t_mono,
-            "mono_on_volume_plane_s": t_both_volume, "volume_plane_over_mono": t_both_volume / t_mono}
+            "mono_on_volume_plane_s": t_both_volume, "volume_plane_over_mono": t_both_volume / t_mono,
+            "mono_with_views_relief_s": t_both_relief, "relief_over_mono": t_both_relief / t_mono}
 
 
 def main() -> None:
@@ -141,7 +144,8 @@ def main() -> None:
           f"score volume {frame['sweep_s']:.2f} s, direct {frame['direct_plane_s']:.3f} s "
           f"(found: {frame['direct_plane_found']}); the mono model on the direct plane "
           f"{frame['mono_on_direct_plane_s']:.3f} s ({frame['multiview_over_mono']:.2f}x the mono model), on the "
-          f"score volume's {frame['mono_on_volume_plane_s']:.2f} s ({frame['volume_plane_over_mono']:.1f}x)")
+          f"score volume's {frame['mono_on_volume_plane_s']:.2f} s ({frame['volume_plane_over_mono']:.1f}x); with the "
+          f"views' relief {frame['mono_with_views_relief_s']:.2f} s ({frame['relief_over_mono']:.1f}x)")
     record("sweep", {"threads": args.threads, "repeats": args.repeats, "paths": paths, "frame": frame},
            this_command())
 
