@@ -36,6 +36,7 @@ import math
 from time import perf_counter
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..config import ModelConfig
@@ -151,6 +152,10 @@ SWEEP_BAND_CM = 2.0
 #: grid (``sweep.direct``; no score volume), or that plane with the relief aligned about it
 #: (``sweep.relief``).
 SWEEP_READOUTS = ("plane", "cells", "direct", "relief")
+#: The direct read-outs align the images averaged over blocks of this many pixels a side
+#: (their pyramids, ``sweep.direct.LEVELS`` and ``sweep.relief.LEVEL``, are relative to the
+#: full resolution).
+DIRECT_POOL = 2
 
 
 class SweepRoad(nn.Module):
@@ -210,6 +215,9 @@ class SweepRoad(nn.Module):
             raise ValueError(f"the sweep's span ({span} cm) must be a whole number (3 or more) of steps ({step} cm)")
         if readout not in SWEEP_READOUTS:
             raise ValueError(f"unknown sweep read-out {readout!r}; expected one of {SWEEP_READOUTS}")
+        if refine_pose and readout in ("direct", "relief"):
+            raise ValueError("--pose-refinement refines the score volume's temporal poses; the direct read-outs align "
+                             "each temporal view's height and heading themselves")
         self.register_buffer("offsets", bin_centres(n, -span / 2, span / 2), persistent=False)
         self.windows = tuple(SW.check_window(w) for w in ((window,) if isinstance(window, int) else window))
         self.fine = int(fine)
@@ -236,9 +244,13 @@ class SweepRoad(nn.Module):
                          "cells weighted by texture energy"}
 
     def _matched(self, image):
-        """What is high-passed and matched of an image: its RGB, or its grey for the direct plane
-        (which aligns grey levels)."""
-        return SW.grey(image).float() if self.readout in ("direct", "relief") else image.float()
+        """What is matched of an image, high-passed: its RGB for the score volume; for the direct
+        alignment its grey, averaged over ``DIRECT_POOL`` x ``DIRECT_POOL`` blocks first (the
+        alignment's finest level is half the resolution anyway, and the high-pass costs a
+        quarter there), the high-pass's sigma scaled with it."""
+        if self.readout in ("direct", "relief"):
+            return SW.highpass(F.avg_pool2d(SW.grey(image).float(), DIRECT_POOL), self.highpass_px / DIRECT_POOL)
+        return SW.highpass(image.float(), self.highpass_px)
 
     def _views(self, image, kw, B):
         """(images, R [B, S, 3, 3], T [B, S, 3], present [B, S], reasons per frame)."""
@@ -264,7 +276,7 @@ class SweepRoad(nn.Module):
                         ok[i] = False
                         reasons[i][name] = (f"the {name} frame is {float(dist[i]):.1f} m away (the sweep takes "
                                             f"neighbours closer than {SW.MAX_SOURCE_DISTANCE_M:g} m)")
-            images.append(SW.highpass(self._matched(img), self.highpass_px))
+            images.append(self._matched(img))
             Rs.append(R.float())
             Ts.append(T.float())
             present.append(ok)
@@ -320,7 +332,7 @@ class SweepRoad(nn.Module):
         K, R_vert2cam = K.float(), R_vert2cam.float()
         prior = car_plane_prior(R_l2c, R_vert2cam, self.height, prior_offset_cm).float()
         images, R, T, present, reasons = self._views(image, views, B)
-        reference = SW.highpass(self._matched(image), self.highpass_px)
+        reference = self._matched(image)
         R, T, corrections = self._refine(reference, images, K, R_vert2cam, R, T, present, prior, B)
         if self.readout in ("direct", "relief"):
             return self._direct(reference, images, K, R_vert2cam, R, T, present, prior, reasons, corrections, time,
@@ -365,8 +377,10 @@ class SweepRoad(nn.Module):
         """``forward``'s output with the directly aligned plane (``readout="direct"``)."""
         B = reference.shape[0]
         full = torch.ones_like(prior, dtype=torch.bool)
+        K = torch.stack([SW.direct.level_intrinsics(k, DIRECT_POOL) for k in K]).float()  # the pooled images'
+        levels = tuple(level // DIRECT_POOL for level in SW.direct.LEVELS)
         fit = SW.align_views(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full),
-                             [name in SW.TEMPORAL for name in self.sources])
+                             [name in SW.TEMPORAL for name in self.sources], levels=levels)
         plane = SW.plane_map(fit.coef)
         found = fit.found.view(B, 1, 1)
         plane_sd = fit.sd_cm().to(prior.dtype)
@@ -375,7 +389,8 @@ class SweepRoad(nn.Module):
         if self.readout == "relief":  # the shape about the plane, from the same views
             Rc, Tc = SW.corrected_poses(R, T, R_vert2cam, fit.pose)
             rel = SW.align_relief_views(reference, images, K, R_vert2cam, Rc, Tc, present, fit.coef, fit.found,
-                                        [name in SW.TEMPORAL for name in self.sources])
+                                        [name in SW.TEMPORAL for name in self.sources],
+                                        level=SW.relief.LEVEL // DIRECT_POOL)
             plane = plane + rel.relief_cm
             shape_sd = torch.where(rel.found.view(B, 1, 1), rel.sd_cm.to(prior.dtype), shape_sd)
             extra = {"relief_cm": rel.relief_cm, "relief_sd": rel.sd_cm, "relief_found": rel.found}

@@ -39,7 +39,7 @@ LEVELS = (4, 2)
 #: Gauss-Newton iterations per level at most; a level stops when no coefficient moves by
 #: more than ``TOLERANCE`` (cm, cm per m).
 ITERATIONS = 8
-TOLERANCE = 1e-3
+TOLERANCE = 5e-3
 #: Huber threshold in robust sds of the residuals (shadows' edges that move, specular spots).
 HUBER = 2.0
 #: Factor of a temporal source's plane sd beyond ``SD_SCALE``: on the tuning split the rms of
