@@ -18,9 +18,11 @@ exposure and the vignetting do not count.
 Its covariance is the Gauss-Newton one, the residuals' variance times the inverse normal
 matrix, times ``SD_SCALE`` squared: neighbouring pixels' residuals are not independent
 (blur, JPEG, the texture's own scale), so the plain formula is far too confident;
-``SD_SCALE`` is measured on a tuning split (see its comment). A frame falls back, and says
-why, where too few pixels are seen by a source, the normal matrix is singular or the plane
-leaves ``MAX_SHIFT_CM`` of its prior.
+``SD_SCALE`` is chosen on a tuning split (see its comment). A frame falls back, and says
+why, where too few pixels are seen by a source, the views do not constrain the plane (no
+parallax, no texture) or the plane leaves ``MAX_SHIFT_CM`` of its prior. For a temporal
+source the camera's height and heading relative to its pose are aligned with the plane
+(``free_pose``), and ``align_views`` aligns each source alone and combines the planes.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ MAX_SHIFT_CM = 15.0
 #: whose covariance, weighed against the shipped model's plane (``model.sweep_plane``), gives
 #: the smallest plane error (0.295 cm mean over the grid, against 0.322 at 20 and 0.398 for
 #: the direct plane alone). The rms of the error's Mahalanobis norm per coefficient there
-#: would ask for 19.6: the sd is optimistic by that ratio.
+#: would ask for 19.6: the sd is optimistic by 19.6 / 12 = 1.6 there.
 SD_SCALE = 12.0
 
 
@@ -69,7 +71,7 @@ class DirectPlane:
     coef: torch.Tensor  # [B, 3] (a, b, c): elevation a + b x + c z (cm; x, z in m); the prior's where not found
     cov: torch.Tensor  # [B, 3, 3] its covariance (``SD_SCALE`` applied); inf on the diagonal where not found
     residual_sd: torch.Tensor  # [B] robust sd of the final residuals (high-passed grey levels, 0-1 images)
-    pixels: torch.Tensor  # [B] reference pixels used at full resolution
+    pixels: torch.Tensor  # [B] reference pixels used, counted at the resolution of the images given
     found: torch.Tensor  # [B] bool
     reasons: list  # [B] None, or why the frame has no plane
     pose: torch.Tensor  # [B, S, 2] each free source's height (cm) and heading (mrad) corrections; NaN elsewhere
