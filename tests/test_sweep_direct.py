@@ -270,3 +270,31 @@ def test_compare_puts_each_run_on_the_views_plane_as_a_row(synth_root, tmp_path)
     assert rows[1]["aae_cm"] != rows[0]["aae_cm"] and rows[2]["sweep_frames_fallback"] == 0
     report = json.loads((out / "eval" / "sweep-right" / "metrics.json").read_text())
     assert report["sweep"]["readout"] == "direct"
+
+
+def test_the_direct_read_outs_take_images_at_full_or_half_resolution_only():
+    from bevgs.model.baselines import SweepRoad
+
+    assert SweepRoad(readout="direct").pool == 2 and SweepRoad(readout="direct", image_scale=0.5).pool == 1
+    with pytest.raises(ValueError, match="whole number"):
+        SweepRoad(readout="direct", image_scale=0.75)
+    with pytest.raises(ValueError, match="align each temporal view"):
+        SweepRoad(sources=("prev",), readout="direct", refine_pose=True)
+
+
+@pytest.mark.slow
+def test_eval_renders_the_novel_views_from_the_views_plane(synth_root, tmp_path):
+    from bevgs.cli import main
+
+    out = tmp_path / "nv"
+    assert main(["eval", "--data", str(synth_root), "--split", "train", "--sources", "right", "--novel-views",
+                 "--limit", "2", "--threads", "1", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["sweep"]["sources"] == ["right"] and m["sweep"]["readout"] == "direct"
+    assert np.isfinite(m["right"]["psnr"]) and np.isfinite(m["aae_cm"]) and m["n_samples"] == 2
+    plain = tmp_path / "plain"
+    assert main(["eval", "--data", str(synth_root), "--split", "train", "--limit", "2", "--threads", "1",
+                 "--out", str(plain)]) == 0
+    p = json.loads((plain / "metrics.json").read_text())
+    assert p["aae_cm"] != m["aae_cm"] and "sweep" not in p  # the geometry moved, and the report says by what
+    assert main(["eval", "--data", str(synth_root), "--novel-views", "--out", str(tmp_path / "x")]) != 0

@@ -33,6 +33,10 @@ def register(sub):
                         "or 'none' for its mono prediction. Any other model (the shipped one without --ckpt): its "
                         "prediction less its own plane, on the plane the sweep over these sources measures "
                         "(bevgs.model.sweep_plane; geometry only)")
+    p.add_argument("--novel-views", action="store_true",
+                   help="with --sources and a full model: its geometry on the views' plane at the model's input "
+                        "scale, and the novel views rendered from the Gaussians on that surface and scored (right, "
+                        "next; beside the warp), as 'bevgs eval' scores a full model")
     p.add_argument("--sweep-cache",
                    help="multi-view model (a 'bevgs train multiview' run): keep the sweep's features of each frame "
                         "in this folder and reuse them in later evaluations of the same split (they do not depend "
@@ -176,12 +180,19 @@ def _evaluate(args) -> int:
         from ..model.model_file import shipped_model_path
 
         args.ckpt = str(shipped_model_path())  # the shipped model on the plane the sweep measures
-    if not args.baseline and not args.sources:
+    if args.novel_views and not args.sources:
+        raise ValueError("--novel-views renders a model's geometry on the views' plane: give --sources")
+    if not args.baseline and (not args.sources or args.novel_views):
         full = model_source(args.ckpt) != "checkpoint" or load_checkpoint(args.ckpt).get("branch") == "texture"
+        if args.novel_views and not full:
+            raise ValueError("--novel-views needs a full model (the shipped one, a model file or a texture run)")
         if full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
-                              lpips_weights=args.lpips_weights, plane=args.plane, view_scale=args.view_scale)
+                              lpips_weights=args.lpips_weights, plane=args.plane, view_scale=args.view_scale,
+                              sources=args.sources if args.novel_views else None,
+                              sweep_options=sweep_options_of(args))
+            _sweep_note(r)
             print(f"BEV-GS ({r['texture_arch']}) on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm")
             _empty_note(r)
             _tilt_note(r)

@@ -50,7 +50,8 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, default_collate
 
-from ..data.samples import open_samples
+from ..data.rsrd import RSRDDataset
+from ..data.samples import Samples, open_samples
 from ..data.manifest import nominal_camera_height
 from ..device import move_to
 from ..fileio import atomic_save_figure, atomic_write_csv
@@ -271,7 +272,7 @@ class NovelViewScorer:
 def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = "test", device="cpu",
                   batch_size: int = 4, progress: bool = True, limit: int | None = None,
                   lpips_weights: str | None = None, backend: str = "auto", plane: str = "car",
-                  view_scale: float | None = None) -> dict:
+                  view_scale: float | None = None, sources=None, sweep_options: dict | None = None) -> dict:
     """Evaluate a full model (``ckpt``: a texture run, a model file, or None for the
     shipped model): geometry metrics + novel-view PSNR/SSIM/LPIPS; write the report to ``out``.
     ``plane``: the plane the model's prior is built from (``bevgs.plane.PLANES``): the car
@@ -279,11 +280,18 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
     (``track``, ``track-past``; ``bevgs.plane.samples``), with the priors of the model's
     config. ``view_scale``:
     render and score the novel views at that image scale of the cropped frame (e.g. 0.5:
-    264 x 480) instead of the model's input size."""
+    264 x 480) instead of the model's input size. ``sources`` (e.g. ("right",)): the model's
+    geometry on the plane those views measure (``model.sweep_plane.SweepPlaneGeometry`` at the
+    model's input scale, ``sweep_options`` its sweep's), so that its Gaussians, and the novel
+    views rendered from them, sit on that surface."""
     out = Path(out)
     loaded = load_model(ckpt, expected_preset=preset, device=device, branch="texture")
     model, cfg, meta = loaded.model, loaded.config, loaded.meta
     dataset = open_samples(data_root, cfg, split, "texture", with_next=True, limit=limit)
+    if sources:
+        if plane != "car" or view_scale is not None:
+            raise ValueError("--sources with the novel views takes neither --plane nor --view-scale")
+        dataset = _on_the_views_plane(model, dataset, data_root, cfg, sources, sweep_options, device)
     if plane != "car":
         require_mount(model, f"--plane {plane}")
         dataset = plane_samples(plane, dataset, data_root, split, cfg)
@@ -304,6 +312,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
         **{v: summary[v] for v in NOVEL_VIEWS},
         "warp": scorer.warp.summary(),
         **({PLANE_RECORDS[plane]: dataset.summary()} if plane != "car" else {}),
+        **({"sweep": _sweep_summary(model.geometry.sweep, len(dataset))} if sources else {}),
     }
     cfg.save(out / "config.json")
     report = write_geometry_report(out, pred, dataset, report_meta, label=f"BEV-GS ({report_meta['texture_arch']})")
@@ -312,6 +321,27 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
                       for view, rs in rows.items() for r in rs))
     write_novel_examples(out, model, scored, rows, device, backend)
     return report
+
+
+def _sweep_summary(sweep, n_frames: int) -> dict:
+    from .geometry import sweep_summary  # (geometry imports this module)
+
+    return sweep_summary(sweep, n_frames)
+
+
+def _on_the_views_plane(model, dataset, data_root, cfg, sources, sweep_options, device):
+    """Put ``model``'s geometry (in place) on the plane ``sources`` measure; the dataset with
+    the keys its sweep reads (the previous frame where ``prev`` is one)."""
+    from ..model.sweep_plane import SweepPlaneGeometry
+
+    if model.texture_arch == "shared":
+        raise ValueError("a texture branch that shares the geometry's encoder cannot take --sources")
+    options = {**(sweep_options or {}), "image_scale": cfg.data.image_scale}
+    model.geometry = SweepPlaneGeometry(model.geometry, tuple(cfg.data.input_size), sources,
+                                        nominal_camera_height(data_root), **options).to(device).eval()
+    keys = tuple(dict.fromkeys(dataset.keys + model.geometry.extra_inputs + ("time",)))
+    dc = dataclasses.replace(dataset.base.config, with_prev="prev" in model.geometry.sources)
+    return Samples(RSRDDataset(data_root, split=dataset.base.split, config=dc), keys, limit=dataset.n)
 
 
 def write_novel_examples(out: Path, model, dataset, rows: dict, device, backend: str = "auto") -> None:

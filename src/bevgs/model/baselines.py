@@ -202,9 +202,15 @@ class SweepRoad(nn.Module):
                  span_cm: float | None = None, window=SWEEP_WINDOW, fine: int = SWEEP_FINE,
                  refine_pose: bool = False, fit_plane: bool = False, temperature: float = SW.DEFAULT_TEMPERATURE,
                  highpass_px: float = SW.DEFAULT_HIGHPASS_SIGMA_PX, readout: str = "plane",
-                 band_cm: float = SWEEP_BAND_CM):
+                 band_cm: float = SWEEP_BAND_CM, image_scale: float = 1.0):
         super().__init__()
         mc = cfg or ModelConfig()
+        pool = DIRECT_POOL * float(image_scale)
+        if readout in ("direct", "relief") and (pool < 1 or abs(pool - round(pool)) > 1e-9):
+            raise ValueError(f"the direct read-outs align the frame at 1/{DIRECT_POOL} of its full resolution: they "
+                             f"take images at a scale whose {DIRECT_POOL}x is a whole number (1, 0.5), got "
+                             f"{image_scale}")
+        self.pool = max(1, round(pool))  # the images' blocks averaged before the direct alignment
         self.image_size = image_size
         self.sources = SW.parse_sources(sources)
         self.height = float(height)
@@ -245,11 +251,13 @@ class SweepRoad(nn.Module):
 
     def _matched(self, image):
         """What is matched of an image, high-passed: its RGB for the score volume; for the direct
-        alignment its grey, averaged over ``DIRECT_POOL`` x ``DIRECT_POOL`` blocks first (the
-        alignment's finest level is half the resolution anyway, and the high-pass costs a
-        quarter there), the high-pass's sigma scaled with it."""
+        alignment its grey at 1/``DIRECT_POOL`` of the full resolution (the frame's blocks
+        averaged: the alignment's finest level is that anyway, and the high-pass costs a
+        quarter there; ``image_scale`` says at what scale the images come), the high-pass's
+        sigma (full-resolution px) scaled with it."""
         if self.readout in ("direct", "relief"):
-            return SW.highpass(F.avg_pool2d(SW.grey(image).float(), DIRECT_POOL), self.highpass_px / DIRECT_POOL)
+            grey = SW.grey(image).float()
+            return SW.highpass(F.avg_pool2d(grey, self.pool) if self.pool > 1 else grey, self.highpass_px / DIRECT_POOL)
         return SW.highpass(image.float(), self.highpass_px)
 
     def _views(self, image, kw, B):
@@ -377,7 +385,7 @@ class SweepRoad(nn.Module):
         """``forward``'s output with the directly aligned plane (``readout="direct"``)."""
         B = reference.shape[0]
         full = torch.ones_like(prior, dtype=torch.bool)
-        K = torch.stack([SW.direct.level_intrinsics(k, DIRECT_POOL) for k in K]).float()  # the pooled images'
+        K = torch.stack([SW.direct.level_intrinsics(k, self.pool) for k in K]).float()  # the pooled images'
         levels = tuple(level // DIRECT_POOL for level in SW.direct.LEVELS)
         fit = SW.align_views(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full),
                              [name in SW.TEMPORAL for name in self.sources], levels=levels)
