@@ -312,7 +312,7 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
         **{v: summary[v] for v in NOVEL_VIEWS},
         "warp": scorer.warp.summary(),
         **({PLANE_RECORDS[plane]: dataset.summary()} if plane != "car" else {}),
-        **({"sweep": _sweep_summary(model.geometry.sweep, len(dataset))} if sources else {}),
+        **({"sweep": model.geometry.sweep.summary(len(dataset))} if sources else {}),
     }
     cfg.save(out / "config.json")
     report = write_geometry_report(out, pred, dataset, report_meta, label=f"BEV-GS ({report_meta['texture_arch']})")
@@ -321,12 +321,6 @@ def run_full_eval(data_root, out, ckpt, preset: str | None = None, split: str = 
                       for view, rs in rows.items() for r in rs))
     write_novel_examples(out, model, scored, rows, device, backend)
     return report
-
-
-def _sweep_summary(sweep, n_frames: int) -> dict:
-    from .geometry import sweep_summary  # (geometry imports this module)
-
-    return sweep_summary(sweep, n_frames)
 
 
 def _on_the_views_plane(model, dataset, data_root, cfg, sources, sweep_options, device):

@@ -113,7 +113,7 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     meta.update({"preset": cfg.preset, "split": split, "data_root": str(data_root),
                  "eval_seconds_per_frame": seconds / max(len(dataset), 1)})
     if isinstance(model, SweepRoad):
-        meta["sweep"] = sweep_summary(model, len(dataset))
+        meta["sweep"] = model.summary(len(dataset))
     if plane != "car":
         meta[PLANE_RECORDS[plane]] = dataset.summary()
         if baseline is not None:
@@ -156,23 +156,6 @@ def sweep_samples(data_root, cfg, split: str, model: SweepRoad, limit: int | Non
     return Samples(RSRDDataset(data_root, split=split, config=dc), keys, limit=limit)
 
 
-def sweep_summary(model: SweepRoad, n_frames: int) -> dict:
-    """``metrics.json``'s ``sweep``: the settings, the time per frame, and per frame the sources
-    used and the reason of each fallback."""
-    frames = model.log[-n_frames:] if n_frames else []
-    fell_back = [f for f in frames if f["fallback"]]
-    by_source = {}
-    for f in fell_back:
-        for src in f["fallback"]:
-            by_source[src] = by_source.get(src, 0) + 1
-    return {**model.settings(), "seconds_per_frame": model.seconds / max(n_frames, 1),
-            "n_frames_fallback": len(fell_back), "fallback_by_source": by_source,
-            "fallback_frames": [{"time": f["time"], "fallback": f["fallback"]} for f in fell_back],
-            "cells_measured_pct": (sum(f["cells_measured_pct"] for f in frames) / len(frames)) if frames else None,
-            "frames": frames}
-
-
-
 def _is_multiview(ckpt) -> bool:
     from ..model.checkpoint import load_checkpoint
     from ..model.loading import model_source
@@ -204,7 +187,7 @@ def _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, p
     meta = {"checkpoint": loaded.path, "arch": loaded.arch, "epoch": loaded.epoch, "step": loaded.step,
             "train_time_s": loaded.train_time_s, "label": label, "preset": cfg.preset, "split": split,
             "data_root": str(data_root), "eval_seconds_per_frame": seconds / max(len(dataset), 1),
-            "mono_input_size": list(image_size), "sweep": sweep_summary(model.sweep, len(dataset))}
+            "mono_input_size": list(image_size), "sweep": model.sweep.summary(len(dataset))}
     return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
 
 

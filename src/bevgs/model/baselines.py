@@ -249,6 +249,21 @@ class SweepRoad(nn.Module):
                 "score": "ZNCC of the high-passed RGB samples, all channels together; sources and the plane's "
                          "cells weighted by texture energy"}
 
+    def summary(self, n_frames: int) -> dict:
+        """What ``metrics.json`` records under ``sweep``: the settings, the time per frame, and
+        per frame (the last ``n_frames`` of the log) the sources used and each fallback's reason."""
+        frames = self.log[-n_frames:] if n_frames else []
+        fell_back = [f for f in frames if f["fallback"]]
+        by_source = {}
+        for f in fell_back:
+            for src in f["fallback"]:
+                by_source[src] = by_source.get(src, 0) + 1
+        return {**self.settings(), "seconds_per_frame": self.seconds / max(n_frames, 1),
+                "n_frames_fallback": len(fell_back), "fallback_by_source": by_source,
+                "fallback_frames": [{"time": f["time"], "fallback": f["fallback"]} for f in fell_back],
+                "cells_measured_pct": (sum(f["cells_measured_pct"] for f in frames) / len(frames)) if frames else None,
+                "frames": frames}
+
     def _matched(self, image):
         """What is matched of an image, high-passed: its RGB for the score volume; for the direct
         alignment its grey at 1/``DIRECT_POOL`` of the full resolution (the frame's blocks
