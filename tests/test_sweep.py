@@ -499,7 +499,7 @@ def test_a_frame_no_source_measures_keeps_the_mono_prediction_exactly():
     out = _run(model, _batch(B=1))  # the first frame has no previous frame
     ref = mono(torch.zeros(1, 3, 48, 64), None, None)
     assert torch.equal(out["elevation"], ref["elevation"]) and torch.equal(out["uncertainty"], ref["uncertainty"])
-    assert "all" in model.log[-1]["fallback"]
+    assert "all" in model.log[-1]["fallback"] and model.log[-1]["fallback"]["all"].endswith("the model's own prediction")
 
 
 @pytest.mark.slow
