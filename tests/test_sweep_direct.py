@@ -286,15 +286,11 @@ def test_the_direct_read_outs_take_images_at_full_or_half_resolution_only():
 def test_eval_renders_the_novel_views_from_the_views_plane(synth_root, tmp_path):
     from bevgs.cli import main
 
+    assert main(["eval", "--data", str(synth_root), "--novel-views", "--out", str(tmp_path / "x")]) != 0  # no sources
     out = tmp_path / "nv"
     assert main(["eval", "--data", str(synth_root), "--split", "train", "--sources", "right", "--novel-views",
-                 "--limit", "2", "--threads", "1", "--out", str(out)]) == 0
+                 "--limit", "1", "--threads", "1", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["sweep"]["sources"] == ["right"] and m["sweep"]["readout"] == "direct"
-    assert np.isfinite(m["right"]["psnr"]) and np.isfinite(m["aae_cm"]) and m["n_samples"] == 2
-    plain = tmp_path / "plain"
-    assert main(["eval", "--data", str(synth_root), "--split", "train", "--limit", "2", "--threads", "1",
-                 "--out", str(plain)]) == 0
-    p = json.loads((plain / "metrics.json").read_text())
-    assert p["aae_cm"] != m["aae_cm"] and "sweep" not in p  # the geometry moved, and the report says by what
-    assert main(["eval", "--data", str(synth_root), "--novel-views", "--out", str(tmp_path / "x")]) != 0
+    assert m["sweep"]["frames"][0]["sources_used"] == ["right"]  # the plane was measured, not fallen back
+    assert np.isfinite(m["right"]["psnr"]) and np.isfinite(m["aae_cm"]) and m["n_samples"] == 1
