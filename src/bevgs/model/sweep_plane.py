@@ -2,10 +2,11 @@
 
 One image hardly shows the frame's road plane (the suspension's pitch and bounce move the
 camera against the road while the image stays the same), and that plane is most of a
-single-image model's error. The plane sweep over the other views (``bevgs.sweep``, the
-``SweepRoad`` baseline with its plane read-out) measures that plane from parallax, with no
-learning. Per cell, on roads of fine texture, its heights are noise (``docs/results.md``),
-while the network's shape (its prediction less its own plane) is what it has learned.
+single-image model's error. The other views (``bevgs.sweep``, the ``SweepRoad`` baseline)
+measure that plane from parallax, with no learning; their shape about it comes back smoothed
+(the direct relief) or as noise (the score volume per cell, on roads of fine texture;
+``docs/results.md``), while the network's shape (its prediction less its own plane) is what
+it has learned.
 ``SweepPlaneGeometry`` keeps each part where it is measured::
 
     elevation = mono - plane(mono) + plane
@@ -22,8 +23,9 @@ sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). With ``readout="reli
 views also measure the shape about the plane (``sweep.align_relief``), and the relief is
 the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``). A frame no source
 measures (no previous frame, a view that sees none of the ROI) keeps the mono prediction exactly, and
-the sweep's log says why, frame by frame. The mono net gets the full-resolution frame
-resized to its input size (the sweep matches at full resolution).
+the sweep's log says why, frame by frame. The mono net gets the frame resized to its input
+size; the sweep matches it as given (the full resolution in ``bevgs eval --sources``, the
+model's input scale with ``--novel-views``: ``SweepRoad``'s ``image_scale``).
 """
 
 from __future__ import annotations
