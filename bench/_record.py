@@ -21,8 +21,10 @@ import os
 import platform
 import re
 import shlex
+import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from bevgs.fileio import atomic_write_text
@@ -34,6 +36,17 @@ RESULTS = ROOT / "results"
 TIMING_ENV = ("OMP_WAIT_POLICY", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
               "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "CUDA_VISIBLE_DEVICES")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def median_seconds(fn, repeats: int) -> float:
+    """The median wall time (s) of ``repeats`` calls of ``fn`` after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
 
 
 def this_command() -> str:

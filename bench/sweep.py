@@ -25,13 +25,11 @@ and written to ``results/sweep.json`` (``_record``).
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
 
-from _record import record, this_command
+from _record import median_seconds, record, this_command
 from bevgs import sweep as SW
 from bevgs.frames import CELL, GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, Grid, vert2cam
 from bevgs.model.baselines import SweepRoad
@@ -41,16 +39,6 @@ from bevgs.model.loading import load_model
 from bevgs.model.sweep_plane import SweepPlaneGeometry
 from bevgs.rig import RSRD_RIG
 from bevgs.sweep._reference import cost_volume_reference
-
-
-def median_seconds(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def frame_batch(seed: int = 0) -> dict:

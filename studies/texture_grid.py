@@ -21,32 +21,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
 from torch.utils.data import default_collate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
-from _record import record  # noqa: E402  (bench/_record.py)
+from _record import median_seconds, record  # noqa: E402  (bench/_record.py; numba compiles in the warm-up)
 
 VARIANTS = {
     "1x, paper branch": {"texture_factor": 1, "gaussian_scale": 0.008, "texture_skip": "none"},
     "1x, colour skip": {"texture_factor": 1, "gaussian_scale": 0.008, "texture_skip": "colour"},
     "2x, colour skip": {"texture_factor": 2, "gaussian_scale": 0.004, "texture_skip": "colour"},
 }
-
-
-def _time(fn, repeats):
-    fn()  # warm-up (numba compiles once, caches)
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def main(argv=None):
@@ -109,10 +97,10 @@ def main(argv=None):
         row = {"variant": name, **fields, "gaussians": len(out["gaussians"].means[0]),
                "texture_grid": list(model.texture.texture_grid.shape),
                "texture_params": sum(p.numel() for p in model.texture.parameters()),
-               "texture_forward_s": _time(texture_forward, args.repeats),
-               "render_left_right_s": _time(render, args.repeats),
-               "train_step_s": _time(step, args.repeats),
-               "infer_frame_3_views_s": _time(infer, args.repeats)}
+               "texture_forward_s": median_seconds(texture_forward, args.repeats),
+               "render_left_right_s": median_seconds(render, args.repeats),
+               "train_step_s": median_seconds(step, args.repeats),
+               "infer_frame_3_views_s": median_seconds(infer, args.repeats)}
         rows.append(row)
         print(json.dumps(row), flush=True)
     print(f"\nbatch {args.batch}, {args.threads} thread(s), median of {args.repeats}")

@@ -74,7 +74,7 @@ def test_the_weighted_plane_moves_the_map_and_the_gaussians_by_one_plane():
     torch.testing.assert_close(rec.gaussians.scales.double(), g.scales.double() * lam[..., None], atol=1e-9, rtol=1e-6)
     delta = expected - own
     raised = 100 * (old[..., 1] - new[..., 1])  # cm: elevation = 110 - 100 y
-    torch.testing.assert_close(raised, torch.as_tensor(plane_values(delta, new[..., 0], new[..., 2])), atol=1e-3, rtol=0)
+    torch.testing.assert_close(raised, delta[0] + delta[1] * new[..., 0] + delta[2] * new[..., 2], atol=1e-3, rtol=0)
     assert float((lam - 1).abs().max()) > 1e-3
     # recorded in real units: a (cm) scales with the world, b and c (cm per m) do not
     assert said["measured"] and said["plane_shift_cm"]["mean"] != 0

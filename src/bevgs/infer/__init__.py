@@ -5,5 +5,5 @@ optimisation of its Gaussians (``refine``); a drive's frames through the model f
 map or a PLY (``viewer`` reads the scene, ``viewer_server`` serves it, ``browser_check`` opens
 its page in a headless browser).
 
-May import: bevgs.config, bevgs.data, bevgs.device, bevgs.figures, bevgs.fileio, bevgs.frames, bevgs.losses, bevgs.mapping, bevgs.metrics, bevgs.model, bevgs.plane, bevgs.render, bevgs.rig, bevgs.validate
+May import: bevgs.config, bevgs.data, bevgs.device, bevgs.figures, bevgs.fileio, bevgs.frames, bevgs.losses, bevgs.mapping, bevgs.metrics, bevgs.model, bevgs.plane, bevgs.render, bevgs.rig, bevgs.sweep, bevgs.validate
 """

@@ -38,10 +38,11 @@ import numpy as np
 import torch
 
 from .. import validate as V
-from ..frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y
+from ..frames import LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y
 from ..model.baselines import SweepRoad, plane_coefficients
 from ..model.inputs import run_model
 from ..model.sweep_plane import weigh_planes
+from ..sweep import plane_map, plane_sd_map
 
 
 @dataclass
@@ -60,18 +61,14 @@ class StereoPlane:
         return self.coef is not None
 
 
-def plane_values(coef: np.ndarray, x=None, z=None) -> np.ndarray:
-    """a + b x + c z of ``coef`` (a, b, c) at (x, z) (m; default: the geometry grid's cell centres)."""
-    if x is None:
-        x, z = GEOMETRY_GRID.centres()
-    return coef[0] + coef[1] * x + coef[2] * z
+def plane_values(coef: np.ndarray) -> np.ndarray:
+    """[164, 64] a + b x + c z of ``coef`` (a, b, c) over the geometry grid (``sweep.plane_map``)."""
+    return plane_map(torch.as_tensor(np.asarray(coef, dtype=np.float64))[None])[0].numpy()
 
 
 def plane_sd(cov: np.ndarray) -> np.ndarray:
-    """[164, 64] the sd per grid cell of a plane of covariance ``cov`` [3, 3]."""
-    x, z = GEOMETRY_GRID.centres()
-    J = np.stack([np.ones_like(x), x, z], -1)
-    return np.sqrt(np.einsum("hwi,ij,hwj->hw", J, np.asarray(cov, dtype=np.float64), J).clip(min=0.0))
+    """[164, 64] the sd per grid cell of a plane of covariance ``cov`` [3, 3] (``sweep.plane_sd_map``)."""
+    return plane_sd_map(torch.as_tensor(np.asarray(cov, dtype=np.float64))[None])[0].numpy()
 
 
 def temporal_pose(cur: dict, prev: dict, R_l2c: np.ndarray, T_l2c: np.ndarray, max_distance_m: float) -> dict:
@@ -151,6 +148,7 @@ def measure_stereo_plane(left: torch.Tensor, K: np.ndarray, R_vert2cam: np.ndarr
     if prior_offset_cm is not None:
         batch["prior_offset_cm"] = torch.tensor([float(prior_offset_cm)])
     sweep = SweepRoad(sources=tuple(sources), height=REF_PLANE_Y, readout="direct").eval()
+    sweep.fallback_keeps = "the model's own prediction"
     with torch.no_grad():
         out = run_model(sweep, batch)
     frame = out["sweep_frames"][0]

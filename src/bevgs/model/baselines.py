@@ -43,6 +43,7 @@ from ..config import ModelConfig
 from ..frames import ELEVATION_RANGE_CM, GEOMETRY_GRID, REF_PLANE_Y
 from ..plane.car import car_plane_prior
 from .backbones import FeatureEncoder
+from .inputs import scale_K
 from .geometry import BEVDecoder, anchor_points, bin_centres, feature_intrinsics, sample_features, soft_argmax
 from .. import sweep as SW
 
@@ -109,8 +110,7 @@ def plane_coefficients(elevation: torch.Tensor, valid: torch.Tensor, grid=GEOMET
 def fit_planes(ele_gt: torch.Tensor, valid: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     """[B, nz, nx] least-squares planes h = a + b x + c z of each map's valid cells
     (zeros for a map with fewer than 3 valid cells): ``plane_coefficients`` on the grid."""
-    coef = plane_coefficients(ele_gt, valid, grid)
-    return (_plane_design(grid, ele_gt.device) @ coef.T).T.reshape(ele_gt.shape).to(ele_gt.dtype)
+    return SW.plane_map(plane_coefficients(ele_gt, valid, grid), grid).to(ele_gt.dtype)
 
 
 class PlaneFitOracle(nn.Module):
@@ -237,6 +237,9 @@ class SweepRoad(nn.Module):
         self.optional_inputs = ("prior_offset_cm", "time")
         self.log: list[dict] = []
         self.seconds = 0.0
+        #: What a frame no source measures keeps, as its log entry says (a model built on the
+        #: sweep keeps its own prediction there, and says so through this).
+        self.fallback_keeps = "the car plane"
 
     def settings(self) -> dict:
         """What ``metrics.json`` records of this sweep."""
@@ -389,7 +392,7 @@ class SweepRoad(nn.Module):
                      "fallback": reasons[i], "cells_measured_pct": round(100.0 * float(seen[i].float().mean()), 2),
                      "pose_refinement": corrections[i]}
             if not used:
-                entry["fallback"]["all"] = "no source sees the ROI: the car plane"
+                entry["fallback"]["all"] = f"no source sees the ROI: {self.fallback_keeps}"
             frames.append(entry)
         self.log.extend(frames)
         self.seconds += perf_counter() - start
@@ -400,7 +403,7 @@ class SweepRoad(nn.Module):
         """``forward``'s output with the directly aligned plane (``readout="direct"``)."""
         B = reference.shape[0]
         full = torch.ones_like(prior, dtype=torch.bool)
-        K = torch.stack([SW.direct.level_intrinsics(k, self.pool) for k in K]).float()  # the pooled images'
+        K = scale_K(K, 1.0 / self.pool, 1.0 / self.pool)  # the pooled images'
         levels = tuple(level // DIRECT_POOL for level in SW.direct.LEVELS)
         fit = SW.align_views(reference, images, K, R_vert2cam, R, T, present, plane_coefficients(prior, full),
                              [name in SW.TEMPORAL for name in self.sources], levels=levels)
@@ -410,9 +413,8 @@ class SweepRoad(nn.Module):
         shape_sd = torch.full_like(prior, PLANE_RELIEF_SD_CM)
         extra = {}
         if self.readout == "relief":  # the shape about the plane, from the same views
-            Rc, Tc = SW.corrected_poses(R, T, R_vert2cam, fit.pose)
-            rel = SW.align_relief_views(reference, images, K, R_vert2cam, Rc, Tc, present, fit.coef, fit.found,
-                                        [name in SW.TEMPORAL for name in self.sources],
+            rel = SW.align_relief_views(reference, images, K, R_vert2cam, R, T, present, fit.coef, fit.found,
+                                        fit.pose, [name in SW.TEMPORAL for name in self.sources],
                                         level=SW.relief.LEVEL // DIRECT_POOL)
             plane = plane + rel.relief_cm
             shape_sd = torch.where(rel.found.view(B, 1, 1), rel.sd_cm.to(prior.dtype), shape_sd)
@@ -431,7 +433,7 @@ class SweepRoad(nn.Module):
                     entry["pose_refinement"][name] = {"vertical_mm": round(10 * float(fit.pose[i, s, 0]), 3),
                                                       "heading_deg": round(math.degrees(float(fit.pose[i, s, 1]) / 1000), 5)}
             if fit.reasons[i] is not None:
-                entry["fallback"]["all"] = f"{fit.reasons[i]}: the car plane"
+                entry["fallback"]["all"] = f"{fit.reasons[i]}: {self.fallback_keeps}"
             frames.append(entry)
         self.log.extend(frames)
         self.seconds += perf_counter() - start

@@ -78,6 +78,7 @@ class SweepPlaneGeometry(nn.Module):
         self.mono = mono
         self.image_size = tuple(int(s) for s in image_size)
         self.sweep = SweepRoad(sources=sources, height=height, **sweep_options)
+        self.sweep.fallback_keeps = "the model's own prediction"
         self.sources = self.sweep.sources
         self.extra_inputs = tuple(dict.fromkeys(("R_l2c",) + self.sweep.extra_inputs))
         self.optional_inputs = ("prior_offset_cm", "time")
@@ -100,10 +101,6 @@ class SweepPlaneGeometry(nn.Module):
         mono = resized_prediction(self.mono, self.image_size, image, K, R_vert2cam, R_l2c, prior_offset_cm)
         sw = self.sweep(image, K, R_vert2cam, R_l2c=R_l2c, prior_offset_cm=prior_offset_cm, time=time, **views)
         found = sw["visible"].flatten(1).any(1)  # the plane read-outs measure every cell of a frame they measure
-        for entry in sw["sweep_frames"]:  # what a frame that falls back keeps here
-            fallback = entry["fallback"].get("all")
-            if fallback and fallback.endswith(": the car plane"):
-                entry["fallback"]["all"] = fallback[:-len("the car plane")] + "the model's own prediction"
         e, sd = mono["elevation"].float(), mono["uncertainty"].float()
         keep = found.view(-1, 1, 1)
         if "plane_cov" in sw:  # the direct plane, weighed against the mono plane

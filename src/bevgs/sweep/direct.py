@@ -29,10 +29,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..frames import GEOMETRY_GRID, REF_PLANE_Y
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y, backproject, scale_intrinsics
 
 #: Pyramid levels (downsampling factors) of the coarse-to-fine alignment, coarse first. The
 #: full resolution adds nothing measurable on the tuning split (0.585 against 0.590 cm AAE of
@@ -117,12 +118,8 @@ def grey(image: torch.Tensor) -> torch.Tensor:
 
 
 def level_intrinsics(K: torch.Tensor, s: int) -> torch.Tensor:
-    """K [3, 3] of the image averaged over s x s blocks (pixel centres at integers)."""
-    Ks = K.double().clone()
-    Ks[0, 0], Ks[0, 1], Ks[1, 1] = K[0, 0] / s, K[0, 1] / s, K[1, 1] / s
-    Ks[0, 2] = (K[0, 2] + 0.5) / s - 0.5
-    Ks[1, 2] = (K[1, 2] + 0.5) / s - 0.5
-    return Ks
+    """K [3, 3] of the image averaged over s x s blocks: ``frames.scale_intrinsics`` by 1 / s."""
+    return torch.as_tensor(scale_intrinsics(K.detach().cpu().numpy(), 1.0 / s), dtype=torch.float64, device=K.device)
 
 
 def road_points(coef: torch.Tensor, rays_vert: torch.Tensor) -> torch.Tensor:
@@ -135,16 +132,6 @@ def road_points(coef: torch.Tensor, rays_vert: torch.Tensor) -> torch.Tensor:
     return t[:, None] * rays_vert
 
 
-def project(points_vert: torch.Tensor, R_vert2cam: torch.Tensor, R: torch.Tensor, T: torch.Tensor,
-            K: torch.Tensor) -> torch.Tensor:
-    """Vertical-frame points [N, 3] -> pixel positions [N, 2] in the source camera
-    (p_src = R (R_vert2cam p) + T, seen through K); NaN behind it."""
-    p = points_vert @ (R @ R_vert2cam).T + T
-    uvw = p @ K.T
-    z = uvw[:, 2:3]
-    return torch.where(z > 1e-6, uvw[:, :2] / z, torch.full_like(uvw[:, :2], float("nan")))
-
-
 def sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """[1, C, H, W] at pixel positions [N, 2] (bilinear, zeros outside) -> [C, N]."""
     H, W = image.shape[-2:]
@@ -153,11 +140,11 @@ def sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 
 
 def _pixel_rays(H: int, W: int, K: torch.Tensor, R_vert2cam: torch.Tensor) -> torch.Tensor:
-    """[H W, 3] vertical-frame rays of every pixel of an H x W image through K."""
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=K.device),
-                          torch.arange(W, dtype=torch.float64, device=K.device), indexing="ij")
-    pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(H * W, dtype=torch.float64, device=K.device)], 1)
-    return pix @ torch.linalg.inv(K).T @ R_vert2cam  # (R_vert2cam^T r)^T = r^T R_vert2cam
+    """[H W, 3] vertical-frame rays of every pixel of an H x W image through K
+    (``frames.backproject``, then into the vertical frame)."""
+    v, u = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
+    rays = backproject(K.detach().cpu().numpy(), np.stack([u.reshape(-1), v.reshape(-1)], -1))
+    return torch.as_tensor(rays, dtype=torch.float64, device=K.device) @ R_vert2cam  # (Rv^T r)^T = r^T Rv
 
 
 def _in_grid(points: torch.Tensor, grid) -> torch.Tensor:
@@ -192,43 +179,59 @@ class PixelLevel:
                                pool(image).shape[-2:]))
             j += POSE_PARAMETERS * int(f)
 
-    def residuals(self, theta):
-        """(residuals [M], Jacobian [M, 3 + 2 per free source]) over the sources, where each sees
-        the point; theta = (a, b, c, then each free source's height (cm) and heading (mrad)
-        corrections): the analytic derivative of the residuals of ``project(road_points(coef,
-        rays), ...)``, held to central differences of the residuals by the tests."""
-        t, dt = _ray_depth(theta[:3], self.rays)
-        res, jac = [], []
+    def view_terms(self, t: torch.Tensor, theta: torch.Tensor):
+        """Per source view, at each pixel's road point ``t`` times its ray (t [N]; NaN: none):
+        (seen [N] bool, residual [N], d residual / d t [N], d residual / d (height, heading)
+        [N, 2] of a free view or None, its first column in ``theta``). ``theta`` holds each free
+        view's corrections after the plane's three coefficients (see ``residuals``)."""
+        out = []
         for stack, M, c, e, col, (H, W) in self.views:
             if col is None:
                 A, dA = self.rays @ M.T, None
             else:
                 c = c - theta[col] * e
-                Ry, dRy = heading_turn(theta[col + 1] / 1000.0)
+                Ry, dRy = _heading(theta[col + 1] / 1000.0)
                 A, dA = self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0
             uvw = t[:, None] * A + c
             w = uvw[:, 2]
             uv = uvw[:, :2] / w[:, None]
-            inside = (torch.isfinite(uv).all(1) & (w > 1e-6) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
-                      & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
-            uv = torch.where(inside[:, None], uv, torch.zeros_like(uv))
+            seen = (torch.isfinite(uv).all(1) & (w > 1e-6) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
+                    & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
+            uv = torch.where(seen[:, None], uv, torch.zeros_like(uv))
             w2 = (w ** 2)[:, None]
-            duv_dt = (A[:, :2] * c[2] - c[:2] * A[:, 2:3]) / w2  # [N, 2]
             val = sample(stack, uv)  # [3, N]: the image and its x, y gradients
-            J = torch.zeros(t.shape[0], 3 + self.n_free, dtype=t.dtype, device=t.device)
-            J[:, :3] = (val[1] * duv_dt[:, 0] + val[2] * duv_dt[:, 1])[:, None] * dt
+
+            def through(duv):  # d residual / d (something) from d uv / d (it) [N, 2]
+                return val[1] * duv[:, 0] + val[2] * duv[:, 1]
+
+            dr_dt = through((A[:, :2] * c[2] - c[:2] * A[:, 2:3]) / w2)
+            pose = None
             if col is not None:
                 duv_dv = -(e[:2] * w[:, None] - uvw[:, :2] * e[2]) / w2  # c = K T - v e
                 duv_dpsi = t[:, None] * (dA[:, :2] * w[:, None] - uvw[:, :2] * dA[:, 2:3]) / w2
-                J[:, col] = val[1] * duv_dv[:, 0] + val[2] * duv_dv[:, 1]
-                J[:, col + 1] = val[1] * duv_dpsi[:, 0] + val[2] * duv_dpsi[:, 1]
-            keep = inside & torch.isfinite(J).all(1)
-            res.append((val[0] - self.values)[keep])
+                pose = torch.stack([through(duv_dv), through(duv_dpsi)], 1)
+            out.append((seen, val[0] - self.values, dr_dt, pose, col))
+        return out
+
+    def residuals(self, theta):
+        """(residuals [M], Jacobian [M, 3 + 2 per free source]) over the sources, where each sees
+        the point; theta = (a, b, c, then each free source's height (cm) and heading (mrad)
+        corrections). The Jacobian is analytic, held to central differences of the residuals
+        by the tests."""
+        t, dt = _ray_depth(theta[:3], self.rays)
+        res, jac = [], []
+        for seen, r, dr_dt, pose, col in self.view_terms(t, theta):
+            J = torch.zeros(t.shape[0], 3 + self.n_free, dtype=t.dtype, device=t.device)
+            J[:, :3] = dr_dt[:, None] * dt
+            if pose is not None:
+                J[:, col:col + POSE_PARAMETERS] = pose
+            keep = seen & torch.isfinite(J).all(1)
+            res.append(r[keep])
             jac.append(J[keep])
         return torch.cat(res), torch.cat(jac)
 
 
-def heading_turn(psi: torch.Tensor):
+def _heading(psi: torch.Tensor):
     """(R, dR/dpsi) of a turn by psi (rad) about the vertical frame's y axis."""
     c, s = torch.cos(psi), torch.sin(psi)
     one, zero = torch.ones_like(c), torch.zeros_like(c)

@@ -87,40 +87,26 @@ def cell_map(h: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS) -> tor
     return (weight * h[index]).sum(1).view(grid.shape)
 
 
-def corrected_poses(R: torch.Tensor, T: torch.Tensor, R_vert2cam: torch.Tensor, pose: torch.Tensor):
-    """(R, T) [B, S, ...] with each source's height (cm) and heading (mrad) corrections of
-    ``align_plane`` (``DirectPlane.pose`` [B, S, 2]; NaN: none) applied, as its residuals apply them."""
-    R, T = R.clone().double(), T.clone().double()
-    up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64, device=R.device)
-    for i in range(R.shape[0]):
-        Rv = R_vert2cam[i].double()
-        for s in range(R.shape[1]):
-            v, psi = (float(p) for p in pose[i, s])
-            if v != v:  # NaN: not a free source
-                continue
-            RRv = R[i, s] @ Rv
-            T[i, s] = T[i, s] - v / 100.0 * (RRv @ up)
-            turn, _ = D.heading_turn(torch.tensor(psi / 1000.0, dtype=torch.float64))
-            R[i, s] = RRv @ turn @ Rv.T
-    return R, T
-
-
 def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2cam: torch.Tensor,
                  R: torch.Tensor, T: torch.Tensor, present: torch.Tensor, plane: torch.Tensor,
-                 found: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS, lam: float = SMOOTHNESS,
-                 level: int = LEVEL, iterations: int = ITERATIONS, huber: float = D.HUBER) -> Relief:
-    """The relief about each frame's ``plane`` [B, 3] (found: [B] bool) from the views, whose
-    poses R [B, S, 3, 3], T [B, S, 3] are those the plane was aligned with (``corrected_poses``);
-    the other arguments as ``direct.align_plane``'s."""
+                 found: torch.Tensor, pose: torch.Tensor | None = None, grid=GEOMETRY_GRID, node: int = NODE_CELLS,
+                 lam: float = SMOOTHNESS, level: int = LEVEL, iterations: int = ITERATIONS,
+                 huber: float = D.HUBER) -> Relief:
+    """The relief about each frame's ``plane`` [B, 3] (found: [B] bool) from the views, with
+    the pose corrections the plane was aligned with (``DirectPlane.pose`` [B, S, 2]: each free
+    view's height and heading; NaN, or None, for none); the other arguments as
+    ``direct.align_plane``'s."""
     B = reference.shape[0]
     reliefs, sds, ok = [], [], []
     for i in range(B):
         use = [s for s in range(len(sources)) if bool(present[i, s])]
         out = None
         if use and bool(found[i]):
+            corr = [pose[i, s].double() if pose is not None and bool(torch.isfinite(pose[i, s]).all()) else None
+                    for s in use]
             out = _relief_one(D.grey(reference[i:i + 1]), [D.grey(sources[s][i:i + 1]) for s in use], K[i].double(),
                               R_vert2cam[i].double(), [(R[i, s].double(), T[i, s].double()) for s in use],
-                              plane[i].double(), grid, node, lam, level, iterations, huber)
+                              plane[i].double(), corr, grid, node, lam, level, iterations, huber)
         if out is None:
             reliefs.append(torch.zeros(grid.shape, dtype=torch.float64))
             sds.append(torch.full(grid.shape, float("inf"), dtype=torch.float64))
@@ -132,7 +118,7 @@ def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert
     return Relief(torch.stack(reliefs).to(dev), torch.stack(sds).to(dev), torch.tensor(ok, device=dev))
 
 
-def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, found, temporal,
+def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, found, pose, temporal,
                        **options) -> Relief:
     """``align_relief`` over each source alone, the reliefs combined per cell by their inverse
     variances (a ``temporal`` source's sd times ``direct.TEMPORAL_SD_FACTOR``), as
@@ -144,9 +130,9 @@ def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, 
     has_stereo = (present & stereo).any(1, keepdim=True)
     present = present & (stereo | ~has_stereo)
     if len(sources) == 1:
-        return align_relief(reference, sources, K, R_vert2cam, R, T, present, plane, found, **options)
+        return align_relief(reference, sources, K, R_vert2cam, R, T, present, plane, found, pose, **options)
     parts = [align_relief(reference, [sources[s]], K, R_vert2cam, R[:, s:s + 1], T[:, s:s + 1], present[:, s:s + 1],
-                          plane, found, **options) for s in range(len(sources))]
+                          plane, found, pose[:, s:s + 1], **options) for s in range(len(sources))]
     w = torch.stack([torch.where(p.found.view(-1, 1, 1), (p.sd_cm * (D.TEMPORAL_SD_FACTOR if temporal[s] else 1.0))
                                  .clamp_min(1e-6) ** -2, torch.zeros_like(p.sd_cm)) for s, p in enumerate(parts)])
     total = w.sum(0)
@@ -157,9 +143,13 @@ def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, 
                   torch.stack([p.found for p in parts]).any(0))
 
 
-def _relief_one(reference, sources, K, R_vert2cam, poses, plane, grid, node, lam, level, iterations, huber):
-    """(relief [nz, nx], sd [nz, nx]) of one frame, or None where too few pixels are seen."""
-    lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid)
+def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, grid, node, lam, level, iterations,
+                huber):
+    """(relief [nz, nx], sd [nz, nx]) of one frame, or None where too few pixels are seen;
+    ``corrections``: per source its (height, heading) correction, or None."""
+    lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid,
+                      free=[c is not None for c in corrections])
+    theta = torch.cat([plane] + [c for c in corrections if c is not None])
     points = D.road_points(plane, lv.rays)
     index, weight = node_weights(points[:, 0], points[:, 2], grid, node)
     rows, cols = node_shape(grid, node)
@@ -168,7 +158,7 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, grid, node, lam
     h = torch.zeros(n, dtype=torch.float64, device=K.device)
     N = sd = None
     for _ in range(iterations):
-        r, J, idx, wts = _node_residuals(lv, plane, h, index, weight)
+        r, J, idx, wts = _node_residuals(lv, theta, h, index, weight)
         if r.numel() * level * level < D.MIN_PIXELS:
             return None
         sd = 1.4826 * r.abs().median().clamp_min(1e-12)
@@ -192,28 +182,22 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, grid, node, lam
     return cell_map(h, grid, node), var.clamp_min(0).sqrt().view(grid.shape)
 
 
-def _node_residuals(lv, plane, h, index, weight):
+def _node_residuals(lv, theta, h, index, weight):
     """(residuals [M], d r / d elevation [M], node index [M, 4], node weight [M, 4]) over the
-    views of level ``lv``, each pixel's road point raised by its relief (bilinear in h)."""
+    views of level ``lv`` (``PixelLevel.view_terms``), each pixel's road point on the plane
+    ``theta[:3]`` raised by its relief (bilinear in h)."""
+    plane = theta[:3]
     raise_cm = (weight * h[index]).sum(1)
     p0 = D.REF_PLANE_Y - (plane[0] + raise_cm) / 100.0
     den = lv.rays[:, 1] + plane[1] / 100.0 * lv.rays[:, 0] + plane[2] / 100.0 * lv.rays[:, 2]
     t = p0 / den
+    t = torch.where((den > 1e-9) & (t > 0), t, torch.full_like(t, float("nan")))
     dt = -1.0 / (100.0 * den)  # d t / d elevation (cm) at the pixel
     res, jac, idx, wts = [], [], [], []
-    for stack, M, c, _, _, (H, W) in lv.views:
-        A = lv.rays @ M.T
-        uvw = t[:, None] * A + c
-        w = uvw[:, 2]
-        uv = uvw[:, :2] / w[:, None]
-        inside = (torch.isfinite(uv).all(1) & (w > 1e-6) & (den > 1e-9) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
-                  & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
-        uv = torch.where(inside[:, None], uv, torch.zeros_like(uv))
-        duv_dt = (A[:, :2] * c[2] - c[:2] * A[:, 2:3]) / (w ** 2)[:, None]
-        val = D.sample(stack, uv)
-        J = (val[1] * duv_dt[:, 0] + val[2] * duv_dt[:, 1]) * dt
-        keep = inside & torch.isfinite(J)
-        res.append((val[0] - lv.values)[keep])
+    for seen, r, dr_dt, _, _ in lv.view_terms(t, theta):
+        J = dr_dt * dt
+        keep = seen & torch.isfinite(J)
+        res.append(r[keep])
         jac.append(J[keep])
         idx.append(index[keep])
         wts.append(weight[keep])
