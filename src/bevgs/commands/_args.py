@@ -164,17 +164,25 @@ def set_threads(args) -> None:
         torch.set_num_threads(args.threads)
 
 
-def stereo_sources(text: str) -> tuple[str, ...]:
-    """argparse type of the ``--sources`` of ``reconstruct`` and ``map``: the sweep's sources
-    (``bevgs.sweep.parse_sources``) they take, the stereo partner (right) alone."""
-    from ..sweep import parse_sources
+def sources_type(command: str, allowed: tuple[str, ...], why: str):
+    """argparse type of a command's ``--sources``: the sweep's sources
+    (``bevgs.sweep.parse_sources``) of ``allowed``; others are refused with ``why``."""
+    def parse(text: str) -> tuple[str, ...]:
+        from ..sweep import parse_sources
 
-    try:
-        names = parse_sources(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    if names != ("right",):
-        others = ", ".join(n for n in names if n != "right")
-        raise argparse.ArgumentTypeError(f"this command takes --sources right; {others} need each frame's "
-                                         "neighbours in its index chunk and their INS records (bevgs eval --sources)")
-    return names
+        try:
+            names = parse_sources(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        others = [n for n in names if n not in allowed]
+        if others:
+            raise argparse.ArgumentTypeError(f"{command} takes --sources {' and '.join(allowed)}; "
+                                             f"{', '.join(others)} {why}")
+        return names
+
+    return parse
+
+
+#: ``bevgs map``'s ``--sources``: the stereo partner alone.
+stereo_sources = sources_type("map", ("right",), "needs each frame's neighbours in its index chunk and their INS "
+                              "records (bevgs eval --sources)")

@@ -2,31 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
-from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument
+from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument, sources_type
 from ._types import arg_float, arg_int
 
-#: The views ``--sources`` takes here: the stereo partner and the drive's previous frame.
-RECONSTRUCT_SOURCES = ("right", "prev")
-
-
-def reconstruct_sources(text: str) -> tuple[str, ...]:
-    """argparse type of reconstruct's ``--sources``: the sweep's sources
-    (``bevgs.sweep.parse_sources``) of ``RECONSTRUCT_SOURCES``."""
-    from ..sweep import parse_sources
-
-    try:
-        names = parse_sources(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    others = [n for n in names if n not in RECONSTRUCT_SOURCES]
-    if others:
-        raise argparse.ArgumentTypeError(f"reconstruct takes --sources right and prev; {', '.join(others)} needs "
-                                         "the frame after this one, which a reconstruction does not have "
-                                         "(bevgs eval --sources)")
-    return names
+#: ``--sources`` here: the stereo partner and the drive's previous frame.
+reconstruct_sources = sources_type("reconstruct", ("right", "prev"), "needs the frame after this one, which a "
+                                   "reconstruction does not have (bevgs eval --sources)")
 
 
 def register(sub):
