@@ -294,3 +294,35 @@ def test_eval_renders_the_novel_views_from_the_views_plane(synth_root, tmp_path)
     assert m["sweep"]["sources"] == ["right"] and m["sweep"]["readout"] == "direct"
     assert m["sweep"]["frames"][0]["sources_used"] == ["right"]  # the plane was measured, not fallen back
     assert np.isfinite(m["right"]["psnr"]) and np.isfinite(m["aae_cm"]) and m["n_samples"] == 1
+
+
+def test_the_relief_moves_each_road_point_along_its_ray_onto_the_surface():
+    """``relief.surface_depth``: the hit lies on the plane raised by the relief (not above the
+    plane's own hit), and its d t / d elevation matches a finite difference."""
+    from bevgs.sweep import relief as RL
+
+    g = torch.Generator().manual_seed(3)
+    rows, cols = RL.node_shape(GRID)
+    span = GRID.cell * RL.NODE_CELLS
+    nz, nx = torch.meshgrid(GRID.z_max - span * torch.arange(rows, dtype=torch.float64),
+                            GRID.x_min + span * torch.arange(cols, dtype=torch.float64), indexing="ij")
+    h = (3.0 * torch.sin(2 * np.pi * nx / 0.8) * torch.cos(2 * np.pi * nz / 0.6)).reshape(-1)  # cm, potholes' slopes
+    plane = torch.tensor([0.6, 0.5, -0.3], dtype=torch.float64)
+    x = torch.empty(400, dtype=torch.float64).uniform_(GRID.x_min + 0.1, GRID.x_max - 0.1, generator=g)
+    z = torch.empty(400, dtype=torch.float64).uniform_(GRID.z_min + 0.1, GRID.z_max - 0.1, generator=g)
+    rays = torch.stack([x, torch.full_like(x, F.REF_PLANE_Y), z], 1)
+    rays = rays / rays.norm(dim=1, keepdim=True)
+    t, index, weight, dt = RL.surface_depth(rays, plane, h, GRID)
+    hit = torch.isfinite(t)
+    assert float(hit.double().mean()) > 0.95
+    p = t[:, None] * rays
+    surface_y = F.REF_PLANE_Y - (plane[0] + plane[1] * p[:, 0] + plane[2] * p[:, 2] + (weight * h[index]).sum(1)) / 100
+    assert float((p[:, 1] - surface_y)[hit].abs().max()) < RL.INTERSECT_TOLERANCE_M  # m: on the surface
+    flat_t, *_ = RL.surface_depth(rays, plane, torch.zeros_like(h), GRID)
+    assert float((t - flat_t)[hit].abs().max()) > 0.05  # m: centimetres of relief move the hit by more along the ray
+    eps = 1e-4  # cm
+    t_up, *_ = RL.surface_depth(rays, plane + torch.tensor([eps, 0, 0], dtype=torch.float64), h, GRID, steps=12)
+    t_at, *_ = RL.surface_depth(rays, plane, h, GRID, steps=12)
+    both = torch.isfinite(t_up) & torch.isfinite(t_at) & hit
+    err = ((dt - (t_up - t_at) / eps).abs() / dt.abs())[both]
+    assert float((err < 1e-3).double().mean()) > 0.98  # (a hit on a node cell's edge sees the slope jump)

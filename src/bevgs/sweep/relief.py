@@ -3,9 +3,12 @@ of nodes, smooth, found by regularised Gauss-Newton on the photometric error.
 
 Once the plane is known (``direct.align_plane``), each reference pixel that sees the grid
 has a road point on it. The surface is the plane plus a relief, bilinear between nodes every
-``node`` cells of the BEV grid (4 cells: 12 cm; a pothole or a hump spans a few). A node's
-height moves the road points of the pixels around it vertically, and so their positions in
-each source view (the same derivative as the plane's offset, per pixel). The heights minimise
+``node`` cells of the BEV grid (4 cells: 12 cm; a pothole or a hump spans a few). Each
+pixel's road point is where its ray meets that surface (``surface_depth``): a road is seen at
+grazing angles, so 1 cm of relief moves the point 2-6 cm along the ray, and the point takes
+the relief of where it lands, not of where the ray meets the plane. A node's height moves the
+points around it along their rays, and so their positions in each source view. The heights
+minimise
 
     sum over pixels of huber(source(warp) - reference)  +  lam * sd^2 * |grad h|^2  +  ridge
 
@@ -22,20 +25,26 @@ from dataclasses import dataclass
 
 import torch
 
-from ..frames import GEOMETRY_GRID
+from ..frames import GEOMETRY_GRID, REF_PLANE_Y
 from . import direct as D
 
 #: Node spacing in cells, smoothness weight and pyramid level (downsampling) of the relief,
-#: chosen on the tuning split (``data/tx_tune``, 15 frames, ``right``): with 4 / 1.0 / 2 the
-#: relief gain is 0.38 and its correlation 0.63, and the AAE of plane + relief 0.437 cm
-#: against 0.591 for the plane alone (2 cells, a smaller weight or the full resolution did
-#: not do better).
+#: chosen on the tuning split (``data/tx_tune``, 30 frames, ``right``, each road point where
+#: its ray meets the surface): with 4 / 1.0 / 2 the relief gain is 0.39 and its correlation
+#: 0.66, and the AAE of plane + relief 0.424 cm against 0.589 for the plane alone. A weight of
+#: 0.3 gives gain 0.47 at 0.488 cm, 2.0 gives 0.35 at 0.413 cm; 3 cells or the full
+#: resolution did not do better (full resolution: 0.488 cm, gain 0.43).
 NODE_CELLS = 4
 SMOOTHNESS = 1.0
 LEVEL = 2
 ITERATIONS = 6
 #: Ridge towards the plane, as a share of the smoothness weight.
 RIDGE = 1e-3
+#: Newton steps of each ray's intersection with the surface, and the least share of the
+#: plane's slope along the ray a step may use (``surface_depth``).
+INTERSECT_STEPS = 3
+MIN_SLOPE_SHARE = 0.3
+INTERSECT_TOLERANCE_M = 1e-3
 
 
 @dataclass
@@ -150,15 +159,13 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, gr
     lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid,
                       free=[c is not None for c in corrections])
     theta = torch.cat([plane] + [c for c in corrections if c is not None])
-    points = D.road_points(plane, lv.rays)
-    index, weight = node_weights(points[:, 0], points[:, 2], grid, node)
     rows, cols = node_shape(grid, node)
     n = rows * cols
     L = smoothness(rows, cols).to(K.device)
     h = torch.zeros(n, dtype=torch.float64, device=K.device)
-    N = sd = None
-    for _ in range(iterations):
-        r, J, idx, wts = _node_residuals(lv, theta, h, index, weight)
+    N = sd = t = None
+    for _ in range(iterations):  # each iteration's hits start from the last's
+        r, J, idx, wts, t = _node_residuals(lv, theta, h, grid, node, t)
         if r.numel() * level * level < D.MIN_PIXELS:
             return None
         sd = 1.4826 * r.abs().median().clamp_min(1e-12)
@@ -182,17 +189,62 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, gr
     return cell_map(h, grid, node), var.clamp_min(0).sqrt().view(grid.shape)
 
 
-def _node_residuals(lv, theta, h, index, weight):
-    """(residuals [M], d r / d elevation [M], node index [M, 4], node weight [M, 4]) over the
-    views of level ``lv`` (``PixelLevel.view_terms``), each pixel's road point on the plane
-    ``theta[:3]`` raised by its relief (bilinear in h)."""
-    plane = theta[:3]
-    raise_cm = (weight * h[index]).sum(1)
-    p0 = D.REF_PLANE_Y - (plane[0] + raise_cm) / 100.0
-    den = lv.rays[:, 1] + plane[1] / 100.0 * lv.rays[:, 0] + plane[2] / 100.0 * lv.rays[:, 2]
-    t = p0 / den
-    t = torch.where((den > 1e-9) & (t > 0), t, torch.full_like(t, float("nan")))
-    dt = -1.0 / (100.0 * den)  # d t / d elevation (cm) at the pixel
+def node_slopes(x: torch.Tensor, z: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS):
+    """(d weight / d x, d weight / d z) [N, 4] (per m) of ``node_weights`` at points (x, z in m):
+    the bilinear surface's slope is their product with its four nodes' heights."""
+    rows, cols = node_shape(grid, node)
+    span = grid.cell * node
+    fx = (x - grid.x_min) / span
+    fz = (grid.z_max - z) / span
+    tx = (fx - fx.floor().clamp(0, cols - 2)).clamp(0, 1)
+    tz = (fz - fz.floor().clamp(0, rows - 2)).clamp(0, 1)
+    dx = torch.stack([-(1 - tz), 1 - tz, -tz, tz], 1) / span
+    dz = -torch.stack([-(1 - tx), -tx, 1 - tx, tx], 1) / span  # z runs against the rows
+    return dx, dz
+
+
+def surface_depth(rays: torch.Tensor, plane: torch.Tensor, h: torch.Tensor, grid=GEOMETRY_GRID,
+                  node: int = NODE_CELLS, steps: int = INTERSECT_STEPS, start: torch.Tensor | None = None):
+    """Where each vertical-frame ray [N, 3] meets the plane (a, b, c) raised by the relief on
+    the nodes h [n] (cm): (t [N], the point's node index [N, 4] and weights [N, 4], d t / d
+    elevation there [N]), NaN t where it misses.
+
+    The relief moves the point along the ray, not up from where the ray meets the plane: at the
+    grazing angles a road is seen at (the ray drops 0.16-0.5 m per m), 1 cm of relief moves the
+    hit 2-6 cm along the road. Newton on the height of the ray above the surface, from
+    ``start`` (t [N], the hits of the last relief; NaN: none) or the plane's hit, with the slope clamped so a step never goes back past the plane's
+    intersection (``MIN_SLOPE_SHARE``); a ray still ``INTERSECT_TOLERANCE_M`` off the surface
+    after them (it grazes a slope steeper than itself) has no hit."""
+    p0 = REF_PLANE_Y - plane[0] / 100.0
+    den = rays[:, 1] + plane[1] / 100.0 * rays[:, 0] + plane[2] / 100.0 * rays[:, 2]
+    ok = den > 1e-9
+    t = torch.where(ok, p0 / den, torch.full_like(den, float("nan")))
+    ok = ok & (t > 0)
+    if start is not None:
+        t = torch.where(torch.isfinite(start), start, t)
+    for k in range(steps + 1):
+        pts = t[:, None] * rays
+        index, weight = node_weights(pts[:, 0], pts[:, 2], grid, node)
+        hn = h[index]
+        dx, dz = node_slopes(pts[:, 0], pts[:, 2], grid, node)
+        # f(t): the ray's y less the surface's y under it (m; y down), t den - p0 + relief / 100
+        slope = den + ((dx * hn).sum(1) * rays[:, 0] + (dz * hn).sum(1) * rays[:, 2]) / 100.0
+        slope = torch.maximum(slope, MIN_SLOPE_SHARE * den)
+        f = t * den - p0 + (weight * hn).sum(1) / 100.0
+        if k == steps:
+            break
+        t = t - f / slope
+    ok = ok & (t > 0) & (f.abs() < INTERSECT_TOLERANCE_M)  # not met: the ray grazes a slope, no single hit
+    t = torch.where(ok, t, torch.full_like(t, float("nan")))
+    return t, index, weight, -1.0 / (100.0 * slope)
+
+
+def _node_residuals(lv, theta, h, grid, node, start=None, steps=INTERSECT_STEPS):
+    """(residuals [M], d r / d elevation [M], node index [M, 4], node weight [M, 4], the rays'
+    depths t [N]) over the views of level ``lv`` (``PixelLevel.view_terms``), each pixel's road
+    point where its ray meets the plane ``theta[:3]`` raised by the relief h (``surface_depth``
+    from ``start``, ``steps`` Newton steps)."""
+    t, index, weight, dt = surface_depth(lv.rays, theta[:3], h, grid, node, steps, start)
     res, jac, idx, wts = [], [], [], []
     for seen, r, dr_dt, _, _ in lv.view_terms(t, theta):
         J = dr_dt * dt
@@ -201,4 +253,4 @@ def _node_residuals(lv, theta, h, index, weight):
         jac.append(J[keep])
         idx.append(index[keep])
         wts.append(weight[keep])
-    return torch.cat(res), torch.cat(jac), torch.cat(idx), torch.cat(wts)
+    return torch.cat(res), torch.cat(jac), torch.cat(idx), torch.cat(wts), t
