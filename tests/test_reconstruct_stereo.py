@@ -197,7 +197,7 @@ def test_the_api_takes_the_right_image_as_the_command_line_does(synth_root, tmp_
 
 
 @pytest.mark.slow
-def test_a_map_with_the_right_images_weighs_each_frame_s_plane(synth_root, tmp_path):
+def test_a_map_with_the_right_images_or_the_previous_frames_weighs_each_frame_s_plane(synth_root, tmp_path):
     import csv
 
     from bevgs.cli import main
@@ -214,3 +214,12 @@ def test_a_map_with_the_right_images_weighs_each_frame_s_plane(synth_root, tmp_p
     assert "stereo_plane" not in json.loads((tmp_path / "mono" / "summary.json").read_text())
     mono, stereo = (np.load(tmp_path / d / "map.npy") for d in ("mono", "stereo"))
     assert mono.shape == stereo.shape and np.nanmax(np.abs(stereo - mono)) > 1e-3
+    assert main([*common, "--sources", "prev", "--out", str(tmp_path / "prev")]) == 0
+    rows = list(csv.DictReader((tmp_path / "prev" / "frames.csv").open()))
+    first, *later = rows
+    assert first["stereo_measured"] == "False" and "first frame has no previous" in first["stereo_fallback"]
+    assert later and all(r["stereo_measured"] == "True" and r["stereo_sources_used"] == "prev" for r in later)
+    said = json.loads((tmp_path / "prev" / "summary.json").read_text())["stereo_plane"]
+    assert said["sources"] == ["prev"] and said["measured"] == len(later)
+    with pytest.raises(SystemExit):
+        main([*common, "--sources", "next", "--out", str(tmp_path / "next")])

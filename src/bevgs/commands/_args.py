@@ -184,5 +184,5 @@ def sources_type(command: str, allowed: tuple[str, ...], why: str):
 
 
 #: ``bevgs map``'s ``--sources``: the stereo partner alone.
-stereo_sources = sources_type("map", ("right",), "needs each frame's neighbours in its index chunk and their INS "
-                              "records (bevgs eval --sources)")
+map_sources = sources_type("map", ("right", "prev"), "is the frame after: a map takes each frame with the ones "
+                           "before it, as the car drives (bevgs eval --sources next scores it)")

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from ._args import OLD_TRACK_PLANE, add_plane_argument, stereo_sources
+from ._args import OLD_TRACK_PLANE, add_plane_argument, map_sources
 from ._types import arg_float, arg_int
 
 #: The planes ``bevgs map`` builds each frame's prediction from, and the track fit's mode of
@@ -58,11 +58,14 @@ def register(sub):
                                                          "without it a map mostly empty between far-apart frames "
                                                          "is refused too)")
     add_plane_argument(p, "each frame's prediction", planes=MAP_PLANES, old=OLD_TRACK_PLANE)
-    p.add_argument("--sources", type=stereo_sources,
-                   help="right: put each frame on the weighted mean (inverse covariances) of its own road "
-                        "plane and the one aligned directly on it and its right image (no learning; "
-                        "bevgs.infer.stereo) before it is fused; --data drives (their right_half images); "
-                        "frames.csv says per frame (stereo_measured, stereo_shift_cm)")
+    p.add_argument("--sources", type=map_sources,
+                   help="right, prev or right,prev: put each frame on the weighted mean (inverse covariances) of "
+                        "its own road plane and the one aligned directly on it and the views (no learning; "
+                        "bevgs.infer.stereo) before it is fused. right: the frame's right image (--data drives, "
+                        "their right_half images); prev: the drive's previous frame, through the two INS "
+                        "records (the first frame, or one 5 m or more from its previous, keeps the other views "
+                        "or its own plane, and says why). frames.csv says per frame (stereo_measured, "
+                        "stereo_shift_cm)")
     p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -135,12 +138,14 @@ def _map(args, out: Path, final: Path) -> int:
                   + (f", AAE {aae:.2f} cm" if aae is not None else "") + f", RSS {row['rss_mb']:.0f} MB", flush=True)
 
     kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
-    stereo = bool(getattr(args, "sources", None))
-    if stereo and drive.source.get("kind") != "dataset":
+    sources = tuple(getattr(args, "sources", None) or ())
+    if "right" in sources and drive.source.get("kind") != "dataset":
         raise ValueError("--sources right reads each frame's right image: give the drive as --data ROOT")
+    previous = {f.time: drive.frames[k - 1] if k else None for k, f in enumerate(drive.frames)}
 
-    def reconstruct(*frame_args):  # the model on one frame (``D.frame_maps``, looked up as it runs)
-        return D.frame_maps(loaded.model, loaded.config, drive, *frame_args, stereo=stereo)
+    def reconstruct(frame, *frame_args):  # the model on one frame (``D.frame_maps``, looked up as it runs)
+        return D.frame_maps(loaded.model, loaded.config, drive, frame, *frame_args, sources=sources,
+                            prev=previous[frame.time])
 
     fused, rows, timings = build_map(drive, reconstruct, grid, out / "frames.csv", progress,
                                      track_plane=track_plane, **kw)
@@ -161,11 +166,11 @@ def _map(args, out: Path, final: Path) -> int:
                          "given": "each frame's tilt and offset from the drive's other poses (frames.csv: "
                                   "track_tilt_cm_per_m, track_offset_cm)"}
                         if track_plane else None),
-        **({"stereo_plane": {"sources": ["right"], "frames": len(rows),
+        **({"stereo_plane": {"sources": list(sources), "frames": len(rows),
                              "measured": sum(bool(r.get("stereo_measured")) for r in rows),
                              "given": "each frame on the weighted mean of its own plane and the one aligned on "
-                                      "it and its right image (frames.csv: stereo_measured, stereo_shift_cm, the "
-                                      "shift the weighted plane made)"}} if stereo else {}),
+                                      f"it and its views, {' and '.join(sources)} (frames.csv: stereo_measured, "
+                                      "stereo_shift_cm, the shift the weighted plane made)"}} if sources else {}),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "

@@ -65,12 +65,14 @@ def drive_from_images(images, ins, camera=None, calib=None, name: str | None = N
 
 
 def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, with_gt: bool = True,
-               R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None, stereo: bool = False):
+               R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None, sources=(),
+               prev: DriveFrame | None = None):
     """Run the model on one frame -> (FrameMaps in real units, seconds the model took);
     ``R_l2c``: the mount to give the model (default: the drive's); ``prior_offset_cm``: real
-    cm to raise its car-plane prior by; ``stereo``: put the frame on the weighted mean of its own
-    plane and the one the direct alignment over its right image measures (``infer.stereo``;
-    ``maps.stereo`` says what it did)."""
+    cm to raise its car-plane prior by; ``sources`` ("right", "prev"): put the frame on the
+    weighted mean of its own plane and the one the direct alignment over those views measures
+    (``infer.stereo``; ``maps.stereo`` says what it did), the previous one ``prev``, the drive's
+    frame before this one (None: the first)."""
     spec = replace(drive.camera, pitch=pl.pitch, roll=pl.roll)
     image = load_user_image(frame.image)
     x, camera, _ = prepare_input(image, spec, cfg)
@@ -78,15 +80,8 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     mount = drive.R_l2c if R_l2c is None else R_l2c
     rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm,  # the prior reads both
                   source=frame.image)
-    said = None
-    if stereo:
-        from .stereo import apply_stereo_plane, stereo_plane_of
-
-        if frame.right is None:
-            raise DriveError(f"{frame.image}: no right image beside it (the stereo sweep of --sources right "
-                             "reads the right_half image of an RSRD-layout drive)")
-        said = apply_stereo_plane(rec, stereo_plane_of(image, spec, cfg, mount, prior_offset_cm, frame.time,
-                                                       right=load_user_image(frame.right)))
+    said = _views_plane(rec, image, spec, cfg, drive, frame, prev, mount, prior_offset_cm, sources) if sources \
+        else None
     maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height, stereo=said)
     if rec.gaussians is not None:
         g = rec.gaussians
@@ -96,3 +91,38 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
         gt, mask = load_gt(frame.gt)
         maps.gt, maps.gt_valid = gt, valid_elevation_mask(gt, mask)
     return maps, rec.timings.get("predict_s", 0.0)
+
+
+def _views_plane(rec, image, spec, cfg, drive: Drive, frame: DriveFrame, prev: DriveFrame | None, mount,
+                 prior_offset_cm, sources) -> dict:
+    """Put ``rec`` on the weighted mean of its own plane and the views' (``frame_maps``'s
+    ``sources``); returns what it did. A previous frame that is not there (the drive's first)
+    or not usable (``infer.stereo.temporal_pose`` refuses it: too far, another drive) leaves the
+    other views, or the frame's own plane, and the reason is recorded."""
+    from ..sweep import MAX_SOURCE_DISTANCE_M
+    from .camera_file import CameraFileError
+    from .stereo import StereoPlane, apply_stereo_plane, stereo_plane_of, temporal_pose
+
+    views, skipped = {}, {}
+    if "right" in sources:
+        if frame.right is None:
+            raise DriveError(f"{frame.image}: no right image beside it (the stereo sweep of --sources right "
+                             "reads the right_half image of an RSRD-layout drive)")
+        views["right"] = load_user_image(frame.right)
+    if "prev" in sources:
+        if prev is None:
+            skipped["prev"] = "the drive's first frame has no previous frame"
+        else:
+            try:
+                views["prev_pose"] = temporal_pose(frame.record, prev.record, drive.R_l2c, drive.T_l2c,
+                                                   MAX_SOURCE_DISTANCE_M)
+                views["prev"] = load_user_image(prev.image)
+            except CameraFileError as e:
+                skipped["prev"] = str(e)
+    if "right" in views or "prev" in views:
+        plane = stereo_plane_of(image, spec, cfg, mount, prior_offset_cm, frame.time, **views)
+    else:
+        plane = StereoPlane(None, None, {"time": frame.time, "sources_used": [], "fallback": {}}, tuple(sources))
+    plane.frame.setdefault("fallback", {}).update(skipped)
+    plane.sources = tuple(sources)
+    return apply_stereo_plane(rec, plane)

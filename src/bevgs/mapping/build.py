@@ -89,7 +89,9 @@ class FramesCsv:
 def frame_row(k: int, frame, grid: MapGrid, pl: FramePlacement, mount: TrackMount, maps, info: dict,
               dt_model: float, dt_fuse: float) -> dict:
     """The per-frame numbers of frames.csv: where the camera is on the map, its attitude, the
-    cells it covered, its AAE, what the track plane gave it, the time and memory it took."""
+    cells it covered, its AAE, what the track plane gave it, what the views' plane did (where
+    asked: measured, the mean shift, the views used, each one left out and why), the time and
+    memory it took."""
     cam = grid.to_map(pl.t)
     return {"index": k, "time": frame.time, "x_m": float(cam[0]), "y_m": float(cam[1]), "z_m": float(cam[2]),
             "pitch_deg": math.degrees(pl.pitch), "roll_deg": math.degrees(pl.roll),
@@ -99,7 +101,10 @@ def frame_row(k: int, frame, grid: MapGrid, pl: FramePlacement, mount: TrackMoun
             "model_ms": 1000 * dt_model, "fuse_ms": 1000 * dt_fuse, "rss_mb": current_rss_mb(),
             **({} if maps.stereo is None else
                {"stereo_measured": maps.stereo["measured"],
-                "stereo_shift_cm": (maps.stereo.get("plane_shift_cm") or {}).get("mean")})}
+                "stereo_shift_cm": (maps.stereo.get("plane_shift_cm") or {}).get("mean"),
+                "stereo_sources_used": "+".join((maps.stereo.get("frame") or {}).get("sources_used", [])),
+                "stereo_fallback": "; ".join(f"{k}: {v}" for k, v in
+                                             ((maps.stereo.get("frame") or {}).get("fallback") or {}).items())})}
 
 
 def build_map(drive: Drive, reconstruct, grid: MapGrid, frames_csv: Path | None = None,
