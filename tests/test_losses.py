@@ -99,7 +99,7 @@ def test_empty_mask_gives_zero_loss_that_keeps_the_graph():
     x, y = _images(3)
     x.requires_grad_()
     loss, parts = colour_loss(x, y, torch.zeros(2, 40, 56, dtype=torch.bool))
-    assert float(loss) == 0.0 and math.isnan(parts["l1"])
+    assert float(loss.detach()) == 0.0 and math.isnan(parts["l1"])
     loss.backward()
     assert torch.count_nonzero(x.grad) == 0
 
