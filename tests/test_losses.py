@@ -192,7 +192,7 @@ def test_shape_loss_ignores_the_error_plane_and_sees_the_shape():
     pred = torch.zeros(1, 164, 64, requires_grad=True)
     zero = shape_loss(pred, gt, torch.zeros_like(valid))
     zero.backward()
-    assert float(zero) == 0.0 and pred.grad is not None
+    assert float(zero.detach()) == 0.0 and pred.grad is not None
 
 
 def test_relief_weighting_counts_a_missed_pothole_by_its_depth():
