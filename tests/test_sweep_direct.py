@@ -169,13 +169,12 @@ def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
     R = torch.tensor(F.rot_x(np.deg2rad(-0.2)), dtype=torch.float64)
     T = torch.tensor([0.01, 0.02, -1.2], dtype=torch.float64)
     grid = F.Grid(F.ROI_X[0], 2.5, F.CELL, 64, 60)
-    # plane, height (cm), heading, pitch, roll (mrad)
-    theta = torch.tensor([0.5, 0.3, -0.2, 0.4, 0.3, -0.2, 0.25], dtype=torch.float64)
+    theta = torch.tensor([0.5, 0.3, -0.2, 0.4, 0.3], dtype=torch.float64)  # plane, height (cm), heading (mrad)
     level = PixelLevel(left, [other], K, Rv, [(R, T)], theta[:3], 1, grid, free=[True])
     r, J = level.residuals(theta)
-    assert J.shape == (r.numel(), 7) and r.numel() > 500
-    for k, eps in enumerate([1e-3] * 7):
-        d = torch.zeros(7, dtype=torch.float64)
+    assert J.shape == (r.numel(), 5) and r.numel() > 500
+    for k, eps in enumerate([1e-3, 1e-3, 1e-3, 1e-3, 1e-3]):
+        d = torch.zeros(5, dtype=torch.float64)
         d[k] = eps
         hi, _ = level.residuals(theta + d)
         lo, _ = level.residuals(theta - d)

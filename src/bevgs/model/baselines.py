@@ -180,7 +180,7 @@ class SweepRoad(nn.Module):
       elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``);
     * ``readout="direct"``: no score volume; the plane aligned directly from the prior on
       every reference pixel that sees the grid (``sweep.align_views``: each source alone, a
-      temporal one with its camera height and attitude aligned too, the planes combined by
+      temporal one with its camera height and heading aligned too, the planes combined by
       their inverse covariances), its sd from the
       alignment's covariance (with ``PLANE_RELIEF_SD_CM``); the output also has its
       ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found);
@@ -223,7 +223,7 @@ class SweepRoad(nn.Module):
             raise ValueError(f"unknown sweep read-out {readout!r}; expected one of {SWEEP_READOUTS}")
         if refine_pose and readout in ("direct", "relief"):
             raise ValueError("--pose-refinement refines the score volume's temporal poses; the direct read-outs align "
-                             "each temporal view's height and attitude themselves")
+                             "each temporal view's height and heading themselves")
         self.register_buffer("offsets", bin_centres(n, -span / 2, span / 2), persistent=False)
         self.windows = tuple(SW.check_window(w) for w in ((window,) if isinstance(window, int) else window))
         self.fine = int(fine)
@@ -430,9 +430,8 @@ class SweepRoad(nn.Module):
                      "residual_sd": round(float(fit.residual_sd[i]), 6)}
             for s, name in enumerate(self.sources):
                 if name in SW.TEMPORAL and bool(torch.isfinite(fit.pose[i, s]).all()):
-                    v, *turns = (float(a) for a in fit.pose[i, s])
-                    entry["pose_refinement"][name] = {"vertical_mm": round(10 * v, 3), **{
-                        f"{k}_deg": round(math.degrees(a / 1000), 5) for k, a in zip(("heading", "pitch", "roll"), turns)}}
+                    entry["pose_refinement"][name] = {"vertical_mm": round(10 * float(fit.pose[i, s, 0]), 3),
+                                                      "heading_deg": round(math.degrees(float(fit.pose[i, s, 1]) / 1000), 5)}
             if fit.reasons[i] is not None:
                 entry["fallback"]["all"] = f"{fit.reasons[i]}: {self.fallback_keeps}"
             frames.append(entry)

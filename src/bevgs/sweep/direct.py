@@ -21,7 +21,7 @@ matrix, times ``SD_SCALE`` squared: neighbouring pixels' residuals are not indep
 ``SD_SCALE`` is chosen on a tuning split (see its comment). A frame falls back, and says
 why, where too few pixels are seen by a source, the views do not constrain the plane (no
 parallax, no texture) or the plane leaves ``MAX_SHIFT_CM`` of its prior. For a temporal
-source the camera's height, heading, pitch and roll relative to its pose are aligned with the plane
+source the camera's height and heading relative to its pose are aligned with the plane
 (``free_pose``), and ``align_views`` aligns each source alone and combines the planes.
 """
 
@@ -50,19 +50,8 @@ HUBER = 2.0
 #: aligned) against 19.6 for ``right``: what is left of the INS's errors is not in the
 #: covariance.
 TEMPORAL_SD_FACTOR = 1.6
-#: Pose corrections aligned per free (temporal) source: its camera's height (cm), and its
-#: heading, pitch and roll (mrad; turns about the vertical frame's y, x and z axes).
-POSE_PARAMETERS = 4
-POSE_NAMES = ("height_cm", "heading_mrad", "pitch_mrad", "roll_mrad")
-#: The prior sd of each correction (MAP about zero: the records' own pose). The road alone
-#: pins a temporal view's pose only weakly (its height and the plane's offset, its pitch and
-#: the plane's tilt trade against each other): on the tuning split (``data/tx_tune``, 27
-#: frames each, RTK-grade records) the plane of ``prev`` alone is 1.461 cm AAE with the pose
-#: as recorded, 2.29 with height and heading free and no prior (on the 25 it found), and
-#: 1.353 / 1.253 / 1.242 / 1.69 with these priors times 0.25 / 0.5 / 1 / 2; 0.563 with the
-#: generator's exact pose. For ``next``: 0.813, 0.67, 0.717 / 0.638 / 0.638 / 0.673 and 0.531.
-#: The relative error the generator draws between two frames is a few mm and 0.01-0.04 deg.
-POSE_PRIOR_SD = (0.5, 0.5, 0.5, 0.5)
+#: Pose corrections aligned per free (temporal) source: its camera's height and heading.
+POSE_PARAMETERS = 2
 #: Fewer reference pixels than this seen by the sources at full resolution: no plane.
 MIN_PIXELS = 2000
 #: A plane farther than this from its prior (cm, anywhere on the grid) is a failed alignment.
@@ -86,7 +75,7 @@ class DirectPlane:
     pixels: torch.Tensor  # [B] reference pixels used, counted at the resolution of the images given
     found: torch.Tensor  # [B] bool
     reasons: list  # [B] None, or why the frame has no plane
-    pose: torch.Tensor  # [B, S, POSE_PARAMETERS] each free source's corrections (POSE_NAMES); NaN elsewhere
+    pose: torch.Tensor  # [B, S, 2] each free source's height (cm) and heading (mrad) corrections; NaN elsewhere
 
     def sd_cm(self, grid=GEOMETRY_GRID) -> torch.Tensor:
         """[B, nz, nx] the plane's sd per cell of ``grid`` (inf where not found)."""
@@ -184,27 +173,25 @@ class PixelLevel:
         j = 3
         for image, (R, T), f in zip(sources, poses, free):
             M = self.K @ R @ R_vert2cam  # vertical frame -> the source's pixels (homogeneous)
-            # a free source's camera may sit v cm higher and be turned by psi, phi, rho about the
-            # vertical frame's axes (heading, pitch, roll) more than its pose says
+            # a free source's camera may sit v cm higher and be turned by psi about the vertical
+            # (its heading) more than its pose says
             self.views.append((_with_gradients(pool(image)), M, self.K @ T, M @ up / 100.0, j if f else None,
                                pool(image).shape[-2:]))
             j += POSE_PARAMETERS * int(f)
 
     def view_terms(self, t: torch.Tensor, theta: torch.Tensor):
         """Per source view, at each pixel's road point ``t`` times its ray (t [N]; NaN: none):
-        (seen [N] bool, residual [N], d residual / d t [N], d residual / d (its corrections,
-        ``POSE_NAMES``) [N, POSE_PARAMETERS] of a free view or None, its first column in
-        ``theta``). ``theta`` holds each free view's corrections after the plane's three
-        coefficients (see ``residuals``)."""
+        (seen [N] bool, residual [N], d residual / d t [N], d residual / d (height, heading)
+        [N, 2] of a free view or None, its first column in ``theta``). ``theta`` holds each free
+        view's corrections after the plane's three coefficients (see ``residuals``)."""
         out = []
         for stack, M, c, e, col, (H, W) in self.views:
             if col is None:
                 A, dA = self.rays @ M.T, None
             else:
                 c = c - theta[col] * e
-                turn, dturn = _turn(theta[col + 1:col + POSE_PARAMETERS] / 1000.0)
-                A = self.rays @ (M @ turn).T
-                dA = [self.rays @ (M @ d).T / 1000.0 for d in dturn]
+                Ry, dRy = _heading(theta[col + 1] / 1000.0)
+                A, dA = self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0
             uvw = t[:, None] * A + c
             w = uvw[:, 2]
             uv = uvw[:, :2] / w[:, None]
@@ -221,14 +208,15 @@ class PixelLevel:
             pose = None
             if col is not None:
                 duv_dv = -(e[:2] * w[:, None] - uvw[:, :2] * e[2]) / w2  # c = K T - v e
-                pose = torch.stack([through(duv_dv)] + [through(t[:, None] * (d[:, :2] * w[:, None] - uvw[:, :2]
-                                                                           * d[:, 2:3]) / w2) for d in dA], 1)
+                duv_dpsi = t[:, None] * (dA[:, :2] * w[:, None] - uvw[:, :2] * dA[:, 2:3]) / w2
+                pose = torch.stack([through(duv_dv), through(duv_dpsi)], 1)
             out.append((seen, val[0] - self.values, dr_dt, pose, col))
         return out
 
     def residuals(self, theta):
         """(residuals [M], Jacobian [M, 3 + 2 per free source]) over the sources, where each sees
-        the point; theta = (a, b, c, then each free source's corrections, ``POSE_NAMES``). The Jacobian is analytic, held to central differences of the residuals
+        the point; theta = (a, b, c, then each free source's height (cm) and heading (mrad)
+        corrections). The Jacobian is analytic, held to central differences of the residuals
         by the tests."""
         t, dt = _ray_depth(theta[:3], self.rays)
         res, jac = [], []
@@ -243,22 +231,13 @@ class PixelLevel:
         return torch.cat(res), torch.cat(jac)
 
 
-def _axis_turn(angle: torch.Tensor, axis: int):
-    """(R, dR/dangle) of a turn by ``angle`` (rad) about the vertical frame's ``axis`` (0 x, 1 y, 2 z)."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]  # the plane the turn moves: R[i, i] = R[j, j] = c, R[i, j] = -s
-    R = torch.eye(3, dtype=angle.dtype, device=angle.device)
-    dR = torch.zeros(3, 3, dtype=angle.dtype, device=angle.device)
-    R = R.index_put((torch.tensor([i, j, i, j]), torch.tensor([i, j, j, i])), torch.stack([c, c, -s, s]))
-    dR = dR.index_put((torch.tensor([i, j, i, j]), torch.tensor([i, j, j, i])), torch.stack([-s, -s, -c, c]))
+def _heading(psi: torch.Tensor):
+    """(R, dR/dpsi) of a turn by psi (rad) about the vertical frame's y axis."""
+    c, s = torch.cos(psi), torch.sin(psi)
+    one, zero = torch.ones_like(c), torch.zeros_like(c)
+    R = torch.stack([torch.stack([c, zero, s]), torch.stack([zero, one, zero]), torch.stack([-s, zero, c])])
+    dR = torch.stack([torch.stack([-s, zero, c]), torch.stack([zero, zero, zero]), torch.stack([-c, zero, -s])])
     return R, dR
-
-
-def _turn(angles: torch.Tensor):
-    """(R, [dR/dheading, dR/dpitch, dR/droll]) of R = Ry(heading) Rx(pitch) Rz(roll), the
-    angles (rad) about the vertical frame's y, x and z axes."""
-    (Ry, dRy), (Rx, dRx), (Rz, dRz) = (_axis_turn(angles[k], a) for k, a in enumerate((1, 0, 2)))
-    return Ry @ Rx @ Rz, [dRy @ Rx @ Rz, Ry @ dRx @ Rz, Ry @ Rx @ dRz]
 
 
 def _ray_depth(coef: torch.Tensor, rays_vert: torch.Tensor):
@@ -281,20 +260,13 @@ def _with_gradients(image: torch.Tensor) -> torch.Tensor:
     return torch.cat([image, gx, gy], 1)
 
 
-def _step(r: torch.Tensor, J: torch.Tensor, huber: float, theta: torch.Tensor | None = None):
-    """(Gauss-Newton step, normal matrix, robust sd, Huber weights) of one iteration (a NaN
-    step where the normal matrix is singular); with ``theta``, its pose corrections (after the
-    plane's three coefficients) have the priors ``POSE_PRIOR_SD`` about zero, weighed against
-    the residuals as the covariance weighs them (``SD_SCALE``)."""
+def _step(r: torch.Tensor, J: torch.Tensor, huber: float):
+    """(Gauss-Newton step [3], normal matrix [3, 3], robust sd, Huber weights) of one iteration
+    (a NaN step where the normal matrix is singular)."""
     sd = 1.4826 * r.abs().median().clamp_min(1e-12)
     w = torch.clamp(huber * sd / r.abs().clamp_min(1e-12), max=1.0)
     N = (J * w[:, None]).T @ J
     g = (J * w[:, None]).T @ r
-    if theta is not None and theta.numel() > 3:
-        sds = torch.tensor(POSE_PRIOR_SD, dtype=N.dtype, device=N.device).repeat((theta.numel() - 3) // POSE_PARAMETERS)
-        info = torch.cat([torch.zeros(3, dtype=N.dtype, device=N.device), sds ** -2]) * (SD_SCALE * sd) ** 2
-        N = N + torch.diag(info)
-        g = g + info * theta
     step, info = torch.linalg.solve_ex(N, -g)
     return (step if int(info) == 0 else torch.full_like(step, float("nan"))), N, sd, w
 
@@ -321,9 +293,9 @@ def align_plane(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
     R_vert2cam [B, 3, 3] the reference camera's (the sources share K); R [B, S, 3, 3], T
     [B, S, 3] each source's pose (p_src = R p + T); ``present`` [B, S] bool, the sources each
     frame has; ``prior`` [B, 3] the plane to start from (a, b, c). ``free_pose`` (S bools,
-    default none): the sources whose camera height, heading, pitch and roll are aligned too (a
-    temporal source's INS record drifts by millimetres and hundredths of a degree between
-    frames, which would move the plane and bend the relief by centimetres);
+    default none): the sources whose camera height and heading are aligned too (a temporal
+    source's INS record drifts by millimetres vertically and hundredths of a degree in
+    heading between frames, which would move the plane by centimetres);
     ``DirectPlane.pose`` holds what was found."""
     B, S = reference.shape[0], len(sources)
     free = [False] * S if free_pose is None else [bool(f) for f in free_pose]
@@ -394,7 +366,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
                     break
                 return None, None, 0.0, n, None, (f"the source views see {n} pixels of the grid at full resolution "
                                                   f"(fewer than {MIN_PIXELS})")
-            step, N, sd, _ = _step(r, J, huber, theta)
+            step, N, sd, _ = _step(r, J, huber)
             if not _constrained(N, sd, grid):
                 if not last:
                     theta = start
@@ -405,7 +377,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
             if float(step.abs().max()) < TOLERANCE:
                 break
     r, J = level.residuals(theta)  # the covariance at the solution
-    _, N, sd, _ = _step(r, J, huber, theta)
+    _, N, sd, _ = _step(r, J, huber)
     shift = _max_shift(theta[:3] - prior, grid)
     if shift > MAX_SHIFT_CM:
         return None, None, 0.0, n, None, (f"the aligned plane is {shift:.1f} cm from its prior (more than "

@@ -102,8 +102,8 @@ def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert
                  lam: float = SMOOTHNESS, level: int = LEVEL, iterations: int = ITERATIONS,
                  huber: float = D.HUBER) -> Relief:
     """The relief about each frame's ``plane`` [B, 3] (found: [B] bool) from the views, with
-    the pose corrections the plane was aligned with (``DirectPlane.pose`` [B, S, POSE_PARAMETERS]:
-    each free view's ``direct.POSE_NAMES``; NaN, or None, for none); the other arguments as
+    the pose corrections the plane was aligned with (``DirectPlane.pose`` [B, S, 2]: each free
+    view's height and heading; NaN, or None, for none); the other arguments as
     ``direct.align_plane``'s."""
     B = reference.shape[0]
     reliefs, sds, ok = [], [], []
