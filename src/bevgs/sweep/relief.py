@@ -40,8 +40,9 @@ LEVEL = 2
 ITERATIONS = 6
 #: Ridge towards the plane, as a share of the smoothness weight.
 RIDGE = 1e-3
-#: Newton steps of each ray's intersection with the surface, and the least share of the
-#: plane's slope along the ray a step may use (``surface_depth``).
+#: Newton steps of each ray's intersection with the surface, the least share of the plane's
+#: slope along the ray a step may use, and how far off the surface (m) a ray may end and
+#: still hit it (``surface_depth``).
 INTERSECT_STEPS = 3
 MIN_SLOPE_SHARE = 0.3
 INTERSECT_TOLERANCE_M = 1e-3
@@ -212,9 +213,11 @@ def surface_depth(rays: torch.Tensor, plane: torch.Tensor, h: torch.Tensor, grid
     The relief moves the point along the ray, not up from where the ray meets the plane: at the
     grazing angles a road is seen at (the ray drops 0.16-0.5 m per m), 1 cm of relief moves the
     hit 2-6 cm along the road. Newton on the height of the ray above the surface, from
-    ``start`` (t [N], the hits of the last relief; NaN: none) or the plane's hit, with the slope clamped so a step never goes back past the plane's
-    intersection (``MIN_SLOPE_SHARE``); a ray still ``INTERSECT_TOLERANCE_M`` off the surface
-    after them (it grazes a slope steeper than itself) has no hit."""
+    ``start`` (t [N], the hits of the last relief; NaN: none) or the plane's hit, the slope of
+    that height along the ray kept at ``MIN_SLOPE_SHARE`` of the plane's at least (where the
+    surface rises as steeply as the ray drops, a step would run away); a ray still
+    ``INTERSECT_TOLERANCE_M`` off the surface after them (it grazes a slope steeper than
+    itself) has no hit."""
     p0 = REF_PLANE_Y - plane[0] / 100.0
     den = rays[:, 1] + plane[1] / 100.0 * rays[:, 0] + plane[2] / 100.0 * rays[:, 2]
     ok = den > 1e-9
