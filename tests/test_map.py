@@ -246,3 +246,21 @@ def test_map_with_track_plane_refuses_a_model_without_the_car_plane_prior(synth_
                  "--ckpt", str(path), "--track-plane", "past"])  # the old spelling, for one release
     err = capsys.readouterr().err
     assert code != 0 and "use --plane track-past" in err and "--plane track-past turns the car plane's mount" in err
+
+
+@pytest.mark.slow
+def test_own_drive_maps_each_frame_on_the_plane_of_its_previous_frame(own_drive, tmp_path, capsys):
+    """``--sources prev`` on a drive of images and INS records (one camera): each frame after
+    the first is placed on the plane aligned on the one before it; ``right`` needs --data."""
+    import csv
+
+    d, records, calib = own_drive
+    common = ["map", "--images", str(d / "images"), "--ins", str(d / "ins.json"), "--calib", str(calib),
+              "--threads", "1"]
+    assert main([*common, "--sources", "right", "--out", str(tmp_path / "r")]) == 2
+    assert "give the drive as --data ROOT" in capsys.readouterr().err
+    assert main([*common, "--sources", "prev", "--out", str(tmp_path / "p")]) == 0
+    first, *later = list(csv.DictReader((tmp_path / "p" / "frames.csv").open()))
+    assert first["stereo_measured"] == "False" and "no previous frame" in first["stereo_fallback"]
+    assert later and all(r["stereo_measured"] == "True" and r["stereo_sources_used"] == "prev" for r in later)
+    assert any(abs(float(r["stereo_shift_cm"])) > 1e-3 for r in later)
