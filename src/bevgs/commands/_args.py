@@ -183,6 +183,6 @@ def sources_type(command: str, allowed: tuple[str, ...], why: str):
     return parse
 
 
-#: ``bevgs map``'s ``--sources``: the stereo partner alone.
+#: ``bevgs map``'s ``--sources``: the stereo partner and the drive's previous frame.
 map_sources = sources_type("map", ("right", "prev"), "is the frame after: a map takes each frame with the ones "
                            "before it, as the car drives (bevgs eval --sources next scores it)")

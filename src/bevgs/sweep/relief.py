@@ -62,19 +62,27 @@ def node_shape(grid=GEOMETRY_GRID, node: int = NODE_CELLS) -> tuple[int, int]:
     return (grid.nz + node - 1) // node + 1, (grid.nx + node - 1) // node + 1
 
 
-def node_weights(x: torch.Tensor, z: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS):
+def node_weights(x: torch.Tensor, z: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS,
+                 slopes: bool = False):
     """(index [N, 4], weight [N, 4]) of the bilinear nodes of points (x, z in m); node (0, 0)
-    at the grid's far left corner (x_min, z_max), as row 0 of the grid is the far edge."""
+    at the grid's far left corner (x_min, z_max), as row 0 of the grid is the far edge. With
+    ``slopes``, also (d weight / d x, d weight / d z) [N, 4] (per m): the bilinear surface's
+    slope is their product with its four nodes' heights."""
     rows, cols = node_shape(grid, node)
-    fx = (x - grid.x_min) / (grid.cell * node)
-    fz = (grid.z_max - z) / (grid.cell * node)
+    span = grid.cell * node
+    fx = (x - grid.x_min) / span
+    fz = (grid.z_max - z) / span
     ix = fx.floor().clamp(0, cols - 2)
     iz = fz.floor().clamp(0, rows - 2)
     tx, tz = (fx - ix).clamp(0, 1), (fz - iz).clamp(0, 1)
     ix, iz = ix.long(), iz.long()
     index = torch.stack([iz * cols + ix, iz * cols + ix + 1, (iz + 1) * cols + ix, (iz + 1) * cols + ix + 1], 1)
     weight = torch.stack([(1 - tz) * (1 - tx), (1 - tz) * tx, tz * (1 - tx), tz * tx], 1)
-    return index, weight
+    if not slopes:
+        return index, weight
+    dx = torch.stack([-(1 - tz), 1 - tz, -tz, tz], 1) / span
+    dz = -torch.stack([-(1 - tx), -tx, 1 - tx, tx], 1) / span  # z runs against the rows
+    return index, weight, dx, dz
 
 
 def smoothness(rows: int, cols: int, dtype=torch.float64) -> torch.Tensor:
@@ -190,20 +198,6 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, gr
     return cell_map(h, grid, node), var.clamp_min(0).sqrt().view(grid.shape)
 
 
-def node_slopes(x: torch.Tensor, z: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS):
-    """(d weight / d x, d weight / d z) [N, 4] (per m) of ``node_weights`` at points (x, z in m):
-    the bilinear surface's slope is their product with its four nodes' heights."""
-    rows, cols = node_shape(grid, node)
-    span = grid.cell * node
-    fx = (x - grid.x_min) / span
-    fz = (grid.z_max - z) / span
-    tx = (fx - fx.floor().clamp(0, cols - 2)).clamp(0, 1)
-    tz = (fz - fz.floor().clamp(0, rows - 2)).clamp(0, 1)
-    dx = torch.stack([-(1 - tz), 1 - tz, -tz, tz], 1) / span
-    dz = -torch.stack([-(1 - tx), -tx, 1 - tx, tx], 1) / span  # z runs against the rows
-    return dx, dz
-
-
 def surface_depth(rays: torch.Tensor, plane: torch.Tensor, h: torch.Tensor, grid=GEOMETRY_GRID,
                   node: int = NODE_CELLS, steps: int = INTERSECT_STEPS, start: torch.Tensor | None = None):
     """Where each vertical-frame ray [N, 3] meets the plane (a, b, c) raised by the relief on
@@ -227,9 +221,8 @@ def surface_depth(rays: torch.Tensor, plane: torch.Tensor, h: torch.Tensor, grid
         t = torch.where(torch.isfinite(start), start, t)
     for k in range(steps + 1):
         pts = t[:, None] * rays
-        index, weight = node_weights(pts[:, 0], pts[:, 2], grid, node)
+        index, weight, dx, dz = node_weights(pts[:, 0], pts[:, 2], grid, node, slopes=True)
         hn = h[index]
-        dx, dz = node_slopes(pts[:, 0], pts[:, 2], grid, node)
         # f(t): the ray's y less the surface's y under it (m; y down), t den - p0 + relief / 100
         slope = den + ((dx * hn).sum(1) * rays[:, 0] + (dz * hn).sum(1) * rays[:, 2]) / 100.0
         slope = torch.maximum(slope, MIN_SLOPE_SHARE * den)
@@ -242,12 +235,12 @@ def surface_depth(rays: torch.Tensor, plane: torch.Tensor, h: torch.Tensor, grid
     return t, index, weight, -1.0 / (100.0 * slope)
 
 
-def _node_residuals(lv, theta, h, grid, node, start=None, steps=INTERSECT_STEPS):
+def _node_residuals(lv, theta, h, grid, node, start=None):
     """(residuals [M], d r / d elevation [M], node index [M, 4], node weight [M, 4], the rays'
     depths t [N]) over the views of level ``lv`` (``PixelLevel.view_terms``), each pixel's road
     point where its ray meets the plane ``theta[:3]`` raised by the relief h (``surface_depth``
-    from ``start``, ``steps`` Newton steps)."""
-    t, index, weight, dt = surface_depth(lv.rays, theta[:3], h, grid, node, steps, start)
+    from ``start``)."""
+    t, index, weight, dt = surface_depth(lv.rays, theta[:3], h, grid, node, start=start)
     res, jac, idx, wts = [], [], [], []
     for seen, r, dr_dt, _, _ in lv.view_terms(t, theta):
         J = dr_dt * dt
