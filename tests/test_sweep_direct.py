@@ -326,3 +326,63 @@ def test_the_relief_moves_each_road_point_along_its_ray_onto_the_surface():
     both = torch.isfinite(t_up) & torch.isfinite(t_at) & hit
     err = ((dt - (t_up - t_at) / eps).abs() / dt.abs())[both]
     assert float((err < 1e-3).double().mean()) > 0.98  # (a hit on a node cell's edge sees the slope jump)
+
+
+def _level_rays(K, Rv, uv):
+    from bevgs.sweep.direct import _rays_at
+
+    near = [_rays_at(uv + torch.tensor(d, dtype=torch.float64), K, Rv) for d in ((1.0, 0.0), (0.0, 1.0))]
+    return _rays_at(uv, K, Rv), near
+
+
+def test_the_footprint_ratio_is_one_across_a_baseline_and_grows_with_the_distance_behind():
+    from bevgs.sweep.direct import footprint_ratio
+
+    K = torch.tensor(K_RSRD, dtype=torch.float64)
+    Rv = torch.eye(3, dtype=torch.float64)  # a level camera: the ratio has a closed form
+    uv = torch.tensor([[300.0, 400.0], [500.0, 330.0], [700.0, 480.0]], dtype=torch.float64)
+    rays, near = _level_rays(K, Rv, uv)
+    flat = torch.zeros(3, dtype=torch.float64)
+    M = K @ Rv
+    lateral = footprint_ratio(rays, *near, flat, M, K @ torch.tensor([-BASELINE_M, 0.0, 0.0], dtype=torch.float64))
+    np.testing.assert_allclose(lateral.numpy(), 1.0, atol=1e-6)
+    d = 1.7  # the source 1.7 m behind: a road point at depth z is at z + d there
+    behind = footprint_ratio(rays, *near, flat, M, K @ torch.tensor([0.0, 0.0, d], dtype=torch.float64))
+    z = SW.direct.road_points(flat, rays)[:, 2]
+    # image area per road area is f^2 h / z^3 for a level camera: one source pixel spans
+    # ((z + d) / z)^1.5 reference pixels (to first order over one pixel)
+    np.testing.assert_allclose(behind.numpy(), (((z + d) / z) ** 1.5).numpy(), rtol=0.02)
+
+
+def _robust_sd(level, theta):
+    t, _ = SW.direct._ray_depth(theta, level.rays)
+    seen, r, *_ = level.view_terms(t, theta)[0]
+    return float(1.4826 * r[seen].abs().median())
+
+
+def test_a_sharper_view_from_ahead_is_blurred_to_the_reference_s_scale_and_the_others_are_kept():
+    from bevgs.sweep.direct import PixelLevel
+    from bevgs.sweep.prefilter import gaussian_blur
+
+    grey = SW.direct.grey
+    left, sources, K, Rv, R, T = _stereo((0.5, 0.2, -0.1))
+    stereo = PixelLevel(grey(left).double(), [grey(sources[0]).double()], K[0].double(), Rv[0].double(),
+                        [(R[0, 0].double(), T[0, 0].double())], torch.tensor([0.5, 0.2, -0.1], dtype=torch.float64),
+                        1, GRID)
+    assert stereo.scale_matches == [0.0]
+    x, z = GRID.centres()
+    A = np.stack([np.ones(x.size), x.ravel(), z.ravel()], 1)
+    for forward, kept in ((1.0, False), (-1.0, True)):
+        # the next frame 1 m ahead sees the road at a finer scale than a reference whose
+        # optics blur (1.5 px); the previous frame, 1 m behind, at a coarser one
+        left, other, R_rel, T_rel, plane = _temporal_scene(forward=forward)
+        left = gaussian_blur(left[None], 1.5)[0]
+        K, Rv, R, T = (a[0].double() for a in tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel))
+        truth = torch.tensor(np.linalg.lstsq(A, plane(x, z).ravel(), rcond=None)[0], dtype=torch.float64)
+        args = (grey(left[None]).double(), [grey(other[None]).double()], K, Rv, [(R, T)], truth, 1, GRID)
+        plain, matched = PixelLevel(*args, scale_match=0.0), PixelLevel(*args)
+        if kept:
+            assert matched.scale_matches == [0.0]  # the reference keeps its resolution
+        else:
+            assert matched.scale_matches[0] > 0
+            assert _robust_sd(matched, truth) < 0.8 * _robust_sd(plain, truth)

@@ -22,7 +22,9 @@ matrix, times ``SD_SCALE`` squared: neighbouring pixels' residuals are not indep
 why, where too few pixels are seen by a source, the views do not constrain the plane (no
 parallax, no texture) or the plane leaves ``MAX_SHIFT_CM`` of its prior. For a temporal
 source the camera's height and heading relative to its pose are aligned with the plane
-(``free_pose``), and ``align_views`` aligns each source alone and combines the planes.
+(``free_pose``), and ``align_views`` aligns each source alone and combines the planes. A
+source that sees the road finer than the reference (the next frame, nearer) is blurred to the
+reference's scale first (``SCALE_MATCH_CHOICES``).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, backproject, scale_intrinsics
+from .prefilter import gaussian_blur
 
 #: Pyramid levels (downsampling factors) of the coarse-to-fine alignment, coarse first. The
 #: full resolution adds nothing measurable on the tuning split (0.585 against 0.590 cm AAE of
@@ -63,6 +66,28 @@ MAX_SHIFT_CM = 15.0
 #: the direct plane alone). The rms of the error's Mahalanobis norm per coefficient there
 #: would ask for 19.6: the sd is optimistic by 19.6 / 12 = 1.6 there.
 SD_SCALE = 12.0
+#: Scale matching. A road point the source camera sees from nearer than the reference (the
+#: next frame) has a smaller footprint there: one source pixel spans ``rho`` reference pixels
+#: (``footprint_ratio``: 0.4-0.7 for ``next``, 1.4-2.3 for ``prev``, 1.00 for ``right``), and
+#: the source resolves texture the reference does not. Such a source is blurred towards the
+#: reference's scale, by k sqrt(1 / rho^2 - 1) of its own pixels (a Gaussian of
+#: ``BLUR_SIGMAS``, the nearest); the reference keeps its resolution. How much a camera and a
+#: texture blur with distance is their own, so k is chosen per frame and view, among
+#: ``SCALE_MATCH_CHOICES``, as the one whose warp through the plane the view is built on
+#: correlates best with the reference (``choose_scale_match``); a view whose rho stays within
+#: ``SCALE_MATCH_TOLERANCE`` of 1 or above it keeps its image as it is. On tuning frames
+#: (``data/tx_tune``, the generator's exact pose, the GT plane, 1/2 resolution) the correlation
+#: of the reference with the warped ``next`` goes from 0.48 / 0.67 / 0.87 (2-3.5, 3.5-5, 5-8 m)
+#: to 0.77 / 0.88 / 0.95 at k = 1. Larger k blur the coarse level too much: with 1.5 among the
+#: choices, ``next``'s plane (its pose aligned, 27 tuning frames) is 1.08 cm off, against 0.67
+#: with these. Blurring the reference towards a coarser ``prev`` the same way was better on the
+#: tuning split (1.65 against 2.76 cm) and worse on the test split (1.369 against 1.038 cm,
+#: 80 frames), and is not done (``docs/results.md``).
+SCALE_MATCH_CHOICES = (0.0, 0.5, 1.0)
+SCALE_MATCH_TOLERANCE = 0.05
+#: The pixels that tell whether a source is finer anywhere: every this many.
+SCALE_MATCH_PROBE = 16
+BLUR_SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 
 
 @dataclass
@@ -139,12 +164,71 @@ def sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(image, g.to(image.dtype), align_corners=True, padding_mode="zeros")[0, :, 0]
 
 
-def _pixel_rays(H: int, W: int, K: torch.Tensor, R_vert2cam: torch.Tensor) -> torch.Tensor:
-    """[H W, 3] vertical-frame rays of every pixel of an H x W image through K
-    (``frames.backproject``, then into the vertical frame)."""
-    v, u = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")
-    rays = backproject(K.detach().cpu().numpy(), np.stack([u.reshape(-1), v.reshape(-1)], -1))
-    return torch.as_tensor(rays, dtype=torch.float64, device=K.device) @ R_vert2cam  # (Rv^T r)^T = r^T Rv
+def _rays_at(uv: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor) -> torch.Tensor:
+    """[N, 3] vertical-frame rays of pixel positions uv [N, 2] through K."""
+    rays = backproject(K.detach().cpu().numpy(), uv.detach().cpu().numpy())
+    return torch.as_tensor(rays, dtype=torch.float64, device=K.device) @ R_vert2cam
+
+
+def footprint_ratio(rays: torch.Tensor, rays_du: torch.Tensor, rays_dv: torch.Tensor, coef: torch.Tensor,
+                    M: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """[N] how many reference pixels (linear: the square root of the area) one source pixel
+    spans at each pixel's road point on the plane ``coef``: the inverse of the warp's local
+    scale, from the rays of the pixels [N, 3] and of their neighbours one pixel right and down
+    (vertical frame), the source's projection ``M`` p + ``c`` (``PixelLevel``). NaN where a
+    ray misses the plane."""
+    def project(r):
+        q = road_points(coef, r) @ M.T + c
+        return q[:, :2] / q[:, 2:3]
+
+    uv = project(rays)
+    du, dv = project(rays_du) - uv, project(rays_dv) - uv
+    det = (du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0]).abs()
+    return det.clamp_min(1e-12).rsqrt()
+
+
+def scale_blurs(rho: torch.Tensor, k: float) -> torch.Tensor:
+    """[N] indices into ``BLUR_SIGMAS`` of the source's blur at each pixel (see
+    ``SCALE_MATCH_CHOICES``), in its own pixels: k sqrt(1 / rho^2 - 1) where it is the finer."""
+    sig = torch.tensor(BLUR_SIGMAS, dtype=rho.dtype, device=rho.device)
+    rho = torch.nan_to_num(rho, nan=1.0)
+    blur = k * (rho.clamp_min(1e-6) ** -2 - 1).clamp_min(0).sqrt()
+    return (blur[:, None] - sig).abs().argmin(1)
+
+
+class _Blurs:
+    """An image and its blurs by ``BLUR_SIGMAS``, each made once, when first asked for."""
+
+    def __init__(self, image: torch.Tensor):
+        self.image, self.made = image, {}
+
+    def __getitem__(self, level: int) -> torch.Tensor:
+        if level not in self.made:
+            sigma = BLUR_SIGMAS[level]
+            self.made[level] = gaussian_blur(self.image, sigma) if sigma > 0 else self.image
+        return self.made[level]
+
+    def sample(self, levels: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """[N]: the image at uv [N, 2] in the blur of each point's level [N]."""
+        out = uv.new_zeros(uv.shape[0])
+        for level in levels.unique().tolist():
+            pick = levels == level
+            out[pick] = sample(self[level], uv[pick])[0]
+        return out
+
+
+def choose_scale_match(rho, reference, source: _Blurs, uv, seen, choices=SCALE_MATCH_CHOICES) -> float:
+    """The k of ``choices`` whose blurs of the source at uv [N, 2] (where ``seen``) correlate
+    best with the reference pixels [N]; 0 where too few pixels are seen."""
+    if int(seen.sum()) < 100:
+        return 0.0
+    best, best_corr = 0.0, -2.0
+    for k in choices:
+        b = source.sample(scale_blurs(rho[seen], k), uv[seen])
+        corr = float(torch.corrcoef(torch.stack([reference[seen], b]))[0, 1])
+        if corr > best_corr:
+            best, best_corr = k, corr
+    return best
 
 
 def _in_grid(points: torch.Tensor, grid) -> torch.Tensor:
@@ -156,28 +240,77 @@ class PixelLevel:
     """One pyramid level of one frame: the reference pixels that see the grid, and per source
     the image with its gradients and the pixels' rays in that camera."""
 
-    def __init__(self, reference, sources, K, R_vert2cam, poses, coef, s: int, grid, free=None):
+    def __init__(self, reference, sources, K, R_vert2cam, poses, coef, s: int, grid, free=None,
+                 scale_match=None, theta=None):
+        """``coef``: the plane the pixels and each view's footprints are found on; ``theta``
+        (default: ``coef`` and no corrections) the plane and each free view's corrections as
+        ``view_terms`` takes them, at which each view's scale matching is chosen.
+        ``scale_match``: the k of each source's scale matching (see ``SCALE_MATCH_CHOICES``),
+        one for all, or None to choose it per source from the images; ``scale_matches`` holds
+        what each took."""
         pool = (lambda im: F.avg_pool2d(im, s)) if s > 1 else (lambda im: im)
         ref = pool(reference)
         self.scale = s
         self.K = level_intrinsics(K, s)
         self.R_vert2cam = R_vert2cam
-        rays = _pixel_rays(*ref.shape[-2:], self.K, R_vert2cam)
+        H, W = ref.shape[-2:]
+        v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=K.device),
+                              torch.arange(W, dtype=torch.float64, device=K.device), indexing="ij")
+        uv = torch.stack([u.reshape(-1), v.reshape(-1)], 1)
+        rays = _rays_at(uv, self.K, R_vert2cam)
         roi = _in_grid(road_points(coef, rays), grid) & torch.isfinite(rays).all(1)
         self.rays = rays[roi]  # vertical frame
+        self._uv = uv[roi]
         self.values = ref.reshape(-1)[roi]
-        self.views = []
+        self.views, self.scale_matches = [], []
         free = [False] * len(sources) if free is None else list(free)
         self.n_free = POSE_PARAMETERS * sum(free)
         up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64, device=K.device)
+        if theta is None:
+            theta = torch.cat([coef, coef.new_zeros(self.n_free)])
+        t, _ = _ray_depth(theta[:3], self.rays)
         j = 3
         for image, (R, T), f in zip(sources, poses, free):
             M = self.K @ R @ R_vert2cam  # vertical frame -> the source's pixels (homogeneous)
+            c = self.K @ T
+            src = _Blurs(pool(image))
+            e, col = M @ up / 100.0, j if f else None
+            k, src_level = 0.0, torch.zeros(self.rays.shape[0], dtype=torch.long, device=K.device)
+            if scale_match != 0 and self._finer(coef, M, c, every=SCALE_MATCH_PROBE):
+                rho = self._footprints(coef, M, c)
+                k = scale_match
+                if k is None:
+                    A, _, cc = self._camera(M, c, e, col, theta)
+                    seen, uv_src, _ = _projected(t, A, cc, src.image.shape[-2:])
+                    k = choose_scale_match(rho, self.values, src, uv_src, seen)
+                src_level = scale_blurs(rho, k)
+            stacks = [(src_level == level, _with_gradients(src[level])) for level in src_level.unique().tolist()]
             # a free source's camera may sit v cm higher and be turned by psi about the vertical
             # (its heading) more than its pose says
-            self.views.append((_with_gradients(pool(image)), M, self.K @ T, M @ up / 100.0, j if f else None,
-                               pool(image).shape[-2:]))
+            self.views.append((stacks, M, c, e, col, src.image.shape[-2:]))
+            self.scale_matches.append(float(k))
             j += POSE_PARAMETERS * int(f)
+
+    def _footprints(self, coef, M, c, every: int = 1) -> torch.Tensor:
+        """[N / every] ``footprint_ratio`` of every ``every``-th pixel."""
+        rays, uv = self.rays[::every], self._uv[::every]
+        near = [_rays_at(uv + torch.tensor(d, dtype=uv.dtype, device=uv.device), self.K, self.R_vert2cam)
+                for d in ((1.0, 0.0), (0.0, 1.0))]
+        return footprint_ratio(rays, *near, coef, M, c)
+
+    def _finer(self, coef, M, c, every: int) -> bool:
+        """Whether the source is finer than the reference (rho below 1 by more than
+        ``SCALE_MATCH_TOLERANCE``) anywhere among every ``every``-th pixel."""
+        rho = self._footprints(coef, M, c, every)
+        return bool(rho.numel()) and float(torch.nan_to_num(1.0 - rho, nan=0.0).max()) >= SCALE_MATCH_TOLERANCE
+
+    def _camera(self, M, c, e, col, theta):
+        """(A [N, 3], d A / d heading or None, c [3]) of one view: its homogeneous pixels of
+        the point t ray are t A + c, with a free view's corrections in ``theta`` applied."""
+        if col is None:
+            return self.rays @ M.T, None, c
+        Ry, dRy = _heading(theta[col + 1] / 1000.0)
+        return self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0, c - theta[col] * e
 
     def view_terms(self, t: torch.Tensor, theta: torch.Tensor):
         """Per source view, at each pixel's road point ``t`` times its ray (t [N]; NaN: none):
@@ -185,21 +318,12 @@ class PixelLevel:
         [N, 2] of a free view or None, its first column in ``theta``). ``theta`` holds each free
         view's corrections after the plane's three coefficients (see ``residuals``)."""
         out = []
-        for stack, M, c, e, col, (H, W) in self.views:
-            if col is None:
-                A, dA = self.rays @ M.T, None
-            else:
-                c = c - theta[col] * e
-                Ry, dRy = _heading(theta[col + 1] / 1000.0)
-                A, dA = self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0
-            uvw = t[:, None] * A + c
+        for stacks, M, c, e, col, (H, W) in self.views:
+            A, dA, c = self._camera(M, c, e, col, theta)
+            seen, uv, uvw = _projected(t, A, c, (H, W))
             w = uvw[:, 2]
-            uv = uvw[:, :2] / w[:, None]
-            seen = (torch.isfinite(uv).all(1) & (w > 1e-6) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
-                    & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
-            uv = torch.where(seen[:, None], uv, torch.zeros_like(uv))
             w2 = (w ** 2)[:, None]
-            val = sample(stack, uv)  # [3, N]: the image and its x, y gradients
+            val = _sample_levels(stacks, uv)  # [3, N]: the image and its x, y gradients
 
             def through(duv):  # d residual / d (something) from d uv / d (it) [N, 2]
                 return val[1] * duv[:, 0] + val[2] * duv[:, 1]
@@ -229,6 +353,30 @@ class PixelLevel:
             res.append(r[keep])
             jac.append(J[keep])
         return torch.cat(res), torch.cat(jac)
+
+
+def _projected(t: torch.Tensor, A: torch.Tensor, c: torch.Tensor, shape):
+    """(seen [N] bool, uv [N, 2] (zeros where not seen), uvw [N, 3]) of the points t A + c
+    (homogeneous pixels) in an image of ``shape`` (H, W), a pixel's margin kept for the
+    gradients."""
+    H, W = shape
+    uvw = t[:, None] * A + c
+    w = uvw[:, 2]
+    uv = uvw[:, :2] / w[:, None]
+    seen = (torch.isfinite(uv).all(1) & (w > 1e-6) & (uv[:, 0] > 1) & (uv[:, 0] < W - 2)
+            & (uv[:, 1] > 1) & (uv[:, 1] < H - 2))
+    return seen, torch.where(seen[:, None], uv, torch.zeros_like(uv)), uvw
+
+
+def _sample_levels(stacks: list, uv: torch.Tensor) -> torch.Tensor:
+    """[3, N]: each pixel's image and gradients sampled from the blur level it takes (stacks:
+    (pixels [N] bool, [1, 3, H, W]) per level)."""
+    if len(stacks) == 1:
+        return sample(stacks[0][1], uv)
+    val = uv.new_zeros(3, uv.shape[0])
+    for pick, stack in stacks:
+        val[:, pick] = sample(stack, uv[pick])
+    return val
 
 
 def _heading(psi: torch.Tensor):
@@ -356,7 +504,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
     theta = torch.cat([prior.clone(), prior.new_zeros(n_free)])
     for k, s in enumerate(levels):
         last = k == len(levels) - 1
-        level = PixelLevel(reference, sources, K, R_vert2cam, poses, theta[:3], s, grid, free)
+        level = PixelLevel(reference, sources, K, R_vert2cam, poses, theta[:3], s, grid, free, theta=theta)
         start = theta
         for _ in range(iterations):
             r, J = level.residuals(theta)

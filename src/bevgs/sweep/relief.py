@@ -165,9 +165,9 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, gr
                 huber):
     """(relief [nz, nx], sd [nz, nx]) of one frame, or None where too few pixels are seen;
     ``corrections``: per source its (height, heading) correction, or None."""
-    lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid,
-                      free=[c is not None for c in corrections])
     theta = torch.cat([plane] + [c for c in corrections if c is not None])
+    lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid,
+                      free=[c is not None for c in corrections], theta=theta)
     rows, cols = node_shape(grid, node)
     n = rows * cols
     L = smoothness(rows, cols).to(K.device)
