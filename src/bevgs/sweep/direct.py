@@ -287,7 +287,8 @@ class PixelLevel:
             stacks = [(src_level == level, _with_gradients(src[level])) for level in src_level.unique().tolist()]
             # a free source's camera may sit v cm higher and be turned by psi about the vertical
             # (its heading) more than its pose says
-            self.views.append((stacks, M, c, e, col, src.image.shape[-2:]))
+            fixed = self.rays @ M.T if col is None else None  # a fixed view's t-independent part, once
+            self.views.append((stacks, M, c, e, col, src.image.shape[-2:], fixed))
             self.scale_matches.append(float(k))
             j += POSE_PARAMETERS * int(f)
 
@@ -304,11 +305,12 @@ class PixelLevel:
         rho = self._footprints(coef, M, c, every)
         return bool(rho.numel()) and float(torch.nan_to_num(1.0 - rho, nan=0.0).max()) >= SCALE_MATCH_TOLERANCE
 
-    def _camera(self, M, c, e, col, theta):
+    def _camera(self, M, c, e, col, theta, fixed=None):
         """(A [N, 3], d A / d heading or None, c [3]) of one view: its homogeneous pixels of
-        the point t ray are t A + c, with a free view's corrections in ``theta`` applied."""
+        the point t ray are t A + c, with a free view's corrections in ``theta`` applied
+        (``fixed``: A of a view with none, if known)."""
         if col is None:
-            return self.rays @ M.T, None, c
+            return (self.rays @ M.T if fixed is None else fixed), None, c
         Ry, dRy = _heading(theta[col + 1] / 1000.0)
         return self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0, c - theta[col] * e
 
@@ -318,8 +320,8 @@ class PixelLevel:
         [N, 2] of a free view or None, its first column in ``theta``). ``theta`` holds each free
         view's corrections after the plane's three coefficients (see ``residuals``)."""
         out = []
-        for stacks, M, c, e, col, (H, W) in self.views:
-            A, dA, c = self._camera(M, c, e, col, theta)
+        for stacks, M, c, e, col, (H, W), fixed in self.views:
+            A, dA, c = self._camera(M, c, e, col, theta, fixed)
             seen, uv, uvw = _projected(t, A, c, (H, W))
             w = uvw[:, 2]
             w2 = (w ** 2)[:, None]
@@ -345,10 +347,14 @@ class PixelLevel:
         t, dt = _ray_depth(theta[:3], self.rays)
         res, jac = [], []
         for seen, r, dr_dt, pose, col in self.view_terms(t, theta):
-            J = torch.zeros(t.shape[0], 3 + self.n_free, dtype=t.dtype, device=t.device)
-            J[:, :3] = dr_dt[:, None] * dt
-            if pose is not None:
-                J[:, col:col + POSE_PARAMETERS] = pose
+            plane = dr_dt[:, None] * dt
+            if self.n_free:
+                J = torch.zeros(t.shape[0], 3 + self.n_free, dtype=t.dtype, device=t.device)
+                J[:, :3] = plane
+                if pose is not None:
+                    J[:, col:col + POSE_PARAMETERS] = pose
+            else:
+                J = plane
             keep = seen & torch.isfinite(J).all(1)
             res.append(r[keep])
             jac.append(J[keep])
