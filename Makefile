@@ -9,6 +9,10 @@ LOCK ?= requirements/lock.txt
 PIP_VERSION ?= 26.3.1
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 DEMO_OUT ?= demo_out
+# The suite runs on TEST_WORKERS processes (pytest-xdist), one file to a worker, one thread
+# each: 6.5 min on 2 cores against 14 min on one process. TEST_WORKERS=0 runs it in one.
+TEST_WORKERS ?= 2
+PARALLEL = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 # What `make test-fast` leaves out (the markers are declared in pyproject.toml).
 FAST_MARKERS ?= not slow and not browser and not ddp and not gpu
 
@@ -39,10 +43,10 @@ demo: install
 	$(VENV)/bin/bevgs demo --out $(DEMO_OUT)
 
 test: install
-	$(PY) -m pytest
+	OMP_NUM_THREADS=1 $(PY) -m pytest $(PARALLEL)
 
 test-fast: install
-	$(PY) -m pytest -m "$(FAST_MARKERS)"
+	OMP_NUM_THREADS=1 $(PY) -m pytest $(PARALLEL) -m "$(FAST_MARKERS)"
 
 bench: install
 	$(PY) bench/synth.py

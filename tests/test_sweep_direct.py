@@ -336,7 +336,7 @@ def _level_rays(K, Rv, uv):
 
 
 def test_the_footprint_ratio_is_one_across_a_baseline_and_grows_with_the_distance_behind():
-    from bevgs.sweep.direct import footprint_ratio
+    from bevgs.sweep.scale import footprint_ratio
 
     K = torch.tensor(K_RSRD, dtype=torch.float64)
     Rv = torch.eye(3, dtype=torch.float64)  # a level camera: the ratio has a closed form
@@ -344,11 +344,12 @@ def test_the_footprint_ratio_is_one_across_a_baseline_and_grows_with_the_distanc
     rays, near = _level_rays(K, Rv, uv)
     flat = torch.zeros(3, dtype=torch.float64)
     M = K @ Rv
-    lateral = footprint_ratio(rays, *near, flat, M, K @ torch.tensor([-BASELINE_M, 0.0, 0.0], dtype=torch.float64))
+    points = [SW.direct.road_points(flat, r) for r in (rays, *near)]
+    lateral = footprint_ratio(*points, M, K @ torch.tensor([-BASELINE_M, 0.0, 0.0], dtype=torch.float64))
     np.testing.assert_allclose(lateral.numpy(), 1.0, atol=1e-6)
     d = 1.7  # the source 1.7 m behind: a road point at depth z is at z + d there
-    behind = footprint_ratio(rays, *near, flat, M, K @ torch.tensor([0.0, 0.0, d], dtype=torch.float64))
-    z = SW.direct.road_points(flat, rays)[:, 2]
+    behind = footprint_ratio(*points, M, K @ torch.tensor([0.0, 0.0, d], dtype=torch.float64))
+    z = points[0][:, 2]
     # image area per road area is f^2 h / z^3 for a level camera: one source pixel spans
     # ((z + d) / z)^1.5 reference pixels (to first order over one pixel)
     np.testing.assert_allclose(behind.numpy(), (((z + d) / z) ** 1.5).numpy(), rtol=0.02)

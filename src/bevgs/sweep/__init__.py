@@ -25,6 +25,8 @@ What is here, and what each reads:
   error of the plane-induced warp, every reference pixel that sees the grid), with a
   covariance: far more precise than the score volume's best plane where the texture is
   fine or faint.
+* ``scale``: a source that sees the road finer than the reference (the next frame) blurred
+  to the reference's scale before ``direct`` compares them.
 * ``relief``: the road's shape about that plane, heights on a coarse grid of nodes aligned
   the same way with a smoothness prior.
 * ``prefilter``: the high-pass the baseline matches on (vignetting and shading are fixed in

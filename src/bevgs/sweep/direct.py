@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, backproject, scale_intrinsics
-from .prefilter import gaussian_blur
+from .scale import SCALE_MATCH_CHOICES, SCALE_MATCH_PROBE, SCALE_MATCH_TOLERANCE, Blurs, footprint_ratio, scale_blurs
 
 #: Pyramid levels (downsampling factors) of the coarse-to-fine alignment, coarse first. The
 #: full resolution adds nothing measurable on the tuning split (0.585 against 0.590 cm AAE of
@@ -66,28 +66,6 @@ MAX_SHIFT_CM = 15.0
 #: the direct plane alone). The rms of the error's Mahalanobis norm per coefficient there
 #: would ask for 19.6: the sd is optimistic by 19.6 / 12 = 1.6 there.
 SD_SCALE = 12.0
-#: Scale matching. A road point the source camera sees from nearer than the reference (the
-#: next frame) has a smaller footprint there: one source pixel spans ``rho`` reference pixels
-#: (``footprint_ratio``: 0.4-0.7 for ``next``, 1.4-2.3 for ``prev``, 1.00 for ``right``), and
-#: the source resolves texture the reference does not. Such a source is blurred towards the
-#: reference's scale, by k sqrt(1 / rho^2 - 1) of its own pixels (a Gaussian of
-#: ``BLUR_SIGMAS``, the nearest); the reference keeps its resolution. How much a camera and a
-#: texture blur with distance is their own, so k is chosen per frame and view, among
-#: ``SCALE_MATCH_CHOICES``, as the one whose warp through the plane the view is built on
-#: correlates best with the reference (``choose_scale_match``); a view whose rho stays within
-#: ``SCALE_MATCH_TOLERANCE`` of 1 or above it keeps its image as it is. On tuning frames
-#: (``data/tx_tune``, the generator's exact pose, the GT plane, 1/2 resolution) the correlation
-#: of the reference with the warped ``next`` goes from 0.48 / 0.67 / 0.87 (2-3.5, 3.5-5, 5-8 m)
-#: to 0.77 / 0.88 / 0.95 at k = 1. Larger k blur the coarse level too much: with 1.5 among the
-#: choices, ``next``'s plane (its pose aligned, 27 tuning frames) is 1.08 cm off, against 0.67
-#: with these. Blurring the reference towards a coarser ``prev`` the same way was better on the
-#: tuning split (1.65 against 2.76 cm) and worse on the test split (1.369 against 1.038 cm,
-#: 80 frames), and is not done (``docs/results.md``).
-SCALE_MATCH_CHOICES = (0.0, 0.5, 1.0)
-SCALE_MATCH_TOLERANCE = 0.05
-#: The pixels that tell whether a source is finer anywhere: every this many.
-SCALE_MATCH_PROBE = 16
-BLUR_SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 
 
 @dataclass
@@ -170,61 +148,15 @@ def _rays_at(uv: torch.Tensor, K: torch.Tensor, R_vert2cam: torch.Tensor) -> tor
     return torch.as_tensor(rays, dtype=torch.float64, device=K.device) @ R_vert2cam
 
 
-def footprint_ratio(rays: torch.Tensor, rays_du: torch.Tensor, rays_dv: torch.Tensor, coef: torch.Tensor,
-                    M: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """[N] how many reference pixels (linear: the square root of the area) one source pixel
-    spans at each pixel's road point on the plane ``coef``: the inverse of the warp's local
-    scale, from the rays of the pixels [N, 3] and of their neighbours one pixel right and down
-    (vertical frame), the source's projection ``M`` p + ``c`` (``PixelLevel``). NaN where a
-    ray misses the plane."""
-    def project(r):
-        q = road_points(coef, r) @ M.T + c
-        return q[:, :2] / q[:, 2:3]
-
-    uv = project(rays)
-    du, dv = project(rays_du) - uv, project(rays_dv) - uv
-    det = (du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0]).abs()
-    return det.clamp_min(1e-12).rsqrt()
-
-
-def scale_blurs(rho: torch.Tensor, k: float) -> torch.Tensor:
-    """[N] indices into ``BLUR_SIGMAS`` of the source's blur at each pixel (see
-    ``SCALE_MATCH_CHOICES``), in its own pixels: k sqrt(1 / rho^2 - 1) where it is the finer."""
-    sig = torch.tensor(BLUR_SIGMAS, dtype=rho.dtype, device=rho.device)
-    rho = torch.nan_to_num(rho, nan=1.0)
-    blur = k * (rho.clamp_min(1e-6) ** -2 - 1).clamp_min(0).sqrt()
-    return (blur[:, None] - sig).abs().argmin(1)
-
-
-class _Blurs:
-    """An image and its blurs by ``BLUR_SIGMAS``, each made once, when first asked for."""
-
-    def __init__(self, image: torch.Tensor):
-        self.image, self.made = image, {}
-
-    def __getitem__(self, level: int) -> torch.Tensor:
-        if level not in self.made:
-            sigma = BLUR_SIGMAS[level]
-            self.made[level] = gaussian_blur(self.image, sigma) if sigma > 0 else self.image
-        return self.made[level]
-
-    def sample(self, levels: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-        """[N]: the image at uv [N, 2] in the blur of each point's level [N]."""
-        out = uv.new_zeros(uv.shape[0])
-        for level in levels.unique().tolist():
-            pick = levels == level
-            out[pick] = sample(self[level], uv[pick])[0]
-        return out
-
-
-def choose_scale_match(rho, reference, source: _Blurs, uv, seen, choices=SCALE_MATCH_CHOICES) -> float:
+def choose_scale_match(rho, reference, source: Blurs, uv, seen, choices=SCALE_MATCH_CHOICES) -> float:
     """The k of ``choices`` whose blurs of the source at uv [N, 2] (where ``seen``) correlate
     best with the reference pixels [N]; 0 where too few pixels are seen."""
     if int(seen.sum()) < 100:
         return 0.0
     best, best_corr = 0.0, -2.0
     for k in choices:
-        b = source.sample(scale_blurs(rho[seen], k), uv[seen])
+        b = _sample_levels([(pick, source[j]) for j, pick in _level_masks(scale_blurs(rho[seen], k))],
+                           uv[seen])[0]
         corr = float(torch.corrcoef(torch.stack([reference[seen], b]))[0, 1])
         if corr > best_corr:
             best, best_corr = k, corr
@@ -273,7 +205,7 @@ class PixelLevel:
         for image, (R, T), f in zip(sources, poses, free):
             M = self.K @ R @ R_vert2cam  # vertical frame -> the source's pixels (homogeneous)
             c = self.K @ T
-            src = _Blurs(pool(image))
+            src = Blurs(pool(image))
             e, col = M @ up / 100.0, j if f else None
             k, src_level = 0.0, torch.zeros(self.rays.shape[0], dtype=torch.long, device=K.device)
             if scale_match != 0 and self._finer(coef, M, c, every=SCALE_MATCH_PROBE):
@@ -284,7 +216,7 @@ class PixelLevel:
                     seen, uv_src, _ = _projected(t, A, cc, src.image.shape[-2:])
                     k = choose_scale_match(rho, self.values, src, uv_src, seen)
                 src_level = scale_blurs(rho, k)
-            stacks = [(src_level == level, _with_gradients(src[level])) for level in src_level.unique().tolist()]
+            stacks = [(pick, _with_gradients(src[j])) for j, pick in _level_masks(src_level)]
             # a free source's camera may sit v cm higher and be turned by psi about the vertical
             # (its heading) more than its pose says
             fixed = self.rays @ M.T if col is None else None  # a fixed view's t-independent part, once
@@ -297,7 +229,7 @@ class PixelLevel:
         rays, uv = self.rays[::every], self._uv[::every]
         near = [_rays_at(uv + torch.tensor(d, dtype=uv.dtype, device=uv.device), self.K, self.R_vert2cam)
                 for d in ((1.0, 0.0), (0.0, 1.0))]
-        return footprint_ratio(rays, *near, coef, M, c)
+        return footprint_ratio(*(road_points(coef, r) for r in (rays, *near)), M, c)
 
     def _finer(self, coef, M, c, every: int) -> bool:
         """Whether the source is finer than the reference (rho below 1 by more than
@@ -374,12 +306,17 @@ def _projected(t: torch.Tensor, A: torch.Tensor, c: torch.Tensor, shape):
     return seen, torch.where(seen[:, None], uv, torch.zeros_like(uv)), uvw
 
 
+def _level_masks(levels: torch.Tensor) -> list:
+    """[(level, pixels [N] bool)] of each blur level among ``levels`` [N]."""
+    return [(j, levels == j) for j in levels.unique().tolist()]
+
+
 def _sample_levels(stacks: list, uv: torch.Tensor) -> torch.Tensor:
-    """[3, N]: each pixel's image and gradients sampled from the blur level it takes (stacks:
-    (pixels [N] bool, [1, 3, H, W]) per level)."""
+    """[C, N]: each pixel's image (and gradients) sampled from the blur level it takes
+    (stacks: (pixels [N] bool, [1, C, H, W]) per level)."""
     if len(stacks) == 1:
         return sample(stacks[0][1], uv)
-    val = uv.new_zeros(3, uv.shape[0])
+    val = uv.new_zeros(stacks[0][1].shape[1], uv.shape[0])
     for pick, stack in stacks:
         val[:, pick] = sample(stack, uv[pick])
     return val
