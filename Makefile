@@ -10,7 +10,7 @@ PIP_VERSION ?= 26.3.1
 TORCH ?= torch==2.14.1 torchvision==0.29.1
 DEMO_OUT ?= demo_out
 # The suite runs on TEST_WORKERS processes (pytest-xdist), one file to a worker, one thread
-# each: 6.5 min on 2 cores against 14 min on one process. TEST_WORKERS=0 runs it in one.
+# each: 6.5-7.5 min on 2 cores against 14 min on one process. TEST_WORKERS=0 runs it in one.
 TEST_WORKERS ?= 2
 PARALLEL = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 # What `make test-fast` leaves out (the markers are declared in pyproject.toml).

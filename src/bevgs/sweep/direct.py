@@ -206,19 +206,19 @@ class PixelLevel:
             c = self.K @ T
             src = Blurs(pool(image))
             e, col = M @ up / 100.0, j if f else None
+            fixed = self.rays @ M.T if col is None else None  # a fixed view's t-independent part, once
             k, src_level = 0.0, torch.zeros(self.rays.shape[0], dtype=torch.long, device=K.device)
             if scale_match != 0 and self._finer(coef, M, c, every=SCALE_MATCH_PROBE):
                 rho = self._footprints(coef, M, c)
                 k = scale_match
                 if k is None:
-                    A, _, cc = self._camera(M, c, e, col, theta)
+                    A, _, cc = self._camera(M, c, e, col, theta, fixed)
                     seen, uv_src, _ = _projected(t, A, cc, src.image.shape[-2:])
                     k = choose_scale_match(rho, self.values, src, uv_src, seen)
                 src_level = scale_blurs(rho, k)
-            stacks = [(pick, _with_gradients(src[j])) for j, pick in _level_masks(src_level)]
+            stacks = [(pick, _with_gradients(src[level])) for level, pick in _level_masks(src_level)]
             # a free source's camera may sit v cm higher and be turned by psi about the vertical
             # (its heading) more than its pose says
-            fixed = self.rays @ M.T if col is None else None  # a fixed view's t-independent part, once
             self.views.append((stacks, M, c, e, col, src.image.shape[-2:], fixed))
             self.scale_matches.append(float(k))
             j += POSE_PARAMETERS * int(f)

@@ -44,7 +44,7 @@ def footprint_ratio(points: torch.Tensor, points_du: torch.Tensor, points_dv: to
     spans at each pixel's road point: the inverse of the warp's local scale, from the road
     points [N, 3] of the pixels and of their neighbours one pixel right and down (vertical
     frame) and the source's projection ``M`` p + ``c`` (homogeneous pixels). NaN where a point
-    is (NaN: its ray misses the road)."""
+    is NaN (its ray misses the road)."""
     def project(p):
         q = p @ M.T + c
         return q[:, :2] / q[:, 2:3]
