@@ -180,3 +180,35 @@ def test_resume_with_another_pose_model_is_refused_and_old_manifests_mean_free(t
         write_dataset(tmp_path / "a", SynthConfig(**small))
     with pytest.raises(ValueError, match="unknown pose model"):
         SynthConfig(pose="floating")
+
+
+def test_another_focal_length_moves_only_the_focal_length_and_is_recorded():
+    from bevgs.data.synth.writer import config_from_manifest, manifest_settings
+
+    base, tele = SynthConfig(seed=3), SynthConfig(seed=3, focal_length=1150.0)
+    for d in range(len(base.dates)):
+        a, b = calibration_for(d, base.seed, base), calibration_for(d, tele.seed, tele)
+        assert b["K"][0, 0] - a["K"][0, 0] == pytest.approx(150.0) and b["K"][1, 1] == b["K"][0, 0]
+        assert abs(b["K"][0, 0] - 1150.0) <= 5.0
+        np.testing.assert_array_equal(a["K"][:, 2], b["K"][:, 2])  # principal point, mount: the same draws
+        np.testing.assert_array_equal(a["R"], b["R"])
+    settings = manifest_settings(tele)
+    assert settings["focal_length"] == 1150.0 and config_from_manifest(settings, 1).focal_length == 1150.0
+    del settings["focal_length"]  # a manifest written before the option: the default camera
+    assert config_from_manifest(settings, 1).focal_length == 1000.0
+    with pytest.raises(ValueError, match="focal_length"):
+        SynthConfig(focal_length=0.0)
+
+
+def test_synth_takes_the_focal_length_on_the_command_line():
+    import argparse
+
+    from bevgs.commands import synth
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    synth.register(sub)
+    parser = sub.choices["synth"]
+    assert parser.parse_args(["out", "--focal-length", "1150"]).focal_length == 1150.0
+    assert parser.parse_args(["out"]).focal_length is None  # SynthConfig's default
+    with pytest.raises(SystemExit):
+        parser.parse_args(["out", "--focal-length", "-1"])

@@ -32,6 +32,10 @@ def register(sub):
     p.add_argument("--pitch-range", type=arg_float(0.0, 45.0), nargs=2, default=(16.0, 22.0), metavar=("LO", "HI"),
                    help="degrees down (default 16 22, as RSRD): the camera pitch for --pose free, the range the "
                         "calibration dates' camera mounts are spread over for --pose rest")
+    p.add_argument("--focal-length", type=arg_limit("focal_px"), default=None, metavar="PX",
+                   help="the cameras' focal length in px at the 960 px width, drawn within +- 5 px per "
+                        "calibration date (default 1000, near RSRD's 1004.8): with --pitch-range, another camera "
+                        "and mount (a test split for models meant for other cameras)")
     p.add_argument("--no-suspension", action="store_true",
                    help="--pose rest: no suspension pitch, roll or bounce (the body rests exactly on its plane)")
     p.add_argument("--appearance", choices=["rsrd", "wide", "broad"], default="broad",
@@ -85,7 +89,8 @@ def run(args) -> int:
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
                       pitch_range=tuple(args.pitch_range), appearance=args.appearance, pose=args.pose,
                       camera_height=args.camera_height, suspension=not args.no_suspension,
-                      ins_noise=args.ins_noise, texture_filter=args.texture_filter)
+                      ins_noise=args.ins_noise, texture_filter=args.texture_filter,
+                      **({} if args.focal_length is None else {"focal_length": args.focal_length}))
     if not 0 <= cfg.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")
     if not 0 < args.pitch_range[0] < args.pitch_range[1] < 45:

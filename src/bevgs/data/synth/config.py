@@ -10,6 +10,7 @@ import numpy as np
 
 from ...frames import HALF_PI, REF_PLANE_Y, rot_x, rot_y, rot_z
 from ...rig import RSRD_RIG
+from ...validate import number
 from .scene import TEXTURE_FILTERS
 
 FRAME_DT = 0.2  # s, 5 Hz
@@ -21,6 +22,9 @@ POSE_MODELS = ("rest", "free")
 #: Named levels of ``--ins-noise`` (scale factors of ``truth.INS_NOISE_SIGMAS``)
 INS_NOISE_LEVELS = {"rtk": 1.0, "off": 0.0}
 INS_NOISE_MAX = 100.0
+#: The focal length (px at RSRD's 960 px width) the calibrations are drawn about by default
+#: (RSRD's is 1004.8); ``SynthConfig.focal_length`` sets another camera's.
+FOCAL_LENGTH_PX = 1000.0
 
 
 @dataclass
@@ -59,6 +63,9 @@ class SynthConfig:
     #: octave averaged over the pixel footprint (what a camera records), or "fade" (the data
     #: written before the option: octaves faded out where the footprint reaches their period)
     texture_filter: str = "prefilter"
+    #: px: the cameras' focal length, drawn within +- 5 of it per calibration date (default
+    #: ``FOCAL_LENGTH_PX``; another value gives another camera, with ``pitch_range`` its mount)
+    focal_length: float = FOCAL_LENGTH_PX
 
     def __post_init__(self):
         if self.pose not in POSE_MODELS:
@@ -71,6 +78,7 @@ class SynthConfig:
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"SynthConfig.{name} must be finite, got {getattr(self, name)}")
         self.pitch_range = tuple(float(v) for v in self.pitch_range)
+        self.focal_length = number(self.focal_length, "focal_length", "SynthConfig", "focal_px", error=ValueError)
         self.ins_noise = parse_ins_noise(self.ins_noise)
 
     @property
@@ -105,12 +113,13 @@ def calibration_for(date_index: int, seed: int, cfg: SynthConfig | None = None) 
     The rig is ``RSRD_RIG``'s frame size and baseline (+- 0.1 mm); the focal length and
     principal point are drawn near its own (f 1000 +- 5 for 1004.8, cx 498.2 +- 2, cy
     259.8 +- 1 for 259.5 px), the centres the generator always drew around, so that the
-    datasets of a seed keep their bytes. The LiDAR/INS frame is the car body's (x right,
+    datasets of a seed keep their bytes; ``cfg.focal_length`` moves the focal length's centre
+    (the draws stay the same). The LiDAR/INS frame is the car body's (x right,
     y forward, z up); R fixes the camera's mount. ``free`` pose model (or no ``cfg``):
     mounts pitched 19 +- 1 deg down; ``rest``: the dates' mounts are spread over
     ``cfg.pitch_range`` (one stratum of it per date, in a seeded order)."""
     rng = np.random.default_rng([seed, 1000 + date_index])
-    f = 1000.0 + rng.uniform(-5, 5)
+    f = (cfg.focal_length if cfg is not None else FOCAL_LENGTH_PX) + rng.uniform(-5, 5)
     K = np.array([[f, 0.0, 498.2 + rng.uniform(-2, 2)], [0.0, f, 259.8 + rng.uniform(-1, 1)], [0.0, 0.0, 1.0]])
     mount_pitch = np.deg2rad(19.0 + rng.uniform(-1, 1))  # camera tilted down w.r.t. the LiDAR
     if cfg is not None and cfg.pose == "rest":

@@ -18,7 +18,7 @@ from ...rig import RSRD_RIG
 from ..manifest import MANIFEST
 from ..pcd import write_pcd
 from ..rsrd import RSRDLayout
-from .config import SynthConfig, calibration_for
+from .config import FOCAL_LENGTH_PX, SynthConfig, calibration_for
 from .poses import FramePose, Sequence, make_sequence
 from .raycast import render
 from .truth import (INS_NOISE_CHANNELS, clutter_points, frame_ground_truth, ins_errors, ins_noise_model, ins_record,
@@ -26,7 +26,8 @@ from .truth import (INS_NOISE_CHANNELS, clutter_points, frame_ground_truth, ins_
 
 #: Settings a manifest written before they existed stands for (the generator then).
 LEGACY_SETTINGS = {"pose": "free", "camera_height": REF_PLANE_Y, "suspension": True, "ins_noise": 0.0,
-                   "ins_noise_model": None, "texture_filter": "fade"}
+                   "ins_noise_model": None, "texture_filter": "fade",
+                   "focal_length": FOCAL_LENGTH_PX}
 
 
 # ------------------------------------------------------------------ the manifest
