@@ -99,7 +99,10 @@ def test_reconstruct_runs_the_onnx_model_without_bevgs_networks(shipped_onnx, sy
     from bevgs.model.texture import TextureNet
 
     image, calib, idx = _frame(synth_root)
-    args = [str(image), "--calib", str(calib), "--index", str(idx), "--video-frames", "2", "--track-plane"]
+    right = image.parent.parent / "right_half" / image.name
+    # the track plane's offset goes into the graph; the right view's plane (no weights: bevgs.sweep) beside it
+    args = [str(image), "--calib", str(calib), "--index", str(idx), "--video-frames", "2", "--track-plane",
+            "--right", str(right), "--sources", "right"]
     assert main(["reconstruct", *args, "--out", str(tmp_path / "torch")]) == 0
 
     def refuse(*a, **k):
@@ -110,8 +113,9 @@ def test_reconstruct_runs_the_onnx_model_without_bevgs_networks(shipped_onnx, sy
     assert main(["reconstruct", *args, "--ckpt", str(shipped_onnx[0]), "--out", str(tmp_path / "onnx")]) == 0
     a, b = (np.load(tmp_path / d / "elevation.npy") for d in ("onnx", "torch"))
     for d in ("onnx", "torch"):  # the graph takes the track plane's offset, as the torch model does
-        said = json.loads((tmp_path / d / "summary.json").read_text())["track_plane"]
-        assert said["points"] > 0 and said["offset_given"]
+        said = json.loads((tmp_path / d / "summary.json").read_text())
+        assert said["track_plane"]["points"] > 0 and said["track_plane"]["offset_given"]
+        assert said["stereo_plane"]["measured"] and said["stereo_plane"]["frame"]["sources_used"] == ["right"]
     assert np.isfinite(a).sum() > 1000
     np.testing.assert_allclose(a, b, atol=1e-3, equal_nan=True)
     assert (tmp_path / "onnx" / "gaussians.ply").stat().st_size == (tmp_path / "torch" / "gaussians.ply").stat().st_size
