@@ -46,7 +46,7 @@ The package holds the whole generator:
 
 Readers of a dataset take its nominal camera height from ``data.manifest``, not from here.
 
-May import: bevgs.frames, bevgs.rig, bevgs.fileio, bevgs.data.manifest, bevgs.data.pcd, bevgs.data.rsrd
+May import: bevgs.frames, bevgs.rig, bevgs.fileio, bevgs.data.manifest, bevgs.data.pcd, bevgs.data.rsrd, bevgs.validate
 """
 
 from .config import DATES, FRAME_DT, INS_NOISE_LEVELS, POSE_MODELS, SynthConfig, calibration_for, parse_ins_noise
