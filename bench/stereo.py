@@ -3,8 +3,8 @@
     python bench/stereo.py                      # 2 threads, 9 rounds
     python bench/stereo.py --threads 1 --repeats 15
 
-Two runs side by side, one of each per round, after one warm-up round; times are the medians
-of the wall time and of the process's CPU time (all threads):
+Two runs side by side (``bench/model.py``'s ``side_by_side``), one of each per round, after one
+warm-up round; times are the medians of the wall time and of the process's CPU time (all threads):
 
 * ``mono``: ``infer.reconstruct.predict`` with the shipped full model (its inference copy:
   geometry, texture and Gaussians) on the frame at the model's input size;
@@ -33,6 +33,7 @@ from bevgs.infer.reconstruct import predict
 from bevgs.infer.stereo import apply_stereo_plane, measure_stereo_plane
 from bevgs.model.loading import load_model
 from bevgs.rig import RSRD_RIG
+from model import side_by_side
 from sweep import frame_batch, plane_pair
 
 
@@ -64,24 +65,6 @@ def runs(model, f: dict):
     return mono, stereo
 
 
-def side_by_side(fns: dict, repeats: int) -> dict:
-    """{name: {median_s, cpu_median_s, runs}}, the callables run in turn, one of each per round."""
-    import statistics
-    import time
-
-    for fn in fns.values():
-        fn()
-    wall, cpu = {k: [] for k in fns}, {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            t, c = time.perf_counter(), time.process_time()
-            fn()
-            wall[k].append(time.perf_counter() - t)
-            cpu[k].append(time.process_time() - c)
-    return {k: {"median_s": statistics.median(wall[k]), "cpu_median_s": statistics.median(cpu[k]), "runs": repeats}
-            for k in fns}
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
@@ -95,7 +78,7 @@ def main() -> None:
     if not measured["measured"]:
         raise SystemExit(f"the bench frame's plane was not measured: {measured['frame']}")
     with torch.no_grad():
-        t = side_by_side({"mono": mono, "stereo": stereo}, args.repeats)
+        t = side_by_side({"mono": mono, "stereo": stereo}, args.repeats, warmup=1)
     figures = {"threads": args.threads, "input": list(loaded.config.data.input_size),
                "full_resolution": list(f["full"].shape[-2:]), **t,
                "stereo_over_mono": t["stereo"]["median_s"] / t["mono"]["median_s"],
