@@ -199,7 +199,7 @@ class PixelLevel:
         up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64, device=K.device)
         if theta is None:
             theta = torch.cat([coef, coef.new_zeros(self.n_free)])
-        t, _ = _ray_depth(theta[:3], self.rays)
+        t = None  # each pixel's road point at theta, found once a view's scale matching is chosen
         j = 3
         for image, (R, T), f in zip(sources, poses, free):
             M = self.K @ R @ R_vert2cam  # vertical frame -> the source's pixels (homogeneous)
@@ -212,6 +212,7 @@ class PixelLevel:
                 rho = self._footprints(coef, M, c)
                 k = scale_match
                 if k is None:
+                    t = _ray_depth(theta[:3], self.rays)[0] if t is None else t
                     A, _, cc = self._camera(M, c, e, col, theta, fixed)
                     seen, uv_src, _ = _projected(t, A, cc, src.image.shape[-2:])
                     k = choose_scale_match(rho, self.values, src, uv_src, seen)
