@@ -148,6 +148,63 @@ def test_the_sweep_plane_model_weighs_the_direct_plane_against_its_own():
     assert bool((out["uncertainty"] >= 0.7 - 1e-6).all())
 
 
+def test_the_sweep_plane_model_mixes_the_views_relief_and_its_uncertainty():
+    """``readout="relief"``: the network's relief and the views' mixed on the weighed plane,
+    the uncertainty ``mixed_relief_sd`` of the two."""
+    from bevgs.model.baselines import plane_coefficients
+    from bevgs.model.inputs import run_model
+    from bevgs.model.sweep_plane import MONO_RELIEF_WEIGHT, SweepPlaneGeometry, mixed_relief_sd, weigh_planes
+    from test_sweep import _StubMono
+
+    box = (0, 120, 960, 528)
+    left = render(R_VERT2CAM, np.zeros(3), _bump, box=box, ss=1)
+    right = render(R_VERT2CAM, np.array([-BASELINE_M, 0.0, 0.0]), _bump, box=box, ss=1)
+    K, Rv = tensors(K_RSRD, R_VERT2CAM)
+    batch = {"image": left[None], "right_image": right[None], "K": K, "R_vert2cam": Rv,
+             "R_l2c": Rv @ torch.tensor(F.LEVEL_CAR_FROM_VERTICAL, dtype=torch.float32),
+             "baseline": torch.tensor([BASELINE_M]), "time": ["20230317031540.046"]}
+    mono = _StubMono()
+    model = SweepPlaneGeometry(mono, (132, 240), sources=("right",), readout="relief").eval()
+    with torch.no_grad():
+        out = run_model(model, batch)
+        sweep = run_model(model.sweep, batch)
+    assert bool(sweep["relief_found"][0]) and float(sweep["relief_cm"].abs().max()) > 0.5
+    m = mono(left[None], K, Rv)
+    e = m["elevation"]
+    own = plane_coefficients(e, torch.ones_like(e, dtype=torch.bool))
+    coef, cov = weigh_planes(own, sweep["plane_coef"], sweep["plane_cov"])
+    plane = SW.plane_map(coef).float()
+    on_plane, views = e - SW.plane_map(own).float() + plane, plane + sweep["relief_cm"].float()
+    w = MONO_RELIEF_WEIGHT
+    torch.testing.assert_close(out["elevation"], w * on_plane + (1 - w) * views, atol=2e-3, rtol=0)
+    sd = mixed_relief_sd(m["uncertainty"], SW.plane_sd_map(cov).float(), on_plane, views, sweep["relief_sd"].float())
+    torch.testing.assert_close(out["uncertainty"], sd, atol=2e-3, rtol=0)
+
+
+def test_the_mixed_relief_s_uncertainty_takes_the_two_estimates_disagreement_in():
+    """``mixed_relief_sd``: for two estimates with independent errors of one sd, the
+    disagreement term alone is the mix's error variance on average, for any weight; with no
+    disagreement the spreads' kept shares and the plane's sd are left, and a cell no view
+    measures takes the network's spread for the views'."""
+    from bevgs.model.sweep_plane import MONO_SPREAD_SHARE, VIEWS_SPREAD_SHARE, mixed_relief_sd
+
+    gen = torch.Generator().manual_seed(3)
+    truth = torch.randn(1, 200, 500, generator=gen, dtype=torch.float64) * 2.0
+    a = truth + 0.7 * torch.randn(truth.shape, generator=gen, dtype=torch.float64)
+    b = truth + 0.7 * torch.randn(truth.shape, generator=gen, dtype=torch.float64)
+    zero = torch.zeros_like(truth)
+    for w in (0.5, 0.3):
+        sd = mixed_relief_sd(zero, zero, a, b, zero, weight=w)
+        error = w * a + (1 - w) * b - truth
+        assert abs(float((sd ** 2).mean()) / float((error ** 2).mean()) - 1.0) < 0.02
+    mono, views, plane = torch.full_like(truth, 2.0), torch.full_like(truth, 5.0), torch.full_like(truth, 0.3)
+    expected = (0.09 + (0.5 * MONO_SPREAD_SHARE * 2.0) ** 2 + (0.5 * VIEWS_SPREAD_SHARE * 5.0) ** 2) ** 0.5
+    torch.testing.assert_close(mixed_relief_sd(mono, plane, a, a, views), torch.full_like(truth, expected))
+    unseen = (0.09 + 0.25 * (MONO_SPREAD_SHARE ** 2 + VIEWS_SPREAD_SHARE ** 2) * 4.0) ** 0.5
+    torch.testing.assert_close(mixed_relief_sd(mono, plane, a, a, torch.full_like(truth, float("inf"))),
+                               torch.full_like(truth, unseen))
+
+
 def _smooth_pair():
     """A left image and a 'next' image of a slowly varying texture: central differences of
     the image are its derivative there, so the analytic Jacobian can be held to numbers."""

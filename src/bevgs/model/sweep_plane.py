@@ -21,9 +21,10 @@ keeps most of the mono plane: ``plane`` is that weighted mean and ``plane_sd`` i
 ``readout="plane"`` the score volume's best plane replaces the mono plane outright, with its
 sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). With ``readout="relief"`` the
 views also measure the shape about the plane (``sweep.align_relief``), and the relief is
-the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``). A frame no source
-measures (no previous frame, a view that sees none of the ROI) keeps the mono prediction exactly, and
-the sweep's log says why, frame by frame. The mono net gets the frame resized to its input
+the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``); the uncertainty then weighs
+both spreads down to their errors' scale and takes their disagreement in (``mixed_relief_sd``).
+A frame no source measures (no previous frame, a view that sees none of the ROI) keeps the
+mono prediction exactly, and the sweep's log says why, frame by frame. The mono net gets the frame resized to its input
 size; the sweep matches it as given (the full resolution in ``bevgs eval --sources``, the
 model's input scale with ``--novel-views``: ``SweepRoad``'s ``image_scale``).
 """
@@ -51,6 +52,35 @@ MONO_PLANE_COV = ((0.49709, 0.07317, -0.09155),
 #: on the tuning split (15 frames, ``right``) 0.5 gave the lowest AAE (0.397 cm, against
 #: 0.435 for the views' relief alone, 0.460 for the network's; 0.3 and 0.7: 0.400 and 0.412).
 MONO_RELIEF_WEIGHT = 0.5
+
+#: Where the views' relief is mixed in, the shares of the network's spread and of the views'
+#: relief sd that the uncertainty keeps. On the views' plane most of the network's spread (the
+#: plane it cannot see) is gone, and the relief's sd from its normal matrix (median 4-5 cm)
+#: overstates its error many times. Chosen on the tuning split (``data/tx_tune``, 30 frames,
+#: ``right``): Spearman rho 0.470 and rms of error / sd 1.03 (the spread before: rho 0.328 and
+#: rms 0.37, its mean 1.70 cm against an rms error of 0.73); rho was within 0.01 of it for
+#: shares 0.2-0.4 and 0.1-0.2.
+MONO_SPREAD_SHARE = 0.28
+VIEWS_SPREAD_SHARE = 0.14
+
+
+def mixed_relief_sd(mono_sd, plane_sd, mono_relief, views_relief, views_sd, weight=MONO_RELIEF_WEIGHT,
+                    mono_share=MONO_SPREAD_SHARE, views_share=VIEWS_SPREAD_SHARE):
+    """[B, nz, nx] cm: the uncertainty of m = w mono + (1 - w) views (both on the views' plane,
+    w = ``weight``) from each one's spread (``mono_sd``, ``views_sd``) and their disagreement.
+    Two estimates with independent errors of one variance s^2 differ by d with E[d^2] = 2 s^2,
+    and their mix has the variance (w^2 + (1 - w)^2) s^2, so d^2 measures it as well::
+
+        sd^2 = plane_sd^2 + w^2 (mono_share mono_sd)^2 + (1 - w)^2 (views_share views_sd)^2
+               + (w^2 + (1 - w)^2) / 2 (mono - views)^2
+
+    A cell no view's relief measures (``views_sd`` inf) takes the network's spread in its
+    place. On the test split it ranks the errors better than the spread before (rho 0.38 ->
+    0.45, ``docs/results.md``)."""
+    views_sd = torch.where(torch.isfinite(views_sd), views_sd, mono_sd)
+    w, d2 = weight, (mono_relief - views_relief) ** 2
+    return torch.sqrt(plane_sd ** 2 + (w * mono_share * mono_sd) ** 2 + ((1 - w) * views_share * views_sd) ** 2
+                      + (w ** 2 + (1 - w) ** 2) / 2 * d2)
 
 
 def weigh_planes(mono_coef, sweep_coef, sweep_cov, mono_cov=MONO_PLANE_COV):
@@ -107,11 +137,14 @@ class SweepPlaneGeometry(nn.Module):
             own = plane_coefficients(e, torch.ones_like(e, dtype=torch.bool))
             coef, cov = weigh_planes(own, sw["plane_coef"], sw["plane_cov"])
             fused = e + (plane_map(coef) - plane_map(own)).float()
+            plane_sd = plane_sd_map(cov).float()
+            fused_sd = torch.sqrt(sd ** 2 + plane_sd ** 2)
             if "relief_cm" in sw:  # the views' relief and the network's, mixed
                 views = (plane_map(coef) + sw["relief_cm"]).float()
                 mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
-                fused = torch.where(sw["relief_found"].view(-1, 1, 1), mixed, fused)
-            fused_sd = torch.sqrt(sd ** 2 + plane_sd_map(cov).float() ** 2)
+                has = sw["relief_found"].view(-1, 1, 1)
+                fused_sd = torch.where(has, mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float()), fused_sd)
+                fused = torch.where(has, mixed, fused)
             return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
                     "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
                     "prior": sw["prior"], "sweep_frames": sw["sweep_frames"], "plane_coef": coef}
