@@ -299,6 +299,58 @@ def test_the_relief_about_the_plane_shows_a_hump_and_stays_flat_on_a_plane():
     assert float(a.mean()) < 0.03 and float(a.quantile(0.95)) < 0.1  # no shape where there is none (edges aside)
 
 
+def test_detrended_removes_the_weighted_plane_and_nothing_else():
+    from bevgs.sweep.relief import detrended
+
+    x, z = (torch.as_tensor(v, dtype=torch.float64) for v in GRID.centres())
+    plane = (0.7 + 0.4 * x - 0.2 * z)[None]
+    bump = (2.0 * torch.exp(-((x - 0.1) ** 2 + (z - 3.6) ** 2) / 0.02))[None]
+    ones = torch.ones_like(plane)
+    torch.testing.assert_close(detrended(plane, ones, GRID), torch.zeros_like(plane), atol=1e-9, rtol=0)
+    # cells of no weight do not move the fit: a plane with a spike there keeps the spike alone
+    spike = torch.zeros_like(plane)
+    spike[0, :5, :5] = 9.0
+    torch.testing.assert_close(detrended(plane + spike, (spike == 0).double(), GRID), spike, atol=1e-9, rtol=0)
+    # a shape keeps what is not planar in it
+    out = detrended(plane + bump, ones, GRID)
+    assert abs(float(out.max() - out.min()) - float(bump.max() - bump.min())) < 0.05
+    assert torch.equal(detrended(plane, torch.zeros_like(plane), GRID), plane)  # no weight: as it was
+
+
+@pytest.mark.slow
+def test_the_next_view_joins_the_stereo_relief_less_its_own_plane():
+    """``align_relief_views``: a temporal view outside ``joining`` is left out where the right
+    view is there; a joining one enters less its own plane, so a 3 mm error in its recorded
+    height, which bends its own relief by centimetres, leaves the joint relief where the right
+    view's is."""
+    left = render(R_VERT2CAM, np.zeros(3), _bump, box=BOX)
+    right = render(R_VERT2CAM, np.array([-BASELINE_M, 0.0, 0.0]), _bump, box=BOX)
+    ahead = np.array([0.0, 0.0, 0.6])  # the next camera, 0.6 m ahead
+    nxt = render(R_VERT2CAM, -ahead, _bump, box=(0, 130, 960, 528))
+    K, Rv = tensors(K_RSRD, R_VERT2CAM)
+    R = torch.eye(3)[None, None].repeat(1, 2, 1, 1)
+    T = torch.tensor([[[-BASELINE_M, 0.0, 0.0], list(-ahead)]], dtype=torch.float32)
+    T_bad = T + torch.tensor([[0.0, 0.0, 0.0], [0.0, -0.003, 0.0]])
+    present = torch.ones(1, 2, dtype=torch.bool)
+    fit = SW.align_plane(left[None], [right[None]], K, Rv, R[:, :1], T[:, :1], present[:, :1],
+                         torch.zeros(1, 3, dtype=torch.float64), grid=GRID)
+    pose = torch.full((1, 2, 2), float("nan"), dtype=torch.float64)
+    views = (left[None], [right[None], nxt[None]], K, Rv, R)
+    alone = SW.align_relief(left[None], [right[None]], K, Rv, R[:, :1], T[:, :1], present[:, :1], fit.coef,
+                            fit.found, grid=GRID, level=1).relief_cm
+    left_out = SW.align_relief_views(*views, T_bad, present, fit.coef, fit.found, pose, [False, True], grid=GRID,
+                                     level=1).relief_cm
+    torch.testing.assert_close(left_out, alone, atol=1e-9, rtol=0)
+    joined = {tag: SW.align_relief_views(*views, TT, present, fit.coef, fit.found, pose, [False, True],
+                                         joining=[False, True], grid=GRID, level=1).relief_cm
+              for tag, TT in (("exact", T), ("bad", T_bad))}
+    assert float((joined["exact"] - alone).abs().max()) > 1e-3  # the next view is in it
+    bent = SW.align_relief(left[None], [nxt[None]], K, Rv, R[:, 1:], T_bad[:, 1:], present[:, 1:], fit.coef,
+                           fit.found, grid=GRID, level=1).relief_cm
+    assert float((bent - alone).abs().mean()) > 1.0  # cm: the height error bends the next view's own relief
+    assert float((joined["bad"] - alone).abs().max()) < 0.05
+
+
 def test_a_frame_without_a_plane_has_no_relief():
     fit, _ = _relief(_bump)
     left = torch.zeros(1, 3, 528, 960)

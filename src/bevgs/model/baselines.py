@@ -415,6 +415,7 @@ class SweepRoad(nn.Module):
         if self.readout == "relief":  # the shape about the plane, from the same views
             rel = SW.align_relief_views(reference, images, K, R_vert2cam, R, T, present, fit.coef, fit.found,
                                         fit.pose, [name in SW.TEMPORAL for name in self.sources],
+                                        [name in SW.relief.JOINING_TEMPORAL for name in self.sources],
                                         level=SW.relief.LEVEL // DIRECT_POOL)
             plane = plane + rel.relief_cm
             shape_sd = torch.where(rel.found.view(B, 1, 1), rel.sd_cm.to(prior.dtype), shape_sd)

@@ -40,6 +40,16 @@ LEVEL = 2
 ITERATIONS = 6
 #: Ridge towards the plane, as a share of the smoothness weight.
 RIDGE = 1e-3
+#: The temporal views whose relief joins the stereo partner's (``align_relief_views``), and the
+#: factor on their relief sd. ``next`` sees the road ahead finer than the reference and with five
+#: times the stereo parallax; its relief, less its own plane (what is left of the INS's pose error
+#: bends it), joins ``right``'s where it sees. On the tuning split (``data/tx_tune``, 30 frames,
+#: RTK INS, no learning) ``right`` + ``next`` at 2.0 gave AAE 0.422 against 0.424 cm and plane-free
+#: 0.320 against 0.338 (1.0: 0.465; 4.0, its plane kept: 0.422 / 0.328), on a check set (seed 9303,
+#: 18 frames) 0.386 against 0.407 with RTK records and 0.363 against 0.388 with exact ones.
+#: ``prev`` sees it coarser, and joined so it made the tuning split worse (0.456 cm).
+JOINING_TEMPORAL = ("next",)
+JOINING_SD_FACTOR = 2.0
 #: Newton steps of each ray's intersection with the surface, the least share of the plane's
 #: slope along the ray a step may use, and how far off the surface (m) a ray may end and
 #: still hit it (``surface_depth``).
@@ -137,28 +147,56 @@ def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert
 
 
 def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, found, pose, temporal,
-                       **options) -> Relief:
+                       joining=None, **options) -> Relief:
     """``align_relief`` over each source alone, the reliefs combined per cell by their inverse
     variances (a ``temporal`` source's sd times ``direct.TEMPORAL_SD_FACTOR``), as
     ``direct.align_views`` combines the planes. A temporal view's leftover pose error bends its
     relief: where a frame has its right view, the temporal ones are left out of its relief (on
     20 test frames, ``right,prev``: 0.445 cm AAE with them, 0.407 with ``right`` alone, 0.600
-    aligned jointly)."""
+    aligned jointly), except those ``joining`` ([S] bool, the sources in ``JOINING_TEMPORAL``):
+    their relief less its own plane (inverse-variance weighted least squares, ``detrended``)
+    joins, its sd times ``JOINING_SD_FACTOR``."""
     stereo = torch.tensor([not t for t in temporal], dtype=torch.bool, device=present.device)
+    joins = torch.tensor([bool(j) and t for j, t in zip(joining or [False] * len(temporal), temporal)],
+                         dtype=torch.bool, device=present.device)
     has_stereo = (present & stereo).any(1, keepdim=True)
-    present = present & (stereo | ~has_stereo)
+    present = present & (stereo | ~has_stereo | joins)
     if len(sources) == 1:
         return align_relief(reference, sources, K, R_vert2cam, R, T, present, plane, found, pose, **options)
     parts = [align_relief(reference, [sources[s]], K, R_vert2cam, R[:, s:s + 1], T[:, s:s + 1], present[:, s:s + 1],
                           plane, found, pose[:, s:s + 1], **options) for s in range(len(sources))]
-    w = torch.stack([torch.where(p.found.view(-1, 1, 1), (p.sd_cm * (D.TEMPORAL_SD_FACTOR if temporal[s] else 1.0))
-                                 .clamp_min(1e-6) ** -2, torch.zeros_like(p.sd_cm)) for s, p in enumerate(parts)])
+    weights, reliefs = [], []
+    for s, p in enumerate(parts):
+        joined = joins[s] & has_stereo[:, 0]  # [B]: frames this view joins a stereo relief in
+        factor = torch.where(joined, JOINING_SD_FACTOR, D.TEMPORAL_SD_FACTOR if temporal[s] else 1.0)
+        factor = factor.to(p.sd_cm.dtype).view(-1, 1, 1)
+        w = torch.where(p.found.view(-1, 1, 1), (p.sd_cm * factor).clamp_min(1e-6) ** -2, torch.zeros_like(p.sd_cm))
+        weights.append(w)
+        reliefs.append(torch.where(joined.view(-1, 1, 1), detrended(p.relief_cm, w, options.get("grid", GEOMETRY_GRID)),
+                                   p.relief_cm))
+    w = torch.stack(weights)
     total = w.sum(0)
-    relief = (w * torch.stack([p.relief_cm for p in parts])).sum(0) / total.clamp_min(1e-12)
+    relief = (w * torch.stack(reliefs)).sum(0) / total.clamp_min(1e-12)
     ok = total > 0
     return Relief(torch.where(ok, relief, torch.zeros_like(relief)),
                   torch.where(ok, total.clamp_min(1e-12) ** -0.5, torch.full_like(relief, float("inf"))),
                   torch.stack([p.found for p in parts]).any(0))
+
+
+def detrended(relief: torch.Tensor, weight: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
+    """[B, nz, nx] ``relief`` less its plane a + b x + c z fitted by least squares with the
+    per-cell ``weight`` [B, nz, nx] (frames with no weight are returned as they are)."""
+    x, z = (torch.as_tensor(v, dtype=relief.dtype, device=relief.device).reshape(-1) for v in grid.centres())
+    A = torch.stack([torch.ones_like(x), x, z], 1)  # [n, 3]
+    out = []
+    for r, w in zip(relief.reshape(relief.shape[0], -1), weight.reshape(weight.shape[0], -1).to(relief.dtype)):
+        if not bool((w > 0).any()):
+            out.append(r)
+            continue
+        N = A.T @ (A * w[:, None])
+        beta = torch.linalg.lstsq(N, A.T @ (w * r)).solution
+        out.append(r - A @ beta)
+    return torch.stack(out).view(relief.shape)
 
 
 def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, grid, node, lam, level, iterations,
