@@ -326,7 +326,7 @@ def test_the_next_view_joins_the_stereo_relief_less_its_own_plane():
     left = render(R_VERT2CAM, np.zeros(3), _bump, box=BOX)
     right = render(R_VERT2CAM, np.array([-BASELINE_M, 0.0, 0.0]), _bump, box=BOX)
     ahead = np.array([0.0, 0.0, 0.6])  # the next camera, 0.6 m ahead
-    nxt = render(R_VERT2CAM, -ahead, _bump, box=(0, 130, 960, 528))
+    nxt = render(R_VERT2CAM, -ahead, _bump, box=(60, 200, 900, 528), ss=1)
     K, Rv = tensors(K_RSRD, R_VERT2CAM)
     R = torch.eye(3)[None, None].repeat(1, 2, 1, 1)
     T = torch.tensor([[[-BASELINE_M, 0.0, 0.0], list(-ahead)]], dtype=torch.float32)
