@@ -24,9 +24,10 @@ views also measure the shape about the plane (``sweep.align_relief``), and the r
 the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``); the uncertainty then weighs
 both spreads down to their errors' scale and takes their disagreement in (``mixed_relief_sd``).
 A frame no source measures (no previous frame, a view that sees none of the ROI) keeps the
-mono prediction exactly, and the sweep's log says why, frame by frame. The mono net gets the frame resized to its input
-size; the sweep matches it as given (the full resolution in ``bevgs eval --sources``, the
-model's input scale with ``--novel-views``: ``SweepRoad``'s ``image_scale``).
+mono prediction exactly, and the sweep's log says why, frame by frame. The mono net gets the
+frame resized to its input size; the sweep matches it as given (the full resolution in
+``bevgs eval --sources``, the model's input scale with ``--novel-views``: ``SweepRoad``'s
+``image_scale``).
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ class SweepPlaneGeometry(nn.Module):
                 views = (plane_map(coef) + sw["relief_cm"]).float()
                 mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
                 has = sw["relief_found"].view(-1, 1, 1)
-                fused_sd = torch.where(has, mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float()), fused_sd)
+                mixed_sd = mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float())
+                fused_sd = torch.where(has, mixed_sd, fused_sd)
                 fused = torch.where(has, mixed, fused)
             return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
                     "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
