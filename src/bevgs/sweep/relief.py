@@ -47,7 +47,9 @@ RIDGE = 1e-3
 #: RTK INS, no learning) ``right`` + ``next`` at 2.0 gave AAE 0.422 against 0.424 cm and plane-free
 #: 0.320 against 0.338 (1.0: 0.465; 4.0, its plane kept: 0.422 / 0.328), on a check set (seed 9303,
 #: 18 frames) 0.386 against 0.407 with RTK records and 0.363 against 0.388 with exact ones.
-#: ``prev`` sees it coarser, and joined so it made the tuning split worse (0.456 cm).
+#: With the shipped model and its relief mixed in, 1.5 / 2.0 / 3.0 gave 0.3920 / 0.3911 / 0.3918 cm
+#: on the tuning split. ``prev`` sees it coarser, and joined so it made the tuning split worse
+#: (0.456 cm).
 JOINING_TEMPORAL = ("next",)
 JOINING_SD_FACTOR = 2.0
 #: Newton steps of each ray's intersection with the surface, the least share of the plane's
