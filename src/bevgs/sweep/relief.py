@@ -174,8 +174,11 @@ def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, 
         factor = factor.to(p.sd_cm.dtype).view(-1, 1, 1)
         w = torch.where(p.found.view(-1, 1, 1), (p.sd_cm * factor).clamp_min(1e-6) ** -2, torch.zeros_like(p.sd_cm))
         weights.append(w)
-        reliefs.append(torch.where(joined.view(-1, 1, 1), detrended(p.relief_cm, w, options.get("grid", GEOMETRY_GRID)),
-                                   p.relief_cm))
+        if bool(joined.any()):
+            own_plane_out = detrended(p.relief_cm, w, options.get("grid", GEOMETRY_GRID))
+            reliefs.append(torch.where(joined.view(-1, 1, 1), own_plane_out, p.relief_cm))
+        else:
+            reliefs.append(p.relief_cm)
     w = torch.stack(weights)
     total = w.sum(0)
     relief = (w * torch.stack(reliefs)).sum(0) / total.clamp_min(1e-12)
@@ -190,15 +193,11 @@ def detrended(relief: torch.Tensor, weight: torch.Tensor, grid=GEOMETRY_GRID) ->
     per-cell ``weight`` [B, nz, nx] (frames with no weight are returned as they are)."""
     x, z = (torch.as_tensor(v, dtype=relief.dtype, device=relief.device).reshape(-1) for v in grid.centres())
     A = torch.stack([torch.ones_like(x), x, z], 1)  # [n, 3]
-    out = []
-    for r, w in zip(relief.reshape(relief.shape[0], -1), weight.reshape(weight.shape[0], -1).to(relief.dtype)):
-        if not bool((w > 0).any()):
-            out.append(r)
-            continue
-        N = A.T @ (A * w[:, None])
-        beta = torch.linalg.lstsq(N, A.T @ (w * r)).solution
-        out.append(r - A @ beta)
-    return torch.stack(out).view(relief.shape)
+    r, w = relief.reshape(relief.shape[0], -1), weight.reshape(weight.shape[0], -1).to(relief.dtype)
+    N = torch.einsum("ni,bn,nj->bij", A, w, A)
+    beta = torch.linalg.lstsq(N, torch.einsum("ni,bn->bi", A, w * r)[..., None]).solution[..., 0]
+    has = (w > 0).any(1, keepdim=True)
+    return torch.where(has, r - beta @ A.T, r).view(relief.shape)
 
 
 def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, grid, node, lam, level, iterations,
