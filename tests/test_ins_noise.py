@@ -10,7 +10,8 @@ from bevgs.data.manifest import MANIFEST
 from bevgs.data.rsrd import load_index
 from bevgs.data.synth import (FRAME_DT, SynthConfig, calibration_for, config_from_manifest, ins_errors, make_sequence,
                               parse_ins_noise, sequence_records, write_dataset)
-from bevgs.data.synth.truth import INS_NOISE_CHANNELS, INS_NOISE_SIGMAS, INS_NOISE_STREAM, INS_NOISE_TAU_S
+from bevgs.data.synth.truth import (INS_NOISE_CHANNELS, INS_NOISE_SIGMAS, INS_NOISE_STREAM, INS_NOISE_TAU_S,
+                                    ins_noise_model)
 
 PHI = np.exp(-FRAME_DT / INS_NOISE_TAU_S)
 POSE_KEYS = ("lon", "lat", "alt", "yaw", "pitch", "roll")
@@ -167,21 +168,73 @@ def _files(root):
 
 
 @pytest.mark.slow
-def test_noise_changes_only_the_index_records(on_and_off):
+def test_noise_leaves_the_images_and_moves_the_gt_into_the_records_frame(on_and_off):
     root, small = on_and_off
     files = _files(root / "on")
     assert files == _files(root / "off")
     index = [f for f in files if f.parts[0] == "filenames"]
     assert len(index) == 2 and any(f.suffix == ".pcd" for f in files)
     for rel in files:
-        if rel in index or rel.name == MANIFEST:
+        if rel in index or rel.name == MANIFEST or rel.suffix == ".pcd" or rel.parts[0] == "preprocessed":
             continue
-        assert (root / "on" / rel).read_bytes() == (root / "off" / rel).read_bytes(), rel  # images, GT, LiDAR, calib
+        assert (root / "on" / rel).read_bytes() == (root / "off" / rel).read_bytes(), rel  # images, calib
     for rel in index:
         on, off = load_index(root / "on" / rel), load_index(root / "off" / rel)
         assert len(on) == len(off) == 1
         differ = {k for k in on[0] if on[0][k] != off[0][k]}
         assert differ == set(POSE_KEYS)
+
+
+def _gt(root, time):
+    from bevgs.data.rsrd import load_gt
+
+    (path,) = (root / "preprocessed").rglob(f"{time}.pkl")
+    return load_gt(path)
+
+
+@pytest.mark.slow
+def test_the_gt_is_the_true_surface_in_the_vertical_frame_its_record_gives(on_and_off):
+    """RSRD bins each cloud in the frame's R_cam2vert from its INS record: a record's attitude
+    error tilts the GT's frame, as it tilts the frame a reader predicts in."""
+    root, small = on_and_off
+    cfg = SynthConfig(**small)
+    calib = calibration_for(make_sequence(0, cfg).date_index, cfg.seed, cfg)
+    rel = sorted((root / "on" / "filenames").rglob("*.pkl"))
+    for path in rel:
+        (on,), (off,) = load_index(path), load_index(root / "off" / path.relative_to(root / "on"))
+        gt_on, mask_on = _gt(root / "on", on["time"])
+        gt_off, mask_off = _gt(root / "off", off["time"])
+        assert (mask_on == mask_off).all()
+        # the off frame's surface points carried into the record's vertical frame
+        C_on = np.linalg.inv(F.ins_pose(on, calib["R"])[2])
+        C_off = np.linalg.inv(F.ins_pose(off, calib["R"])[2])
+        x, z = F.GEOMETRY_GRID.centres()
+        p = np.stack([x, F.elevation_to_y(gt_off), z], -1)[mask_off]
+        q = p @ (C_on @ C_off.T).T
+        moved = gt_on[mask_on] - gt_off[mask_off]
+        expected = F.y_to_elevation(q[:, 1]) - gt_off[mask_off]
+        assert np.abs(moved).mean() > 0.02  # the records' attitude error shows in the GT
+        off_by = np.abs(moved - expected)  # the points move by millimetres along the road, too
+        assert np.median(off_by) < 0.02 * np.median(np.abs(moved)) and np.mean(off_by) < 0.1 * np.mean(np.abs(moved))
+
+
+@pytest.mark.slow
+def test_preprocess_rebuilds_the_gt_of_noisy_records(on_and_off, tmp_path):
+    import shutil
+
+    from bevgs.data.preprocess import preprocess_dataset
+    from bevgs.data.rsrd import load_gt
+
+    root = tmp_path / "on"
+    shutil.copytree(on_and_off[0] / "on", root)
+    before = {p.name: load_gt(p) for p in (root / "preprocessed").rglob("*.pkl")}
+    shutil.rmtree(root / "preprocessed")
+    assert preprocess_dataset(root)["written"] == len(before) == 2
+    for p in (root / "preprocessed").rglob("*.pkl"):
+        gt, mask = load_gt(p)
+        gt0, mask0 = before[p.name]
+        assert (mask == mask0).all()
+        np.testing.assert_allclose(gt[mask], gt0[mask], atol=2e-3)
 
 
 @pytest.mark.slow
@@ -236,3 +289,26 @@ def test_the_reference_set_keeps_exact_records():
     from bevgs.eval.reference import REFERENCE_SET
 
     assert SynthConfig(**REFERENCE_SET).ins_noise == 0.0
+
+
+def test_a_noisy_set_written_before_the_gt_followed_the_records_warns_and_is_not_resumed(synth_root, tmp_path):
+    import shutil
+
+    from bevgs.data import RSRDDataset
+    from bevgs.data.manifest import GT_FRAME, stale_gt_warning
+
+    assert stale_gt_warning(synth_root) is None
+    assert json.loads((synth_root / MANIFEST).read_text())[GT_FRAME] == "exact"
+    root = tmp_path / "old"
+    shutil.copytree(synth_root, root)
+    settings = json.loads((root / MANIFEST).read_text())
+    del settings[GT_FRAME]
+    assert stale_gt_warning(root) is None  # exact records: the true frame is the records'
+    settings["ins_noise"] = 1.0
+    settings["ins_noise_model"] = ins_noise_model(SynthConfig())
+    (root / MANIFEST).write_text(json.dumps(settings))
+    with pytest.warns(UserWarning, match=r"synth.json: this synthetic dataset's GT is in the cameras' true vertical"):
+        RSRDDataset(root, "train")
+    cfg = config_from_manifest(settings, 2)
+    with pytest.raises(ValueError, match="written before the GT followed the vertical frame of its INS records"):
+        write_dataset(root, cfg)

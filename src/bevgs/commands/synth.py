@@ -49,8 +49,9 @@ def register(sub):
                         "position 1 cm horizontal (east and north) and 2 cm vertical, each drifting slowly "
                         "(first-order Gauss-Markov, time constant 10 s), so consecutive frames differ by a "
                         "fraction of that; off: exact records (the data written before this option); a number: "
-                        "the rtk errors times it. Images, GT and point clouds are the truth at any level, and "
-                        "the level is in the dataset's synth.json")
+                        "the rtk errors times it. The images are the truth at any level; the GT and point clouds "
+                        "are binned in the vertical frame each frame's record gives, as RSRD's are; the level is in "
+                        "the dataset's synth.json")
     p.add_argument("--texture-filter", choices=["prefilter", "fade"], default="prefilter",
                    help="how the broad look's road texture meets pixels larger than its grain: prefilter "
                         "(default): each noise octave averaged over the pixel's footprint on the road, so distant "

@@ -15,6 +15,7 @@ Image folders are looked up under ``<root>/<split>/<sequence>`` first and then u
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from ..fileio import safe_pickle_load
 from .. import validate as V
 from . import safe_paths as SP
 from .ins import read_ins_file
+from .manifest import stale_gt_warning
 from ..frames import (GEOMETRY_GRID, StereoCamera, frame_relative_pose, ins_pose, scale_intrinsics,
                       valid_elevation_mask)
 
@@ -260,6 +262,9 @@ class RSRDDataset(torch.utils.data.Dataset):
         self.skipped = SkipReport()
         self._calib: dict[str, Calibration] = {}
         self.frames = self._index()
+        stale = stale_gt_warning(self.layout.root) if self.layout.root is not None else None
+        if stale:
+            warnings.warn(stale, stacklevel=2)
 
     # -- indexing
     def _index(self) -> list[Frame]:

@@ -1,6 +1,7 @@
 """The truth a frame is written with: the GT elevation (the mean of the true surface over
-each cell of the frame's vertical frame), the LiDAR-like point cloud it is built from, and
-the INS record of the frame, exact or with the errors of an RTK-grade unit."""
+each cell of the frame's vertical frame, the one its INS record gives), the LiDAR-like point
+cloud it is built from, and the INS record of the frame, exact or with the errors of an
+RTK-grade unit."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import torch
 
 from ...frames import (GEOMETRY_GRID, REF_PLANE_Y, RSRD_DEG2RAD, cam2vert, enu_to_lla, ins_angles,
-                       ins_angles_for_camera, rot_z, y_to_elevation)
+                       ins_angles_for_camera, ins_pose, rot_z, y_to_elevation)
 from .config import FRAME_DT, SynthConfig, calibration_for
 from .poses import FramePose, Sequence
 from .scene import RoadScene
@@ -27,10 +28,27 @@ INS_NOISE_TAU_S = 10.0
 INS_NOISE_STREAM = 2
 
 
-def surface_in_vertical(scene: RoadScene, pose: FramePose, x: np.ndarray, z: np.ndarray, iters: int = 4):
+def vertical_from_road(pose: FramePose, attitude=None) -> np.ndarray:
+    """[3, 3] road frame -> the frame's vertical frame: the camera's own (``pose``) or, with
+    ``attitude`` (pitch, roll rad), the one a record with that camera attitude gives."""
+    return pose.vert_from_road() if attitude is None else cam2vert(*attitude) @ pose.cam_from_road()
+
+
+def recorded_attitude(record: dict, calib: dict, exact: bool):
+    """The camera (pitch, roll) that RSRD's pose formula reads from ``record`` (``frames.ins_pose``),
+    or None where the record is ``exact`` (it recovers the pose's own). The GT and the point
+    cloud live in this vertical frame: RSRD's GT is binned from the point cloud in each
+    frame's R_cam2vert from its INS record (docs/rsrd_layout.md), so the record's attitude
+    error tilts the GT's frame as it tilts the frame every reader predicts in."""
+    return None if exact else ins_pose(record, np.asarray(calib["R"]))[:2]
+
+
+def surface_in_vertical(scene: RoadScene, pose: FramePose, x: np.ndarray, z: np.ndarray, iters: int = 4,
+                        attitude=None):
     """Vertical-frame y of the surface under vertical-frame (x, z) points: intersect
-    the vertical-frame y axis through each point with the height field."""
-    V = torch.as_tensor(pose.vert_from_road(), dtype=torch.float64)
+    the vertical-frame y axis through each point with the height field (the vertical frame
+    of ``vertical_from_road``)."""
+    V = torch.as_tensor(vertical_from_road(pose, attitude), dtype=torch.float64)
     C = torch.as_tensor(pose.centre, dtype=torch.float64)
     xt = torch.as_tensor(x, dtype=torch.float64)
     zt = torch.as_tensor(z, dtype=torch.float64)
@@ -56,17 +74,18 @@ def lidar_mask(rng, shape=GEOMETRY_GRID.shape) -> np.ndarray:
     return keep
 
 
-def frame_ground_truth(scene: RoadScene, pose: FramePose, rng):
+def frame_ground_truth(scene: RoadScene, pose: FramePose, rng, attitude=None):
     """(ele_gt [164, 64] float32 cm, ele_mask [164, 64] bool, samples [N, 3] vertical frame).
 
-    ``samples`` are the 4 x 4 surface points per valid cell whose mean is the GT."""
+    ``samples`` are the 4 x 4 surface points per valid cell whose mean is the GT, in the
+    vertical frame of ``attitude`` (``recorded_attitude``; None: the camera's own)."""
     g = GEOMETRY_GRID
     s = GT_SUBSAMPLES
     offs = (np.arange(s) + 0.5) / s * g.cell
     xs = (g.x_min + np.arange(g.nx)[:, None] * g.cell + offs[None]).reshape(-1)  # [nx*s]
     zs = (g.z_max - np.arange(g.nz)[:, None] * g.cell - offs[None]).reshape(-1)  # [nz*s], far first
     Z, X = np.meshgrid(zs, xs, indexing="ij")
-    Y = surface_in_vertical(scene, pose, X, Z)
+    Y = surface_in_vertical(scene, pose, X, Z, attitude=attitude)
     cell_mean = Y.reshape(g.nz, s, g.nx, s).mean(axis=(1, 3))
     elevation = y_to_elevation(cell_mean).astype(np.float32)
     mask = lidar_mask(rng) & (elevation > -20) & (elevation < 20)
@@ -84,10 +103,11 @@ def clutter_points(rng, n: int = 4000) -> np.ndarray:
     return np.concatenate([far, side, above])
 
 
-def vertical_to_lidar(points_vert: np.ndarray, pose: FramePose, calib: dict) -> np.ndarray:
-    """[N, 3] points of the frame's vertical frame in the LiDAR frame (``calib``'s R, T), as
-    the frame's point cloud holds them."""
-    p_cam = points_vert @ np.linalg.inv(cam2vert(pose.pitch, pose.roll)).T
+def vertical_to_lidar(points_vert: np.ndarray, pose: FramePose, calib: dict, attitude=None) -> np.ndarray:
+    """[N, 3] points of the frame's vertical frame (that of ``attitude``, as in
+    ``frame_ground_truth``) in the LiDAR frame (``calib``'s R, T), as the frame's point cloud
+    holds them."""
+    p_cam = points_vert @ np.linalg.inv(cam2vert(*((pose.pitch, pose.roll) if attitude is None else attitude))).T
     return (p_cam - np.asarray(calib["T"])) @ np.asarray(calib["R"])  # R^T (p - T), row form
 
 

@@ -15,14 +15,14 @@ import torch
 from ...fileio import atomic_save_image, atomic_save_pickle, atomic_write_text
 from ...frames import REF_PLANE_Y
 from ...rig import RSRD_RIG
-from ..manifest import MANIFEST
+from ..manifest import GT_FRAME, MANIFEST, gt_vertical_frame
 from ..pcd import write_pcd
 from ..rsrd import RSRDLayout
 from .config import FOCAL_LENGTH_PX, SynthConfig, calibration_for
 from .poses import FramePose, Sequence, make_sequence
 from .raycast import render
 from .truth import (INS_NOISE_CHANNELS, clutter_points, frame_ground_truth, ins_errors, ins_noise_model, ins_record,
-                    vertical_to_lidar)
+                    recorded_attitude, vertical_to_lidar)
 
 #: Settings a manifest written before they existed stands for (the generator then).
 LEGACY_SETTINGS = {"pose": "free", "camera_height": REF_PLANE_Y, "suspension": True, "ins_noise": 0.0,
@@ -38,6 +38,7 @@ def manifest_settings(cfg: SynthConfig) -> dict:
     settings = {k: v for k, v in asdict(cfg).items() if k != "sequences"}
     settings["pitch_range"] = list(settings["pitch_range"])
     settings["ins_noise_model"] = ins_noise_model(cfg)
+    settings[GT_FRAME] = "record" if cfg.ins_noise else "exact"
     return settings
 
 
@@ -46,6 +47,7 @@ def config_from_manifest(d: dict, sequences: int) -> SynthConfig:
     d = {**LEGACY_SETTINGS, **d}
     d["pitch_range"] = tuple(d["pitch_range"])
     d.pop("ins_noise_model")  # follows from ins_noise (``_check_manifest`` holds them together)
+    d.pop(GT_FRAME, None)  # so does the GT's frame
     return SynthConfig(sequences=sequences, **d)
 
 
@@ -54,9 +56,13 @@ def _check_manifest(out: Path, cfg: SynthConfig) -> None:
     settings = manifest_settings(cfg)
     path = out / MANIFEST
     if path.exists():
-        old = {**LEGACY_SETTINGS, **json.loads(path.read_text())}
+        old = json.loads(path.read_text())
+        old = {**LEGACY_SETTINGS, **old, GT_FRAME: gt_vertical_frame(old)}
         diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if diff:
+            if set(diff) == {GT_FRAME}:
+                raise ValueError(f"{out} was written before the GT followed the vertical frame of its INS records "
+                                 "(its GT is in the cameras' true one); write the dataset again in another directory")
             k = "pose" if "pose" in diff else next(iter(diff))  # the pose model decides the others' defaults
             was, now = diff[k]
             raise ValueError(f"{out} was generated with other settings ({k}: {was!r} there, {now!r} now); "
@@ -183,9 +189,10 @@ def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
     errors = ins_errors(cfg, s, len(seq.poses))  # None: exact records
     records = []
     for k, pose in enumerate(seq.poses):
-        _write_frame(layout, seq, pose, seq_splits[k // cfg.chunk], calib, cfg, rng, gen)
         error = None if errors is None else dict(zip(INS_NOISE_CHANNELS, errors[k]))
         records.append(ins_record(seq, pose, calib, error))
+        attitude = recorded_attitude(records[-1], calib, exact=error is None)
+        _write_frame(layout, seq, pose, seq_splits[k // cfg.chunk], calib, cfg, rng, gen, attitude)
         yield k
     # index chunks last: their presence marks the sequence as complete
     for c, path in enumerate(index_paths):
@@ -193,16 +200,18 @@ def _write_sequence(out, s: int, cfg: SynthConfig, seq_splits, index_paths):
 
 
 def _write_frame(layout: RSRDLayout, seq: Sequence, pose: FramePose, split: str, calib: dict, cfg: SynthConfig,
-                 rng, gen: torch.Generator) -> None:
+                 rng, gen: torch.Generator, attitude=None) -> None:
     """One frame's images, GT (under ``split``) and point cloud; ``gen`` draws the images'
-    noise, ``rng`` the GT's LiDAR mask and the clutter."""
+    noise, ``rng`` the GT's LiDAR mask and the clutter. The images are the true camera's; the
+    GT and the point cloud are in the vertical frame of the record's camera ``attitude``
+    (``truth.recorded_attitude``; None: the true one), as RSRD's are."""
     left, right = render_frame(seq, pose, calib, cfg, gen)
     quality = seq.scene.look.jpeg_quality or cfg.jpeg_quality  # the broad look draws its own
     for side, image in (("left", left), ("right", right)):  # images of every split live under train/
         atomic_save_image(layout.image_path("train", seq.name, pose.time, side), image, quality)
-    gt, mask, samples = frame_ground_truth(seq.scene, pose, rng)
+    gt, mask, samples = frame_ground_truth(seq.scene, pose, rng, attitude)
     atomic_save_pickle(layout.gt_path(split, pose.time), [gt, mask])
     if cfg.pcd:
         pts = np.concatenate([samples, clutter_points(rng)])
-        write_pcd(layout.pcd_path("train", seq.name, pose.time), vertical_to_lidar(pts, pose, calib),
+        write_pcd(layout.pcd_path("train", seq.name, pose.time), vertical_to_lidar(pts, pose, calib, attitude),
                   cfg.pcd_binary)
