@@ -149,11 +149,14 @@ def test_the_sweep_plane_model_weighs_the_direct_plane_against_its_own():
 
 
 def test_the_sweep_plane_model_mixes_the_views_relief_and_its_uncertainty():
-    """``readout="relief"``: the network's relief and the views' mixed on the weighed plane,
-    the uncertainty ``mixed_relief_sd`` of the two."""
+    """``readout="relief"``: the views' surface split into its least-squares plane and its
+    shape; that plane weighed against the network's with ``VIEWS_SURFACE_COV_SHARE`` of the
+    views' covariance, the two shapes mixed on it, the uncertainty ``mixed_relief_sd`` of the
+    two."""
     from bevgs.model.baselines import plane_coefficients
     from bevgs.model.inputs import run_model
-    from bevgs.model.sweep_plane import MONO_RELIEF_WEIGHT, SweepPlaneGeometry, mixed_relief_sd, weigh_planes
+    from bevgs.model.sweep_plane import (MONO_RELIEF_WEIGHT, VIEWS_SURFACE_COV_SHARE, SweepPlaneGeometry,
+                                          mixed_relief_sd, weigh_planes)
     from test_sweep import _StubMono
 
     box = (0, 120, 960, 528)
@@ -172,9 +175,14 @@ def test_the_sweep_plane_model_mixes_the_views_relief_and_its_uncertainty():
     m = mono(left[None], K, Rv)
     e = m["elevation"]
     own = plane_coefficients(e, torch.ones_like(e, dtype=torch.bool))
-    coef, cov = weigh_planes(own, sweep["plane_coef"], sweep["plane_cov"])
+    relief = sweep["relief_cm"].double()
+    r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool))
+    assert float(SW.plane_map(r_plane).abs().max()) > 0.01  # the bump's relief has a plane of its own
+    coef, cov = weigh_planes(own, sweep["plane_coef"] + r_plane, VIEWS_SURFACE_COV_SHARE * sweep["plane_cov"])
+    torch.testing.assert_close(out["plane_coef"], coef)
     plane = SW.plane_map(coef).float()
-    on_plane, views = e - SW.plane_map(own).float() + plane, plane + sweep["relief_cm"].float()
+    on_plane = e - SW.plane_map(own).float() + plane
+    views = plane + (relief - SW.plane_map(r_plane)).float()
     w = MONO_RELIEF_WEIGHT
     torch.testing.assert_close(out["elevation"], w * on_plane + (1 - w) * views, atol=2e-3, rtol=0)
     sd = mixed_relief_sd(m["uncertainty"], SW.plane_sd_map(cov).float(), on_plane, views, sweep["relief_sd"].float())

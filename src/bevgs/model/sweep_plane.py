@@ -20,8 +20,9 @@ on a tuning split), so that a frame the views measure poorly (a faint, fine-grai
 keeps most of the mono plane: ``plane`` is that weighted mean and ``plane_sd`` its sd. With
 ``readout="plane"`` the score volume's best plane replaces the mono plane outright, with its
 sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). With ``readout="relief"`` the
-views also measure the shape about the plane (``sweep.align_relief``), and the relief is
-the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``); the uncertainty then weighs
+views also measure the shape about the plane (``sweep.align_relief``): their surface's own
+plane (the plane with the relief's least-squares plane) is weighed against the network's, and
+the shape on it is the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``); the uncertainty then weighs
 both spreads down to their errors' scale and takes their disagreement in (``mixed_relief_sd``).
 A frame no source measures (no previous frame, a view that sees none of the ROI) keeps the
 mono prediction exactly, and the sweep's log says why, frame by frame. The mono net gets the
@@ -42,12 +43,21 @@ from .inputs import resized_prediction
 
 #: Second moment (cm^2; a + b x + c z, x and z in m) of the shipped model's plane error (its
 #: prediction's least-squares plane less the GT's), over the 30 frames of the tuning split
-#: (``data/tx_tune``: ``bevgs synth --seed 9001``, 3 drives, realistic INS): the mono plane's
-#: covariance in the inverse-covariance weighting of the two planes.
-MONO_PLANE_COV = ((0.49709, 0.07317, -0.09155),
-                  (0.07317, 0.13462, 0.00058),
-                  (-0.09155, 0.00058, 0.2018))
+#: (``data/tx_tune``: ``bevgs synth --seed 9001``, 3 drives, realistic INS; the GT in the
+#: records' vertical frame, 2026-12-21): the mono plane's covariance in the inverse-covariance
+#: weighting of the two planes.
+MONO_PLANE_COV = ((0.49732, 0.05629, -0.09085),
+                  (0.05629, 0.12889, 0.00105),
+                  (-0.09085, 0.00105, 0.18951))
 
+#: With the views' relief (``readout="relief"``), the share of the views' plane covariance that
+#: their surface's plane (the plane and the relief's own least-squares plane) is weighed with
+#: against the network's: the relief, aligned on the same pixels, corrects the plane's tilt and
+#: offset where the relief the plane alone cannot follow had pulled it. Chosen on the tuning
+#: split (30 frames, ``right``): AAE 0.2986 cm at 0.25 against 0.3104 at 1 (0.09: 0.3033,
+#: 0.56: 0.3011); the relief's plane added to the plane weighed with the full covariance, as
+#: before, gave 0.3245.
+VIEWS_SURFACE_COV_SHARE = 0.25
 
 #: The network's share of the relief where the views measure one too (``readout="relief"``):
 #: on the tuning split (15 frames, ``right``) 0.5 gave the lowest AAE (0.397 cm, against
@@ -58,11 +68,11 @@ MONO_RELIEF_WEIGHT = 0.5
 #: relief sd that the uncertainty keeps. On the views' plane most of the network's spread (the
 #: plane it cannot see) is gone, and the relief's sd from its normal matrix (median 4-5 cm)
 #: overstates its error many times. Chosen on the tuning split (``data/tx_tune``, 30 frames,
-#: ``right``): Spearman rho 0.470 and rms of error / sd 1.03 (the spread before: rho 0.328 and
-#: rms 0.37, its mean 1.70 cm against an rms error of 0.73); rho was within 0.01 of it for
-#: shares 0.2-0.4 and 0.1-0.2.
+#: ``right``; the GT in the records' frame, ``VIEWS_SURFACE_COV_SHARE``): Spearman rho 0.498
+#: and rms of error / sd 1.15 (0.28 / 0.14: rho 0.481, rms 1.02; 0.28 / 0.03: 0.494; 0.35 /
+#: 0.05: 0.491; 0.2 / 0.1: 0.493).
 MONO_SPREAD_SHARE = 0.28
-VIEWS_SPREAD_SHARE = 0.14
+VIEWS_SPREAD_SHARE = 0.07
 
 
 def mixed_relief_sd(mono_sd, plane_sd, mono_relief, views_relief, views_sd, weight=MONO_RELIEF_WEIGHT,
@@ -127,6 +137,21 @@ class SweepPlaneGeometry(nn.Module):
         self.mono.eval()
         return self
 
+    @staticmethod
+    def _mixed(e, sd, own, sw):
+        """(plane coef, elevation, uncertainty) of the relief read-out: the views' surface (their
+        plane and the relief aligned about it) split into its least-squares plane and its shape;
+        that plane weighed against the network's (``VIEWS_SURFACE_COV_SHARE``), and the two
+        shapes mixed on it (``MONO_RELIEF_WEIGHT``)."""
+        relief = sw["relief_cm"].double()
+        r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool)).double()
+        coef, cov = weigh_planes(own, sw["plane_coef"].double() + r_plane, VIEWS_SURFACE_COV_SHARE * sw["plane_cov"])
+        plane = plane_map(coef)
+        fused = (e + plane - plane_map(own)).float()
+        views = (plane + relief - plane_map(r_plane)).float()
+        mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
+        return coef, mixed, mixed_relief_sd(sd, plane_sd_map(cov).float(), fused, views, sw["relief_sd"].float())
+
     @torch.no_grad()
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
         mono = resized_prediction(self.mono, self.image_size, image, K, R_vert2cam, R_l2c, prior_offset_cm)
@@ -141,12 +166,11 @@ class SweepPlaneGeometry(nn.Module):
             plane_sd = plane_sd_map(cov).float()
             fused_sd = torch.sqrt(sd ** 2 + plane_sd ** 2)
             if "relief_cm" in sw:  # the views' relief and the network's, mixed
-                views = (plane_map(coef) + sw["relief_cm"]).float()
-                mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
-                has = sw["relief_found"].view(-1, 1, 1)
-                mixed_sd = mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float())
-                fused_sd = torch.where(has, mixed_sd, fused_sd)
-                fused = torch.where(has, mixed, fused)
+                has = sw["relief_found"]
+                r_coef, mixed, mixed_sd = self._mixed(e, sd, own, sw)
+                coef = torch.where(has[:, None], r_coef, coef)
+                fused_sd = torch.where(has.view(-1, 1, 1), mixed_sd, fused_sd)
+                fused = torch.where(has.view(-1, 1, 1), mixed, fused)
             return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
                     "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
                     "prior": sw["prior"], "sweep_frames": sw["sweep_frames"], "plane_coef": coef}
