@@ -87,7 +87,7 @@ def mixed_relief_sd(mono_sd, plane_sd, mono_relief, views_relief, views_sd, weig
 
     A cell no view's relief measures (``views_sd`` inf) takes the network's spread in its
     place. On the test split it ranks the errors better than the spread before (rho 0.38 ->
-    0.45, ``docs/results.md``)."""
+    0.45; 0.50 with the GT in the records' frame and the surface plane, ``docs/results.md``)."""
     views_sd = torch.where(torch.isfinite(views_sd), views_sd, mono_sd)
     w, d2 = weight, (mono_relief - views_relief) ** 2
     return torch.sqrt(plane_sd ** 2 + (w * mono_share * mono_sd) ** 2 + ((1 - w) * views_share * views_sd) ** 2
