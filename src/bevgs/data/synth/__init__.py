@@ -25,9 +25,11 @@ on by default) the errors of an RTK-grade INS are added to the records' lon, lat
 alt, yaw, pitch and roll (``truth.INS_NOISE_SIGMAS``): each channel drifts as a
 first-order Gauss-Markov process with time constant ``truth.INS_NOISE_TAU_S``, so the
 error between consecutive frames is a fraction of the absolute one. The errors
-come from their own random stream: the images, GT and point clouds are the truth
-and do not change with the noise setting. GT is the mean of the true
-surface over each 3 cm cell of the frame's vertical frame, sampled 4 x 4 per
+come from their own random stream: the images are the truth and do not change with
+the noise setting. GT is the mean of the true surface over each 3 cm cell of the
+vertical frame the frame's written record gives (``truth.recorded_attitude``: as
+RSRD's GT, binned in each frame's R_cam2vert from its record, so a record's
+attitude error tilts the GT's frame as it tilts every reader's), sampled 4 x 4 per
 cell; the point cloud holds exactly those samples of the valid cells (plus
 clutter outside the ROI), so ``preprocess`` rebuilds the GT. Everything is
 deterministic from the seed; sequences already written are kept when a run is

@@ -38,7 +38,7 @@ def recorded_attitude(record: dict, calib: dict, exact: bool):
     """The camera (pitch, roll) that RSRD's pose formula reads from ``record`` (``frames.ins_pose``),
     or None where the record is ``exact`` (it recovers the pose's own). The GT and the point
     cloud live in this vertical frame: RSRD's GT is binned from the point cloud in each
-    frame's R_cam2vert from its INS record (docs/rsrd_layout.md), so the record's attitude
+    frame's R_cam2vert from its INS record (docs/data.md), so the record's attitude
     error tilts the GT's frame as it tilts the frame every reader predicts in."""
     return None if exact else ins_pose(record, np.asarray(calib["R"]))[:2]
 
