@@ -86,25 +86,11 @@ class CarPlaneRoad(nn.Module):
         return {"elevation": elevation, "uncertainty": torch.zeros_like(elevation), "h_ref": image.new_zeros(B)}
 
 
-def _plane_design(grid, device) -> torch.Tensor:
-    """[nz * nx, 3] rows (1, x, z) of the grid's cell centres (float64)."""
-    x, z = (torch.as_tensor(v, dtype=torch.float64, device=device) for v in grid.centres())
-    return torch.stack([torch.ones_like(x), x, z], dim=-1).reshape(-1, 3)
-
-
 def plane_coefficients(elevation: torch.Tensor, valid: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     """[B, 3] float64 (a, b, c) of the least-squares planes a + b x + c z of each [B, nz, nx]
     map's valid cells (zeros for a map with fewer than 3 valid cells; NaN outside ``valid``
-    is ignored)."""
-    A = _plane_design(grid, elevation.device)
-    w = valid.reshape(valid.shape[0], -1, 1).double()
-    h = torch.where(valid, elevation, torch.zeros_like(elevation)).reshape(elevation.shape[0], -1, 1).double()
-    AtA = A.T @ (w * A)  # [B, 3, 3]
-    Atb = A.T @ (w * h)  # [B, 3, 1]
-    enough = valid.reshape(valid.shape[0], -1).sum(-1) >= 3
-    eye = torch.eye(3, dtype=torch.float64, device=elevation.device)
-    coef = torch.linalg.solve(torch.where(enough[:, None, None], AtA, eye), Atb)[..., 0]
-    return coef * enough[:, None]
+    is ignored): ``sweep.plane_fit`` with the mask as the weight."""
+    return SW.plane_fit(elevation, valid, grid)
 
 
 def fit_planes(ele_gt: torch.Tensor, valid: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:

@@ -144,7 +144,7 @@ class SweepPlaneGeometry(nn.Module):
         that plane weighed against the network's (``VIEWS_SURFACE_COV_SHARE``), and the two
         shapes mixed on it (``MONO_RELIEF_WEIGHT``)."""
         relief = sw["relief_cm"].double()
-        r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool)).double()
+        r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool))
         coef, cov = weigh_planes(own, sw["plane_coef"].double() + r_plane, VIEWS_SURFACE_COV_SHARE * sw["plane_cov"])
         plane = plane_map(coef)
         fused = (e + plane - plane_map(own)).float()

@@ -45,7 +45,7 @@ can build on the sweep without an import cycle.
 May import: bevgs.frames
 """
 
-from .direct import DirectPlane, align_plane, align_views, combine_planes, grey, plane_map, plane_sd_map
+from .direct import DirectPlane, align_plane, align_views, combine_planes, grey, plane_fit, plane_map, plane_sd_map
 from .relief import Relief, align_relief, align_relief_views
 from .pose import PoseRefinement, refine_rotation
 from .prefilter import DEFAULT_HIGHPASS_SIGMA_PX, highpass
@@ -53,7 +53,7 @@ from .select import DEFAULT_TEMPERATURE, PlaneFit, SweepEstimate, combine_source
 from .sources import MAX_SOURCE_DISTANCE_M, SOURCES, TEMPORAL, check_same_size, parse_sources, stereo_pose
 from .volume import DEFAULT_FINE, DEFAULT_WINDOW, CostVolume, check_window, cost_volume, fine_grid, fine_prior
 
-__all__ = ["align_relief_views", "align_views", "combine_planes", "Relief", "align_relief", "DirectPlane", "align_plane", "grey", "plane_map", "plane_sd_map", "CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
+__all__ = ["align_relief_views", "align_views", "combine_planes", "Relief", "align_relief", "DirectPlane", "align_plane", "grey", "plane_fit", "plane_map", "plane_sd_map", "CostVolume", "cost_volume", "check_window", "fine_grid", "fine_prior", "DEFAULT_FINE", "DEFAULT_WINDOW",
            "SweepEstimate", "combine_sources", "select_heights", "DEFAULT_TEMPERATURE", "PlaneFit", "fit_plane",
            "highpass", "DEFAULT_HIGHPASS_SIGMA_PX", "PoseRefinement",
            "refine_rotation", "SOURCES", "TEMPORAL", "MAX_SOURCE_DISTANCE_M", "parse_sources", "stereo_pose",

@@ -107,6 +107,22 @@ def plane_map(coef: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     return coef[:, 0, None, None] + coef[:, 1, None, None] * x + coef[:, 2, None, None] * z
 
 
+def plane_fit(values: torch.Tensor, weight: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
+    """[B, 3] float64 (a, b, c): the least-squares plane a + b x + c z of each [B, nz, nx] map
+    over ``grid``'s cells, each cell weighted by ``weight`` [B, nz, nx] (a bool mask or
+    weights; what a zero-weight cell holds, NaN too, is ignored); zeros for a map with fewer
+    than 3 weighted cells."""
+    x, z = (torch.as_tensor(v, dtype=torch.float64, device=values.device).reshape(-1) for v in grid.centres())
+    A = torch.stack([torch.ones_like(x), x, z], 1)  # [n, 3]
+    w = weight.reshape(weight.shape[0], -1).double()
+    h = torch.where(w > 0, values.reshape(values.shape[0], -1).double(), torch.zeros_like(w))
+    N = torch.einsum("ni,bn,nj->bij", A, w, A)
+    enough = (w > 0).sum(1) >= 3
+    eye = torch.eye(3, dtype=torch.float64, device=values.device)
+    coef = torch.linalg.solve(torch.where(enough[:, None, None], N, eye), torch.einsum("ni,bn->bi", A, w * h))
+    return coef * enough[:, None]
+
+
 def plane_sd_map(cov: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     """[B, nz, nx] the sd per cell of ``grid`` of a plane of covariance cov [B, 3, 3]."""
     x, z = (torch.as_tensor(v, dtype=cov.dtype, device=cov.device) for v in grid.centres())

@@ -190,14 +190,9 @@ def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, 
 
 def detrended(relief: torch.Tensor, weight: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     """[B, nz, nx] ``relief`` less its plane a + b x + c z fitted by least squares with the
-    per-cell ``weight`` [B, nz, nx] (frames with no weight are returned as they are)."""
-    x, z = (torch.as_tensor(v, dtype=relief.dtype, device=relief.device).reshape(-1) for v in grid.centres())
-    A = torch.stack([torch.ones_like(x), x, z], 1)  # [n, 3]
-    r, w = relief.reshape(relief.shape[0], -1), weight.reshape(weight.shape[0], -1).to(relief.dtype)
-    N = torch.einsum("ni,bn,nj->bij", A, w, A)
-    beta = torch.linalg.lstsq(N, torch.einsum("ni,bn->bi", A, w * r)[..., None]).solution[..., 0]
-    has = (w > 0).any(1, keepdim=True)
-    return torch.where(has, r - beta @ A.T, r).view(relief.shape)
+    per-cell ``weight`` [B, nz, nx] (``direct.plane_fit``; frames with no weight are returned
+    as they are)."""
+    return relief - D.plane_map(D.plane_fit(relief, weight, grid), grid).to(relief.dtype)
 
 
 def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, grid, node, lam, level, iterations,
