@@ -167,7 +167,7 @@ def test_the_sweep_plane_model_mixes_the_views_relief_and_its_uncertainty():
              "R_l2c": Rv @ torch.tensor(F.LEVEL_CAR_FROM_VERTICAL, dtype=torch.float32),
              "baseline": torch.tensor([BASELINE_M]), "time": ["20230317031540.046"]}
     mono = _StubMono()
-    model = SweepPlaneGeometry(mono, (132, 240), sources=("right",), readout="relief").eval()
+    model = SweepPlaneGeometry(mono, (132, 240), sources=("right",), readout="relief", relief_head="none").eval()
     with torch.no_grad():
         out = run_model(model, batch)
         sweep = run_model(model.sweep, batch)
@@ -187,6 +187,16 @@ def test_the_sweep_plane_model_mixes_the_views_relief_and_its_uncertainty():
     torch.testing.assert_close(out["elevation"], w * on_plane + (1 - w) * views, atol=2e-3, rtol=0)
     sd = mixed_relief_sd(m["uncertainty"], SW.plane_sd_map(cov).float(), on_plane, views, sweep["relief_sd"].float())
     torch.testing.assert_close(out["uncertainty"], sd, atol=2e-3, rtol=0)
+    # an untrained relief head (its last layer zero) reads out the same elevation, with its own spread
+    from bevgs.model.relief_head import ReliefHead
+
+    headed = SweepPlaneGeometry(mono, (132, 240), sources=("right",), readout="relief", relief_head=ReliefHead())
+    with torch.no_grad():
+        out_h = run_model(headed.eval(), batch)
+    torch.testing.assert_close(out_h["elevation"], out["elevation"], atol=2e-3, rtol=0)
+    torch.testing.assert_close(out_h["uncertainty"], torch.sqrt(SW.plane_sd_map(cov).float() ** 2
+                                                                + 2 * m["uncertainty"] ** 2), atol=2e-3, rtol=0)
+    assert out_h["relief_features"].shape == (1, 5, *F.GEOMETRY_GRID.shape) and bool(out_h["relief_found"][0])
 
 
 def test_the_mixed_relief_s_uncertainty_takes_the_two_estimates_disagreement_in():

@@ -61,6 +61,9 @@ def register(sub):
     p.add_argument("--sweep-readout", choices=["plane", "cells", "direct", "relief"],
                    help="the sweep rows' read-out and the --sources rows' (as 'bevgs eval --sweep-readout'; default: "
                         "plane for the sweep rows, direct for the --sources rows)")
+    p.add_argument("--relief-head", metavar="FILE|none",
+                   help="the --sources rows with --sweep-readout relief: the learned read-out of the two reliefs "
+                        "(as 'bevgs eval --relief-head'; default: the shipped one)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     add_plane_argument(p, "the extra rows' car-plane prior", old=OLD_TRACK_FLAG,
@@ -167,12 +170,15 @@ def run(args) -> int:
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
     readout = {"readout": args.sweep_readout} if args.sweep_readout else None
+    if args.relief_head and args.sweep_readout != "relief":
+        raise ValueError("--relief-head is the relief read-out's: give --sweep-readout relief")
+    learned_readout = {**readout, "relief_head": args.relief_head} if args.relief_head else readout
     for name, run_dir in runs.items():
         for sources in args.sources:
             row = f"{name}@{'+'.join(sources)}"
             rep = run_geometry_eval(args.data, out / "eval" / row, ckpt=run_dir, preset=preset, split=args.split,
                                     device=device, batch_size=args.eval_batch_size, examples=not args.no_examples,
-                                    sources=sources, sweep_options=readout)
+                                    sources=sources, sweep_options=learned_readout)
             own = next((r for r in rows if r["name"] == name), {})
             rows.append({**_baseline_row(row, rep["arch"], rep), "parameters": own.get("parameters"),
                          "epochs": own.get("epochs"), "train_time_s": own.get("train_time_s"), "run": str(run_dir)})

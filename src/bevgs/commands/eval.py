@@ -57,6 +57,10 @@ def register(sub):
                         "the plane aligned directly on every pixel that sees the grid, no score volume; relief: that "
                         "plane and the shape about it aligned the same way (a model's relief is then the mean of "
                         "its own and the views'; slower)")
+    p.add_argument("--relief-head", metavar="FILE|none",
+                   help="a model with --sources and --sweep-readout relief: the learned read-out that mixes its "
+                        "relief and the views' (a 'bevgs train relief-head' file; default: the shipped one; none: "
+                        "their mean, no learning)")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")
@@ -123,6 +127,10 @@ def sweep_options_of(args) -> dict | None:
         opts["refine_pose"] = True
     if args.sweep_readout:
         opts["readout"] = args.sweep_readout
+    if getattr(args, "relief_head", None):
+        if args.sweep_readout != "relief":
+            raise ValueError("--relief-head is the relief read-out's: give --sweep-readout relief")
+        opts["relief_head"] = args.relief_head
     return opts or None
 
 

@@ -1,5 +1,6 @@
-"""``bevgs train geometry|texture|multiview``: train a branch of BEV-GS (multiview: the multi-view
-geometry's head, ``bevgs.train.multiview``).
+"""``bevgs train geometry|texture|multiview|relief-head``: train a branch of BEV-GS (multiview: the
+multi-view geometry's head, ``bevgs.train.multiview``; relief-head: the learned relief read-out,
+``bevgs.train.relief_head``).
 
 In several processes: ``torchrun --nproc_per_node N -m bevgs.cli train ...``, or
 ``--nproc N``, which starts torchrun on this machine with the same command line
@@ -71,6 +72,7 @@ def register(sub):
     add_nproc_argument(g)
     g.set_defaults(func=run_geometry)
     add_multiview_parser(branches)
+    add_relief_head_parser(branches)
     t = branches.add_parser(
         "texture", help="train the texture branch (geometry frozen) with the colour loss",
         description="Train the texture branch on a frozen geometry run: each step renders the predicted grid "
@@ -130,6 +132,50 @@ def run_multiview(args) -> int:
     best = res["best"] or {}
     print(f"trained {res['epochs']} epochs ({res['steps']} steps, {res['train_time_s']:.0f} s; cache "
           f"{res['cache_seconds']:.0f} s); best epoch {best.get('epoch')}: {Path(args.out) / 'checkpoints' / 'best.pt'}")
+    return 0
+
+
+def add_relief_head_parser(branches) -> None:
+    r = branches.add_parser(
+        "relief-head", help="train the learned relief read-out (the views' relief and the mono net's, mixed)",
+        description="Train the relief head (bevgs.model.relief_head): the relief read-out without learning "
+                    "(the mono net frozen, the views' plane and relief aligned on the images) is run once per "
+                    "training frame and cached under OUT/cache/ (resumable), then the small BEV network alone is "
+                    "trained on the cache (L1 + Laplace NLL, AdamW); the head with the best validation AAE (the "
+                    "held-out drives) is OUT/relief_head.safetensors, for 'bevgs eval --sources S --sweep-readout "
+                    "relief --relief-head'.")
+    r.add_argument("--data", required=True, action="append",
+                   help="dataset root in the RSRD layout (its train split); repeat for more datasets")
+    r.add_argument("--out", required=True, help="run directory")
+    r.add_argument("--geometry", default="shipped",
+                   help="the mono geometry net, frozen: 'shipped' (the shipped model's geometry branch) or a "
+                        "geometry run or checkpoint")
+    r.add_argument("--sources", default="right",
+                   help="the views whose relief the head learns to read, comma-separated (default right)")
+    r.add_argument("--epochs", type=arg_int(1), default=30, help="epochs over the cache (default 30)")
+    r.add_argument("--batch-size", type=arg_int(1), default=8, help="batch size (default 8)")
+    r.add_argument("--lr", type=arg_float(0.0, 1.0, open_lo=True), default=2e-3,
+                   help="AdamW learning rate, cosine decay to lr/20 (default 2e-3)")
+    r.add_argument("--val-drives", type=arg_int(0), default=2,
+                   help="drives held out of training for validation (default 2: the first two by name)")
+    r.add_argument("--seed", type=arg_int(0), default=0, help="seed of the initialisation and the batches")
+    r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    r.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
+    r.set_defaults(func=run_relief_head)
+
+
+def run_relief_head(args) -> int:
+    from ..train.relief_head import train_relief_head
+
+    set_threads(args)
+    res = train_relief_head(args.data[0], args.out, sources=args.sources, geometry=args.geometry,
+                            epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, val_drives=args.val_drives,
+                            seed=args.seed, resume=args.resume, extra_data=tuple(args.data[1:]),
+                            argv=["bevgs", *sys.argv[1:]])
+    best = res["best"] or {}
+    val = best.get("val_aae_cm", float("nan"))
+    print(f"trained {res['epochs_done']} epochs on {res['train_frames']} frames (cache {res['cache_seconds']:.0f} s); "
+          f"best epoch {best.get('epoch')} (validation AAE {val:.4f} cm): {res['head']}")
     return 0
 
 

@@ -135,6 +135,9 @@ def _baseline(name: str, data_root, camera_height: float | None, sources=None, s
     if name in ("car-plane", "warp"):
         model = CarPlaneRoad(height=height)
     elif name == "sweep":
+        if "relief_head" in (sweep_options or {}):
+            raise ValueError("--relief-head mixes a model's relief with the views': the sweep baseline has no model "
+                             "(give --ckpt, or no --baseline, with --sources)")
         model = SweepRoad(sources=sources or ("right",), height=height, **(sweep_options or {}))
     else:
         model = BASELINES[name][0]()
@@ -184,10 +187,13 @@ def _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, p
     seconds = perf_counter() - start
     cfg.save(Path(out) / "config.json")
     label = f"{loaded.arch} on the plane of the sweep over {'+'.join(model.sources)} (no learning in the sweep)"
+    if model.relief_head is not None:
+        label += ", the reliefs mixed by the learned relief head"
     meta = {"checkpoint": loaded.path, "arch": loaded.arch, "epoch": loaded.epoch, "step": loaded.step,
             "train_time_s": loaded.train_time_s, "label": label, "preset": cfg.preset, "split": split,
             "data_root": str(data_root), "eval_seconds_per_frame": seconds / max(len(dataset), 1),
-            "mono_input_size": list(image_size), "sweep": model.sweep.summary(len(dataset))}
+            "mono_input_size": list(image_size), "sweep": model.sweep.summary(len(dataset)),
+            "relief_head": model.relief_head_source}
     return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
 
 

@@ -40,6 +40,7 @@ from ..frames import REF_PLANE_Y
 from ..sweep import combine_planes, plane_map, plane_sd_map
 from .baselines import SweepRoad, fit_planes, plane_coefficients
 from .inputs import resized_prediction
+from .relief_head import relief_features
 
 #: Second moment (cm^2; a + b x + c z, x and z in m) of the shipped model's plane error (its
 #: prediction's least-squares plane less the GT's), over the 30 frames of the tuning split
@@ -94,6 +95,19 @@ def mixed_relief_sd(mono_sd, plane_sd, mono_relief, views_relief, views_sd, weig
                       + (w ** 2 + (1 - w) ** 2) / 2 * d2)
 
 
+def resolve_relief_head(relief_head):
+    """(a ``ReliefHead`` in eval mode or None for ``"none"``, what it is: the file, "given" or
+    None); see ``SweepPlaneGeometry``."""
+    from .relief_head import load_relief_head, shipped_relief_head_path
+
+    if isinstance(relief_head, nn.Module):
+        return relief_head.eval(), "given"
+    if isinstance(relief_head, str) and relief_head.lower() == "none":
+        return None, None
+    head, _ = load_relief_head(relief_head)
+    return head, str(relief_head if relief_head is not None else shipped_relief_head_path())
+
+
 def weigh_planes(mono_coef, sweep_coef, sweep_cov, mono_cov=MONO_PLANE_COV):
     """(coef [B, 3], cov [B, 3, 3]) of the inverse-covariance weighted mean of the mono plane
     [B, 3] and the views' plane [B, 3] (covariance [B, 3, 3]; inf on the diagonal: unmeasured,
@@ -107,16 +121,21 @@ class SweepPlaneGeometry(nn.Module):
     """A mono geometry net (frozen) with the frame's plane from the sweep over ``sources``
     (see the module docstring). ``image_size``: the mono net's input (h, w); ``height``: the
     rig's nominal camera height (m) of the sweep's car-plane prior; ``sweep_options``: more
-    keyword arguments of ``SweepRoad``; its ``readout`` is ``direct`` (default) or ``plane``."""
+    keyword arguments of ``SweepRoad``; its ``readout`` is ``direct`` (default), ``relief`` or
+    ``plane``; ``relief_head``: with ``relief``, the learned read-out of the two shapes
+    (``model.relief_head``): None, the shipped one; a path, a head file; a ``ReliefHead``;
+    ``"none"``, no head (their mean)."""
 
     def __init__(self, mono: nn.Module, image_size, sources=("right",), height: float = REF_PLANE_Y,
-                 **sweep_options):
+                 relief_head=None, **sweep_options):
         super().__init__()
         sweep_options.setdefault("readout", "direct")
         if sweep_options["readout"] not in ("direct", "relief", "plane"):
             raise ValueError("the sweep-plane model takes the views' plane (read-out direct, relief or plane); the "
                              "per-cell read-out does not apply")
         self.mono = mono
+        self.relief_head, self.relief_head_source = (resolve_relief_head(relief_head)
+                                                     if sweep_options["readout"] == "relief" else (None, None))
         self.image_size = tuple(int(s) for s in image_size)
         self.sweep = SweepRoad(sources=sources, height=height, **sweep_options)
         self.sweep.fallback_keeps = "the model's own prediction"
@@ -135,22 +154,30 @@ class SweepPlaneGeometry(nn.Module):
     def train(self, mode: bool = True):
         super().train(mode)
         self.mono.eval()
+        if self.relief_head is not None:
+            self.relief_head.eval()
         return self
 
-    @staticmethod
-    def _mixed(e, sd, own, sw):
-        """(plane coef, elevation, uncertainty) of the relief read-out: the views' surface (their
-        plane and the relief aligned about it) split into its least-squares plane and its shape;
-        that plane weighed against the network's (``VIEWS_SURFACE_COV_SHARE``), and the two
-        shapes mixed on it (``MONO_RELIEF_WEIGHT``)."""
+    def _mixed(self, e, sd, own, sw):
+        """(plane coef, elevation, uncertainty, the relief head's features [B, F, nz, nx]) of the
+        relief read-out: the views' surface (their plane and the relief aligned about it) split
+        into its least-squares plane and its shape; that plane weighed against the network's
+        (``VIEWS_SURFACE_COV_SHARE``), and the two shapes on it mixed: by ``relief_head`` where
+        there is one (``model.relief_head``), else by their mean (``MONO_RELIEF_WEIGHT``)."""
         relief = sw["relief_cm"].double()
         r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool))
         coef, cov = weigh_planes(own, sw["plane_coef"].double() + r_plane, VIEWS_SURFACE_COV_SHARE * sw["plane_cov"])
         plane = plane_map(coef)
-        fused = (e + plane - plane_map(own)).float()
-        views = (plane + relief - plane_map(r_plane)).float()
+        plane_sd = plane_sd_map(cov).float()
+        mono_shape = (e - plane_map(own)).float()
+        views_shape = (relief - plane_map(r_plane)).float()
+        features = relief_features(mono_shape, views_shape, sw["relief_sd"].float(), sd)
+        if self.relief_head is not None:
+            shape, b = self.relief_head(features)
+            return coef, (plane + shape).float(), torch.sqrt(plane_sd ** 2 + 2 * b ** 2), features
+        fused, views = (plane + mono_shape).float(), (plane + views_shape).float()
         mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
-        return coef, mixed, mixed_relief_sd(sd, plane_sd_map(cov).float(), fused, views, sw["relief_sd"].float())
+        return coef, mixed, mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float()), features
 
     @torch.no_grad()
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
@@ -167,13 +194,16 @@ class SweepPlaneGeometry(nn.Module):
             fused_sd = torch.sqrt(sd ** 2 + plane_sd ** 2)
             if "relief_cm" in sw:  # the views' relief and the network's, mixed
                 has = sw["relief_found"]
-                r_coef, mixed, mixed_sd = self._mixed(e, sd, own, sw)
+                r_coef, mixed, mixed_sd, features = self._mixed(e, sd, own, sw)
                 coef = torch.where(has[:, None], r_coef, coef)
                 fused_sd = torch.where(has.view(-1, 1, 1), mixed_sd, fused_sd)
                 fused = torch.where(has.view(-1, 1, 1), mixed, fused)
-            return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
-                    "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
-                    "prior": sw["prior"], "sweep_frames": sw["sweep_frames"], "plane_coef": coef}
+            out = {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
+                   "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
+                   "prior": sw["prior"], "sweep_frames": sw["sweep_frames"], "plane_coef": coef}
+            if "relief_cm" in sw:  # what the relief head reads (its training cache: bevgs.train.relief_head)
+                out.update(relief_features=features, relief_found=keep[:, 0, 0] & sw["relief_found"])
+            return out
         fused = e - fit_planes(e, torch.ones_like(e, dtype=torch.bool)) + sw["elevation"].float()
         fused_sd = torch.sqrt(sd ** 2 + torch.where(found.view(-1, 1, 1), sw["plane_sd"].float(), 0.0) ** 2)
         return {"elevation": torch.where(keep, fused, e), "uncertainty": torch.where(keep, fused_sd, sd),
