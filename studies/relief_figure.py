@@ -13,8 +13,10 @@ search reads the GT files alone; the models then run on that one frame:
 * the views' relief with no learning, ``bevgs eval --baseline sweep --sources right
   --sweep-readout relief`` (``bevgs.model.baselines.SweepRoad``, ``readout="relief"``): the
   plane and the shape about it (``bevgs.sweep.relief.align_relief``), both from the views;
-* the mixed relief, ``SweepPlaneGeometry`` with ``readout="relief"``: on the views' plane,
-  the mean of the network's relief and the views' (``MONO_RELIEF_WEIGHT``).
+* the mixed relief, ``SweepPlaneGeometry`` with ``readout="relief"`` and ``relief_head="none"``:
+  on the views' plane, the mean of the network's relief and the views' (``MONO_RELIEF_WEIGHT``);
+* the learned relief, the same with the shipped relief head (``bevgs.model.relief_head``), as
+  ``bevgs eval --sources right --sweep-readout relief`` runs it.
 
 Top: the relief maps (each map less its own plane over the valid cells) of the GT, the
 shipped model and the three stereo modes, the deepest cell marked; their titles give the
@@ -28,7 +30,7 @@ along the grid row and the grid column through the deepest cell, with the car pl
     OMP_NUM_THREADS=1 python studies/relief_figure.py [--data data/tx_test] [--split test]
         [--out docs/relief_stereo.png]
 
-One thread, well under a minute: the search reads GT files only, and four models run on one frame.
+One thread, well under a minute: the search reads GT files only, and five models run on one frame.
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ def _fmt(v, spec=".2f") -> str:
 #: The figure's title of each model's map and line.
 LABELS = {"mono": "mono (shipped model)", "stereo plane": "stereo, plane (direct)",
           "stereo views' relief": "stereo, views' relief (no learning)", "stereo mixed relief": "stereo, mixed relief",
-          "car plane": "car plane"}
+          "stereo learned relief": "stereo, learned relief (head)", "car plane": "car plane"}
 
 
 def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbers) -> None:
@@ -142,7 +144,7 @@ def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbe
                          f"relief gain {_fmt(n['relief_gain'])} (r {_fmt(n['relief_corr'])})", fontsize=10)
     fig.colorbar(im, cax=fig.add_subplot(top[0, n_maps]), label="relief: elevation less its plane (cm)")
     lines = {"GT": ("k", "-", 2.2), "car plane": ("0.55", "--", 1.2)}
-    colours = iter(["tab:blue", "tab:red", "tab:orange", "tab:green", "tab:purple"])
+    colours = iter(["tab:blue", "tab:red", "tab:orange", "tab:green", "tab:purple", "tab:brown"])
     for name in maps:
         lines[name] = (next(colours), "-", 1.4)
     series = {"GT": np.where(valid, gt, np.nan), **maps, "car plane": prior}
@@ -177,10 +179,11 @@ def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbe
              "stereo: the sweep over the right image; plane: the",
              "  network's shape on the views' plane; views' relief:",
              "  plane and shape from the views; mixed: the mean of",
-             "  the network's relief and the views' on that plane"]
+             "  the network's relief and the views' on that plane;",
+             "  learned: the two read by the relief head"]
     ax_text.text(0.0, 1.0, "\n".join(rows), va="top", family="monospace", fontsize=9, transform=ax_text.transAxes)
     fig.suptitle(f"The deepest road feature of the split (frame {time}): GT, the shipped model alone, and the stereo "
-                 "sweep's plane, its relief, and the two mixed", fontsize=13, y=0.96)
+                 "sweep's plane, its relief, and the two mixed and learned", fontsize=13, y=0.96)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
@@ -226,8 +229,10 @@ def main() -> int:
     vout: dict = {}
     maps["stereo views' relief"] = predict(views, ssample, vout)
     relief_found = bool(vout["relief_found"][0])  # else both relief read-outs are the plane's
-    mixed = SweepPlaneGeometry(mono, input_size, ("right",), height, readout="relief").eval()
+    mixed = SweepPlaneGeometry(mono, input_size, ("right",), height, readout="relief", relief_head="none").eval()
     maps["stereo mixed relief"] = predict(mixed, ssample)
+    learned = SweepPlaneGeometry(mono, input_size, ("right",), height, readout="relief").eval()
+    maps["stereo learned relief"] = predict(learned, ssample)
 
     prior = car_plane_prior(sample["R_l2c"][None], sample["R_vert2cam"][None], height)[0].numpy()
     numbers = {name: scores(m, gt, valid) for name, m in maps.items()}

@@ -96,7 +96,7 @@ def test_a_bad_relief_head_file_says_which_file_and_what_is_wrong(tmp_path):
 def test_the_shipped_relief_head_loads_and_was_trained():
     head, meta = load_relief_head(None)
     assert shipped_relief_head_path().is_file()
-    assert float(head.out.weight.abs().max()) > 0  # not the untrained mean
+    assert float(head.out.weight.detach().abs().max()) > 0  # not the untrained mean
     assert meta["sources"] == ["right"] and meta["best"]["val_aae_cm"] > 0
 
 
