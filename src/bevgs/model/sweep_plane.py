@@ -202,7 +202,8 @@ class SweepPlaneGeometry(nn.Module):
                    "h_ref": mono.get("h_ref", e.new_zeros(e.shape[0])), "visible": mono["visible"],
                    "prior": sw["prior"], "sweep_frames": sw["sweep_frames"], "plane_coef": coef}
             if "relief_cm" in sw:  # what the relief head reads (its training cache: bevgs.train.relief_head)
-                out.update(relief_features=features, relief_found=keep[:, 0, 0] & sw["relief_found"])
+                out.update(relief_features=features, relief_plane=plane_map(coef).float(),
+                           relief_found=keep[:, 0, 0] & sw["relief_found"])
             return out
         fused = e - fit_planes(e, torch.ones_like(e, dtype=torch.bool)) + sw["elevation"].float()
         fused_sd = torch.sqrt(sd ** 2 + torch.where(found.view(-1, 1, 1), sw["plane_sd"].float(), 0.0) ** 2)

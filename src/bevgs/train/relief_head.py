@@ -62,7 +62,6 @@ def build_cache(model, dataset, folder: Path, log=print) -> list[Path]:
     of ``model.sweep``) under ``folder``; returns the files of the frames whose relief was found."""
     from ..fileio import atomic_open
     from ..model.inputs import run_model
-    from ..sweep import plane_map
 
     files, t_start, done = [], time.perf_counter(), 0
     for i in range(len(dataset)):
@@ -77,7 +76,7 @@ def build_cache(model, dataset, folder: Path, log=print) -> list[Path]:
             rec = {"format": CACHE_FORMAT, "sequence": sample["sequence"], "time": sample["time"], "found": found}
             if found:
                 rec.update(features=out["relief_features"][0].half(),
-                           plane=plane_map(out["plane_coef"][:1])[0].float(),
+                           plane=out["relief_plane"][0],
                            ele_gt=batch["ele_gt"][0].float(), valid=batch["valid"][0].bool())
             with atomic_open(path, "wb") as f:
                 torch.save(rec, f)
@@ -143,10 +142,9 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
     from ..fileio import atomic_open, atomic_write_json
     from ..model.relief_head import ReliefHead, save_relief_head
     from ..model.sweep_plane import SweepPlaneGeometry
-    from ..sweep import parse_sources
     from .multiview import load_mono, mono_fingerprint
 
-    out, sources = Path(out), parse_sources(sources)
+    out = Path(out)
     last = out / "checkpoints" / "last.pt"
     if last.is_file() and not resume:
         raise FileExistsError(f"{out} already holds a run ({last}); give --resume to continue it, or another --out")
@@ -162,6 +160,7 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
     for k, root in enumerate((data_root, *extra_data)):
         model = SweepPlaneGeometry(mono, image_size, sources, nominal_camera_height(root),
                                    relief_head="none", readout="relief").eval()
+        sources = model.sources  # parsed and checked
         folder = out / "cache" / f"data{k}"
         _check_settings(folder, _cache_settings(root, "train", sources, mono_desc, mono_fingerprint(mono)))
         dataset = sweep_samples(root, cfg, "train", model.sweep)
