@@ -22,8 +22,10 @@ keeps most of the mono plane: ``plane`` is that weighted mean and ``plane_sd`` i
 sd from the fit's curvature (``SweepRoad``'s ``plane_sd``). With ``readout="relief"`` the
 views also measure the shape about the plane (``sweep.align_relief``): their surface's own
 plane (the plane with the relief's least-squares plane) is weighed against the network's, and
-the shape on it is the mean of theirs and the network's (``MONO_RELIEF_WEIGHT``); the uncertainty then weighs
-both spreads down to their errors' scale and takes their disagreement in (``mixed_relief_sd``).
+the shape on it is read from theirs and the network's by the learned relief head
+(``model.relief_head``, the shipped one by default), or with ``relief_head="none"`` is their
+mean (``MONO_RELIEF_WEIGHT``), whose uncertainty weighs both spreads down to their errors'
+scale and takes their disagreement in (``mixed_relief_sd``).
 A frame no source measures (no previous frame, a view that sees none of the ROI) keeps the
 mono prediction exactly, and the sweep's log says why, frame by frame. The mono net gets the
 frame resized to its input size; the sweep matches it as given (the full resolution in
