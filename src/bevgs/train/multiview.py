@@ -134,12 +134,13 @@ def build_cache(model: MV.MultiViewGeometry, dataset, indices, folder: Path, set
     return files
 
 
-def load_records(files) -> list[dict]:
+def load_records(files, fmt: str = CACHE_FORMAT, kind: str = "multi-view") -> list[dict]:
+    """The cached records of ``files``, each checked to be of format ``fmt`` (a ``kind`` cache)."""
     recs = []
     for f in files:
         r = torch.load(f, weights_only=True)
-        if r.get("format") != CACHE_FORMAT:
-            raise ValueError(f"{f}: not a multi-view cache file of format {CACHE_FORMAT}")
+        if r.get("format") != fmt:
+            raise ValueError(f"{f}: not a {kind} cache file of format {fmt}")
         recs.append(r)
     return recs
 

@@ -59,7 +59,8 @@ def _check_settings(folder: Path, settings: dict) -> None:
 
 def build_cache(model, dataset, folder: Path, log=print) -> list[Path]:
     """Cache what the relief head reads of each frame of ``dataset`` (``eval.geometry.sweep_samples``
-    of ``model.sweep``) under ``folder``; returns the files of the frames whose relief was found."""
+    of ``model.sweep``) under ``folder``; returns the frames' files, in order (a frame whose relief
+    was not found has ``found`` False and is left out of training)."""
     from ..fileio import atomic_open
     from ..model.inputs import run_model
 
@@ -85,19 +86,8 @@ def build_cache(model, dataset, folder: Path, log=print) -> list[Path]:
             log(f"cache {i + 1}/{len(dataset)} {sample['sequence']} {sample['time']}: "
                 f"{'relief found' if found else 'no relief (left out)'} in {time.perf_counter() - t0:.1f} s "
                 f"({el / done:.1f} s/frame)", flush=True)
-        if torch.load(path, weights_only=True).get("found"):
-            files.append(path)
+        files.append(path)
     return files
-
-
-def _load(files) -> list[dict]:
-    recs = []
-    for f in files:
-        r = torch.load(f, weights_only=True)
-        if r.get("format") != CACHE_FORMAT:
-            raise ValueError(f"{f}: not a relief-head cache file of format {CACHE_FORMAT}")
-        recs.append(r)
-    return recs
 
 
 def _batch(recs, mirror: bool = False):
@@ -142,7 +132,7 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
     from ..fileio import atomic_open, atomic_write_json
     from ..model.relief_head import ReliefHead, save_relief_head
     from ..model.sweep_plane import SweepPlaneGeometry
-    from .multiview import load_mono, mono_fingerprint
+    from .multiview import load_mono, load_records, mono_fingerprint
 
     out = Path(out)
     last = out / "checkpoints" / "last.pt"
@@ -167,8 +157,10 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
         log(f"caching {len(dataset)} frames of {root} under {folder}", flush=True)
         files += [(k, f) for f in build_cache(model, dataset, folder, log=log)]
     cache_s = time.perf_counter() - t0
-    recs = _load([f for _, f in files])
-    drives = [(k, r["sequence"]) for (k, _), r in zip(files, recs)]  # two datasets may name drives alike
+    loaded = zip(files, load_records([f for _, f in files], CACHE_FORMAT, "relief-head"))
+    pairs = [(k, r) for (k, _), r in loaded if r["found"]]
+    recs = [r for _, r in pairs]
+    drives = [(k, r["sequence"]) for k, r in pairs]  # two datasets may name drives alike
     held = set(sorted(set(drives))[:val_drives])
     train_recs = [r for r, d in zip(recs, drives) if d not in held]
     val_recs = [r for r, d in zip(recs, drives) if d in held]
