@@ -122,17 +122,67 @@ def validate(head, recs) -> float:
     return sum(errs) / max(len(errs), 1)
 
 
+def _cache_datasets(roots, out: Path, mono, cfg, mono_desc: str, sources, log):
+    """(the sources parsed, [(dataset index, record)] of the frames whose relief was found, the
+    seconds it took): ``build_cache`` over the ``train`` split of every dataset of ``roots``."""
+    from ..data.manifest import nominal_camera_height
+    from ..eval.geometry import sweep_samples
+    from ..model.sweep_plane import SweepPlaneGeometry
+    from .multiview import load_records, mono_fingerprint
+
+    image_size = tuple(cfg.data.input_size)  # the mono net's input
+    cfg.data.image_scale = 1.0  # the sweep matches the full-resolution frame; the mono net gets it resized
+    files, t0 = [], time.perf_counter()
+    for k, root in enumerate(roots):
+        model = SweepPlaneGeometry(mono, image_size, sources, nominal_camera_height(root),
+                                   relief_head="none", readout="relief").eval()
+        sources = model.sources  # parsed and checked
+        folder = out / "cache" / f"data{k}"
+        _check_settings(folder, _cache_settings(root, "train", sources, mono_desc, mono_fingerprint(mono)))
+        dataset = sweep_samples(root, cfg, "train", model.sweep)
+        log(f"caching {len(dataset)} frames of {root} under {folder}", flush=True)
+        files += [(k, f) for f in build_cache(model, dataset, folder, log=log)]
+    loaded = zip(files, load_records([f for _, f in files], CACHE_FORMAT, "relief-head"))
+    return sources, [(k, r) for (k, _), r in loaded if r["found"]], time.perf_counter() - t0
+
+
+def _held_out(pairs, val_drives: int):
+    """(training records, validation records, the held-out drives' names): the first
+    ``val_drives`` drives (dataset index, name) held out; two datasets may name drives alike."""
+    drives = sorted({(k, r["sequence"]) for k, r in pairs})
+    held = set(drives[:val_drives])
+    train = [r for k, r in pairs if (k, r["sequence"]) not in held]
+    if not train:
+        raise ValueError(f"no training frame with a relief left after holding out {val_drives} drive(s) of "
+                         f"{len(drives)}")
+    return train, [r for k, r in pairs if (k, r["sequence"]) in held], [f"data{k}/{s}" for k, s in sorted(held)]
+
+
+def _epoch(head, opt, sched, recs, batch_size: int, gen) -> float:
+    """One pass over ``recs`` in a shuffled order, each batch mirrored with probability one half;
+    returns the mean of the batches' L1 (cm)."""
+    head.train()
+    perm = torch.randperm(len(recs), generator=gen).tolist()
+    tot, n = 0.0, 0
+    for idx in DataLoader(perm, batch_size=batch_size):
+        x, y, v = _batch([recs[j] for j in idx.tolist()], bool(torch.rand((), generator=gen) < 0.5))
+        loss, l1 = head_loss(head, x, y, v)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        tot, n = tot + l1, n + 1
+    return tot / n
+
+
 def train_relief_head(data_root, out, sources=("right",), geometry: str | None = "shipped", epochs: int = 30,
                       batch_size: int = 8, lr: float = 2e-3, weight_decay: float = 1e-4, val_drives: int = 2,
                       seed: int = 0, resume: bool = False, extra_data=(), argv=None, log=print) -> dict:
     """Cache, then train the relief head (see the module docstring); returns the run's summary.
     ``data_root`` and ``extra_data`` (more datasets): their ``train`` splits."""
-    from ..data.manifest import nominal_camera_height
-    from ..eval.geometry import sweep_samples
     from ..fileio import atomic_open, atomic_write_json
     from ..model.relief_head import ReliefHead, save_relief_head
-    from ..model.sweep_plane import SweepPlaneGeometry
-    from .multiview import load_mono, load_records, mono_fingerprint
+    from .multiview import load_mono
 
     out = Path(out)
     last = out / "checkpoints" / "last.pt"
@@ -143,32 +193,11 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
     last.parent.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     mono, cfg, mono_desc, _ = load_mono(geometry)
-    image_size = tuple(cfg.data.input_size)  # the mono net's input
-    cfg.data.image_scale = 1.0  # the sweep matches the full-resolution frame; the mono net gets it resized
-    files = []
-    t0 = time.perf_counter()
-    for k, root in enumerate((data_root, *extra_data)):
-        model = SweepPlaneGeometry(mono, image_size, sources, nominal_camera_height(root),
-                                   relief_head="none", readout="relief").eval()
-        sources = model.sources  # parsed and checked
-        folder = out / "cache" / f"data{k}"
-        _check_settings(folder, _cache_settings(root, "train", sources, mono_desc, mono_fingerprint(mono)))
-        dataset = sweep_samples(root, cfg, "train", model.sweep)
-        log(f"caching {len(dataset)} frames of {root} under {folder}", flush=True)
-        files += [(k, f) for f in build_cache(model, dataset, folder, log=log)]
-    cache_s = time.perf_counter() - t0
-    loaded = zip(files, load_records([f for _, f in files], CACHE_FORMAT, "relief-head"))
-    pairs = [(k, r) for (k, _), r in loaded if r["found"]]
-    recs = [r for _, r in pairs]
-    drives = [(k, r["sequence"]) for k, r in pairs]  # two datasets may name drives alike
-    held = set(sorted(set(drives))[:val_drives])
-    train_recs = [r for r, d in zip(recs, drives) if d not in held]
-    val_recs = [r for r, d in zip(recs, drives) if d in held]
-    held_names = [f"data{k}/{s}" for k, s in sorted(held)]
-    if not train_recs:
-        raise ValueError(f"no training frame with a relief left after holding out {val_drives} drive(s) of {len(seqs)}")
+    roots = (data_root, *extra_data)
+    sources, pairs, cache_s = _cache_datasets(roots, out, mono, cfg, mono_desc, sources, log)
+    train_recs, val_recs, held = _held_out(pairs, val_drives)
     log(f"cache ready ({cache_s:.0f} s): {len(train_recs)} training frames, {len(val_recs)} validation frames "
-        f"(held out: {', '.join(held_names)})", flush=True)
+        f"(held out: {', '.join(held)})", flush=True)
 
     head = ReliefHead()
     opt = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
@@ -185,28 +214,17 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
         sched.load_state_dict(ck["scheduler"])
         epoch, history, best = ck["epoch"], ck["history"], ck["best"]
         log(f"resumed {out} at epoch {epoch}", flush=True)
-    meta = {"sources": list(sources), "geometry": mono_desc, "data": [str(r) for r in (data_root, *extra_data)],
-            "train_frames": len(train_recs), "val_frames": len(val_recs), "val_drives": held_names, "lr": lr,
+    meta = {"sources": list(sources), "geometry": mono_desc, "data": [str(r) for r in roots],
+            "train_frames": len(train_recs), "val_frames": len(val_recs), "val_drives": held, "lr": lr,
             "batch_size": batch_size, "epochs": epochs, "seed": seed, "cache_seconds": cache_s, "argv": argv}
-    gen = torch.Generator().manual_seed(seed + 1)
+    gen = torch.Generator()
     while epoch < epochs:
         t_ep = time.perf_counter()
-        head.train()
-        gen.manual_seed(seed + 1000 + epoch)
-        perm = torch.randperm(len(train_recs), generator=gen).tolist()
-        loader = DataLoader(perm, batch_size=batch_size)
-        tot, n = 0.0, 0
-        for idx in loader:
-            x, y, v = _batch([train_recs[j] for j in idx.tolist()], bool(torch.rand((), generator=gen) < 0.5))
-            loss, l1 = head_loss(head, x, y, v)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            tot, n = tot + l1, n + 1
-        val = validate(head, val_recs) if val_recs else tot / n
+        gen.manual_seed(seed + 1000 + epoch)  # a resumed run draws what the uninterrupted one would
+        train_l1 = _epoch(head, opt, sched, train_recs, batch_size, gen)
+        val = validate(head, val_recs) if val_recs else train_l1
         epoch += 1
-        history.append({"epoch": epoch, "train_l1_cm": tot / n, "val_aae_cm": val,
+        history.append({"epoch": epoch, "train_l1_cm": train_l1, "val_aae_cm": val,
                         "seconds": time.perf_counter() - t_ep})
         improved = best is None or val < best["val_aae_cm"]
         if improved:
@@ -215,7 +233,7 @@ def train_relief_head(data_root, out, sources=("right",), geometry: str | None =
         with atomic_open(last, "wb") as f:
             torch.save({"head": head.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                         "epoch": epoch, "history": history, "best": best, "sources": list(sources)}, f)
-        log(f"epoch {epoch}/{epochs}: train L1 {tot / n:.4f} cm, validation AAE {val:.4f} cm"
+        log(f"epoch {epoch}/{epochs}: train L1 {train_l1:.4f} cm, validation AAE {val:.4f} cm"
             f"{' *' if improved else ''} ({history[-1]['seconds']:.1f} s)", flush=True)
     summary = {**meta, "epochs_done": epoch, "best": best, "history": history, "head": str(out / HEAD_FILE)}
     atomic_write_json(out / "run.json", summary)
