@@ -106,6 +106,12 @@ def test_relief_head_is_refused_where_it_does_not_apply(tmp_path, capsys):
     out = str(tmp_path / "o")
     assert main(["eval", "--data", str(tmp_path), "--out", out, "--sources", "right", "--relief-head", "none"]) == 2
     assert "give --sweep-readout relief" in capsys.readouterr().err
+    assert main(["compare", "--data", str(tmp_path), "--out", out, "--sources", "right", "--relief-head", "none"]) == 2
+    assert "give --sweep-readout relief" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before anything was written
+    assert main(["eval", "--data", str(tmp_path), "--out", out, "--baseline", "sweep", "--sources", "right",
+                 "--sweep-readout", "relief", "--relief-head", "none"]) == 2
+    assert "the sweep baseline has no model" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -120,6 +120,8 @@ def run(args) -> int:
     from ..train import train_geometry
 
     set_threads(args)
+    if args.relief_head and args.sweep_readout != "relief":
+        raise ValueError("--relief-head is the relief read-out's: give --sweep-readout relief")
     out = Path(args.out)
     device = resolve_device(args.device)
     runs: dict[str, Path] = {}
@@ -170,8 +172,6 @@ def run(args) -> int:
                      "epochs": rep["epoch"], "train_time_s": rep.get("train_time_s"),
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
     readout = {"readout": args.sweep_readout} if args.sweep_readout else None
-    if args.relief_head and args.sweep_readout != "relief":
-        raise ValueError("--relief-head is the relief read-out's: give --sweep-readout relief")
     learned_readout = {**readout, "relief_head": args.relief_head} if args.relief_head else readout
     for name, run_dir in runs.items():
         for sources in args.sources:
