@@ -7,7 +7,7 @@ least-squares plane) and the views' (the relief ``sweep.align_relief`` measures,
 plane). Both are smooth copies of the road's shape, and each is good in other places. On the
 tuning split (``data/tx_tune``, 30 frames, ``right``) the least-squares shares of the two run
 from 0.26 / 0.95 (network / views) on the cells whose relief sd is under 1.4 cm to 0.74 / 0.32
-past 5 cm (``docs/results.md``): one share for all cells, as the mean is, fits neither, and
+at 5.3-6.2 cm (``docs/results.md``): one share for all cells, as the mean is, fits neither, and
 the shares' sum above 1 where the views measure well is the regularised relief's shrinkage.
 
 ``ReliefHead`` reads per cell the ``FEATURES`` (both shapes, the log of both spreads, whether a
