@@ -87,6 +87,19 @@ def register(sub):
     t.set_defaults(func=run_texture)
 
 
+def _add_out_and_mono(p) -> None:
+    """--out and --geometry of a head trained on a frozen mono net's cache."""
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--geometry", default="shipped",
+                   help="the mono geometry net, frozen: 'shipped' (the shipped model's geometry branch) or a "
+                        "geometry run or checkpoint")
+
+
+def _add_resume_and_threads(p) -> None:
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
+
+
 def add_multiview_parser(branches) -> None:
     m = branches.add_parser(
         "multiview", help="train the multi-view geometry's head (frozen mono net + raw-pixel sweep) on a cache",
@@ -96,10 +109,7 @@ def add_multiview_parser(branches) -> None:
                     "the cache (source dropout, smooth L1 + bin cross-entropy, AdamW); checkpoints every epoch, "
                     "best.pt by the held-out drives' AAE.")
     m.add_argument("--data", required=True, help="dataset root in the RSRD layout (its train split)")
-    m.add_argument("--out", required=True, help="run directory")
-    m.add_argument("--geometry", default="shipped",
-                   help="the mono geometry net, frozen: 'shipped' (the shipped model's geometry branch) or a "
-                        "geometry run or checkpoint")
+    _add_out_and_mono(m)
     m.add_argument("--sources", default="right,prev,next",
                    help="the views the model takes, comma-separated (right, prev, next; default all three)")
     m.add_argument("--epochs", type=arg_int(1), default=30, help="epochs over the cache (default 30)")
@@ -115,8 +125,7 @@ def add_multiview_parser(branches) -> None:
     m.add_argument("--blocks", type=arg_int(1), default=5,
                    help="the head's residual blocks (3x3, dilations 1, 2, 4, ...; default 5)")
     m.add_argument("--patience", type=arg_int(1), help="stop after this many epochs without a better validation")
-    m.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    m.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
+    _add_resume_and_threads(m)
     m.set_defaults(func=run_multiview)
 
 
@@ -146,10 +155,7 @@ def add_relief_head_parser(branches) -> None:
                     "relief --relief-head'.")
     r.add_argument("--data", required=True, action="append",
                    help="dataset root in the RSRD layout (its train split); repeat for more datasets")
-    r.add_argument("--out", required=True, help="run directory")
-    r.add_argument("--geometry", default="shipped",
-                   help="the mono geometry net, frozen: 'shipped' (the shipped model's geometry branch) or a "
-                        "geometry run or checkpoint")
+    _add_out_and_mono(r)
     r.add_argument("--sources", default="right",
                    help="the views whose relief the head learns to read, comma-separated (default right)")
     r.add_argument("--epochs", type=arg_int(1), default=30, help="epochs over the cache (default 30)")
@@ -159,8 +165,7 @@ def add_relief_head_parser(branches) -> None:
     r.add_argument("--val-drives", type=arg_int(0), default=2,
                    help="drives held out of training for validation (default 2: the first two by name)")
     r.add_argument("--seed", type=arg_int(0), default=0, help="seed of the initialisation and the batches")
-    r.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    r.add_argument("--threads", type=arg_int(1), help="torch CPU threads")
+    _add_resume_and_threads(r)
     r.set_defaults(func=run_relief_head)
 
 

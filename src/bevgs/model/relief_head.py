@@ -34,8 +34,9 @@ from torch import nn
 
 from ..fileio import atomic_open, atomic_write_text
 from ..frames import GEOMETRY_GRID
-from ..sweep import plane_fit, plane_map
+from ..sweep.relief import detrended
 from ..validate import MAX_SMALL_FILE, InputError, describe, load_json_text
+from .model_file import ASSETS
 
 FORMAT = "bevgs-relief-head-1"
 #: The per-cell inputs, in channel order.
@@ -47,7 +48,6 @@ UNMEASURED_SD_CM = 50.0
 WIDTH = 32
 DILATIONS = (1, 2, 4, 8, 1)
 SHIPPED_NAME = "bevgs_relief_head"
-ASSETS = Path(__file__).parent.parent / "assets"
 
 
 class ReliefHeadError(InputError):
@@ -59,9 +59,9 @@ def shipped_relief_head_path() -> Path:
 
 
 def detrend(shape: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
-    """[B, nz, nx] ``shape`` less its least-squares plane over the whole grid (differentiable)."""
-    coef = plane_fit(shape, torch.ones_like(shape), grid)
-    return shape - plane_map(coef, grid).to(shape.dtype)
+    """[B, nz, nx] ``shape`` less its least-squares plane over the whole grid (``sweep.relief.detrended``,
+    every cell weighed alike; differentiable)."""
+    return detrended(shape, torch.ones_like(shape), grid)
 
 
 def relief_features(mono_shape, views_shape, views_sd, mono_sd) -> torch.Tensor:

@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import torch
-from torch.utils.data import DataLoader
 
 CACHE_FORMAT = "bevgs-relief-cache-1"
 #: Weight of the Laplace NLL (the spread) against the L1 of the shape.
@@ -38,23 +37,6 @@ HEAD_FILE = "relief_head.safetensors"
 def _cache_settings(data_root, split, sources, mono_desc, mono_fp) -> dict:
     return {"format": CACHE_FORMAT, "data_root": str(Path(data_root).resolve()), "split": split,
             "sources": list(sources), "mono": mono_desc, "mono_fingerprint": mono_fp}
-
-
-def _check_settings(folder: Path, settings: dict) -> None:
-    import json
-
-    from ..fileio import atomic_write_json
-
-    path = folder / "settings.json"
-    if path.is_file():
-        have = json.loads(path.read_text())
-        if have != settings:
-            diff = sorted(k for k in set(have) | set(settings) if have.get(k) != settings.get(k))
-            raise ValueError(f"{folder}: a relief-head cache of other settings ({', '.join(diff)} differ); give "
-                             "another --out")
-    else:
-        folder.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(path, settings)
 
 
 def build_cache(model, dataset, folder: Path, log=print) -> list[Path]:
@@ -127,6 +109,7 @@ def _cache_datasets(roots, out: Path, mono, cfg, mono_desc: str, sources, log):
     seconds it took): ``build_cache`` over the ``train`` split of every dataset of ``roots``."""
     from ..data.manifest import nominal_camera_height
     from ..eval.geometry import sweep_samples
+    from ..model.multiview_sweep import check_cache_settings
     from ..model.sweep_plane import SweepPlaneGeometry
     from .multiview import load_records, mono_fingerprint
 
@@ -138,7 +121,7 @@ def _cache_datasets(roots, out: Path, mono, cfg, mono_desc: str, sources, log):
                                    relief_head="none", readout="relief").eval()
         sources = model.sources  # parsed and checked
         folder = out / "cache" / f"data{k}"
-        _check_settings(folder, _cache_settings(root, "train", sources, mono_desc, mono_fingerprint(mono)))
+        check_cache_settings(folder, _cache_settings(root, "train", sources, mono_desc, mono_fingerprint(mono)))
         dataset = sweep_samples(root, cfg, "train", model.sweep)
         log(f"caching {len(dataset)} frames of {root} under {folder}", flush=True)
         files += [(k, f) for f in build_cache(model, dataset, folder, log=log)]
@@ -164,8 +147,8 @@ def _epoch(head, opt, sched, recs, batch_size: int, gen) -> float:
     head.train()
     perm = torch.randperm(len(recs), generator=gen).tolist()
     tot, n = 0.0, 0
-    for idx in DataLoader(perm, batch_size=batch_size):
-        x, y, v = _batch([recs[j] for j in idx.tolist()], bool(torch.rand((), generator=gen) < 0.5))
+    for i in range(0, len(perm), batch_size):
+        x, y, v = _batch([recs[j] for j in perm[i:i + batch_size]], bool(torch.rand((), generator=gen) < 0.5))
         loss, l1 = head_loss(head, x, y, v)
         opt.zero_grad()
         loss.backward()
