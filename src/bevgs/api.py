@@ -94,7 +94,7 @@ def camera_spec(camera=None, calib=None, ins=None) -> CameraSpec:
 
 def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel | str | Path | None = None,
                 plane: str = "car", drive: list[dict] | None = None, right=None, prev=None,
-                prev_ins=None) -> Reconstruction:
+                prev_ins=None, sweep_readout: str = "direct", relief_head=None) -> Reconstruction:
     """Reconstruct the road ahead of ``image`` (a path or a PIL image).
 
     ``camera``: a camera file or ``CameraSpec``; or ``calib`` (RSRD calibration pickle)
@@ -113,12 +113,16 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
     dict or a JSON file, as ``ins``; both with lon, lat, alt, yaw, pitch and roll) adds that
     frame to the views, as ``--sources prev`` with ``--prev-ins``: its pose relative to this
     frame from the two records, through ``calib``'s mount (with ``camera``, the camera's pitch
-    and roll as the mount, the INS at the camera; ``ins`` then serves the pose alone)."""
+    and roll as the mount, the INS at the camera; ``ins`` then serves the pose alone).
+    ``sweep_readout="relief"`` (as ``--sweep-readout relief``) has the views measure the shape
+    about their plane too, read out with the model's own by ``relief_head`` (None: the shipped
+    relief head; a ``bevgs train relief-head`` file; ``"none"``: the mean of the two shapes)."""
     from PIL import Image
 
     from .infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
 
     check_plane(plane)
+    check_readout(sweep_readout, relief_head, right is not None or prev is not None)
     spec = camera_spec(camera, calib, None if camera is not None and prev is not None else ins)
     prev_pose = _prev_pose(spec, calib, ins, prev, prev_ins)
     loaded = model if isinstance(model, LoadedModel) else load_model(model)
@@ -154,10 +158,24 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
             if view is not None:
                 views[key] = view if isinstance(view, Image.Image) else load_user_image(Path(view))
         name = "frame" if isinstance(image, Image.Image) else Path(image).name  # the sweep log's time, as the CLI's
-        plane_of_views = stereo_plane_of(pil, spec, cfg, R_l2c, offset, name, prev_pose=prev_pose, **views)
-        meta["stereo_plane"] = apply_stereo_plane(rec, plane_of_views)
+        plane_of_views = stereo_plane_of(pil, spec, cfg, R_l2c, offset, name, prev_pose=prev_pose,
+                                         readout=sweep_readout, **views)
+        meta["stereo_plane"] = apply_stereo_plane(rec, plane_of_views, relief_head)
     return Reconstruction(rec.elevation, rec.uncertainty, rec.real_gaussians(), rec.grid(), spec, loaded, plane,
                           notes, meta, rec, x)
+
+
+def check_readout(readout: str, relief_head, has_views: bool) -> None:
+    """Refuse a views' read-out (``sweep_readout``) that is not one of ``infer.stereo.READOUTS``,
+    the relief one with no view to measure it, and a ``relief_head`` without it."""
+    from .infer.stereo import READOUTS
+
+    if readout not in READOUTS:
+        raise ValueError(f"sweep_readout is one of {', '.join(READOUTS)}, not {readout!r}")
+    if readout == "relief" and not has_views:
+        raise ValueError("sweep_readout='relief' reads the relief the other views measure: give right= or prev=")
+    if relief_head is not None and readout != "relief":
+        raise ValueError("relief_head is the relief read-out's: give sweep_readout='relief'")
 
 
 def _prev_pose(spec: CameraSpec, calib, ins, prev, prev_ins) -> dict | None:

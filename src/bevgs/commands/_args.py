@@ -186,3 +186,26 @@ def sources_type(command: str, allowed: tuple[str, ...], why: str):
 #: ``bevgs map``'s ``--sources``: the stereo partner and the drive's previous frame.
 map_sources = sources_type("map", ("right", "prev"), "is the frame after: a map takes each frame with the ones "
                            "before it, as the car drives (bevgs eval --sources next scores it)")
+
+
+def add_readout_arguments(p, what: str) -> None:
+    """``--sweep-readout`` and ``--relief-head`` of a command whose ``--sources`` put ``what`` on
+    the views' geometry (``bevgs.infer.stereo``)."""
+    p.add_argument("--sweep-readout", choices=["direct", "relief"], default="direct",
+                   help=f"with --sources, what the views measure of {what}: direct (the default) their road "
+                        "plane alone; relief that plane and the shape about it, aligned on the same pixels and "
+                        "read out with the model's own shape by the relief head (as 'bevgs eval --sources right "
+                        "--sweep-readout relief': 0.25 cm AAE against 0.35 on the direct plane on the "
+                        "synthetic test split; about 0.7 s more a frame); summary.json says what it did")
+    p.add_argument("--relief-head", metavar="FILE|none",
+                   help="with --sweep-readout relief: the relief head (a 'bevgs train relief-head' file; default: "
+                        "the shipped one; none: the mean of the model's shape and the views', no learning)")
+
+
+def check_readout_arguments(args) -> None:
+    """Refuse ``--sweep-readout relief`` without ``--sources`` and ``--relief-head`` without it."""
+    readout = getattr(args, "sweep_readout", "direct")
+    if readout == "relief" and not getattr(args, "sources", None):
+        raise ValueError("--sweep-readout relief reads the shape the --sources views measure: give --sources")
+    if getattr(args, "relief_head", None) and readout != "relief":
+        raise ValueError("--relief-head is the relief read-out's: give --sweep-readout relief")

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from ._args import OLD_TRACK_PLANE, add_plane_argument, map_sources
+from ._args import OLD_TRACK_PLANE, add_plane_argument, add_readout_arguments, check_readout_arguments, map_sources
 from ._types import arg_float, arg_int
 
 #: The planes ``bevgs map`` builds each frame's prediction from, and the track fit's mode of
@@ -66,6 +66,7 @@ def register(sub):
                         "records (the first frame, or one 5 m or more from its previous, keeps the other views "
                         "or its own plane, and says why). frames.csv says per frame (stereo_measured, "
                         "stereo_shift_cm)")
+    add_readout_arguments(p, "each frame")
     p.add_argument("--threads", type=arg_int(1, 1024), help="torch CPU threads")
     p.set_defaults(func=run)
 
@@ -114,6 +115,7 @@ def _map(args, out: Path, final: Path) -> int:
 
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
+    check_readout_arguments(args)
     drive = drive_of(args)
     timing = check_drive(drive, args.max_gap, args.skip_unposed, args.start, args.end,
                          getattr(args, "max_speed", None) or MAX_SPEED_M_S)
@@ -145,7 +147,8 @@ def _map(args, out: Path, final: Path) -> int:
 
     def reconstruct(frame, *frame_args):  # the model on one frame (``D.frame_maps``, looked up as it runs)
         return D.frame_maps(loaded.model, loaded.config, drive, frame, *frame_args, sources=sources,
-                            prev=previous[frame.time])
+                            prev=previous[frame.time], readout=getattr(args, "sweep_readout", "direct"),
+                            relief_head=getattr(args, "relief_head", None))
 
     fused, rows, timings = build_map(drive, reconstruct, grid, out / "frames.csv", progress,
                                      track_plane=track_plane, **kw)
@@ -170,7 +173,14 @@ def _map(args, out: Path, final: Path) -> int:
                              "measured": sum(bool(r.get("stereo_measured")) for r in rows),
                              "given": "each frame on the weighted mean of its own plane and the one aligned on "
                                       f"it and its views, {' and '.join(sources)} (frames.csv: stereo_measured, "
-                                      "stereo_shift_cm, the shift the weighted plane made)"}} if sources else {}),
+                                      "stereo_shift_cm, the shift the weighted plane made)",
+                             "readout": getattr(args, "sweep_readout", "direct"),
+                             **({"relief": {"head": getattr(args, "relief_head", None) or "the shipped relief head",
+                                            "measured": sum(r.get("relief_measured") is True for r in rows),
+                                            "given": "each measured frame's shape read out from its own and the "
+                                                     "views' relief (frames.csv: relief_measured, "
+                                                     "relief_shape_change_cm)"}}
+                                if getattr(args, "sweep_readout", "direct") == "relief" else {})}} if sources else {}),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._args import OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument, sources_type
+from ._args import (OLD_LANE_PITCH, OLD_TRACK_PLANE, add_plane_argument, add_readout_arguments,
+                    check_readout_arguments, sources_type)
 from ._types import arg_float, arg_int
 
 #: ``--sources`` here: the stereo partner and the drive's previous frame.
@@ -36,6 +37,7 @@ def register(sub):
                         "views (no learning; bevgs.infer.stereo): right the --right image, prev the drive's "
                         "previous frame (--prev); the elevation and uncertainty move by one plane, the Gaussians "
                         "onto it along their rays, and summary.json says what was measured (stereo_plane)")
+    add_readout_arguments(p, "the frame")
     p.add_argument("--prev", help="the drive's previous frame (its left image, of this camera and size), for "
                                   "--sources prev; its pose relative to this frame comes from the two frames' INS "
                                   "records: with --index from the index (--prev-time), with --ins from --prev-ins")
@@ -187,7 +189,18 @@ def stereo_note(said: dict) -> str:
     return (f"measured on {', '.join(frame['sources_used'])}{left_out} from {frame['pixels']} px (residual sd "
             f"{frame['residual_sd']:.4f}), sd {said['views_plane']['sd_cm']:.2f} cm, weighed with the model's own "
             f"plane {said['weighted_plane']['sd_cm']:.2f} cm: the plane moved {said['plane_shift_cm']['mean']:+.2f} "
-            "cm on average")
+            "cm on average" + relief_note(said.get("relief")))
+
+
+def relief_note(relief: dict | None) -> str:
+    """What ``--sweep-readout relief`` added to ``stereo_note``'s line."""
+    if relief is None:
+        return ""
+    if not relief["measured"]:
+        return f"; {relief['note']}"
+    return (f"; the views' relief on {relief['cells_measured']} cells, read out by {relief['head']}: the shape moved "
+            f"{relief['shape_change_cm']['mean_abs']:.2f} cm on average (at most "
+            f"{relief['shape_change_cm']['max_abs']:.2f})")
 
 
 def run(args) -> int:
@@ -208,6 +221,7 @@ def _reconstruct(args, out: Path) -> int:
     from ..model import load_model
 
     t0 = time.perf_counter()
+    check_readout_arguments(args)
     spec = camera_spec(args)
     prev_pose = prev_pose_of(args, spec)
     if "right" in (args.sources or ()) and not args.right:
@@ -261,8 +275,9 @@ def _reconstruct(args, out: Path) -> int:
             views["right"] = load_user_image(Path(args.right))
         if prev_pose is not None:
             views.update(prev=load_user_image(Path(args.prev)), prev_pose=prev_pose)
-        plane = stereo_plane_of(image, spec, cfg, R_l2c, offset, Path(args.image).name, **views)
-        stereo = apply_stereo_plane(rec, plane)
+        plane = stereo_plane_of(image, spec, cfg, R_l2c, offset, Path(args.image).name,
+                                readout=args.sweep_readout, **views)
+        stereo = apply_stereo_plane(rec, plane, args.relief_head)
         print(f"plane of the views ({', '.join(args.sources)}): {stereo_note(stereo)}")
     real = {}
     for name, path in (("right", args.right), ("next", args.next_image)):

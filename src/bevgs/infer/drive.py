@@ -66,13 +66,15 @@ def drive_from_images(images, ins, camera=None, calib=None, name: str | None = N
 
 def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, with_gt: bool = True,
                R_l2c: np.ndarray | None = None, prior_offset_cm: float | None = None, sources=(),
-               prev: DriveFrame | None = None):
+               prev: DriveFrame | None = None, readout: str = "direct", relief_head=None):
     """Run the model on one frame -> (FrameMaps in real units, seconds the model took);
     ``R_l2c``: the mount to give the model (default: the drive's); ``prior_offset_cm``: real
     cm to raise its car-plane prior by; ``sources`` ("right", "prev"): put the frame on the
     weighted mean of its own plane and the one the direct alignment over those views measures
     (``infer.stereo``; ``maps.stereo`` says what it did), the previous one ``prev``, the drive's
-    frame before this one (None: the first)."""
+    frame before this one (None: the first); ``readout`` "relief" (``infer.stereo.READOUTS``):
+    the views' relief too, read out with the network's shape by ``relief_head``
+    (``infer.stereo.apply_relief``)."""
     spec = replace(drive.camera, pitch=pl.pitch, roll=pl.roll)
     image = load_user_image(frame.image)
     x, camera, _ = prepare_input(image, spec, cfg)
@@ -80,8 +82,8 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
     mount = drive.R_l2c if R_l2c is None else R_l2c
     rec = predict(model, x, camera, scale=s, R_l2c=mount, prior_offset_cm=prior_offset_cm,  # the prior reads both
                   source=frame.image)
-    said = _views_plane(rec, image, spec, cfg, drive, frame, prev, mount, prior_offset_cm, sources) if sources \
-        else None
+    said = _views_plane(rec, image, spec, cfg, drive, frame, prev, mount, prior_offset_cm, sources, readout,
+                        relief_head) if sources else None
     maps = FrameMaps(rec.elevation, rec.uncertainty, s, spec.camera_height, stereo=said)
     if rec.gaussians is not None:
         g = rec.gaussians
@@ -94,7 +96,7 @@ def frame_maps(model, cfg, drive: Drive, frame: DriveFrame, pl: FramePlacement, 
 
 
 def _views_plane(rec, image, spec, cfg, drive: Drive, frame: DriveFrame, prev: DriveFrame | None, mount,
-                 prior_offset_cm, sources) -> dict:
+                 prior_offset_cm, sources, readout: str = "direct", relief_head=None) -> dict:
     """Put ``rec`` on the weighted mean of its own plane and the views' (``frame_maps``'s
     ``sources``); returns what it did. A previous frame that is not there (the drive's first)
     or not usable (``infer.stereo.temporal_pose`` refuses it: too far, another drive) leaves the
@@ -120,9 +122,10 @@ def _views_plane(rec, image, spec, cfg, drive: Drive, frame: DriveFrame, prev: D
             except CameraFileError as e:
                 skipped["prev"] = str(e)
     if "right" in views or "prev" in views:
-        plane = stereo_plane_of(image, spec, cfg, mount, prior_offset_cm, frame.time, **views)
+        plane = stereo_plane_of(image, spec, cfg, mount, prior_offset_cm, frame.time, readout=readout, **views)
     else:
-        plane = StereoPlane(None, None, {"time": frame.time, "sources_used": [], "fallback": {}}, tuple(sources))
+        plane = StereoPlane(None, None, {"time": frame.time, "sources_used": [], "fallback": {}}, tuple(sources),
+                            readout=readout)
     plane.frame.setdefault("fallback", {}).update(skipped)
     plane.sources = tuple(sources)
-    return apply_stereo_plane(rec, plane)
+    return apply_stereo_plane(rec, plane, relief_head)

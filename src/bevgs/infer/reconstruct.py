@@ -67,6 +67,9 @@ class Reconstruction:
     scores: dict = field(default_factory=dict)  # novel view -> PSNR/SSIM against the real image given
     uncertainty_kind: str = "bin spread"  # what ``uncertainty`` is
     validity: dict = field(default_factory=dict)  # how much of the map is valid (``outputs.check_prediction``)
+    #: [164, 64] the network's elevation on every cell, unseen ones too (model-world cm; what the
+    #: views' relief read-out weighs, ``infer.stereo.apply_relief``)
+    model_elevation: np.ndarray | None = None
 
     def grid(self) -> dict:
         """The elevation map's real extent (m) and cell size (cm)."""
@@ -199,6 +202,7 @@ def predict(model: torch.nn.Module, image: torch.Tensor, camera: StereoCamera, s
     rec = Reconstruction((scale * np.where(valid, elevation, np.nan)).astype(np.float32),
                          (scale * uncertainty).astype(np.float32), camera, scale=float(scale))
     rec.validity = validity
+    rec.model_elevation = elevation.astype(np.float32)
     if "gaussians" in out:
         g = out["gaussians"]
         rec.gaussians = g.scene(0)

@@ -104,7 +104,17 @@ def frame_row(k: int, frame, grid: MapGrid, pl: FramePlacement, mount: TrackMoun
                 "stereo_shift_cm": (maps.stereo.get("plane_shift_cm") or {}).get("mean"),
                 "stereo_sources_used": "+".join((maps.stereo.get("frame") or {}).get("sources_used", [])),
                 "stereo_fallback": "; ".join(f"{k}: {v}" for k, v in
-                                             ((maps.stereo.get("frame") or {}).get("fallback") or {}).items())})}
+                                             ((maps.stereo.get("frame") or {}).get("fallback") or {}).items()),
+                **_relief_columns(maps.stereo.get("relief"))})}
+
+
+def _relief_columns(relief: dict | None) -> dict:
+    """frames.csv's columns of the views' relief read-out (``--sweep-readout relief``): whether it
+    was measured, and the mean change of shape it made (cm)."""
+    if relief is None:
+        return {}
+    change = relief.get("shape_change_cm") or {}
+    return {"relief_measured": relief["measured"], "relief_shape_change_cm": change.get("mean_abs")}
 
 
 def build_map(drive: Drive, reconstruct, grid: MapGrid, frames_csv: Path | None = None,

@@ -119,6 +119,31 @@ def weigh_planes(mono_coef, sweep_coef, sweep_cov, mono_cov=MONO_PLANE_COV):
                           torch.stack([Cm, sweep_cov.double()], 1))
 
 
+def relief_readout(e, sd, own, sw, head=None):
+    """(plane coef [B, 3] and its covariance [B, 3, 3], elevation, uncertainty [B, nz, nx], the
+    relief head's features [B, F, nz, nx]) of the relief read-out, from the mono net's elevation ``e`` and spread ``sd`` (cm),
+    its own plane ``own`` [B, 3] and the sweep's ``plane_coef``, ``plane_cov``, ``relief_cm``
+    and ``relief_sd`` (``sw``): the views' surface (their plane and the relief aligned about it)
+    split into its least-squares plane and its shape; that plane weighed against the network's
+    (``VIEWS_SURFACE_COV_SHARE``), and the two shapes on it mixed: by the relief ``head`` where
+    there is one (``model.relief_head``), else by their mean (``MONO_RELIEF_WEIGHT``). Where
+    evaluation (``SweepPlaneGeometry``) and reconstruction (``infer.stereo``) read the relief."""
+    relief = sw["relief_cm"].double()
+    r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool))
+    coef, cov = weigh_planes(own, sw["plane_coef"].double() + r_plane, VIEWS_SURFACE_COV_SHARE * sw["plane_cov"])
+    plane = plane_map(coef)
+    plane_sd = plane_sd_map(cov).float()
+    mono_shape = (e - plane_map(own)).float()
+    views_shape = (relief - plane_map(r_plane)).float()
+    features = relief_features(mono_shape, views_shape, sw["relief_sd"].float(), sd)
+    if head is not None:
+        shape, b = head(features)
+        return coef, cov, (plane + shape).float(), torch.sqrt(plane_sd ** 2 + 2 * b ** 2), features
+    fused, views = (plane + mono_shape).float(), (plane + views_shape).float()
+    mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
+    return coef, cov, mixed, mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float()), features
+
+
 class SweepPlaneGeometry(nn.Module):
     """A mono geometry net (frozen) with the frame's plane from the sweep over ``sources``
     (see the module docstring). ``image_size``: the mono net's input (h, w); ``height``: the
@@ -160,27 +185,6 @@ class SweepPlaneGeometry(nn.Module):
             self.relief_head.eval()
         return self
 
-    def _mixed(self, e, sd, own, sw):
-        """(plane coef, elevation, uncertainty, the relief head's features [B, F, nz, nx]) of the
-        relief read-out: the views' surface (their plane and the relief aligned about it) split
-        into its least-squares plane and its shape; that plane weighed against the network's
-        (``VIEWS_SURFACE_COV_SHARE``), and the two shapes on it mixed: by ``relief_head`` where
-        there is one (``model.relief_head``), else by their mean (``MONO_RELIEF_WEIGHT``)."""
-        relief = sw["relief_cm"].double()
-        r_plane = plane_coefficients(relief, torch.ones_like(relief, dtype=torch.bool))
-        coef, cov = weigh_planes(own, sw["plane_coef"].double() + r_plane, VIEWS_SURFACE_COV_SHARE * sw["plane_cov"])
-        plane = plane_map(coef)
-        plane_sd = plane_sd_map(cov).float()
-        mono_shape = (e - plane_map(own)).float()
-        views_shape = (relief - plane_map(r_plane)).float()
-        features = relief_features(mono_shape, views_shape, sw["relief_sd"].float(), sd)
-        if self.relief_head is not None:
-            shape, b = self.relief_head(features)
-            return coef, (plane + shape).float(), torch.sqrt(plane_sd ** 2 + 2 * b ** 2), features
-        fused, views = (plane + mono_shape).float(), (plane + views_shape).float()
-        mixed = MONO_RELIEF_WEIGHT * fused + (1 - MONO_RELIEF_WEIGHT) * views
-        return coef, mixed, mixed_relief_sd(sd, plane_sd, fused, views, sw["relief_sd"].float()), features
-
     @torch.no_grad()
     def forward(self, image, K, R_vert2cam, R_l2c=None, prior_offset_cm=None, time=None, **views):
         mono = resized_prediction(self.mono, self.image_size, image, K, R_vert2cam, R_l2c, prior_offset_cm)
@@ -196,7 +200,7 @@ class SweepPlaneGeometry(nn.Module):
             fused_sd = torch.sqrt(sd ** 2 + plane_sd ** 2)
             if "relief_cm" in sw:  # the views' relief and the network's, mixed
                 has = sw["relief_found"]
-                r_coef, mixed, mixed_sd, features = self._mixed(e, sd, own, sw)
+                r_coef, _, mixed, mixed_sd, features = relief_readout(e, sd, own, sw, self.relief_head)
                 coef = torch.where(has[:, None], r_coef, coef)
                 fused_sd = torch.where(has.view(-1, 1, 1), mixed_sd, fused_sd)
                 fused = torch.where(has.view(-1, 1, 1), mixed, fused)
