@@ -37,9 +37,11 @@ def _metrics(aae, fallback=None, gain=0.5):
 
 
 def test_sources_table_rows(tmp_path):
-    lines = sources_report_lines(tmp_path, _metrics(1.2), {"right": _metrics(0.6, 0), "prev": _metrics(1.0, 1, None)})
+    lines = sources_report_lines(tmp_path, _metrics(1.2), {"right": _metrics(0.6, 0), "prev": _metrics(1.0, 1, None),
+                                                           "right_relief": _metrics(0.4, 0)})
     rows = _table("\n".join(lines))
-    assert list(rows) == ["mono", "stereo (right)", "temporal (prev)"]
+    assert list(rows) == ["mono", "stereo (right)", "stereo + relief (right, relief head)", "temporal (prev)"]
+    assert rows["stereo + relief (right, relief head)"][0] == "0.400"
     assert rows["mono"] == ["1.200", "0.300", "0.500", "0.900", "n/a"]
     assert rows["stereo (right)"][-1] == "0 of 4" and rows["temporal (prev)"][-1] == "1 of 4"
     assert rows["temporal (prev)"][2] == "n/a"  # no qualifying cell: no gain, said so
@@ -52,14 +54,15 @@ def test_demo_report_compares_mono_stereo_temporal(tmp_path):
     out = tmp_path / "demo"
     report = run_demo(out, sequences=1, frames=4, video_frames=2)  # one test chunk of 2 frames
     rows = _table(report.read_text())
-    assert list(rows) == ["mono"] + [name for name, _ in SOURCE_ROWS]
+    assert list(rows) == ["mono"] + [row[0] for row in SOURCE_ROWS]
     for name, cells in rows.items():
         values = [float(c) for c in cells[:4]]
         assert all(math.isfinite(v) for v in values), (name, cells)
     mono = json.loads((out / "eval" / "metrics.json").read_text())
     assert [float(c) for c in rows["mono"][:4]] == pytest.approx([mono[k] for k in KEYS], abs=5e-4)
-    for name, src in SOURCE_ROWS:
-        m = json.loads((out / "eval_sources" / src / "metrics.json").read_text())
+    for name, folder, _, readout in SOURCE_ROWS:
+        m = json.loads((out / "eval_sources" / folder / "metrics.json").read_text())
+        assert (m["sweep"].get("readout") or "direct") == readout, m["sweep"]
         assert m["n_samples"] == mono["n_samples"] == 2
         assert [float(c) for c in rows[name][:4]] == pytest.approx([m[k] for k in KEYS], abs=5e-4)
         assert rows[name][4] == f"{m['sweep']['n_frames_fallback']} of 2"

@@ -6,8 +6,10 @@ Stages (each prints progress and writes under OUT):
   3. ``eval/``         the shipped model on the test split: AAE, RMSE, >5mm, distance-wise
                        AAE, novel-view PSNR/SSIM/LPIPS (``bevgs eval``)
   4. ``eval_sources/`` the same model on the road plane the sweep over the right image (``right/``:
-                       stereo) and over the previous frame (``prev/``: temporal) measures, geometry
-                       only (``bevgs eval --sources right``, ``--sources prev``, no example figures)
+                       stereo) and over the previous frame (``prev/``: temporal) measures, and with
+                       the stereo pair's relief read out by the relief head (``right_relief/``),
+                       geometry only (``bevgs eval --sources right``, ``--sources right
+                       --sweep-readout relief``, ``--sources prev``, no example figures)
   5. ``reconstruct/``  one test frame reconstructed (``bevgs reconstruct``)
   6. ``map/``          the test sequence fused into one road map (``bevgs map``; ``bevgs view`` shows it)
   7. ``report.md``     a short report with every figure, and mono, stereo and temporal side by side
@@ -45,8 +47,12 @@ def run(args) -> int:
 
 
 STAGES = 7
-#: Stage 4's evaluations: (report row, ``--sources``), each in ``eval_sources/<source>/``.
-SOURCE_ROWS = (("stereo (right)", "right"), ("temporal (prev)", "prev"))
+#: Stage 4's evaluations: (report row, folder under ``eval_sources/``, ``--sources``,
+#: ``--sweep-readout``): the views' plane, and on the stereo pair their relief read out by the
+#: shipped relief head too.
+SOURCE_ROWS = (("stereo (right)", "right", ("right",), "direct"),
+               ("stereo + relief (right, relief head)", "right_relief", ("right",), "relief"),
+               ("temporal (prev)", "prev", ("prev",), "direct"))
 
 
 def _stage(k: int, text: str) -> None:
@@ -152,8 +158,9 @@ def _sources_eval(data_root: Path, out: Path, ckpt) -> dict[str, dict]:
     from ..model import shipped_model_path
 
     model = str(shipped_model_path()) if ckpt is None else ckpt
-    return {src: run_geometry_eval(data_root, out / src, model, sources=(src,), examples=False)
-            for _, src in SOURCE_ROWS}
+    return {folder: run_geometry_eval(data_root, out / folder, model, sources=sources, examples=False,
+                                      sweep_options=None if readout == "direct" else {"readout": readout})
+            for _, folder, sources, readout in SOURCE_ROWS}
 
 
 def _fell_back(m: dict) -> str:
@@ -171,7 +178,9 @@ def sources_report_lines(out: Path, metrics: dict, by_source: dict | None) -> li
     lines = ["## Mono, stereo and temporal", "",
              "The model alone (mono, `eval/`), and its prediction less its own plane on the road plane that the "
              "sweep over the right image (stereo) or the previous frame (temporal) measures (`bevgs eval "
-             "--sources right|prev`, geometry only, `eval_sources/`). The plane-free AAE is the error left once "
+             "--sources right|prev`, geometry only, `eval_sources/`); on the stereo pair also with the shape "
+             "about that plane, read out from the model's and the views' by the relief head (`--sweep-readout "
+             "relief`). The plane-free AAE is the error left once "
              "each frame's plane is right; the relief gain is the least-squares slope of the predicted relief "
              "(a map less its own plane) on the GT's over the cells whose GT relief exceeds "
              f"{metrics.get('relief_threshold_cm', 1.0):g} cm, the relief correlation their Pearson correlation. "
@@ -181,11 +190,11 @@ def sources_report_lines(out: Path, metrics: dict, by_source: dict | None) -> li
              "|---|---|---|---|---|---|",
              f"| mono | {_fmt(metrics.get('aae_cm'))} | {_fmt(metrics.get('plane_free_aae_cm'))} | "
              f"{_fmt(metrics.get('relief_gain'))} | {_fmt(metrics.get('relief_corr'))} | n/a |"]
-    for name, src in SOURCE_ROWS:
-        m = by_source.get(src)
+    for name, folder, _, _ in SOURCE_ROWS:
+        m = by_source.get(folder)
         if m is None:
             continue
-        lines.append(f"| [{name}]({rel(out / 'eval_sources' / src / 'metrics.json')}) | {_fmt(m.get('aae_cm'))} | "
+        lines.append(f"| [{name}]({rel(out / 'eval_sources' / folder / 'metrics.json')}) | {_fmt(m.get('aae_cm'))} | "
                      f"{_fmt(m.get('plane_free_aae_cm'))} | {_fmt(m.get('relief_gain'))} | "
                      f"{_fmt(m.get('relief_corr'))} | {_fell_back(m)} |")
     return lines + [""]
