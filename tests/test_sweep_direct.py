@@ -317,6 +317,25 @@ def test_the_relief_about_the_plane_shows_a_hump_and_stays_flat_on_a_plane():
     assert float(a.mean()) < 0.03 and float(a.quantile(0.95)) < 0.1  # no shape where there is none (edges aside)
 
 
+def test_the_smoothness_is_the_first_differences_squared():
+    """``relief.smoothness`` (the grid graph's Laplacian, built directly) against DᵀD of the
+    first differences between neighbouring nodes, written out."""
+    from bevgs.sweep.relief import _smoothness, smoothness
+
+    rows, cols = 5, 7
+    diffs = []
+    for r in range(rows):
+        for c in range(cols):
+            for dr, dc in ((0, 1), (1, 0)):
+                if r + dr < rows and c + dc < cols:
+                    d = torch.zeros(rows * cols, dtype=torch.float64)
+                    d[r * cols + c], d[(r + dr) * cols + c + dc] = 1.0, -1.0
+                    diffs.append(d)
+    Dm = torch.stack(diffs)
+    assert torch.equal(smoothness(rows, cols), Dm.T @ Dm)
+    assert _smoothness(rows, cols) is _smoothness(rows, cols)  # one per node grid
+
+
 def test_detrended_removes_the_weighted_plane_and_nothing_else():
     from bevgs.sweep.relief import detrended
 

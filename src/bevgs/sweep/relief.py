@@ -21,6 +21,7 @@ diagonal of its inverse, scaled like the plane's (``direct.SD_SCALE``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -98,16 +99,23 @@ def node_weights(x: torch.Tensor, z: torch.Tensor, grid=GEOMETRY_GRID, node: int
 
 
 def smoothness(rows: int, cols: int, dtype=torch.float64) -> torch.Tensor:
-    """[n, n] DᵀD of the first differences between neighbouring nodes (n = rows * cols)."""
+    """[n, n] DᵀD of the first differences between neighbouring nodes (n = rows * cols): the
+    grid graph's Laplacian (each node's count of neighbours on the diagonal, -1 between
+    neighbours). A new tensor on each call; ``_smoothness`` keeps one per grid."""
     ids = torch.arange(rows * cols).view(rows, cols)
-    pairs = [(ids[:, :-1].reshape(-1), ids[:, 1:].reshape(-1)), (ids[:-1].reshape(-1), ids[1:].reshape(-1))]
-    a = torch.cat([p[0] for p in pairs])
-    b = torch.cat([p[1] for p in pairs])
-    Dm = torch.zeros(a.numel(), rows * cols, dtype=dtype)
-    k = torch.arange(a.numel())
-    Dm[k, a] = 1.0
-    Dm[k, b] = -1.0
-    return Dm.T @ Dm
+    a = torch.cat([ids[:, :-1].reshape(-1), ids[:-1].reshape(-1)])
+    b = torch.cat([ids[:, 1:].reshape(-1), ids[1:].reshape(-1)])
+    L = torch.zeros(rows * cols, rows * cols, dtype=dtype)
+    L[a, b] = -1.0
+    L[b, a] = -1.0
+    L.diagonal().copy_(-L.sum(1))
+    return L
+
+
+@functools.lru_cache(maxsize=8)
+def _smoothness(rows: int, cols: int) -> torch.Tensor:
+    """``smoothness(rows, cols)``, made once per node grid (read only)."""
+    return smoothness(rows, cols)
 
 
 def cell_map(h: torch.Tensor, grid=GEOMETRY_GRID, node: int = NODE_CELLS) -> torch.Tensor:
@@ -204,7 +212,7 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, gr
                       free=[c is not None for c in corrections], theta=theta)
     rows, cols = node_shape(grid, node)
     n = rows * cols
-    L = smoothness(rows, cols).to(K.device)
+    L = _smoothness(rows, cols).to(K.device)
     h = torch.zeros(n, dtype=torch.float64, device=K.device)
     N = sd = t = None
     for _ in range(iterations):  # each iteration's hits start from the last's
@@ -216,16 +224,16 @@ def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, gr
         Jn = wts * J[:, None]  # [M, 4]: d r / d h of each pixel's four nodes
         N = torch.zeros(n, n, dtype=torch.float64, device=K.device)
         g = torch.zeros(n, dtype=torch.float64, device=K.device)
-        for a in range(4):
-            g.index_put_((idx[:, a],), w * Jn[:, a] * r, accumulate=True)
-            for b in range(4):
-                N.index_put_((idx[:, a], idx[:, b]), w * Jn[:, a] * Jn[:, b], accumulate=True)
+        g.index_put_((idx.reshape(-1),), ((w * r)[:, None] * Jn).reshape(-1), accumulate=True)
+        N.index_put_((idx[:, :, None].expand(-1, 4, 4).reshape(-1), idx[:, None, :].expand(-1, 4, 4).reshape(-1)),
+                     (w[:, None, None] * Jn[:, :, None] * Jn[:, None, :]).reshape(-1), accumulate=True)
         reg = lam * float(sd) ** 2 * (L + RIDGE * torch.eye(n, dtype=torch.float64, device=K.device))
-        step = -torch.linalg.solve(N + reg, g + reg @ h)
+        chol = torch.linalg.cholesky(N + reg)  # symmetric positive definite: the ridge keeps it so
+        step = -torch.cholesky_solve((g + reg @ h)[:, None], chol)[:, 0]
         h = h + step
         if float(step.abs().max()) < D.TOLERANCE:
             break
-    cov = (D.SD_SCALE * float(sd)) ** 2 * torch.linalg.inv(N + reg)
+    cov = (D.SD_SCALE * float(sd)) ** 2 * torch.cholesky_inverse(chol)
     x, z = (torch.as_tensor(v, dtype=torch.float64, device=K.device) for v in grid.centres())
     ci, cw = node_weights(x.reshape(-1), z.reshape(-1), grid, node)
     var = torch.einsum("pa,pab,pb->p", cw, cov[ci[:, :, None], ci[:, None, :]], cw)
