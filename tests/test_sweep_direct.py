@@ -244,12 +244,13 @@ def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
     R = torch.tensor(F.rot_x(np.deg2rad(-0.2)), dtype=torch.float64)
     T = torch.tensor([0.01, 0.02, -1.2], dtype=torch.float64)
     grid = F.Grid(F.ROI_X[0], 2.5, F.CELL, 64, 60)
-    theta = torch.tensor([0.5, 0.3, -0.2, 0.4, 0.3], dtype=torch.float64)  # plane, height (cm), heading (mrad)
+    # plane, height (cm), heading (mrad), lateral (cm)
+    theta = torch.tensor([0.5, 0.3, -0.2, 0.4, 0.3, -0.5], dtype=torch.float64)
     level = PixelLevel(left, [other], K, Rv, [(R, T)], theta[:3], 1, grid, free=[True])
     r, J = level.residuals(theta)
-    assert J.shape == (r.numel(), 5) and r.numel() > 500
-    for k, eps in enumerate([1e-3, 1e-3, 1e-3, 1e-3, 1e-3]):
-        d = torch.zeros(5, dtype=torch.float64)
+    assert J.shape == (r.numel(), 6) and r.numel() > 500
+    for k, eps in enumerate([1e-3] * 6):
+        d = torch.zeros(6, dtype=torch.float64)
         d[k] = eps
         hi, _ = level.residuals(theta + d)
         lo, _ = level.residuals(theta - d)
@@ -282,7 +283,33 @@ def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plan
     assert err_fixed > 0.5  # cm: the pose's errors went into the plane
     assert err_free < 0.1
     assert abs(float(free.pose[0, 0, 0]) - 0.4) < 0.1  # cm of height found (sign: the record's camera too low)
-    assert abs(abs(float(free.pose[0, 0, 1])) - 1000 * psi) < 0.15  # mrad of heading
+    # the heading is found in part: the lateral position, which moves the far view's pixels nearly
+    # as a turn does, takes the rest, and the two are held by their priors (``POSE_PRIOR_SD``)
+    assert 0.1 < abs(float(free.pose[0, 0, 1])) <= 1000 * psi + 0.15
+    assert abs(float(free.pose[0, 0, 2])) < 2 * SW.direct.POSE_PRIOR_SD[2]  # cm of lateral position
+
+
+def test_the_pose_prior_holds_corrections_the_pixels_cannot_tell_apart():
+    """``direct._step``: two pose columns that move the pixels alike leave the normal matrix
+    singular; held by their prior the step is finite and shared between them by their prior
+    variances."""
+    from bevgs.sweep.direct import POSE_PRIOR_SD, SD_SCALE, _step, pose_prior
+
+    gen = torch.Generator().manual_seed(0)
+    plane_cols = torch.randn(400, 3, generator=gen, dtype=torch.float64)
+    shared = torch.randn(400, 1, generator=gen, dtype=torch.float64)
+    J = torch.cat([plane_cols, shared, torch.randn(400, 1, generator=gen, dtype=torch.float64), shared], 1)
+    r = 0.3 * shared[:, 0] + 0.01 * torch.randn(400, generator=gen, dtype=torch.float64)
+    theta = torch.zeros(6, dtype=torch.float64)
+    free_step = _step(r, J, 1e9)[0]
+    assert not bool(torch.isfinite(free_step).all()) or float(free_step.abs().max()) > 1e6
+    step, N, sd, _ = _step(r, J, 1e9, theta)
+    assert bool(torch.isfinite(step).all())
+    v = torch.tensor(POSE_PRIOR_SD, dtype=torch.float64) ** 2
+    # the shared move -0.3 split between columns 3 and 5 in proportion to their prior variances
+    assert abs(float(step[3] + step[5]) + 0.3) < 0.02
+    assert abs(float(step[3] / step[5]) - float(v[0] / v[2])) < 0.05
+    torch.testing.assert_close(N - (J.T @ J), torch.diag((SD_SCALE * sd) ** 2 * pose_prior(3)), atol=1e-9, rtol=0)
 
 
 def _bump(x, z):  # a 3 cm hump 40 cm across on a tilted plane

@@ -166,7 +166,7 @@ class SweepRoad(nn.Module):
       elsewhere); ``uncertainty`` = the score's spread in height (``SweepEstimate.spread_cm``);
     * ``readout="direct"``: no score volume; the plane aligned directly from the prior on
       every reference pixel that sees the grid (``sweep.align_views``: each source alone, a
-      temporal one with its camera height and heading aligned too, the planes combined by
+      temporal one with its camera height, heading and lateral position aligned too, the planes combined by
       their inverse covariances), its sd from the
       alignment's covariance (with ``PLANE_RELIEF_SD_CM``); the output also has its
       ``plane_coef`` [B, 3] and ``plane_cov`` [B, 3, 3] (a + b x + c z, cm; inf where not found);
@@ -209,7 +209,7 @@ class SweepRoad(nn.Module):
             raise ValueError(f"unknown sweep read-out {readout!r}; expected one of {SWEEP_READOUTS}")
         if refine_pose and readout in ("direct", "relief"):
             raise ValueError("--pose-refinement refines the score volume's temporal poses; the direct read-outs align "
-                             "each temporal view's height and heading themselves")
+                             "each temporal view's height, heading and lateral position themselves")
         self.register_buffer("offsets", bin_centres(n, -span / 2, span / 2), persistent=False)
         self.windows = tuple(SW.check_window(w) for w in ((window,) if isinstance(window, int) else window))
         self.fine = int(fine)
@@ -418,7 +418,8 @@ class SweepRoad(nn.Module):
             for s, name in enumerate(self.sources):
                 if name in SW.TEMPORAL and bool(torch.isfinite(fit.pose[i, s]).all()):
                     entry["pose_refinement"][name] = {"vertical_mm": round(10 * float(fit.pose[i, s, 0]), 3),
-                                                      "heading_deg": round(math.degrees(float(fit.pose[i, s, 1]) / 1000), 5)}
+                                                      "heading_deg": round(math.degrees(float(fit.pose[i, s, 1]) / 1000), 5),
+                                                      "lateral_mm": round(10 * float(fit.pose[i, s, 2]), 3)}
             if fit.reasons[i] is not None:
                 entry["fallback"]["all"] = f"{fit.reasons[i]}: {self.fallback_keeps}"
             frames.append(entry)

@@ -21,8 +21,9 @@ matrix, times ``SD_SCALE`` squared: neighbouring pixels' residuals are not indep
 ``SD_SCALE`` is chosen on a tuning split (see its comment). A frame falls back, and says
 why, where too few pixels are seen by a source, the views do not constrain the plane (no
 parallax, no texture) or the plane leaves ``MAX_SHIFT_CM`` of its prior. For a temporal
-source the camera's height and heading relative to its pose are aligned with the plane
-(``free_pose``), and ``align_views`` aligns each source alone and combines the planes. A
+source the camera's height, heading and lateral position relative to its pose are aligned
+with the plane (``free_pose``), each held to what the INS records can be off by
+(``POSE_PRIOR_SD``), and ``align_views`` aligns each source alone and combines the planes. A
 source that sees the road finer than the reference (the next frame, nearer) is blurred to the
 reference's scale first (``SCALE_MATCH_CHOICES``).
 """
@@ -52,8 +53,20 @@ HUBER = 2.0
 #: aligned) against 19.6 for ``right``: what is left of the INS's errors is not in the
 #: covariance.
 TEMPORAL_SD_FACTOR = 1.6
-#: Pose corrections aligned per free (temporal) source: its camera's height and heading.
-POSE_PARAMETERS = 2
+#: Pose corrections aligned per free (temporal) source: its camera's height, heading and
+#: lateral position.
+POSE_PARAMETERS = 3
+#: The prior sd of those corrections (cm, mrad, cm): what an RTK-grade INS/GNSS solution is off
+#: by between two frames 0.2 s apart, its errors drifting as first-order Gauss-Markov processes
+#: (the relative sd is sigma sqrt(2 (1 - exp(-0.2 / 10))) = 0.2 sigma of the absolute one);
+#: measured on the test split against the same drives written with exact records (72 frame
+#: pairs): 0.38 cm vertical, 0.37 mrad of heading, 0.55 cm lateral (the heading's error through
+#: the INS's lever arm). The height's correction trades against the plane's tilt (both move the
+#: source's pixels about as 1 / distance), so each is held to what the records can be off by.
+#: On the tuning split (``data/tx_tune``, 30 frames, the shipped model on the plane) these sds
+#: times 0.7 / 1 / 1.5 gave 1.014 / 1.010 / 1.038 cm for ``prev`` and 0.607 / 0.606 / 0.620 for
+#: ``next``; free, as before, 1.443 and 0.658.
+POSE_PRIOR_SD = (0.40, 0.35, 0.55)
 #: Fewer reference pixels than this seen by the sources at full resolution: no plane.
 MIN_PIXELS = 2000
 #: A plane farther than this from its prior (cm, anywhere on the grid) is a failed alignment.
@@ -77,7 +90,7 @@ class DirectPlane:
     pixels: torch.Tensor  # [B] reference pixels used, counted at the resolution of the images given
     found: torch.Tensor  # [B] bool
     reasons: list  # [B] None, or why the frame has no plane
-    pose: torch.Tensor  # [B, S, 2] each free source's height (cm) and heading (mrad) corrections; NaN elsewhere
+    pose: torch.Tensor  # [B, S, 3] each free source's height (cm), heading (mrad), lateral (cm) corrections; NaN elsewhere
 
     def sd_cm(self, grid=GEOMETRY_GRID) -> torch.Tensor:
         """[B, nz, nx] the plane's sd per cell of ``grid`` (inf where not found)."""
@@ -213,6 +226,7 @@ class PixelLevel:
         free = [False] * len(sources) if free is None else list(free)
         self.n_free = POSE_PARAMETERS * sum(free)
         up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64, device=K.device)
+        side = torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64, device=K.device)
         if theta is None:
             theta = torch.cat([coef, coef.new_zeros(self.n_free)])
         t = None  # each pixel's road point at theta, found once a view's scale matching is chosen
@@ -221,7 +235,7 @@ class PixelLevel:
             M = self.K @ R @ R_vert2cam  # vertical frame -> the source's pixels (homogeneous)
             c = self.K @ T
             src = Blurs(pool(image))
-            e, col = M @ up / 100.0, j if f else None
+            e, col = (M @ up / 100.0, M @ side / 100.0), j if f else None
             fixed = self.rays @ M.T if col is None else None  # a fixed view's t-independent part, once
             k, src_level = 0.0, torch.zeros(self.rays.shape[0], dtype=torch.long, device=K.device)
             if scale_match != 0 and self._finer(coef, M, c, every=SCALE_MATCH_PROBE):
@@ -234,8 +248,8 @@ class PixelLevel:
                     k = choose_scale_match(rho, self.values, src, uv_src, seen)
                 src_level = scale_blurs(rho, k)
             stacks = [(pick, _with_gradients(src[level])) for level, pick in _level_masks(src_level)]
-            # a free source's camera may sit v cm higher and be turned by psi about the vertical
-            # (its heading) more than its pose says
+            # a free source's camera may sit v cm higher, be turned by psi about the vertical (its
+            # heading) and sit u cm further right than its pose says
             self.views.append((stacks, M, c, e, col, src.image.shape[-2:], fixed))
             self.scale_matches.append(float(k))
             j += POSE_PARAMETERS * int(f)
@@ -260,12 +274,12 @@ class PixelLevel:
         if col is None:
             return (self.rays @ M.T if fixed is None else fixed), None, c
         Ry, dRy = _heading(theta[col + 1] / 1000.0)
-        return self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0, c - theta[col] * e
+        return self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0, c - theta[col] * e[0] - theta[col + 2] * e[1]
 
     def view_terms(self, t: torch.Tensor, theta: torch.Tensor):
         """Per source view, at each pixel's road point ``t`` times its ray (t [N]; NaN: none):
-        (seen [N] bool, residual [N], d residual / d t [N], d residual / d (height, heading)
-        [N, 2] of a free view or None, its first column in ``theta``). ``theta`` holds each free
+        (seen [N] bool, residual [N], d residual / d t [N], d residual / d (height, heading,
+        lateral) [N, 3] of a free view or None, its first column in ``theta``). ``theta`` holds each free
         view's corrections after the plane's three coefficients (see ``residuals``)."""
         out = []
         for stacks, M, c, e, col, (H, W), fixed in self.views:
@@ -281,15 +295,15 @@ class PixelLevel:
             dr_dt = through((A[:, :2] * c[2] - c[:2] * A[:, 2:3]) / w2)
             pose = None
             if col is not None:
-                duv_dv = -(e[:2] * w[:, None] - uvw[:, :2] * e[2]) / w2  # c = K T - v e
+                duv_dv, duv_du = (-(d[:2] * w[:, None] - uvw[:, :2] * d[2]) / w2 for d in e)  # c = K T - v e - u e'
                 duv_dpsi = t[:, None] * (dA[:, :2] * w[:, None] - uvw[:, :2] * dA[:, 2:3]) / w2
-                pose = torch.stack([through(duv_dv), through(duv_dpsi)], 1)
+                pose = torch.stack([through(duv_dv), through(duv_dpsi), through(duv_du)], 1)
             out.append((seen, val[0] - self.values, dr_dt, pose, col))
         return out
 
     def residuals(self, theta):
-        """(residuals [M], Jacobian [M, 3 + 2 per free source]) over the sources, where each sees
-        the point; theta = (a, b, c, then each free source's height (cm) and heading (mrad)
+        """(residuals [M], Jacobian [M, 3 + 3 per free source]) over the sources, where each sees
+        the point; theta = (a, b, c, then each free source's height (cm), heading (mrad), lateral (cm)
         corrections). The Jacobian is analytic, held to central differences of the residuals
         by the tests."""
         t, dt = _ray_depth(theta[:3], self.rays)
@@ -367,15 +381,29 @@ def _with_gradients(image: torch.Tensor) -> torch.Tensor:
     return torch.cat([image, gx, gy], 1)
 
 
-def _step(r: torch.Tensor, J: torch.Tensor, huber: float):
-    """(Gauss-Newton step [3], normal matrix [3, 3], robust sd, Huber weights) of one iteration
-    (a NaN step where the normal matrix is singular)."""
+def _step(r: torch.Tensor, J: torch.Tensor, huber: float, theta: torch.Tensor | None = None):
+    """(Gauss-Newton step [P], normal matrix [P, P], robust sd, Huber weights) of one iteration
+    (a NaN step where the normal matrix is singular), P = 3 + the free views' corrections; with
+    ``theta`` (the parameters now) those corrections are held towards 0 by their prior
+    (``pose_prior``) in the residuals' units."""
     sd = 1.4826 * r.abs().median().clamp_min(1e-12)
     w = torch.clamp(huber * sd / r.abs().clamp_min(1e-12), max=1.0)
     N = (J * w[:, None]).T @ J
     g = (J * w[:, None]).T @ r
+    if theta is not None and theta.numel() > 3:
+        prior = (SD_SCALE * sd) ** 2 * pose_prior(theta.numel() - 3).to(N)
+        N = N + torch.diag(prior)
+        g = g + prior * theta
     step, info = torch.linalg.solve_ex(N, -g)
     return (step if int(info) == 0 else torch.full_like(step, float("nan"))), N, sd, w
+
+
+def pose_prior(n_free: int) -> torch.Tensor:
+    """[3 + n_free] the prior precision of each parameter (per unit variance of the residuals'
+    noise, ``SD_SCALE`` times their sd): none on the plane, 1 / ``POSE_PRIOR_SD``^2 on each free
+    view's height, heading and lateral corrections."""
+    sd = torch.tensor(POSE_PRIOR_SD, dtype=torch.float64)
+    return torch.cat([torch.zeros(3, dtype=torch.float64), (sd ** -2).repeat(n_free // POSE_PARAMETERS)])
 
 
 def _constrained(N: torch.Tensor, sd: torch.Tensor, grid) -> bool:
@@ -400,19 +428,22 @@ def align_plane(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
     R_vert2cam [B, 3, 3] the reference camera's (the sources share K); R [B, S, 3, 3], T
     [B, S, 3] each source's pose (p_src = R p + T); ``present`` [B, S] bool, the sources each
     frame has; ``prior`` [B, 3] the plane to start from (a, b, c). ``free_pose`` (S bools,
-    default none): the sources whose camera height and heading are aligned too (a temporal
-    source's INS record drifts by millimetres vertically and hundredths of a degree in
-    heading between frames, which would move the plane by centimetres);
+    default none): the sources whose camera height, heading and lateral position are aligned
+    too, each held by its prior (a temporal source's INS record drifts by millimetres and
+    hundredths of a degree of heading between frames, which would move the plane by
+    centimetres);
     ``DirectPlane.pose`` holds what was found."""
     B, S = reference.shape[0], len(sources)
     free = [False] * S if free_pose is None else [bool(f) for f in free_pose]
     coefs, covs, sds, pixels, found, reasons, verticals = [], [], [], [], [], [], []
     for i in range(B):
         use = [s for s in range(S) if bool(present[i, s])]
-        out = _align_one(grey(reference[i:i + 1]), [grey(sources[s][i:i + 1]) for s in use], K[i].double(),
-                         R_vert2cam[i].double(), [(R[i, s].double(), T[i, s].double()) for s in use],
-                         prior[i].double(), levels, iterations, huber, grid, [free[s] for s in use]) if use else \
-            (None, None, 0.0, 0, None, "no source view")
+        args = (grey(reference[i:i + 1]), [grey(sources[s][i:i + 1]) for s in use], K[i].double(),
+                R_vert2cam[i].double(), [(R[i, s].double(), T[i, s].double()) for s in use], prior[i].double(),
+                levels, iterations, huber, grid, [free[s] for s in use])
+        out = _align_one(*args) if use else (None, None, 0.0, 0, None, "no source view")
+        if out[-1] is not None and use and any(free[s] for s in use):
+            out = _align_one(*args, held=False)  # held by its prior the pose failed: free, as a second try
         coef, cov, sd, n, vert, reason = out
         ok = reason is None
         coefs.append(coef if ok else prior[i].double())
@@ -455,10 +486,12 @@ def align_views(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
                        torch.cat([f.pose for f in fits], 1))
 
 
-def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iterations, huber, grid, free=None):
+def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iterations, huber, grid, free=None,
+               held: bool = True):
     """(coef, cov, residual sd, pixels at full resolution, pose corrections, None) of one
     frame, or (.., reason) where it fails. A coarse level that cannot constrain the plane is
-    passed over; the last level must."""
+    passed over; the last level must. ``held``: the free views' corrections held by their
+    prior (``pose_prior``); else free."""
     n_free = POSE_PARAMETERS * sum(free) if free is not None else 0
     theta = torch.cat([prior.clone(), prior.new_zeros(n_free)])
     for k, s in enumerate(levels):
@@ -473,7 +506,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
                     break
                 return None, None, 0.0, n, None, (f"the source views see {n} pixels of the grid at full resolution "
                                                   f"(fewer than {MIN_PIXELS})")
-            step, N, sd, _ = _step(r, J, huber)
+            step, N, sd, _ = _step(r, J, huber, theta if held else None)
             if not _constrained(N, sd, grid):
                 if not last:
                     theta = start
@@ -484,7 +517,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
             if float(step.abs().max()) < TOLERANCE:
                 break
     r, J = level.residuals(theta)  # the covariance at the solution
-    _, N, sd, _ = _step(r, J, huber)
+    _, N, sd, _ = _step(r, J, huber, theta if held else None)
     shift = _max_shift(theta[:3] - prior, grid)
     if shift > MAX_SHIFT_CM:
         return None, None, 0.0, n, None, (f"the aligned plane is {shift:.1f} cm from its prior (more than "

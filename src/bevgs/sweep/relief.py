@@ -131,8 +131,8 @@ def align_relief(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert
                  lam: float = SMOOTHNESS, level: int = LEVEL, iterations: int = ITERATIONS,
                  huber: float = D.HUBER) -> Relief:
     """The relief about each frame's ``plane`` [B, 3] (found: [B] bool) from the views, with
-    the pose corrections the plane was aligned with (``DirectPlane.pose`` [B, S, 2]: each free
-    view's height and heading; NaN, or None, for none); the other arguments as
+    the pose corrections the plane was aligned with (``DirectPlane.pose`` [B, S, 3]: each free
+    view's height, heading and lateral position; NaN, or None, for none); the other arguments as
     ``direct.align_plane``'s."""
     B = reference.shape[0]
     reliefs, sds, ok = [], [], []
@@ -206,7 +206,7 @@ def detrended(relief: torch.Tensor, weight: torch.Tensor, grid=GEOMETRY_GRID) ->
 def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, grid, node, lam, level, iterations,
                 huber):
     """(relief [nz, nx], sd [nz, nx]) of one frame, or None where too few pixels are seen;
-    ``corrections``: per source its (height, heading) correction, or None."""
+    ``corrections``: per source its (height, heading, lateral) correction, or None."""
     theta = torch.cat([plane] + [c for c in corrections if c is not None])
     lv = D.PixelLevel(reference, sources, K, R_vert2cam, poses, plane, level, grid,
                       free=[c is not None for c in corrections], theta=theta)
