@@ -45,7 +45,8 @@ can build on the sweep without an import cycle.
 May import: bevgs.frames
 """
 
-from .direct import DirectPlane, align_plane, align_views, combine_planes, grey, plane_fit, plane_map, plane_sd_map
+from .direct import DirectPlane, align_plane, align_views, grey
+from .planes import combine_planes, plane_fit, plane_map, plane_sd_map
 from .relief import Relief, align_relief, align_relief_views
 from .pose import PoseRefinement, refine_rotation
 from .prefilter import DEFAULT_HIGHPASS_SIGMA_PX, highpass

@@ -28,6 +28,7 @@ import torch
 
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y
 from . import direct as D
+from .planes import plane_fit, plane_map
 
 #: Node spacing in cells, smoothness weight and pyramid level (downsampling) of the relief,
 #: chosen on the tuning split (``data/tx_tune``, 30 frames, ``right``, each road point where
@@ -198,9 +199,9 @@ def align_relief_views(reference, sources, K, R_vert2cam, R, T, present, plane, 
 
 def detrended(relief: torch.Tensor, weight: torch.Tensor, grid=GEOMETRY_GRID) -> torch.Tensor:
     """[B, nz, nx] ``relief`` less its plane a + b x + c z fitted by least squares with the
-    per-cell ``weight`` [B, nz, nx] (``direct.plane_fit``; frames with no weight are returned
+    per-cell ``weight`` [B, nz, nx] (``planes.plane_fit``; frames with no weight are returned
     as they are)."""
-    return relief - D.plane_map(D.plane_fit(relief, weight, grid), grid).to(relief.dtype)
+    return relief - plane_map(plane_fit(relief, weight, grid), grid).to(relief.dtype)
 
 
 def _relief_one(reference, sources, K, R_vert2cam, poses, plane, corrections, grid, node, lam, level, iterations,
