@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import json
-import pickle
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ from bevgs.model.baselines import plane_coefficients
 from bevgs.model.relief_head import ReliefHead
 from bevgs.model.sweep_plane import relief_readout
 from bevgs.render import GridGaussians
+from test_reconstruct_stereo import _frame
 
 
 def _bump(height=2.0, x0=0.2, z0=4.0, width=0.3):
@@ -121,15 +121,6 @@ def test_a_relief_not_measured_keeps_the_plane_read_out_and_says_so():
     assert said["measured"] and said["relief"] == {"measured": False,
                                                    "note": "the views measured no relief: the plane alone"}
     assert rec.uncertainty_kind.endswith("+ weighted plane sd")
-
-
-def _frame(root):
-    index = sorted((root / "filenames" / "train").glob("*.pkl"))[0]
-    rec = min(pickle.loads(index.read_bytes()), key=lambda r: r["time"])
-    seq = rec["path"].split("/", 1)[1]
-    left = root / "train" / seq / "left_half" / f"{rec['time']}.jpg"
-    return left, root / "train" / seq / "right_half" / f"{rec['time']}.jpg", \
-        root / "calib" / f"calib_{rec['time'][:8]}_half.pkl", index
 
 
 def test_the_relief_read_out_is_refused_without_views_and_the_head_without_it(synth_root, tmp_path, capsys):
