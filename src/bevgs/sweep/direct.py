@@ -52,7 +52,10 @@ HUBER = 2.0
 #: Factor of a temporal source's plane sd beyond ``SD_SCALE``: on the tuning split the rms of
 #: the error's Mahalanobis norm per coefficient is 31 for ``prev`` and ``next`` (their height
 #: aligned) against 19.6 for ``right``: what is left of the INS's errors is not in the
-#: covariance.
+#: covariance. Measured with the pose free; with it held (``POSE_PRIOR_SD``) 1.6 still suits the
+#: temporal views alone on the tuning split (2.2: ``prev`` 1.049 cm, ``next`` 0.652, against
+#: 1.010 / 0.606), while ``right,prev,next`` would take more (0.3686 / 0.3634 / 0.3625 cm at
+#: 1.6 / 2.2 / 3.0).
 TEMPORAL_SD_FACTOR = 1.6
 #: Pose corrections aligned per free (temporal) source: its camera's height, heading and
 #: lateral position.
