@@ -42,7 +42,7 @@ from .. import validate as V
 from ..frames import GEOMETRY_GRID, LEVEL_CAR_FROM_VERTICAL, REF_PLANE_Y
 from ..model.baselines import SweepRoad, plane_coefficients
 from ..model.inputs import run_model
-from ..model.sweep_plane import weigh_planes
+from ..model.sweep_plane import relief_readout, resolve_relief_head, weigh_planes
 from ..sweep import plane_map, plane_sd_map
 
 
@@ -300,8 +300,6 @@ def apply_relief(rec, plane: StereoPlane, relief_head=None) -> dict:
     (``relief_head``: None the shipped one, a file, a ``ReliefHead``, or "none": their mean).
     The Gaussians move onto it along their rays (``along_rays``: the plane's change, then the
     shape's)."""
-    from ..model.sweep_plane import relief_readout, resolve_relief_head
-
     head, head_source = resolve_relief_head(relief_head)
     s = rec.scale
     valid = np.isfinite(rec.elevation)
