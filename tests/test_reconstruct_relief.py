@@ -129,7 +129,7 @@ def test_the_relief_read_out_is_refused_without_views_and_the_head_without_it(sy
     left, right, calib, index = _frame(synth_root)
     common = [str(left), "--calib", str(calib), "--index", str(index), "--video-frames", "2"]
     assert main(["reconstruct", *common, "--sweep-readout", "relief", "--out", str(tmp_path / "a")]) != 0
-    assert "--sweep-readout relief reads the shape the --sources views measure" in capsys.readouterr().err
+    assert "--sweep-readout relief reads the shape the other views measure: give --sources" in capsys.readouterr().err
     assert main(["reconstruct", *common, "--right", str(right), "--sources", "right", "--relief-head", "none",
                  "--out", str(tmp_path / "b")]) != 0
     assert "--relief-head is the relief read-out's: give --sweep-readout relief" in capsys.readouterr().err

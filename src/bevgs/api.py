@@ -120,6 +120,7 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
     from PIL import Image
 
     from .infer.reconstruct import height_note, load_user_image, predict, prepare_input, world_scale
+    from .infer.stereo import check_readout
 
     check_plane(plane)
     check_readout(sweep_readout, relief_head, right is not None or prev is not None)
@@ -163,19 +164,6 @@ def reconstruct(image, camera=None, *, calib=None, ins=None, model: LoadedModel 
         meta["stereo_plane"] = apply_stereo_plane(rec, plane_of_views, relief_head)
     return Reconstruction(rec.elevation, rec.uncertainty, rec.real_gaussians(), rec.grid(), spec, loaded, plane,
                           notes, meta, rec, x)
-
-
-def check_readout(readout: str, relief_head, has_views: bool) -> None:
-    """Refuse a views' read-out (``sweep_readout``) that is not one of ``infer.stereo.READOUTS``,
-    the relief one with no view to measure it, and a ``relief_head`` without it."""
-    from .infer.stereo import READOUTS
-
-    if readout not in READOUTS:
-        raise ValueError(f"sweep_readout is one of {', '.join(READOUTS)}, not {readout!r}")
-    if readout == "relief" and not has_views:
-        raise ValueError("sweep_readout='relief' reads the relief the other views measure: give right= or prev=")
-    if relief_head is not None and readout != "relief":
-        raise ValueError("relief_head is the relief read-out's: give sweep_readout='relief'")
 
 
 def _prev_pose(spec: CameraSpec, calib, ins, prev, prev_ins) -> dict | None:

@@ -203,9 +203,8 @@ def add_readout_arguments(p, what: str) -> None:
 
 
 def check_readout_arguments(args) -> None:
-    """Refuse ``--sweep-readout relief`` without ``--sources`` and ``--relief-head`` without it."""
-    readout = getattr(args, "sweep_readout", "direct")
-    if readout == "relief" and not getattr(args, "sources", None):
-        raise ValueError("--sweep-readout relief reads the shape the --sources views measure: give --sources")
-    if getattr(args, "relief_head", None) and readout != "relief":
-        raise ValueError("--relief-head is the relief read-out's: give --sweep-readout relief")
+    """Refuse ``--sweep-readout relief`` without ``--sources`` and ``--relief-head`` without it
+    (``infer.stereo.check_readout``)."""
+    from ..infer.stereo import check_readout
+
+    check_readout(args.sweep_readout, args.relief_head, bool(args.sources), cli=True)

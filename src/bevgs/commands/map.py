@@ -147,8 +147,7 @@ def _map(args, out: Path, final: Path) -> int:
 
     def reconstruct(frame, *frame_args):  # the model on one frame (``D.frame_maps``, looked up as it runs)
         return D.frame_maps(loaded.model, loaded.config, drive, frame, *frame_args, sources=sources,
-                            prev=previous[frame.time], readout=getattr(args, "sweep_readout", "direct"),
-                            relief_head=getattr(args, "relief_head", None))
+                            prev=previous[frame.time], readout=args.sweep_readout, relief_head=args.relief_head)
 
     fused, rows, timings = build_map(drive, reconstruct, grid, out / "frames.csv", progress,
                                      track_plane=track_plane, **kw)
@@ -169,18 +168,7 @@ def _map(args, out: Path, final: Path) -> int:
                          "given": "each frame's tilt and offset from the drive's other poses (frames.csv: "
                                   "track_tilt_cm_per_m, track_offset_cm)"}
                         if track_plane else None),
-        **({"stereo_plane": {"sources": list(sources), "frames": len(rows),
-                             "measured": sum(bool(r.get("stereo_measured")) for r in rows),
-                             "given": "each frame on the weighted mean of its own plane and the one aligned on "
-                                      f"it and its views, {' and '.join(sources)} (frames.csv: stereo_measured, "
-                                      "stereo_shift_cm, the shift the weighted plane made)",
-                             "readout": getattr(args, "sweep_readout", "direct"),
-                             **({"relief": {"head": getattr(args, "relief_head", None) or "the shipped relief head",
-                                            "measured": sum(r.get("relief_measured") is True for r in rows),
-                                            "given": "each measured frame's shape read out from its own and the "
-                                                     "views' relief (frames.csv: relief_measured, "
-                                                     "relief_shape_change_cm)"}}
-                                if getattr(args, "sweep_readout", "direct") == "relief" else {})}} if sources else {}),
+        **({"stereo_plane": stereo_summary(sources, rows, args.sweep_readout, args.relief_head)} if sources else {}),
         "grid": grid.to_dict(), **written,
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
@@ -222,6 +210,23 @@ def _accuracy(fused, rows: list[dict]) -> dict | None:
         accuracy["frame_grid_aae_definition"] = ("mean over frames of each frame's AAE on its own [164, 64] grid "
                                                  "(valid, seen cells), as bevgs eval computes it")
     return accuracy
+
+
+def stereo_summary(sources, rows: list[dict], readout: str, relief_head) -> dict:
+    """summary.json's ``stereo_plane`` of a map made with ``--sources``: what was asked, how many
+    frames the views measured, and with ``--sweep-readout relief`` how many had their relief."""
+    said = {"sources": list(sources), "frames": len(rows),
+            "measured": sum(bool(r.get("stereo_measured")) for r in rows),
+            "given": "each frame on the weighted mean of its own plane and the one aligned on it and its views, "
+                     f"{' and '.join(sources)} (frames.csv: stereo_measured, stereo_shift_cm, the shift the "
+                     "weighted plane made)",
+            "readout": readout}
+    if readout == "relief":
+        said["relief"] = {"head": relief_head or "the shipped relief head",
+                          "measured": sum(r.get("relief_measured") is True for r in rows),
+                          "given": "each measured frame's shape read out from its own and the views' relief "
+                                   "(frames.csv: relief_measured, relief_shape_change_cm)"}
+    return said
 
 
 def demo_map(data_root: Path, out: Path, ckpt=None) -> dict:

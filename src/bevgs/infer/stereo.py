@@ -56,6 +56,20 @@ READOUTS = ("direct", "relief")
 SHAPE_STEPS = 3
 
 
+def check_readout(readout: str, relief_head, has_views: bool, cli: bool = False) -> None:
+    """Refuse a views' read-out that is not one of ``READOUTS``, the relief one with no view to
+    measure it, and a relief head without it; worded for the command line's flags (``cli``) or
+    for ``bevgs.reconstruct``'s arguments."""
+    relief, head, views = (("--sweep-readout relief", "--relief-head", "--sources") if cli else
+                           ("sweep_readout='relief'", "relief_head", "right= or prev="))
+    if readout not in READOUTS:
+        raise ValueError(f"the views' read-out is one of {', '.join(READOUTS)}, not {readout!r}")
+    if readout == "relief" and not has_views:
+        raise ValueError(f"{relief} reads the shape the other views measure: give {views}")
+    if relief_head is not None and readout != "relief":
+        raise ValueError(f"{head} is the relief read-out's: give {relief}")
+
+
 @dataclass
 class StereoPlane:
     """What the views measured of one frame (model world: elevation a + b x + c z in cm,
@@ -164,8 +178,7 @@ def measure_stereo_plane(left: torch.Tensor, K: np.ndarray, R_vert2cam: np.ndarr
         raise ValueError("no view to measure the plane from: give the right image or the previous frame")
     if prior_offset_cm is not None:
         batch["prior_offset_cm"] = torch.tensor([float(prior_offset_cm)])
-    if readout not in READOUTS:
-        raise ValueError(f"the views' read-out is one of {', '.join(READOUTS)}, not {readout!r}")
+    check_readout(readout, None, has_views=bool(sources))
     sweep = SweepRoad(sources=tuple(sources), height=REF_PLANE_Y, readout=readout).eval()
     sweep.fallback_keeps = "the model's own prediction"
     with torch.no_grad():
