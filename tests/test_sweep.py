@@ -36,8 +36,11 @@ STEP = 0.5
 # ----------------------------------------------------------------- the renderer
 
 
-def texture(x, z, seed=0, n=24, lam=(0.03, 0.12)):
-    """[3, ...] RGB in [0, 1] of a random sum of sinusoids over the road (x, z in m)."""
+def texture(x, z, seed=0, n=24, lam=(0.03, 0.12), footprint=None):
+    """[3, ...] RGB in [0, 1] of a random sum of sinusoids over the road (x, z in m). With
+    ``footprint`` ((dx/du, dz/du, dx/dv, dz/dv), each like x: the road's step per pixel), each
+    sinusoid is filtered to what a pixel resolves (a Gaussian of half a pixel): the far road
+    does not alias."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(3):
@@ -45,15 +48,21 @@ def texture(x, z, seed=0, n=24, lam=(0.03, 0.12)):
         for _ in range(n):
             k = 2 * np.pi / rng.uniform(*lam)
             th, ph = rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)
-            acc += np.sin(k * (np.cos(th) * x + np.sin(th) * z) + ph)
+            kx, kz = k * np.cos(th), k * np.sin(th)
+            gain = 1.0
+            if footprint is not None:
+                xu, zu, xv, zv = footprint
+                gain = np.exp(-0.125 * ((kx * xu + kz * zu) ** 2 + (kx * xv + kz * zv) ** 2))
+            acc += gain * np.sin(kx * x + kz * z + ph)
         out.append(0.5 + 0.14 * acc / np.sqrt(n / 2))
     return np.clip(np.stack(out), 0, 1)
 
 
-def render(R, t, height_cm, box=BOX, ss=2, seed=0):
+def render(R, t, height_cm, box=BOX, ss=2, seed=0, prefilter=False):
     """[3, H, W] image of the surface ``y = elevation_to_y(height_cm(x, z))`` seen by the
     camera p_cam = R p + t (K_RSRD), inside ``box`` = (u0, v0, u1, v1) (zeros elsewhere),
-    ``ss`` x ``ss`` rays per pixel: each ray is cut with the surface by fixed-point steps."""
+    ``ss`` x ``ss`` rays per pixel: each ray is cut with the surface by fixed-point steps.
+    ``prefilter``: the texture filtered to each pixel's footprint (``texture``)."""
     u0, v0, u1, v1 = box
     c = -R.T @ t
     o = (np.arange(ss) + 0.5) / ss - 0.5
@@ -64,7 +73,12 @@ def render(R, t, height_cm, box=BOX, ss=2, seed=0):
     s = (F.REF_PLANE_Y - c[1]) / d[..., 1]
     for _ in range(40):
         s = (F.elevation_to_y(height_cm(c[0] + s * d[..., 0], c[2] + s * d[..., 2])) - c[1]) / d[..., 1]
-    col = texture(c[0] + s * d[..., 0], c[2] + s * d[..., 2], seed)
+    X, Z = c[0] + s * d[..., 0], c[2] + s * d[..., 2]
+    footprint = None
+    if prefilter:  # the road's step per pixel, from the neighbouring rays (ss of them a pixel)
+        footprint = tuple(ss * np.gradient(a, axis=ax) for ax in (1, 0) for a in (X, Z))
+        footprint = (footprint[0], footprint[1], footprint[2], footprint[3])
+    col = texture(X, Z, seed, footprint=footprint)
     col = col.reshape(3, v1 - v0, ss, u1 - u0, ss).mean((2, 4))
     out = torch.zeros(3, H, W)
     out[:, v0:v1, u0:u1] = torch.tensor(col, dtype=torch.float32)
@@ -226,17 +240,20 @@ def test_the_ins_relative_pose_is_the_generator_s_truth_when_noise_is_off():
 WIDE = F.Grid(F.ROI_X[0], 3.0, F.CELL, 64, 40)
 
 
-def _temporal_scene(forward=1.0):
+def _temporal_scene(forward=1.0, whole=False):
     """(left, next image, R, T, surface) of a textured tilted plane seen from the current frame
-    and one ``forward`` m ahead (pitched 0.3 deg more, yawed 0.2 deg), over ``WIDE``."""
+    and one ``forward`` m ahead (pitched 0.3 deg more, yawed 0.2 deg), over ``WIDE``. ``whole``:
+    both images whole, their texture filtered to each pixel (``render``'s ``prefilter``), as a
+    free temporal view is aligned on more road than the grid (``sweep.direct.pose_roi``)."""
     def plane(x, z):
         return 0.4 * x - 0.3 * (z - 4.0)
 
     R_rel = F.rot_x(np.deg2rad(-0.3)) @ F.rot_y(np.deg2rad(0.2))
     c_next = np.array([0.02, 0.0, forward])  # camera centre of the next frame, current camera frame
     T_rel = -R_rel @ c_next  # p_next = R_rel p_cur + T_rel
-    left = render(R_VERT2CAM, np.zeros(3), plane, box=(180, 140, 820, 340))
-    nxt = render(R_rel @ R_VERT2CAM, T_rel, plane, box=(20, 150, 960, 500))
+    boxes = ((0, 0, W, H), (0, 0, W, H)) if whole else ((180, 140, 820, 340), (20, 150, 960, 500))
+    left = render(R_VERT2CAM, np.zeros(3), plane, box=boxes[0], prefilter=whole)
+    nxt = render(R_rel @ R_VERT2CAM, T_rel, plane, box=boxes[1], prefilter=whole)
     return left, nxt, R_rel, T_rel, plane
 
 

@@ -263,8 +263,10 @@ def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
         assert float((J[:n, k] - fd[:n]).abs().mean()) < 0.05 * scale, k
 
 
-def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plane():
-    left, nxt, R_rel, T_rel, plane = _temporal_scene()
+def _bad_temporal_record():
+    """(images, K, Rv, R, T of the next view's record off by 4 mm in height and 0.03 deg of
+    heading, the heading's truth (rad), the plane's truth on ``GRID``)."""
+    left, nxt, R_rel, T_rel, plane = _temporal_scene(whole=True)
     K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
     up = R[0] @ Rv[0] @ torch.tensor([0.0, -1.0, 0.0])
     turn = torch.tensor(F.vert2cam(0.0, 0.0), dtype=torch.float32)  # identity: the heading turn comes next
@@ -274,10 +276,19 @@ def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plan
     T_bad = T + 0.004 * up  # the record 4 mm off in height
     x, z = GRID.centres()
     truth = torch.as_tensor(plane(x, z), dtype=torch.float64)
-    args = (left[None], [nxt[None]], K, Rv)
+    return (left[None], [nxt[None]], K, Rv), R_bad, T_bad, psi, truth
+
+
+def _free_alignment(args, R_bad, T_bad):
+    common = dict(present=torch.ones(1, 1, dtype=torch.bool), prior=torch.zeros(1, 3, dtype=torch.float64), grid=GRID)
+    return SW.align_plane(*args, R_bad[:, None], T_bad[:, None], free_pose=[True], **common)
+
+
+def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plane():
+    args, R_bad, T_bad, psi, truth = _bad_temporal_record()
     common = dict(present=torch.ones(1, 1, dtype=torch.bool), prior=torch.zeros(1, 3, dtype=torch.float64), grid=GRID)
     fixed = SW.align_plane(*args, R_bad[:, None], T_bad[:, None], **common)
-    free = SW.align_plane(*args, R_bad[:, None], T_bad[:, None], free_pose=[True], **common)
+    free = _free_alignment(args, R_bad, T_bad)
     err_fixed = float((SW.plane_map(fixed.coef, GRID)[0] - truth).abs().mean())
     err_free = float((SW.plane_map(free.coef, GRID)[0] - truth).abs().mean())
     assert err_fixed > 0.5  # cm: the pose's errors went into the plane
@@ -287,6 +298,35 @@ def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plan
     # as a turn does, takes the rest, and the two are held by their priors (``POSE_PRIOR_SD``)
     assert 0.1 < abs(float(free.pose[0, 0, 1])) <= 1000 * psi + 0.15
     assert abs(float(free.pose[0, 0, 2])) < 2 * SW.direct.POSE_PRIOR_SD[2]  # cm of lateral position
+
+
+def test_a_free_view_s_pose_is_found_better_on_the_road_beyond_the_grid(monkeypatch):
+    """``direct.pose_roi``: aligned on the road around the grid, the heading and lateral
+    position are told apart better and the plane comes out nearer the truth than aligned on the
+    grid alone; the plane's checks stay on the grid."""
+    args, R_bad, T_bad, psi, truth = _bad_temporal_record()
+    wide = _free_alignment(args, R_bad, T_bad)
+    monkeypatch.setattr(SW.direct, "POSE_ROI_HALF_WIDTH_M", 0.0)
+    monkeypatch.setattr(SW.direct, "POSE_ROI_Z_MAX_M", 0.0)
+    assert SW.direct.pose_roi(GRID) == GRID
+    narrow = _free_alignment(args, R_bad, T_bad)
+    assert int(wide.pixels[0]) > 2 * int(narrow.pixels[0])
+    err = [float((SW.plane_map(f.coef, GRID)[0] - truth).abs().mean()) for f in (wide, narrow)]
+    assert err[0] < 0.7 * err[1]
+    heading = [abs(abs(float(f.pose[0, 0, 1])) - 1000 * psi) for f in (wide, narrow)]
+    assert heading[0] < 0.5 * heading[1]  # mrad off the truth
+    assert abs(float(wide.pose[0, 0, 2])) < abs(float(narrow.pose[0, 0, 2]))  # cm of lateral; the truth is 0
+
+
+def test_the_pose_roi_widens_the_grid_and_never_narrows_it():
+    from bevgs.sweep.direct import POSE_ROI_HALF_WIDTH_M, POSE_ROI_Z_MAX_M, pose_roi
+
+    roi = pose_roi(GRID)
+    assert roi.cell == GRID.cell and roi.z_min == GRID.z_min
+    assert roi.x_min <= -POSE_ROI_HALF_WIDTH_M and roi.x_max >= POSE_ROI_HALF_WIDTH_M - 1e-9
+    assert roi.z_max >= POSE_ROI_Z_MAX_M - 1e-9
+    big = F.Grid(-6.0, 2.0, F.CELL, 400, 500)  # wider and longer than the ROI: kept as it is
+    assert pose_roi(big) == big
 
 
 def test_the_pose_prior_holds_corrections_the_pixels_cannot_tell_apart():

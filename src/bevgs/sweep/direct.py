@@ -23,13 +23,16 @@ why, where too few pixels are seen by a source, the views do not constrain the p
 parallax, no texture) or the plane leaves ``MAX_SHIFT_CM`` of its prior. For a temporal
 source the camera's height, heading and lateral position relative to its pose are aligned
 with the plane (``free_pose``), each held to what the INS records can be off by
-(``POSE_PRIOR_SD``), and ``align_views`` aligns each source alone and combines the planes. A
+(``POSE_PRIOR_SD``), on a wider stretch of road than the grid (``pose_roi``), and
+``align_views`` aligns each source alone and combines the planes. A
 source that sees the road finer than the reference (the next frame, nearer) is blurred to the
 reference's scale first (``SCALE_MATCH_CHOICES``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import torch
@@ -71,6 +74,18 @@ POSE_PARAMETERS = 3
 #: times 0.7 / 1 / 1.5 gave 1.014 / 1.010 / 1.038 cm for ``prev`` and 0.607 / 0.606 / 0.620 for
 #: ``next``; free, as before, 1.443 and 0.658.
 POSE_PRIOR_SD = (0.40, 0.35, 0.55)
+#: The road a free view's plane and pose are aligned on: the grid widened to this half-width
+#: (m) either side of the camera and this far ahead (m). A camera's height correction moves
+#: the source's pixels about as the plane raised and tilted about the source's footprint does;
+#: what tells them apart is how the road's points away from the middle spread sideways (a
+#: plane's change does, the height's does not), so the wider the road seen, the better the
+#: pose is found. The plane's checks (``MAX_SHIFT_CM``, constrained) stay on the grid.
+#: Measured on the tuning split (``data/tx_tune``, shipped model on the plane, RTK records):
+#: ``prev`` 1.010 cm on the grid alone, 0.654 at 2.5 m, 0.637 at 2.5 m and 10 m ahead, 0.623
+#: at 3.5 m and 10 m; ``next`` 0.606 -> 0.513 (2.5 m, 10 m). The stereo partner has no pose to
+#: align and aligns on the grid (``right`` at 2.5 m / 10 m: 0.369 against 0.365 cm).
+POSE_ROI_HALF_WIDTH_M = 2.5
+POSE_ROI_Z_MAX_M = 10.0
 #: Fewer reference pixels than this seen by the sources at full resolution: no plane.
 MIN_PIXELS = 2000
 #: A plane farther than this from its prior (cm, anywhere on the grid) is a failed alignment.
@@ -100,6 +115,16 @@ class DirectPlane:
         """[B, nz, nx] the plane's sd per cell of ``grid`` (inf where not found)."""
         sd = plane_sd_map(torch.where(self.found[:, None, None], self.cov, 0.0), grid)
         return torch.where(self.found[:, None, None], sd, torch.full_like(sd, float("inf")))
+
+
+def pose_roi(grid=GEOMETRY_GRID):
+    """The road a free view is aligned on: ``grid`` widened to ``POSE_ROI_HALF_WIDTH_M`` either
+    side and ahead to ``POSE_ROI_Z_MAX_M`` (never narrowed), in cells of the grid's size."""
+    x_min = min(grid.x_min, -POSE_ROI_HALF_WIDTH_M)
+    x_max = max(grid.x_max, POSE_ROI_HALF_WIDTH_M)
+    z_max = max(grid.z_max, POSE_ROI_Z_MAX_M)
+    return dataclasses.replace(grid, x_min=x_min, nx=math.ceil(round((x_max - x_min) / grid.cell, 6)),
+                               nz=math.ceil(round((z_max - grid.z_min) / grid.cell, 6)))
 
 
 def grey(image: torch.Tensor) -> torch.Tensor:
@@ -450,12 +475,14 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
     """(coef, cov, residual sd, pixels at full resolution, pose corrections, None) of one
     frame, or (.., reason) where it fails. A coarse level that cannot constrain the plane is
     passed over; the last level must. ``held``: the free views' corrections held by their
-    prior (``pose_prior``); else free."""
+    prior (``pose_prior``); else free. With free views the pixels are those of ``pose_roi``;
+    the checks stay on ``grid``."""
     n_free = POSE_PARAMETERS * sum(free) if free is not None else 0
     theta = torch.cat([prior.clone(), prior.new_zeros(n_free)])
+    roi = pose_roi(grid) if n_free else grid
     for k, s in enumerate(levels):
         last = k == len(levels) - 1
-        level = PixelLevel(reference, sources, K, R_vert2cam, poses, theta[:3], s, grid, free, theta=theta)
+        level = PixelLevel(reference, sources, K, R_vert2cam, poses, theta[:3], s, roi, free, theta=theta)
         start = theta
         for _ in range(iterations):
             r, J = level.residuals(theta)
