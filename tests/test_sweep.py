@@ -244,7 +244,7 @@ def _temporal_scene(forward=1.0, whole=False):
     """(left, next image, R, T, surface) of a textured tilted plane seen from the current frame
     and one ``forward`` m ahead (pitched 0.3 deg more, yawed 0.2 deg), over ``WIDE``. ``whole``:
     both images whole, their texture filtered to each pixel (``render``'s ``prefilter``), as a
-    free temporal view is aligned on more road than the grid (``sweep.direct.pose_roi``)."""
+    free temporal view is aligned on more road than the grid (``sweep.free_pose.pose_roi``)."""
     def plane(x, z):
         return 0.4 * x - 0.3 * (z - 4.0)
 

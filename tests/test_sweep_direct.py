@@ -297,18 +297,18 @@ def test_a_temporal_pose_s_height_and_heading_errors_are_aligned_out_of_the_plan
     # the heading is found in part: the lateral position, which moves the far view's pixels nearly
     # as a turn does, takes the rest, and the two are held by their priors (``POSE_PRIOR_SD``)
     assert 0.1 < abs(float(free.pose[0, 0, 1])) <= 1000 * psi + 0.15
-    assert abs(float(free.pose[0, 0, 2])) < 2 * SW.direct.POSE_PRIOR_SD[2]  # cm of lateral position
+    assert abs(float(free.pose[0, 0, 2])) < 2 * SW.free_pose.POSE_PRIOR_SD[2]  # cm of lateral position
 
 
 def test_a_free_view_s_pose_is_found_better_on_the_road_beyond_the_grid(monkeypatch):
-    """``direct.pose_roi``: aligned on the road around the grid, the heading and lateral
+    """``free_pose.pose_roi``: aligned on the road around the grid, the heading and lateral
     position are told apart better and the plane comes out nearer the truth than aligned on the
     grid alone; the plane's checks stay on the grid."""
     args, R_bad, T_bad, psi, truth = _bad_temporal_record()
     wide = _free_alignment(args, R_bad, T_bad)
-    monkeypatch.setattr(SW.direct, "POSE_ROI_HALF_WIDTH_M", 0.0)
-    monkeypatch.setattr(SW.direct, "POSE_ROI_Z_MAX_M", 0.0)
-    assert SW.direct.pose_roi(GRID) == GRID
+    monkeypatch.setattr(SW.free_pose, "POSE_ROI_HALF_WIDTH_M", 0.0)
+    monkeypatch.setattr(SW.free_pose, "POSE_ROI_Z_MAX_M", 0.0)
+    assert SW.free_pose.pose_roi(GRID) == GRID
     narrow = _free_alignment(args, R_bad, T_bad)
     assert int(wide.pixels[0]) > 2 * int(narrow.pixels[0])
     err = [float((SW.plane_map(f.coef, GRID)[0] - truth).abs().mean()) for f in (wide, narrow)]
@@ -319,7 +319,7 @@ def test_a_free_view_s_pose_is_found_better_on_the_road_beyond_the_grid(monkeypa
 
 
 def test_the_pose_roi_widens_the_grid_and_never_narrows_it():
-    from bevgs.sweep.direct import POSE_ROI_HALF_WIDTH_M, POSE_ROI_Z_MAX_M, pose_roi
+    from bevgs.sweep.free_pose import POSE_ROI_HALF_WIDTH_M, POSE_ROI_Z_MAX_M, pose_roi
 
     roi = pose_roi(GRID)
     assert roi.cell == GRID.cell and roi.z_min == GRID.z_min
@@ -333,7 +333,8 @@ def test_the_pose_prior_holds_corrections_the_pixels_cannot_tell_apart():
     """``direct._step``: two pose columns that move the pixels alike leave the normal matrix
     singular; held by their prior the step is finite and shared between them by their prior
     variances."""
-    from bevgs.sweep.direct import POSE_PRIOR_SD, SD_SCALE, _step, pose_prior
+    from bevgs.sweep.direct import SD_SCALE, _step
+    from bevgs.sweep.free_pose import POSE_PRIOR_SD, pose_prior
 
     gen = torch.Generator().manual_seed(0)
     plane_cols = torch.randn(400, 3, generator=gen, dtype=torch.float64)
@@ -600,3 +601,32 @@ def test_a_sharper_view_from_ahead_is_blurred_to_the_reference_s_scale_and_the_o
         else:
             assert matched.scale_matches[0] > 0
             assert _robust_sd(matched, truth) < 0.8 * _robust_sd(plain, truth)
+
+
+def test_a_temporal_plane_weighs_less_beside_a_stereo_plane_than_beside_the_mono_one(monkeypatch):
+    """``direct.align_views``: a temporal view's covariance is scaled by ``TEMPORAL_SD_FACTOR``
+    squared, and by ``TEMPORAL_SD_FACTOR_BESIDE_STEREO`` squared in a frame whose stereo view
+    found its plane (frame 0 here; frame 1's stereo alignment failed)."""
+    D = SW.direct
+    eye = torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
+    found = {0: torch.tensor([True, False]), 1: torch.tensor([True, True])}  # per source: right, prev
+    coefs = {0: torch.zeros(2, 3, dtype=torch.float64), 1: torch.ones(2, 3, dtype=torch.float64)}
+
+    def stub(reference, sources, K, Rv, R, T, present, prior, free_pose=None, **options):
+        s = 1 if free_pose[0] else 0
+        cov = torch.where(found[s].view(-1, 1, 1), eye, torch.diag(torch.full((3,), float("inf"))).double())
+        return D.DirectPlane(coefs[s], cov, torch.zeros(2, dtype=torch.float64), torch.full((2,), 5000), found[s],
+                             [None, None], torch.full((2, 1, 3), float("nan"), dtype=torch.float64))
+
+    monkeypatch.setattr(D, "align_plane", stub)
+    images = [torch.zeros(2, 1, 4, 4)] * 2
+    fit = D.align_views(torch.zeros(2, 1, 4, 4), images, None, None, torch.zeros(2, 2, 3, 3), torch.zeros(2, 2, 3),
+                        torch.ones(2, 2, dtype=torch.bool), torch.zeros(2, 3, dtype=torch.float64), [False, True])
+    beside = D.TEMPORAL_SD_FACTOR_BESIDE_STEREO ** 2
+    # frame 0: right's plane (0, cov 1) and prev's (1, cov beside): their inverse-variance mean
+    assert torch.allclose(fit.coef[0], torch.full((3,), 1.0 / (1.0 + beside), dtype=torch.float64))
+    assert torch.allclose(fit.cov[0], eye[0] * beside / (1.0 + beside))
+    # frame 1: prev alone, its covariance times the factor against the mono plane
+    assert torch.allclose(fit.coef[1], torch.ones(3, dtype=torch.float64))
+    assert torch.allclose(fit.cov[1], eye[0] * D.TEMPORAL_SD_FACTOR ** 2)
+    assert D.TEMPORAL_SD_FACTOR_BESIDE_STEREO > D.TEMPORAL_SD_FACTOR

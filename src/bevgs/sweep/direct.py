@@ -23,7 +23,7 @@ why, where too few pixels are seen by a source, the views do not constrain the p
 parallax, no texture) or the plane leaves ``MAX_SHIFT_CM`` of its prior. For a temporal
 source the camera's height, heading and lateral position relative to its pose are aligned
 with the plane (``free_pose``), each held to what the INS records can be off by
-(``POSE_PRIOR_SD``), on a wider stretch of road than the grid (``pose_roi``), and
+(``free_pose.POSE_PRIOR_SD``), on a wider stretch of road than the grid (``free_pose.pose_roi``), and
 ``align_views`` aligns each source alone and combines the planes. A
 source that sees the road finer than the reference (the next frame, nearer) is blurred to the
 reference's scale first (``SCALE_MATCH_CHOICES``).
@@ -31,14 +31,13 @@ reference's scale first (``SCALE_MATCH_CHOICES``).
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
 from ..frames import GEOMETRY_GRID, REF_PLANE_Y, backproject, scale_intrinsics
+from .free_pose import POSE_PARAMETERS, heading_turn, pose_prior, pose_roi
 from .planes import combine_planes, plane_sd_map
 from .scale import SCALE_MATCH_CHOICES, SCALE_MATCH_PROBE, SCALE_MATCH_TOLERANCE, Blurs, footprint_ratio, scale_blurs
 
@@ -55,37 +54,18 @@ HUBER = 2.0
 #: Factor of a temporal source's plane sd beyond ``SD_SCALE``: on the tuning split the rms of
 #: the error's Mahalanobis norm per coefficient is 31 for ``prev`` and ``next`` (their height
 #: aligned) against 19.6 for ``right``: what is left of the INS's errors is not in the
-#: covariance. Measured with the pose free; with it held (``POSE_PRIOR_SD``) 1.6 still suits the
+#: covariance. Measured with the pose free; with it held (``free_pose.POSE_PRIOR_SD``) 1.6 still suits the
 #: temporal views alone on the tuning split (2.2: ``prev`` 1.049 cm, ``next`` 0.652, against
 #: 1.010 / 0.606), while ``right,prev,next`` would take more (0.3686 / 0.3634 / 0.3625 cm at
 #: 1.6 / 2.2 / 3.0).
 TEMPORAL_SD_FACTOR = 1.6
-#: Pose corrections aligned per free (temporal) source: its camera's height, heading and
-#: lateral position.
-POSE_PARAMETERS = 3
-#: The prior sd of those corrections (cm, mrad, cm): what an RTK-grade INS/GNSS solution is off
-#: by between two frames 0.2 s apart, its errors drifting as first-order Gauss-Markov processes
-#: (the relative sd is sigma sqrt(2 (1 - exp(-0.2 / 10))) = 0.2 sigma of the absolute one);
-#: measured on the test split against the same drives written with exact records (72 frame
-#: pairs): 0.38 cm vertical, 0.37 mrad of heading, 0.55 cm lateral (the heading's error through
-#: the INS's lever arm). The height's correction trades against the plane's tilt (both move the
-#: source's pixels about as 1 / distance), so each is held to what the records can be off by.
-#: On the tuning split (``data/tx_tune``, 30 frames, the shipped model on the plane) these sds
-#: times 0.7 / 1 / 1.5 gave 1.014 / 1.010 / 1.038 cm for ``prev`` and 0.607 / 0.606 / 0.620 for
-#: ``next``; free, as before, 1.443 and 0.658.
-POSE_PRIOR_SD = (0.40, 0.35, 0.55)
-#: The road a free view's plane and pose are aligned on: the grid widened to this half-width
-#: (m) either side of the camera and this far ahead (m). A camera's height correction moves
-#: the source's pixels about as the plane raised and tilted about the source's footprint does;
-#: what tells them apart is how the road's points away from the middle spread sideways (a
-#: plane's change does, the height's does not), so the wider the road seen, the better the
-#: pose is found. The plane's checks (``MAX_SHIFT_CM``, constrained) stay on the grid.
-#: Measured on the tuning split (``data/tx_tune``, shipped model on the plane, RTK records):
-#: ``prev`` 1.010 cm on the grid alone, 0.654 at 2.5 m, 0.637 at 2.5 m and 10 m ahead, 0.623
-#: at 3.5 m and 10 m; ``next`` 0.606 -> 0.513 (2.5 m, 10 m). The stereo partner has no pose to
-#: align and aligns on the grid (``right`` at 2.5 m / 10 m: 0.369 against 0.365 cm).
-POSE_ROI_HALF_WIDTH_M = 2.5
-POSE_ROI_Z_MAX_M = 10.0
+#: The factor instead where the frame's stereo partner measured its plane too: the temporal
+#: plane's leftover pose error, small against the mono plane's, is large against the stereo
+#: one's. On the tuning split, with the pose aligned on ``free_pose.pose_roi``: ``right,prev`` 0.373 /
+#: 0.368 / 0.365 cm and ``right,prev,next`` 0.366 / 0.362 / 0.359 at 1.6 / 2.2 / 3.0, while a
+#: temporal view alone takes 1.6 (``prev`` 0.635 / 0.633 / 0.637 / 0.663 / 0.731 at 1.0 / 1.3 /
+#: 1.6 / 2.2 / 3.0; ``next`` 0.511 / 0.509 / 0.513 / 0.530 / 0.570).
+TEMPORAL_SD_FACTOR_BESIDE_STEREO = 3.0
 #: Fewer reference pixels than this seen by the sources at full resolution: no plane.
 MIN_PIXELS = 2000
 #: A plane farther than this from its prior (cm, anywhere on the grid) is a failed alignment.
@@ -115,16 +95,6 @@ class DirectPlane:
         """[B, nz, nx] the plane's sd per cell of ``grid`` (inf where not found)."""
         sd = plane_sd_map(torch.where(self.found[:, None, None], self.cov, 0.0), grid)
         return torch.where(self.found[:, None, None], sd, torch.full_like(sd, float("inf")))
-
-
-def pose_roi(grid=GEOMETRY_GRID):
-    """The road a free view is aligned on: ``grid`` widened to ``POSE_ROI_HALF_WIDTH_M`` either
-    side and ahead to ``POSE_ROI_Z_MAX_M`` (never narrowed), in cells of the grid's size."""
-    x_min = min(grid.x_min, -POSE_ROI_HALF_WIDTH_M)
-    x_max = max(grid.x_max, POSE_ROI_HALF_WIDTH_M)
-    z_max = max(grid.z_max, POSE_ROI_Z_MAX_M)
-    return dataclasses.replace(grid, x_min=x_min, nx=math.ceil(round((x_max - x_min) / grid.cell, 6)),
-                               nz=math.ceil(round((z_max - grid.z_min) / grid.cell, 6)))
 
 
 def grey(image: torch.Tensor) -> torch.Tensor:
@@ -257,7 +227,7 @@ class PixelLevel:
         (``fixed``: A of a view with none, if known)."""
         if col is None:
             return (self.rays @ M.T if fixed is None else fixed), None, c
-        Ry, dRy = _heading(theta[col + 1] / 1000.0)
+        Ry, dRy = heading_turn(theta[col + 1] / 1000.0)
         return self.rays @ (M @ Ry).T, self.rays @ (M @ dRy).T / 1000.0, c - theta[col] * e[0] - theta[col + 2] * e[1]
 
     def view_terms(self, t: torch.Tensor, theta: torch.Tensor):
@@ -336,15 +306,6 @@ def _sample_levels(stacks: list, uv: torch.Tensor) -> torch.Tensor:
     return val
 
 
-def _heading(psi: torch.Tensor):
-    """(R, dR/dpsi) of a turn by psi (rad) about the vertical frame's y axis."""
-    c, s = torch.cos(psi), torch.sin(psi)
-    one, zero = torch.ones_like(c), torch.zeros_like(c)
-    R = torch.stack([torch.stack([c, zero, s]), torch.stack([zero, one, zero]), torch.stack([-s, zero, c])])
-    dR = torch.stack([torch.stack([-s, zero, c]), torch.stack([zero, zero, zero]), torch.stack([-c, zero, -s])])
-    return R, dR
-
-
 def _ray_depth(coef: torch.Tensor, rays_vert: torch.Tensor):
     """(t [N], dt/dcoef [N, 3]) of ``road_points``: the point is t times the ray."""
     p0 = REF_PLANE_Y - coef[0] / 100.0
@@ -380,14 +341,6 @@ def _step(r: torch.Tensor, J: torch.Tensor, huber: float, theta: torch.Tensor | 
         g = g + prior * theta
     step, info = torch.linalg.solve_ex(N, -g)
     return (step if int(info) == 0 else torch.full_like(step, float("nan"))), N, sd, w
-
-
-def pose_prior(n_free: int) -> torch.Tensor:
-    """[3 + n_free] the prior precision of each parameter (per unit variance of the residuals'
-    noise, ``SD_SCALE`` times their sd): none on the plane, 1 / ``POSE_PRIOR_SD``^2 on each free
-    view's height, heading and lateral corrections."""
-    sd = torch.tensor(POSE_PRIOR_SD, dtype=torch.float64)
-    return torch.cat([torch.zeros(3, dtype=torch.float64), (sd ** -2).repeat(n_free // POSE_PARAMETERS)])
 
 
 def _constrained(N: torch.Tensor, sd: torch.Tensor, grid) -> bool:
@@ -451,13 +404,19 @@ def align_views(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
                 R: torch.Tensor, T: torch.Tensor, present: torch.Tensor, prior: torch.Tensor, temporal,
                 **options) -> DirectPlane:
     """``align_plane`` over each source alone (each ``temporal`` one with its pose freed and its
-    covariance times ``TEMPORAL_SD_FACTOR`` squared), the planes combined by their inverse
+    covariance times ``TEMPORAL_SD_FACTOR`` squared, ``TEMPORAL_SD_FACTOR_BESIDE_STEREO`` in a
+    frame whose stereo view found its plane), the planes combined by their inverse
     covariances (``combine_planes``): a temporal view's leftover pose error then weighs only
     as much as its covariance says, where aligning the views jointly lets the view with the
     most parallax decide. One source: ``align_plane`` itself (with the factor)."""
     fits = [align_plane(reference, [sources[s]], K, R_vert2cam, R[:, s:s + 1], T[:, s:s + 1], present[:, s:s + 1],
                         prior, free_pose=[bool(temporal[s])], **options) for s in range(len(sources))]
-    covs = torch.stack([f.cov * (TEMPORAL_SD_FACTOR ** 2 if temporal[s] else 1.0) for s, f in enumerate(fits)], 1)
+    stereo = torch.zeros(reference.shape[0], dtype=torch.bool, device=reference.device)
+    for s, f in enumerate(fits):
+        if not temporal[s]:
+            stereo = stereo | f.found.to(stereo.device)
+    factor = torch.where(stereo, TEMPORAL_SD_FACTOR_BESIDE_STEREO, TEMPORAL_SD_FACTOR).double().view(-1, 1, 1)
+    covs = torch.stack([f.cov * (factor.to(f.cov.device) ** 2 if temporal[s] else 1.0) for s, f in enumerate(fits)], 1)
     coef, cov = combine_planes(torch.stack([f.coef for f in fits], 1), covs)
     found = torch.stack([f.found for f in fits], 1).any(1)
     coef = torch.where(found[:, None], coef, prior.double())
@@ -475,7 +434,7 @@ def _align_one(reference, sources, K, R_vert2cam, poses, prior, levels, iteratio
     """(coef, cov, residual sd, pixels at full resolution, pose corrections, None) of one
     frame, or (.., reason) where it fails. A coarse level that cannot constrain the plane is
     passed over; the last level must. ``held``: the free views' corrections held by their
-    prior (``pose_prior``); else free. With free views the pixels are those of ``pose_roi``;
+    prior (``free_pose.pose_prior``); else free. With free views the pixels are those of ``pose_roi``;
     the checks stay on ``grid``."""
     n_free = POSE_PARAMETERS * sum(free) if free is not None else 0
     theta = torch.cat([prior.clone(), prior.new_zeros(n_free)])

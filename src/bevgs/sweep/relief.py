@@ -51,7 +51,7 @@ RIDGE = 1e-3
 #: 18 frames) 0.386 against 0.407 with RTK records and 0.363 against 0.388 with exact ones.
 #: With the shipped model and its relief mixed in, 1.5 / 2.0 / 3.0 gave 0.3920 / 0.3911 / 0.3918 cm
 #: on the tuning split. ``prev`` sees it coarser, and joined so it made the tuning split worse
-#: (0.456 cm). With the temporal pose held by its prior (``direct.POSE_PRIOR_SD``) and the shipped
+#: (0.456 cm). With the temporal pose held by its prior (``free_pose.POSE_PRIOR_SD``) and the shipped
 #: relief head, ``right,next`` on the tuning split gave 0.2899 / 0.2657 / 0.2561 / 0.2519 / 0.2533
 #: / 0.2559 cm at 1.0 / 1.5 / 2.0 / 3.0 / 4.5 / 7.0 (``right`` alone: 0.260), and 3.0 on the test
 #: split 0.2498 against 0.2507 at 2.0 (``right,prev,next``: 0.2444 against 0.2460).
