@@ -4,7 +4,7 @@ mode adds to a frame.
     python bench/sweep.py                         # 2 threads, RSRD's camera, random images
     python bench/sweep.py --threads 1 --repeats 5
 
-Three timings, each the median of ``--repeats`` runs after one warm-up, in one process:
+Four timings, each the median of ``--repeats`` runs after one warm-up, in one process:
 
 * ``cost_volume`` (the fast path) against ``sweep._reference.cost_volume_reference`` (the plain
   loop by cell) on the same crop of the grid (``--crop`` cells a side), the same hypotheses and
@@ -14,7 +14,9 @@ Three timings, each the median of ``--repeats`` runs after one warm-up, in one p
   (``sweep.direct``), and the shipped model's mono prediction at its input size;
 * the shipped model on the views' plane (``SweepPlaneGeometry``, the direct plane by default,
   the score volume's, and the direct plane with the views' relief), whose frame time against
-  the mono prediction's is the multi-view mode's cost.
+  the mono prediction's is the multi-view mode's cost;
+* the direct plane over the previous frame (its pose aligned with it), on the road around the
+  grid that a temporal view is aligned on (``sweep.free_pose.pose_roi``) and on the grid alone.
 
 The cost volume's timings do not depend on the picture: its images are random. The direct
 alignment's iterations do, so the frame is a textured plane seen by RSRD's rig (``plane_pair``,
@@ -52,9 +54,15 @@ def frame_batch(seed: int = 0) -> dict:
             "baseline": torch.tensor([RSRD_RIG.baseline]), "time": ["0"]}
 
 
+#: How far behind the reference the previous frame's camera is (m): 8.5 m/s at 5 Hz.
+PREV_BEHIND_M = 1.7
+
+
 def plane_pair(batch: dict, seed: int = 0, lower_cm: float = 1.0) -> dict:
     """``batch`` with its images replaced by a textured road plane lower_cm below the camera's
-    nominal height, seen by the left and right cameras (each pixel's ray cut with the plane)."""
+    nominal height, seen by the left and right cameras and by the left camera of the previous
+    frame, ``PREV_BEHIND_M`` behind (``prev_image``, its exact pose; each pixel's ray cut with
+    the plane)."""
     rng = np.random.default_rng(seed)
     H, W = batch["image"].shape[-2:]
     K = batch["K"][0].double()
@@ -62,15 +70,20 @@ def plane_pair(batch: dict, seed: int = 0, lower_cm: float = 1.0) -> dict:
     v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
     waves = [(2 * np.pi / rng.uniform(0.01, 0.2), rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)) for _ in range(32)]
     out = dict(batch)
-    for key, shift in (("image", 0.0), ("right_image", float(batch["baseline"][0]))):
+    behind = torch.tensor([0.0, 0.0, -PREV_BEHIND_M], dtype=torch.float64)  # the previous camera, vertical frame
+    centres = (("image", torch.zeros(3, dtype=torch.float64)),
+               ("right_image", Rv.T @ torch.tensor([float(batch["baseline"][0]), 0.0, 0.0], dtype=torch.float64)),
+               ("prev_image", behind))
+    for key, centre in centres:  # each camera's centre in the reference's vertical frame
         pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)
         rays = pix @ torch.linalg.inv(K).T @ Rv  # vertical frame, from the camera
-        centre = Rv.T @ torch.tensor([shift, 0.0, 0.0], dtype=torch.float64)  # the camera's centre
         t = (1.1 + lower_cm / 100 - centre[1]) / rays[:, 1]
         x, z = centre[0] + t * rays[:, 0], centre[2] + t * rays[:, 2]
         acc = sum(np.sin(k * (np.cos(th) * x.numpy() + np.sin(th) * z.numpy()) + ph) for k, th, ph in waves)
         grey = np.where(t.numpy() > 0, 0.5 + 0.1 * acc / 4, 0.5).reshape(H, W)
         out[key] = torch.tensor(np.clip(grey, 0, 1), dtype=torch.float32)[None, None].expand(1, 3, H, W).contiguous()
+    out.update(has_prev=torch.tensor([True]), prev_R=torch.eye(3)[None],  # p_prev = p - the prev centre (camera)
+               prev_T=(-(Rv @ behind)).float()[None])
     return out
 
 
@@ -115,6 +128,28 @@ def bench_frame(batch: dict, repeats: int) -> dict:
             "mono_with_views_relief_s": t_both_relief, "relief_over_mono": t_both_relief / t_mono}
 
 
+def bench_temporal(batch: dict, repeats: int) -> dict:
+    """The direct plane over ``prev`` (its pose aligned too), on the road around the grid
+    (``sweep.free_pose.pose_roi``) and on the grid alone, side by side."""
+    from bevgs.sweep import free_pose
+
+    road = plane_pair(batch)
+    sweep = SweepRoad(sources=("prev",), readout="direct").eval()
+    wide = (free_pose.POSE_ROI_HALF_WIDTH_M, free_pose.POSE_ROI_Z_MAX_M)
+    times = {}
+    with torch.no_grad():
+        for name, roi in (("pose_roi", wide), ("grid_alone", (0.0, 0.0))):
+            free_pose.POSE_ROI_HALF_WIDTH_M, free_pose.POSE_ROI_Z_MAX_M = roi
+            try:
+                times[name] = median_seconds(lambda: run_model(sweep, road), repeats)
+            finally:
+                free_pose.POSE_ROI_HALF_WIDTH_M, free_pose.POSE_ROI_Z_MAX_M = wide
+        found = bool(run_model(sweep, road)["visible"].any())
+    return {"prev_behind_m": PREV_BEHIND_M, "pose_roi_m": list(wide), "direct_plane_pose_roi_s": times["pose_roi"],
+            "direct_plane_grid_alone_s": times["grid_alone"], "found": found,
+            "pose_roi_over_grid_alone": times["pose_roi"] / times["grid_alone"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
@@ -134,8 +169,12 @@ def main() -> None:
           f"{frame['mono_on_direct_plane_s']:.3f} s ({frame['multiview_over_mono']:.2f}x the mono model), on the "
           f"score volume's {frame['mono_on_volume_plane_s']:.2f} s ({frame['volume_plane_over_mono']:.1f}x); with the "
           f"views' relief {frame['mono_with_views_relief_s']:.2f} s ({frame['relief_over_mono']:.1f}x)")
-    record("sweep", {"threads": args.threads, "repeats": args.repeats, "paths": paths, "frame": frame},
-           this_command())
+    temporal = bench_temporal(batch, args.repeats)
+    print(f"the plane over prev (its pose aligned too): {temporal['direct_plane_pose_roi_s']:.3f} s on the road "
+          f"around the grid, {temporal['direct_plane_grid_alone_s']:.3f} s on the grid alone "
+          f"({temporal['pose_roi_over_grid_alone']:.2f}x; found: {temporal['found']})")
+    record("sweep", {"threads": args.threads, "repeats": args.repeats, "paths": paths, "frame": frame,
+                     "temporal": temporal}, this_command())
 
 
 if __name__ == "__main__":

@@ -252,8 +252,9 @@ def _temporal_scene(forward=1.0, whole=False):
     c_next = np.array([0.02, 0.0, forward])  # camera centre of the next frame, current camera frame
     T_rel = -R_rel @ c_next  # p_next = R_rel p_cur + T_rel
     boxes = ((0, 0, W, H), (0, 0, W, H)) if whole else ((180, 140, 820, 340), (20, 150, 960, 500))
-    left = render(R_VERT2CAM, np.zeros(3), plane, box=boxes[0], prefilter=whole)
-    nxt = render(R_rel @ R_VERT2CAM, T_rel, plane, box=boxes[1], prefilter=whole)
+    ss = 1 if whole else 2  # filtered to the pixel, the whole images need no supersampling
+    left = render(R_VERT2CAM, np.zeros(3), plane, box=boxes[0], ss=ss, prefilter=whole)
+    nxt = render(R_rel @ R_VERT2CAM, T_rel, plane, box=boxes[1], ss=ss, prefilter=whole)
     return left, nxt, R_rel, T_rel, plane
 
 

@@ -6,6 +6,7 @@ The scenes are those of ``test_sweep``: its own ray caster, a sum-of-sinusoids t
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -263,10 +264,16 @@ def test_the_analytic_jacobian_matches_central_differences_of_the_residuals():
         assert float((J[:n, k] - fd[:n]).abs().mean()) < 0.05 * scale, k
 
 
+@functools.lru_cache(maxsize=1)
+def _whole_temporal_scene():
+    """``_temporal_scene(whole=True)``, rendered once for the tests that share it."""
+    return _temporal_scene(whole=True)
+
+
 def _bad_temporal_record():
     """(images, K, Rv, R, T of the next view's record off by 4 mm in height and 0.03 deg of
     heading, the heading's truth (rad), the plane's truth on ``GRID``)."""
-    left, nxt, R_rel, T_rel, plane = _temporal_scene(whole=True)
+    left, nxt, R_rel, T_rel, plane = _whole_temporal_scene()
     K, Rv, R, T = tensors(K_RSRD, R_VERT2CAM, R_rel, T_rel)
     up = R[0] @ Rv[0] @ torch.tensor([0.0, -1.0, 0.0])
     turn = torch.tensor(F.vert2cam(0.0, 0.0), dtype=torch.float32)  # identity: the heading turn comes next
