@@ -77,7 +77,6 @@ def render(R, t, height_cm, box=BOX, ss=2, seed=0, prefilter=False):
     footprint = None
     if prefilter:  # the road's step per pixel, from the neighbouring rays (ss of them a pixel)
         footprint = tuple(ss * np.gradient(a, axis=ax) for ax in (1, 0) for a in (X, Z))
-        footprint = (footprint[0], footprint[1], footprint[2], footprint[3])
     col = texture(X, Z, seed, footprint=footprint)
     col = col.reshape(3, v1 - v0, ss, u1 - u0, ss).mean((2, 4))
     out = torch.zeros(3, H, W)
