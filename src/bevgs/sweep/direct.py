@@ -411,12 +411,12 @@ def align_views(reference: torch.Tensor, sources: list, K: torch.Tensor, R_vert2
     most parallax decide. One source: ``align_plane`` itself (with the factor)."""
     fits = [align_plane(reference, [sources[s]], K, R_vert2cam, R[:, s:s + 1], T[:, s:s + 1], present[:, s:s + 1],
                         prior, free_pose=[bool(temporal[s])], **options) for s in range(len(sources))]
-    stereo = torch.zeros(reference.shape[0], dtype=torch.bool, device=reference.device)
-    for s, f in enumerate(fits):
-        if not temporal[s]:
-            stereo = stereo | f.found.to(stereo.device)
+    stereo = torch.zeros_like(fits[0].found)  # [B]: frames a stereo view found its plane in
+    for f, t in zip(fits, temporal):
+        if not t:
+            stereo = stereo | f.found
     factor = torch.where(stereo, TEMPORAL_SD_FACTOR_BESIDE_STEREO, TEMPORAL_SD_FACTOR).double().view(-1, 1, 1)
-    covs = torch.stack([f.cov * (factor.to(f.cov.device) ** 2 if temporal[s] else 1.0) for s, f in enumerate(fits)], 1)
+    covs = torch.stack([f.cov * (factor ** 2 if t else 1.0) for f, t in zip(fits, temporal)], 1)
     coef, cov = combine_planes(torch.stack([f.coef for f in fits], 1), covs)
     found = torch.stack([f.found for f in fits], 1).any(1)
     coef = torch.where(found[:, None], coef, prior.double())
