@@ -178,6 +178,34 @@ def test_bevgs_map_writes_a_georeferenced_map(drive_map):
     assert 0.98 * with_height <= len(ply) <= with_height  # one Gaussian per cell with a height and a colour
 
 
+def test_the_map_s_relief_is_read_on_each_frame_s_grid(synth_root):
+    """``accuracy``'s map relief: a map of the frames' GT has gain and correlation 1, one of
+    their GT with half its relief gain 0.5; the frames' own regression beside it is alike."""
+    from bevgs.data.rsrd import load_gt
+    from bevgs.frames import valid_elevation_mask
+    from bevgs.metrics.geometry import relief
+
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = plan_grid(drive)
+    frames = []
+    for f in drive.frames[:3]:
+        gt, mask = load_gt(f.gt)
+        frames.append((gt, valid_elevation_mask(gt, mask),
+                       FramePlacement.of(f.record, drive.R_l2c, drive.T_l2c, grid.origin_lla)))
+    for share in (1.0, 0.5):
+        acc = MapAccumulator(grid, with_gt=True)
+        for gt, valid, pl in frames:
+            pred = np.where(valid, gt - (1.0 - share) * np.nan_to_num(relief(gt, valid)), np.nan)
+            acc.add(FrameMaps(pred.astype(np.float32), np.ones_like(gt), 1.0, 1.1, gt=gt, gt_valid=valid), pl)
+        a = acc.result().accuracy()
+        assert a["map_relief_cells"] > 100 and a["frame_relief_cells"] > 100
+        assert a["frame_relief_gain"] == pytest.approx(share, abs=1e-6)
+        assert a["frame_relief_corr"] == pytest.approx(1.0, abs=1e-6)
+        # the frames' own planes differ a little where they overlap: the map's relief is theirs, nearly
+        assert a["map_relief_gain"] == pytest.approx(share, abs=0.05)
+        assert a["map_relief_corr"] > 0.95
+
+
 def test_memory_is_the_maps_not_the_drives(synth_root):
     """The sums are allocated once, for the map; adding frames does not grow them."""
     drive = drive_from_dataset(synth_root, _sequence(synth_root))

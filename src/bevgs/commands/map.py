@@ -195,9 +195,17 @@ def _map(args, out: Path, final: Path) -> int:
         print(f"accuracy on {accuracy['cells']} cells: fused AAE {accuracy['fused_aae_cm']:.3f} cm vs mean "
               f"single-frame AAE {accuracy['single_frame_aae_cm']:.3f} cm (equal-weight fusion "
               f"{accuracy['fused_equal_weights_aae_cm']:.3f} cm)")
+        if accuracy.get("map_relief_corr") is not None:
+            print(f"relief on the frames' grids: map gain {accuracy['map_relief_gain']:.3f} / corr "
+                  f"{accuracy['map_relief_corr']:.3f}, the frames themselves {_fmt(accuracy['frame_relief_gain'])} / "
+                  f"{_fmt(accuracy['frame_relief_corr'])}")
     print(f"wrote {final} ({', '.join(sorted(written['files'].values()))}, poses.json, frames.csv, summary.json)")
     print(f"view it: bevgs view {final}")
     return 0
+
+
+def _fmt(value) -> str:
+    return "-" if value is None else f"{value:.3f}"
 
 
 def _accuracy(fused, rows: list[dict]) -> dict | None:

@@ -9,7 +9,8 @@ Data flow (shapes per frame; R x C is the map)::
         placement.FramePlacement: vertical frame -> ENU -> map frame
         every geometry cell as f x f samples --bin--> this frame's mean per map cell
         fusion.MapAccumulator += weight * height, weight, ... (flat [R * C] arrays)
-    MapAccumulator.result() -> fusion.FusedMap (elevation, uncertainty, count, colour, GT, errors)
+    MapAccumulator.result() -> fusion.FusedMap (elevation, uncertainty, count, colour, GT, errors,
+        the relief on each frame's grid: bevgs.metrics.geometry's relief gain and correlation)
     outputs.write_map_outputs: map.npy, map.tif, orthophoto, map.ply, overview
 
 Modules: ``placement`` (a frame's pose on the map, the camera poses), ``grid`` (the map's
@@ -19,5 +20,5 @@ cells, a ``frames.Grid``, and their planning), ``fusion`` (the per-cell weighted
 on a frame in ``bevgs.infer.drive``, which ``build.build_map`` is handed, so that mapping
 needs no model code and the viewer (``bevgs.infer``) can read a map's grid.
 
-May import: bevgs.frames, bevgs.fileio, bevgs.data, bevgs.render, bevgs.plane
+May import: bevgs.frames, bevgs.fileio, bevgs.data, bevgs.render, bevgs.plane, bevgs.metrics
 """

@@ -6,7 +6,9 @@ Fusion is a per-cell weighted mean of absolute heights (ENU up) with weights
 (with ``--track-plane`` too: weighing a frame by its plane's sd as well was measured and
 not kept, see the README's geometry section). Each frame first averages its own samples in
 a map cell, so a cell's ``count`` is the number of frames that saw it. Memory is the
-accumulators, about 100 bytes per map cell, whatever the drive's length.
+accumulators, about 100 bytes per map cell, whatever the drive's length; with GT, each
+frame's footprint too (its cells' map cells, 5 bytes per grid cell: 52 kB a frame), for
+the map's relief on each frame's grid (``FusedMap.accuracy``).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import GEOMETRY_GRID
+from ..metrics.geometry import relief_regression, relief_sums
 from ..render.sh import rotate_sh_degree1, sh_colour
 from .grid import MapGrid
 from .placement import FramePlacement, apply_rotation
@@ -75,10 +78,15 @@ class MapAccumulator:
             self.ecount = np.zeros(n, np.int32)
             self.ew, self.ewp, self.ewg = np.zeros(n), np.zeros(n), np.zeros(n)  # weights, w pred, w gt
             self.ep, self.eg = np.zeros(n), np.zeros(n)  # equal-weight sums of pred and gt
+            # per frame: (map cell of each grid cell's centre [nz * nx] int32, valid there [nz * nx] bool)
+            self.footprints: list[tuple[np.ndarray, np.ndarray]] = []
+            self.frame_relief = np.zeros(6)  # relief_sums of the frames themselves, pooled
         sub = GEOMETRY_GRID.refined(supersample)
         self._sub_x, self._sub_z = sub.centres()  # [164 f, 64 f] model-world metres
         rows, cols = np.meshgrid(np.arange(sub.nz) // supersample, np.arange(sub.nx) // supersample, indexing="ij")
         self._parent = (rows * GEOMETRY_GRID.nx + cols).ravel()
+        i, j = np.meshgrid(np.arange(GEOMETRY_GRID.nz), np.arange(GEOMETRY_GRID.nx), indexing="ij")
+        self._centre = ((i * supersample + supersample // 2) * sub.nx + j * supersample + supersample // 2).ravel()
         self.frames = 0
 
     def nbytes(self) -> int:
@@ -136,6 +144,9 @@ class MapAccumulator:
         self.ep[ecells] += eh
         self.eg[ecells] += egh
         valid = maps.gt_valid & np.isfinite(maps.elevation)
+        c = self._centre
+        self.footprints.append((gidx[c].astype(np.int32), both[c] & valid.ravel()))
+        self.frame_relief += relief_sums(maps.elevation, maps.gt, valid)
         return float(np.abs(maps.elevation - maps.gt)[valid].mean()) if valid.any() else None
 
     def _add_colour(self, maps: FrameMaps, pl: FramePlacement) -> None:
@@ -205,6 +216,7 @@ class MapAccumulator:
                                        np.nan).astype(np.float32).reshape(shape)
         fused.eval_error_equal_cm = np.where(e, 100.0 * np.abs(self.ep - self.eg) / n_e,
                                              np.nan).astype(np.float32).reshape(shape)
+        fused.footprints, fused.frame_relief = self.footprints, self.frame_relief
 
 
 @dataclass
@@ -227,6 +239,8 @@ class FusedMap:
     single_frame_pairs: np.ndarray | None = None
     eval_error_cm: np.ndarray | None = None  # |fused pred - fused gt| (cm) over the frames with both
     eval_error_equal_cm: np.ndarray | None = None  # the same with equal weights
+    footprints: list | None = None  # per frame with GT: (map cell [nz * nx], valid [nz * nx]) of its grid
+    frame_relief: np.ndarray | None = None  # [6] the frames' own relief_sums, pooled
 
     def colour(self, direction=(0.0, 0.0, -1.0)) -> np.ndarray:
         """[R, C, 3] colour in [0, 1] seen along ``direction`` (map frame; default straight down)."""
@@ -257,11 +271,32 @@ class FusedMap:
             "single_frame_aae_cm_two_frames_or_more": float(self.single_frame_error_cm[multi].mean())
             if multi.any() else None,
             "map_aae_cm": float(100.0 * np.abs(self.height_m - self.gt_height_m)[as_made].mean()),
+            **self.relief_accuracy(),
             "definition": "AAE (cm) of absolute heights (ENU up) per map cell, averaged over the cells where at "
                           "least one frame has both a prediction and GT, over those (frame, cell) pairs. "
                           "fused: |uncertainty-weighted mean of the frames' predictions - the GT maps placed and "
                           "fused the same way (same frames, same weights)|; fused_equal_weights: the same with "
                           "equal weights; single_frame: the mean over the frames of |that frame's prediction - "
                           "its GT| (pairs: averaged over (frame, cell) pairs instead of cells). map_aae: the "
-                          "delivered map (every prediction, GT or not) against the fused GT.",
+                          "delivered map (every prediction, GT or not) against the fused GT. map_relief: "
+                          "whether the potholes and humps show in the delivered map: on each frame's [164, 64] "
+                          "grid, the map and the fused GT at its cells, each less its own plane there, regressed "
+                          "over the cells whose GT relief exceeds 1 cm, pooled over the frames (relief_gain and "
+                          "relief_corr as bevgs eval defines them); frame_relief: the same of the frames "
+                          "themselves, as bevgs eval scores them.",
         }
+
+    def relief_accuracy(self) -> dict:
+        """The delivered map's relief gain and correlation on the frames' grids (see
+        ``accuracy``'s definition), beside the frames' own."""
+        sums = np.zeros(6)
+        pred, gt = self.height_m.ravel(), self.gt_height_m.ravel()
+        for cells, valid in self.footprints or []:
+            p, g = 100.0 * pred[cells].reshape(GEOMETRY_GRID.shape), 100.0 * gt[cells].reshape(GEOMETRY_GRID.shape)
+            ok = valid.reshape(GEOMETRY_GRID.shape) & np.isfinite(p) & np.isfinite(g)
+            sums += relief_sums(np.nan_to_num(p), np.nan_to_num(g), ok)
+        gain, corr = relief_regression(sums)
+        frame_gain, frame_corr = relief_regression(self.frame_relief) if self.frame_relief is not None else (None, None)
+        return {"map_relief_gain": gain, "map_relief_corr": corr, "map_relief_cells": int(sums[0]),
+                "frame_relief_gain": frame_gain, "frame_relief_corr": frame_corr,
+                "frame_relief_cells": int(self.frame_relief[0]) if self.frame_relief is not None else 0}
