@@ -178,6 +178,30 @@ def test_bevgs_map_writes_a_georeferenced_map(drive_map):
     assert 0.98 * with_height <= len(ply) <= with_height  # one Gaussian per cell with a height and a colour
 
 
+@pytest.mark.parametrize("power", [0.0, 40.0])
+def test_the_distance_factor_weighs_the_frame_that_saw_a_cell_nearer(synth_root, power):
+    """Two frames, the second further along: where both see a cell, the second sees it
+    nearer. With no distance factor the fused height is their mean and its sd sigma / sqrt(2);
+    with a steep one it is the nearer frame's, with its sd."""
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = plan_grid(drive)
+    acc = MapAccumulator(grid, sigma_floor=0.0, distance_power=power)
+    shape = (164, 64)
+    for k, h in ((0, 1.0), (1, 3.0)):
+        pl = FramePlacement.of(drive.frames[k].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+        acc.add(FrameMaps(np.full(shape, h, np.float32), np.full(shape, 0.5, np.float32), 1.0, 1.1), pl)
+    fused = acc.result()
+    both = fused.count == 2
+    assert both.sum() > 2000
+    # elevation: each frame's height above its own reference plane, weighted alike
+    if power == 0:
+        np.testing.assert_allclose(fused.elevation_cm[both], 2.0, atol=1e-3)
+        np.testing.assert_allclose(fused.uncertainty_cm[both], 0.5 / np.sqrt(2), rtol=1e-4)
+    else:
+        np.testing.assert_allclose(np.median(fused.elevation_cm[both]), 3.0, atol=0.01)
+        np.testing.assert_allclose(np.median(fused.uncertainty_cm[both]), 0.5, rtol=0.01)
+
+
 def test_the_map_s_relief_is_read_on_each_frame_s_grid(synth_root):
     """``accuracy``'s map relief: a map of the frames' GT has gain and correlation 1, one of
     their GT with half its relief gain 0.5; the frames' own regression beside it is alike."""

@@ -54,6 +54,9 @@ def register(sub):
     p.add_argument("--end", type=arg_int(1), help="stop before this frame")
     p.add_argument("--sigma-floor", type=arg_float(0.0, 100.0), help="cm added in quadrature to the predicted uncertainty in the "
                                                      "weights (default 0.2)")
+    p.add_argument("--distance-power", type=arg_float(0.0, 64.0),
+                   help="power p of the weights' distance factor (z_min / z)^p: a cell seen nearer the camera "
+                        "weighs more (default 0: the uncertainty alone; 4 shows the relief better, see docs/results.md)")
     p.add_argument("--max-cells", type=arg_int(1), help="largest map accepted (cells; default 60M, about 18 GiB; "
                                                          "without it a map mostly empty between far-apart frames "
                                                          "is refused too)")
@@ -103,7 +106,8 @@ def _map(args, out: Path, final: Path) -> int:
     from ..data.drive import MAX_SPEED_M_S, check_drive
     from ..infer import drive as D
     from ..mapping.build import build_map, peak_rss_mb
-    from ..mapping.fusion import SIGMA_FLOOR_CM, SUPERSAMPLE
+    from ..frames import GEOMETRY_GRID
+    from ..mapping.fusion import DISTANCE_POWER, SIGMA_FLOOR_CM, SUPERSAMPLE
     from ..mapping.grid import plan_grid
     from ..mapping.outputs import write_map_outputs, write_poses
     from ..mapping.placement import camera_poses
@@ -140,6 +144,8 @@ def _map(args, out: Path, final: Path) -> int:
                   + (f", AAE {aae:.2f} cm" if aae is not None else "") + f", RSS {row['rss_mb']:.0f} MB", flush=True)
 
     kw = {"sigma_floor": args.sigma_floor} if args.sigma_floor is not None else {}
+    if args.distance_power is not None:
+        kw["distance_power"] = args.distance_power
     sources = tuple(getattr(args, "sources", None) or ())
     if "right" in sources and drive.source.get("kind") != "dataset":
         raise ValueError("--sources right reads each frame's right image: give the drive as --data ROOT")
@@ -173,11 +179,14 @@ def _map(args, out: Path, final: Path) -> int:
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
                                "height.npy (m) = fused ENU up from the origin",
-        "fusion": {"weights": f"1 / (sigma^2 + {kw.get('sigma_floor', SIGMA_FLOOR_CM)}^2 cm^2), sigma the "
-                              "predicted uncertainty (the offset bins' spread); each frame averages its own samples "
-                              "in a cell first",
+        "fusion": {"weights": f"(z_min / z)^{kw.get('distance_power', DISTANCE_POWER):g} / (sigma^2 + "
+                              f"{kw.get('sigma_floor', SIGMA_FLOOR_CM)}^2 cm^2), sigma the predicted uncertainty (the "
+                              "offset bins' spread), z the cell's distance ahead of the camera, z_min the grid's "
+                              f"near edge ({GEOMETRY_GRID.z_min:g} m); each frame averages its own samples in a cell "
+                              "first",
                    "samples_per_cell_axis": SUPERSAMPLE,
-                   "uncertainty": "uncertainty.npy = 1 / sqrt(sum of weights) (cm; independent frames); spread.npy = "
+                   "uncertainty": "uncertainty.npy = sqrt(sum of w^2 (sigma^2 + sigma_floor^2)) / sum of w (cm; the "
+                                  "weighted mean's sd for independent frames); spread.npy = "
                                   "the frames' weighted standard deviation (cm)",
                    "gt": "GT maps placed and binned like the predictions, equal weights"},
         "cells_seen": int(seen.sum()), "mean_frames_per_cell": float(fused.count[seen].mean()) if seen.any() else 0,

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..data.drive import Drive
 from ..frames import GEOMETRY_GRID
-from .fusion import SIGMA_FLOOR_CM, SUPERSAMPLE, FusedMap, MapAccumulator
+from .fusion import DISTANCE_POWER, SIGMA_FLOOR_CM, SUPERSAMPLE, FusedMap, MapAccumulator
 from .grid import MapGrid
 from .placement import FramePlacement
 
@@ -119,7 +119,8 @@ def _relief_columns(relief: dict | None) -> dict:
 
 def build_map(drive: Drive, reconstruct, grid: MapGrid, frames_csv: Path | None = None,
               progress=None, sigma_floor: float = SIGMA_FLOOR_CM, supersample: int = SUPERSAMPLE,
-              track_plane: str | None = None) -> tuple[FusedMap, list[dict], dict]:
+              track_plane: str | None = None, distance_power: float = DISTANCE_POWER
+              ) -> tuple[FusedMap, list[dict], dict]:
     """Stream every frame of ``drive`` through ``reconstruct`` into the map; with ``track_plane``
     ("drive": all other frames, "past": the earlier ones) each frame's car-plane prior is
     moved by the tilt and offset the drive's other poses show (``track_mounts``).
@@ -132,7 +133,7 @@ def build_map(drive: Drive, reconstruct, grid: MapGrid, frames_csv: Path | None 
     mounts = (track_mounts(drive, track_plane == "past") if track_plane
               else [TrackMount(drive.R_l2c, None, None, None)] * len(drive.frames))
     with_gt = any(f.gt is not None for f in drive.frames)
-    acc = MapAccumulator(grid, sigma_floor, supersample, with_gt=with_gt)
+    acc = MapAccumulator(grid, sigma_floor, supersample, with_gt=with_gt, distance_power=distance_power)
     rows, t_model, t_fuse = [], 0.0, 0.0
     t0 = _time.perf_counter()
     out = FramesCsv(frames_csv)

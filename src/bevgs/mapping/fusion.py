@@ -2,9 +2,15 @@
 averaged, one frame at a time (``MapAccumulator``), and the fused map (``FusedMap``).
 
 Fusion is a per-cell weighted mean of absolute heights (ENU up) with weights
-1 / (sigma^2 + sigma_0^2) from the predicted uncertainty sigma (cm), the offset bins' spread
-(with ``--track-plane`` too: weighing a frame by its plane's sd as well was measured and
-not kept, see the README's geometry section). Each frame first averages its own samples in
+
+    w = (z_min / z)^p / (sigma^2 + sigma_0^2)
+
+from the predicted uncertainty sigma (cm), the offset bins' spread, and the distance z (m) of
+the cell ahead of the camera that saw it (z_min: the grid's near edge; p ``DISTANCE_POWER``,
+0 by default). A frame's uncertainty ranks its own cells' errors, but with the views' plane
+a cell seen near is measured better than the frames' uncertainties say against one seen far
+(docs/results.md, "The relief in the drive maps"). With ``--track-plane`` too: weighing a frame by its plane's sd as well was
+measured and not kept, see the README's geometry section. Each frame first averages its own samples in
 a map cell, so a cell's ``count`` is the number of frames that saw it. Memory is the
 accumulators, about 100 bytes per map cell, whatever the drive's length; with GT, each
 frame's footprint too (its cells' map cells, 5 bytes per grid cell: 52 kB a frame), for
@@ -26,6 +32,12 @@ from .placement import FramePlacement, apply_rotation
 
 #: Added to the predicted uncertainty in the weights, so that no frame's weight is unbounded (cm).
 SIGMA_FLOOR_CM = 0.2
+#: Power p of the distance factor (z_min / z)^p in the weights (``--distance-power``). 0 by
+#: default. With exact records, p = 4 lowers the error of every map made with ``--sources``
+#: and shows the relief better; under an RTK unit's records the nearer frame's weight also
+#: takes more of its own placement error, and the map's AAE against the GT placed by the same
+#: records rises (docs/results.md, "The relief in the drive maps").
+DISTANCE_POWER = 0.0
 #: Samples per geometry cell and axis when a frame is binned into the map (a 3 cm cell
 #: becomes 3 x 3 samples at 1 cm, so each map cell gets the area-weighted mean of the frame).
 SUPERSAMPLE = 3
@@ -57,10 +69,11 @@ class MapAccumulator:
     """Running sums over the map's cells (flat [R * C] arrays); frames are added one at a time."""
 
     def __init__(self, grid: MapGrid, sigma_floor: float = SIGMA_FLOOR_CM, supersample: int = SUPERSAMPLE,
-                 sh_coeffs: int = 4, with_gt: bool = False):
+                 sh_coeffs: int = 4, with_gt: bool = False, distance_power: float = DISTANCE_POWER):
         n = grid.rows * grid.cols
-        self.grid, self.sigma_floor, self.f = grid, sigma_floor, supersample
+        self.grid, self.sigma_floor, self.f, self.distance_power = grid, sigma_floor, supersample, distance_power
         self.w = np.zeros(n)  # sum of weights (1 / cm^2)
+        self.wwv = np.zeros(n)  # sum of weight^2 * variance: the weighted mean's variance is wwv / w^2
         self.wh = np.zeros(n)  # sum of weight * height (m, ENU up from the origin)
         self.whh = np.zeros(n)
         self.wref = np.zeros(n)  # sum of weight * the frame's reference plane height (m)
@@ -109,9 +122,11 @@ class MapAccumulator:
         """Fuse one frame; returns its per-frame numbers (cells touched, single-frame error)."""
         idx, ok, up, ref = self._samples(maps, pl, maps.elevation)
         sig = maps.uncertainty.ravel()[self._parent].astype(np.float64)
-        w = 1.0 / (np.nan_to_num(sig, nan=1e3) ** 2 + self.sigma_floor ** 2)
-        cells, _, (h, r, wm) = _frame_means(idx[ok], up[ok], ref[ok], w[ok])
+        var = np.nan_to_num(sig, nan=1e3) ** 2 + self.sigma_floor ** 2
+        w = self.distance_factor(self._sub_z.ravel() * maps.scale) / var
+        cells, _, (h, r, wm, precision) = _frame_means(idx[ok], up[ok], ref[ok], w[ok], 1.0 / var[ok])
         self.w[cells] += wm
+        self.wwv[cells] += wm * wm / precision  # the frame's cell mean's variance: its samples' harmonic mean
         self.wh[cells] += wm * h
         self.whh[cells] += wm * h * h
         self.wref[cells] += wm * r
@@ -124,6 +139,10 @@ class MapAccumulator:
             out["frame_aae_cm"] = self._add_gt(maps, pl, ok, up, w)
         self.frames += 1
         return out
+
+    def distance_factor(self, z_m: np.ndarray) -> np.ndarray:
+        """(z_min / z)^p of distances z (m) ahead of the camera: 1 at the grid's near edge."""
+        return (GEOMETRY_GRID.z_min / np.maximum(z_m, 1e-3)) ** self.distance_power
 
     def _add_gt(self, maps: FrameMaps, pl: FramePlacement, ok: np.ndarray, up: np.ndarray, w: np.ndarray):
         """Fuse one frame's GT like its prediction, and the evaluation's sums over the samples
@@ -157,7 +176,7 @@ class MapAccumulator:
         parent = (rows * GEOMETRY_GRID.nx + cols).ravel()
         seen = np.isfinite(maps.elevation.ravel()[parent])
         sig = np.nan_to_num(maps.uncertainty.ravel()[parent].astype(np.float64), nan=1e3)
-        w = 1.0 / (sig ** 2 + self.sigma_floor ** 2)
+        w = self.distance_factor(maps.gaussian_means[:, 2]) / (sig ** 2 + self.sigma_floor ** 2)
         q = self.grid.to_map(pl.to_enu(maps.gaussian_means))
         idx, inside = self.grid.cell_index(q)
         keep = inside & seen
@@ -186,7 +205,7 @@ class MapAccumulator:
                 grid=self.grid, frames=self.frames,
                 height_m=height.reshape(shape),
                 elevation_cm=(100.0 * (height - ref)).astype(np.float32).reshape(shape),
-                uncertainty_cm=np.where(seen, 1.0 / np.sqrt(self.w), np.nan).astype(np.float32).reshape(shape),
+                uncertainty_cm=np.where(seen, np.sqrt(self.wwv) / self.w, np.nan).astype(np.float32).reshape(shape),
                 spread_cm=np.where(self.count > 1, 100.0 * np.sqrt(var), np.nan).astype(np.float32).reshape(shape),
                 count=self.count.reshape(shape).copy(),
                 height_equal_m=np.where(seen, self.hsum / np.maximum(self.count, 1), np.nan).reshape(shape),
@@ -227,7 +246,7 @@ class FusedMap:
     frames: int
     height_m: np.ndarray  # ENU up from the origin, weighted mean
     elevation_cm: np.ndarray  # height - the fused reference plane (the plane camera_height below the cameras)
-    uncertainty_cm: np.ndarray  # 1 / sqrt(sum of weights): the weighted mean's sigma for independent frames
+    uncertainty_cm: np.ndarray  # sqrt(sum w^2 (sigma^2 + sigma_0^2)) / sum w: the weighted mean's sigma, independent frames
     spread_cm: np.ndarray  # weighted standard deviation of the frames' heights (2+ frames)
     count: np.ndarray  # frames that saw the cell
     height_equal_m: np.ndarray  # equal-weight mean (for comparison)
