@@ -179,27 +179,34 @@ def test_bevgs_map_writes_a_georeferenced_map(drive_map):
 
 
 @pytest.mark.parametrize("power", [0.0, 40.0])
-def test_the_distance_factor_weighs_the_frame_that_saw_a_cell_nearer(synth_root, power):
-    """Two frames, the second further along: where both see a cell, the second sees it
-    nearer. With no distance factor the fused height is their mean and its sd sigma / sqrt(2);
-    with a steep one it is the nearer frame's, with its sd."""
+def test_the_distance_factor_weighs_the_shape_of_the_frame_that_saw_a_cell_nearer(synth_root, power):
+    """Two frames, the second further along, so that it sees the cells both see nearer: the
+    first flat at 1 cm, the second at 3 cm with waves across the road's length. The planes are
+    averaged with the uncertainty weights alike (2 cm); the second frame's waves come back at
+    half their height with no distance factor, and whole with a steep one."""
     drive = drive_from_dataset(synth_root, _sequence(synth_root))
     grid = plan_grid(drive)
-    acc = MapAccumulator(grid, sigma_floor=0.0, distance_power=power)
-    shape = (164, 64)
-    for k, h in ((0, 1.0), (1, 3.0)):
-        pl = FramePlacement.of(drive.frames[k].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
-        acc.add(FrameMaps(np.full(shape, h, np.float32), np.full(shape, 0.5, np.float32), 1.0, 1.1), pl)
-    fused = acc.result()
-    both = fused.count == 2
-    assert both.sum() > 2000
-    # elevation: each frame's height above its own reference plane, weighted alike
-    if power == 0:
-        np.testing.assert_allclose(fused.elevation_cm[both], 2.0, atol=1e-3)
-        np.testing.assert_allclose(fused.uncertainty_cm[both], 0.5 / np.sqrt(2), rtol=1e-4)
-    else:
-        np.testing.assert_allclose(np.median(fused.elevation_cm[both]), 3.0, atol=0.01)
-        np.testing.assert_allclose(np.median(fused.uncertainty_cm[both]), 0.5, rtol=0.01)
+    z = np.asarray(GEOMETRY_GRID.centres()[1])
+    waves = (0.5 * np.sin(2 * np.pi * z / 0.6)).astype(np.float32)
+    frames = [(0, np.full((164, 64), 1.0, np.float32)), (1, 3.0 + waves)]
+
+    def fused(frames, p):
+        acc = MapAccumulator(grid, sigma_floor=0.0, distance_power=p)
+        for k, elevation in frames:
+            pl = FramePlacement.of(drive.frames[k].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+            acc.add(FrameMaps(elevation, np.full((164, 64), 0.5, np.float32), 1.0, 1.1), pl)
+        return acc.result()
+
+    both, second = fused(frames, power), fused(frames[1:], power)
+    overlap = both.count == 2
+    assert overlap.sum() > 2000
+    shape = second.elevation_cm[overlap] - 3.0  # the second frame's waves in the map's cells
+    slope = np.polyfit(shape, both.elevation_cm[overlap] - 2.0, 1)[0]
+    assert slope == pytest.approx(0.5 if power == 0 else 1.0, abs=0.02)
+    assert np.median(both.elevation_cm[overlap] - 2.0 - slope * shape) == pytest.approx(0.0, abs=0.02)
+    # the uncertainty is the shapes' weighted mean's: sigma / sqrt(2) for equal weights, sigma for one frame
+    np.testing.assert_allclose(np.median(both.uncertainty_cm[overlap]), 0.5 / np.sqrt(2) if power == 0 else 0.5,
+                               rtol=0.01)
 
 
 def test_the_map_s_relief_is_read_on_each_frame_s_grid(synth_root):

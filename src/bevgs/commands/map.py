@@ -55,9 +55,10 @@ def register(sub):
     p.add_argument("--sigma-floor", type=arg_float(0.0, 100.0), help="cm added in quadrature to the predicted uncertainty in the "
                                                      "weights (default 0.2)")
     p.add_argument("--distance-power", type=arg_float(0.0, 64.0),
-                   help="power p of the weights' distance factor (z_min / z)^p: a cell seen nearer the camera "
-                        "weighs more (default 0: the uncertainty alone; 4 shows the relief better, see docs/results.md)")
-    p.add_argument("--max-cells", type=arg_int(1), help="largest map accepted (cells; default 60M, about 18 GiB; "
+                   help="power p of the distance factor (z_min / z)^p in the weights of the frames' shapes (each "
+                        "frame less its own plane): a cell seen nearer the camera "
+                        "weighs more (default 4; 0: the uncertainty alone)")
+    p.add_argument("--max-cells", type=arg_int(1), help="largest map accepted (cells; default 60M, about 22 GiB; "
                                                          "without it a map mostly empty between far-apart frames "
                                                          "is refused too)")
     add_plane_argument(p, "each frame's prediction", planes=MAP_PLANES, old=OLD_TRACK_PLANE)
@@ -179,14 +180,15 @@ def _map(args, out: Path, final: Path) -> int:
         "elevation_reference": "map.npy (cm) = fused height - the fused height of the frames' reference planes (the "
                                "horizontal plane camera_height below each camera that saw the cell, weighted alike); "
                                "height.npy (m) = fused ENU up from the origin",
-        "fusion": {"weights": f"(z_min / z)^{kw.get('distance_power', DISTANCE_POWER):g} / (sigma^2 + "
+        "fusion": {"weights": f"each frame's own least-squares plane with w0 = 1 / (sigma^2 + "
                               f"{kw.get('sigma_floor', SIGMA_FLOOR_CM)}^2 cm^2), sigma the predicted uncertainty (the "
-                              "offset bins' spread), z the cell's distance ahead of the camera, z_min the grid's "
-                              f"near edge ({GEOMETRY_GRID.z_min:g} m); each frame averages its own samples in a cell "
-                              "first",
+                              "offset bins' spread); its shape (the frame less that plane) with w1 = (z_min / z)^"
+                              f"{kw.get('distance_power', DISTANCE_POWER):g} w0, z the cell's distance ahead of the "
+                              f"camera, z_min the grid's near edge ({GEOMETRY_GRID.z_min:g} m); each frame averages its "
+                              "own samples in a cell first",
                    "samples_per_cell_axis": SUPERSAMPLE,
-                   "uncertainty": "uncertainty.npy = sqrt(sum of w^2 (sigma^2 + sigma_floor^2)) / sum of w (cm; the "
-                                  "weighted mean's sd for independent frames); spread.npy = "
+                   "uncertainty": "uncertainty.npy = sqrt(sum of w1^2 (sigma^2 + sigma_floor^2)) / sum of w1 (cm; "
+                                  "the shapes' weighted mean's sd for independent frames); spread.npy = "
                                   "the frames' weighted standard deviation (cm)",
                    "gt": "GT maps placed and binned like the predictions, equal weights"},
         "cells_seen": int(seen.sum()), "mean_frames_per_cell": float(fused.count[seen].mean()) if seen.any() else 0,

@@ -1,18 +1,18 @@
 """Fusion: the frames' elevation maps and Gaussians binned into the map's cells and
 averaged, one frame at a time (``MapAccumulator``), and the fused map (``FusedMap``).
 
-Fusion is a per-cell weighted mean of absolute heights (ENU up) with weights
-
-    w = (z_min / z)^p / (sigma^2 + sigma_0^2)
-
-from the predicted uncertainty sigma (cm), the offset bins' spread, and the distance z (m) of
-the cell ahead of the camera that saw it (z_min: the grid's near edge; p ``DISTANCE_POWER``,
-0 by default). A frame's uncertainty ranks its own cells' errors, but with the views' plane
-a cell seen near is measured better than the frames' uncertainties say against one seen far
-(docs/results.md, "The relief in the drive maps"). With ``--track-plane`` too: weighing a frame by its plane's sd as well was
+Fusion is a per-cell weighted mean of absolute heights (ENU up), in two parts: each frame's
+own least-squares plane (its height and tilt, which its placement's error moves too) with
+weights w0 = 1 / (sigma^2 + sigma_0^2), from the predicted uncertainty sigma (cm), the offset
+bins' spread; and its shape (the frame less that plane, which no placement error reaches)
+with weights w1 = (z_min / z)^p w0, z (m) the cell's distance ahead of the camera that saw it
+(z_min: the grid's near edge; p ``DISTANCE_POWER``). A frame's uncertainty ranks its own
+cells' errors, but a cell seen near is measured better than the frames' uncertainties say
+against one seen far (docs/results.md, "The relief in the drive maps"). At p = 0 the two parts
+are one weighted mean. With ``--track-plane`` too: weighing a frame by its plane's sd as well was
 measured and not kept, see the README's geometry section. Each frame first averages its own samples in
 a map cell, so a cell's ``count`` is the number of frames that saw it. Memory is the
-accumulators, about 100 bytes per map cell, whatever the drive's length; with GT, each
+accumulators, about 110 bytes per map cell (190 with GT), whatever the drive's length; with GT, each
 frame's footprint too (its cells' map cells, 5 bytes per grid cell: 52 kB a frame), for
 the map's relief on each frame's grid (``FusedMap.accuracy``).
 """
@@ -25,19 +25,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import GEOMETRY_GRID
-from ..metrics.geometry import relief_regression, relief_sums
+from ..metrics.geometry import relief, relief_regression, relief_sums
 from ..render.sh import rotate_sh_degree1, sh_colour
 from .grid import MapGrid
 from .placement import FramePlacement, apply_rotation
 
 #: Added to the predicted uncertainty in the weights, so that no frame's weight is unbounded (cm).
 SIGMA_FLOOR_CM = 0.2
-#: Power p of the distance factor (z_min / z)^p in the weights (``--distance-power``). 0 by
-#: default. With exact records, p = 4 lowers the error of every map made with ``--sources``
-#: and shows the relief better; under an RTK unit's records the nearer frame's weight also
-#: takes more of its own placement error, and the map's AAE against the GT placed by the same
-#: records rises (docs/results.md, "The relief in the drive maps").
-DISTANCE_POWER = 0.0
+#: Power p of the distance factor (z_min / z)^p in the shapes' weights (``--distance-power``),
+#: chosen on the tuning split's drives written with exact records (``data/tx_tune``, seed 9001,
+#: ``--ins-noise off``, the shipped model): 4 gave the smallest map AAE with one image, ``prev``
+#: and the relief read-out, and 0 with ``right`` alone by 0.8 % (docs/results.md, "The relief in
+#: the drive maps").
+DISTANCE_POWER = 4.0
 #: Samples per geometry cell and axis when a frame is binned into the map (a 3 cm cell
 #: becomes 3 x 3 samples at 1 cm, so each map cell gets the area-weighted mean of the frame).
 SUPERSAMPLE = 3
@@ -72,10 +72,13 @@ class MapAccumulator:
                  sh_coeffs: int = 4, with_gt: bool = False, distance_power: float = DISTANCE_POWER):
         n = grid.rows * grid.cols
         self.grid, self.sigma_floor, self.f, self.distance_power = grid, sigma_floor, supersample, distance_power
-        self.w = np.zeros(n)  # sum of weights (1 / cm^2)
-        self.wwv = np.zeros(n)  # sum of weight^2 * variance: the weighted mean's variance is wwv / w^2
-        self.wh = np.zeros(n)  # sum of weight * height (m, ENU up from the origin)
+        self.w = np.zeros(n)  # sum of the planes' weights w0 (1 / cm^2)
+        self.wh = np.zeros(n)  # sum of w0 * height (m, ENU up from the origin)
         self.whh = np.zeros(n)
+        self.ws = np.zeros(n, np.float32)  # sum of w0 * shape (m: the height above the frame's own plane)
+        self.w1 = np.zeros(n, np.float32)  # sum of the shapes' weights w1
+        self.w1s = np.zeros(n, np.float32)  # sum of w1 * shape
+        self.wwv = np.zeros(n, np.float32)  # sum of w1^2 * variance: the shapes' mean's variance is wwv / w1^2
         self.wref = np.zeros(n)  # sum of weight * the frame's reference plane height (m)
         self.hsum = np.zeros(n)  # equal-weight sum of heights (the comparison fusion)
         self.count = np.zeros(n, np.int32)
@@ -89,7 +92,8 @@ class MapAccumulator:
             # fused and the single-frame errors are over the same frames of each cell
             self.esum = np.zeros(n, np.float32)  # sum over frames of |pred - gt| (cm)
             self.ecount = np.zeros(n, np.int32)
-            self.ew, self.ewp, self.ewg = np.zeros(n), np.zeros(n), np.zeros(n)  # weights, w pred, w gt
+            self.ew, self.ewp, self.ewg = np.zeros(n), np.zeros(n), np.zeros(n)  # w0, w0 pred, w0 gt planes
+            self.ew1, self.ewps, self.ewgs = (np.zeros(n, np.float32) for _ in range(3))  # w1, w1 pred, w1 gt shapes
             self.ep, self.eg = np.zeros(n), np.zeros(n)  # equal-weight sums of pred and gt
             # per frame: (map cell of each grid cell's centre [nz * nx] int32, valid there [nz * nx] bool)
             self.footprints: list[tuple[np.ndarray, np.ndarray]] = []
@@ -121,14 +125,19 @@ class MapAccumulator:
     def add(self, maps: FrameMaps, pl: FramePlacement) -> dict:
         """Fuse one frame; returns its per-frame numbers (cells touched, single-frame error)."""
         idx, ok, up, ref = self._samples(maps, pl, maps.elevation)
+        shape = self._shape(maps.elevation)
         sig = maps.uncertainty.ravel()[self._parent].astype(np.float64)
         var = np.nan_to_num(sig, nan=1e3) ** 2 + self.sigma_floor ** 2
-        w = self.distance_factor(self._sub_z.ravel() * maps.scale) / var
-        cells, _, (h, r, wm, precision) = _frame_means(idx[ok], up[ok], ref[ok], w[ok], 1.0 / var[ok])
+        w0 = 1.0 / var
+        w1 = self.distance_factor(self._sub_z.ravel() * maps.scale) * w0
+        cells, _, (h, sh, r, wm, wm1) = _frame_means(idx[ok], up[ok], shape[ok], ref[ok], w0[ok], w1[ok])
         self.w[cells] += wm
-        self.wwv[cells] += wm * wm / precision  # the frame's cell mean's variance: its samples' harmonic mean
         self.wh[cells] += wm * h
         self.whh[cells] += wm * h * h
+        self.ws[cells] += wm * sh
+        self.w1[cells] += wm1
+        self.w1s[cells] += wm1 * sh
+        self.wwv[cells] += wm1 * wm1 / wm  # the frame's cell mean's variance: 1 / its mean w0
         self.wref[cells] += wm * r
         self.hsum[cells] += h
         self.count[cells] += 1
@@ -136,30 +145,42 @@ class MapAccumulator:
         if maps.gaussian_means is not None:
             self._add_colour(maps, pl)
         if self.with_gt and maps.gt is not None:
-            out["frame_aae_cm"] = self._add_gt(maps, pl, ok, up, w)
+            out["frame_aae_cm"] = self._add_gt(maps, pl, ok, up, shape, w0, w1)
         self.frames += 1
         return out
+
+    def _shape(self, elevation_cm: np.ndarray) -> np.ndarray:
+        """[samples] each sample's height (m) above its frame's own least-squares plane over
+        the cells it sees (0 where it sees none, or fewer than 3 cells)."""
+        return np.nan_to_num(relief(elevation_cm, np.isfinite(elevation_cm))).ravel()[self._parent] / 100.0
 
     def distance_factor(self, z_m: np.ndarray) -> np.ndarray:
         """(z_min / z)^p of distances z (m) ahead of the camera: 1 at the grid's near edge."""
         return (GEOMETRY_GRID.z_min / np.maximum(z_m, 1e-3)) ** self.distance_power
 
-    def _add_gt(self, maps: FrameMaps, pl: FramePlacement, ok: np.ndarray, up: np.ndarray, w: np.ndarray):
+    def _add_gt(self, maps: FrameMaps, pl: FramePlacement, ok: np.ndarray, up: np.ndarray, shape: np.ndarray,
+                w0: np.ndarray, w1: np.ndarray):
         """Fuse one frame's GT like its prediction, and the evaluation's sums over the samples
-        with both (``ok``, ``up``, ``w``: the prediction's samples); returns the frame's AAE
-        on its own grid (cm; None where no cell has both)."""
+        with both (``ok``, ``up``, ``shape``, ``w0``, ``w1``: the prediction's samples; the GT's
+        shape is the GT less its own plane); returns the frame's AAE on its own grid (cm; None
+        where no cell has both)."""
         gidx, gok, gup, gref = self._samples(maps, pl, np.where(maps.gt_valid, maps.gt, np.nan))
         gcells, _, (gh, gr) = _frame_means(gidx[gok], gup[gok], gref[gok])
         self.gsum[gcells] += gh
         self.gref[gcells] += gr
         self.gcount[gcells] += 1
         both = ok & gok
-        ecells, _, (eh, egh, ew) = _frame_means(gidx[both], up[both], gup[both], w[both])
+        gshape = self._shape(np.where(maps.gt_valid, maps.gt, np.nan))
+        ecells, _, (eh, egh, es, egs, ew, ew1) = _frame_means(gidx[both], up[both], gup[both], shape[both],
+                                                              gshape[both], w0[both], w1[both])
         self.esum[ecells] += (100.0 * np.abs(eh - egh)).astype(np.float32)
         self.ecount[ecells] += 1
         self.ew[ecells] += ew
-        self.ewp[ecells] += ew * eh
-        self.ewg[ecells] += ew * egh
+        self.ewp[ecells] += ew * (eh - es)
+        self.ewg[ecells] += ew * (egh - egs)
+        self.ew1[ecells] += ew1
+        self.ewps[ecells] += ew1 * es
+        self.ewgs[ecells] += ew1 * egs
         self.ep[ecells] += eh
         self.eg[ecells] += egh
         valid = maps.gt_valid & np.isfinite(maps.elevation)
@@ -198,14 +219,15 @@ class MapAccumulator:
         shape = self.grid.shape
         seen = self.count > 0
         with np.errstate(invalid="ignore", divide="ignore"):
-            height = np.where(seen, self.wh / self.w, np.nan)
+            weighted = np.where(seen, self.wh / self.w, np.nan)  # the planes' weights alone
+            height = weighted - self.ws / self.w + self.w1s / self.w1  # the planes, and the shapes on them
             ref = np.where(seen, self.wref / self.w, np.nan)
-            var = np.maximum(self.whh / self.w - height ** 2, 0.0)
+            var = np.maximum(self.whh / self.w - weighted ** 2, 0.0)
             fused = FusedMap(
                 grid=self.grid, frames=self.frames,
                 height_m=height.reshape(shape),
                 elevation_cm=(100.0 * (height - ref)).astype(np.float32).reshape(shape),
-                uncertainty_cm=np.where(seen, np.sqrt(self.wwv) / self.w, np.nan).astype(np.float32).reshape(shape),
+                uncertainty_cm=np.where(seen, np.sqrt(self.wwv) / self.w1, np.nan).astype(np.float32).reshape(shape),
                 spread_cm=np.where(self.count > 1, 100.0 * np.sqrt(var), np.nan).astype(np.float32).reshape(shape),
                 count=self.count.reshape(shape).copy(),
                 height_equal_m=np.where(seen, self.hsum / np.maximum(self.count, 1), np.nan).reshape(shape),
@@ -231,8 +253,9 @@ class MapAccumulator:
         fused.single_frame_pairs = self.ecount.reshape(shape).copy()
         e = self.ecount > 0
         n_e = np.maximum(self.ecount, 1)
-        fused.eval_error_cm = np.where(e, 100.0 * np.abs(self.ewp - self.ewg) / np.maximum(self.ew, 1e-300),
-                                       np.nan).astype(np.float32).reshape(shape)
+        planes = (self.ewp - self.ewg) / np.maximum(self.ew, 1e-300)
+        shapes = (self.ewps - self.ewgs) / np.maximum(self.ew1, 1e-300)
+        fused.eval_error_cm = np.where(e, 100.0 * np.abs(planes + shapes), np.nan).astype(np.float32).reshape(shape)
         fused.eval_error_equal_cm = np.where(e, 100.0 * np.abs(self.ep - self.eg) / n_e,
                                              np.nan).astype(np.float32).reshape(shape)
         fused.footprints, fused.frame_relief = self.footprints, self.frame_relief
@@ -246,7 +269,7 @@ class FusedMap:
     frames: int
     height_m: np.ndarray  # ENU up from the origin, weighted mean
     elevation_cm: np.ndarray  # height - the fused reference plane (the plane camera_height below the cameras)
-    uncertainty_cm: np.ndarray  # sqrt(sum w^2 (sigma^2 + sigma_0^2)) / sum w: the weighted mean's sigma, independent frames
+    uncertainty_cm: np.ndarray  # sqrt(sum w1^2 (sigma^2 + sigma_0^2)) / sum w1: the shapes' mean's sigma (independent frames)
     spread_cm: np.ndarray  # weighted standard deviation of the frames' heights (2+ frames)
     count: np.ndarray  # frames that saw the cell
     height_equal_m: np.ndarray  # equal-weight mean (for comparison)

@@ -21,15 +21,15 @@ from .placement import FramePlacement, apply_rotation
 
 #: Margin (m) around the planned extent of the drive's frames.
 MARGIN_M = 0.5
-#: Largest map accepted by default (cells): about 100 bytes each in memory.
+#: Largest map accepted by default (cells): about ``BYTES_PER_CELL`` each in memory.
 MAX_CELLS = 60_000_000
 #: A map of more cells than this that is also over ``SPARSE_FACTOR`` times larger than its
 #: frames' ROIs together is refused unless --max-cells is given (a GNSS jump far away).
 SPARSE_MIN_CELLS = 2_000_000
 SPARSE_FACTOR = 50
-#: Bytes the map's sums take per cell (``fusion.MapAccumulator``: 68 without GT, 164 with
+#: Bytes the map's sums take per cell (``fusion.MapAccumulator``: 112 without GT, 192 with
 #: it) and about as much again while the result is made.
-BYTES_PER_CELL = 330
+BYTES_PER_CELL = 390
 
 
 @dataclass(frozen=True)
