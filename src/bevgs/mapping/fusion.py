@@ -9,12 +9,13 @@ with weights w1 = (z_min / z)^p w0, z (m) the cell's distance ahead of the camer
 (z_min: the grid's near edge; p ``DISTANCE_POWER``). A frame's uncertainty ranks its own
 cells' errors, but a cell seen near is measured better than the frames' uncertainties say
 against one seen far (docs/results.md, "The relief in the drive maps"). At p = 0 the two parts
-are one weighted mean. With ``--track-plane`` too: weighing a frame by its plane's sd as well was
-measured and not kept, see the README's geometry section. Each frame first averages its own samples in
-a map cell, so a cell's ``count`` is the number of frames that saw it. Memory is the
-accumulators, about 110 bytes per map cell (190 with GT), whatever the drive's length; with GT, each
-frame's footprint too (its cells' map cells, 5 bytes per grid cell: 52 kB a frame), for
-the map's relief on each frame's grid (``FusedMap.accuracy``).
+are one weighted mean. The Gaussians' colours are fused with w1's weights. With
+``--track-plane`` too: weighing a frame by its plane's sd as well was measured and not kept,
+see docs/results.md ("Tried and not kept"). Each frame first averages its own samples in a map cell,
+so a cell's ``count`` is the number of frames that saw it. Memory is the accumulators, about
+110 bytes per map cell (190 with GT), whatever the drive's length; with GT, each frame's
+footprint too (its cells' map cells, 5 bytes per grid cell: 52 kB a frame), for the map's
+relief on each frame's grid (``FusedMap.accuracy``).
 """
 
 from __future__ import annotations
@@ -316,8 +317,9 @@ class FusedMap:
             **self.relief_accuracy(),
             "definition": "AAE (cm) of absolute heights (ENU up) per map cell, averaged over the cells where at "
                           "least one frame has both a prediction and GT, over those (frame, cell) pairs. "
-                          "fused: |uncertainty-weighted mean of the frames' predictions - the GT maps placed and "
-                          "fused the same way (same frames, same weights)|; fused_equal_weights: the same with "
+                          "fused: |the frames' predictions fused as the map is (their planes and shapes with their "
+                          "weights) - the GT maps placed and fused the same way (same frames, same weights)|; "
+                          "fused_equal_weights: the same with "
                           "equal weights; single_frame: the mean over the frames of |that frame's prediction - "
                           "its GT| (pairs: averaged over (frame, cell) pairs instead of cells). map_aae: the "
                           "delivered map (every prediction, GT or not) against the fused GT. map_relief: "
