@@ -323,3 +323,23 @@ def test_own_drive_maps_each_frame_on_the_plane_of_its_previous_frame(own_drive,
     assert first["stereo_measured"] == "False" and "no previous frame" in first["stereo_fallback"]
     assert later and all(r["stereo_measured"] == "True" and r["stereo_sources_used"] == "prev" for r in later)
     assert any(abs(float(r["stereo_shift_cm"])) > 1e-3 for r in later)
+
+
+def test_the_demo_report_says_the_map_s_relief(tmp_path):
+    """The demo report's map section reads the map's relief from its summary, and leaves the
+    line out when the map has no GT relief to score."""
+    from bevgs.commands.map import map_report_lines
+
+    (tmp_path / "map").mkdir()
+    summary = {"frames": 10, "drive": "seq", "grid": {"shape": [800, 110], "cell_m": 0.03},
+               "timings_s": {"per_frame_s": 1.5}, "mean_frames_per_cell": 1.6, "memory": {"peak_rss_mb": 900},
+               "georeference": {"crs": "EPSG:32651"},
+               "accuracy": {"cells": 40000, "fused_aae_cm": 0.25, "fused_equal_weights_aae_cm": 0.26,
+                            "single_frame_aae_cm": 0.3, "map_relief_gain": 0.54, "map_relief_corr": 0.77,
+                            "map_relief_cells": 3000, "frame_relief_gain": 0.47, "frame_relief_corr": None}}
+    (tmp_path / "map" / "summary.json").write_text(json.dumps(summary))
+    text = "\n".join(map_report_lines(tmp_path))
+    assert "relief gain 0.54 and correlation 0.77 in the map, 0.470 and - in the frames themselves" in text
+    summary["accuracy"]["map_relief_corr"] = None
+    (tmp_path / "map" / "summary.json").write_text(json.dumps(summary))
+    assert "relief gain" not in "\n".join(map_report_lines(tmp_path))

@@ -284,10 +284,14 @@ def map_report_lines(demo_out: Path) -> list[str]:
              f"frame, peak memory {s['memory']['peak_rss_mb']:.0f} MB. GeoTIFF `map/map.tif` ({s['georeference']['crs']}).",
              ""]
     if a.get("cells"):
-        lines += ["| AAE on the same cells (cm) | fused (uncertainty weights) | fused (equal weights) | single frames |",
+        lines += ["| AAE on the same cells (cm) | fused (the map's weights) | fused (equal weights) | single frames |",
                   "|---|---|---|---|",
                   f"| {a['cells']} cells | {a['fused_aae_cm']:.3f} | {a['fused_equal_weights_aae_cm']:.3f} | "
                   f"{a['single_frame_aae_cm']:.3f} |", ""]
+    if a.get("map_relief_corr") is not None:
+        lines += [f"Potholes and humps on the frames' grids ({a['map_relief_cells']} cells of GT relief over 1 cm): "
+                  f"relief gain {a['map_relief_gain']:.2f} and correlation {a['map_relief_corr']:.2f} in the map, "
+                  f"{_fmt(a['frame_relief_gain'])} and {_fmt(a['frame_relief_corr'])} in the frames themselves.", ""]
     lines += ["![drive map overview](map/overview.png)", "",
               "Look at it in the browser (Gaussians, the elevation surface, the camera poses, click to read the "
               "elevation):", "", "```", f"bevgs view {Path(demo_out) / 'map'}", "```", ""]
