@@ -339,7 +339,7 @@ def test_the_demo_report_says_the_map_s_relief(tmp_path):
                             "map_relief_cells": 3000, "frame_relief_gain": 0.47, "frame_relief_corr": None}}
     (tmp_path / "map" / "summary.json").write_text(json.dumps(summary))
     text = "\n".join(map_report_lines(tmp_path))
-    assert "relief gain 0.54 and correlation 0.77 in the map, 0.470 and - in the frames themselves" in text
+    assert "relief gain 0.54 and correlation 0.77 in the map, 0.47 and - in the frames themselves" in text
     summary["accuracy"]["map_relief_corr"] = None
     (tmp_path / "map" / "summary.json").write_text(json.dumps(summary))
     assert "relief gain" not in "\n".join(map_report_lines(tmp_path))

@@ -215,8 +215,8 @@ def _map(args, out: Path, final: Path) -> int:
     return 0
 
 
-def _fmt(value) -> str:
-    return "-" if value is None else f"{value:.3f}"
+def _fmt(value, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def _accuracy(fused, rows: list[dict]) -> dict | None:
@@ -291,7 +291,7 @@ def map_report_lines(demo_out: Path) -> list[str]:
     if a.get("map_relief_corr") is not None:
         lines += [f"Potholes and humps on the frames' grids ({a['map_relief_cells']} cells of GT relief over 1 cm): "
                   f"relief gain {a['map_relief_gain']:.2f} and correlation {a['map_relief_corr']:.2f} in the map, "
-                  f"{_fmt(a['frame_relief_gain'])} and {_fmt(a['frame_relief_corr'])} in the frames themselves.", ""]
+                  f"{_fmt(a['frame_relief_gain'], 2)} and {_fmt(a['frame_relief_corr'], 2)} in the frames themselves.", ""]
     lines += ["![drive map overview](map/overview.png)", "",
               "Look at it in the browser (Gaussians, the elevation surface, the camera poses, click to read the "
               "elevation):", "", "```", f"bevgs view {Path(demo_out) / 'map'}", "```", ""]
