@@ -207,8 +207,8 @@ def _map(args, out: Path, final: Path) -> int:
               f"single-frame AAE {accuracy['single_frame_aae_cm']:.3f} cm (equal-weight fusion "
               f"{accuracy['fused_equal_weights_aae_cm']:.3f} cm)")
         if accuracy.get("map_relief_corr") is not None:
-            print(f"relief on the frames' grids: map gain {accuracy['map_relief_gain']:.3f} / corr "
-                  f"{accuracy['map_relief_corr']:.3f}, the frames themselves {_fmt(accuracy['frame_relief_gain'])} / "
+            print(f"relief on the frames' grids: map gain {_fmt(accuracy['map_relief_gain'])} / corr "
+                  f"{_fmt(accuracy['map_relief_corr'])}, the frames themselves {_fmt(accuracy['frame_relief_gain'])} / "
                   f"{_fmt(accuracy['frame_relief_corr'])}")
     print(f"wrote {final} ({', '.join(sorted(written['files'].values()))}, poses.json, frames.csv, summary.json)")
     print(f"view it: bevgs view {final}")
@@ -216,6 +216,7 @@ def _map(args, out: Path, final: Path) -> int:
 
 
 def _fmt(value, digits: int = 3) -> str:
+    """A score to ``digits`` decimals, or "-" where there is none."""
     return "-" if value is None else f"{value:.{digits}f}"
 
 
@@ -290,7 +291,7 @@ def map_report_lines(demo_out: Path) -> list[str]:
                   f"{a['single_frame_aae_cm']:.3f} |", ""]
     if a.get("map_relief_corr") is not None:
         lines += [f"Potholes and humps on the frames' grids ({a['map_relief_cells']} cells of GT relief over 1 cm): "
-                  f"relief gain {a['map_relief_gain']:.2f} and correlation {a['map_relief_corr']:.2f} in the map, "
+                  f"relief gain {_fmt(a['map_relief_gain'], 2)} and correlation {_fmt(a['map_relief_corr'], 2)} in the map, "
                   f"{_fmt(a['frame_relief_gain'], 2)} and {_fmt(a['frame_relief_corr'], 2)} in the frames themselves.", ""]
     lines += ["![drive map overview](map/overview.png)", "",
               "Look at it in the browser (Gaussians, the elevation surface, the camera poses, click to read the "

@@ -80,7 +80,7 @@ class MapAccumulator:
         self.w1 = np.zeros(n, np.float32)  # sum of the shapes' weights w1
         self.w1s = np.zeros(n, np.float32)  # sum of w1 * shape
         self.wwv = np.zeros(n, np.float32)  # sum of w1^2 * variance: the shapes' mean's variance is wwv / w1^2
-        self.wref = np.zeros(n)  # sum of weight * the frame's reference plane height (m)
+        self.wref = np.zeros(n)  # sum of w0 * the frame's reference plane height (m)
         self.hsum = np.zeros(n)  # equal-weight sum of heights (the comparison fusion)
         self.count = np.zeros(n, np.int32)
         self.cw = np.zeros(n, np.float32)  # colour weights
