@@ -61,6 +61,13 @@ def register(sub):
                    help="a model with --sources and --sweep-readout relief: the learned read-out that mixes its "
                         "relief and the views' (a 'bevgs train relief-head' file; default: the shipped one; none: "
                         "their mean, no learning)")
+    p.add_argument("--later-frames", type=arg_int(0, 100), default=0, metavar="N",
+                   help="recorded drives: fuse each frame's shape (its heights less its own plane) with those of up "
+                        "to N later frames of its drive, which see its far rows from nearer, carried onto its grid "
+                        "through the INS records, before scoring (bevgs.mapping.later; the frame keeps its own plane; "
+                        "a drive's last frame has none). A geometry evaluation: with a full model, give --sources "
+                        "and no --novel-views. metrics.json says which frames each took and what the frames scored "
+                        "without them (later_frames). Default 0: each frame alone")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's synth.json, "
                         "else 1.1 as RSRD)")
@@ -166,6 +173,19 @@ def _multiview_note(r: dict) -> None:
               f"{mv['seconds_per_frame']:.2f} s per frame; {mv['n_frames_fallback']} frame(s) lacked a source")
 
 
+def _later_note(r: dict) -> None:
+    lf = r.get("later_frames")
+    if lf:
+        b = lf["before"]
+        print(f"  later frames: up to {lf['max_frames']} per frame, taken on {lf['n_frames_with_later']} of "
+              f"{r['n_samples']} frames; each frame alone: AAE {b['aae_cm']:.3f} cm, relief gain / corr "
+              f"{_two(b['relief_gain'])} / {_two(b['relief_corr'])}")
+
+
+def _two(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
 def _tilt_note(r: dict) -> None:
     lp = r.get("lane_pitch")
     if lp:
@@ -194,7 +214,15 @@ def _evaluate(args) -> int:
         full = model_source(args.ckpt) != "checkpoint" or load_checkpoint(args.ckpt).get("branch") == "texture"
         if args.novel_views and not full:
             raise ValueError("--novel-views needs a full model (the shipped one, a model file or a texture run)")
-        if full:  # a full model (shipped, model file, texture run): geometry + novel views
+        if full and args.later_frames and args.novel_views:
+            raise ValueError("--later-frames fuses the frames' geometry after the model ran, and the novel views "
+                             "are rendered from it unfused: drop --novel-views (the geometry alone is scored)")
+        if full and args.later_frames:
+            from ..model.model_file import shipped_model_path
+
+            args.ckpt = args.ckpt or str(shipped_model_path())
+            print("note: --later-frames scores the full model's geometry alone (no novel views)")
+        elif full:  # a full model (shipped, model file, texture run): geometry + novel views
             r = run_full_eval(args.data, args.out, args.ckpt, preset=args.preset, split=args.split,
                               device=resolve_device(args.device), batch_size=args.batch_size, limit=args.limit,
                               lpips_weights=args.lpips_weights, plane=args.plane, view_scale=args.view_scale,
@@ -223,11 +251,13 @@ def _evaluate(args) -> int:
                           split=args.split, device=resolve_device(args.device), batch_size=args.batch_size,
                           limit=args.limit, examples=not args.no_examples, camera_height=args.camera_height,
                           plane=args.plane, view_scale=args.view_scale, sources=args.sources,
-                          sweep_options=sweep_options_of(args), sweep_cache=args.sweep_cache)
+                          sweep_options=sweep_options_of(args), sweep_cache=args.sweep_cache,
+                          later_frames=args.later_frames)
     print(f"{r.get('label', r['arch'])} on {r['split']} ({r['n_samples']} frames): AAE {r['aae_cm']:.3f} cm, "
           f"RMSE {r['rmse_cm']:.3f} cm, >5mm {r['over_5mm_pct']:.1f} %")
     _sweep_note(r)
     _multiview_note(r)
+    _later_note(r)
     _empty_note(r)
     _tilt_note(r)
     if "novel_view_size" in r:

@@ -14,6 +14,7 @@ and, frame by frame, which sources it used and why a frame fell back.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 from pathlib import Path
 from time import perf_counter
 
@@ -40,7 +41,7 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                       split: str = "test", device: str = "cpu", batch_size: int = 4, progress: bool = True,
                       limit: int | None = None, examples: bool = True, camera_height: float | None = None,
                       plane: str = "car", view_scale: float | None = None, sources=None,
-                      sweep_options: dict | None = None, sweep_cache=None) -> dict:
+                      sweep_options: dict | None = None, sweep_cache=None, later_frames: int = 0) -> dict:
     """Evaluate a trained geometry run/checkpoint (``ckpt``) or a parameter-free baseline
     (``baseline``: a name of ``BASELINES``, or ``warp``: the car plane's geometry and
     its warp's novel views; at ``preset``) on ``split`` and write the report to ``out``.
@@ -57,16 +58,20 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
     trained with (default all; () its mono prediction alone), and ``sweep_cache``, a folder
     where the sweep's features of each frame are kept and reused. Any other model with
     ``sources``: its shape on the plane the sweep over them measures
-    (``model.sweep_plane.SweepPlaneGeometry``; ``sweep_options`` apply to that sweep)."""
+    (``model.sweep_plane.SweepPlaneGeometry``; ``sweep_options`` apply to that sweep).
+    ``later_frames`` N > 0: each frame's shape fused with up to N later frames' of its drive
+    before it is scored (``eval.later``; recorded drives)."""
     if (ckpt is None) == (baseline is None):
         raise ValueError("give exactly one of --ckpt RUN_OR_FILE or --baseline NAME")
     check_plane(plane)
+    _check_later_frames(later_frames, plane, baseline)
+    report = partial(_report, later_frames=later_frames)
     if ckpt is not None and _is_multiview(ckpt):
         if view_scale is not None or sweep_options or plane != "car":
             raise ValueError("--view-scale, --sweep-window/step/span/readout, --pose-refinement and --plane "
                              "do not apply to a multi-view model")
         return _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples,
-                               sources, sweep_cache)
+                               sources, sweep_cache, report)
     if sweep_cache is not None:
         raise ValueError("--sweep-cache keeps a multi-view model's sweep features; give --ckpt of a "
                          "'bevgs train multiview' run")
@@ -77,7 +82,7 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
             raise ValueError("--view-scale and --plane do not apply to a model with --sources (the sweep gives the "
                              "plane)")
         return _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples,
-                                 sources, sweep_options)
+                                 sources, sweep_options, report)
     if (sources is not None or sweep_options) and baseline != "sweep":
         raise ValueError(f"--sources names the views the sweep baseline matches; it does not apply to "
                          f"{'a geometry checkpoint' if ckpt else repr(baseline)}")
@@ -86,8 +91,9 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
                          f"the warp baseline, not to {'a geometry checkpoint' if ckpt else repr(baseline)}")
     scorer = None
     if ckpt is not None:
-        loaded = load_model(ckpt, expected_preset=preset, device=device, branch="geometry")
-        model, cfg = loaded.model, loaded.config
+        # a full model's geometry alone where its frames are fused afterwards (``bevgs eval --later-frames``)
+        loaded = load_model(ckpt, expected_preset=preset, device=device, branch=None if later_frames else "geometry")
+        model, cfg = loaded.model.geometry if loaded.branch == "texture" else loaded.model, loaded.config
         meta = {"checkpoint": loaded.path, "arch": loaded.arch, "epoch": loaded.epoch, "step": loaded.step,
                 "train_time_s": loaded.train_time_s}
     else:
@@ -122,8 +128,30 @@ def run_geometry_eval(data_root, out, ckpt=None, baseline: str | None = None, pr
         meta.update({k: v for k, v in scorer.warp.summary().items() if k in NOVEL_VIEWS},
                     novel_view_region="the road patch (ROI) the warp reaches in each view",
                     novel_view_size=list(cfg.data.input_size))
-    return write_geometry_report(out, pred, dataset, meta, label=meta.get("label", meta["arch"]),
-                                 examples=examples)
+    return report(out, pred, dataset, meta, label=meta.get("label", meta["arch"]), examples=examples)
+
+
+def _check_later_frames(later_frames: int, plane: str, baseline: str | None) -> None:
+    if later_frames < 0:
+        raise ValueError(f"--later-frames takes a count of frames, 0 or more; got {later_frames}")
+    if later_frames and plane != "car":
+        raise ValueError(f"--later-frames fuses the frames' shapes on their own planes; with --plane {plane} each "
+                         "frame's uncertainty holds its plane's sd too, which the fusion cannot part from the "
+                         "shape's: evaluate with the car plane (the default) or without --later-frames")
+    if later_frames and baseline == "warp":
+        raise ValueError("--later-frames changes the geometry after the novel views are rendered: the warp "
+                         "baseline's views would not follow it; evaluate 'warp' without --later-frames")
+
+
+def _report(out, pred, dataset, meta: dict, label: str, examples: bool, later_frames: int = 0) -> dict:
+    """``write_geometry_report``, first fusing each frame with its later ones when asked."""
+    if later_frames:
+        from .later import with_later_frames
+
+        pred, meta["later_frames"] = with_later_frames(pred, dataset, later_frames)
+        label += f", each frame's shape fused with up to {later_frames} later frame(s)'"
+        meta["label"] = label
+    return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
 
 
 def _baseline(name: str, data_root, camera_height: float | None, sources=None, sweep_options: dict | None = None):
@@ -170,7 +198,7 @@ def _is_multiview(ckpt) -> bool:
 
 
 def _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples, sources,
-                      sweep_options) -> dict:
+                      sweep_options, report=write_geometry_report) -> dict:
     """``run_geometry_eval`` of a single-image model on the sweep's plane (``SweepPlaneGeometry``)."""
     from ..model.sweep_plane import SweepPlaneGeometry
 
@@ -194,11 +222,11 @@ def _sweep_plane_eval(data_root, out, ckpt, preset, split, device, batch_size, p
             "data_root": str(data_root), "eval_seconds_per_frame": seconds / max(len(dataset), 1),
             "mono_input_size": list(image_size), "sweep": model.sweep.summary(len(dataset)),
             "relief_head": model.relief_head_source}
-    return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
+    return report(out, pred, dataset, meta, label=label, examples=examples)
 
 
 def _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, progress, limit, examples, sources,
-                    sweep_cache) -> dict:
+                    sweep_cache, report=write_geometry_report) -> dict:
     """``run_geometry_eval`` of a multi-view run (``bevgs.model.multiview``) with ``sources``."""
     from ..model.multiview_sweep import check_cache_settings, eval_cache_settings
 
@@ -232,4 +260,4 @@ def _multiview_eval(data_root, out, ckpt, preset, split, device, batch_size, pro
                           "seconds_per_frame": model.seconds / n, "sweep_cache": str(sweep_cache) if sweep_cache else None,
                           "n_frames_fallback": len(fell_back), "fallback_by_source": by_source,
                           "frames": model.log[-len(dataset):]}}
-    return write_geometry_report(out, pred, dataset, meta, label=label, examples=examples)
+    return report(out, pred, dataset, meta, label=label, examples=examples)

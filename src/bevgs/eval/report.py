@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -174,7 +175,7 @@ def calibration_figure(calibration: dict, label: str, bins: dict | None = None):
     top = 0.0
     for cal, name in curves:
         s, e = [r["spread_cm"] for r in cal["deciles"]], [r["abs_error_cm"] for r in cal["deciles"]]
-        ax.plot(s, e, marker="o", label=name)
+        ax.plot(s, e, marker="o", label=textwrap.fill(name, 60))  # a long label wrapped to the figure
         top = max(top, max(s), max(e))
     top *= 1.05
     ax.plot([0, top], [0, top], color="0.6", lw=0.8, ls="--", label="|error| = sd")

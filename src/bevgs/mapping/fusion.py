@@ -44,6 +44,11 @@ DISTANCE_POWER = 4.0
 SUPERSAMPLE = 3
 
 
+def distance_factor(z_m: np.ndarray, power: float = DISTANCE_POWER) -> np.ndarray:
+    """(z_min / z)^p of distances z (m) ahead of the camera: 1 at the grid's near edge."""
+    return (GEOMETRY_GRID.z_min / np.maximum(z_m, 1e-3)) ** power
+
+
 def _frame_means(index: np.ndarray, *values: np.ndarray):
     """(unique flat cells, count per cell, per-cell mean of each value) of one frame's samples."""
     cells, inverse, count = np.unique(index, return_inverse=True, return_counts=True)
@@ -156,8 +161,7 @@ class MapAccumulator:
         return np.nan_to_num(relief(elevation_cm, np.isfinite(elevation_cm))).ravel()[self._parent] / 100.0
 
     def distance_factor(self, z_m: np.ndarray) -> np.ndarray:
-        """(z_min / z)^p of distances z (m) ahead of the camera: 1 at the grid's near edge."""
-        return (GEOMETRY_GRID.z_min / np.maximum(z_m, 1e-3)) ** self.distance_power
+        return distance_factor(z_m, self.distance_power)
 
     def _add_gt(self, maps: FrameMaps, pl: FramePlacement, ok: np.ndarray, up: np.ndarray, shape: np.ndarray,
                 w0: np.ndarray, w1: np.ndarray):
