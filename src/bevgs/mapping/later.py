@@ -14,7 +14,8 @@ recorded drive, each frame's shape (its heights less its own least-squares plane
    relative height and tilt error nor the two frames' different planes reach the result.
 3. The shapes' weighted mean, with the map's weights (``fusion``): w1 = (z_min / z)^p /
    (sigma^2 + sigma_0^2), z the distance ahead at which each frame saw the cell. The
-   frame keeps its own plane; its uncertainty is the weighted mean's sd.
+   frame keeps its own plane. Its uncertainty: a share of its own variance stays, that of its
+   plane (``PLANE_VARIANCE_SHARE``); the rest becomes the shapes' weighted mean's.
 
 A cell no later frame sees keeps the frame's own height; so does a frame with no later
 frame (a drive's last), and each frame says which later frames it took.
@@ -33,6 +34,12 @@ from .fusion import DISTANCE_POWER, SIGMA_FLOOR_CM, distance_factor
 #: A later frame is taken only where it sees at least this many of the frame's cells (a
 #: hundredth of the grid), enough for the levelling plane.
 MIN_SHARED_CELLS = 100
+#: The share of a frame's variance (its uncertainty squared) that is its plane's, which the later
+#: frames do not reduce: the fused variance is this share of the frame's own plus the rest of
+#: the shapes' weighted mean's. Chosen on the tuning split (``data/tx_tune``, `right` and
+#: `right,prev,next` with the relief read-out): Spearman rho 0.520 / 0.538 against 0.492 / 0.501
+#: with the weighted mean's variance alone (docs/results.md, "A recorded drive's later frames").
+PLANE_VARIANCE_SHARE = 0.3
 
 
 @dataclass
@@ -135,7 +142,8 @@ def fuse_later_frames(frames: list[PlacedFrame], later: int, power: float = DIST
             var += w ** 2 * np.nan_to_num(c.uncertainty) ** 2
             taken.append({"time": times[j] if times else j, "shared_cells": int(seen.sum())})
         fused = f.elevation.astype(np.float64) - own + num / den if taken else f.elevation.astype(np.float64)
-        unc = np.sqrt(var) / den if taken else f.uncertainty.astype(np.float64)
+        own_var = f.uncertainty.astype(np.float64) ** 2
+        unc = np.sqrt(PLANE_VARIANCE_SHARE * own_var + (1 - PLANE_VARIANCE_SHARE) * var / den ** 2)
         out.append(FusedFrame(np.where(np.isfinite(own), fused, f.elevation).astype(np.float32),
                               np.where(np.isfinite(own), unc, f.uncertainty).astype(np.float32), taken))
     return out
