@@ -146,3 +146,14 @@ def test_the_shipped_model_s_geometry_alone_is_fused(synth_root, tmp_path, capsy
     r = json.loads((out / "metrics.json").read_text())
     assert r["later_frames"]["n_frames_with_later"] == 1 and "right" not in r
     assert "geometry alone" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_compare_adds_a_fused_row_beside_each_sweep_row(synth_root, tmp_path):
+    out = tmp_path / "cmp"
+    assert main(["compare", "--data", str(synth_root), "--out", str(out), "--baselines", "car-plane,sweep",
+                 "--sweep-sources", "right", "--later-frames", "2", "--no-examples"]) == 0
+    rows = json.loads((out / "comparison.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["car-plane", "sweep-right", "sweep-right+later2"]
+    assert "later frame" in rows[2]["label"] and "later frame" not in rows[1]["label"]
+    assert rows[2]["aae_cm"] != rows[1]["aae_cm"]

@@ -32,6 +32,11 @@ EXTRA_BASELINES = ("sweep",)
 MOUNTED_BASELINES = ("car-plane", "warp")
 
 
+def later_suffix(later_frames: int) -> str:
+    """What a row's name adds for its ``--later-frames`` (nothing for each frame alone)."""
+    return f"+later{later_frames}" if later_frames else ""
+
+
 def plane_suffix(plane: str) -> str:
     """What a row's name adds for its ``--plane`` (nothing for the car plane)."""
     return "" if plane == "car" else f"+{plane}"
@@ -64,6 +69,9 @@ def register(sub):
     p.add_argument("--relief-head", metavar="FILE|none",
                    help="the --sources rows with --sweep-readout relief: the learned read-out of the two reliefs "
                         "(as 'bevgs eval --relief-head'; default: the shipped one)")
+    p.add_argument("--later-frames", type=arg_int(1, 100), metavar="N",
+                   help="the --sources rows and the sweep rows also with each frame's shape fused with up to N later "
+                        "frames' of its drive ('bevgs eval --later-frames'; recorded drives), as extra rows")
     p.add_argument("--camera-height", type=arg_limit("camera_height_m"),
                    help="car-plane/warp: the rig's nominal camera height in m (default: the dataset's, else 1.1)")
     add_plane_argument(p, "the extra rows' car-plane prior", old=OLD_TRACK_FLAG,
@@ -173,22 +181,25 @@ def run(args) -> int:
                      "train_command": " ".join(info.get("command", [])) or None, "run": str(run_dir)})
     readout = {"readout": args.sweep_readout} if args.sweep_readout else None
     learned_readout = {**readout, "relief_head": args.relief_head} if args.relief_head else readout
+    later = [0] + ([args.later_frames] if args.later_frames else [])
     for name, run_dir in runs.items():
-        for sources in args.sources:
-            row = f"{name}@{'+'.join(sources)}"
+        for sources, n in [(s, n) for s in args.sources for n in later]:
+            row = f"{name}@{'+'.join(sources)}" + later_suffix(n)
             rep = run_geometry_eval(args.data, out / "eval" / row, ckpt=run_dir, preset=preset, split=args.split,
                                     device=device, batch_size=args.eval_batch_size, examples=not args.no_examples,
-                                    sources=sources, sweep_options=learned_readout)
+                                    sources=sources, sweep_options=learned_readout, later_frames=n)
             own = next((r for r in rows if r["name"] == name), {})
             rows.append({**_baseline_row(row, rep["arch"], rep), "parameters": own.get("parameters"),
                          "epochs": own.get("epochs"), "train_time_s": own.get("train_time_s"), "run": str(run_dir)})
     for name, plane in [(b, t) for b in baselines for t in planes if t == "car" or b in MOUNTED_BASELINES]:
-        for sources in ((args.sweep_sources or [("right",)]) if name == "sweep" else [None]):
-            row = name + (f"-{'+'.join(sources)}" if sources else "") + plane_suffix(plane)
+        sweeps = [(s, n) for s in (args.sweep_sources or [("right",)]) for n in (later if plane == "car" else [0])]
+        for sources, n in (sweeps if name == "sweep" else [(None, 0)]):
+            row = name + (f"-{'+'.join(sources)}" if sources else "") + plane_suffix(plane) + later_suffix(n)
             rep = run_geometry_eval(args.data, out / "eval" / row, baseline=name,
                                     preset=preset, split=args.split, device=device, batch_size=args.eval_batch_size,
                                     examples=not args.no_examples, camera_height=args.camera_height, plane=plane,
-                                    sources=sources, sweep_options=readout if name == "sweep" else None)
+                                    sources=sources, sweep_options=readout if name == "sweep" else None,
+                                    later_frames=n)
             rows.append(_baseline_row(row, name, rep))
 
     n = {r["n_samples"] for r in rows}
