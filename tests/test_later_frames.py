@@ -114,7 +114,7 @@ def test_eval_with_later_frames_says_what_it_took(synth_root, tmp_path, capsys):
     first, last = lf["frames"]
     assert first["later"][0]["time"] == last["time"] and last["later"] == []
     assert last["time"] == lf["frames_without_later"][0]
-    assert set(lf["before"]) >= {"aae_cm", "relief_gain", "relief_corr"}
+    assert set(lf["before"]) >= {"aae_cm", "relief_gain", "relief_corr", "spearman_rho"}
     assert "later frame" in r["label"]
     assert "later frames: up to 2 per frame, taken on 1 of 2 frames" in capsys.readouterr().out
     alone = tmp_path / "alone"

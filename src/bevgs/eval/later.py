@@ -55,8 +55,10 @@ def with_later_frames(pred: Predictions, dataset, later: int, power: float = DIS
         acc.update(elevation[i], gt, valid, names=[f.record["time"]], sequences=[f.sequence])
         calibration.update(elevation[i][None], uncertainty[i][None], gt[None], valid[None])
     before = pred.geometry.summary()
+    before = {k: before[k] for k in BEFORE_KEYS}
+    if pred.calibration is not None:
+        before["spearman_rho"] = pred.calibration.summary().get("spearman_rho")
     without = [r["time"] for r in rows if not r["later"]]
     info = {"max_frames": later, "distance_power": power, "n_frames_with_later": len(rows) - len(without),
-            "frames_without_later": without, "before": {k: before[k] for k in BEFORE_KEYS},
-            "frames": rows}
+            "frames_without_later": without, "before": before, "frames": rows}
     return Predictions(acc, elevation, uncertainty, calibration), info
