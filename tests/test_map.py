@@ -343,3 +343,37 @@ def test_the_demo_report_says_the_map_s_relief(tmp_path):
     summary["accuracy"]["map_relief_corr"] = None
     (tmp_path / "map" / "summary.json").write_text(json.dumps(summary))
     assert "relief gain" not in "\n".join(map_report_lines(tmp_path))
+
+
+@pytest.mark.parametrize("level", [False, True])
+def test_levelled_shapes_add_up_to_the_frames_heights_on_a_curved_road(synth_root, level):
+    """Every frame sees one surface, the synthetic GT on a bowl 6 cm deep over 3 m; their planes,
+    fitted over different footprints, differ, and so do their shapes. With the distance factor
+    the planes and the shapes are weighted apart, so unlevelled shapes do not add up to the
+    heights all frames agree on; levelled on the shapes fused before them, they do."""
+    from bevgs.data.rsrd import load_gt
+    from bevgs.frames import elevation_to_y, valid_elevation_mask
+
+    drive = drive_from_dataset(synth_root, _sequence(synth_root))
+    grid = plan_grid(drive)
+    acc = MapAccumulator(grid, distance_power=4.0, level_shapes=level)
+    x, z = GEOMETRY_GRID.centres()
+    first = FramePlacement.of(drive.frames[0].record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+    forward = first.A[:, 2] / np.linalg.norm(first.A[:2, 2])  # the drive's direction (ENU)
+    for f in drive.frames:
+        gt, mask = load_gt(f.gt)
+        valid = valid_elevation_mask(gt, mask)
+        pl = FramePlacement.of(f.record, drive.R_l2c, drive.T_l2c, grid.origin_lla)
+        enu = pl.to_enu(np.stack([x, elevation_to_y(np.where(valid, gt, 0.0)), z], -1))
+        along = (enu[..., :2] - first.t[:2]) @ forward[:2]
+        bowl = 6.0 * ((along - 5.0) / 3.0) ** 2
+        acc.add(FrameMaps(np.where(valid, gt + bowl, np.nan).astype(np.float32), np.full(gt.shape, 0.5, np.float32),
+                          1.0, 1.1), pl)
+    fused = acc.result()
+    both = fused.count >= 2
+    assert both.sum() > 3000
+    err = 100 * np.abs(fused.height_m - fused.height_equal_m)[both]  # cm from the heights the frames agree on
+    if level:
+        assert err.mean() < 0.05
+    else:
+        assert err.mean() > 0.15

@@ -44,6 +44,29 @@ DISTANCE_POWER = 4.0
 SUPERSAMPLE = 3
 
 
+#: Level each frame's shape on the shapes fused before it (``MapAccumulator(level_shapes=...)``).
+LEVEL_SHAPES = True
+#: The least cells two shapes must share to be levelled one on the other (a hundredth of a
+#: frame's grid), enough for the levelling plane.
+MIN_SHARED_CELLS = 100
+
+
+def levelling_plane(d: np.ndarray, w: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(a, b, c) of the weighted least-squares plane a + b (x - mean x) + c (y - mean y) of the
+    differences ``d`` between two shapes at points (x, y), weights ``w``: what levels one on the
+    other. Returned with the means as (a, b, c, mean x, mean y)."""
+    mx, my = float(np.mean(x)), float(np.mean(y))
+    A = np.stack([np.ones(d.size), x - mx, y - my], -1)
+    Aw = A * w[:, None]
+    coef = np.linalg.solve(Aw.T @ A + 1e-12 * np.eye(3), Aw.T @ d)
+    return np.array([*coef, mx, my])
+
+
+def plane_at(coef: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The plane of ``levelling_plane`` at points (x, y)."""
+    return coef[0] + coef[1] * (x - coef[3]) + coef[2] * (y - coef[4])
+
+
 def distance_factor(z_m: np.ndarray, power: float = DISTANCE_POWER) -> np.ndarray:
     """(z_min / z)^p of distances z (m) ahead of the camera: 1 at the grid's near edge."""
     return (GEOMETRY_GRID.z_min / np.maximum(z_m, 1e-3)) ** power
@@ -75,9 +98,12 @@ class MapAccumulator:
     """Running sums over the map's cells (flat [R * C] arrays); frames are added one at a time."""
 
     def __init__(self, grid: MapGrid, sigma_floor: float = SIGMA_FLOOR_CM, supersample: int = SUPERSAMPLE,
-                 sh_coeffs: int = 4, with_gt: bool = False, distance_power: float = DISTANCE_POWER):
+                 sh_coeffs: int = 4, with_gt: bool = False, distance_power: float = DISTANCE_POWER,
+                 level_shapes: bool | None = None):
         n = grid.rows * grid.cols
         self.grid, self.sigma_floor, self.f, self.distance_power = grid, sigma_floor, supersample, distance_power
+        self.level_shapes = LEVEL_SHAPES if level_shapes is None else level_shapes
+        self._cx, self._cy = grid.centres()
         self.w = np.zeros(n)  # sum of the planes' weights w0 (1 / cm^2)
         self.wh = np.zeros(n)  # sum of w0 * height (m, ENU up from the origin)
         self.whh = np.zeros(n)
@@ -137,6 +163,11 @@ class MapAccumulator:
         w0 = 1.0 / var
         w1 = self.distance_factor(self._sub_z.ravel() * maps.scale) * w0
         cells, _, (h, sh, r, wm, wm1) = _frame_means(idx[ok], up[ok], shape[ok], ref[ok], w0[ok], w1[ok])
+        coef = self._levelling(cells, sh, wm) if self.level_shapes else None
+        if coef is not None:  # its shape levelled on the map's: the plane part takes the difference
+            sh = sh - self._plane(coef, cells)
+            shape = shape.copy()
+            shape[ok] -= self._plane(coef, idx[ok])
         self.w[cells] += wm
         self.wh[cells] += wm * h
         self.whh[cells] += wm * h * h
@@ -154,6 +185,29 @@ class MapAccumulator:
             out["frame_aae_cm"] = self._add_gt(maps, pl, ok, up, shape, w0, w1)
         self.frames += 1
         return out
+
+    def _levelling(self, cells: np.ndarray, shape: np.ndarray, w0: np.ndarray, w0_sum: np.ndarray | None = None,
+                   shape_sum: np.ndarray | None = None, w1_sum: np.ndarray | None = None) -> np.ndarray | None:
+        """The plane (``levelling_plane``) of a frame's shape (per map cell; ``w0`` its uncertainty
+        weights) less the shapes fused so far (``shape_sum / w1_sum``, default the map's), over the
+        cells both have, weighted by the harmonic mean of the frame's and the map's uncertainty
+        weights (``w0_sum``; as ``later.level``); None where they share fewer than
+        ``MIN_SHARED_CELLS``."""
+        w0_sum = self.w if w0_sum is None else w0_sum
+        shape_sum = self.w1s if shape_sum is None else shape_sum
+        w1_sum = self.w1 if w1_sum is None else w1_sum
+        W1 = w1_sum[cells].astype(np.float64)
+        both = W1 > 0
+        if both.sum() < MIN_SHARED_CELLS:
+            return None
+        c = cells[both]
+        fused = shape_sum[c] / W1[both]
+        W0 = w0_sum[c]
+        w = w0[both] * W0 / (w0[both] + W0)
+        return levelling_plane(shape[both] - fused, w, self._cx[c % self.grid.cols], self._cy[c // self.grid.cols])
+
+    def _plane(self, coef: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        return plane_at(coef, self._cx[cells % self.grid.cols], self._cy[cells // self.grid.cols])
 
     def _shape(self, elevation_cm: np.ndarray) -> np.ndarray:
         """[samples] each sample's height (m) above its frame's own least-squares plane over
@@ -178,6 +232,9 @@ class MapAccumulator:
         gshape = self._shape(np.where(maps.gt_valid, maps.gt, np.nan))
         ecells, _, (eh, egh, es, egs, ew, ew1) = _frame_means(gidx[both], up[both], gup[both], shape[both],
                                                               gshape[both], w0[both], w1[both])
+        if self.level_shapes:  # the GT's shapes levelled alike, on the GT's shapes fused so far
+            coef = self._levelling(ecells, egs, ew, self.ew, self.ewgs, self.ew1)
+            egs = egs if coef is None else egs - self._plane(coef, ecells)
         self.esum[ecells] += (100.0 * np.abs(eh - egh)).astype(np.float32)
         self.ecount[ecells] += 1
         self.ew[ecells] += ew

@@ -9,8 +9,8 @@ recorded drive, each frame's shape (its heights less its own least-squares plane
 1. ``carry``: each cell's road point (the frame's own height there) is taken through the
    two frames' INS records (``frames.frame_relative_pose``) into the later frame's vertical
    frame, and the later frame's shape and uncertainty are read there (bilinear).
-2. ``level``: the carried shape less the weighted least-squares plane of its difference from
-   the frame's own shape over the cells both see. Neither the records' few millimetres of
+2. ``level``: the carried shape less the weighted least-squares plane (``fusion.levelling_plane``)
+   of its difference from the frame's own shape over the cells both see. Neither the records' few millimetres of
    relative height and tilt error nor the two frames' different planes reach the result.
 3. The shapes' weighted mean, with the map's weights (``fusion``): w1 = (z_min / z)^p /
    (sigma^2 + sigma_0^2), z the distance ahead at which each frame saw the cell. The
@@ -29,11 +29,8 @@ import numpy as np
 
 from ..frames import GEOMETRY_GRID, elevation_to_y, frame_relative_pose, ins_pose
 from ..metrics.geometry import relief
-from .fusion import DISTANCE_POWER, SIGMA_FLOOR_CM, distance_factor
+from .fusion import DISTANCE_POWER, MIN_SHARED_CELLS, SIGMA_FLOOR_CM, distance_factor, levelling_plane, plane_at
 
-#: A later frame is taken only where it sees at least this many of the frame's cells (a
-#: hundredth of the grid), enough for the levelling plane.
-MIN_SHARED_CELLS = 100
 #: The share of a frame's variance (its uncertainty squared) that is its plane's, which the later
 #: frames do not reduce: the fused variance is this share of the frame's own plus the rest of
 #: the shapes' weighted mean's. Chosen on the tuning split (``data/tx_tune``, `right` and
@@ -105,14 +102,15 @@ def carry(frame: PlacedFrame, later: PlacedFrame, later_shape: np.ndarray) -> Ca
 
 def level(carried: Carried, own_shape: np.ndarray, w_own: np.ndarray, w_carried: np.ndarray) -> np.ndarray:
     """The carried shape less the least-squares plane of its difference from ``own_shape``
-    over the cells both see, each weighted by w_own w_carried / (w_own + w_carried)."""
+    over the cells both see, each weighted by w_own w_carried / (w_own + w_carried): the
+    uncertainty weights w0, without the distance factor, which would put the plane's weight
+    on the few rows of the overlap nearest the frame (measured on the tuning split: 0.2281 cm
+    against 0.2291 with it, 0.2335 with equal weights)."""
     x, z = GEOMETRY_GRID.centres()
     seen = carried.seen
     w = (w_own * w_carried / (w_own + w_carried))[seen]
-    A = np.stack([np.ones(w.size), x[seen], z[seen] - GEOMETRY_GRID.z_min], -1)
-    d = (carried.shape - own_shape)[seen]
-    coef = np.linalg.solve((A * w[:, None]).T @ A + 1e-12 * np.eye(3), (A * w[:, None]).T @ d)
-    return carried.shape - (coef[0] + coef[1] * x + coef[2] * (z - GEOMETRY_GRID.z_min))
+    coef = levelling_plane((carried.shape - own_shape)[seen], w, x[seen], z[seen])
+    return carried.shape - plane_at(coef, x, z)
 
 
 def fuse_later_frames(frames: list[PlacedFrame], later: int, power: float = DISTANCE_POWER,
@@ -125,7 +123,8 @@ def fuse_later_frames(frames: list[PlacedFrame], later: int, power: float = DIST
     out = []
     for i, f in enumerate(frames):
         own = shapes[i]
-        w_own = distance_factor(z, power) / (f.uncertainty.astype(np.float64) ** 2 + sigma_floor ** 2)
+        u_own = 1.0 / (f.uncertainty.astype(np.float64) ** 2 + sigma_floor ** 2)  # the uncertainty weights w0
+        w_own = distance_factor(z, power) * u_own
         num, den = w_own * own, w_own.copy()
         var = w_own ** 2 * f.uncertainty.astype(np.float64) ** 2
         taken = []
@@ -135,8 +134,9 @@ def fuse_later_frames(frames: list[PlacedFrame], later: int, power: float = DIST
             if seen.sum() < MIN_SHARED_CELLS:
                 continue
             c = Carried(np.where(seen, c.shape, np.nan), c.uncertainty, c.z)
-            w = np.where(seen, distance_factor(c.z, power) / (np.nan_to_num(c.uncertainty) ** 2 + sigma_floor ** 2), 0.0)
-            shape = np.nan_to_num(level(c, own, w_own, w))
+            u = np.where(seen, 1.0 / (np.nan_to_num(c.uncertainty) ** 2 + sigma_floor ** 2), 0.0)
+            w = distance_factor(c.z, power) * u
+            shape = np.nan_to_num(level(c, own, u_own, u))
             num += w * shape
             den += w
             var += w ** 2 * np.nan_to_num(c.uncertainty) ** 2
