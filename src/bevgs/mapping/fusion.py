@@ -9,7 +9,10 @@ with weights w1 = (z_min / z)^p w0, z (m) the cell's distance ahead of the camer
 (z_min: the grid's near edge; p ``DISTANCE_POWER``). A frame's uncertainty ranks its own
 cells' errors, but a cell seen near is measured better than the frames' uncertainties say
 against one seen far (docs/results.md, "The relief in the drive maps"). At p = 0 the two parts
-are one weighted mean. The Gaussians' colours are fused with w1's weights. With
+are one weighted mean. Each frame's shape is first levelled on the shapes fused before it
+(``levelling_plane`` of their difference over the cells both have): fitted over different
+footprints, two frames' planes differ where the road curves, and so would their shapes. The
+Gaussians' colours are fused with w1's weights. With
 ``--track-plane`` too: weighing a frame by its plane's sd as well was measured and not kept,
 see docs/results.md ("Tried and not kept"). Each frame first averages its own samples in a map cell,
 so a cell's ``count`` is the number of frames that saw it. Memory is the accumulators, about
