@@ -60,11 +60,12 @@ def test_demo_report_compares_mono_stereo_temporal(tmp_path):
         assert all(math.isfinite(v) for v in values), (name, cells)
     mono = json.loads((out / "eval" / "metrics.json").read_text())
     assert [float(c) for c in rows["mono"][:4]] == pytest.approx([mono[k] for k in KEYS], abs=5e-4)
-    for name, folder, _, readout in SOURCE_ROWS:
+    for name, folder, _, readout, later in SOURCE_ROWS:
         m = json.loads((out / "eval_sources" / folder / "metrics.json").read_text())
         assert (m["sweep"].get("readout") or "direct") == readout, m["sweep"]
         assert m["n_samples"] == mono["n_samples"] == 2
         assert [float(c) for c in rows[name][:4]] == pytest.approx([m[k] for k in KEYS], abs=5e-4)
         assert rows[name][4] == f"{m['sweep']['n_frames_fallback']} of 2"
+        assert ("later_frames" in m) == bool(later)
     assert rows["temporal (prev)"][4] == "1 of 2"  # the chunk's first frame has no previous frame
     assert not (out / "eval_sources" / "right" / "examples").exists()  # geometry only, no figures

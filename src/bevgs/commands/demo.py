@@ -7,9 +7,11 @@ Stages (each prints progress and writes under OUT):
                        AAE, novel-view PSNR/SSIM/LPIPS (``bevgs eval``)
   4. ``eval_sources/`` the same model on the road plane the sweep over the right image (``right/``:
                        stereo) and over the previous frame (``prev/``: temporal) measures, and with
-                       the stereo pair's relief read out by the relief head (``right_relief/``),
+                       the stereo pair's relief read out by the relief head (``right_relief/``;
+                       ``right_relief_later/``: fused with the drive's later frames),
                        geometry only (``bevgs eval --sources right``, ``--sources right
-                       --sweep-readout relief``, ``--sources prev``, no example figures)
+                       --sweep-readout relief`` with and without ``--later-frames 10``,
+                       ``--sources prev``, no example figures)
   5. ``reconstruct/``  one test frame reconstructed (``bevgs reconstruct``)
   6. ``map/``          the test sequence fused into one road map (``bevgs map``; ``bevgs view`` shows it)
   7. ``report.md``     a short report with every figure, and mono, stereo and temporal side by side
@@ -48,11 +50,12 @@ def run(args) -> int:
 
 STAGES = 7
 #: Stage 4's evaluations: (report row, folder under ``eval_sources/``, ``--sources``,
-#: ``--sweep-readout``): the views' plane, and on the stereo pair their relief read out by the
-#: shipped relief head too.
-SOURCE_ROWS = (("stereo (right)", "right", ("right",), "direct"),
-               ("stereo + relief (right, relief head)", "right_relief", ("right",), "relief"),
-               ("temporal (prev)", "prev", ("prev",), "direct"))
+#: ``--sweep-readout``, ``--later-frames``): the views' plane, on the stereo pair their relief
+#: read out by the shipped relief head too, and that fused with the drive's later frames.
+SOURCE_ROWS = (("stereo (right)", "right", ("right",), "direct", 0),
+               ("stereo + relief (right, relief head)", "right_relief", ("right",), "relief", 0),
+               ("recorded drive: stereo + relief + later frames", "right_relief_later", ("right",), "relief", 10),
+               ("temporal (prev)", "prev", ("prev",), "direct", 0))
 
 
 def _stage(k: int, text: str) -> None:
@@ -159,8 +162,9 @@ def _sources_eval(data_root: Path, out: Path, ckpt) -> dict[str, dict]:
 
     model = str(shipped_model_path()) if ckpt is None else ckpt
     return {folder: run_geometry_eval(data_root, out / folder, model, sources=sources, examples=False,
-                                      sweep_options=None if readout == "direct" else {"readout": readout})
-            for _, folder, sources, readout in SOURCE_ROWS}
+                                      sweep_options=None if readout == "direct" else {"readout": readout},
+                                      later_frames=later)
+            for _, folder, sources, readout, later in SOURCE_ROWS}
 
 
 def _fell_back(m: dict) -> str:
@@ -180,7 +184,9 @@ def sources_report_lines(out: Path, metrics: dict, by_source: dict | None) -> li
              "sweep over the right image (stereo) or the previous frame (temporal) measures (`bevgs eval "
              "--sources right|prev`, geometry only, `eval_sources/`); on the stereo pair also with the shape "
              "about that plane, read out from the model's and the views' by the relief head (`--sweep-readout "
-             "relief`). The plane-free AAE is the error left once "
+             "relief`), and that shape fused with the drive's later frames' (`--later-frames 10`: each frame "
+             "is scored with the next frames' view of its far rows, as a recorded drive has them). The "
+             "plane-free AAE is the error left once "
              "each frame's plane is right; the relief gain is the least-squares slope of the predicted relief "
              "(a map less its own plane) on the GT's over the cells whose GT relief exceeds "
              f"{metrics.get('relief_threshold_cm', 1.0):g} cm, the relief correlation their Pearson correlation. "
@@ -190,7 +196,7 @@ def sources_report_lines(out: Path, metrics: dict, by_source: dict | None) -> li
              "|---|---|---|---|---|---|",
              f"| mono | {_fmt(metrics.get('aae_cm'))} | {_fmt(metrics.get('plane_free_aae_cm'))} | "
              f"{_fmt(metrics.get('relief_gain'))} | {_fmt(metrics.get('relief_corr'))} | n/a |"]
-    for name, folder, _, _ in SOURCE_ROWS:
+    for name, folder, *_ in SOURCE_ROWS:
         m = by_source.get(folder)
         if m is None:
             continue
