@@ -9,9 +9,10 @@ recorded drive, each frame's shape (its heights less its own least-squares plane
 1. ``carry``: each cell's road point (the frame's own height there) is taken through the
    two frames' INS records (``frames.frame_relative_pose``) into the later frame's vertical
    frame, and the later frame's shape and uncertainty are read there (bilinear).
-2. ``level``: the carried shape less the weighted least-squares plane (``fusion.levelling_plane``)
-   of its difference from the frame's own shape over the cells both see. Neither the records' few millimetres of
-   relative height and tilt error nor the two frames' different planes reach the result.
+2. ``level``: the carried shape less the weighted least-squares plane of its difference from
+   the frame's own shape over the cells both see (``fusion.levelling_plane``). Neither the
+   records' few millimetres of relative height and tilt error nor the two frames' different
+   planes reach the result.
 3. The shapes' weighted mean, with the map's weights (``fusion``): w1 = (z_min / z)^p /
    (sigma^2 + sigma_0^2), z the distance ahead at which each frame saw the cell. The
    frame keeps its own plane. Its uncertainty: a share of its own variance stays, that of its
