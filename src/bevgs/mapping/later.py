@@ -35,8 +35,9 @@ from .fusion import DISTANCE_POWER, MIN_SHARED_CELLS, SIGMA_FLOOR_CM, distance_f
 #: The share of a frame's variance (its uncertainty squared) that is its plane's, which the later
 #: frames do not reduce: the fused variance is this share of the frame's own plus the rest of
 #: the shapes' weighted mean's. Chosen on the tuning split (``data/tx_tune``, `right` and
-#: `right,prev,next` with the relief read-out): Spearman rho 0.520 / 0.538 against 0.492 / 0.501
-#: with the weighted mean's variance alone (docs/results.md, "A recorded drive's later frames").
+#: `right,prev,next` with the relief read-out; ``studies/later_frames.py``): Spearman rho 0.519 /
+#: 0.538 against 0.486 / 0.501 with the weighted mean's variance alone (docs/results.md, "A
+#: recorded drive's later frames").
 PLANE_VARIANCE_SHARE = 0.3
 
 
