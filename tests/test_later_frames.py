@@ -157,3 +157,40 @@ def test_compare_adds_a_fused_row_beside_each_sweep_row(synth_root, tmp_path):
     assert [r["name"] for r in rows] == ["car-plane", "sweep-right", "sweep-right+later2"]
     assert "later frame" in rows[2]["label"] and "later frame" not in rows[1]["label"]
     assert rows[2]["aae_cm"] != rows[1]["aae_cm"]
+
+
+def test_the_edge_weight_falls_to_zero_at_the_image_s_edge(synth_root):
+    """On the synthetic rig the grid keeps clear of the edges (weight 1); with the image cut to
+    300 rows the near rows leave it (weight 0), and the weight falls over the margin above."""
+    from bevgs.config import get_preset
+    from bevgs.data.rsrd import RSRDDataset
+    from bevgs.mapping.later import EDGE_MARGIN, edge_weight
+
+    cfg = get_preset("cpu")
+    cfg.data.image_scale = 1.0
+    cam = RSRDDataset(synth_root, split="test", config=cfg.data).camera(0)
+    flat = np.zeros(GEOMETRY_GRID.shape)
+    assert np.all(edge_weight(flat, cam.K, cam.R_vert2cam, cam.width, cam.height) == 1.0)
+    cut = edge_weight(flat, cam.K, cam.R_vert2cam, cam.width, 300)  # the near row lies at v = 370-380 px
+    assert cut[-1].max() == 0.0 and cut[0].min() == 1.0  # the near row below the cut, the far one clear of it
+    ramp = (cut > 0) & (cut < 1)
+    assert ramp.any() and np.all(np.diff(cut[:, 32]) <= 1e-12)  # falling towards the near rows
+    margin = EDGE_MARGIN * cam.width
+    assert margin == pytest.approx(32.0)
+
+
+def test_a_later_frame_s_cells_at_its_image_s_edge_are_not_taken(gt_frames):
+    """The later frame's edge weight 0 everywhere: nothing of it is taken, and the frame is as
+    it was. The frame's own edge weight 0 (a frame whose cells all lie off its image) with no
+    later frame to take them: its own heights, finite."""
+    frames, _ = gt_frames
+    x, z = GEOMETRY_GRID.centres()
+    own = PlacedFrame(frames[0].elevation, frames[0].uncertainty, frames[0].record, frames[0].R_l2c, frames[0].T_l2c)
+    wavy = PlacedFrame((frames[1].elevation + np.sin(z * 20)).astype(np.float32), frames[1].uncertainty,
+                       frames[1].record, frames[1].R_l2c, frames[1].T_l2c, edge=np.zeros(GEOMETRY_GRID.shape))
+    fused = fuse_later_frames([own, wavy], 1)[0]
+    np.testing.assert_allclose(fused.elevation, own.elevation, atol=1e-4)
+    blind = PlacedFrame(frames[0].elevation, frames[0].uncertainty, frames[0].record, frames[0].R_l2c,
+                        frames[0].T_l2c, edge=np.zeros(GEOMETRY_GRID.shape))
+    alone = fuse_later_frames([blind, wavy], 1)[0]
+    assert np.isfinite(alone.elevation).all() and np.array_equal(alone.elevation, blind.elevation)
