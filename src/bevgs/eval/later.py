@@ -14,7 +14,7 @@ import numpy as np
 from ..data.rsrd import load_gt
 from ..frames import valid_elevation_mask
 from ..mapping.fusion import DISTANCE_POWER
-from ..mapping.later import PlacedFrame, edge_weight, fuse_later_frames
+from ..mapping.later import PlacedFrame, fuse_later_frames
 from ..metrics import GeometryMetrics, UncertaintyCalibration
 from .loop import Predictions
 
@@ -38,9 +38,8 @@ def with_later_frames(pred: Predictions, dataset, later: int, power: float = DIS
     frames = base.frames[:len(pred.elevation)]
     placed = []
     for i, f in enumerate(frames):
-        cal, cam = base.calibration(f.record["time"]), base.camera(i)
-        edge = edge_weight(pred.elevation[i], cam.K, cam.R_vert2cam, cam.width, cam.height)
-        placed.append(PlacedFrame(pred.elevation[i], pred.uncertainty[i], f.record, cal.R, cal.T, edge))
+        cal = base.calibration(f.record["time"])
+        placed.append(PlacedFrame(pred.elevation[i], pred.uncertainty[i], f.record, cal.R, cal.T))
     elevation, uncertainty = pred.elevation.copy(), pred.uncertainty.copy()
     rows = [None] * len(frames)
     for drive in _drives(frames):

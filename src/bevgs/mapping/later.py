@@ -14,8 +14,7 @@ recorded drive, each frame's shape (its heights less its own least-squares plane
    records' few millimetres of relative height and tilt error nor the two frames' different
    planes reach the result.
 3. The shapes' weighted mean, with the map's weights (``fusion``): w1 = (z_min / z)^p /
-   (sigma^2 + sigma_0^2), z the distance ahead at which each frame saw the cell, times the
-   cell's ``edge_weight`` in that frame where it is given (0 near the image's edge). The
+   (sigma^2 + sigma_0^2), z the distance ahead at which each frame saw the cell. The
    frame keeps its own plane. Its uncertainty: a share of its own variance stays, that of its
    plane (``PLANE_VARIANCE_SHARE``); the rest becomes the shapes' weighted mean's.
 
@@ -33,13 +32,6 @@ from ..frames import GEOMETRY_GRID, elevation_to_y, frame_relative_pose, ins_pos
 from ..metrics.geometry import relief
 from .fusion import DISTANCE_POWER, MIN_SHARED_CELLS, SIGMA_FLOOR_CM, distance_factor, levelling_plane, plane_at
 
-#: The margin (a share of the image's width: 32 px of RSRD's 960) over which a cell's weight
-#: falls to 0 as its road point nears the image's edge (``edge_weight``), where the views'
-#: windows run off the image. On the default rig the grid keeps 75 px or more from every edge;
-#: on a camera pitched 13-15 deg down its near rows reach the bottom edge, and their shapes'
-#: error there doubles or triples (docs/results.md, "A recorded drive's later frames"). Not
-#: tuned: 16, 32 and 64 px gave 0.355, 0.354 and 0.353 cm on that camera's 40 frames.
-EDGE_MARGIN = 1.0 / 30.0
 #: The share of a frame's variance (its uncertainty squared) that is its plane's, which the later
 #: frames do not reduce: the fused variance is this share of the frame's own plus the rest of
 #: the shapes' weighted mean's. Chosen on the tuning split (``data/tx_tune``, `right` and
@@ -58,7 +50,6 @@ class PlacedFrame:
     record: dict  # its INS record
     R_l2c: np.ndarray  # the rig's LiDAR/INS -> left camera rotation and translation
     T_l2c: np.ndarray
-    edge: np.ndarray | None = None  # [164, 64] in [0, 1]: the weight of a cell by its distance from the image's edge
 
     @property
     def R_vert2cam(self) -> np.ndarray:
@@ -72,7 +63,6 @@ class Carried:
     shape: np.ndarray  # [164, 64] cm
     uncertainty: np.ndarray  # [164, 64] cm
     z: np.ndarray  # [164, 64] m, the cell's distance ahead of the later frame's camera
-    edge: np.ndarray | None = None  # [164, 64]: the later frame's edge weight read there
 
     @property
     def seen(self) -> np.ndarray:
@@ -97,21 +87,6 @@ def bilinear(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return np.where(inside, v, np.nan)
 
 
-def edge_weight(elevation: np.ndarray, K: np.ndarray, R_vert2cam: np.ndarray, width: int, height: int,
-                margin: float = EDGE_MARGIN) -> np.ndarray:
-    """[164, 64] in [0, 1]: each cell's road point (at ``elevation``, cm) projected into the image
-    (``K`` for an image of ``width`` x ``height`` px), its distance from the nearest edge over
-    ``margin`` x width, clipped: 1 inside, falling to 0 at the edge, 0 outside the image."""
-    x, z = GEOMETRY_GRID.centres()
-    p = np.stack([x, elevation_to_y(np.nan_to_num(np.asarray(elevation, np.float64))), z], -1).reshape(-1, 3)
-    uvw = p @ np.asarray(R_vert2cam, np.float64).T @ np.asarray(K, np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-    d = np.minimum(np.minimum(u, width - u), np.minimum(v, height - v))
-    d = np.where(uvw[:, 2] > 0, d, -1.0)  # behind the camera: outside
-    return np.clip(d / (margin * width), 0.0, 1.0).reshape(GEOMETRY_GRID.shape)
-
-
 def carry(frame: PlacedFrame, later: PlacedFrame, later_shape: np.ndarray) -> Carried:
     """``later_shape`` ([164, 64] cm, the later frame's) read where ``frame``'s cells' road
     points lie in the later frame's vertical frame."""
@@ -124,8 +99,7 @@ def carry(frame: PlacedFrame, later: PlacedFrame, later_shape: np.ndarray) -> Ca
     cols = (q[:, 0] - g.x_min) / g.cell - 0.5
     shape = bilinear(later_shape, rows, cols).reshape(g.shape)
     unc = bilinear(later.uncertainty.astype(np.float64), rows, cols).reshape(g.shape)
-    edge = None if later.edge is None else bilinear(later.edge.astype(np.float64), rows, cols).reshape(g.shape)
-    return Carried(shape, unc, q[:, 2].reshape(g.shape), edge)
+    return Carried(shape, unc, q[:, 2].reshape(g.shape))
 
 
 def level(carried: Carried, own_shape: np.ndarray, w_own: np.ndarray, w_carried: np.ndarray) -> np.ndarray:
@@ -152,7 +126,7 @@ def fuse_later_frames(frames: list[PlacedFrame], later: int, power: float = DIST
     for i, f in enumerate(frames):
         own = shapes[i]
         u_own = 1.0 / (f.uncertainty.astype(np.float64) ** 2 + sigma_floor ** 2)  # the uncertainty weights w0
-        w_own = distance_factor(z, power) * u_own * (1.0 if f.edge is None else f.edge)
+        w_own = distance_factor(z, power) * u_own
         num, den = w_own * own, w_own.copy()
         var = w_own ** 2 * f.uncertainty.astype(np.float64) ** 2
         taken = []
@@ -161,21 +135,17 @@ def fuse_later_frames(frames: list[PlacedFrame], later: int, power: float = DIST
             seen = c.seen & np.isfinite(c.uncertainty) & np.isfinite(own)
             if seen.sum() < MIN_SHARED_CELLS:
                 continue
-            c = Carried(np.where(seen, c.shape, np.nan), c.uncertainty, c.z,
-                        None if c.edge is None else np.nan_to_num(c.edge))
+            c = Carried(np.where(seen, c.shape, np.nan), c.uncertainty, c.z)
             u = np.where(seen, 1.0 / (np.nan_to_num(c.uncertainty) ** 2 + sigma_floor ** 2), 0.0)
-            w = distance_factor(c.z, power) * u * (1.0 if c.edge is None else c.edge)
+            w = distance_factor(c.z, power) * u
             shape = np.nan_to_num(level(c, own, u_own, u))
             num += w * shape
             den += w
             var += w ** 2 * np.nan_to_num(c.uncertainty) ** 2
             taken.append({"time": times[j] if times else j, "shared_cells": int(seen.sum())})
-        # a cell no frame weighs (outside every image) keeps the frame's own height
-        keep = np.isfinite(own) & (den > 0) if taken else np.zeros(own.shape, bool)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            fused = f.elevation.astype(np.float64) - own + num / den
-            own_var = f.uncertainty.astype(np.float64) ** 2
-            unc = np.sqrt(PLANE_VARIANCE_SHARE * own_var + (1 - PLANE_VARIANCE_SHARE) * var / den ** 2)
-        out.append(FusedFrame(np.where(keep, fused, f.elevation).astype(np.float32),
-                              np.where(keep, unc, f.uncertainty).astype(np.float32), taken))
+        fused = f.elevation.astype(np.float64) - own + num / den if taken else f.elevation.astype(np.float64)
+        own_var = f.uncertainty.astype(np.float64) ** 2
+        unc = np.sqrt(PLANE_VARIANCE_SHARE * own_var + (1 - PLANE_VARIANCE_SHARE) * var / den ** 2)
+        out.append(FusedFrame(np.where(np.isfinite(own), fused, f.elevation).astype(np.float32),
+                              np.where(np.isfinite(own), unc, f.uncertainty).astype(np.float32), taken))
     return out
