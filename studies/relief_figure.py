@@ -16,7 +16,9 @@ search reads the GT files alone; the models then run on that one frame:
 * the mixed relief, ``SweepPlaneGeometry`` with ``readout="relief"`` and ``relief_head="none"``:
   on the views' plane, the mean of the network's relief and the views' (``MONO_RELIEF_WEIGHT``);
 * the learned relief, the same with the shipped relief head (``bevgs.model.relief_head``), as
-  ``bevgs eval --sources right --sweep-readout relief`` runs it.
+  ``bevgs eval --sources right --sweep-readout relief`` runs it;
+* that fused with the drive's later frames' (up to 10 of its chunk, each read out the same way;
+  ``bevgs.mapping.later``), as ``bevgs eval ... --later-frames 10`` scores it.
 
 Top: the relief maps (each map less its own plane over the valid cells) of the GT, the
 shipped model and the three stereo modes, the deepest cell marked; their titles give the
@@ -30,7 +32,8 @@ along the grid row and the grid column through the deepest cell, with the car pl
     OMP_NUM_THREADS=1 python studies/relief_figure.py [--data data/tx_test] [--split test]
         [--out docs/relief_stereo.png]
 
-One thread, well under a minute: the search reads GT files only, and five models run on one frame.
+One thread, about a minute: the search reads GT files only, five models run on one frame and the
+learned relief on its later frames.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ from bevgs.data.samples import GEOMETRY_KEYS, Samples
 from bevgs.eval.geometry import sweep_samples
 from bevgs.figures import elevation_extent
 from bevgs.frames import GEOMETRY_GRID, valid_elevation_mask
+from bevgs.mapping.later import PlacedFrame, fuse_later_frames
 from bevgs.metrics.geometry import RELIEF_THRESHOLD_CM, relief_regression, relief_sums, sample_geometry_errors
 from bevgs.model.baselines import SweepRoad, fit_planes
 from bevgs.model.inputs import run_model
@@ -100,6 +104,27 @@ def predict(model, sample: dict, out: dict | None = None) -> np.ndarray:
     return o["elevation"][0].double().numpy()
 
 
+def with_later_frames(ds: RSRDDataset, sweep_ds, index: int, model, elevation: np.ndarray,
+                      uncertainty: np.ndarray, n: int = 10) -> tuple[np.ndarray, list]:
+    """Frame ``index``'s ``elevation`` fused with up to ``n`` later frames of its chunk, each
+    predicted by ``model`` on ``sweep_ds`` (``mapping.later``); and the later frames it took."""
+    f0 = ds.frames[index]
+    later = [j for j in range(index + 1, min(index + 1 + n, len(ds)))
+             if (ds.frames[j].chunk, ds.frames[j].sequence) == (f0.chunk, f0.sequence)]
+
+    def placed(j, e, u):
+        cal = ds.calibration(ds.frames[j].record["time"])
+        return PlacedFrame(e, u, ds.frames[j].record, cal.R, cal.T)
+
+    frames = [placed(index, elevation, uncertainty)]
+    for j in later:
+        out: dict = {}
+        e = predict(model, sweep_ds[j], out)
+        frames.append(placed(j, e, out["uncertainty"][0].double().numpy()))
+    fused = fuse_later_frames(frames, n, times=[ds.frames[j].record["time"] for j in [index, *later]])[0]
+    return fused.elevation.astype(np.float64), fused.later
+
+
 def _fmt(v, spec=".2f") -> str:
     return "n/a" if v is None else format(v + 0.0 if abs(v) >= 5e-3 else 0.0, spec)  # no "-0.00"
 
@@ -107,7 +132,8 @@ def _fmt(v, spec=".2f") -> str:
 #: The figure's title of each model's map and line.
 LABELS = {"mono": "mono (shipped model)", "stereo plane": "stereo, plane (direct)",
           "stereo views' relief": "stereo, views' relief (no learning)", "stereo mixed relief": "stereo, mixed relief",
-          "stereo learned relief": "stereo, learned relief (head)", "car plane": "car plane"}
+          "stereo learned relief": "stereo, learned relief (head)",
+          "stereo learned relief, later frames": "stereo, learned relief + later frames", "car plane": "car plane"}
 
 
 def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbers) -> None:
@@ -180,10 +206,11 @@ def draw(path: Path, time: str, gt, valid, maps: dict, prior, cell, depth, numbe
              "  network's shape on the views' plane; views' relief:",
              "  plane and shape from the views; mixed: the mean of",
              "  the network's relief and the views' on that plane;",
-             "  learned: the two read by the relief head"]
+             "  learned: the two read by the relief head; later",
+             "  frames: that fused with the next frames' shapes"]
     ax_text.text(0.0, 1.0, "\n".join(rows), va="top", family="monospace", fontsize=9, transform=ax_text.transAxes)
     fig.suptitle(f"The deepest road feature of the split (frame {time}): GT, the shipped model alone, and the stereo "
-                 "sweep's plane, its relief, and the two mixed and learned", fontsize=13, y=0.96)
+                 "sweep's plane, its relief, the two mixed and learned, and fused with the later frames", fontsize=13, y=0.96)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
@@ -232,7 +259,11 @@ def main() -> int:
     mixed = SweepPlaneGeometry(mono, input_size, ("right",), height, readout="relief", relief_head="none").eval()
     maps["stereo mixed relief"] = predict(mixed, ssample)
     learned = SweepPlaneGeometry(mono, input_size, ("right",), height, readout="relief").eval()
-    maps["stereo learned relief"] = predict(learned, ssample)
+    lout: dict = {}
+    maps["stereo learned relief"] = predict(learned, ssample, lout)
+    maps["stereo learned relief, later frames"], taken = with_later_frames(
+        ds, sweep_samples(args.data, cfg, args.split, learned.sweep), index, learned,
+        maps["stereo learned relief"], lout["uncertainty"][0].double().numpy())
 
     prior = car_plane_prior(sample["R_l2c"][None], sample["R_vert2cam"][None], height)[0].numpy()
     numbers = {name: scores(m, gt, valid) for name, m in maps.items()}
@@ -242,7 +273,7 @@ def main() -> int:
     report = {"data": args.data, "split": args.split, "frame": index, "time": time,
               "sequence": ds.frames[index].sequence, "deepest_cell": list(cell), "deepest_relief_cm": depth,
               "camera_height_m": height, "sweep_fallback": log.get("fallback"),
-              "views_relief_found": relief_found, "scores": numbers}
+              "views_relief_found": relief_found, "later_frames_taken": taken, "scores": numbers}
     print(json.dumps(report, indent=2))
     print(f"figure: {args.out}")
     return 0
