@@ -137,6 +137,21 @@ def test_eval_refuses_a_source_the_model_does_not_take(mv_run, synth_root, tmp_p
     assert "takes the sources ['right']" in (err.err + err.out)
 
 
+@pytest.mark.slow
+def test_eval_fuses_a_multiview_run_s_frames_with_their_later_frames(mv_run, synth_root, tmp_path):
+    import json
+
+    from bevgs.cli import main
+
+    out, _ = mv_run
+    ev = tmp_path / "later"
+    assert main(["eval", "--data", str(synth_root), "--ckpt", str(out), "--later-frames", "1", "--out", str(ev),
+                 "--no-examples"]) == 0
+    m = json.loads((ev / "metrics.json").read_text())
+    assert m["multiview"]["sources"] == ["right"] and m["later_frames"]["n_frames_with_later"] == 1
+    assert "later frame" in m["label"]
+
+
 def test_train_resumes_from_its_checkpoint(mv_run, synth_root):
     from bevgs.model.checkpoint import load_checkpoint
 
