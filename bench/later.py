@@ -17,24 +17,25 @@ import argparse
 import numpy as np
 
 from _record import median_seconds, record, this_command
-from bevgs.frames import GEOMETRY_GRID
+from bevgs.frames import GEOMETRY_GRID, enu_to_lla
+from bevgs.infer.camera_file import camera_mount
 from bevgs.mapping.later import PlacedFrame, carry, fuse_later_frames
 
-#: The rig's mount: a camera pitched 18 deg down on an INS frame x right, y forward, z up.
+#: The mount's pitch (deg down) on an INS frame x right, y forward, z up (``camera_mount``).
 PITCH_DEG = 18.0
-#: Metres per degree of latitude (the bench's drive runs north).
-M_PER_DEG_LAT = 111_320.0
+#: Where the bench's drive starts (lon, lat deg, alt m).
+ORIGIN = (121.0, 31.0, 10.0)
 
 
 def straight_drive(n: int, spacing_m: float, seed: int = 0) -> list[PlacedFrame]:
     """``n`` frames driving north, ``spacing_m`` apart, with random heights and uncertainties."""
-    a = np.deg2rad(PITCH_DEG) + np.pi / 2
-    R_l2c = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    R_l2c = camera_mount(np.deg2rad(PITCH_DEG), 0.0)
     rng = np.random.default_rng(seed)
     frames = []
     for k in range(n):
-        record = {"time": f"20230101000000.{k:03d}", "lon": 121.0, "lat": 31.0 + k * spacing_m / M_PER_DEG_LAT,
-                  "alt": 10_000.0, "yaw": 0.0, "pitch": 0.0, "roll": 0.0, "path": "dense/2023-01-01-seq0000"}
+        lon, lat, alt = enu_to_lla(np.array([0.0, k * spacing_m, 0.0]), *ORIGIN)
+        record = {"time": f"20230101000000.{k:03d}", "lon": float(lon), "lat": float(lat), "alt": 1000.0 * float(alt),
+                  "yaw": 0.0, "pitch": 0.0, "roll": 0.0, "path": "dense/2023-01-01-seq0000"}
         elevation = rng.normal(0.0, 1.0, GEOMETRY_GRID.shape).astype(np.float32)
         uncertainty = rng.uniform(0.2, 2.0, GEOMETRY_GRID.shape).astype(np.float32)
         frames.append(PlacedFrame(elevation, uncertainty, record, R_l2c, np.zeros(3)))

@@ -30,8 +30,8 @@ from torch.utils.data import DataLoader
 
 from bevgs.data.manifest import nominal_camera_height
 from bevgs.eval.geometry import sweep_samples
-from bevgs.eval.later import _drives
-from bevgs.eval.loop import evaluate
+from bevgs.eval.later import with_later_frames
+from bevgs.eval.loop import Predictions, evaluate
 from bevgs.mapping import later as L
 from bevgs.metrics import GeometryMetrics, UncertaintyCalibration
 from bevgs.model import load_model
@@ -71,15 +71,10 @@ def score(elevation, uncertainty, gt, valid) -> dict:
 
 
 def fused(pred: dict, base, later: int, power: float) -> tuple[np.ndarray, np.ndarray]:
-    frames = base.frames[:len(pred["elevation"])]
-    elevation, uncertainty = pred["elevation"].copy(), pred["uncertainty"].copy()
-    for drive in _drives(frames):
-        placed = [L.PlacedFrame(pred["elevation"][i], pred["uncertainty"][i], frames[i].record,
-                                *(lambda c: (c.R, c.T))(base.calibration(frames[i].record["time"])))
-                  for i in drive]
-        for i, r in zip(drive, L.fuse_later_frames(placed, later, power)):
-            elevation[i], uncertainty[i] = r.elevation, r.uncertainty
-    return elevation, uncertainty
+    """The cached predictions fused with their later frames as ``bevgs eval --later-frames`` fuses them."""
+    cached = Predictions(GeometryMetrics(), pred["elevation"], pred["uncertainty"])
+    out, _ = with_later_frames(cached, base, later, power)
+    return out.elevation, out.uncertainty
 
 
 def main() -> None:
