@@ -58,6 +58,10 @@ def register(sub):
                         "road keeps the fine texture a camera records (and the stereo and temporal sweeps match "
                         "on); fade: octaves faded out where the footprint reaches their size (the data written "
                         "before this option: distant road is smooth). The rsrd and wide looks always fade")
+    p.add_argument("--camera", choices=["drawn", "clean"], default="drawn",
+                   help="drawn (default): each sequence's camera as its look draws it; clean: the same roads, "
+                        "light and exposure through a better camera (read noise 0.0015, no shot noise, no blur, "
+                        "JPEG 97), to measure what the camera's quality costs")
     p.add_argument("--no-pcd", action="store_true", help="do not write point clouds")
     p.add_argument("--ascii-pcd", action="store_true", help="write ASCII instead of binary PCD")
     p.add_argument("--workers", type=arg_int(1, 256), default=1,
@@ -90,7 +94,7 @@ def run(args) -> int:
                       pcd=not args.no_pcd, pcd_binary=not args.ascii_pcd, height_jitter=args.height_jitter,
                       pitch_range=tuple(args.pitch_range), appearance=args.appearance, pose=args.pose,
                       camera_height=args.camera_height, suspension=not args.no_suspension,
-                      ins_noise=args.ins_noise, texture_filter=args.texture_filter,
+                      ins_noise=args.ins_noise, texture_filter=args.texture_filter, camera=args.camera,
                       **({} if args.focal_length is None else {"focal_length": args.focal_length}))
     if not 0 <= cfg.height_jitter <= 0.1:
         raise ValueError("--height-jitter must be within [0, 0.1] m (GT must stay inside +-20 cm)")

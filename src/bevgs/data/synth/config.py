@@ -11,6 +11,7 @@ import numpy as np
 from ...frames import HALF_PI, REF_PLANE_Y, rot_x, rot_y, rot_z
 from ...rig import RSRD_RIG
 from ...validate import number
+from .looks import CAMERAS
 from .scene import TEXTURE_FILTERS
 
 FRAME_DT = 0.2  # s, 5 Hz
@@ -66,10 +67,15 @@ class SynthConfig:
     #: px: the cameras' focal length, drawn within +- 5 of it per calibration date (default
     #: ``FOCAL_LENGTH_PX``; another value gives another camera, with ``pitch_range`` its mount)
     focal_length: float = FOCAL_LENGTH_PX
+    #: the sequences' camera (``looks.CAMERAS``): "drawn", as each look draws it, or "clean": the
+    #: same draws through a camera with little read noise, no shot noise, no blur and JPEG 97
+    camera: str = "drawn"
 
     def __post_init__(self):
         if self.pose not in POSE_MODELS:
             raise ValueError(f"unknown pose model {self.pose!r}; expected one of {POSE_MODELS}")
+        if self.camera not in CAMERAS:
+            raise ValueError(f"unknown camera {self.camera!r}; expected one of {CAMERAS}")
         if self.texture_filter not in TEXTURE_FILTERS:
             raise ValueError(f"unknown texture filter {self.texture_filter!r}; expected one of {TEXTURE_FILTERS}")
         if self.height_jitter is None:

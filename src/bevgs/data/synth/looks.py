@@ -51,9 +51,17 @@ against the left.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .scene import AGGREGATE_PERIOD, Appearance, Material
+
+#: ``--camera``: ``drawn`` keeps each sequence's camera as its look draws it; ``clean`` puts the
+#: same roads, light and exposure through a better camera: read noise ``CLEAN_CAMERA``'s, no
+#: shot noise, no blur, its JPEG quality (what the camera's quality costs a measurement).
+CAMERAS = ("drawn", "clean")
+CLEAN_CAMERA = {"noise_std": 0.0015, "shot_noise": 0.0, "blur_sigma": 0.0, "jpeg_quality": 97}
 
 
 #: Appearance ranges (lo, hi) of the RSRD-like look and of the ``wide`` look (more
@@ -68,6 +76,13 @@ APPEARANCE_RANGES = {
              "sun": (1.2, 4.0), "ambient": (0.35, 1.3), "shadow": (0.4, 0.95), "gain": (0.45, 1.8),
              "white_balance": (0.75, 1.25), "noise": (0.002, 0.035), "blur": (0.3, 1.8), "markings": 5},
 }
+
+
+def with_camera(look: Appearance, camera: str) -> Appearance:
+    """``look`` through the camera ``camera`` of ``CAMERAS`` (``drawn``: unchanged)."""
+    if camera not in CAMERAS:
+        raise ValueError(f"unknown camera {camera!r}; expected one of {CAMERAS}")
+    return look if camera == "drawn" else dataclasses.replace(look, **CLEAN_CAMERA)
 
 
 def random_appearance(rng, look: str = "rsrd") -> Appearance:

@@ -13,7 +13,7 @@ import torch
 from ...frames import HALF_PI, cam2vert, decompose_xyz, rot_x, rot_y, rot_z
 from .config import FRAME_DT, SynthConfig, calibration_for
 from .features import populate, road_macro_geometry
-from .looks import random_appearance
+from .looks import random_appearance, with_camera
 from .scene import DETAIL_RES, RoadScene
 
 #: The car's footprint (m, across x along), centred on the camera's ground point:
@@ -111,7 +111,7 @@ def _road(path: DrivePath, length: float, cfg: SynthConfig, rng, gen: torch.Gene
         y_start = -FOOTPRINT[1]  # the road under the car from the first frame on
         rows = int((y0 + length + 8.5 - y_start) / DETAIL_RES)
     scene = RoadScene(x0, y_start, int((2 * path.sway + 5.2) / DETAIL_RES), rows, base,
-                      random_appearance(rng, cfg.appearance), gen, cfg.texture_filter)
+                      with_camera(random_appearance(rng, cfg.appearance), cfg.camera), gen, cfg.texture_filter)
     populate(scene, rng, path.x, y_start, y0 + length + 8.5)
     scene.finalise()
     return scene

@@ -27,7 +27,7 @@ from .truth import (INS_NOISE_CHANNELS, clutter_points, frame_ground_truth, ins_
 #: Settings a manifest written before they existed stands for (the generator then).
 LEGACY_SETTINGS = {"pose": "free", "camera_height": REF_PLANE_Y, "suspension": True, "ins_noise": 0.0,
                    "ins_noise_model": None, "texture_filter": "fade",
-                   "focal_length": FOCAL_LENGTH_PX}
+                   "focal_length": FOCAL_LENGTH_PX, "camera": "drawn"}
 
 
 # ------------------------------------------------------------------ the manifest
