@@ -8,7 +8,8 @@ import pytest
 from PIL import Image
 
 from bevgs.data.synth import SynthConfig, config_from_manifest, write_dataset
-from bevgs.data.synth.looks import CLEAN_CAMERA, random_appearance, with_camera
+from bevgs.cli import build_parser
+from bevgs.data.synth.looks import CAMERAS, CLEAN_CAMERA, random_appearance, with_camera
 
 
 def test_the_clean_camera_changes_the_camera_alone():
@@ -32,7 +33,7 @@ def _frame(root):
     return np.asarray(Image.open(left[0]), dtype=np.float64), gt[0].read_bytes()
 
 
-def test_a_clean_dataset_has_the_drawn_one_s_roads_and_less_noise(tmp_path):
+def test_a_clean_dataset_has_the_drawn_one_s_roads(tmp_path):
     cfg = SynthConfig(sequences=1, frames=1, chunk=1, test_fraction=0.0, pcd=False, seed=11)
     write_dataset(tmp_path / "drawn", cfg)
     write_dataset(tmp_path / "clean", dataclasses.replace(cfg, camera="clean"))
@@ -46,3 +47,11 @@ def test_a_clean_dataset_has_the_drawn_one_s_roads_and_less_noise(tmp_path):
     assert config_from_manifest(settings, 1).camera == "drawn"  # manifests written before the option
     with pytest.raises(ValueError, match="camera"):
         write_dataset(tmp_path / "clean", cfg)
+
+
+def test_the_command_offers_the_generator_s_cameras():
+    args = build_parser().parse_args(["synth", "OUT", "--camera", "clean"])
+    assert args.camera == "clean"
+    synth = next(a for a in build_parser()._subparsers._group_actions[0].choices["synth"]._actions
+                 if a.dest == "camera")
+    assert tuple(synth.choices) == CAMERAS and synth.default == CAMERAS[0]
